@@ -1,0 +1,1 @@
+"""Dataset -> MCAP bag converters, a bag player with /clock, inspection, a synthetic world."""
