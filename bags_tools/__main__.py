@@ -1,0 +1,7 @@
+"""``python -m bags_tools`` == ``airloop-bags``."""
+
+import sys
+
+from bags_tools.cli import main
+
+sys.exit(main())
