@@ -1,0 +1,397 @@
+"""Similarity-aware FIFO memory (paper Sec. IV-B): items + pairwise relations S.
+
+The memory holds up to M items in a preallocated ring buffer of slots. Each
+push overwrites the oldest slot and recomputes that slot's row and column of
+the M x M int8 relation matrix S against every stored slot with ONE vectorised
+labeler call, so ``S[i, j] = l(M[i], M[j])`` (paper eq. 6) holds at all times,
+S is symmetric and ``S[i, i] = UNKNOWN`` (a frame is never its own positive).
+
+Slots fill in order 0, 1, ..., M-1, so the stored slots are always
+``0 .. len(memory) - 1``; ``relations`` is indexed BY SLOT, ``fifo_slots()``
+gives the slots from oldest to newest. Not thread-safe: callers that push and
+sample from different threads must hold a lock.
+
+Environments: frames from different ``env`` names are related according to
+``cross_env``: ``'unknown'`` (default; never trains on a cross-environment
+guess), ``'negative'`` (environments are distinct places, e.g. TartanAir
+scenes), or ``'label'`` (ask the labeler, e.g. frame-aligned Nordland seasons).
+The learner normally ``clear()``s the memory per environment (reference code).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+
+from ..geometry import as_pose
+from .frame_meta import FrameMeta, StoredMeta
+from .labelers.base import Labeler
+from .relations import NEGATIVE, POSITIVE, UNKNOWN
+
+__all__ = ["SimilarityMemory", "CROSS_ENV_POLICIES"]
+
+CROSS_ENV_POLICIES = ("unknown", "negative", "label")
+_STATE_VERSION = 1
+
+
+class SimilarityMemory:
+    """FIFO memory of ``capacity`` items with their relation matrix.
+
+    ``item_shape``/``item_dtype``: every pushed item must match exactly (e.g.
+    (120, 160, 3) uint8 frames or (C, h, w) float16 trunk features).
+    ``labeler``: a ``Labeler`` (PoseLabeler, FrameOffsetLabeler,
+    CovisibilityLabeler); its ``needs_depth`` decides whether depth is stored.
+    """
+
+    def __init__(
+        self,
+        capacity: int = 1000,
+        item_shape: tuple[int, ...] | None = None,
+        item_dtype=np.uint8,
+        labeler: Labeler | None = None,
+        cross_env: str = "unknown",
+    ):
+        if int(capacity) != capacity or capacity < 1:
+            raise ValueError(f"capacity must be a positive integer, got {capacity}")
+        if item_shape is None:
+            raise TypeError("SimilarityMemory needs item_shape, e.g. (120, 160, 3)")
+        if labeler is None or not callable(getattr(labeler, "label", None)):
+            raise TypeError(f"SimilarityMemory needs a labeler with a label() method, got {labeler!r}")
+        if cross_env not in CROSS_ENV_POLICIES:
+            raise ValueError(f"cross_env must be one of {CROSS_ENV_POLICIES}, got {cross_env!r}")
+        shape = tuple(int(s) for s in item_shape)
+        if any(s < 1 for s in shape):
+            raise ValueError(f"item_shape entries must be >= 1, got {item_shape}")
+        self.capacity = int(capacity)
+        self.item_shape = shape
+        self.item_dtype = np.dtype(item_dtype)
+        self.labeler = labeler
+        self.cross_env = cross_env
+        m = self.capacity
+        self._items = np.zeros((m,) + shape, dtype=self.item_dtype)
+        self._id = np.zeros(m, dtype=np.uint64)
+        self._stamp = np.zeros(m, dtype=np.float64)
+        self._env = np.full(m, -1, dtype=np.int32)
+        self._pose = np.full((m, 7), np.nan)
+        self._index = np.zeros(m, dtype=np.int64)
+        self._has_index = np.zeros(m, dtype=bool)
+        self._depth = None
+        if getattr(labeler, "needs_depth", False):
+            h, w = labeler.depth_shape
+            self._depth = np.full((m, h, w), np.nan, dtype=np.float32)
+        self._S = np.full((m, m), UNKNOWN, dtype=np.int8)
+        self._pos = np.zeros(m, dtype=np.int32)
+        self._neg = np.zeros(m, dtype=np.int32)
+        self._env_names: list[str] = []
+        self._env_codes: dict[str, int] = {}
+        self._size = 0
+        self._head = 0  # next slot to write == oldest slot once full
+        self._pushes = 0
+
+    # ------------------------------------------------------------------ basics
+    def __len__(self) -> int:
+        return self._size
+
+    @property
+    def pushes(self) -> int:
+        """Total frames pushed since construction/clear (monotonic)."""
+        return self._pushes
+
+    @property
+    def relations(self) -> np.ndarray:
+        """Read-only (n, n) int8 view of S indexed BY SLOT (n = len(self))."""
+        return self._ro(self._S[: self._size, : self._size])
+
+    def relations_fifo(self) -> np.ndarray:
+        """Copy of S reordered oldest -> newest (row k = ``fifo_slots()[k]``)."""
+        order = self.fifo_slots()
+        return self._S[np.ix_(order, order)]
+
+    @property
+    def positive_counts(self) -> np.ndarray:
+        """Read-only (n,) number of POSITIVE relations per slot."""
+        return self._ro(self._pos[: self._size])
+
+    @property
+    def negative_counts(self) -> np.ndarray:
+        """Read-only (n,) number of NEGATIVE relations per slot."""
+        return self._ro(self._neg[: self._size])
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Read-only (n,) uint64 frame ids by slot."""
+        return self._ro(self._id[: self._size])
+
+    @staticmethod
+    def _ro(a: np.ndarray) -> np.ndarray:
+        v = a.view()
+        v.flags.writeable = False
+        return v
+
+    def fifo_slots(self) -> np.ndarray:
+        """Stored slots from oldest to newest (int64)."""
+        if self._size < self.capacity:
+            return np.arange(self._size, dtype=np.int64)
+        return (self._head + np.arange(self.capacity, dtype=np.int64)) % self.capacity
+
+    def _check_slots(self, slots) -> np.ndarray:
+        s = np.asarray(slots)
+        if s.dtype == bool or not np.issubdtype(s.dtype, np.integer):
+            raise ValueError(f"slots must be integers, got dtype {s.dtype}")
+        if s.size and (s.min() < 0 or s.max() >= self._size):
+            raise ValueError(f"slots must be in [0, {self._size}), got min {s.min()} max {s.max()}")
+        return s
+
+    def items(self, slots) -> np.ndarray:
+        """Copy of the items at ``slots`` (any integer array shape)."""
+        return self._items[self._check_slots(slots)]
+
+    def meta(self, slot: int) -> FrameMeta:
+        """FrameMeta stored at ``slot`` (depth: the labeler-reduced map)."""
+        s = int(self._check_slots(np.int64(slot)))
+        pose = None if np.isnan(self._pose[s, 0]) else self._pose[s].copy()
+        depth = None
+        if self._depth is not None and not np.isnan(self._depth[s]).all():
+            depth = self._depth[s].copy()
+        return FrameMeta(
+            id=int(self._id[s]),
+            stamp=float(self._stamp[s]),
+            env=self._env_names[self._env[s]],
+            pose=pose,
+            index=int(self._index[s]) if self._has_index[s] else None,
+            depth=depth,
+        )
+
+    def clear(self) -> None:
+        """Forget every item and relation (e.g. at an environment boundary)."""
+        self._S.fill(UNKNOWN)
+        self._pos.fill(0)
+        self._neg.fill(0)
+        self._env.fill(-1)
+        self._pose.fill(np.nan)
+        self._has_index.fill(False)
+        if self._depth is not None:
+            self._depth.fill(np.nan)
+        self._env_names = []
+        self._env_codes = {}
+        self._size = 0
+        self._head = 0
+        self._pushes = 0
+
+    # -------------------------------------------------------------------- push
+    def _validate(self, item, meta: FrameMeta):
+        if not isinstance(meta, FrameMeta):
+            raise TypeError(f"meta must be a FrameMeta, got {type(meta).__name__}")
+        a = np.asarray(item)
+        if a.shape != self.item_shape:
+            raise ValueError(f"item shape must be {self.item_shape}, got {a.shape}")
+        if a.dtype != self.item_dtype:
+            raise ValueError(f"item dtype must be {self.item_dtype}, got {a.dtype}")
+        if not isinstance(meta.id, (int, np.integer)) or not (0 <= int(meta.id) < 2**64):
+            raise ValueError(f"meta.id must be an integer in [0, 2**64), got {meta.id!r}")
+        if not np.isfinite(float(meta.stamp)):
+            raise ValueError(f"meta.stamp must be finite, got {meta.stamp}")
+        if not isinstance(meta.env, str):
+            raise ValueError(f"meta.env must be a str, got {type(meta.env).__name__}")
+        pose = None if meta.pose is None else as_pose(meta.pose, "meta.pose")
+        if meta.index is not None and not isinstance(meta.index, (int, np.integer)):
+            raise ValueError(f"meta.index must be an int or None, got {meta.index!r}")
+        return a, pose
+
+    def push(self, item, meta: FrameMeta) -> int:
+        """Store ``item`` in the oldest slot, relabel its row/column; returns the slot.
+
+        Raises ValueError (item shape/dtype, NaN/inf pose or stamp, bad id/index,
+        bad depth shape) or TypeError (meta not a FrameMeta) before touching state.
+        """
+        a, pose = self._validate(item, meta)
+        depth = None
+        if self._depth is not None and meta.depth is not None:
+            depth = self.labeler.prepare_depth(meta.depth)
+        slot = self._head
+        n_after = min(self._size + 1, self.capacity)
+        # Every stored slot except the one being overwritten.
+        others = np.concatenate([np.arange(slot, dtype=np.int64), np.arange(slot + 1, n_after, dtype=np.int64)])
+        code = self._env_codes.get(meta.env, -2)  # -2: env not seen yet, matches no slot
+        if self.cross_env == "label":
+            cand, cross = others, others[:0]
+        else:
+            same = self._env[others] == code
+            cand, cross = others[same], others[~same]
+        # Label first: a failing labeler leaves the memory untouched.
+        labels = self._label(replace(meta, pose=pose, depth=depth), cand) if cand.size else None
+
+        self._drop_relations(slot)
+        if code == -2:
+            code = len(self._env_names)
+            self._env_names.append(meta.env)
+            self._env_codes[meta.env] = code
+        self._items[slot] = a
+        self._id[slot] = np.uint64(int(meta.id))
+        self._stamp[slot] = float(meta.stamp)
+        self._env[slot] = code
+        self._pose[slot] = np.nan if pose is None else pose
+        self._has_index[slot] = meta.index is not None
+        self._index[slot] = 0 if meta.index is None else int(meta.index)
+        if self._depth is not None:
+            self._depth[slot] = np.nan if depth is None else depth
+        self._head = (slot + 1) % self.capacity
+        self._size = n_after
+        self._pushes += 1
+
+        if labels is not None:
+            self._S[slot, cand] = labels
+            self._S[cand, slot] = labels
+            pos = labels == POSITIVE
+            neg = labels == NEGATIVE
+            self._pos[cand] += pos
+            self._neg[cand] += neg
+            self._pos[slot] = int(pos.sum())
+            self._neg[slot] = int(neg.sum())
+        if self.cross_env == "negative" and cross.size:
+            self._S[slot, cross] = NEGATIVE
+            self._S[cross, slot] = NEGATIVE
+            self._neg[cross] += 1
+            self._neg[slot] += cross.size
+        return slot
+
+    def _label(self, new: FrameMeta, cand: np.ndarray) -> np.ndarray:
+        stored = StoredMeta(
+            id=self._id[cand],
+            stamp=self._stamp[cand],
+            pose=self._pose[cand],
+            index=self._index[cand],
+            has_index=self._has_index[cand],
+            depth=None if self._depth is None else self._depth[cand],
+        )
+        labels = np.asarray(self.labeler.label(new, stored))
+        if labels.shape != cand.shape:
+            raise ValueError(f"labeler returned shape {labels.shape}, expected {cand.shape}")
+        if labels.dtype != np.int8:
+            raise ValueError(f"labeler must return int8 relations, got dtype {labels.dtype}")
+        return labels
+
+    def _drop_relations(self, slot: int) -> None:
+        """Remove the relations of the frame leaving ``slot`` (row, column, counts)."""
+        if slot >= self._size:
+            return
+        row = self._S[slot, : self._size]
+        self._pos[: self._size] -= row == POSITIVE
+        self._neg[: self._size] -= row == NEGATIVE
+        self._pos[slot] = 0
+        self._neg[slot] = 0
+        self._S[slot, :] = UNKNOWN
+        self._S[:, slot] = UNKNOWN
+
+    # -------------------------------------------------------------- checkpoint
+    def _labeler_config(self) -> str:
+        cfg = self.labeler.config() if callable(getattr(self.labeler, "config", None)) else {}
+        return json.dumps(cfg, sort_keys=True)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """All state as numpy arrays (``np.savez(path, **memory.state_dict())`` works).
+
+        Only the stored slots ``0..n-1`` are saved; the relation matrix is saved
+        as computed, so loading restores it without relabelling.
+        """
+        n = self._size
+        sd = {
+            "version": np.array(_STATE_VERSION),
+            "capacity": np.array(self.capacity),
+            "item_shape": np.array(self.item_shape, dtype=np.int64),
+            "item_dtype": np.array(self.item_dtype.str),
+            "labeler": np.array(self._labeler_config()),
+            "cross_env": np.array(self.cross_env),
+            "size": np.array(n),
+            "head": np.array(self._head),
+            "pushes": np.array(self._pushes),
+            "items": self._items[:n].copy(),
+            "relations": self._S[:n, :n].copy(),
+            "id": self._id[:n].copy(),
+            "stamp": self._stamp[:n].copy(),
+            "env": np.array([self._env_names[c] for c in self._env[:n]], dtype=str),
+            "pose": self._pose[:n].copy(),
+            "index": self._index[:n].copy(),
+            "has_index": self._has_index[:n].copy(),
+        }
+        if self._depth is not None:
+            sd["depth"] = self._depth[:n].copy()
+        return sd
+
+    def load_state_dict(self, sd: dict, strict_labeler: bool = True) -> None:
+        """Restore ``state_dict()`` output; ValueError/KeyError naming a mismatch.
+
+        Refuses another capacity, item shape/dtype, cross_env policy or (when
+        ``strict_labeler``) labeler configuration, because the saved relations
+        would then disagree with the ones future pushes compute.
+        """
+        need = ["version", "capacity", "item_shape", "item_dtype", "labeler", "cross_env", "size", "head",
+                "pushes", "items", "relations", "id", "stamp", "env", "pose", "index", "has_index"]
+        for k in need:
+            if k not in sd:
+                raise KeyError(f"memory state_dict is missing {k!r}")
+        if int(sd["version"]) != _STATE_VERSION:
+            raise ValueError(f"memory state version {int(sd['version'])} != supported {_STATE_VERSION}")
+        checks = {
+            "capacity": (int(sd["capacity"]), self.capacity),
+            "item_shape": (tuple(int(x) for x in np.asarray(sd["item_shape"])), self.item_shape),
+            "item_dtype": (np.dtype(str(sd["item_dtype"])), self.item_dtype),
+            "cross_env": (str(sd["cross_env"]), self.cross_env),
+        }
+        if strict_labeler:
+            checks["labeler"] = (str(sd["labeler"]), self._labeler_config())
+        for k, (got, want) in checks.items():
+            if got != want:
+                raise ValueError(f"memory state {k} mismatch: checkpoint has {got}, this memory has {want}")
+        n = int(sd["size"])
+        head = int(sd["head"])
+        if not (0 <= n <= self.capacity) or not (0 <= head < self.capacity):
+            raise ValueError(f"memory state size={n}/head={head} invalid for capacity {self.capacity}")
+        if n < self.capacity and head != n % self.capacity:
+            raise ValueError(f"memory state head={head} inconsistent with size={n}")
+        shapes = {
+            "items": (n,) + self.item_shape,
+            "relations": (n, n),
+            "id": (n,),
+            "stamp": (n,),
+            "env": (n,),
+            "pose": (n, 7),
+            "index": (n,),
+            "has_index": (n,),
+        }
+        if self._depth is not None:
+            if "depth" not in sd:
+                raise KeyError("memory state_dict is missing 'depth' (the labeler needs depth)")
+            shapes["depth"] = (n,) + self._depth.shape[1:]
+        for k, shp in shapes.items():
+            if tuple(np.shape(sd[k])) != shp:
+                raise ValueError(f"memory state {k!r} has shape {np.shape(sd[k])}, expected {shp}")
+        rel = np.asarray(sd["relations"])
+        if not np.array_equal(rel, rel.T):
+            raise ValueError("memory state 'relations' is not symmetric")
+        if n and not np.all(np.diag(rel) == UNKNOWN):
+            raise ValueError("memory state 'relations' has a labelled diagonal (must be UNKNOWN)")
+        self.clear()
+        self._items[:n] = sd["items"]
+        self._S[:n, :n] = rel
+        self._id[:n] = sd["id"]
+        self._stamp[:n] = sd["stamp"]
+        self._pose[:n] = sd["pose"]
+        self._index[:n] = sd["index"]
+        self._has_index[:n] = sd["has_index"]
+        if self._depth is not None:
+            self._depth[:n] = sd["depth"]
+        for k, name in enumerate(np.asarray(sd["env"]).tolist()):
+            code = self._env_codes.get(name)
+            if code is None:
+                code = len(self._env_names)
+                self._env_names.append(name)
+                self._env_codes[name] = code
+            self._env[k] = code
+        self._pos[:n] = (rel == POSITIVE).sum(axis=1)
+        self._neg[:n] = (rel == NEGATIVE).sum(axis=1)
+        self._size = n
+        self._head = head
+        self._pushes = int(sd["pushes"])

@@ -1,0 +1,90 @@
+"""Distance + heading labels (RobotCar-style ground truth)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...geometry import quat_normalize, yaw_from_quat
+from ..frame_meta import FrameMeta, StoredMeta
+from ..relations import NEGATIVE, POSITIVE, UNKNOWN
+from .base import Labeler
+
+__all__ = ["PoseLabeler"]
+
+
+class PoseLabeler(Labeler):
+    """Label a pair by position distance d and heading difference dyaw.
+
+    positive  iff  d <= pos_dist_m  and |dyaw| <= pos_yaw_deg
+    negative  iff  d >= neg_dist_m  or  |dyaw| >= neg_yaw_deg   (wins over positive)
+    unknown   otherwise, and whenever either frame has no pose.
+
+    Defaults are the RobotCar training labels of the reference code: positive
+    within 20 m and 15 deg, negative beyond 40 m or 15 deg. The reference uses
+    a strict ``< 15 deg`` for positives; with equal yaw thresholds a pair at
+    exactly 15 deg is therefore negative here too (negative takes precedence).
+    (RobotCar *test* labels: positive < 10 m and < 15 deg.)
+
+    ``dyaw = wrap(yaw_b - yaw_a)`` into [-180, 180) when ``wrap_yaw`` (default);
+    ``wrap_yaw=False`` reproduces the reference bug (179 vs -179 deg -> 358 deg).
+    Yaw is the rotation about the world z axis (``geometry.yaw_from_quat``).
+    ``planar=True`` measures d in the x-y plane only (GPS/INS northing-easting).
+    """
+
+    def __init__(
+        self,
+        pos_dist_m: float = 20.0,
+        pos_yaw_deg: float = 15.0,
+        neg_dist_m: float = 40.0,
+        neg_yaw_deg: float = 15.0,
+        wrap_yaw: bool = True,
+        planar: bool = False,
+    ):
+        vals = dict(pos_dist_m=pos_dist_m, pos_yaw_deg=pos_yaw_deg, neg_dist_m=neg_dist_m, neg_yaw_deg=neg_yaw_deg)
+        for k, v in vals.items():
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"PoseLabeler {k} must be finite and >= 0, got {v}")
+        if pos_dist_m > neg_dist_m:
+            raise ValueError(f"PoseLabeler pos_dist_m={pos_dist_m} must be <= neg_dist_m={neg_dist_m}")
+        if pos_yaw_deg > neg_yaw_deg:
+            raise ValueError(f"PoseLabeler pos_yaw_deg={pos_yaw_deg} must be <= neg_yaw_deg={neg_yaw_deg}")
+        self.pos_dist_m = float(pos_dist_m)
+        self.pos_yaw_deg = float(pos_yaw_deg)
+        self.neg_dist_m = float(neg_dist_m)
+        self.neg_yaw_deg = float(neg_yaw_deg)
+        self.wrap_yaw = bool(wrap_yaw)
+        self.planar = bool(planar)
+
+    def config(self) -> dict:
+        return {
+            "type": "PoseLabeler",
+            "pos_dist_m": self.pos_dist_m,
+            "pos_yaw_deg": self.pos_yaw_deg,
+            "neg_dist_m": self.neg_dist_m,
+            "neg_yaw_deg": self.neg_yaw_deg,
+            "wrap_yaw": self.wrap_yaw,
+            "planar": self.planar,
+        }
+
+    def label(self, new: FrameMeta, stored: StoredMeta) -> np.ndarray:
+        n = len(stored)
+        out = np.full(n, UNKNOWN, dtype=np.int8)
+        if new.pose is None or n == 0:
+            return out
+        p = np.asarray(new.pose, dtype=np.float64)
+        known = ~np.isnan(stored.pose).any(axis=1)
+        if not known.any():
+            return out
+        sp = stored.pose[known]
+        dims = 2 if self.planar else 3
+        dist = np.sqrt(((sp[:, :dims] - p[:dims]) ** 2).sum(axis=1))
+        yaw_new = np.degrees(yaw_from_quat(quat_normalize(p[3:])))
+        dyaw = np.degrees(yaw_from_quat(sp[:, 3:])) - yaw_new
+        if self.wrap_yaw:
+            dyaw = np.mod(dyaw + 180.0, 360.0) - 180.0
+        dyaw = np.abs(dyaw)
+        lab = np.full(sp.shape[0], UNKNOWN, dtype=np.int8)
+        lab[(dist <= self.pos_dist_m) & (dyaw <= self.pos_yaw_deg)] = POSITIVE
+        lab[(dist >= self.neg_dist_m) | (dyaw >= self.neg_yaw_deg)] = NEGATIVE
+        out[known] = lab
+        return out
