@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import atexit
 import fcntl
 import os
 import random
@@ -37,6 +38,7 @@ def _claim_domain_id() -> int:
             fh.close()
             continue
         _domain_lock = fh  # held (open) until this pytest process exits
+        atexit.register(fh.close)
         return domain
     raise RuntimeError("no free ROS_DOMAIN_ID in 1..199 (all locked by other test runs)")
 
