@@ -1,0 +1,112 @@
+"""One-file, atomic, pickle-free checkpoints of the lifelong learner.
+
+File layout::
+
+    MAGIC (16 bytes) | sha256(payload) (32 bytes) | payload
+
+``payload`` is ``torch.save`` of a tree of dicts / lists / tuples / tensors /
+str / int / float / bool / None, read back with ``torch.load(weights_only=True)``
+(loading never runs code from the file). numpy arrays (the memory's state)
+travel as ``{'__ndarray__': dtype, 'shape': [...], 'data': uint8 tensor}``
+and come back bit-identical. The digest makes any truncation or corruption a
+ValueError naming the file instead of an obscure unpickling error (or, worse,
+a silently half-read state). Files are written with
+``airloop_core.atomic.atomic_write_bytes``: a reader sees the old checkpoint or
+the new one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .atomic import atomic_write_bytes
+
+MAGIC = b"AIRLOOP-CKPT-v1\n"
+_ND = "__ndarray__"
+_DIGEST = 32
+
+
+def _pack(obj, where: str = "state"):
+    """Replace numpy arrays / scalars by weights_only-safe values (recursively)."""
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.hasobject:
+            raise TypeError(f"{where}: object arrays cannot be checkpointed")
+        raw = np.ascontiguousarray(obj).tobytes()
+        data = torch.frombuffer(bytearray(raw), dtype=torch.uint8) if raw else torch.empty(0, dtype=torch.uint8)
+        return {_ND: obj.dtype.str, "shape": list(obj.shape), "data": data}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        if _ND in obj:
+            raise ValueError(f"{where}: key {_ND!r} is reserved")
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, (str, int)):
+                raise TypeError(f"{where}: dict keys must be str or int, got {type(k).__name__}")
+            out[k] = _pack(v, f"{where}.{k}")
+        return out
+    if isinstance(obj, (list, tuple)):
+        seq = [_pack(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return seq if isinstance(obj, list) else tuple(seq)
+    if obj is None or isinstance(obj, (str, bool, int, float, torch.Tensor)):
+        return obj
+    raise TypeError(f"{where}: cannot checkpoint a {type(obj).__name__}")
+
+
+def _unpack(obj):
+    if isinstance(obj, dict):
+        if _ND in obj:
+            dt = np.dtype(obj[_ND])
+            buf = obj["data"].numpy().tobytes()
+            return np.frombuffer(buf, dtype=dt).reshape(obj["shape"]).copy()
+        return {k: _unpack(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_unpack(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(_unpack(v) for v in obj)
+    return obj
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Write ``state`` (see module docstring for what it may hold) to ``path`` atomically."""
+    if not isinstance(state, dict):
+        raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
+    buf = io.BytesIO()
+    torch.save(_pack(state), buf)
+    payload = buf.getvalue()
+    atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).digest() + payload)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read a file written by :func:`save_checkpoint`.
+
+    FileNotFoundError when absent; ValueError naming the file when it is not an
+    AirLoop checkpoint, is truncated or corrupt.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    blob = p.read_bytes()
+    if not blob.startswith(MAGIC):
+        if len(blob) < len(MAGIC) and MAGIC.startswith(blob):
+            raise ValueError(f"checkpoint {p} is truncated ({len(blob)} bytes)")
+        raise ValueError(f"{p} is not an AirLoop checkpoint (bad header)")
+    head = len(MAGIC) + _DIGEST
+    if len(blob) <= head:
+        raise ValueError(f"checkpoint {p} is truncated ({len(blob)} bytes)")
+    digest, payload = blob[len(MAGIC):head], blob[head:]
+    if hashlib.sha256(payload).digest() != digest:
+        raise ValueError(f"checkpoint {p} is truncated or corrupt (checksum mismatch, {len(blob)} bytes)")
+    try:
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except Exception as e:  # a valid digest over an unreadable payload: written by something else
+        raise ValueError(f"checkpoint {p} payload is unreadable: {e}") from e
+    if not isinstance(state, dict):
+        raise ValueError(f"checkpoint {p} holds a {type(state).__name__}, not a dict")
+    return _unpack(state)

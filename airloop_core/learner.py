@@ -1,0 +1,465 @@
+"""The lifelong learner: memory + triplet sampling + descriptor network + method terms.
+
+One training step (paper Sec. IV, reference code's schedule)::
+
+    slots  = sampler.sample(memory, n)                   # n triplets -> 3n items
+    d      = model(items)                                # [anchors, positives, negatives]
+    L      = L_triplet(d) + sum_r lambda_r L_r(d)        # methods.METHODS[method]
+    L.backward(); hooks; SGD step; hooks
+
+Environments: ``begin_environment(name)`` starts one (clears the memory when
+``reset_memory_per_env``, the reference's fresh buffer per environment);
+``end_environment()`` consolidates every term (importances averaged into
+Omega, anchors theta* = current parameters, frozen teacher copies).
+Pushing or stepping without an active environment starts one implicitly
+(named after ``meta.env``, or ``'default'``).
+
+Optimiser: SGD, lr 2e-3. ``momentum`` defaults to 0.0, the reference code's
+value: the published numbers and the default lambdas come from that code,
+and a momentum of 0.9 multiplies the effective step size by ~10 against
+penalties tuned without it. The paper's text says 0.9; pass it to follow the
+paper.
+
+Storage (``store``):
+
+- ``'frames'``: uint8 frames resized to the model's input size (cv2
+  INTER_AREA, exactly what ``frames_to_tensor`` does, so the stored frame
+  gives the same tensor as the original one).
+- ``'features'``: the frozen trunk's output (float16), computed once at push
+  time; a step then runs only ``model.head``. Needs ``freeze_stages > 0``.
+  Frozen stages never change (parameters frozen, batch-norm kept in eval mode),
+  so the cache stays valid; the only difference to ``'frames'`` is the float16
+  rounding of the trunk output. On a CPU this removes the frozen stages from
+  every step's forward pass (the expensive early, high-resolution layers).
+
+Threads: a ROS node may push from its callbacks, run ``step()`` in a
+background thread and embed queries elsewhere. ``push``/sampling hold the
+memory lock; ``step`` holds the model lock from forward to update;
+``snapshot_model()`` waits for a step in flight, then returns a deep-copied
+eval-mode model and the ``version`` it corresponds to; ``embed(frames,
+model=snapshot)`` then runs without touching the training model.
+``embed(frames)`` on the training model waits for the model lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .losses import StepBatch, triplet_loss
+from .losses.base import capture_raw
+from .losses.triplet import DEFAULT_MARGIN
+from .memory import SimilarityMemory, TripletSampler
+from .memory.frame_meta import FrameMeta
+from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
+from .methods import METHODS, build_regularizers
+from .model import build_model, frames_to_tensor
+
+STORES = ("frames", "features")
+CKPT_FORMAT = 1
+_LABELERS = {c.__name__: c for c in (PoseLabeler, FrameOffsetLabeler, CovisibilityLabeler)}
+
+
+def labeler_from_config(cfg: dict):
+    """Rebuild a built-in labeler from its ``config()`` dict (KeyError for other types)."""
+    kind = cfg.get("type")
+    if kind not in _LABELERS:
+        raise KeyError(f"cannot rebuild labeler of type {kind!r} from a checkpoint "
+                       f"(built-in: {sorted(_LABELERS)}); pass labeler= to load()")
+    return _LABELERS[kind](**{k: v for k, v in cfg.items() if k != "type"})
+
+
+def _positive_int(name: str, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be a positive int, got {v!r}")
+    return int(v)
+
+
+def _finite(name: str, v, lo: float = 0.0, strict: bool = False) -> float:
+    f = float(v)
+    if not math.isfinite(f) or f < lo or (strict and f == lo):
+        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} {lo}, got {v!r}")
+    return f
+
+
+class LifelongLearner:
+    """See the module docstring. ``model_cfg``: keywords of ``airloop_core.model.build_model``.
+
+    ``lambdas`` / ``method_options`` / ``variant`` go to ``methods.build_regularizers``
+    (e.g. ``lambdas={'rmas': 50}``, ``method_options={'rmas': {'every': 2}}``,
+    ``variant='reference'``). ``cross_env`` is the memory's policy for frames of
+    different environments when the memory is not reset per environment.
+    """
+
+    def __init__(self, model_cfg: dict, method: str = "airloop", memory_capacity: int = 1000,
+                 labeler=None, lr: float = 2e-3, momentum: float = 0.0, triplets_per_step: int = 4,
+                 min_frames: int = 32, seed: int = 0, lambdas: dict | None = None,
+                 reset_memory_per_env: bool = True, store: str = "frames",
+                 margin: float = DEFAULT_MARGIN, method_options: dict | None = None,
+                 variant: str = "paper", cross_env: str = "unknown") -> None:
+        if not isinstance(model_cfg, dict):
+            raise TypeError(f"model_cfg must be a dict of build_model keywords, got {type(model_cfg).__name__}")
+        if method not in METHODS:
+            raise KeyError(f"unknown lifelong method {method!r}; valid methods: {sorted(METHODS)}")
+        if store not in STORES:
+            raise ValueError(f"store must be one of {STORES}, got {store!r}")
+        if labeler is None:
+            raise TypeError("LifelongLearner needs a labeler (PoseLabeler, FrameOffsetLabeler, ...)")
+        self.lr = _finite("lr", lr, strict=True)
+        self.momentum = _finite("momentum", momentum)
+        if self.momentum >= 1:
+            raise ValueError(f"momentum must be < 1, got {momentum!r}")
+        self.margin = _finite("margin", margin, lo=-math.inf)
+        self.triplets_per_step = _positive_int("triplets_per_step", triplets_per_step)
+        self.min_frames = _positive_int("min_frames", min_frames)
+        self.memory_capacity = _positive_int("memory_capacity", memory_capacity)
+        self.seed = int(seed)
+        self.method = method
+        self.store = store
+        self.reset_memory_per_env = bool(reset_memory_per_env)
+        self.variant = variant
+        self.cross_env = cross_env
+        self.lambdas = dict(lambdas or {})
+        self.method_options = copy.deepcopy(dict(method_options or {}))
+        self.regularizers = build_regularizers(method, self.lambdas, self.method_options, variant)
+
+        build_cfg = dict(model_cfg)
+        with torch.random.fork_rng(devices=[]):
+            # Deterministic initialisation of the random parts without touching the caller's RNG.
+            torch.manual_seed(self.seed)
+            self.model = build_model(**build_cfg)
+        self.model_cfg = dict(self.model.config)
+        if store == "features" and self.model.freeze_stages == 0:
+            raise ValueError("store='features' needs freeze_stages > 0 (nothing to cache otherwise)")
+        self.device = self.model.device
+        self.optimizer = torch.optim.SGD([p for _, p in self.model.trainable_named_parameters()],
+                                         lr=self.lr, momentum=self.momentum)
+
+        if store == "frames":
+            item_shape, item_dtype = (*self.model.input_size, 3), np.uint8
+        else:
+            item_shape, item_dtype = self.model.trunk_output_shape(), np.float16
+        self.labeler = labeler
+        self.memory = SimilarityMemory(self.memory_capacity, item_shape, item_dtype, labeler, cross_env)
+        self.sampler = TripletSampler(self.seed, self.triplets_per_step)
+
+        self.version = 0              # training steps done
+        self.env_name: str | None = None
+        self.env_active = False
+        self.environments: list[str] = []   # names of the environments begun, in order
+        self.last_timings: dict[str, float] = {}
+        self._mem_lock = threading.RLock()
+        self._model_lock = threading.RLock()
+        # MAS and raw-space KD need the descriptors before L2 normalisation.
+        self._needs_raw = any(r.needs_raw for r in self.regularizers)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def config(self) -> dict:
+        """Everything needed to rebuild this learner (saved in checkpoints)."""
+        return {
+            "model": dict(self.model_cfg), "method": self.method, "memory_capacity": self.memory_capacity,
+            "lr": self.lr, "momentum": self.momentum, "triplets_per_step": self.triplets_per_step,
+            "min_frames": self.min_frames, "seed": self.seed, "lambdas": dict(self.lambdas),
+            "reset_memory_per_env": self.reset_memory_per_env, "store": self.store, "margin": self.margin,
+            "method_options": copy.deepcopy(self.method_options), "variant": self.variant,
+            "cross_env": self.cross_env,
+            "labeler": self.labeler.config() if callable(getattr(self.labeler, "config", None)) else None,
+        }
+
+    def _items(self, frames: np.ndarray) -> np.ndarray:
+        """What the memory stores for a batch of uint8 frames (B, H, W, 3)."""
+        t = frames_to_tensor(frames, self.model.input_size)
+        if self.store == "frames":
+            # Exact inverse of /255 for uint8 values: the stored frame gives the same tensor again.
+            return t.mul(255.0).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+        with torch.inference_mode():
+            return self.model.trunk(t.to(self.device)).to(torch.float16).cpu().numpy()
+
+    def _items_to_input(self, items: np.ndarray) -> torch.Tensor:
+        if self.store == "frames":
+            return frames_to_tensor(items, self.model.input_size).to(self.device)
+        return torch.from_numpy(items).to(device=self.device, dtype=torch.float32)
+
+    # ------------------------------------------------------------------ data
+    def push(self, frame_uint8: np.ndarray, meta: FrameMeta) -> int:
+        """Store one frame (uint8 (H, W, 3) RGB, or gray (H, W)) with its ground truth;
+        returns the memory slot."""
+        frame = np.asarray(frame_uint8)
+        if frame.ndim == 4:
+            raise ValueError(f"push takes one frame (H, W, 3), got a batch of shape {frame.shape}; "
+                             "use push_many")
+        return self._store(frame, [meta])[0]
+
+    def push_many(self, frames: np.ndarray, metas: list[FrameMeta]) -> list[int]:
+        """Store a batch of frames (B, H, W, 3) with one FrameMeta each; returns the slots.
+
+        Same as B calls of ``push``, but the items (resizing, or the trunk's
+        forward pass with store='features') are computed in one batch.
+        """
+        metas = list(metas)
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[0] != len(metas):
+            raise ValueError(f"push_many needs frames (B, H, W, C) with B = len(metas) = {len(metas)}, "
+                             f"got shape {frames.shape}")
+        return self._store(frames, metas) if metas else []
+
+    def _store(self, frames: np.ndarray, metas: list[FrameMeta]) -> list[int]:
+        for m in metas:
+            if not isinstance(m, FrameMeta):
+                raise TypeError(f"meta must be a FrameMeta, got {type(m).__name__}")
+        items = self._items(frames)
+        if items.shape[0] != len(metas):
+            raise ValueError(f"{items.shape[0]} frames for {len(metas)} metas")
+        if not self.env_active:
+            self.begin_environment(metas[0].env or "default")
+        with self._mem_lock:
+            return [self.memory.push(item, m) for item, m in zip(items, metas)]
+
+    # ------------------------------------------------------------------ training
+    def step(self) -> dict[str, float] | None:
+        """One training step; None (nothing changes) when there is no environment, fewer
+        than ``min_frames`` stored frames, or no anchor with a positive and a negative.
+
+        Returns the step's loss terms as floats: ``triplet``, each term's weighted
+        penalty by name (e.g. ``rmas``, ``rkd``), and ``total``.
+        ``last_timings`` gets the seconds spent in: sample (memory sampling and
+        input tensors), forward (model + triplet loss), penalty (method terms,
+        teachers' forward included), backward, importance (hooks before the
+        update, e.g. RMAS's extra backward), update (SGD + hooks after it), step.
+        """
+        t0 = time.perf_counter()
+        if not self.env_active:
+            return None
+        with self._mem_lock:
+            if len(self.memory) < self.min_frames:
+                return None
+            trip = self.sampler.sample(self.memory, self.triplets_per_step)
+            if trip is None:
+                return None
+            items = self.memory.items(np.concatenate(trip))
+        n = self.triplets_per_step
+        with self._model_lock:
+            x = self._items_to_input(items)
+            t1 = time.perf_counter()
+            self.model.train()
+            # The frozen trunk runs once (no graph); teachers then only run the head on its output.
+            feats = x if self.store == "features" else self.model.trunk(x)
+            with contextlib.ExitStack() as stack:
+                cap = stack.enter_context(capture_raw(self.model)) if self._needs_raw else {}
+                d = self.model.head(feats)
+            trip_loss = triplet_loss(d[:n], d[n:2 * n], d[2 * n:], self.margin)
+            t2 = time.perf_counter()
+            batch = StepBatch(inputs=feats, descriptors=d, n_triplets=n, is_features=True,
+                              triplet=trip_loss, raw=cap.get("raw"))
+            terms = {r.name: r.penalty(self.model, batch) for r in self.regularizers}
+            total = trip_loss
+            for v in terms.values():
+                total = total + v
+            t3 = time.perf_counter()
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward(retain_graph=any(r.needs_graph for r in self.regularizers))
+            t4 = time.perf_counter()
+            for r in self.regularizers:
+                r.before_step(self.model, batch)
+            t5 = time.perf_counter()
+            self.optimizer.step()
+            for r in self.regularizers:
+                r.after_step(self.model, batch)
+            self.version += 1
+            del batch, cap
+            t6 = time.perf_counter()
+        out = {"triplet": float(trip_loss.detach())}
+        out.update({k: float(v.detach()) for k, v in terms.items()})
+        out["total"] = float(total.detach())
+        self.last_timings = {"sample": t1 - t0, "forward": t2 - t1, "penalty": t3 - t2,
+                             "backward": t4 - t3, "importance": t5 - t4, "update": t6 - t5,
+                             "step": t6 - t0}
+        return out
+
+    # ------------------------------------------------------------------ environments
+    def begin_environment(self, name: str) -> None:
+        """Start environment ``name`` (ending the active one first, if any)."""
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"environment name must be a non-empty str, got {name!r}")
+        with self._mem_lock, self._model_lock:
+            if self.env_active:
+                self.end_environment()
+            if self.reset_memory_per_env:
+                self.memory.clear()
+            for r in self.regularizers:
+                r.begin_environment(self.model)
+            self.env_name, self.env_active = name, True
+            self.environments.append(name)
+
+    def end_environment(self) -> None:
+        """Consolidate every term (importances, anchors, teachers) at the end of the environment."""
+        with self._mem_lock, self._model_lock:
+            if not self.env_active:
+                raise ValueError("end_environment() without an active environment "
+                                 f"(last one: {self.env_name!r})")
+            for r in self.regularizers:
+                r.consolidate(self.model)
+            self.env_active = False
+
+    # ------------------------------------------------------------------ inference
+    def snapshot_model(self) -> tuple[torch.nn.Module, int]:
+        """(deep copy of the model in eval mode without gradients, version it was taken at)."""
+        with self._model_lock:
+            m = copy.deepcopy(self.model)
+            version = self.version
+        m.eval()
+        m.requires_grad_(False)
+        return m, version
+
+    def embed(self, frames: np.ndarray, model: torch.nn.Module | None = None,
+              batch_size: int = 64) -> np.ndarray:
+        """Descriptors (B, D) float32 of uint8 frames (H, W, 3) or (B, H, W, 3), in eval mode.
+
+        ``model``: a ``snapshot_model()`` copy to use instead of the training model.
+        """
+        batch_size = _positive_int("batch_size", batch_size)
+        x = frames_to_tensor(frames, self.model.input_size)
+        if model is not None:
+            return self._embed_with(model, x, batch_size)
+        with self._model_lock:
+            was_training = self.model.training
+            try:
+                self.model.eval()
+                return self._embed_with(self.model, x, batch_size)
+            finally:
+                self.model.train(was_training)
+
+    @staticmethod
+    def _embed_with(model: torch.nn.Module, x: torch.Tensor, batch_size: int) -> np.ndarray:
+        device = next(model.parameters()).device
+        outs = []
+        with torch.inference_mode():
+            for i in range(0, x.shape[0], batch_size):
+                outs.append(model(x[i:i + batch_size].to(device)).float().cpu())
+        return torch.cat(outs).numpy()
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self, include_memory: bool = False) -> dict:
+        with self._mem_lock, self._model_lock:
+            return {
+                "format": CKPT_FORMAT,
+                "config": self.config,
+                "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "regularizers": {r.name: r.state_dict() for r in self.regularizers},
+                "version": self.version,
+                "env": {"name": self.env_name, "active": self.env_active,
+                        "environments": list(self.environments)},
+                "sampler": self.sampler.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "memory": self.memory.state_dict() if include_memory else None,
+            }
+
+    def save(self, path, include_memory: bool = False) -> None:
+        """Write the whole state to one file atomically (memory only if ``include_memory``)."""
+        save_checkpoint(path, self.state_dict(include_memory))
+
+    def _check_compatible(self, cfg: dict, source: str) -> None:
+        try:
+            self.model.check_config(cfg["model"])
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+        for key in ("method", "store", "variant"):
+            if cfg.get(key) != getattr(self, key):
+                raise ValueError(f"{source}: {key} {cfg.get(key)!r} != this learner's {getattr(self, key)!r}")
+        terms = [r.name for r in self.regularizers]
+        if cfg.get("method_options", {}) != self.method_options:
+            raise ValueError(f"{source}: method_options {cfg.get('method_options')!r} != "
+                             f"this learner's {self.method_options!r} (terms {terms})")
+
+    def load_state_dict(self, state: dict, source: str = "state") -> None:
+        """Restore ``state_dict()`` output; ValueError naming the mismatch for another
+        backbone/model config, method, store or method options.
+
+        Optimiser hyper-parameters and lambdas come from the state. The memory is
+        restored when the state has one; otherwise the memory is left as is.
+        """
+        if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
+            got = state.get("format") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"{source}: unsupported checkpoint format {got!r} (expected {CKPT_FORMAT})")
+        need = {"config", "model", "optimizer", "regularizers", "version", "env", "sampler", "torch_rng", "memory"}
+        missing = sorted(need - set(state))
+        if missing:
+            raise ValueError(f"{source}: checkpoint lacks {missing}")
+        self._check_compatible(state["config"], source)
+        regs = state["regularizers"]
+        names = [r.name for r in self.regularizers]
+        if sorted(regs) != sorted(names):
+            raise ValueError(f"{source}: regularizers {sorted(regs)} != this learner's {sorted(names)}")
+        with self._mem_lock, self._model_lock:
+            self.model.load_state_dict(state["model"], strict=True)
+            self.optimizer.load_state_dict(state["optimizer"])
+            for r in self.regularizers:
+                r.load_state_dict(regs[r.name])
+            self.version = int(state["version"])
+            env = state["env"]
+            self.env_name, self.env_active = env["name"], bool(env["active"])
+            self.environments = list(env["environments"])
+            self.sampler.load_state_dict(state["sampler"])
+            torch.set_rng_state(state["torch_rng"])
+            if state["memory"] is not None:
+                self.memory.load_state_dict(state["memory"])
+
+    def restore(self, path) -> None:
+        """Load a checkpoint file into this learner (see ``load_state_dict``)."""
+        self.load_state_dict(load_checkpoint(path), source=f"checkpoint {path}")
+
+    @classmethod
+    def load(cls, path, labeler=None, expect_model_cfg: dict | None = None,
+             device: str | None = None) -> "LifelongLearner":
+        """Rebuild a learner from a checkpoint file.
+
+        ``labeler``: used instead of rebuilding the saved built-in labeler.
+        ``expect_model_cfg``: refuse (ValueError naming the keys) a checkpoint whose
+        model config differs, e.g. another backbone than the node was configured with.
+        ``device``: where to put the model (default CPU).
+        Truncated/corrupt files raise ValueError naming the file.
+        """
+        state = load_checkpoint(path)
+        source = f"checkpoint {path}"
+        if not isinstance(state.get("config"), dict) or "model" not in state["config"]:
+            raise ValueError(f"{source} has no learner config")
+        cfg = state["config"]
+        if expect_model_cfg is not None:
+            want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in expect_model_cfg.items()
+                    if k not in ("weights", "device")}
+            got = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["model"].items()}
+            diffs = [f"{k}: checkpoint {got.get(k)!r} != expected {want[k]!r}"
+                     for k in sorted(want) if got.get(k) != want[k]]
+            if diffs:
+                raise ValueError(f"{source}: model config mismatch: " + "; ".join(diffs))
+        if labeler is None:
+            if cfg.get("labeler") is None:
+                raise ValueError(f"{source} has no labeler config; pass labeler=")
+            labeler = labeler_from_config(cfg["labeler"])
+        model_cfg = dict(cfg["model"], weights=False)   # weights come from the checkpoint
+        if device is not None:
+            model_cfg["device"] = device
+        learner = cls(model_cfg, method=cfg["method"], memory_capacity=cfg["memory_capacity"],
+                      labeler=labeler, lr=cfg["lr"], momentum=cfg["momentum"],
+                      triplets_per_step=cfg["triplets_per_step"], min_frames=cfg["min_frames"],
+                      seed=cfg["seed"], lambdas=cfg["lambdas"],
+                      reset_memory_per_env=cfg["reset_memory_per_env"], store=cfg["store"],
+                      margin=cfg["margin"], method_options=cfg["method_options"],
+                      variant=cfg["variant"], cross_env=cfg["cross_env"])
+        learner.load_state_dict(state, source=source)
+        return learner
+
+    def __repr__(self) -> str:
+        return (f"LifelongLearner(method={self.method!r}, backbone={self.model_cfg['backbone']!r}, "
+                f"store={self.store!r}, env={self.env_name!r}, version={self.version}, "
+                f"memory={len(self.memory)}/{self.memory_capacity})")

@@ -1,0 +1,184 @@
+"""Benchmark one LifelongLearner training step, broken down, per method and backbone.
+
+For every configuration (backbone, freeze_stages, store) and method, the
+learner first trains through ``--prev-envs`` environments (so that the
+method's terms are active: RMAS has Omega, RKD a teacher, IFGIR* one teacher
+per previous environment), then starts a new environment, pushes ``--fill``
+frames and times ``--steps`` steps after ``--warmup`` untimed ones. Columns
+(medians, ms):
+
+- store: ``push_many`` of 8 frames of 240x320 uint8, per frame (resize to the
+  input size, labelling against the stored frames; with store='features'
+  also the frozen trunk's forward pass);
+- sample: sampling 4 triplets and building the 12-image input tensor;
+- fwd+triplet: model forward on the 12 inputs + triplet loss;
+- penalty: the method's terms (teachers' forward passes included);
+- backward: backward of the total loss;
+- importance: hooks before the update (RMAS/MAS/EWC: extra backward);
+- update: SGD step + hooks after it;
+- step: the whole ``step()``; x finetune: step / finetune's step in the same
+  configuration.
+
+Step columns are MEANS over ``--steps`` timed steps (with ``every=k`` only
+one step in k pays the importance backward, a median would hide it; keep
+``--steps`` a multiple of 4). The methods of a configuration run
+round-robin for ``--rounds`` rounds and each keeps its fastest round, which
+damps the noise of a shared machine. The store column is a median.
+
+Paper Table II (GPU, VGG-19 at 240x320): store 66.5, sample 23.4, triplet
+17.8, back-propagation 185.5 ms; AirLoop 292.3, AirLoop w/o RKD 193.1, w/o
+RMAS 97.9, IFGIR* 452.9 ms.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_step.py [--threads 1] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from airloop_core.learner import LifelongLearner  # noqa: E402
+from airloop_core.memory import FrameMeta, FrameOffsetLabeler  # noqa: E402
+
+INPUT = (120, 160)
+RAW = (240, 320)
+METHODS = ["finetune", "rmas", "rkd", "airloop", "ifgir"]
+# name -> (method, method_options): the RMAS importance schedule/estimator (default every=4, 'mean')
+EXTRAS = {
+    "rmas[every=1]": ("rmas", {"rmas": {"every": 1}}),
+    "airloop[every=1]": ("airloop", {"rmas": {"every": 1}}),
+    "airloop[every=2]": ("airloop", {"rmas": {"every": 2}}),
+    "rmas[per_triplet,1]": ("rmas", {"rmas": {"estimator": "per_triplet", "every": 1}}),
+}
+CONFIGS = {
+    "tiny/f0/frames": {"backbone": "tiny", "freeze_stages": 0, "store": "frames"},
+    "effnet/f0/frames": {"backbone": "efficientnet_lite0", "freeze_stages": 0, "store": "frames"},
+    "effnet/f5/features": {"backbone": "efficientnet_lite0", "freeze_stages": 5, "store": "features"},
+}
+COLUMNS = ["store", "sample", "forward", "penalty", "backward", "importance", "update", "step"]
+HEADERS = ["store", "sample", "fwd+triplet", "penalty", "backward", "importance", "update", "step"]
+
+
+def make_frames(n: int, seed: int) -> list[np.ndarray]:
+    """Random-texture frames of 20 'places' (positives within a place by index)."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 256, size=(20, RAW[0] // 8, RAW[1] // 8, 3), dtype=np.uint8)
+    out = []
+    for i in range(n):
+        img = np.kron(base[i % 20], np.ones((8, 8, 1), dtype=np.uint8))
+        noise = rng.integers(-10, 11, size=img.shape)
+        out.append(np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8))
+    return out
+
+
+def push_env(lrn: LifelongLearner, env: str, frames: list[np.ndarray], id0: int) -> list[float]:
+    """Push in chunks of 8 (the reference's batch); returns the time per frame of each chunk."""
+    times = []
+    for s in range(0, len(frames), 8):
+        chunk = frames[s:s + 8]
+        # index: place * 100 + visit -> FrameOffsetLabeler(4, 5): same place positive
+        metas = [FrameMeta(id=id0 + i, stamp=float(i), env=env, index=(i % 20) * 100 + i // 20)
+                 for i in range(s, s + len(chunk))]
+        t = time.perf_counter()
+        lrn.push_many(np.stack(chunk), metas)
+        times.append((time.perf_counter() - t) / len(chunk))
+    return times
+
+
+def prepare(cfg: dict, method: str, options: dict, args, frames) -> tuple[LifelongLearner, float]:
+    """A learner in its (prev_envs + 1)-th environment, memory filled, warmed up; store ms/frame."""
+    model_cfg = {"backbone": cfg["backbone"], "freeze_stages": cfg["freeze_stages"], "input_size": INPUT}
+    lrn = LifelongLearner(model_cfg, method=method, labeler=FrameOffsetLabeler(4, 5),
+                          memory_capacity=1000, store=cfg["store"], method_options=options, seed=0)
+    for e in range(args.prev_envs):
+        lrn.begin_environment(f"prev{e}")
+        push_env(lrn, f"prev{e}", frames[: lrn.min_frames + 8], id0=10_000 * (e + 1))
+        for _ in range(2):
+            lrn.step()
+        lrn.end_environment()
+    lrn.begin_environment("now")
+    store = push_env(lrn, "now", frames, id0=0)
+    for _ in range(args.warmup):
+        lrn.step()
+    return lrn, 1e3 * float(np.median(store))
+
+
+def timed_steps(lrn: LifelongLearner, steps: int) -> dict:
+    rows = {k: [] for k in COLUMNS if k != "store"}
+    for _ in range(steps):
+        if lrn.step() is None:
+            raise RuntimeError(f"{lrn.method}: step() returned None; the benchmark memory has no triplets")
+        for k in rows:
+            rows[k].append(lrn.last_timings[k])
+    return {k: 1e3 * float(np.mean(v)) for k, v in rows.items()}
+
+
+def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
+    """Round-robin over the methods, ``--rounds`` times; per method the round with the
+    smallest mean step is kept (the least disturbed by other processes)."""
+    learners, store = {}, {}
+    for name in names:
+        method, options = EXTRAS.get(name, (name, {}))
+        learners[name], store[name] = prepare(cfg, method, options, args, frames)
+    best: dict[str, dict] = {}
+    for _ in range(args.rounds):
+        for name in names:
+            r = timed_steps(learners[name], args.steps)
+            if name not in best or r["step"] < best[name]["step"]:
+                best[name] = r
+    for name in names:
+        best[name]["store"] = store[name]
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument("--methods", nargs="+", default=METHODS + list(EXTRAS),
+                    choices=METHODS + list(EXTRAS))
+    ap.add_argument("--steps", type=int, default=8, help="timed steps per round")
+    ap.add_argument("--rounds", type=int, default=3, help="round-robin repetitions (best kept)")
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--fill", type=int, default=200, help="frames pushed into the timed environment")
+    ap.add_argument("--prev-envs", type=int, default=2, help="environments trained before the timed one")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    frames = make_frames(args.fill, seed=0)
+    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+          f"{torch.get_num_threads()} thread(s); input {INPUT[0]}x{INPUT[1]}, 4 triplets/step, "
+          f"{args.prev_envs} previous environments, {args.fill} frames in memory, "
+          f"mean of {args.steps} steps after {args.warmup} warm-up, best of {args.rounds} "
+          f"round-robin rounds (ms)")
+    results = {}
+    for cname in args.configs:
+        cfg = CONFIGS[cname]
+        print(f"\n== {cname}: backbone={cfg['backbone']} freeze_stages={cfg['freeze_stages']} "
+              f"store={cfg['store']}")
+        print(f"{'method':<20}" + "".join(f"{h:>12}" for h in HEADERS) + f"{'x finetune':>12}")
+        res = bench_config(cfg, args.methods, args, frames)
+        base = res.get("finetune", {}).get("step")
+        for name in args.methods:
+            r = res[name]
+            r["ratio"] = r["step"] / base if base else float("nan")
+            results[f"{cname}:{name}"] = r
+            print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}",
+                  flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                         "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
