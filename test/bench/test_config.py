@@ -1,0 +1,32 @@
+from fractions import Fraction
+
+import pytest
+
+from airloop_bench.config import BenchConfig, parse_lambda
+
+
+def test_lambdas_term_wide_then_method_specific():
+    cfg = BenchConfig(synth=0, lambdas={"rmas": 50.0, "airloop.rmas": 10.0, "rkd": 3.0})
+    cfg.validate()
+    assert cfg.method_lambdas("rmas") == {"rmas": 50.0}
+    assert cfg.method_lambdas("airloop") == {"rmas": 10.0, "rkd": 3.0}
+    assert cfg.method_lambdas("finetune") == {}
+    assert cfg.fingerprint("airloop", 1000) != BenchConfig(synth=0).fingerprint("airloop", 1000)
+    assert cfg.fingerprint("finetune", 1000) == BenchConfig(synth=0).fingerprint("finetune", 1000)
+
+
+def test_bad_lambdas_and_methods():
+    with pytest.raises(KeyError, match="not a term"):
+        BenchConfig(synth=0, lambdas={"finetune.rmas": 1.0}).validate()
+    with pytest.raises(KeyError, match="valid methods"):
+        BenchConfig(synth=0, methods=("nope",)).validate()
+    with pytest.raises(ValueError, match="TERM=VALUE"):
+        parse_lambda("rmas")
+    assert parse_lambda("airloop.rkd=1.5") == ("airloop.rkd", 1.5)
+
+
+def test_rate_and_inputs():
+    assert BenchConfig(synth=0).rate() == Fraction(1, 8)
+    assert BenchConfig(synth=0, steps_per_frame=0.5).rate() == Fraction(1, 2)
+    with pytest.raises(ValueError, match="exactly one input"):
+        BenchConfig(synth=0, bag="x").validate()

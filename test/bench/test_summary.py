@@ -1,0 +1,83 @@
+"""AP/BWT/FWT through the benchmark's report code, against hand-worked values."""
+
+import math
+
+import pytest
+
+from airloop_bench.summary import mean_matrix, mean_std, summarize
+
+# Hand example: T = 3.
+R = [[0.5, 0.2, 0.1],
+     [0.4, 0.6, 0.3],
+     [0.3, 0.5, 0.7]]
+
+
+def test_complete_matrix_hand_values():
+    s = summarize(R)
+    # AP = (0.5 + 0.4 + 0.6 + 0.3 + 0.5 + 0.7) / 6
+    assert s["ap"] == pytest.approx(3.0 / 6)
+    # BWT = ((0.4-0.5) + (0.3-0.5) + (0.5-0.6)) / 3
+    assert s["bwt"] == pytest.approx(-0.4 / 3)
+    # FWT = (0.2 + 0.1 + 0.3) / 3
+    assert s["fwt"] == pytest.approx(0.2)
+    assert s["notes"] == []
+
+
+def test_single_na_cell_is_excluded_not_zero():
+    r = [row[:] for row in R]
+    r[2][1] = None
+    s = summarize(r)
+    assert s["ap"] == pytest.approx((0.5 + 0.4 + 0.6 + 0.3 + 0.7) / 5)
+    assert s["bwt"] == pytest.approx((-0.1 - 0.2) / 2)   # the (2,1) term is dropped
+    assert s["fwt"] == pytest.approx(0.2)
+    assert any("(2, 1)" in n for n in s["notes"])
+
+
+def test_na_column_environment_without_positives():
+    r = [[v if j != 1 else None for j, v in enumerate(row)] for row in R]
+    s = summarize(r)
+    assert s["ap"] == pytest.approx((0.5 + 0.4 + 0.3 + 0.7) / 4)
+    # (1,0) and (2,0) remain; (2,1) needs R_21 and R_11, both N/A.
+    assert s["bwt"] == pytest.approx((-0.1 - 0.2) / 2)
+    assert s["fwt"] == pytest.approx((0.1 + 0.3) / 2)
+
+
+def test_all_na_gives_none():
+    s = summarize([[None, None], [None, None]])
+    assert s["ap"] is None and s["bwt"] is None and s["fwt"] is None
+
+
+def test_one_environment_bwt_fwt_na_with_note():
+    s = summarize([[0.42]])
+    assert s["ap"] == pytest.approx(0.42)
+    assert s["bwt"] is None and s["fwt"] is None
+    assert any("one environment" in n for n in s["notes"])
+
+
+def test_joint_uses_final_row_only():
+    s = summarize([[0.2, 0.4, None]], joint=True)
+    assert s["ap"] == pytest.approx(0.3)
+    assert s["bwt"] is None and s["fwt"] is None
+    with pytest.raises(ValueError, match="one row"):
+        summarize(R, joint=True)
+
+
+def test_mean_std_sample_std():
+    st = mean_std([0.5, 0.6, 0.7])
+    assert st["mean"] == pytest.approx(0.6)
+    assert st["std"] == pytest.approx(0.1)   # ddof = 1
+    assert st["n"] == 3
+    assert mean_std([0.3])["std"] is None
+    assert mean_std([None, 0.3, float("nan")]) == {"mean": 0.3, "std": None, "n": 1}
+    assert mean_std([None])["mean"] is None
+
+
+def test_mean_matrix_skips_na_per_cell():
+    m = mean_matrix([[[0.2, None]], [[0.4, None]], [[None, None]]])
+    assert m[0][0] == pytest.approx(0.3)
+    assert m[0][1] is None
+
+
+def test_not_square_rejected():
+    with pytest.raises(ValueError, match="square"):
+        summarize([[0.1, 0.2]])
