@@ -1,0 +1,165 @@
+# airloop_node parameters: every one, with its default and what it does.
+#   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
+#   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
+# Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
+# test/ros/test_params.py checks the two agree. All are read once at start
+# (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
+# follow /clock; image and odometry stamps always come from the message headers.
+airloop_node:
+  ros__parameters:
+    use_sim_time: false
+    image:
+      # Camera topic (sensor-data QoS: best effort, keep last 5).
+      topic: "/camera/image_raw"
+      # Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image.
+      compressed: false
+      # Images with more pixels are dropped (reason too_large). Range [1, 2147483647].
+      max_pixels: 16777216
+      # Decoded frames waiting for the worker; when full the oldest is dropped (reason
+      # image_queue_full). Range [1, 10000].
+      queue_size: 8
+    odom:
+      # Odometry topic used for keyframes and pose labels.
+      topic: "/odom"
+      # Message type on odom.topic. One of: odometry, pose_stamped.
+      type: "odometry"
+      # Odometry samples kept for interpolation. Range [2, 1000000].
+      history_size: 2000
+      # An image stamp this far outside the odometry history takes the nearest sample; further out
+      # the image has no pose (described and queried, not labelled). Range [0, 60].
+      tolerance_s: 0.1
+      # Odometry samples further apart than this are not interpolated across. Range [0, 600].
+      max_gap_s: 1.0
+      # How long the worker waits for odometry to catch up with a newer image. Range [0, 10].
+      wait_s: 0.2
+      # Quaternion norm deviation normalised away; larger is rejected (reason pose_bad_quaternion).
+      # Range [0, 1].
+      quat_tolerance: 0.01
+      # Odometry or images this many seconds older than the newest are a restart (bag looped):
+      # history and keyframe timing reset. Smaller backward steps are dropped. 0 disables the reset.
+      # Range [0, 1e+09].
+      reset_backward_jump_s: 5.0
+    keyframes:
+      # New keyframe after moving this far from the last one (0 off). Range [0, 1e+06].
+      min_distance_m: 0.5
+      # New keyframe after turning this much (3-D angle; 0 off). Range [0, 180].
+      min_rotation_deg: 15.0
+      # New keyframe after this much time even without motion (0 off). Range [0, 1e+06].
+      max_interval_s: 5.0
+      # Never two keyframes closer in time than this. Range [0, 1e+06].
+      min_interval_s: 0.0
+    model:
+      # Descriptor backbone. One of: efficientnet_lite0, vgg19, tiny.
+      backbone: "efficientnet_lite0"
+      # Descriptor dimension. Range [1, 65536].
+      dim: 1024
+      # Network input height (images are resized to it). Range [8, 4096].
+      input_height: 120
+      # Network input width. Range [8, 4096].
+      input_width: 160
+      # Normalise inputs as the pretrained backbone expects.
+      imagenet_norm: true
+      # Backbone stages kept frozen during training. Range [0, 64].
+      freeze_stages: 0
+      # Backbone weights file; empty = the backbone's default weights.
+      weights: ""
+      # Torch device for training and inference (cpu, cuda, cuda:0, ...).
+      device: "cpu"
+    # torch.set_num_threads for this process; 0 leaves torch's default. Range [0, 256].
+    torch_threads: 0
+    training:
+      # Train the model online in a background thread.
+      enabled: true
+      # Lifelong method (airloop_core.methods). One of: finetune, joint, ewc, si, mas, rmas, kd,
+      # rkd, airloop, ifgir.
+      method: "airloop"
+      # SGD learning rate. Range [0, 10].
+      lr: 0.002
+      # SGD momentum (reference code 0, paper 0.9). Range [0, 1].
+      momentum: 0.0
+      # Anchors per step (each with one positive, one negative). Range [1, 1024].
+      triplets_per_step: 4
+      # No training until the memory holds this many keyframes. Range [1, 1000000].
+      min_frames: 32
+      # Replay memory size (FIFO, per environment). Range [2, 1000000].
+      memory_capacity: 1000
+      # Clear the memory at each new environment (as the paper).
+      reset_memory_per_env: true
+      # What the memory keeps: frames, or the frozen trunk's features (needs model.freeze_stages >
+      # 0; much faster steps on a CPU). One of: frames, features.
+      store: "frames"
+      # Method terms as in the paper or as in the authors' code. One of: paper, reference.
+      variant: "paper"
+      # Seed of the triplet sampler and the model initialisation. Range [0, 2147483647].
+      seed: 0
+      # Copy the training weights for inference every N steps. Range [1, 1000000].
+      snapshot_every_steps: 10
+      # Throttle training to leave CPU for inference (0 = no limit). Range [0, 1000].
+      max_steps_per_s: 0.0
+      # Keyframes waiting to be pushed into the memory; when full the oldest is dropped (reason
+      # memory_queue_full). Range [1, 100000].
+      queue_size: 256
+    labels:
+      # Positive pair: within this distance ... Range [0, 1e+06].
+      pos_dist_m: 2.0
+      # ... and this heading difference. Range [0, 180].
+      pos_yaw_deg: 30.0
+      # Negative pair: at least this far apart ... Range [0, 1e+06].
+      neg_dist_m: 6.0
+      # ... or at least this heading difference. Range [0, 180].
+      neg_yaw_deg: 60.0
+    retrieval:
+      # Cosine similarity a match needs to be published. Range [-1, 1].
+      min_similarity: 0.8
+      # Ignore keyframes stamped within this many seconds before the query. Range [0, 1e+09].
+      exclude_recent_s: 20.0
+      # Ignore this many most recent keyframes. Range [0, 1000000].
+      exclude_recent_keyframes: 10
+      # Matches published per keyframe (best first). Range [1, 100].
+      max_candidates: 1
+      # Match only keyframes of the same environment.
+      within_environment: true
+    reembed:
+      # Re-embed stored keyframes when the model advances, so query and database descriptors always
+      # come from one model version.
+      enabled: true
+      # Re-embed once the model is this many steps ahead of the database. Range [1, 100000000].
+      min_version_delta: 50
+      # JPEG quality of the stored keyframe thumbnails. Range [1, 100].
+      thumbnail_quality: 90
+      # Thumbnails embedded per forward pass while re-embedding. Range [1, 4096].
+      batch_size: 16
+    environment:
+      # Name of the first environment.
+      initial: "default"
+      # std_msgs/String topic switching environments (as written into bags); empty disables the
+      # subscription.
+      topic: "/airloop/environment"
+      # Start a new environment every N keyframes (0 off). Range [0, 100000000].
+      auto_every_keyframes: 0
+    output:
+      lio_sam:
+        # Also publish std_msgs/Float64MultiArray [t_query, t_match].
+        enabled: false
+        # LIO-SAM external loop topic.
+        topic: "lio_loop/loop_closure_detection"
+      markers:
+        # Also publish visualization_msgs/MarkerArray loop edges.
+        enabled: false
+        # Marker topic.
+        topic: "~/loop_markers"
+        # Frame of the markers; empty = the odometry header frame.
+        frame_id: ""
+    # Learner state file (~/save_state, ~/load_state default; loaded on start when it exists; a
+    # keyframe database is kept beside it as <state_path>.keyframes.npz).
+    state_path: ""
+    # Load state_path on start when the file exists.
+    load_on_start: true
+    # Save to state_path this often (wall clock; 0 off). Range [0, 1e+09].
+    autosave_period_s: 300.0
+    # Autosaves include the replay memory.
+    autosave_include_memory: false
+    diagnostics:
+      # Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time
+      # with use_sim_time). Range [0.05, 3600].
+      period_s: 1.0

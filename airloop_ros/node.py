@@ -1,0 +1,334 @@
+"""ROS 2 node ``airloop_node``: wires topics, services and diagnostics to the Engine.
+
+Topics (relative names resolve in the node's namespace; ``~`` = node name):
+
+========================================  =====================================  ==============================
+topic                                     type                                   QoS / when
+========================================  =====================================  ==============================
+``image.topic`` (/camera/image_raw)       sensor_msgs/Image or CompressedImage   sub, sensor data (best effort, 5)
+``odom.topic`` (/odom)                    nav_msgs/Odometry or PoseStamped       sub, reliable keep-last 100
+``environment.topic``                     std_msgs/String                        sub, reliable keep-last 10
+(/airloop/environment)
+``~/loop_candidates``                     airloop_msgs/LoopCandidate             pub, reliable keep-last 100
+``output.lio_sam.topic``                  std_msgs/Float64MultiArray             pub when output.lio_sam.enabled
+(lio_loop/loop_closure_detection)         [t_query, t_match]
+``output.markers.topic`` (~/loop_markers) visualization_msgs/MarkerArray         pub when output.markers.enabled
+``/diagnostics``                          diagnostic_msgs/DiagnosticArray        pub every diagnostics.period_s (wall)
+========================================  =====================================  ==============================
+
+Services: ``~/begin_environment`` (airloop_msgs/srv/BeginEnvironment),
+``~/save_state`` (SaveState), ``~/load_state`` (LoadState). They run in their
+own callback group, so while one waits for the trainer the image and odometry
+callbacks keep running (use a MultiThreadedExecutor, as ``main`` does).
+
+Callbacks only decode and enqueue (:class:`airloop_ros.engine.Engine`); the
+work happens in the engine's threads.
+"""
+
+from __future__ import annotations
+
+import traceback
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Float64MultiArray, String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from airloop_msgs.msg import LoopCandidate
+from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
+
+from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
+from .engine import Candidate, Engine
+from .params import PARAMS
+
+__all__ = ["AirLoopNode", "CANDIDATE_QOS", "stamp_to_ns", "ns_to_stamp"]
+
+CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+_ENV_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def stamp_to_ns(t) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def _descriptor(spec) -> ParameterDescriptor:
+    text = spec.description
+    if spec.choices:
+        text += f" One of: {', '.join(spec.choices)}."
+    d = ParameterDescriptor(description=text, read_only=True)
+    if spec.min is not None and not isinstance(spec.default, bool):
+        if isinstance(spec.default, int):
+            d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
+        elif isinstance(spec.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max),
+                                                         step=0.0)]
+    if spec.choices:
+        d.additional_constraints = f"one of {list(spec.choices)}"
+    return d
+
+
+class AirLoopNode(Node):
+    """See the module docstring. ``engine_hook(engine)`` runs before the engine starts (tests)."""
+
+    def __init__(self, node_name: str = "airloop_node", engine_hook=None, **kwargs):
+        super().__init__(node_name, **kwargs)
+        for spec in PARAMS:
+            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
+        self._odom_frame = ""
+        self._marker_frame = values["output.markers.frame_id"]
+        try:
+            self.engine = Engine(values, on_candidate=self._publish_candidate, logger=self.get_logger())
+        except Exception:
+            super().destroy_node()  # leave no half-built node in the context
+            raise
+        p = self.engine.p
+        self._max_pixels = p["image.max_pixels"]
+
+        self.pub_candidates = self.create_publisher(LoopCandidate, "~/loop_candidates", CANDIDATE_QOS)
+        self.pub_lio = (self.create_publisher(Float64MultiArray, p["output.lio_sam.topic"], CANDIDATE_QOS)
+                        if p["output.lio_sam.enabled"] else None)
+        self.pub_markers = (self.create_publisher(MarkerArray, p["output.markers.topic"], CANDIDATE_QOS)
+                            if p["output.markers.enabled"] else None)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        # One group per input: each topic's callbacks run in order (stamps are checked against the
+        # previous message), and odometry never waits behind an image decode.
+        images, odom = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
+        if p["image.compressed"]:
+            self.create_subscription(CompressedImage, p["image.topic"], self._on_compressed, qos_profile_sensor_data,
+                                     callback_group=images)
+        else:
+            self.create_subscription(Image, p["image.topic"], self._on_image, qos_profile_sensor_data,
+                                     callback_group=images)
+        if p["odom.type"] == "odometry":
+            self.create_subscription(Odometry, p["odom.topic"], self._on_odometry, _ODOM_QOS, callback_group=odom)
+        else:
+            self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, _ODOM_QOS,
+                                     callback_group=odom)
+        if p["environment.topic"]:
+            # with the images: a switch and the frames around it keep their order
+            self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_QOS,
+                                     callback_group=images)
+
+        services = MutuallyExclusiveCallbackGroup()
+        self.create_service(BeginEnvironment, "~/begin_environment", self._srv_begin_environment,
+                            callback_group=services)
+        self.create_service(SaveState, "~/save_state", self._srv_save_state, callback_group=services)
+        self.create_service(LoadState, "~/load_state", self._srv_load_state, callback_group=services)
+        # Steady clock: diagnostics keep coming while a replayed /clock pauses or ends; their
+        # header stamp is the node clock (sim time under use_sim_time).
+        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
+                          callback_group=MutuallyExclusiveCallbackGroup(),
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if engine_hook is not None:
+            engine_hook(self.engine)
+        self.engine.start()
+        self.get_logger().info(
+            f"airloop_node up: {p['model.backbone']} {p['model.input_height']}x{p['model.input_width']}, "
+            f"method {p['training.method']} (training {'on' if p['training.enabled'] else 'off'}), "
+            f"images {p['image.topic']}{' (compressed)' if p['image.compressed'] else ''}, "
+            f"odometry {p['odom.topic']}, model version {self.engine.learner_version()}")
+
+    def destroy_node(self):
+        self.engine.stop()
+        return super().destroy_node()
+
+    # ---------------------------------------------------------------- input callbacks
+    def _on_image(self, msg: Image) -> None:
+        self._submit(msg, image_msg_to_rgb)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._submit(msg, compressed_msg_to_rgb)
+
+    def _submit(self, msg, decode) -> None:
+        try:
+            rgb = decode(msg, self._max_pixels)
+        except ImageDecodeError as exc:
+            self.engine.reject_image(exc.reason, str(exc))
+            return
+        self.engine.submit_image(stamp_to_ns(msg.header.stamp), msg.header.frame_id, rgb)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        self._submit_pose(msg.header, msg.pose.pose)
+
+    def _on_pose_stamped(self, msg: PoseStamped) -> None:
+        self._submit_pose(msg.header, msg.pose)
+
+    def _submit_pose(self, header, pose) -> None:
+        self._odom_frame = header.frame_id
+        p, q = pose.position, pose.orientation
+        self.engine.submit_pose(stamp_to_ns(header.stamp), np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w]))
+
+    def _on_environment(self, msg: String) -> None:
+        name = msg.data.strip()
+        if not name:
+            self.engine.drop("environment_empty", "empty environment name on the environment topic")
+            return
+        if name != self.engine.environment:
+            self.get_logger().info(f"environment topic: switching to {name!r}")
+            self.engine.begin_environment(name)
+
+    # ---------------------------------------------------------------- services
+    def _srv_begin_environment(self, req, resp):
+        name = req.name.strip()
+        if not name:
+            resp.success, resp.message = False, "name must be non-empty"
+            return resp
+        try:
+            out = self.engine.begin_environment(name)
+            resp.success = True
+            resp.previous = out["previous"]
+            resp.model_version = int(out["model_version"])
+            resp.message = "already in this environment" if out["unchanged"] else \
+                f"now {name!r}; {out['previous']!r} is consolidated when the first keyframe of {name!r} is learned"
+        except Exception as exc:
+            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
+        return resp
+
+    def _srv_save_state(self, req, resp):
+        try:
+            out = self.engine.save_state(req.path, bool(req.include_memory))
+            resp.success, resp.path, resp.model_version = True, out["path"], int(out["model_version"])
+            resp.message = f"saved model version {out['model_version']}"
+            self.get_logger().info(f"state saved to {out['path']} (model version {out['model_version']})")
+        except Exception as exc:
+            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"save_state failed: {resp.message}")
+        return resp
+
+    def _srv_load_state(self, req, resp):
+        try:
+            out = self.engine.load_state(req.path)
+            resp.success, resp.model_version = True, int(out["model_version"])
+            resp.message = f"loaded {out['path']} (model version {out['model_version']})"
+            self.get_logger().info(resp.message)
+        except Exception as exc:
+            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
+            resp.model_version = self.engine.learner_version()
+            self.get_logger().error(f"load_state failed (state unchanged): {resp.message}")
+        return resp
+
+    # ---------------------------------------------------------------- outputs
+    def _publish_candidate(self, c: Candidate) -> None:
+        m = LoopCandidate()
+        m.header.stamp = ns_to_stamp(c.query_stamp_ns)
+        m.header.frame_id = c.query_frame_id
+        m.query_keyframe_id = int(c.query_id)
+        m.query_stamp = ns_to_stamp(c.query_stamp_ns)
+        m.match_keyframe_id = int(c.match_id)
+        m.match_stamp = ns_to_stamp(c.match_stamp_ns)
+        m.similarity = float(np.clip(c.similarity, -1.0, 1.0))
+        m.environment = c.environment
+        m.model_version = int(c.model_version)
+        m.verified = False  # appearance only: relative pose identity, covariance zero (see LoopCandidate.msg)
+        self.pub_candidates.publish(m)
+        if self.pub_lio is not None:
+            self.pub_lio.publish(Float64MultiArray(data=[c.query_stamp_ns * 1e-9, c.match_stamp_ns * 1e-9]))
+        if self.pub_markers is not None and c.query_pose is not None and c.match_pose is not None:
+            self.pub_markers.publish(self._edge_marker(c))
+
+    def _edge_marker(self, c: Candidate) -> MarkerArray:
+        mk = Marker()
+        mk.header.frame_id = self._marker_frame or self._odom_frame or "odom"
+        mk.header.stamp = ns_to_stamp(c.query_stamp_ns)
+        mk.ns = "airloop_loops"
+        mk.id = int((c.query_id * 101 + c.match_id) % 2**31)  # one marker per edge (int32 id space)
+        mk.type = Marker.LINE_LIST
+        mk.action = Marker.ADD
+        mk.pose.orientation.w = 1.0
+        mk.scale.x = 0.05
+        mk.color.r, mk.color.g, mk.color.b, mk.color.a = 1.0, 0.2, 0.1, 1.0
+        mk.points = [Point(x=float(c.match_pose[0]), y=float(c.match_pose[1]), z=float(c.match_pose[2])),
+                     Point(x=float(c.query_pose[0]), y=float(c.query_pose[1]), z=float(c.query_pose[2]))]
+        return MarkerArray(markers=[mk])
+
+    # ---------------------------------------------------------------- diagnostics
+    def _publish_diagnostics(self) -> None:
+        try:
+            self.pub_diag.publish(self.diagnostics())
+        except Exception:  # diagnostics must never take the node down
+            self.get_logger().error(f"diagnostics failed:\n{traceback.format_exc()}")
+
+    def diagnostics(self) -> DiagnosticArray:
+        s = self.engine.status()
+        name = self.get_fully_qualified_name()
+        c, r, v = s["counts"], s["rates"], s["values"]
+
+        def kv(pairs):
+            return [KeyValue(key=k, value=str(x)) for k, x in pairs]
+
+        drops = s["drops"]
+        inputs = DiagnosticStatus(name=f"{name}: inputs", hardware_id=name)
+        inputs.values = kv([
+            ("image_rate_hz", f"{r.get('images', 0.0):.2f}"),
+            ("odom_rate_hz", f"{r.get('odom', 0.0):.2f}"),
+            ("images", c.get("images", 0)),
+            ("odom_messages", c.get("odom", 0)),
+            ("frames_without_pose", c.get("frames_without_pose", 0)),
+            ("odom_resets", c.get("odom_resets", 0)),
+            ("image_queue", s["image_queue"]),
+            ("dropped_total", sum(drops.values())),
+        ] + [(f"dropped.{k}", n) for k, n in sorted(drops.items())])
+        inputs.level, inputs.message = (DiagnosticStatus.WARN, f"{sum(drops.values())} inputs dropped") \
+            if drops else (DiagnosticStatus.OK, "ok")
+
+        train = DiagnosticStatus(name=f"{name}: training", hardware_id=name)
+        train.values = kv([
+            ("enabled", s["training_enabled"]),
+            ("method", self.engine.p["training.method"]),
+            ("model_version", s["model_version"]),
+            ("steps", c.get("train_steps", 0)),
+            ("steps_per_s", f"{r.get('train_steps', 0.0):.3f}"),
+            ("memory_fill", s["memory_fill"]),
+            ("memory_capacity", s["memory_capacity"]),
+            ("memory_queue", s["memory_queue"]),
+            ("environment", s["environment"]),
+            ("learner_environment", s["learner_environment"] or ""),
+            ("environments_learned", c.get("environments", 0)),
+            ("error", s["training_error"] or ""),
+        ] + [(f"loss.{k}", f"{x:.6g}") for k, x in sorted(s["last_losses"].items())])
+        threads = s["threads"]
+        if s["training_error"] or not threads.get("airloop-trainer", True):
+            train.level = DiagnosticStatus.ERROR
+            train.message = f"training stopped: {s['training_error'] or 'trainer thread died'}"
+        elif not s["training_enabled"]:
+            train.level, train.message = DiagnosticStatus.OK, "disabled"
+        elif s["memory_fill"] < self.engine.p["training.min_frames"]:
+            train.level, train.message = DiagnosticStatus.OK, "waiting for keyframes"
+        else:
+            train.level, train.message = DiagnosticStatus.OK, "training"
+
+        ret = DiagnosticStatus(name=f"{name}: retrieval", hardware_id=name)
+        ret.values = kv([
+            ("keyframes", c.get("keyframes", 0)),
+            ("keyframe_rate_hz", f"{r.get('keyframes', 0.0):.2f}"),
+            ("candidates", c.get("candidates", 0)),
+            ("database_size", s["database_size"]),
+            ("database_model_version", s["database_version"]),
+            ("query_model_version", s["query_model_version"]),
+            ("thumbnail_bytes", s["thumbnail_bytes"]),
+            ("reembeds", c.get("reembeds", 0)),
+            ("last_reembed_s", f"{v.get('last_reembed_s', 0.0):.3f}"),
+            ("next_keyframe_id", s["next_keyframe_id"]),
+        ])
+        dead = [t for t, alive in threads.items() if not alive and t != "airloop-trainer"]
+        ret.level, ret.message = (DiagnosticStatus.ERROR, f"threads died: {dead}") if dead \
+            else (DiagnosticStatus.OK, "ok")
+        arr = DiagnosticArray(status=[inputs, train, ret])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        return arr

@@ -1,0 +1,215 @@
+"""Every parameter of the node: name, default, description and allowed range.
+
+ROS-free so the engine, the demo, the bench and the tests share one table; the
+node turns each entry into a declared parameter with a ParameterDescriptor
+(description, FloatingPointRange / IntegerRange, choices in the text).
+Names with dots are nested in YAML (``image: {topic: ...}``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["ParamSpec", "PARAMS", "defaults", "validate"]
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: Any
+    description: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+
+
+_BACKBONES = ("efficientnet_lite0", "vgg19", "tiny")
+_METHODS = ("finetune", "joint", "ewc", "si", "mas", "rmas", "kd", "rkd", "airloop", "ifgir")
+
+PARAMS: tuple[ParamSpec, ...] = (
+    # ---- inputs
+    ParamSpec("image.topic", "/camera/image_raw", "Camera topic (sensor-data QoS: best effort, keep last 5)."),
+    ParamSpec("image.compressed", False, "Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image."),
+    ParamSpec("image.max_pixels", 16777216, "Images with more pixels are dropped (reason too_large).", 1, 2**31 - 1),
+    ParamSpec("image.queue_size", 8, "Decoded frames waiting for the worker; when full the oldest is dropped "
+              "(reason image_queue_full).", 1, 10000),
+    ParamSpec("odom.topic", "/odom", "Odometry topic used for keyframes and pose labels."),
+    ParamSpec("odom.type", "odometry", "Message type on odom.topic.", choices=("odometry", "pose_stamped")),
+    ParamSpec("odom.history_size", 2000, "Odometry samples kept for interpolation.", 2, 1000000),
+    ParamSpec("odom.tolerance_s", 0.1, "An image stamp this far outside the odometry history takes the nearest "
+              "sample; further out the image has no pose (described and queried, not labelled).", 0.0, 60.0),
+    ParamSpec("odom.max_gap_s", 1.0, "Odometry samples further apart than this are not interpolated across.",
+              0.0, 600.0),
+    ParamSpec("odom.wait_s", 0.2, "How long the worker waits for odometry to catch up with a newer image.",
+              0.0, 10.0),
+    ParamSpec("odom.quat_tolerance", 0.01, "Quaternion norm deviation normalised away; larger is rejected "
+              "(reason pose_bad_quaternion).", 0.0, 1.0),
+    ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "
+              "are a restart (bag looped): history and keyframe timing reset. Smaller backward steps are "
+              "dropped. 0 disables the reset.", 0.0, 1e9),
+    # ---- keyframes
+    ParamSpec("keyframes.min_distance_m", 0.5, "New keyframe after moving this far from the last one (0 off).",
+              0.0, 1e6),
+    ParamSpec("keyframes.min_rotation_deg", 15.0, "New keyframe after turning this much (3-D angle; 0 off).",
+              0.0, 180.0),
+    ParamSpec("keyframes.max_interval_s", 5.0, "New keyframe after this much time even without motion (0 off).",
+              0.0, 1e6),
+    ParamSpec("keyframes.min_interval_s", 0.0, "Never two keyframes closer in time than this.", 0.0, 1e6),
+    # ---- model
+    ParamSpec("model.backbone", "efficientnet_lite0", "Descriptor backbone.", choices=_BACKBONES),
+    ParamSpec("model.dim", 1024, "Descriptor dimension.", 1, 65536),
+    ParamSpec("model.input_height", 120, "Network input height (images are resized to it).", 8, 4096),
+    ParamSpec("model.input_width", 160, "Network input width.", 8, 4096),
+    ParamSpec("model.imagenet_norm", True, "Normalise inputs as the pretrained backbone expects."),
+    ParamSpec("model.freeze_stages", 0, "Backbone stages kept frozen during training.", 0, 64),
+    ParamSpec("model.weights", "", "Backbone weights file; empty = the backbone's default weights."),
+    ParamSpec("model.device", "cpu", "Torch device for training and inference (cpu, cuda, cuda:0, ...)."),
+    ParamSpec("torch_threads", 0, "torch.set_num_threads for this process; 0 leaves torch's default.", 0, 256),
+    # ---- lifelong training
+    ParamSpec("training.enabled", True, "Train the model online in a background thread."),
+    ParamSpec("training.method", "airloop", "Lifelong method (airloop_core.methods).", choices=_METHODS),
+    ParamSpec("training.lr", 2e-3, "SGD learning rate.", 0.0, 10.0),
+    ParamSpec("training.momentum", 0.0, "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0),
+    ParamSpec("training.triplets_per_step", 4, "Anchors per step (each with one positive, one negative).", 1, 1024),
+    ParamSpec("training.min_frames", 32, "No training until the memory holds this many keyframes.", 1, 1000000),
+    ParamSpec("training.memory_capacity", 1000, "Replay memory size (FIFO, per environment).", 2, 1000000),
+    ParamSpec("training.reset_memory_per_env", True, "Clear the memory at each new environment (as the paper)."),
+    ParamSpec("training.store", "frames", "What the memory keeps: frames, or the frozen trunk's features "
+              "(needs model.freeze_stages > 0; much faster steps on a CPU).", choices=("frames", "features")),
+    ParamSpec("training.variant", "paper", "Method terms as in the paper or as in the authors' code.",
+              choices=("paper", "reference")),
+    ParamSpec("training.seed", 0, "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
+    ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
+              1, 1000000),
+    ParamSpec("training.max_steps_per_s", 0.0, "Throttle training to leave CPU for inference (0 = no limit).",
+              0.0, 1000.0),
+    ParamSpec("training.queue_size", 256, "Keyframes waiting to be pushed into the memory; when full the oldest "
+              "is dropped (reason memory_queue_full).", 1, 100000),
+    # ---- pose labels for training
+    ParamSpec("labels.pos_dist_m", 2.0, "Positive pair: within this distance ...", 0.0, 1e6),
+    ParamSpec("labels.pos_yaw_deg", 30.0, "... and this heading difference.", 0.0, 180.0),
+    ParamSpec("labels.neg_dist_m", 6.0, "Negative pair: at least this far apart ...", 0.0, 1e6),
+    ParamSpec("labels.neg_yaw_deg", 60.0, "... or at least this heading difference.", 0.0, 180.0),
+    # ---- retrieval
+    ParamSpec("retrieval.min_similarity", 0.8, "Cosine similarity a match needs to be published.", -1.0, 1.0),
+    ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
+              "the query.", 0.0, 1e9),
+    ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),
+    ParamSpec("retrieval.max_candidates", 1, "Matches published per keyframe (best first).", 1, 100),
+    ParamSpec("retrieval.within_environment", True, "Match only keyframes of the same environment."),
+    # ---- database consistency
+    ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances, so query and database "
+              "descriptors always come from one model version."),
+    ParamSpec("reembed.min_version_delta", 50, "Re-embed once the model is this many steps ahead of the "
+              "database.", 1, 100000000),
+    ParamSpec("reembed.thumbnail_quality", 90, "JPEG quality of the stored keyframe thumbnails.", 1, 100),
+    ParamSpec("reembed.batch_size", 16, "Thumbnails embedded per forward pass while re-embedding.", 1, 4096),
+    # ---- environments
+    ParamSpec("environment.initial", "default", "Name of the first environment."),
+    ParamSpec("environment.topic", "/airloop/environment", "std_msgs/String topic switching environments "
+              "(as written into bags); empty disables the subscription."),
+    ParamSpec("environment.auto_every_keyframes", 0, "Start a new environment every N keyframes (0 off).",
+              0, 100000000),
+    # ---- outputs
+    ParamSpec("output.lio_sam.enabled", False, "Also publish std_msgs/Float64MultiArray [t_query, t_match]."),
+    ParamSpec("output.lio_sam.topic", "lio_loop/loop_closure_detection", "LIO-SAM external loop topic."),
+    ParamSpec("output.markers.enabled", False, "Also publish visualization_msgs/MarkerArray loop edges."),
+    ParamSpec("output.markers.topic", "~/loop_markers", "Marker topic."),
+    ParamSpec("output.markers.frame_id", "", "Frame of the markers; empty = the odometry header frame."),
+    # ---- state
+    ParamSpec("state_path", "", "Learner state file (~/save_state, ~/load_state default; loaded on start when "
+              "it exists; a keyframe database is kept beside it as <state_path>.keyframes.npz)."),
+    ParamSpec("load_on_start", True, "Load state_path on start when the file exists."),
+    ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
+    ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
+    # ---- diagnostics
+    ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time "
+              "with use_sim_time).",
+              0.05, 3600.0),
+)
+
+_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def defaults() -> dict[str, Any]:
+    return {p.name: p.default for p in PARAMS}
+
+
+def validate(values: dict[str, Any]) -> dict[str, Any]:
+    """Defaults overridden by ``values``; KeyError/TypeError/ValueError name the bad parameter."""
+    out = defaults()
+    for name, v in values.items():
+        spec = _BY_NAME.get(name)
+        if spec is None:
+            raise KeyError(f"unknown parameter {name!r}")
+        d = spec.default
+        if isinstance(d, bool):
+            if not isinstance(v, bool):
+                raise TypeError(f"parameter {name} must be a bool, got {v!r}")
+        elif isinstance(d, int):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"parameter {name} must be an integer, got {v!r}")
+        elif isinstance(d, float):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"parameter {name} must be a number, got {v!r}")
+            v = float(v)
+        elif isinstance(d, str) and not isinstance(v, str):
+            raise TypeError(f"parameter {name} must be a string, got {v!r}")
+        if spec.min is not None and v < spec.min or spec.max is not None and v > spec.max:
+            raise ValueError(f"parameter {name}={v!r} outside [{spec.min}, {spec.max}]")
+        if spec.choices is not None and v not in spec.choices:
+            raise ValueError(f"parameter {name}={v!r} not one of {list(spec.choices)}")
+        out[name] = v
+    return out
+
+
+_HEADER = """\
+# airloop_node parameters: every one, with its default and what it does.
+#   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
+#   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
+# Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
+# test/ros/test_params.py checks the two agree. All are read once at start
+# (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
+# follow /clock; image and odometry stamps always come from the message headers.
+"""
+
+
+def yaml_text() -> str:
+    """The documented example parameter file (airloop_ros/config/airloop.yaml)."""
+    import json
+    import textwrap
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        return json.dumps(v) if isinstance(v, str) else repr(v)
+
+    def num(x, like):
+        return str(int(x)) if isinstance(like, int) else f"{x:g}"
+
+    lines = [_HEADER.rstrip("\n"), "airloop_node:", "  ros__parameters:", "    use_sim_time: false"]
+    group = sub = None
+    for p in PARAMS:
+        parts = p.name.split(".")
+        top = parts[0] if len(parts) > 1 else None
+        if top != group:
+            group, sub = top, None
+            if top:
+                lines.append(f"    {top}:")
+        if len(parts) == 3 and sub != parts[1]:
+            sub = parts[1]
+            lines.append(f"      {sub}:")
+        indent = "    " + "  " * (len(parts) - 1)
+        text = p.description
+        if p.choices:
+            text += f" One of: {', '.join(p.choices)}."
+        if p.min is not None and not isinstance(p.default, bool):
+            text += f" Range [{num(p.min, p.default)}, {num(p.max, p.default)}]."
+        lines += [f"{indent}# {line}" for line in textwrap.wrap(text, 98 - len(indent))]
+        lines.append(f"{indent}{parts[-1]}: {value(p.default)}")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(yaml_text(), end="")

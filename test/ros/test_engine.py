@@ -1,0 +1,185 @@
+"""The ROS-free engine: database/model consistency after re-embedding, labelling, environments, autosave."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from airloop_ros.conversions import decode_thumbnail
+from airloop_ros.engine import Engine, sidecar_path
+from airloop_ros.synthetic import circle_route, place_image
+from airloop_ros.testing import TINY, wait_for
+
+
+def params(**kw):
+    p = dict(TINY)
+    p.update({k.replace("__", "."): v for k, v in kw.items()})
+    return p
+
+
+def feed(eng, route, visit_offset=0, poses=True):
+    for stamp, pose, k, v in route:
+        ns = int(round(stamp * 1e9))
+        if poses:
+            eng.submit_pose(ns, pose)
+        eng.submit_image(ns, "cam", place_image(k, v + visit_offset, (60, 80)))
+        # the worker keeps up with the feed: no queue overflow in these tests
+        wait_for(lambda: len(eng._frames) == 0, 20, "worker took the frame")
+
+
+@pytest.fixture
+def engine_factory():
+    made = []
+
+    def make(**kw):
+        e = Engine(params(**kw))
+        made.append(e)
+        return e
+    yield make
+    for e in made:
+        e.stop(final_save=False)
+
+
+def test_reembedding_makes_database_match_the_query_model(engine_factory):
+    eng = engine_factory(training__enabled=True, reembed__min_version_delta=3, training__snapshot_every_steps=3,
+                         labels__pos_dist_m=1.5, labels__neg_dist_m=4.0, retrieval__min_similarity=-1.0)
+    cands = []
+    eng.on_candidate = cands.append
+    eng.start()
+    feed(eng, circle_route(16, 2.0, t0_s=10.0))
+    wait_for(lambda: eng.stats.counts().get("reembeds", 0) >= 1, 60, "a re-embed")
+    with eng._db_lock:
+        snap = eng._query
+        assert eng.db.version == snap.version >= 3
+        ids = eng.db.layout()["default"]
+        stored = eng.db._indexes["default"].descriptors()
+        thumbs = np.stack([decode_thumbnail(eng.db._thumbs[i]) for i in ids])
+        assert set(eng.db.versions().tolist()) == {snap.version}
+        n_re = eng.stats.get("last_reembed_keyframes")
+    # independent recomputation: the snapshot applied to each stored thumbnail
+    import torch
+
+    from airloop_core.model import frames_to_tensor
+    with torch.no_grad():
+        expect = snap.model(frames_to_tensor(thumbs, (60, 80))).numpy()
+    # every row, re-embedded or added since by the worker, is the query model applied to the stored
+    # thumbnail: one model, one input per keyframe
+    assert 3 <= n_re <= len(ids)
+    np.testing.assert_allclose(stored, expect, atol=1e-5)
+    # a later keyframe's candidate carries the version shared by query and database
+    n = len(cands)
+    feed(eng, circle_route(16, 0.25, t0_s=100.0), visit_offset=5)
+    wait_for(lambda: len(cands) >= n + 4, 20, "candidates")
+    for c in cands[n:]:
+        assert c.model_version >= snap.version
+    st = eng.status()
+    assert st["database_version"] == st["query_model_version"]
+
+
+def test_without_reembedding_query_model_follows_snapshots(engine_factory):
+    eng = engine_factory(training__enabled=True, reembed__enabled=False, training__snapshot_every_steps=2,
+                         labels__pos_dist_m=1.5, labels__neg_dist_m=4.0)
+    eng.start()
+    feed(eng, circle_route(16, 1.0, t0_s=10.0))
+    wait_for(lambda: eng.learner_version() >= 4, 60, "training steps")
+    feed(eng, circle_route(16, 0.5, t0_s=100.0), visit_offset=1)
+    wait_for(lambda: len(eng.db) == 24, 20, "keyframes")
+    versions = eng.db.versions()
+    assert versions.min() == 0 and versions.max() >= 2  # a mixed database, by design
+    assert eng.db.thumbnail_bytes() == 0  # no thumbnails kept when they are never re-embedded
+
+
+def test_images_without_pose_are_described_and_queried_but_not_labelled(engine_factory):
+    eng = engine_factory(training__enabled=True, keyframes__max_interval_s=0.5, retrieval__min_similarity=0.996)
+    cands = []
+    eng.on_candidate = cands.append
+    eng.start()
+    feed(eng, circle_route(8, 2.0, t0_s=10.0), poses=False)
+    wait_for(lambda: len(eng.db) == 16, 20, "keyframes")
+    assert eng.stats.counts()["frames_without_pose"] == 16
+    assert all(eng.db.record(i).pose is None for i in range(16))
+    assert {(c.query_id, c.match_id) for c in cands} == {(i, i - 8) for i in range(8, 16)}
+    assert eng.stats.counts().get("memory_pushes", 0) == 0 and len(eng.learner.memory) == 0
+
+
+def test_odometry_lagging_behind_the_image_is_waited_for(engine_factory):
+    eng = engine_factory(training__enabled=False, odom__wait_s=5.0)
+    eng.start()
+    pose = np.array([1.0, 2.0, 0, 0, 0, 0, 1])
+    eng.submit_pose(1_500_000_000, pose)
+    eng.submit_image(2_000_000_000, "cam", place_image(0, 0, (60, 80)))  # newer than any odometry
+    eng.submit_pose(2_500_000_000, pose + np.r_[2.0, 0, 0, 0, 0, 0, 0])
+    wait_for(lambda: len(eng.db) == 1, 20, "keyframe")
+    np.testing.assert_allclose(eng.db.record(0).pose[:3], [2.0, 2.0, 0.0])  # interpolated at t = 2 s
+
+
+def test_environment_switches_follow_frame_order_and_auto_consolidation(engine_factory):
+    eng = engine_factory(training__enabled=True, training__min_frames=1000, environment__auto_every_keyframes=4,
+                         environment__initial="run")
+    eng.start()
+    feed(eng, circle_route(8, 1.0, t0_s=10.0))
+    wait_for(lambda: eng.stats.counts().get("memory_pushes", 0) == 8, 20, "pushes")
+    envs = [eng.db.record(i).env for i in range(8)]
+    assert envs == ["run"] * 4 + ["run_1"] * 4
+    assert eng.environment == "run_2"  # switched after keyframe 8 ...
+    # ... but learned only once a keyframe of it arrives: never an empty environment
+    assert eng.learner.environments == ["run", "run_1"]
+    assert eng.learner.env_name == "run_1" and len(eng.learner.memory) == 4  # memory reset per environment
+    out = eng.begin_environment("manual")
+    assert out == {"previous": "run_2", "model_version": 0, "unchanged": False}
+    assert eng.begin_environment("manual")["unchanged"] is True
+    feed(eng, circle_route(8, 0.5, t0_s=100.0))
+    wait_for(lambda: eng.learner.env_name == "manual", 20, "new environment learned")
+    assert eng.learner.environments == ["run", "run_1", "manual"]
+    assert eng.stats.counts()["environments"] == 3
+    with pytest.raises(ValueError, match="non-empty"):
+        eng.begin_environment(" ")
+
+
+def test_autosave_and_final_save(engine_factory, tmp_path):
+    state = str(tmp_path / "s.ckpt")
+    eng = engine_factory(training__enabled=False, state_path=state, autosave_period_s=0.05)
+    eng.start()
+    feed(eng, circle_route(4, 1.0, t0_s=10.0))
+    wait_for(lambda: os.path.exists(sidecar_path(state)) and eng.stats.counts().get("saves", 0) >= 1, 20,
+             "an autosave")
+    feed(eng, circle_route(4, 1.0, t0_s=100.0))
+    eng.stop()  # final save covers the keyframes since the last autosave
+    back = Engine(params(training__enabled=False, state_path=state))
+    assert len(back.db) == 8 and back.selector.next_id == 8
+    assert back.learner_version() == 0
+
+
+def test_load_refuses_another_backbone(tmp_path, engine_factory):
+    state = str(tmp_path / "s.ckpt")
+    eng = engine_factory(training__enabled=False)
+    eng.start()
+    eng.save_state(state)
+    with pytest.raises(ValueError, match="dim"):
+        Engine(params(state_path=state, model__dim=32))
+    other = engine_factory(training__enabled=False, model__dim=32)
+    other.start()
+    with pytest.raises(ValueError, match="dim"):
+        other.load_state(state)
+    assert other.learner.model.dim == 32
+
+
+def test_image_within_tolerance_of_old_odometry_still_waits_for_the_next_sample(engine_factory):
+    import threading
+    eng = engine_factory(training__enabled=False, odom__wait_s=5.0, odom__tolerance_s=0.1)
+    waiting = threading.Event()
+    inner = eng.history.wait_until
+
+    def spy(stamp, timeout_s):
+        waiting.set()
+        return inner(stamp, timeout_s)
+    eng.history.wait_until = spy
+    eng.start()
+    eng.submit_pose(1_000_000_000, np.array([0.0, 0, 0, 0, 0, 0, 1]))
+    eng.submit_image(1_050_000_000, "cam", place_image(0, 0, (60, 80)))  # 50 ms after the newest sample
+    wait_for(waiting.is_set, 20, "the worker waiting for odometry")
+    eng.submit_pose(1_100_000_000, np.array([1.0, 0, 0, 0, 0, 0, 1]))
+    wait_for(lambda: len(eng.db) == 1, 20, "keyframe")
+    np.testing.assert_allclose(eng.db.record(0).pose[:3], [0.5, 0, 0])  # interpolated, not the older sample

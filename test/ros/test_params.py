@@ -1,0 +1,103 @@
+"""Parameter table, example YAML and the declared ROS parameters agree; bad values are refused."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from airloop_ros.params import PARAMS, defaults, validate
+
+YAML = Path(__file__).resolve().parents[2] / "airloop_ros" / "config" / "airloop.yaml"
+
+
+def flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def test_yaml_lists_every_parameter_with_its_default():
+    doc = yaml.safe_load(YAML.read_text())
+    flat = flatten(doc["airloop_node"]["ros__parameters"])
+    assert flat.pop("use_sim_time") is False
+    assert set(flat) == {p.name for p in PARAMS}
+    for p in PARAMS:
+        assert flat[p.name] == p.default, p.name
+        assert type(flat[p.name]) is type(p.default), p.name  # 300.0 stays a float for ROS typing
+
+
+def test_every_parameter_is_documented_and_ranged():
+    names = [p.name for p in PARAMS]
+    assert len(names) == len(set(names))
+    for p in PARAMS:
+        assert len(p.description) > 10, p.name
+        if isinstance(p.default, (int, float)) and not isinstance(p.default, bool):
+            assert p.min is not None and p.max is not None, f"{p.name} has no range"
+            assert p.min <= p.default <= p.max, p.name
+        if p.choices:
+            assert p.default in p.choices
+
+
+def test_validate_refuses_bad_values():
+    assert validate({})["training.method"] == "airloop"
+    assert validate({"training.lr": 1})["training.lr"] == 1.0  # int accepted for a float
+    with pytest.raises(KeyError, match="no.such"):
+        validate({"no.such": 1})
+    with pytest.raises(ValueError, match="retrieval.min_similarity"):
+        validate({"retrieval.min_similarity": 1.5})
+    with pytest.raises(ValueError, match="training.method"):
+        validate({"training.method": "bogus"})
+    with pytest.raises(TypeError, match="training.enabled"):
+        validate({"training.enabled": 1})
+    with pytest.raises(TypeError, match="model.dim"):
+        validate({"model.dim": 3.5})
+    with pytest.raises(TypeError, match="image.topic"):
+        validate({"image.topic": 5})
+    assert defaults()["state_path"] == ""
+
+
+def test_node_loads_the_yaml_and_declares_descriptors(ros):
+    from rcl_interfaces.msg import ParameterType
+    # The YAML's values (efficientnet) with the tiny backbone on top, as a user would override.
+    args = ["--ros-args", "--params-file", str(YAML), "-p", "model.backbone:=tiny", "-p", "model.dim:=32",
+            "-p", "model.input_height:=32", "-p", "model.input_width:=32", "-p", "training.enabled:=false",
+            "-p", "retrieval.exclude_recent_s:=7.5"]
+    from airloop_ros.node import AirLoopNode
+    node = ros.add(AirLoopNode(context=ros.context, cli_args=args))
+    assert node.get_parameter("model.backbone").value == "tiny"
+    assert node.get_parameter("retrieval.exclude_recent_s").value == 7.5
+    assert node.get_parameter("keyframes.min_rotation_deg").value == 15.0  # from the YAML
+    assert node.engine.p["retrieval.exclude_recent_s"] == 7.5
+    descs = {d.name: d for d in node.describe_parameters([p.name for p in PARAMS])}
+    sim = node.describe_parameters(["retrieval.min_similarity"])[0]
+    assert sim.type == ParameterType.PARAMETER_DOUBLE
+    assert sim.floating_point_range[0].from_value == -1.0 and sim.floating_point_range[0].to_value == 1.0
+    k = descs["retrieval.exclude_recent_keyframes"]
+    assert k.integer_range[0].from_value == 0
+    assert "One of" in descs["training.method"].description and descs["training.method"].read_only
+    assert all(d.description for d in descs.values())
+
+
+def test_out_of_range_parameter_is_refused_by_rclpy(ros):
+    from rclpy.exceptions import InvalidParameterValueException
+    from rclpy.parameter import Parameter
+
+    from airloop_ros.node import AirLoopNode
+    with pytest.raises(InvalidParameterValueException):
+        AirLoopNode(context=ros.context, parameter_overrides=[
+            Parameter("model.backbone", value="tiny"), Parameter("retrieval.min_similarity", value=1.5)])
+    with pytest.raises(ValueError, match="training.method"):
+        AirLoopNode(context=ros.context, parameter_overrides=[
+            Parameter("model.backbone", value="tiny"), Parameter("training.method", value="bogus")])
+
+
+def test_yaml_file_is_the_generated_text():
+    from airloop_ros.params import yaml_text
+    assert YAML.read_text() == yaml_text(), "regenerate: python -m airloop_ros.params > airloop_ros/config/airloop.yaml"
