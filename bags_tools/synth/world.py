@@ -1,0 +1,183 @@
+"""The procedural multi-environment world: named environments -> FrameRecords.
+
+Environments differ in place (meadow, city, forest) and in appearance
+(season, light, fog, noise). The four meadow environments share one layout, so
+places recur across conditions; every route revisits its own roads (loops
+driven twice, figure-eights, lanes driven there and back), so loop closures
+exist inside each environment.
+
+Everything is deterministic from ``seed``: the same seed gives byte-identical
+frames, and an environment's frames do not depend on which other
+environments are generated with it (only the stamps do).
+
+Ground truth per frame: ``pose`` = [x, y, z, qx, qy, qz, qw] world <- camera
+body (x forward, y left, z up; roll = pitch = 0), ``depth`` = metres along
+the optical axis (float32; sky = ``render.SKY_DEPTH``), ``K`` = intrinsics of
+the image (90° horizontal field of view; see ``render``).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from ..records import FrameRecord
+from .appearance import Appearance, Condition
+from .places import PLACES, Place, build_place
+from .render import Raycaster, check_size, intrinsics
+from .trajectory import Leg, route_path, sample_route
+
+DEFAULT_FRAMES_PER_ENV = 500
+DEFAULT_RATE_HZ = 10.0
+DEFAULT_START_STAMP = 1_700_000_000.0  # bag time of the first frame (s); non-zero so sim time is "set"
+DEFAULT_SIZE = (120, 160)
+
+
+@dataclass(frozen=True)
+class EnvironmentSpec:
+    """One environment: a place, how it looks, and the route the camera drives."""
+
+    name: str
+    place: str
+    condition: Condition
+    route: tuple
+    sway_deg: float = 10.0
+
+
+_ENVS = [
+    EnvironmentSpec("meadow_summer", "meadow", Condition("summer", "sun", noise_sigma=2.0, sun_az=0.8), (
+        Leg("eight", 1, 0.0, 1.0, 0.0), Leg("ring", 1, 0.0, 1.0, 0.3), Leg("eight", 1, 0.0, 1.0, -0.4),
+        Leg("lane", 1), Leg("lane", -1, offset=0.3))),
+    EnvironmentSpec("meadow_winter", "meadow", Condition("winter", "overcast", noise_sigma=2.5, sun_az=2.0,
+                                                         tint=(0.97, 0.99, 1.04)), (
+        Leg("ring", -1, 0.25, 1.0, 0.0), Leg("eight", 1, 0.5, 1.0, 0.3), Leg("ring", -1, 0.25, 0.6, -0.3),
+        Leg("lane", -1), Leg("lane", 1))),
+    EnvironmentSpec("meadow_night", "meadow", Condition("summer", "night", noise_sigma=6.0), (
+        Leg("eight", -1, 0.0, 1.0, 0.0), Leg("ring", 1, 0.5, 1.0, 0.0), Leg("eight", -1, 0.0, 1.0, 0.4))),
+    EnvironmentSpec("meadow_fog", "meadow", Condition("summer", "overcast", fog_m=7.0, noise_sigma=3.0), (
+        Leg("ring", 1, 0.75, 1.0, 0.0), Leg("lane", 1), Leg("lane", -1), Leg("ring", 1, 0.75, 1.0, 0.4),
+        Leg("eight", 1, 0.25, 1.0, 0.0))),
+    EnvironmentSpec("city", "city", Condition("summer", "sun", noise_sigma=2.0, sun_az=-0.6), (
+        Leg("block_a", 1, 0.0, 1.0, 0.0), Leg("block_b", -1, 0.0, 1.0, 0.0), Leg("block_a", 1, 0.0, 1.0, 0.35),
+        Leg("avenue", 1), Leg("avenue", -1))),
+    EnvironmentSpec("forest", "forest", Condition("autumn", "overcast", noise_sigma=3.0, tint=(1.0, 0.95, 0.86)), (
+        Leg("trail", 1, 0.0, 1.0, 0.0), Leg("eight", 1, 0.0, 1.0, 0.0), Leg("trail", 1, 0.0, 1.0, 0.3),
+        Leg("spur", 1), Leg("spur", -1))),
+]
+ENVIRONMENTS: dict[str, EnvironmentSpec] = {e.name: e for e in _ENVS}
+DEFAULT_ENVIRONMENTS = tuple(ENVIRONMENTS)
+
+
+def _crc(name: str) -> int:
+    return zlib.crc32(name.encode())
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def resolve_environments(environments) -> list[str]:
+    """Validated environment names (None: all, in the default order)."""
+    if environments is None:
+        return list(DEFAULT_ENVIRONMENTS)
+    if isinstance(environments, str):
+        environments = [environments]
+    names = list(environments)
+    if not names:
+        raise ValueError("no environments selected")
+    for n in names:
+        if n not in ENVIRONMENTS:
+            raise KeyError(f"unknown synthetic environment {n!r}; available: {', '.join(ENVIRONMENTS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"environments listed twice: {names}")
+    return names
+
+
+def build_place_for(seed: int, place_name: str) -> Place:
+    """The layout of ``place_name`` for ``seed``, cleared around every route driven there."""
+    seed = _check_seed(seed)
+    if place_name not in PLACES:
+        raise KeyError(f"unknown place {place_name!r}; available: {', '.join(PLACES)}")
+    spec = PLACES[place_name]
+    roads = spec.roads(np.random.default_rng([seed, _crc(place_name), 1]), spec.size)
+    paths = [route_path(roads, e.route) for e in _ENVS if e.place == place_name]
+    return build_place(spec, seed, roads, paths)
+
+
+def route_poses(seed: int, name: str, frames: int, place: Place | None = None):
+    """Ground truth of an environment without rendering: (xyz (n, 3), yaw (n,), poses (n, 7))."""
+    seed = _check_seed(seed)
+    (name,) = resolve_environments([name])
+    spec = ENVIRONMENTS[name]
+    place = place if place is not None else build_place_for(seed, spec.place)
+    path = route_path(place.roads, spec.route)
+    phase = np.random.default_rng([seed, _crc(name), 3]).random() * 2 * np.pi
+    xyz, yaw = sample_route(path, frames, sway_deg=spec.sway_deg, sway_phase=phase)
+    poses = np.concatenate([xyz, np.zeros((len(yaw), 2)), np.sin(yaw / 2)[:, None], np.cos(yaw / 2)[:, None]], 1)
+    return xyz, yaw, poses
+
+
+class SynthEnvironment:
+    """One environment ready to render: its place, ground-truth poses and camera."""
+
+    def __init__(self, seed: int, name: str, frames: int = DEFAULT_FRAMES_PER_ENV, size=DEFAULT_SIZE,
+                 place: Place | None = None, paint_cache: dict | None = None):
+        seed = _check_seed(seed)
+        (name,) = resolve_environments([name])
+        self.spec = ENVIRONMENTS[name]
+        self.size = check_size(size)
+        self.place = place if place is not None else build_place_for(seed, self.spec.place)
+        if self.place.spec.name != self.spec.place or self.place.seed != seed:
+            raise ValueError(f"place {self.place.spec.name!r} (seed {self.place.seed}) does not belong to {name!r}")
+        self.K = intrinsics(self.size)
+        self.xyz, self.yaw, self.poses = route_poses(seed, name, frames, self.place)
+        self.appearance = Appearance(self.place, self.spec.condition, self.size, [seed, _crc(name)], paint_cache)
+        self.caster = Raycaster(self.place, self.size, self.appearance.layout)
+
+    def __len__(self) -> int:
+        return len(self.yaw)
+
+    def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(image uint8 (H, W, 3), depth float32 (H, W)) of frame i. Call in order for reproducible noise."""
+        x, y, z = self.xyz[i]
+        idx, depth = self.caster.render(x, y, z, self.yaw[i])
+        return self.appearance.finish(idx, depth), depth
+
+
+def generate(seed: int = 0, environments=None, frames_per_env: int = DEFAULT_FRAMES_PER_ENV,
+             size=DEFAULT_SIZE, rate_hz: float = DEFAULT_RATE_HZ,
+             start_stamp: float = DEFAULT_START_STAMP) -> Iterator[FrameRecord]:
+    """Frames of each environment in turn, stamped at ``rate_hz`` without gaps.
+
+    stamp_k = start_stamp + k / rate_hz over all frames k of the run; ``index``
+    is the frame's index within its environment; ``extra`` carries ``place``.
+    """
+    seed = _check_seed(seed)
+    names = resolve_environments(environments)
+    if isinstance(frames_per_env, bool) or not isinstance(frames_per_env, (int, np.integer)) or frames_per_env < 2:
+        raise ValueError(f"frames_per_env must be an integer >= 2, got {frames_per_env!r}")
+    size = check_size(size)
+    rate_hz = float(rate_hz)
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+    if not np.isfinite(float(start_stamp)) or start_stamp < 0:
+        raise ValueError(f"start_stamp must be a finite time >= 0 s, got {start_stamp!r}")
+    places: dict[str, Place] = {}
+    paint_cache: dict = {}  # environments of one place and season share their paint
+    k = 0
+    for name in names:
+        pname = ENVIRONMENTS[name].place
+        if pname not in places:
+            places[pname] = build_place_for(seed, pname)
+        env = SynthEnvironment(seed, name, frames_per_env, size, place=places[pname], paint_cache=paint_cache)
+        for i in range(len(env)):
+            image, depth = env.render(i)
+            yield FrameRecord(stamp=float(start_stamp) + k / rate_hz, env=name, image=image, index=i,
+                              pose=env.poses[i].copy(), depth=depth, K=env.K.copy(), frame_id="camera",
+                              extra={"place": pname})
+            k += 1

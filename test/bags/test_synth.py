@@ -1,0 +1,271 @@
+"""The procedural world: determinism, ground truth, revisits, appearance, geometry, CLI."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from bags_tools.synth import world
+from bags_tools.synth.render import SKY_DEPTH, intrinsics
+from bags_tools.synth.trajectory import Leg, Road, ellipse_road, keyframes, leg_points, route_path
+
+SMALL = (60, 80)
+
+
+@pytest.fixture(scope="module")
+def all_envs():
+    """8 frames of every environment at 60x80 (one generation shared by the tests)."""
+    recs = list(world.generate(1, None, frames_per_env=8, size=SMALL))
+    return {name: [r for r in recs if r.env == name] for name in world.DEFAULT_ENVIRONMENTS}, recs
+
+
+def _key(recs):
+    return [(r.stamp, r.env, r.index, r.image.tobytes(), r.depth.tobytes(), r.pose.tobytes()) for r in recs]
+
+
+def test_same_seed_gives_identical_bytes_other_seed_differs():
+    envs = ["meadow_summer", "city"]
+    a = list(world.generate(5, envs, frames_per_env=5, size=(32, 48)))
+    b = list(world.generate(5, envs, frames_per_env=5, size=(32, 48)))
+    assert _key(a) == _key(b)
+    c = list(world.generate(6, envs, frames_per_env=5, size=(32, 48)))
+    assert all(x.image.tobytes() != y.image.tobytes() for x, y in zip(a, c))
+    assert not np.allclose(np.stack([r.pose for r in a]), np.stack([r.pose for r in c]))
+    # An environment's frames do not depend on which others are generated with it.
+    alone = list(world.generate(5, ["city"], frames_per_env=5, size=(32, 48)))
+    assert [r.image.tobytes() for r in alone] == [r.image.tobytes() for r in a if r.env == "city"]
+    assert [r.depth.tobytes() for r in alone] == [r.depth.tobytes() for r in a if r.env == "city"]
+
+
+def test_records_carry_consistent_ground_truth(all_envs):
+    by_env, recs = all_envs
+    assert [r.env for r in recs] == [n for n in world.DEFAULT_ENVIRONMENTS for _ in range(8)]
+    stamps = np.array([r.stamp for r in recs])
+    np.testing.assert_allclose(stamps, world.DEFAULT_START_STAMP + np.arange(len(recs)) / world.DEFAULT_RATE_HZ)
+    K = np.array([[40.0, 0, 39.5], [0, 40.0, 29.5], [0, 0, 1]])  # 90 deg hfov at 80 px: fx = 80/2
+    for name, rs in by_env.items():
+        assert [r.index for r in rs] == list(range(8))
+        for r in rs:
+            assert r.image.shape == (60, 80, 3) and r.image.dtype == np.uint8
+            assert r.depth.shape == (60, 80) and r.depth.dtype == np.float32
+            assert np.all(r.depth > 0) and np.all(r.depth <= SKY_DEPTH)
+            np.testing.assert_allclose(r.K, K)
+            assert r.pose.shape == (7,) and r.pose[3] == 0 and r.pose[4] == 0  # level camera
+            assert abs(np.linalg.norm(r.pose[3:]) - 1) < 1e-12
+            assert 1.0 < r.pose[2] < 1.4 and r.extra["place"] == world.ENVIRONMENTS[name].place
+    np.testing.assert_allclose(intrinsics((120, 160)), [[80, 0, 79.5], [0, 80, 59.5], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("name", world.DEFAULT_ENVIRONMENTS)
+def test_every_environment_revisits_places(name):
+    n = 400
+    xyz, yaw, poses = world.route_poses(2, name, n)
+    d = np.linalg.norm(xyz[:, None, :2] - xyz[None, :, :2], axis=-1)
+    dyaw = np.abs((np.rad2deg(yaw[:, None] - yaw[None, :]) + 180) % 360 - 180)
+    far_in_time = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) > n // 8
+    same_view = (d < 2.0) & (dyaw < 30) & far_in_time
+    assert same_view.any(1).mean() > 0.25, "too few queries with a same-heading revisit"
+    other_heading = (d < 2.0) & (dyaw > 60) & far_in_time
+    assert other_heading.any(1).mean() > 0.1, "no revisits from other headings"
+    # quaternion = pure yaw
+    np.testing.assert_allclose(2 * np.arctan2(poses[:, 5], poses[:, 6]), yaw, atol=1e-12)
+
+
+@pytest.mark.parametrize("place_name", ["meadow", "city", "forest"])
+def test_cameras_keep_clear_of_blocks(place_name):
+    place = world.build_place_for(3, place_name)
+    iy, ix = np.nonzero(place.occ)
+    for name, spec in world.ENVIRONMENTS.items():
+        if spec.place != place_name:
+            continue
+        xyz, _, _ = world.route_poses(3, name, 300, place)
+        # distance from each camera to each block's square [ix, ix+1] x [iy, iy+1]
+        gx = np.maximum(np.maximum(ix[None] - xyz[:, :1], xyz[:, :1] - ix[None] - 1), 0)
+        gy = np.maximum(np.maximum(iy[None] - xyz[:, 1:2], xyz[:, 1:2] - iy[None] - 1), 0)
+        assert np.hypot(gx, gy).min() > place.spec.clearance - 0.2, name
+
+
+def test_meadow_environments_share_one_layout():
+    a = world.build_place_for(4, "meadow")
+    b = world.build_place_for(4, "meadow")
+    assert np.array_equal(a.occ, b.occ) and np.array_equal(a.height, b.height)
+    assert not np.array_equal(a.occ, world.build_place_for(5, "meadow").occ)
+    summer = world.SynthEnvironment(4, "meadow_summer", 30, SMALL, place=a)
+    fog = world.SynthEnvironment(4, "meadow_fog", 30, SMALL, place=a)
+    x, y, z = summer.xyz[7]
+    idx_s, depth_s = summer.caster.render(x, y, z, summer.yaw[7])
+    idx_f, depth_f = fog.caster.render(x, y, z, summer.yaw[7])
+    np.testing.assert_array_equal(depth_s, depth_f)  # same terrain seen from the same pose ...
+    img_s, img_f = summer.appearance.finish(idx_s, depth_s), fog.appearance.finish(idx_f, depth_f)
+    assert np.abs(img_s.astype(int) - img_f.astype(int)).mean() > 20  # ... looks different
+
+
+def _grey(img):
+    return img.astype(np.float64).mean(-1)
+
+
+def _saturation(img):
+    f = img.astype(np.float64)
+    mx, mn = f.max(-1), f.min(-1)
+    return np.where(mx > 0, (mx - mn) / np.maximum(mx, 1), 0).mean()
+
+
+def test_environments_differ_in_appearance(all_envs):
+    by_env, _ = all_envs
+    imgs = {n: np.stack([r.image for r in rs]) for n, rs in by_env.items()}
+    depth = {n: np.stack([r.depth for r in rs]) for n, rs in by_env.items()}
+    bright = {n: _grey(v).mean() for n, v in imgs.items()}
+    sat = {n: np.mean([_saturation(i) for i in v]) for n, v in imgs.items()}
+    assert bright["meadow_night"] < 0.4 * bright["meadow_summer"]
+    assert bright["meadow_winter"] > 1.2 * bright["meadow_summer"]
+    assert sat["meadow_winter"] < 0.5 * sat["meadow_summer"]
+    # Fog is depth dependent: far pixels fade to the fog colour, near ones keep theirs.
+    fog_rgb = np.array(world.ENVIRONMENTS["meadow_fog"].condition.fog_rgb) * 255
+    far_fog = np.abs(imgs["meadow_fog"][depth["meadow_fog"] > 20] - fog_rgb).mean()
+    near_fog = np.abs(imgs["meadow_fog"][depth["meadow_fog"] < 2.5] - fog_rgb).mean()
+    far_sun = np.abs(imgs["meadow_summer"][depth["meadow_summer"] > 20] - fog_rgb).mean()
+    assert far_fog < 12 < 30 < far_sun and near_fog > 3 * far_fog
+    # Every pair of environments differs in its mean colour.
+    means = {n: v.reshape(-1, 3).mean(0) for n, v in imgs.items()}
+    for a, b in itertools.combinations(means, 2):
+        assert np.linalg.norm(means[a] - means[b]) > 15, (a, b, means[a], means[b])
+
+
+def _quat_matrix(q):
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+# optical (x right, y down, z forward) -> body (x forward, y left, z up)
+OPT_TO_BODY = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+
+
+def _backproject(depth, K, pose):
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    p_opt = rays * depth[..., None]
+    return (p_opt @ OPT_TO_BODY.T) @ _quat_matrix(pose[3:]).T + pose[:3]
+
+
+def _project(points, K, pose):
+    body = (points - pose[:3]) @ _quat_matrix(pose[3:])
+    opt = body @ OPT_TO_BODY  # inverse of a rotation = transpose
+    return K[0, 0] * opt[..., 0] / opt[..., 2] + K[0, 2], K[1, 1] * opt[..., 1] / opt[..., 2] + K[1, 2], opt[..., 2]
+
+
+def test_depth_is_consistent_with_K_pose_and_the_world():
+    env = world.SynthEnvironment(7, "city", 500, SMALL)
+    place = env.place
+    S = place.size
+    for i in (40, 250):
+        img, depth = env.render(i)
+        P = _backproject(depth.astype(np.float64), env.K, env.poses[i])
+        seen = depth < SKY_DEPTH
+        ground = seen & (np.abs(P[..., 2]) < 1e-3)
+        wall = seen & ~ground
+        assert ground.sum() > 500 and wall.sum() > 500
+        gx, gy = np.floor(P[..., 0]).astype(int), np.floor(P[..., 1]).astype(int)
+        assert (~place.occ[gy[ground], gx[ground]]).mean() > 0.99  # ground is seen in free cells
+        # Wall points lie on a grid line, against a block at least that tall.
+        x, y, z = P[..., 0][wall], P[..., 1][wall], P[..., 2][wall]
+        assert z.min() > -1e-3
+
+        def block(ix, iy):
+            ok = (ix >= 0) & (ix < S) & (iy >= 0) & (iy < S)
+            ix, iy = np.clip(ix, 0, S - 1), np.clip(iy, 0, S - 1)
+            return ok & place.occ[iy, ix] & (place.height[iy, ix] >= z - 1e-3)
+
+        rx, ry = np.round(x).astype(int), np.round(y).astype(int)
+        fx, fy = np.floor(x).astype(int), np.floor(y).astype(int)
+        on_x = (np.abs(x - rx) < 2e-3) & (block(rx, fy) | block(rx - 1, fy))
+        on_y = (np.abs(y - ry) < 2e-3) & (block(fx, ry) | block(fx, ry - 1))
+        assert (on_x | on_y).mean() > 0.995
+        # The next frame sees the same points where its pose says they are, with the same colour.
+        img2, depth2 = env.render(i + 1)
+        u, v, zc = _project(P, env.K, env.poses[i + 1])
+        ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+        inb = seen & (zc > 0.1) & (ui >= 0) & (ui < SMALL[1]) & (vi >= 0) & (vi < SMALL[0])
+        assert inb.sum() > 300
+        d2 = depth2[np.clip(vi, 0, SMALL[0] - 1), np.clip(ui, 0, SMALL[1] - 1)]
+        agree = inb & (np.abs(d2 - zc) < 0.05 * zc)
+        assert agree.sum() > 0.9 * inb.sum()
+        c2 = img2[np.clip(vi, 0, SMALL[0] - 1), np.clip(ui, 0, SMALL[1] - 1)].astype(int)
+        diff = np.abs(c2 - img.astype(int)).mean(-1)[agree].mean()
+        unrelated = np.abs(img2.astype(int) - img[::-1, ::-1].astype(int)).mean()
+        assert diff < 0.4 * unrelated
+
+
+def test_keyframes_turn_on_the_spot_then_drive():
+    xy, yaw, prog = keyframes(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]))
+    np.testing.assert_allclose(xy, [[0, 0], [1, 0], [1, 0], [1, 1]])
+    np.testing.assert_allclose(yaw, [0, 0, np.pi / 2, np.pi / 2])
+    np.testing.assert_allclose(prog, [0, 1, 1 + np.pi / 2, 2 + np.pi / 2])
+    # There and back: a U-turn of pi on the spot.
+    xy, yaw, prog = keyframes(np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(yaw, [0, 0, np.pi, np.pi])
+    np.testing.assert_allclose(prog, [0, 2, 2 + np.pi, 4 + np.pi])
+
+
+def test_legs_follow_direction_phase_and_offset():
+    circle = ellipse_road("c", (10.0, 10.0), 5.0, 5.0)  # counter-clockwise
+    ccw = leg_points(circle, Leg("c", 1, 0.25, 1.0, offset=0.5))  # left of CCW travel = inside
+    cw = leg_points(circle, Leg("c", -1, 0.0, 0.5, offset=0.5))  # left of CW travel = outside
+    np.testing.assert_allclose(np.hypot(*(ccw - 10).T), 4.5, atol=1e-3)
+    np.testing.assert_allclose(np.hypot(*(cw - 10).T), 5.5, atol=1e-3)
+    np.testing.assert_allclose(ccw[0], [10 - 0.0, 10 + 4.5], atol=0.05)  # phase 1/4: top of the circle
+    assert np.allclose(ccw[0], ccw[-1], atol=0.01)  # a full lap comes back
+    a, b = cw[1] - cw[0], cw[2] - cw[1]
+    assert a[0] * b[1] - a[1] * b[0] < 0  # clockwise
+    lane = Road("l", np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), False)
+    path = route_path({"l": lane}, [Leg("l", 1), Leg("l", -1)])
+    np.testing.assert_allclose(path[[0, 2, -1], 0], [0, 2, 0])
+    with pytest.raises(KeyError, match="nope"):
+        route_path({"l": lane}, [Leg("nope")])
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(KeyError, match="atlantis"):
+        next(world.generate(0, ["atlantis"]))
+    with pytest.raises(ValueError, match="frames_per_env"):
+        next(world.generate(0, ["city"], frames_per_env=1))
+    with pytest.raises(ValueError, match="size"):
+        next(world.generate(0, ["city"], size=(4, 4)))
+    with pytest.raises(ValueError, match="rate_hz"):
+        next(world.generate(0, ["city"], rate_hz=0))
+    with pytest.raises(ValueError, match="seed"):
+        next(world.generate(-1, ["city"]))
+    with pytest.raises(ValueError, match="twice"):
+        next(world.generate(0, ["city", "city"]))
+    env = world.SynthEnvironment(0, "city", 4, SMALL)
+    iy, ix = np.argwhere(env.place.occ)[len(np.argwhere(env.place.occ)) // 2]
+    with pytest.raises(ValueError, match="outside the free space"):
+        env.caster.render(ix + 0.5, iy + 0.5, 1.2, 0.0)
+
+
+def test_cli_writes_a_bag_that_reads_back(tmp_path, capsys):
+    bagio = pytest.importorskip("bags_tools.bagio")
+    from bags_tools import cli
+
+    out = tmp_path / "synth_bag"
+    args = ["synth", str(out), "--seed", "3", "--envs", "meadow_night,forest", "--frames-per-env", "4",
+            "--size", "32x48", "--rate", "20"]
+    assert cli.main(args) == 0
+    back = list(bagio.read_frames(out))
+    ref = list(world.generate(3, ["meadow_night", "forest"], 4, (32, 48), 20.0))
+    assert [r.env for r in back] == [r.env for r in ref]
+    assert [r.index for r in back] == [r.index for r in ref]
+    for a, b in zip(back, ref):
+        assert abs(a.stamp - b.stamp) < 1e-6
+        np.testing.assert_array_equal(a.image, b.image)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
+        np.testing.assert_allclose(a.K, b.K)
+    assert cli.main(args) == 1  # exists, no --overwrite
+    assert "exist" in capsys.readouterr().err
+    assert cli.main(["synth", str(tmp_path / "x"), "--size", "big"]) == 2
+    assert "HEIGHTxWIDTH" in capsys.readouterr().err
