@@ -4,13 +4,16 @@
 PY := .venv/bin/python
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup test clean
+.PHONY: setup test demo clean
 
 setup:
 	@tools/setup_env.sh
 
 test: setup
 	$(PY) -m pytest -q
+
+demo: setup
+	$(PY) -m airloop_ros.demo
 
 clean:
 	rm -rf build .venv
