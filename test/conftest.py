@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+# ../shared/data beside the checkout; AIRLOOP_SHARED_DATA points elsewhere.
+SHARED_DATA = Path(os.environ.get("AIRLOOP_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 # Fast DDS maps domain d to UDP ports 7400 + 250 d (+ offsets): ids up to 232 are valid.
 _DOMAIN_IDS = list(range(1, 200))
