@@ -66,7 +66,10 @@ if ! venv_ok; then
   "$PY" -m venv "$VENV"
 fi
 echo "setup: installing pinned dependencies (requirements.txt)" >&2
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$ROOT/requirements.txt"
+# (this machine's pip config names local index folders that may not exist: pip
+# warns once per package about them; those lines are noise, anything else shows)
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$ROOT/requirements.txt" 2>&1 \
+  | { grep -v "is ignored: it is neither a file nor a directory" >&2 || true; }
 
 # --- 4. make the wheels' exported CMake targets point at this interpreter ----
 # The wheels were built in a manylinux container; their *Export.cmake files

@@ -23,20 +23,16 @@ import torch
 from torch import nn
 
 from .base import StepBatch, iter_grads, trainable_parameters
-from .quadratic import QuadraticPenalty
-from .rmas import check_every, check_power
+from .quadratic import SampledImportancePenalty
 
 
-class MAS(QuadraticPenalty):
+class MAS(SampledImportancePenalty):
     name = "mas"
     needs_graph = True
     needs_raw = True
 
     def __init__(self, weight: float = 100.0, power: int = 2, every: int = 4) -> None:
-        super().__init__(weight)
-        self.power = check_power(self.name, power)
-        self.every = check_every(self.name, every)
-        self._calls = 0
+        super().__init__(weight, power, every)
 
     def extra_repr(self) -> str:
         return f"power={self.power}, every={self.every}"
@@ -48,22 +44,3 @@ class MAS(QuadraticPenalty):
         scalar = torch.linalg.vector_norm(batch.raw, dim=1).mean()
         return {n: g.abs().pow(self.power)
                 for n, g in iter_grads(scalar, trainable_parameters(model))}
-
-    def before_step(self, model: nn.Module, batch: StepBatch) -> None:
-        self._calls += 1
-        if (self._calls - 1) % self.every:
-            return
-        self._accumulate(self.importance(model, batch))
-
-    def consolidate(self, model: nn.Module) -> None:
-        super().consolidate(model)
-        self._calls = 0
-
-    def state_dict(self) -> dict:
-        d = super().state_dict()
-        d["calls"] = self._calls
-        return d
-
-    def load_state_dict(self, d: dict) -> None:
-        super().load_state_dict(d)
-        self._calls = int(d.get("calls", 0))

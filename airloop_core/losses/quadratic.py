@@ -137,3 +137,52 @@ class QuadraticPenalty(Regularizer):
         self.anchors = _check_tensor_dict(self.name, "anchors", d["anchors"])
         self._acc = _check_tensor_dict(self.name, "acc", d["acc"])
         self.n_envs, self._count = int(d["n_envs"]), int(d["count"])
+
+
+def check_power(owner: str, power) -> int:
+    if power not in (1, 2):
+        raise ValueError(f"{owner}: power must be 1 (|grad|) or 2 (grad^2), got {power!r}")
+    return int(power)
+
+
+def check_every(owner: str, every) -> int:
+    if not isinstance(every, int) or isinstance(every, bool) or every < 1:
+        raise ValueError(f"{owner}: every must be an int >= 1, got {every!r}")
+    return every
+
+
+class SampledImportancePenalty(QuadraticPenalty):
+    """Quadratic penalty whose importance is measured online, on one training
+    step in ``every`` (MAS, RMAS): subclasses define :meth:`importance`.
+
+    The step counter restarts at each environment, so every environment
+    accumulates from its first step.
+    """
+
+    def __init__(self, weight: float, power: int, every: int) -> None:
+        super().__init__(weight)
+        self.power = check_power(self.name, power)
+        self.every = check_every(self.name, every)
+        self._calls = 0
+
+    def importance(self, model: nn.Module, batch: StepBatch) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def before_step(self, model: nn.Module, batch: StepBatch) -> None:
+        self._calls += 1
+        if (self._calls - 1) % self.every:
+            return
+        self._accumulate(self.importance(model, batch))
+
+    def consolidate(self, model: nn.Module) -> None:
+        super().consolidate(model)
+        self._calls = 0
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        d["calls"] = self._calls
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        self._calls = int(d.get("calls", 0))

@@ -55,38 +55,23 @@ import torch
 from torch import nn
 
 from .base import StepBatch, iter_grads, trainable_parameters
-from .quadratic import QuadraticPenalty
+from .quadratic import SampledImportancePenalty
 from .similarity import check_gram, grams
 
 ESTIMATORS = ("mean", "per_triplet")
 
 
-def check_power(owner: str, power) -> int:
-    if power not in (1, 2):
-        raise ValueError(f"{owner}: power must be 1 (|grad|) or 2 (grad^2), got {power!r}")
-    return int(power)
-
-
-def check_every(owner: str, every) -> int:
-    if not isinstance(every, int) or isinstance(every, bool) or every < 1:
-        raise ValueError(f"{owner}: every must be an int >= 1, got {every!r}")
-    return every
-
-
-class RMAS(QuadraticPenalty):
+class RMAS(SampledImportancePenalty):
     name = "rmas"
     needs_graph = True
 
     def __init__(self, weight: float = 100.0, gram: str = "triplet", power: int = 2,
                  estimator: str = "mean", every: int = 4) -> None:
-        super().__init__(weight)
+        super().__init__(weight, power, every)
         self.gram = check_gram(gram)
-        self.power = check_power(self.name, power)
         if estimator not in ESTIMATORS:
             raise ValueError(f"rmas: estimator must be one of {ESTIMATORS}, got {estimator!r}")
         self.estimator = estimator
-        self.every = check_every(self.name, every)
-        self._calls = 0
 
     def extra_repr(self) -> str:
         return f"gram={self.gram!r}, power={self.power}, estimator={self.estimator!r}, every={self.every}"
@@ -103,22 +88,3 @@ class RMAS(QuadraticPenalty):
                 term = g.abs().pow(self.power)
                 out[n] = term if n not in out else out[n] + term
         return {n: v / norms.shape[0] for n, v in out.items()}
-
-    def before_step(self, model: nn.Module, batch: StepBatch) -> None:
-        self._calls += 1
-        if (self._calls - 1) % self.every:
-            return
-        self._accumulate(self.importance(model, batch))
-
-    def consolidate(self, model: nn.Module) -> None:
-        super().consolidate(model)
-        self._calls = 0          # the next environment accumulates from its first step
-
-    def state_dict(self) -> dict:
-        d = super().state_dict()
-        d["calls"] = self._calls
-        return d
-
-    def load_state_dict(self, d: dict) -> None:
-        super().load_state_dict(d)
-        self._calls = int(d.get("calls", 0))
