@@ -67,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), default=S)
     g.add_argument("--freeze-stages", type=int, default=S)
     g.add_argument("--store", choices=("frames", "features"), default=S)
+    g.add_argument("--bn-mode", choices=("train", "frozen"), default=S,
+                   help="BatchNorm during training steps: batch stats + running-stat updates (train), or eval mode (frozen)")
     g.add_argument("--no-imagenet-norm", dest="imagenet_norm", action="store_false", default=S)
     g = p.add_argument_group("learner / schedule")
     g.add_argument("--memory-size", type=int, default=S, help="memory capacity M (1000)")

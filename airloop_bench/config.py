@@ -49,6 +49,7 @@ class BenchConfig:
     freeze_stages: int = 6
     store: str = "features"
     imagenet_norm: bool = True
+    bn_mode: str = "train"               # 'frozen': BatchNorm in eval mode during steps (learner docs)
     # ---- learner / schedule
     memory_size: int = 1000
     frames_per_step: int = 8
@@ -83,6 +84,8 @@ class BenchConfig:
             raise ValueError(f"headline must be one of {RECALL_FORMS}, got {self.headline!r}")
         if self.empty_rows not in ("zero", "skip"):
             raise ValueError(f"empty_rows must be 'zero' or 'skip', got {self.empty_rows!r}")
+        if self.bn_mode not in ("train", "frozen"):
+            raise ValueError(f"bn_mode must be 'train' or 'frozen', got {self.bn_mode!r}")
         if self.frames_per_step < 1:
             raise ValueError(f"frames_per_step must be >= 1, got {self.frames_per_step}")
         if self.steps_per_frame is not None and not self.steps_per_frame > 0:
@@ -129,7 +132,8 @@ class BenchConfig:
 
     def model_cfg(self) -> dict:
         return {"backbone": self.backbone, "dim": self.dim, "input_size": tuple(self.input_size),
-                "imagenet_norm": self.imagenet_norm, "freeze_stages": self.freeze_stages}
+                "imagenet_norm": self.imagenet_norm, "freeze_stages": self.freeze_stages,
+                "bn_mode": self.bn_mode}
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -144,6 +148,8 @@ class BenchConfig:
         for k in ("methods", "seeds", "memory_sizes", "threads", "lambdas", "method_options",
                   "headline", "memory_size"):
             d.pop(k)
+        if d["bn_mode"] == "train":
+            d.pop("bn_mode")   # the default: keeps cell files made before the option valid
         d["cell_method"] = method
         d["cell_lambdas"] = self.method_lambdas(method)
         d["cell_options"] = self.method_opts(method)

@@ -20,6 +20,16 @@ and a momentum of 0.9 multiplies the effective step size by ~10 against
 penalties tuned without it. The paper's text says 0.9; pass it to follow the
 paper.
 
+BatchNorm (``bn_mode``, see ``airloop_core.model.descriptor``): ``'train'``
+(default) lets every BatchNorm of the trained stages normalise with the step's
+batch and update its running statistics; ``'frozen'`` keeps every BatchNorm in
+eval mode during steps (running statistics fixed, affine parameters still
+trained). Why 'frozen' exists: a step sees 12 images of one environment, so
+batch statistics are noisy and the running statistics (used at inference)
+drift towards the current environment with every step; buffers are not
+parameters, so no lifelong regulariser protects them. Saved in the learner's
+config (old checkpoints without it load as 'train').
+
 Storage (``store``):
 
 - ``'frames'``: uint8 frames resized to the model's input size (cv2
@@ -62,6 +72,7 @@ from .memory.frame_meta import FrameMeta
 from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
 from .methods import METHODS, build_regularizers
 from .model import build_model, frames_to_tensor
+from .model.descriptor import check_bn_mode
 
 STORES = ("frames", "features")
 CKPT_FORMAT = 1
@@ -97,6 +108,8 @@ class LifelongLearner:
     (e.g. ``lambdas={'rmas': 50}``, ``method_options={'rmas': {'every': 2}}``,
     ``variant='reference'``). ``cross_env`` is the memory's policy for frames of
     different environments when the memory is not reset per environment.
+    ``bn_mode``: 'train' | 'frozen' (module docstring); None = ``model_cfg['bn_mode']``
+    when given, else 'train' (ValueError when both are given and differ).
     """
 
     def __init__(self, model_cfg: dict, method: str = "airloop", memory_capacity: int = 1000,
@@ -104,7 +117,7 @@ class LifelongLearner:
                  min_frames: int = 32, seed: int = 0, lambdas: dict | None = None,
                  reset_memory_per_env: bool = True, store: str = "frames",
                  margin: float = DEFAULT_MARGIN, method_options: dict | None = None,
-                 variant: str = "paper", cross_env: str = "unknown") -> None:
+                 variant: str = "paper", cross_env: str = "unknown", bn_mode: str | None = None) -> None:
         if not isinstance(model_cfg, dict):
             raise TypeError(f"model_cfg must be a dict of build_model keywords, got {type(model_cfg).__name__}")
         if method not in METHODS:
@@ -132,10 +145,14 @@ class LifelongLearner:
         self.regularizers = build_regularizers(method, self.lambdas, self.method_options, variant)
 
         build_cfg = dict(model_cfg)
+        cfg_bn = build_cfg.pop("bn_mode", None)
+        if bn_mode is not None and cfg_bn is not None and bn_mode != cfg_bn:
+            raise ValueError(f"bn_mode {bn_mode!r} != model_cfg['bn_mode'] {cfg_bn!r}")
+        self.bn_mode = check_bn_mode(bn_mode if bn_mode is not None else (cfg_bn or "train"))
         with torch.random.fork_rng(devices=[]):
             # Deterministic initialisation of the random parts without touching the caller's RNG.
             torch.manual_seed(self.seed)
-            self.model = build_model(**build_cfg)
+            self.model = build_model(**build_cfg, bn_mode=self.bn_mode)
         self.model_cfg = dict(self.model.config)
         if store == "features" and self.model.freeze_stages == 0:
             raise ValueError("store='features' needs freeze_stages > 0 (nothing to cache otherwise)")
@@ -171,7 +188,7 @@ class LifelongLearner:
             "min_frames": self.min_frames, "seed": self.seed, "lambdas": dict(self.lambdas),
             "reset_memory_per_env": self.reset_memory_per_env, "store": self.store, "margin": self.margin,
             "method_options": copy.deepcopy(self.method_options), "variant": self.variant,
-            "cross_env": self.cross_env,
+            "cross_env": self.cross_env, "bn_mode": self.bn_mode,
             "labeler": self.labeler.config() if callable(getattr(self.labeler, "config", None)) else None,
         }
 
@@ -385,7 +402,8 @@ class LifelongLearner:
         """Restore ``state_dict()`` output; ValueError naming the mismatch for another
         backbone/model config, method, store or method options.
 
-        Optimiser hyper-parameters and lambdas come from the state. The memory is
+        Optimiser hyper-parameters, lambdas and ``bn_mode`` (absent: 'train') come
+        from the state. The memory is
         restored when the state has one; otherwise the memory is left as is.
         """
         if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
@@ -400,8 +418,11 @@ class LifelongLearner:
         names = [r.name for r in self.regularizers]
         if sorted(regs) != sorted(names):
             raise ValueError(f"{source}: regularizers {sorted(regs)} != this learner's {sorted(names)}")
+        bn_mode = check_bn_mode(state["config"].get("bn_mode", "train"))
         with self._mem_lock, self._model_lock:
             self.model.load_state_dict(state["model"], strict=True)
+            self.bn_mode = bn_mode
+            self.model.set_bn_mode(bn_mode)
             self.optimizer.load_state_dict(state["optimizer"])
             for r in self.regularizers:
                 r.load_state_dict(regs[r.name])
@@ -436,7 +457,7 @@ class LifelongLearner:
         cfg = state["config"]
         if expect_model_cfg is not None:
             want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in expect_model_cfg.items()
-                    if k not in ("weights", "device")}
+                    if k not in ("weights", "device", "bn_mode")}
             got = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["model"].items()}
             diffs = [f"{k}: checkpoint {got.get(k)!r} != expected {want[k]!r}"
                      for k in sorted(want) if got.get(k) != want[k]]
@@ -455,7 +476,8 @@ class LifelongLearner:
                       seed=cfg["seed"], lambdas=cfg["lambdas"],
                       reset_memory_per_env=cfg["reset_memory_per_env"], store=cfg["store"],
                       margin=cfg["margin"], method_options=cfg["method_options"],
-                      variant=cfg["variant"], cross_env=cfg["cross_env"])
+                      variant=cfg["variant"], cross_env=cfg["cross_env"],
+                      bn_mode=cfg.get("bn_mode", "train"))
         learner.load_state_dict(state, source=source)
         return learner
 

@@ -16,6 +16,21 @@ Frozen stages: parameters get ``requires_grad=False`` and the stages are kept in
 eval mode even after ``model.train()``, so their BatchNorm layers use (and never
 update) their running statistics; a frozen stage is then a fixed function and
 its cached outputs stay valid.
+
+BatchNorm handling of the trainable stages (``bn_mode``, not part of ``config``:
+it changes how the model is trained, not its architecture or its state dict):
+
+- ``'train'`` (default, standard PyTorch): in ``train()`` mode every BatchNorm
+  normalises with the batch's statistics and updates its running mean/var
+  (momentum 0.1 per forward pass).
+- ``'frozen'``: every BatchNorm of the model stays in eval mode even after
+  ``model.train()``: it normalises with its running statistics, which never
+  change; its affine weight/bias are still trained. Why: online training on a
+  CPU uses 12-image batches of consecutive frames of one environment, whose
+  statistics are noisy and environment-specific, and each step drags the
+  running statistics (the ones used at inference) towards them. No lifelong
+  regulariser covers buffers (they act on parameters), so this drift is
+  unprotected "forgetting" that has nothing to do with learning.
 """
 
 from __future__ import annotations
@@ -34,6 +49,14 @@ from .registry import get_backbone_builder
 
 HIDDEN_DIM = 1024  # reference: Linear(C -> 1024), LeakyReLU, Linear(1024 -> dim)
 CONFIG_KEYS = ("backbone", "dim", "input_size", "imagenet_norm", "freeze_stages")
+BN_MODES = ("train", "frozen")
+
+
+def check_bn_mode(mode) -> str:
+    """``mode`` if it is one of ``BN_MODES``, else ValueError naming it."""
+    if not isinstance(mode, str) or mode not in BN_MODES:
+        raise ValueError(f"bn_mode must be one of {BN_MODES}, got {mode!r}")
+    return mode
 
 
 class DescriptorNet(nn.Module):
@@ -53,6 +76,7 @@ class DescriptorNet(nn.Module):
             vgg19: random, with a warning; tiny: random); False -> random init without
             warning; a path -> that backbone state dict (see each builder).
         device: torch device for parameters; inputs are moved there.
+        bn_mode: 'train' | 'frozen' (module docstring); change it with ``set_bn_mode``.
     """
 
     def __init__(
@@ -64,8 +88,10 @@ class DescriptorNet(nn.Module):
         freeze_stages: int = 0,
         weights: WeightsArg = None,
         device: str | torch.device = "cpu",
+        bn_mode: str = "train",
     ) -> None:
         super().__init__()
+        self.bn_mode = check_bn_mode(bn_mode)
         builder = get_backbone_builder(backbone)
         if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim <= 0:
             raise ValueError(f"dim must be a positive int, got {dim!r}")
@@ -160,7 +186,17 @@ class DescriptorNet(nn.Module):
         # Frozen stages stay in eval mode: their BatchNorm running stats must not drift.
         for stage in self.stages[: self.freeze_stages]:
             stage.eval()
+        if mode and self.bn_mode == "frozen":
+            # Running statistics are used, never updated; affine params still get gradients.
+            for m in self.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
         return self
+
+    def set_bn_mode(self, mode: str) -> "DescriptorNet":
+        """Switch BatchNorm handling ('train' | 'frozen'); keeps the current train/eval mode."""
+        self.bn_mode = check_bn_mode(mode)
+        return self.train(self.training)
 
     def trainable_named_parameters(self) -> list[tuple[str, nn.Parameter]]:
         """(name, parameter) pairs with requires_grad=True (frozen stages excluded)."""
@@ -217,8 +253,8 @@ class DescriptorNet(nn.Module):
 
 
 def build_model(**cfg) -> DescriptorNet:
-    """DescriptorNet from a config dict (``model.config``), plus optionally weights/device."""
-    allowed = set(CONFIG_KEYS) | {"weights", "device"}
+    """DescriptorNet from a config dict (``model.config``), plus optionally weights/device/bn_mode."""
+    allowed = set(CONFIG_KEYS) | {"weights", "device", "bn_mode"}
     unknown = sorted(set(cfg) - allowed)
     if unknown:
         raise KeyError(f"unknown model config keys {unknown}; allowed: {sorted(allowed)}")
