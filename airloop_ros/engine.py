@@ -179,7 +179,7 @@ class Engine:
             labeler=self._labeler(), lr=p["training.lr"], momentum=p["training.momentum"],
             triplets_per_step=p["training.triplets_per_step"], min_frames=p["training.min_frames"],
             seed=p["training.seed"], reset_memory_per_env=p["training.reset_memory_per_env"],
-            store=p["training.store"], variant=p["training.variant"])
+            store=p["training.store"], variant=p["training.variant"], bn_mode=p["model.bn_mode"])
 
     def learner_version(self) -> int:
         return int(self.learner.version)

@@ -63,6 +63,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("model.input_width", 160, "Network input width.", 8, 4096),
     ParamSpec("model.imagenet_norm", True, "Normalise inputs as the pretrained backbone expects."),
     ParamSpec("model.freeze_stages", 0, "Backbone stages kept frozen during training.", 0, 64),
+    ParamSpec("model.bn_mode", "frozen", "BatchNorm during online training: 'frozen' keeps the pretrained "
+              "running statistics (affine parameters still learn); 'train' updates them from each 12-image "
+              "batch, which drifts them and lowers recall (docs/results/synth_bnfrozen_sweep).",
+              choices=("frozen", "train")),
     ParamSpec("model.weights", "", "Backbone weights file; empty = the backbone's default weights."),
     ParamSpec("model.device", "cpu", "Torch device for training and inference (cpu, cuda, cuda:0, ...)."),
     ParamSpec("torch_threads", 0, "torch.set_num_threads for this process; 0 leaves torch's default.", 0, 256),

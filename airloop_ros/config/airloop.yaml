@@ -61,6 +61,10 @@ airloop_node:
       imagenet_norm: true
       # Backbone stages kept frozen during training. Range [0, 64].
       freeze_stages: 0
+      # BatchNorm during online training: 'frozen' keeps the pretrained running statistics (affine
+      # parameters still learn); 'train' updates them from each 12-image batch, which drifts them
+      # and lowers recall (docs/results/synth_bnfrozen_sweep). One of: frozen, train.
+      bn_mode: "frozen"
       # Backbone weights file; empty = the backbone's default weights.
       weights: ""
       # Torch device for training and inference (cpu, cuda, cuda:0, ...).
