@@ -76,8 +76,10 @@ def test_bad_messages_are_dropped_counted_and_warned_once(ros):
 
     def diag_ok():
         d = latest_status(probe, "inputs")
-        return d is not None and all(d.get(f"dropped.{k}") == str(v) for k, v in expect.items())
-    wait_for(diag_ok, 10, "drops in diagnostics")
+        # a status published before the last image was counted is stale: wait for one after it
+        return (d is not None and d.get("images") == str(len(bad) + 3)
+                and all(d.get(f"dropped.{k}") == str(v) for k, v in expect.items()))
+    wait_for(diag_ok, 10, "drops and all images in diagnostics")
     d = latest_status(probe, "inputs")
     assert d["_level"] == 1 and d["dropped_total"] == str(sum(expect.values()))  # WARN
     assert d["images"] == str(len(bad) + 3)
