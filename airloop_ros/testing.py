@@ -8,6 +8,7 @@ publishes. Every wait is a condition polled until a deadline.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Callable
@@ -45,8 +46,15 @@ TINY = {
 }
 
 
+# Deadlines are generous on purpose: they only bound how long a failing test
+# hangs; on a loaded 2-core machine training steps and DDS discovery slow down
+# several-fold. AIRLOOP_TEST_DEADLINE_SCALE tunes them (default 4x).
+DEADLINE_SCALE = float(os.environ.get("AIRLOOP_TEST_DEADLINE_SCALE", "4"))
+
+
 def wait_for(cond: Callable[[], bool], timeout: float = 20.0, what: str = "condition") -> None:
-    """Poll ``cond`` until true; fail naming ``what`` after ``timeout`` seconds."""
+    """Poll ``cond`` until true; fail naming ``what`` after ``timeout`` x DEADLINE_SCALE seconds."""
+    timeout *= DEADLINE_SCALE
     deadline = time.monotonic() + timeout
     while not cond():
         if time.monotonic() > deadline:

@@ -171,12 +171,18 @@ def test_training_stall_does_not_block_retrieval_and_training_progresses(ros):
         lap1 = circle_route(16, 1.0, t0_s=100.0)
         drive(probe, eng, lap1)
         wait_for(stalled.is_set, 60, "trainer in a (stalled) step")
+
+        def worker_settled():  # every image that arrived has been fully processed
+            counts = eng.stats.counts()
+            return counts.get("frames_processed", 0) == counts.get("images", 0)
+        wait_for(worker_settled, 20, "first lap processed")
         k0 = eng.stats.counts().get("keyframes", 0)
         c0 = eng.stats.counts().get("candidates", 0)
         lap2 = circle_route(16, 1.0, t0_s=200.0)
         drive(probe, eng, [(t, p, k, 1) for t, p, k, _ in lap2])
         # while training hangs: every image taken, described, queried and published
         wait_for(lambda: eng.stats.counts().get("keyframes", 0) == k0 + 16, 20, "keyframes while stalled")
+        wait_for(worker_settled, 20, "second lap processed")
         assert eng.stats.counts().get("candidates", 0) == c0 + 16
         assert eng.learner_version() == 3
     finally:
@@ -214,6 +220,9 @@ def test_training_crash_reports_error_and_retrieval_keeps_last_model(ros):
     wait_for(lambda: (latest_status(probe, "training") or {}).get("_level") == 2, 10, "ERROR in diagnostics")
     d = latest_status(probe, "training")
     assert "injected failure" in d["_message"] and "injected failure" in d["error"]
+    # every candidate of the first lap delivered before counting the second lap's
+    wait_for(lambda: len(probe.got(probe.candidates)) == eng.stats.counts().get("candidates", 0), 20,
+             "first-lap candidates delivered")
     before = len(probe.got(probe.candidates))
     drive(probe, eng, circle_route(16, 0.5, t0_s=300.0))
     wait_for(lambda: eng.stats.counts().get("keyframes", 0) == 24, 20, "keyframes after the crash")
