@@ -62,6 +62,18 @@ def wait_for(cond: Callable[[], bool], timeout: float = 20.0, what: str = "condi
         time.sleep(0.01)
 
 
+def wait_settled(engine, timeout: float = 20.0, what: str = "worker settled") -> None:
+    """Wait until every image the engine accepted has been fully processed.
+
+    A keyframe is counted before its candidates are, so counts read while the
+    worker is mid-frame are off by one; this waits for the end of the frame.
+    """
+    def settled() -> bool:
+        counts = engine.stats.counts()
+        return counts.get("frames_processed", 0) == counts.get("images", 0)
+    wait_for(settled, timeout, what)
+
+
 class RosHarness:
     """One rclpy context, a MultiThreadedExecutor spinning in a thread, and the nodes added to it."""
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from airloop_ros.synthetic import circle_route
-from airloop_ros.testing import drive, latest_status, wait_for, wait_matched
+from airloop_ros.testing import drive, latest_status, wait_for, wait_matched, wait_settled
 
 
 def ground_truth(route, exclude_s, exclude_n, dist=0.1, yaw_deg=10.0):
@@ -36,6 +36,7 @@ def test_candidates_at_revisits_and_nowhere_else(ros):
     route = circle_route(n_places=16, laps=2.0, t0_s=1000.0)
     drive(probe, eng, route)
     wait_for(lambda: eng.stats.counts().get("keyframes", 0) == len(route), 30, "all keyframes")
+    wait_settled(eng)
     n_cand = eng.stats.counts().get("candidates", 0)
     wait_for(lambda: len(probe.got(probe.candidates)) == n_cand and len(probe.got(probe.lio)) == n_cand
              and len(probe.got(probe.markers)) == n_cand, 20, "candidates delivered")
@@ -93,6 +94,7 @@ def test_sim_time_replay_with_clock(ros):
     d = latest_status(probe, "retrieval")
     assert 50 * 10**9 <= d["_stamp_ns"] <= clock[0]  # node clock follows /clock, not the wall clock
     assert node.get_clock().now().nanoseconds <= clock[0]
+    wait_settled(eng)
     n_cand = eng.stats.counts().get("candidates", 0)
     wait_for(lambda: len(probe.got(probe.candidates)) == n_cand, 10, "candidates")
     got = {(int(c.query_keyframe_id), int(c.match_keyframe_id)) for c in probe.got(probe.candidates)}

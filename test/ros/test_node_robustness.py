@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from airloop_ros.synthetic import circle_route, place_image
-from airloop_ros.testing import drive, latest_status, wait_for, wait_matched
+from airloop_ros.testing import drive, latest_status, wait_for, wait_matched, wait_settled
 
 
 class RecordingLog:
@@ -171,18 +171,14 @@ def test_training_stall_does_not_block_retrieval_and_training_progresses(ros):
         lap1 = circle_route(16, 1.0, t0_s=100.0)
         drive(probe, eng, lap1)
         wait_for(stalled.is_set, 60, "trainer in a (stalled) step")
-
-        def worker_settled():  # every image that arrived has been fully processed
-            counts = eng.stats.counts()
-            return counts.get("frames_processed", 0) == counts.get("images", 0)
-        wait_for(worker_settled, 20, "first lap processed")
+        wait_settled(eng, what="first lap processed")
         k0 = eng.stats.counts().get("keyframes", 0)
         c0 = eng.stats.counts().get("candidates", 0)
         lap2 = circle_route(16, 1.0, t0_s=200.0)
         drive(probe, eng, [(t, p, k, 1) for t, p, k, _ in lap2])
         # while training hangs: every image taken, described, queried and published
         wait_for(lambda: eng.stats.counts().get("keyframes", 0) == k0 + 16, 20, "keyframes while stalled")
-        wait_for(worker_settled, 20, "second lap processed")
+        wait_settled(eng, what="second lap processed")
         assert eng.stats.counts().get("candidates", 0) == c0 + 16
         assert eng.learner_version() == 3
     finally:
@@ -221,6 +217,7 @@ def test_training_crash_reports_error_and_retrieval_keeps_last_model(ros):
     d = latest_status(probe, "training")
     assert "injected failure" in d["_message"] and "injected failure" in d["error"]
     # every candidate of the first lap delivered before counting the second lap's
+    wait_settled(eng)
     wait_for(lambda: len(probe.got(probe.candidates)) == eng.stats.counts().get("candidates", 0), 20,
              "first-lap candidates delivered")
     before = len(probe.got(probe.candidates))

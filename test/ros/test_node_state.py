@@ -13,7 +13,7 @@ from std_msgs.msg import String
 
 from airloop_ros.engine import sidecar_path
 from airloop_ros.synthetic import circle_route
-from airloop_ros.testing import drive, wait_for, wait_matched
+from airloop_ros.testing import drive, wait_for, wait_matched, wait_settled
 
 
 def test_save_restart_load_continues(ros, tmp_path):
@@ -48,6 +48,7 @@ def test_save_restart_load_continues(ros, tmp_path):
     drive(probe, b.engine, third, image_fn=lambda k, v: __import__("airloop_ros.synthetic").synthetic.place_image(
         k, v + 2, (60, 80)))
     wait_for(lambda: b.engine.stats.counts().get("keyframes", 0) == len(third), 30, "keyframes after restart")
+    wait_settled(b.engine)
     n = b.engine.stats.counts().get("candidates", 0)
     wait_for(lambda: len(probe.got(probe.candidates)) - before == n, 20, "candidates after restart")
     cands = probe.got(probe.candidates)[before:]
