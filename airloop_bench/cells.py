@@ -11,12 +11,24 @@ cannot exist (``airloop_core.atomic``).
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
 from airloop_core.atomic import atomic_write_text
 
 _SAFE = re.compile(r"^[A-Za-z0-9_.=-]+$")
+
+
+def _finite_or_none(x):
+    """NaN/inf (a diverged run's losses) -> None: JSON has no NaN, and None reads as N/A."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_none(v) for v in x]
+    return x
 
 
 def cell_key(ablation: str, method: str, seed: int) -> str:
@@ -56,7 +68,7 @@ class CellStore:
         cell = {"key": key, "fingerprint": fingerprint, "ablation": ablation, **result}
         if input_desc is not None:
             cell["input"] = input_desc
-        atomic_write_text(self.path(key), json.dumps(cell, indent=1, allow_nan=False))
+        atomic_write_text(self.path(key), json.dumps(_finite_or_none(cell), indent=1, allow_nan=False))
         return cell
 
     def all(self) -> list[dict]:

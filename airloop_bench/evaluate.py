@@ -43,7 +43,13 @@ def score(sim: np.ndarray, gt: np.ndarray, exclude, *, empty_rows: str = "zero",
     out = {"n_queries": int(gt.shape[0]), "n_db": int(gt.shape[1]), "n_positive_pairs": n_pos,
            "n_queries_with_positive": int((gt & keep).any(axis=1).sum())}
     if n_pos == 0:
-        out.update(per_query=None, global_=None, recall_at_1=None, pr=None)
+        out.update(per_query=None, global_=None, recall_at_1=None, pr=None, na_reason="no positive pair")
+        return out
+    if not np.isfinite(sim).all():
+        # a diverged model (NaN/inf descriptors): an N/A cell that says why, never a number
+        out.update(per_query=None, global_=None, recall_at_1=None, pr=None,
+                   na_reason=f"descriptors not finite ({int((~np.isfinite(sim)).sum())} NaN/inf "
+                             "similarities): the model diverged")
         return out
     out["per_query"] = recall_at_100p_per_query(sim, gt, exclude=exclude, empty_rows=empty_rows)
     out["global_"] = recall_at_100p_global(sim, gt, exclude=exclude)

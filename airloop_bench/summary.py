@@ -54,7 +54,7 @@ def summarize(R, joint: bool = False) -> dict:
         s = lifelong_summary(arr)
         return {"ap": s["ap"], "bwt": s["bwt"], "fwt": s["fwt"], "notes": notes}
 
-    notes.append(f"N/A cells (test split without positives) excluded from the means: "
+    notes.append(f"N/A cells (test split without positives, or a model that diverged to NaN descriptors) excluded from the means: "
                  f"{[tuple(int(x) for x in c) for c in np.argwhere(nan)]}")
     i, j = np.indices((t, t))
 
