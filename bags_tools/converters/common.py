@@ -298,3 +298,25 @@ class RecordStream:
 
     def __next__(self):
         return next(self._gen)
+
+
+def add_converter_parser(subparsers, name: str, help: str, doc: str, add_inputs, records_from_args,
+                         skipped_what: str | None = None) -> argparse.ArgumentParser:
+    """The ``convert <name>`` subcommand shared by the file-based converters.
+
+    ``add_inputs(p)`` adds the converter's own arguments; ``records_from_args(a)``
+    builds its record stream. ``skipped_what`` names the time span outside of
+    which a converter drops images (the count is printed as a note).
+    """
+    p = subparsers.add_parser(name, help=help, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_inputs(p)
+    add_output_args(p)
+
+    def run(a):
+        stream = records_from_args(a)
+        skipped = getattr(stream, "skipped", 0)
+        if skipped_what and skipped:
+            print(f"note: skipped {skipped} image(s) outside the {skipped_what} time span", file=sys.stderr)
+        return write_and_report(stream, a)
+    p.set_defaults(func=run)
+    return p

@@ -21,16 +21,14 @@ TUM files are usually already z-up worlds). ``K`` (fx, fy, cx, cy) is optional.
 
 from __future__ import annotations
 
-import argparse
 
-import sys
 
 import numpy as np
 
 from bags_tools.converters.common import (
+    add_converter_parser,
     RecordStream,
     SizeCheck,
-    add_output_args,
     add_selection_args,
     checked_quats,
     list_images,
@@ -41,7 +39,6 @@ from bags_tools.converters.common import (
     resize_image,
     scale_K,
     select,
-    write_and_report,
 )
 from bags_tools.records import FrameRecord
 
@@ -147,17 +144,6 @@ def records_from_args(a) -> RecordStream:
                         resize=parse_size(a.resize))
 
 
-def _run(a):
-    stream = records_from_args(a)
-    if stream.skipped:
-        print(f"note: skipped {stream.skipped} image(s) outside the pose file's time span", file=sys.stderr)
-    return write_and_report(stream, a)
-
 
 def add_parser(subparsers):
-    p = subparsers.add_parser(NAME, help="image folder + TUM pose file -> bag",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_input_arguments(p)
-    add_output_args(p)
-    p.set_defaults(func=_run)
-    return p
+    return add_converter_parser(subparsers, NAME, "image folder + TUM pose file -> bag", __doc__, add_input_arguments, records_from_args, skipped_what="pose file's")

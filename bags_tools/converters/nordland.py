@@ -25,14 +25,13 @@ Stamps are fixed-rate: the k-th written frame (counting across seasons) is at
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 
 from bags_tools.converters.common import (
+    add_converter_parser,
     RecordStream,
     SizeCheck,
-    add_output_args,
     add_selection_args,
     list_images,
     load_image,
@@ -40,7 +39,6 @@ from bags_tools.converters.common import (
     require_dir,
     resize_image,
     select,
-    write_and_report,
 )
 from bags_tools.records import FrameRecord
 
@@ -144,9 +142,4 @@ def records_from_args(a) -> RecordStream:
 
 
 def add_parser(subparsers):
-    p = subparsers.add_parser(NAME, help="Nordland season folders -> bag",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_input_arguments(p)
-    add_output_args(p)
-    p.set_defaults(func=lambda a: write_and_report(records_from_args(a), a))
-    return p
+    return add_converter_parser(subparsers, NAME, "Nordland season folders -> bag", __doc__, add_input_arguments, records_from_args)

@@ -29,19 +29,17 @@ cameras (the SDK's patterns); already-colour images need ``'none'``.
 
 from __future__ import annotations
 
-import argparse
 
 import csv
-import sys
 
 import numpy as np
 
 from airloop_core.geometry import wrap_angle_deg, yaw_from_quat
 from bags_tools.converters.common import (
+    add_converter_parser,
     BAYER_PATTERNS,
     RecordStream,
     SizeCheck,
-    add_output_args,
     add_selection_args,
     list_images,
     load_image,
@@ -52,7 +50,6 @@ from bags_tools.converters.common import (
     resize_image,
     rotate_frames,
     select,
-    write_and_report,
 )
 from bags_tools.records import FrameRecord
 
@@ -181,17 +178,6 @@ def records_from_args(a) -> RecordStream:
                         start=a.start, step=a.step, limit=a.limit, resize=parse_size(a.resize))
 
 
-def _run(a):
-    stream = records_from_args(a)
-    if stream.skipped:
-        print(f"note: skipped {stream.skipped} image(s) outside the INS time span", file=sys.stderr)
-    return write_and_report(stream, a)
-
 
 def add_parser(subparsers):
-    p = subparsers.add_parser(NAME, help="Oxford RobotCar run (images + INS) -> bag",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_input_arguments(p)
-    add_output_args(p)
-    p.set_defaults(func=_run)
-    return p
+    return add_converter_parser(subparsers, NAME, "Oxford RobotCar run (images + INS) -> bag", __doc__, add_input_arguments, records_from_args, skipped_what="INS")

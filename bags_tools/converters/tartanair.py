@@ -34,14 +34,13 @@ Stamps are fixed-rate: frame k (written order) at ``start_stamp + k / rate``.
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 
 from bags_tools.converters.common import (
+    add_converter_parser,
     RecordStream,
     SizeCheck,
-    add_output_args,
     add_selection_args,
     checked_quats,
     list_images,
@@ -55,7 +54,6 @@ from bags_tools.converters.common import (
     rotate_frames,
     scale_K,
     select,
-    write_and_report,
 )
 from bags_tools.records import FrameRecord
 
@@ -160,9 +158,4 @@ def records_from_args(a) -> RecordStream:
 
 
 def add_parser(subparsers):
-    p = subparsers.add_parser(NAME, help="TartanAir trajectory -> bag",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_input_arguments(p)
-    add_output_args(p)
-    p.set_defaults(func=lambda a: write_and_report(records_from_args(a), a))
-    return p
+    return add_converter_parser(subparsers, NAME, "TartanAir trajectory -> bag", __doc__, add_input_arguments, records_from_args)
