@@ -5,7 +5,8 @@ Test positives (paper Sec. V-B):
 * offset (Nordland): ``|index_i - index_j| <= test_pos_offset`` (paper: 3
   frames; the reference code uses 2);
 * pose (RobotCar-like, synthetic): ``||p_i - p_j|| < test_pos_dist`` and
-  ``|wrap(yaw_i - yaw_j)| < test_pos_yaw`` (paper: 10 m, 15 deg);
+  ``|wrap(yaw_i - yaw_j)| < test_pos_yaw`` (paper: 10 m, 15 deg), the rule of
+  :func:`airloop_core.groundtruth.same_place`;
 * explicit: the data set's own list (corridor).
 
 Training labels come from the memory's labelers (FrameOffsetLabeler /
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from airloop_core.geometry import yaw_from_quat
+from airloop_core.groundtruth import same_place
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,7 @@ def pose_gt(poses: np.ndarray, pos_dist: float, pos_yaw_deg: float) -> np.ndarra
     p = np.asarray(poses, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 7:
         raise ValueError(f"poses must be (N, 7), got {p.shape}")
-    dist = np.linalg.norm(p[:, None, :3] - p[None, :, :3], axis=2)
-    yaw = np.degrees(yaw_from_quat(p[:, 3:]))
-    dyaw = np.abs(np.mod(yaw[:, None] - yaw[None, :] + 180.0, 360.0) - 180.0)
-    return (dist < pos_dist) & (dyaw < pos_yaw_deg)
+    return same_place(p[:, None], p[None, :], pos_dist, pos_yaw_deg)
 
 
 def test_ground_truth(kind: str, test_records: list, cfg: LabelConfig) -> np.ndarray:

@@ -6,6 +6,8 @@ order, scalar last), and maps body coordinates to world coordinates
 
 Every function validates its input and raises ``ValueError`` naming the bad
 argument; quaternion helpers are vectorised over leading ``(..., 4)`` axes.
+:func:`as_pose` is the one pose validator: everything that accepts a pose from
+outside (odometry, bag records, memory metadata, keyframes) goes through it.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "InvalidPose",
     "as_pose",
     "quat_normalize",
     "quat_multiply",
@@ -21,6 +24,7 @@ __all__ = [
     "matrix_to_quat",
     "yaw_from_quat",
     "wrap_angle_deg",
+    "wrap_angle_rad",
     "slerp",
     "interpolate_pose",
     "relative_pose",
@@ -39,15 +43,44 @@ def _as_quat(q, name: str = "q") -> np.ndarray:
     return q
 
 
-def as_pose(pose, name: str = "pose") -> np.ndarray:
-    """Validated float64 copy of a 7-vector pose (finite, non-zero quaternion)."""
+class InvalidPose(ValueError):
+    """A pose refused by :func:`as_pose`; ``reason`` says why (a key of :data:`POSE_REASONS`)."""
+
+    def __init__(self, reason: str, message: str):
+        if reason not in POSE_REASONS:
+            raise KeyError(f"unknown pose rejection reason {reason!r}")
+        super().__init__(message)
+        self.reason = reason
+
+
+POSE_REASONS = {
+    "pose_shape": "not a 7-vector [x, y, z, qx, qy, qz, qw]",
+    "pose_non_finite": "position or quaternion contains NaN/inf",
+    "pose_bad_quaternion": "quaternion norm is zero, or differs from 1 by more than the tolerance",
+}
+
+
+def as_pose(pose, name: str = "pose", *, quat_tolerance: float | None = None) -> np.ndarray:
+    """Validated float64 copy of a 7-vector pose with its quaternion normalised.
+
+    Raises :class:`InvalidPose` (a ValueError) naming ``name`` and the problem:
+    wrong shape, NaN/inf, a zero quaternion, or (when ``quat_tolerance`` is
+    given) a quaternion norm further than that from 1: a sender whose
+    quaternions are that far off is broken, and renormalising would hide it.
+    """
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (7,):
-        raise ValueError(f"{name} must have shape (7,) as [x,y,z,qx,qy,qz,qw], got {p.shape}")
+        raise InvalidPose("pose_shape", f"{name} must have shape (7,) as [x,y,z,qx,qy,qz,qw], got {p.shape}")
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name} contains NaN/inf: {p.tolist()}")
+        raise InvalidPose("pose_non_finite", f"{name} contains NaN/inf: {p.tolist()}")
+    n = float(np.linalg.norm(p[3:]))
+    if n < _MIN_QUAT_NORM:
+        raise InvalidPose("pose_bad_quaternion", f"{name} quaternion has zero norm: {p[3:].tolist()}")
+    if quat_tolerance is not None and abs(n - 1.0) > quat_tolerance:
+        raise InvalidPose("pose_bad_quaternion",
+                          f"{name} quaternion norm |q|={n:.6f} differs from 1 by more than {quat_tolerance}")
     out = p.copy()
-    out[3:] = quat_normalize(out[3:])
+    out[3:] /= n
     return out
 
 
@@ -152,6 +185,14 @@ def wrap_angle_deg(d):
     return float(out) if out.ndim == 0 else out
 
 
+def wrap_angle_rad(a):
+    """Wrap angle(s) in radians to ``[-pi, pi)``: ``((a + pi) mod 2 pi) - pi``."""
+    x = np.asarray(a, dtype=np.float64)
+    out = np.mod(x + np.pi, 2.0 * np.pi) - np.pi
+    out = np.where(out >= np.pi, out - 2.0 * np.pi, out)  # same rounding guard as wrap_angle_deg
+    return float(out) if out.ndim == 0 else out
+
+
 def slerp(q0, q1, t):
     """Spherical linear interpolation between unit quaternions along the short arc.
 
@@ -236,7 +277,7 @@ def relative_pose(pose_a, pose_b) -> np.ndarray:
     """Pose of b expressed in a's frame: ``T_a^-1 T_b``.
 
     ``t = R_a^T (t_b - t_a)``, ``q = conj(q_a) * q_b``; so
-    ``pose_b == compose(pose_a, relative_pose(pose_a, pose_b))``.
+    ``pose_to_matrix(pose_b) == pose_to_matrix(pose_a) @ pose_to_matrix(relative_pose(pose_a, pose_b))``.
     """
     a = as_pose(pose_a, "pose_a")
     b = as_pose(pose_b, "pose_b")

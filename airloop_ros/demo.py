@@ -21,14 +21,14 @@
    some earlier keyframe of its environment outside the exclusion window is.
 
 Everything happens in a ROS domain of its own (random unless ``--domain-id``);
-every process started is stopped at the end (SIGINT, then kill). About 3 min
-on 2 busy cores with the defaults.
+every process started is stopped at the end (SIGINT, then kill).
+``bags_tools`` (bag writing, the synthetic world, the player) is used here only:
+the node itself does not depend on it.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import random
 import shutil
@@ -43,6 +43,9 @@ from pathlib import Path
 
 import numpy as np
 
+from airloop_core.groundtruth import same_place
+from airloop_core.metrics import candidate_metrics
+
 NODES = ("airloop_learning", "airloop_frozen")
 EXCLUDE_S = 10.0
 EXCLUDE_N = 10
@@ -55,23 +58,18 @@ class Match:
     similarity: float
 
 
-def _yaw(q) -> float:
-    x, y, z, w = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match], threshold: float,
              gt_dist: float, gt_yaw_deg: float, exclude_s: float, exclude_n: int) -> dict[str, dict]:
     """Per-environment precision/recall of top-1 matches.
 
     ``keyframes``: (stamp_ns, env, pose7) of every keyframe the node made, in
-    order. A pair is a true loop when both keyframes are in one environment,
-    ``|dp| <= gt_dist`` and ``|dyaw| <= gt_yaw_deg``. A keyframe is a *revisit*
-    when an earlier keyframe of its environment, older than ``exclude_s`` and
-    not among its ``exclude_n`` predecessors, forms a true loop with it.
-    At threshold t: predicted = matches with similarity >= t; precision =
-    TP / predicted; recall = TP / revisits. ``r_at_100p`` = the largest recall
-    over thresholds at which precision is 1 (0 when the best match is wrong).
+    order. A pair is a true loop when both keyframes are in one environment
+    and :func:`airloop_core.groundtruth.same_place` within ``gt_dist`` metres
+    and ``gt_yaw_deg`` degrees. A keyframe is a *revisit* when an earlier
+    keyframe of its environment, older than ``exclude_s`` and not among its
+    ``exclude_n`` predecessors, forms a true loop with it. Precision, recall
+    (over revisits) and ``r_at_100p`` are
+    :func:`airloop_core.metrics.candidate_metrics` of the matches.
     """
     by_stamp = {ns: (i, env, pose) for i, (ns, env, pose) in enumerate(keyframes)}
     per_env_kfs: dict[str, list[int]] = {}
@@ -80,10 +78,7 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
 
     def true_loop(a, b):
         (_, ea, pa), (_, eb, pb) = keyframes[a], keyframes[b]
-        if ea != eb:
-            return False
-        dyaw = abs((math.degrees(_yaw(pa[3:]) - _yaw(pb[3:])) + 180) % 360 - 180)
-        return float(np.linalg.norm(pa[:3] - pb[:3])) <= gt_dist and dyaw <= gt_yaw_deg
+        return ea == eb and bool(same_place(pa, pb, gt_dist, gt_yaw_deg))
 
     revisits: dict[str, int] = {}
     for env, idx in per_env_kfs.items():
@@ -102,20 +97,10 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
         scored[q[1]].append((m.similarity, true_loop(q[0], r[0])))
     out = {}
     for env in per_env_kfs:
-        s = sorted(scored[env], key=lambda x: -x[0])
-        pred = [ok for sim, ok in s if sim >= threshold]
-        tp = sum(pred)
-        best, run = 0, 0
-        for _, ok in s:  # leading run of correct matches from the most similar down
-            if not ok:
-                break
-            run += 1
-            best = run
-        rv = revisits[env]
-        out[env] = {"keyframes": len(per_env_kfs[env]), "revisits": rv, "predicted": len(pred), "tp": tp,
-                    "precision": tp / len(pred) if pred else float("nan"),
-                    "recall": tp / rv if rv else float("nan"),
-                    "r_at_100p": best / rv if rv else float("nan")}
+        sims = [sim for sim, _ in scored[env]]
+        oks = np.array([ok for _, ok in scored[env]], dtype=bool)
+        out[env] = {"keyframes": len(per_env_kfs[env]), "revisits": revisits[env],
+                    **candidate_metrics(sims, oks, revisits[env], threshold)}
     return out
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from airloop_core.geometry import interpolate_pose
+from airloop_core.geometry import InvalidPose, as_pose, interpolate_pose
 
 __all__ = ["REASONS", "PoseRejected", "PoseLookup", "PoseHistory"]
 
@@ -112,18 +112,16 @@ class PoseHistory:
             self._poses.clear()
 
     def validate(self, pose) -> np.ndarray:
-        """Finite 7-vector with its quaternion normalised, or PoseRejected."""
-        p = np.asarray(pose, dtype=np.float64)
-        if p.shape != (7,):
-            raise ValueError(f"pose must have shape (7,) as [x,y,z,qx,qy,qz,qw], got {p.shape}")
-        if not np.all(np.isfinite(p)):
-            raise PoseRejected("pose_non_finite", f"pose {p.tolist()}")
-        n = float(np.linalg.norm(p[3:]))
-        if abs(n - 1.0) > self.quat_tolerance:
-            raise PoseRejected("pose_bad_quaternion", f"|q|={n:.6f}, tolerance {self.quat_tolerance}")
-        out = p.copy()
-        out[3:] /= n
-        return out
+        """Finite 7-vector with its quaternion normalised (:func:`airloop_core.geometry.as_pose`).
+
+        A wrong shape is a caller bug (ValueError); bad values from the sender are PoseRejected.
+        """
+        try:
+            return as_pose(pose, "odometry pose", quat_tolerance=self.quat_tolerance)
+        except InvalidPose as exc:
+            if exc.reason == "pose_shape":
+                raise
+            raise PoseRejected(exc.reason, str(exc)) from None
 
     def add(self, stamp: float, pose) -> bool:
         """Append a sample; returns True when it reset the history (large backward jump)."""

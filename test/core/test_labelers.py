@@ -45,15 +45,15 @@ def test_pose_labeler_hand_made_poses():
     stored = stack_metas(
         [
             meta(yaw_pose(10, 0, 15.0)),  # 10 m, 5 deg -> positive
-            meta(yaw_pose(12, 16, 20.0)),  # 20 m exactly, 10 deg -> positive
+            meta(yaw_pose(12, 16, 20.0)),  # 20 m exactly, 10 deg -> not strictly within: unknown
             meta(yaw_pose(30, 0, 10.0)),  # 30 m, 0 deg -> unknown (between)
             meta(yaw_pose(40, 0, 10.0)),  # 40 m -> negative
             meta(yaw_pose(1, 0, 30.0)),  # 20 deg -> negative
-            meta(yaw_pose(1, 0, 25.0)),  # exactly 15 deg: negative wins (reference: positive < 15)
+            meta(yaw_pose(1, 0, 25.0)),  # exactly 15 deg: not within 15 deg -> negative
             meta(None),  # no pose -> unknown
         ]
     )
-    np.testing.assert_array_equal(lab.label(new, stored), [1, 1, -1, 0, 0, 0, -1])
+    np.testing.assert_array_equal(lab.label(new, stored), [1, -1, -1, 0, 0, 0, -1])
     assert lab.label(new, stored).dtype == np.int8
     assert np.all(lab.label(meta(None), stored) == UNKNOWN)
 

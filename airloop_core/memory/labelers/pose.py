@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...geometry import quat_normalize, yaw_from_quat
+from ...groundtruth import pose_differences, within
 from ..frame_meta import FrameMeta, StoredMeta
 from ..relations import NEGATIVE, POSITIVE, UNKNOWN
 from .base import Labeler
@@ -15,19 +15,21 @@ __all__ = ["PoseLabeler"]
 class PoseLabeler(Labeler):
     """Label a pair by position distance d and heading difference dyaw.
 
-    positive  iff  d <= pos_dist_m  and |dyaw| <= pos_yaw_deg
-    negative  iff  d >= neg_dist_m  or  |dyaw| >= neg_yaw_deg   (wins over positive)
+    The rule is :func:`airloop_core.groundtruth.same_place` (strict ``<`` on both):
+
+    positive  iff  d <  pos_dist_m  and |dyaw| <  pos_yaw_deg
+    negative  iff  d >= neg_dist_m  or  |dyaw| >= neg_yaw_deg
     unknown   otherwise, and whenever either frame has no pose.
 
-    Defaults are the RobotCar training labels of the reference code: positive
-    within 20 m and 15 deg, negative beyond 40 m or 15 deg. The reference uses
-    a strict ``< 15 deg`` for positives; with equal yaw thresholds a pair at
-    exactly 15 deg is therefore negative here too (negative takes precedence).
+    With ``pos <= neg`` thresholds the two sets are disjoint. Defaults are the
+    RobotCar training labels of the reference code: positive within 20 m and
+    15 deg, negative beyond 40 m or 15 deg. The reference writes ``<= 20 m``
+    for a training positive; here a pair at exactly 20 m is unknown (one rule
+    for training and test ground truth; only that exact distance differs).
     (RobotCar *test* labels: positive < 10 m and < 15 deg.)
 
     ``dyaw = wrap(yaw_b - yaw_a)`` into [-180, 180) when ``wrap_yaw`` (default);
     ``wrap_yaw=False`` reproduces the reference bug (179 vs -179 deg -> 358 deg).
-    Yaw is the rotation about the world z axis (``geometry.yaw_from_quat``).
     ``planar=True`` measures d in the x-y plane only (GPS/INS northing-easting).
     """
 
@@ -76,15 +78,9 @@ class PoseLabeler(Labeler):
         if not known.any():
             return out
         sp = stored.pose[known]
-        dims = 2 if self.planar else 3
-        dist = np.sqrt(((sp[:, :dims] - p[:dims]) ** 2).sum(axis=1))
-        yaw_new = np.degrees(yaw_from_quat(quat_normalize(p[3:])))
-        dyaw = np.degrees(yaw_from_quat(sp[:, 3:])) - yaw_new
-        if self.wrap_yaw:
-            dyaw = np.mod(dyaw + 180.0, 360.0) - 180.0
-        dyaw = np.abs(dyaw)
+        dist, dyaw = pose_differences(sp, p, planar=self.planar, wrap_yaw=self.wrap_yaw)
         lab = np.full(sp.shape[0], UNKNOWN, dtype=np.int8)
-        lab[(dist <= self.pos_dist_m) & (dyaw <= self.pos_yaw_deg)] = POSITIVE
-        lab[(dist >= self.neg_dist_m) | (dyaw >= self.neg_yaw_deg)] = NEGATIVE
+        lab[within(dist, dyaw, self.pos_dist_m, self.pos_yaw_deg)] = POSITIVE
+        lab[~within(dist, dyaw, self.neg_dist_m, self.neg_yaw_deg)] = NEGATIVE
         out[known] = lab
         return out
