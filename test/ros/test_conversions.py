@@ -1,4 +1,7 @@
-"""Image message decoding: every supported encoding against hand-built pixels, every bad case."""
+"""Message wrappers of airloop_core.images: Image / CompressedImage fields in, RGB out; resize, thumbnails.
+
+The decoder itself (every encoding, every reason, the bomb) is tested in test/core/test_images.py.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +15,6 @@ from airloop_ros.conversions import (
     REASONS,
     ImageDecodeError,
     compressed_msg_to_rgb,
-    decode_raw,
     decode_thumbnail,
     encode_thumbnail,
     image_msg_to_rgb,
@@ -40,47 +42,6 @@ def test_rgb8_bgr8_rgba8_bgra8_decode_to_the_same_rgb():
         np.testing.assert_array_equal(out, RGB, err_msg=enc)
 
 
-def test_output_is_a_writable_copy_not_a_view_of_the_message():
-    payload = bytearray(RGB.tobytes())
-    out = decode_raw(2, 3, "rgb8", 9, payload)
-    assert out.flags.writeable and out.flags.c_contiguous
-    payload[0] = 99
-    assert out[0, 0, 0] == 10
-
-
-def test_row_padding_is_skipped():
-    padded = np.zeros((2, 12), np.uint8)
-    padded[:, :9] = RGB.reshape(2, 9)
-    padded[:, 9:] = 222  # padding bytes must not leak into pixels
-    out = decode_raw(2, 3, "rgb8", 12, padded.tobytes())
-    np.testing.assert_array_equal(out, RGB)
-
-
-def test_mono8_replicates_grey():
-    g = np.array([[0, 128, 255], [1, 2, 3]], np.uint8)
-    out = decode_raw(2, 3, "mono8", 3, g.tobytes())
-    for c in range(3):
-        np.testing.assert_array_equal(out[:, :, c], g)
-    np.testing.assert_array_equal(decode_raw(2, 3, "8UC1", 3, g.tobytes()), out)
-
-
-@pytest.mark.parametrize("big", [False, True])
-def test_mono16_scales_full_range_and_honours_endianness(big):
-    v = np.array([[0, 257, 65535], [128, 129, 32896]], dtype=np.uint16)
-    payload = v.astype(">u2" if big else "<u2").tobytes()
-    out = decode_raw(2, 3, "mono16", 6, payload, is_bigendian=big)
-    # round(v / 257) by hand: 0, 1, 255, round(0.498)=0, round(0.502)=1, 128
-    expect = np.array([[0, 1, 255], [0, 1, 128]], np.uint8)
-    np.testing.assert_array_equal(out[:, :, 0], expect)
-    np.testing.assert_array_equal(out[:, :, 2], expect)
-
-
-def test_array_typed_data_from_rclpy_is_accepted():
-    import array
-    out = decode_raw(2, 3, "rgb8", 9, array.array("B", RGB.tobytes()))
-    np.testing.assert_array_equal(out, RGB)
-
-
 @pytest.mark.parametrize(
     "kwargs, reason",
     [
@@ -103,12 +64,6 @@ def test_bad_raw_images_raise_with_reason(kwargs, reason):
     assert ei.value.reason == reason
     assert reason in str(ei.value)
     assert isinstance(ei.value, ValueError)
-
-
-def test_too_large_is_refused_before_reading_data():
-    with pytest.raises(ImageDecodeError) as ei:
-        decode_raw(100, 100, "mono8", 100, b"\0" * 10000, max_pixels=9999)
-    assert ei.value.reason == "too_large"
 
 
 def test_reason_codes_are_documented():

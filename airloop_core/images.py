@@ -1,0 +1,255 @@
+"""Decode camera payloads (raw, PNG/JPEG compressed, depth) into arrays, or reject them with a reason.
+
+The one decoder of the project: the node (``airloop_ros.conversions``) and the
+bag tools (``bags_tools.typestore``) both call it. It is ROS-free: callers pass
+the fields of a ``sensor_msgs/Image`` (encoding, width, height, step,
+is_bigendian, data) or of a ``sensor_msgs/CompressedImage`` (format, data).
+
+Every rejection is an :class:`ImageDecodeError` whose ``reason`` is a key of
+:data:`REASONS` (the node counts drops per reason). Nothing is allocated in
+proportion to a size the payload only *claims*: raw sizes are checked against
+``max_pixels`` before the data is touched, and a compressed PNG/JPEG has its
+declared size read from its header (PNG IHDR, JPEG SOF) before it is decoded,
+so a small file declaring a huge image (a decompression bomb) never reaches
+``cv2.imdecode``.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DEFAULT_MAX_PIXELS",
+    "DEPTH_ENCODINGS",
+    "ENCODINGS",
+    "REASONS",
+    "DepthImage",
+    "ImageDecodeError",
+    "compressed_size",
+    "decode_compressed",
+    "decode_depth",
+    "decode_raw",
+]
+
+# reason code -> what it means (also the diagnostics key suffix).
+REASONS = {
+    "unknown_encoding": "Image.encoding is not one this decoder handles",
+    "zero_size": "height, width or data length is zero",
+    "too_large": "height * width (declared, or read from a compressed header) exceeds the maximum",
+    "step_mismatch": "Image.step is smaller than one row of pixels",
+    "truncated": "data is shorter than step * height",
+    "size_mismatch": "data is longer than step * height",
+    "unsupported_format": "CompressedImage.format or payload is not PNG or JPEG",
+    "corrupt_compressed": "the compressed payload's header or data did not decode",
+    "depth_encoding": "a depth image is not 32FC1 (metres) or 16UC1 (millimetres)",
+}
+
+# encoding (lower case) -> (channels, bytes per channel); 8UC1/16UC1 are the
+# generic aliases cameras publish for mono8/mono16.
+ENCODINGS = {
+    "mono8": (1, 1),
+    "8uc1": (1, 1),
+    "mono16": (1, 2),
+    "16uc1": (1, 2),
+    "rgb8": (3, 1),
+    "bgr8": (3, 1),
+    "rgba8": (4, 1),
+    "bgra8": (4, 1),
+}
+
+# depth encoding (as REP 118 / image_encodings name them) -> (numpy dtype char, metres per unit).
+DEPTH_ENCODINGS = {"32FC1": ("f4", 1.0), "16UC1": ("u2", 0.001)}
+
+# Enough for an 8K frame; bounds the memory one message can make us allocate.
+DEFAULT_MAX_PIXELS = 8192 * 8192
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic ...):
+# C0-CF except C4 (DHT), C8 (JPG extension) and CC (DAC).
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# Markers without a length field.
+_JPEG_STANDALONE = frozenset(range(0xD0, 0xD8)) | {0x01}
+
+
+class ImageDecodeError(ValueError):
+    """A payload that cannot be turned into an image; ``reason`` is a key of REASONS."""
+
+    def __init__(self, reason: str, detail: str):
+        if reason not in REASONS:
+            raise KeyError(f"unknown image decode reason {reason!r}")
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class DepthImage:
+    """Depth in metres, float32 (H, W), and where it is a measurement.
+
+    ``valid`` is False where the value is NaN/inf, zero (no return, the 16UC1
+    convention) or negative; those pixels keep their decoded value in ``metres``.
+    """
+
+    metres: np.ndarray
+    valid: np.ndarray
+
+
+def _as_bytes(data) -> memoryview:
+    # rclpy gives array('B') or bytes; rosbags and callers give numpy arrays.
+    if isinstance(data, np.ndarray):
+        return memoryview(np.ascontiguousarray(data, dtype=np.uint8).reshape(-1))
+    return memoryview(data).cast("B")
+
+
+def _rows(height, width, step, data, bytes_per_pixel: int, encoding, max_pixels: int) -> np.ndarray:
+    """(height, width * bytes_per_pixel) uint8 view of the pixel bytes, after every size check."""
+    height, width, step = int(height), int(width), int(step)
+    buf = _as_bytes(data)
+    if height <= 0 or width <= 0 or len(buf) == 0:
+        raise ImageDecodeError("zero_size", f"height={height} width={width} len(data)={len(buf)}")
+    if height * width > max_pixels:
+        raise ImageDecodeError("too_large", f"{height}x{width} > max_pixels={max_pixels}")
+    row = width * bytes_per_pixel
+    if step < row:
+        raise ImageDecodeError("step_mismatch", f"step={step} < width*bytes per pixel={row} ({encoding})")
+    need = step * height
+    if len(buf) < need:
+        raise ImageDecodeError("truncated", f"len(data)={len(buf)} < step*height={need}")
+    if len(buf) > need:
+        raise ImageDecodeError("size_mismatch", f"len(data)={len(buf)} > step*height={need}")
+    return np.frombuffer(buf, dtype=np.uint8).reshape(height, step)[:, :row]
+
+
+def decode_raw(encoding: str, width: int, height: int, step: int, is_bigendian, data, *,
+               max_pixels: int = DEFAULT_MAX_PIXELS, keep_mono: bool = False) -> np.ndarray:
+    """RGB uint8 ``(height, width, 3)`` of a raw ``sensor_msgs/Image`` payload.
+
+    Rows are ``step`` bytes apart (padding after the pixels is ignored);
+    ``len(data)`` must equal ``step * height`` exactly. 16-bit grey maps to 8 bit
+    by ``round(v16 / 257)`` (full range to full range), honouring
+    ``is_bigendian``. Grey is replicated to three channels unless ``keep_mono``
+    (then ``(height, width)``); alpha is dropped. The result never aliases ``data``.
+    """
+    enc = str(encoding).strip().lower()
+    if enc not in ENCODINGS:
+        raise ImageDecodeError("unknown_encoding", f"encoding {encoding!r} (supported: {sorted(ENCODINGS)})")
+    channels, depth = ENCODINGS[enc]
+    rows = _rows(height, width, step, data, channels * depth, encoding, max_pixels)
+    h, w = rows.shape[0], int(width)
+    if depth == 2:
+        px16 = np.ascontiguousarray(rows).view(">u2" if is_bigendian else "<u2").reshape(h, w)
+        # (v + 128) // 257 == round(v / 257) for integers in [0, 65535].
+        grey = ((px16.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif channels == 1:
+        grey = rows.reshape(h, w)
+    else:
+        px = rows.reshape(h, w, channels)
+        if enc in ("rgb8", "rgba8"):
+            return px[:, :, :3].copy()
+        return px[:, :, 2::-1].copy()  # bgr8/bgra8 -> rgb
+    return grey.copy() if keep_mono else np.repeat(grey[:, :, None], 3, axis=2)
+
+
+def _png_size(buf: memoryview) -> tuple[int, int]:
+    # The IHDR chunk must come first: length (4) 'IHDR' width (4) height (4), big endian.
+    if len(buf) < 24 or bytes(buf[12:16]) != b"IHDR":
+        raise ImageDecodeError("corrupt_compressed", "PNG without an IHDR header chunk")
+    width, height = struct.unpack(">II", buf[16:24])
+    return height, width
+
+
+def _jpeg_size(buf: memoryview) -> tuple[int, int]:
+    pos, n = 2, len(buf)
+    while pos + 4 <= n:
+        if buf[pos] != 0xFF:
+            raise ImageDecodeError("corrupt_compressed", f"JPEG marker expected at byte {pos}")
+        marker = buf[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+            continue
+        if marker in _JPEG_STANDALONE:
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            break
+        (length,) = struct.unpack(">H", buf[pos + 2:pos + 4])
+        if length < 2:
+            raise ImageDecodeError("corrupt_compressed", f"JPEG segment length {length} at byte {pos}")
+        if marker in _JPEG_SOF:
+            if pos + 9 > n:
+                break
+            height, width = struct.unpack(">HH", buf[pos + 5:pos + 9])
+            if height == 0:  # height defined later by a DNL marker: size unknown up front
+                raise ImageDecodeError("unsupported_format", "JPEG whose height is only given after the scan (DNL)")
+            return height, width
+        pos += 2 + length
+    raise ImageDecodeError("corrupt_compressed", "JPEG without a frame header (SOF) before its scan data")
+
+
+def compressed_size(data) -> tuple[str, int, int]:
+    """``(codec, height, width)`` a PNG/JPEG payload declares in its header; nothing is decoded."""
+    buf = _as_bytes(data)
+    if len(buf) == 0:
+        raise ImageDecodeError("zero_size", "CompressedImage.data is empty")
+    if bytes(buf[:8]) == _PNG_SIGNATURE:
+        return ("png", *_png_size(buf))
+    if bytes(buf[:2]) == b"\xff\xd8":
+        return ("jpeg", *_jpeg_size(buf))
+    raise ImageDecodeError("corrupt_compressed", f"{len(buf)} bytes that are neither PNG nor JPEG")
+
+
+def decode_compressed(fmt: str, data, *, max_pixels: int = DEFAULT_MAX_PIXELS,
+                      keep_mono: bool = False) -> np.ndarray:
+    """RGB uint8 ``(H, W, 3)`` of a ``sensor_msgs/CompressedImage`` PNG or JPEG payload.
+
+    ``fmt`` follows image_transport (``"jpeg"``, ``"png"``,
+    ``"<enc>; <codec> compressed <enc>"``); the codec is taken from the payload's
+    own signature. ``compressedDepth`` payloads are refused (not camera images).
+    With ``keep_mono`` a format starting with ``mono8`` decodes to ``(H, W)``.
+    """
+    text = str(fmt).strip().lower()
+    if "compresseddepth" in text:
+        raise ImageDecodeError("unsupported_format", f"format {fmt!r} is a depth payload")
+    codec, height, width = compressed_size(data)  # raises before anything is decoded
+    if height <= 0 or width <= 0:
+        raise ImageDecodeError("zero_size", f"{codec} header declares {height}x{width}")
+    if height * width > max_pixels:
+        raise ImageDecodeError("too_large", f"{codec} header declares {height}x{width} > max_pixels={max_pixels}")
+    mono = keep_mono and text.startswith("mono8")
+    buf = np.frombuffer(_as_bytes(data), dtype=np.uint8)
+    try:
+        # EXIF orientation ignored: the header's size is the size we checked.
+        flags = (cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+        img = cv2.imdecode(buf, flags)
+    except cv2.error as exc:  # cv2 raises on some malformed payloads instead of returning None
+        raise ImageDecodeError("corrupt_compressed", f"cv2.imdecode failed: {exc}") from None
+    if img is None or img.size == 0 or img.shape[:2] != (height, width):
+        got = None if img is None else img.shape
+        raise ImageDecodeError("corrupt_compressed",
+                               f"{buf.size} bytes of {codec} ({height}x{width} declared) decoded to {got}")
+    return img if mono else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_depth(encoding: str, width: int, height: int, step: int, is_bigendian, data, *,
+                 max_pixels: int = DEFAULT_MAX_PIXELS) -> DepthImage:
+    """Metres (float32 ``(height, width)``) and validity mask of a depth ``sensor_msgs/Image``.
+
+    ``32FC1`` is metres, ``16UC1`` millimetres (REP 118); ``is_bigendian`` is honoured.
+    """
+    enc = str(encoding).strip()
+    if enc not in DEPTH_ENCODINGS:
+        raise ImageDecodeError("depth_encoding", f"encoding {encoding!r} (supported: {sorted(DEPTH_ENCODINGS)})")
+    kind, scale = DEPTH_ENCODINGS[enc]
+    dt = np.dtype((">" if is_bigendian else "<") + kind)
+    rows = _rows(height, width, step, data, dt.itemsize, encoding, max_pixels)
+    values = np.ascontiguousarray(rows).view(dt).reshape(rows.shape[0], int(width))
+    metres = values.astype(np.float32)
+    if scale != 1.0:
+        metres *= np.float32(scale)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(metres) & (metres > 0)
+    return DepthImage(metres=metres, valid=valid)
