@@ -138,3 +138,34 @@ def test_relative_pose_round_trip_and_hand_value():
         g.relative_pose(a, b[:6])
     with pytest.raises(ValueError, match="NaN"):
         g.relative_pose(np.r_[np.nan, a[1:]], b)
+
+
+def test_wrap_angle_rad_matches_degrees():
+    assert g.wrap_angle_rad(math.pi) == -math.pi
+    assert g.wrap_angle_rad(3 * math.pi) == pytest.approx(-math.pi)
+    x = np.radians([359.0, -359.0, 720.0, 45.0, -190.0])
+    np.testing.assert_allclose(g.wrap_angle_rad(x), np.radians(g.wrap_angle_deg(np.degrees(x))), atol=1e-12)
+    assert -math.pi <= g.wrap_angle_rad(-1e-17) < math.pi
+
+
+@pytest.mark.parametrize("pose, reason, msg", [
+    (np.zeros(6), "pose_shape", r"odom must have shape \(7,\)"),
+    ([0, np.nan, 0, 0, 0, 0, 1], "pose_non_finite", "odom contains NaN/inf"),
+    ([0, 0, 0, 0, 0, 0, 0], "pose_bad_quaternion", "odom quaternion has zero norm"),
+])
+def test_as_pose_names_the_problem(pose, reason, msg):
+    with pytest.raises(g.InvalidPose, match=msg) as ei:
+        g.as_pose(pose, "odom")
+    assert ei.value.reason == reason and reason in g.POSE_REASONS
+    assert isinstance(ei.value, ValueError)
+
+
+def test_as_pose_normalises_within_tolerance_only():
+    p = g.as_pose([1, 2, 3, 0, 0, 0, 2.0])  # no tolerance: any non-zero quaternion is normalised
+    np.testing.assert_array_equal(p, [1, 2, 3, 0, 0, 0, 1])
+    np.testing.assert_allclose(g.as_pose([0, 0, 0, 0, 0, 0, 1.005], quat_tolerance=0.01)[3:], [0, 0, 0, 1])
+    with pytest.raises(g.InvalidPose, match=r"\|q\|=1.500000") as ei:
+        g.as_pose([0, 0, 0, 0, 0, 0, 1.5], quat_tolerance=0.01)
+    assert ei.value.reason == "pose_bad_quaternion"
+    src = np.array([0, 0, 0, 0, 0, 0, 1.0])
+    assert g.as_pose(src) is not src  # a copy: callers may keep it
