@@ -2,15 +2,95 @@
 
 Write to a temporary file in the destination folder, flush and fsync it, then
 ``os.replace`` it over the target (atomic on POSIX within one file system).
+
+Temporaries are named ``.<target name>.<8 random chars>.tmp`` and carry an
+exclusive ``flock`` from creation until they have been renamed over the
+target. A writer killed mid-write (``kill -9``) leaves its temporary behind,
+unlocked; the next write of the same target removes such leftovers: only
+names of that exact pattern for that target, only regular files, and only
+those whose lock it can take (a live writer holds its own).
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
+import re
+import stat
 import tempfile
 from pathlib import Path
 from typing import IO, Iterator
+
+__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "remove_stale_temporaries"]
+
+_SUFFIX = ".tmp"
+# tempfile.mkstemp's random part: 8 characters of this alphabet.
+_RANDOM = r"[a-z0-9_]{8}"
+
+
+def _prefix(target: Path) -> str:
+    return f".{target.name}."
+
+
+def _folder(target: Path) -> Path:
+    return target.parent if str(target.parent) else Path(".")
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete temporaries of ``path`` left by dead writers; returns the removed paths.
+
+    Never raises for a file it cannot inspect or remove (another process may
+    own the folder's other files); a temporary whose writer is alive is kept.
+    """
+    target = Path(path)
+    folder = _folder(target)
+    pattern = re.compile(re.escape(_prefix(target)) + _RANDOM + re.escape(_SUFFIX) + r"\Z")
+    removed = []
+    try:
+        names = [n for n in os.listdir(folder) if pattern.match(n)]
+    except OSError:
+        return removed
+    for name in names:
+        cand = folder / name
+        try:
+            fd = os.open(cand, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+        except OSError:
+            continue  # vanished, a symlink, or not ours to read
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # a live writer holds it
+            # Only unlink the very file we locked (the name may have been reused meanwhile).
+            now = os.lstat(cand)
+            if (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+                os.unlink(cand)
+                removed.append(cand)
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+    return removed
+
+
+def _locked_temporary(target: Path, folder: Path) -> tuple[int, str]:
+    """Create and lock a temporary; retry if a cleaner removed it before the lock was taken."""
+    for _ in range(100):
+        fd, tmp = tempfile.mkstemp(prefix=_prefix(target), suffix=_SUFFIX, dir=folder)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        st = os.fstat(fd)
+        try:
+            now = os.lstat(tmp)
+        except FileNotFoundError:
+            now = None
+        if now is not None and (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+            return fd, tmp
+        os.close(fd)  # removed as stale between mkstemp and flock: take a new name
+    raise RuntimeError(f"could not create a temporary for {target} in {folder}")
 
 
 @contextlib.contextmanager
@@ -19,16 +99,18 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if "w" not in mode:
         raise ValueError(f"atomic_open needs a write mode, got {mode!r}")
     target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
+    folder = _folder(target)
     if not folder.is_dir():
         raise FileNotFoundError(f"folder for {target} does not exist: {folder}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    remove_stale_temporaries(target)
+    fd, tmp = _locked_temporary(target, folder)
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, target)
+            # Rename while the lock is held, so no cleaner can take the file meanwhile.
+            os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

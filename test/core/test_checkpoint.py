@@ -1,0 +1,98 @@
+"""airloop_core.checkpoint on its own: bit-exact round trip, what it refuses to write and to read."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from airloop_core.checkpoint import MAGIC, load_checkpoint, save_checkpoint
+
+
+class _Evil:
+    def __reduce__(self):  # would run code on a plain pickle.load
+        return (print, ("pwned",))
+
+
+def _forge(path, payload: bytes) -> None:
+    """A file with a valid header and digest over an arbitrary payload."""
+    path.write_bytes(MAGIC + hashlib.sha256(payload).digest() + payload)
+
+
+def test_round_trip_is_bit_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    state = {
+        "floats": rng.standard_normal((3, 4)).astype(np.float32),
+        "f64_nan": np.array([np.nan, -0.0, np.inf]),
+        "ints": np.arange(5, dtype=np.uint64),
+        "strings": np.array(["a", "bcd"]),
+        "empty": np.zeros((0, 3), dtype=np.int16),
+        "scalar": np.float32(1.5),
+        "fortran": np.asfortranarray(np.arange(6, dtype=np.int32).reshape(2, 3)),
+        "tensor": torch.arange(4, dtype=torch.float32),
+        "nested": {"list": [1, 2.5, "x", None, True], "tuple": (1, (2, 3)), 7: "int key"},
+    }
+    save_checkpoint(tmp_path / "c.ckpt", state)
+    got = load_checkpoint(tmp_path / "c.ckpt")
+    for k in ("floats", "f64_nan", "ints", "strings", "empty", "fortran"):
+        assert got[k].dtype == state[k].dtype and got[k].shape == state[k].shape
+        assert got[k].tobytes() == np.ascontiguousarray(state[k]).tobytes()
+        assert got[k].flags.writeable
+    assert got["scalar"] == 1.5 and isinstance(got["scalar"], float)
+    assert torch.equal(got["tensor"], state["tensor"])
+    assert got["nested"] == {"list": [1, 2.5, "x", None, True], "tuple": (1, (2, 3)), 7: "int key"}
+    assert [p.name for p in tmp_path.iterdir()] == ["c.ckpt"]  # no temporaries
+
+
+@pytest.mark.parametrize("state, exc, msg", [
+    ([1, 2], TypeError, "must be a dict"),
+    ({"a": np.array([object()])}, TypeError, r"state\.a: object arrays"),
+    ({"a": {"__ndarray__": 1}}, ValueError, "reserved"),
+    ({(1, 2): 0}, TypeError, "keys must be str or int"),
+    ({"a": {1, 2}}, TypeError, r"state\.a: cannot checkpoint a set"),
+])
+def test_refuses_to_write(tmp_path, state, exc, msg):
+    with pytest.raises(exc, match=msg):
+        save_checkpoint(tmp_path / "c.ckpt", state)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_refuses_to_read_broken_files(tmp_path):
+    p = tmp_path / "c.ckpt"
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        load_checkpoint(p)
+    save_checkpoint(p, {"x": np.arange(100)})
+    blob = p.read_bytes()
+    cases = [
+        (MAGIC[:5], "truncated"),
+        (MAGIC + b"\0" * 10, "truncated"),
+        (b"PK\x03\x04 a zip file", "not an AirLoop checkpoint"),
+        (blob[:-7], "checksum mismatch"),
+        (blob[:-1] + bytes([blob[-1] ^ 1]), "checksum mismatch"),
+    ]
+    for data, msg in cases:
+        p.write_bytes(data)
+        with pytest.raises(ValueError, match=msg):
+            load_checkpoint(p)
+
+
+def test_payload_never_runs_code(tmp_path, capsys):
+    p = tmp_path / "c.ckpt"
+    buf = io.BytesIO()
+    torch.save({"x": _Evil()}, buf)  # a valid digest over a pickle with a callable
+    _forge(p, buf.getvalue())
+    with pytest.raises(ValueError, match="payload is unreadable"):
+        load_checkpoint(p)
+    _forge(p, pickle.dumps({"x": _Evil()}, protocol=2))
+    with pytest.raises(ValueError, match="payload is unreadable"):
+        load_checkpoint(p)
+    assert "pwned" not in capsys.readouterr().out
+    buf = io.BytesIO()
+    torch.save([1, 2], buf)
+    _forge(p, buf.getvalue())
+    with pytest.raises(ValueError, match="holds a list, not a dict"):
+        load_checkpoint(p)
