@@ -12,6 +12,9 @@ order their first frame appears in the stream (the lifelong order). A
 from __future__ import annotations
 
 import importlib
+import io
+import numbers
+import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +33,7 @@ class Source:
     envs: list[tuple[str, list[FrameRecord]]]
     label_kind: str
     notes: list[str] = field(default_factory=list)
-    # explicit ground truth (corridor): env -> (database records, Q x D bool matrix)
+    # explicit ground truth (corridor): env -> (query records, Q x D bool matrix against the env's records)
     explicit: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -38,10 +41,6 @@ class Source:
             raise ValueError(f"label_kind must be one of {LABEL_KINDS}, got {self.label_kind!r}")
         if not self.envs:
             raise ValueError(f"source {self.name!r} holds no frames")
-
-    @property
-    def env_names(self) -> list[str]:
-        return [n for n, _ in self.envs]
 
 
 def group_by_env(records) -> list[tuple[str, list[FrameRecord]]]:
@@ -104,6 +103,72 @@ def load_bag(bag_dir, *, labels: str = "auto", limit: int | None = None) -> Sour
     return Source(name=p.name, envs=groups, label_kind=kind)
 
 
+# What numpy's own pickle of an object array refers to, and nothing else: a file naming any
+# other callable is refused before anything is called (the Python docs' "restricting globals").
+_NPY_GLOBALS = {
+    ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
+    ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
+    ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+}
+
+
+class _ArrayOnlyUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        try:
+            return _NPY_GLOBALS[(module, name)]
+        except KeyError:
+            raise pickle.UnpicklingError(f"it refers to {module}.{name}; only numpy arrays, numbers and "
+                                         "lists may appear in a ground-truth file") from None
+
+
+def _index(v, what: str) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (numbers.Integral, np.integer)):
+        raise ValueError(f"{what} must be an integer, got {type(v).__name__} {v!r}")
+    return int(v)
+
+
+def load_match_lists(path) -> list[tuple[int, list[int]]]:
+    """Rows ``(query_index, [reference indices])`` of a ground-truth ``.npy`` (the corridor's layout).
+
+    The file is an object array, so its body is a pickle; it is read with an
+    unpickler that resolves only numpy's array reconstruction (no other
+    callable can run), then checked row by row. Anything else (a ``.npz``,
+    another layout, a pickle naming other code) is a ValueError naming the file.
+    """
+    p = Path(path)
+    with open(p, "rb") as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"unsupported .npy format version {version}")
+        except ValueError as e:
+            raise ValueError(f"{p}: not a readable .npy array ({e})") from None
+        if not dtype.hasobject:
+            raise ValueError(f"{p}: expected rows (query_index, [reference indices]) as an object array, "
+                             f"got dtype {dtype} shape {shape}")
+        try:
+            rows = _ArrayOnlyUnpickler(io.BytesIO(fh.read())).load()
+        except Exception as e:  # any unpickling failure, including a refused global
+            raise ValueError(f"{p}: refused to load: {e}") from None
+    if not isinstance(rows, np.ndarray) or rows.shape != shape or rows.ndim != 2 or rows.shape[1] != 2:
+        got = rows.shape if isinstance(rows, np.ndarray) else type(rows).__name__
+        raise ValueError(f"{p}: expected an (N, 2) array of (query_index, [reference indices]) rows, got {got}")
+    out = []
+    for k, (qi, matches) in enumerate(rows):
+        if not isinstance(matches, (list, tuple, np.ndarray)):
+            raise ValueError(f"{p}: row {k}: matches must be a list of indices, got {type(matches).__name__}")
+        out.append((_index(qi, f"{p}: row {k} query index"),
+                    [_index(m, f"{p}: row {k} reference index") for m in matches]))
+    return out
+
+
 def load_corridor(root) -> Source:
     """Corridor (Milford 2013): train on ``ref``, test ``query`` against ``ref``.
 
@@ -132,15 +197,15 @@ def load_corridor(root) -> Source:
         return out
 
     ref, query = read(root / "ref"), read(root / "query")
-    rows = np.load(gt_file, allow_pickle=True)
+    rows = load_match_lists(gt_file)
     gt = np.zeros((len(query), len(ref)), dtype=bool)
     for qi, matches in rows:
-        if not 0 <= int(qi) < len(query):
+        if not 0 <= qi < len(query):
             raise ValueError(f"{gt_file}: query index {qi} out of range 0..{len(query) - 1}")
         for m in matches:
-            if not 0 <= int(m) < len(ref):
+            if not 0 <= m < len(ref):
                 raise ValueError(f"{gt_file}: reference index {m} out of range 0..{len(ref) - 1}")
-            gt[int(qi), int(m)] = True
+            gt[qi, m] = True
     src = Source(name="corridor", envs=[("corridor", ref)], label_kind="explicit",
                  notes=["corridor: single environment (train on ref, test query vs ref with "
                         "ground_truth_new.npy); BWT/FWT are N/A by definition"])
