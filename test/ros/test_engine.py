@@ -10,7 +10,7 @@ import pytest
 from airloop_ros.conversions import decode_thumbnail
 from airloop_ros.engine import Engine, sidecar_path
 from airloop_ros.synthetic import circle_route, place_image
-from airloop_ros.testing import TINY, wait_for
+from airloop_ros.testing import TINY, wait_for, wait_settled
 
 
 def params(**kw):
@@ -25,8 +25,9 @@ def feed(eng, route, visit_offset=0, poses=True):
         if poses:
             eng.submit_pose(ns, pose)
         eng.submit_image(ns, "cam", place_image(k, v + visit_offset, (60, 80)))
-        # the worker keeps up with the feed: no queue overflow in these tests
-        wait_for(lambda: len(eng._frames) == 0, 20, "worker took the frame")
+        # the worker finishes each frame before the next arrives: no queue overflow, and an automatic
+        # environment switch after a keyframe tags the next frame (as it would a frame received later)
+        wait_settled(eng, what="worker processed the frame")
 
 
 @pytest.fixture
@@ -183,3 +184,32 @@ def test_image_within_tolerance_of_old_odometry_still_waits_for_the_next_sample(
     eng.submit_pose(1_100_000_000, np.array([1.0, 0, 0, 0, 0, 0, 1]))
     wait_for(lambda: len(eng.db) == 1, 20, "keyframe")
     np.testing.assert_allclose(eng.db.record(0).pose[:3], [0.5, 0, 0])  # interpolated, not the older sample
+
+
+def test_database_that_cannot_reembed_keeps_query_and_database_on_one_version(engine_factory, tmp_path):
+    # keyframes saved by a node without re-embedding carry no thumbnails: their descriptors can never be
+    # recomputed, so a newer snapshot must not become the query model (it would compare descriptors of
+    # two model versions)
+    state = str(tmp_path / "s.ckpt")
+    old = engine_factory(training__enabled=False, reembed__enabled=False)
+    old.start()
+    feed(old, circle_route(8, 1.0, t0_s=10.0))
+    old.save_state(state)
+    old.stop(final_save=False)
+    eng = engine_factory(state_path=state, training__enabled=True, reembed__min_version_delta=2,
+                         training__snapshot_every_steps=2, labels__pos_dist_m=1.5, labels__neg_dist_m=4.0,
+                         retrieval__min_similarity=-1.0)
+    assert len(eng.db) == 8 and not eng.db.can_reembed()
+    cands = []
+    eng.on_candidate = cands.append
+    eng.start()
+    feed(eng, circle_route(16, 1.0, t0_s=100.0))
+    wait_for(lambda: eng.stats.counts().get("snapshots", 0) >= 2, 60, "two newer snapshots")
+    n = len(cands)
+    feed(eng, circle_route(16, 0.5, t0_s=200.0), visit_offset=1)
+    st = eng.status()
+    assert st["model_version"] >= 4 and len(cands) > n
+    assert st["query_model_version"] == st["database_version"] == 0
+    assert {c.model_version for c in cands} == {0}
+    assert set(eng.db.versions().tolist()) == {0}
+    assert st["counts"].get("reembeds", 0) == 0

@@ -1,0 +1,117 @@
+"""Input admission: what the ROS callbacks call. Validate, tag, enqueue; never wait.
+
+Images are checked for time order, resized to the model's input size (so the
+queue holds small frames only) and queued for the worker with the environment
+current at arrival, so an environment switch stays in order with the frames
+however full the queue is. Odometry goes into the pose history, whose own lock
+the worker's lookups share. Rejected inputs are counted per reason and warned
+about once (:meth:`Admission.drop`, which every part uses for its drops).
+
+State: the current environment and the last image stamp, under ``_lock``
+(callbacks may run on several executor threads at once).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from .conversions import resize_rgb
+from .pose_history import PoseHistory, PoseRejected
+from .queues import DropOldestQueue
+from .records import Frame
+from .stats import Stats
+
+__all__ = ["Admission"]
+
+
+class Admission:
+    """``frames``: the worker's input queue; ``history``: odometry for pose lookups.
+
+    ``input_size`` (h, w) frames are resized to; ``reset_backward_jump_s``: an
+    image this much older than the last one is a restart (bag replayed), not
+    out-of-order input (0: never).
+    """
+
+    def __init__(self, frames: DropOldestQueue, history: PoseHistory, stats: Stats, log,
+                 input_size: tuple[int, int], initial_env: str, reset_backward_jump_s: float):
+        self.frames = frames
+        self.history = history
+        self.stats = stats
+        self.log = log
+        self.input_size = input_size
+        self.reset_backward_jump_s = reset_backward_jump_s
+        self._lock = threading.Lock()
+        self._env = initial_env  # environment new frames are tagged with
+        self._last_image_stamp: float | None = None
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count a dropped/rejected input; WARN the first time a reason occurs."""
+        if self.stats.drop(reason):
+            self.log.warning(f"dropping input ({reason}): {detail} [further drops of this kind only counted]")
+
+    def submit_pose(self, stamp_ns: int, pose) -> bool:
+        """Odometry sample (world <- body). False when rejected (counted)."""
+        self.stats.count("odom")
+        try:
+            if self.history.add(stamp_ns * 1e-9, pose):
+                self.stats.count("odom_resets")
+                self.log.warning(f"odometry jumped back to {stamp_ns * 1e-9:.3f} s: pose history reset")
+            return True
+        except PoseRejected as exc:
+            self.drop(exc.reason, str(exc))
+        except ValueError as exc:
+            self.drop("pose_invalid", str(exc))
+        return False
+
+    def reject_image(self, reason: str, detail: str) -> None:
+        """An image message that did not decode (counted as received, then dropped)."""
+        self.stats.count("images")
+        self.drop(reason, detail)
+
+    def submit_image(self, stamp_ns: int, frame_id: str, rgb: np.ndarray) -> bool:
+        """Decoded RGB frame; resized here so queues hold model-size frames only."""
+        self.stats.count("images")
+        stamp = stamp_ns * 1e-9
+        backwards = ""
+        with self._lock:
+            last = self._last_image_stamp
+            if last is not None and stamp <= last:
+                jump = self.reset_backward_jump_s
+                if not (jump > 0 and last - stamp >= jump):
+                    backwards = f"stamp {stamp:.9f} <= previous {last:.9f}"
+            if not backwards:
+                self._last_image_stamp = stamp
+                env = self._env
+        if backwards:
+            self.drop("image_time_backwards", backwards)
+            return False
+        small = resize_rgb(rgb, self.input_size)
+        dropped = self.frames.put(Frame(int(stamp_ns), frame_id, small, env, time.monotonic()))
+        if dropped is not None:
+            self.drop("image_queue_full", "frames arrive faster than the worker describes them")
+        return True
+
+    def begin_environment(self, name: str) -> tuple[str, bool]:
+        """Tag frames received from now on with ``name``: (previous name, unchanged?)."""
+        if not isinstance(name, str) or not name.strip():
+            raise ValueError("environment name must be a non-empty string")
+        with self._lock:
+            prev = self._env
+            if name == prev:
+                return prev, True
+            self._env = name
+        self.stats.count("environment_switches")
+        return prev, False
+
+    @property
+    def environment(self) -> str:
+        with self._lock:
+            return self._env
+
+    def set_environment(self, name: str) -> None:
+        """Take ``name`` without counting a switch (a loaded state's environment)."""
+        with self._lock:
+            self._env = name

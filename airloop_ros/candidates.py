@@ -1,0 +1,33 @@
+"""Candidate output: a keyframe's matches -> one :class:`Candidate` each, to ``on_candidate``.
+
+The last stage of the worker's path, called on the worker thread with the
+:class:`~airloop_ros.records.Matches` of one keyframe. A stage that checks
+matches first (geometric verification) is built with this output as the place
+it passes the kept matches on to, and is handed to the worker as its
+``on_matches`` instead. State: ``on_candidate`` only (set before start or
+replaced whole; a reference swap is atomic).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+from .records import Candidate, Matches
+from .stats import Stats
+
+__all__ = ["CandidateOutput"]
+
+
+class CandidateOutput:
+    def __init__(self, stats: Stats, on_candidate: Callable[[Candidate], None] | None = None):
+        self.stats = stats
+        self.on_candidate = on_candidate or (lambda c: None)
+
+    def __call__(self, result: Matches) -> None:
+        f = result.frame
+        for m, rec in result.matches:
+            c = Candidate(result.keyframe_id, f.stamp_ns, f.frame_id, result.pose, m.id, rec.stamp_ns, rec.pose,
+                          float(m.similarity), f.env, result.model_version, time.monotonic() - f.t_enqueue)
+            self.stats.count("candidates")
+            self.on_candidate(c)

@@ -1,0 +1,91 @@
+"""What the engine's parts hand each other: frames, snapshots, commands, retrieval results, candidates.
+
+Plain records, below every part of :mod:`airloop_ros.engine` (admission,
+worker, trainer, re-embedder, candidate output, status): the parts import them
+from here and never from the engine, so the engine composes the parts and no
+import goes back up. :func:`sidecar_path` is here for the same reason: the
+trainer writes the file, the engine loads it on start and the demo reads it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from airloop_core.index import Match
+
+from .database import KeyframeRecord
+
+__all__ = ["Candidate", "Command", "Frame", "Matches", "Snapshot", "sidecar_path"]
+
+
+def sidecar_path(state_path: str) -> str:
+    """Where the keyframe database of a learner state file lives."""
+    return f"{state_path}.keyframes.npz"
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """An accepted loop closure: the query keyframe revisits the match keyframe."""
+
+    query_id: int
+    query_stamp_ns: int
+    query_frame_id: str
+    query_pose: np.ndarray | None
+    match_id: int
+    match_stamp_ns: int
+    match_pose: np.ndarray | None
+    similarity: float
+    environment: str
+    model_version: int
+    latency_s: float  # image enqueue -> candidate ready (monotonic clock)
+
+
+@dataclass
+class Frame:
+    """An admitted image, queued for the worker."""
+
+    stamp_ns: int
+    frame_id: str
+    rgb: np.ndarray  # model input size
+    env: str  # the environment it was received in
+    t_enqueue: float  # monotonic clock
+
+
+@dataclass
+class Snapshot:
+    """An eval-mode copy of the learner's model and the training step it was taken at."""
+
+    version: int
+    model: torch.nn.Module
+
+
+@dataclass
+class Command:
+    """A call run by the trainer thread between steps; the caller waits on ``future``."""
+
+    fn: Callable
+    future: cf.Future = field(default_factory=cf.Future)
+
+
+@dataclass(frozen=True)
+class Matches:
+    """One keyframe's retrieval result, handed from the worker to what publishes it.
+
+    ``frame`` is the keyframe's image as it was described (the thumbnail the
+    database stores when thumbnails are kept); ``matches`` pairs each index
+    match (best first) with the stored record of the matched keyframe. A
+    stage that checks matches before they are published (geometric
+    verification) takes this record and passes on the ones it keeps.
+    """
+
+    keyframe_id: int
+    frame: Frame
+    image: np.ndarray  # what the descriptor was computed from
+    pose: np.ndarray | None
+    model_version: int
+    matches: tuple[tuple[Match, KeyframeRecord], ...]

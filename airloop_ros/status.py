@@ -1,0 +1,65 @@
+"""The engine's status: one view of every part for diagnostics and tests.
+
+Holds no state of its own: each part's share is read from it (counters from
+:class:`Stats` in one snapshot, the retrieval pair under its lock, the
+trainer's values as single reads), so the view is consistent within each part.
+The node's diagnostics publish it; the keys are part of the node's interface.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from .admission import Admission
+from .keyframes import KeyframeSelector
+from .queues import DropOldestQueue
+from .retrieval import RetrievalState
+from .stats import Stats
+from .trainer import Trainer
+
+__all__ = ["StatusView"]
+
+
+class StatusView:
+    """``threads() -> {name: alive}`` comes from the engine, which starts them."""
+
+    def __init__(self, params: dict, stats: Stats, admission: Admission, trainer: Trainer,
+                 retrieval: RetrievalState, frames: DropOldestQueue, pushes: DropOldestQueue,
+                 selector: KeyframeSelector, threads: Callable[[], dict[str, bool]]):
+        self.p = params
+        self.stats = stats
+        self.admission = admission
+        self.trainer = trainer
+        self.retrieval = retrieval
+        self.frames = frames
+        self.pushes = pushes
+        self.selector = selector
+        self.threads = threads
+
+    def __call__(self) -> dict:
+        snap = self.stats.snapshot()
+        t = self.trainer
+        mem = t.memory_fill()
+        r = self.retrieval.view()
+        return {
+            "counts": snap["counts"],
+            "drops": snap["drops"],
+            "rates": snap["rates"],
+            "values": snap["values"],
+            "environment": self.admission.environment,
+            "learner_environment": t.learner_env,
+            "model_version": t.version,
+            "query_model_version": r["query_model_version"],
+            "database_version": r["database_version"],
+            "database_size": r["database_size"],
+            "thumbnail_bytes": r["thumbnail_bytes"],
+            "memory_fill": mem,
+            "memory_capacity": self.p["training.memory_capacity"],
+            "training_enabled": self.p["training.enabled"],
+            "training_error": t.training_error,
+            "last_losses": dict(t.last_losses),
+            "image_queue": len(self.frames),
+            "memory_queue": len(self.pushes),
+            "threads": self.threads(),
+            "next_keyframe_id": self.selector.next_id,
+        }

@@ -1,0 +1,280 @@
+"""The trainer thread: owns the :class:`LifelongLearner`; memory, steps, snapshots, commands, autosave.
+
+Each round: run the queued commands (save / load, called from service
+threads through :meth:`Trainer.call`), move the worker's keyframes into the
+learner's memory (starting the keyframe's environment there first when it is
+a new one, which consolidates the previous environment), autosave when due,
+and run ``step()`` whenever the memory yields triplets. Every
+``training.snapshot_every_steps`` steps the weights are copied into a new
+inference :class:`~airloop_ros.records.Snapshot` (:attr:`Trainer.latest`) and
+the re-embedder is woken. An exception in ``step()`` stops training
+(``training_error``, traceback logged once); retrieval goes on with the last
+snapshot; a successful load restarts it.
+
+State, under the one condition ``wake`` (its lock guards the command list;
+waiting on it is how the thread idles): the learner, the newest snapshot, the
+error and last losses, the autosave bookkeeping. Only this thread changes them
+once started (a load runs here too), so other threads read them without the
+lock, as single reference reads.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import traceback
+from typing import Callable, NamedTuple
+
+from airloop_core.learner import LifelongLearner
+from airloop_core.memory import PoseLabeler
+
+from .database import KeyframeDatabase
+from .keyframes import KeyframeSelector
+from .queues import DropOldestQueue
+from .records import Command, Snapshot, sidecar_path
+from .retrieval import RetrievalState
+from .stats import Stats
+
+__all__ = ["LoadedState", "Trainer", "labeler_from_params", "learner_from_params", "make_snapshot",
+           "model_cfg_from_params", "read_state"]
+
+
+# ---------------------------------------------------------------- learner from the node's parameters
+def model_cfg_from_params(p: dict) -> dict:
+    return dict(backbone=p["model.backbone"], dim=p["model.dim"],
+                input_size=(p["model.input_height"], p["model.input_width"]),
+                imagenet_norm=p["model.imagenet_norm"], freeze_stages=p["model.freeze_stages"])
+
+
+def labeler_from_params(p: dict) -> PoseLabeler:
+    return PoseLabeler(p["labels.pos_dist_m"], p["labels.pos_yaw_deg"], p["labels.neg_dist_m"],
+                       p["labels.neg_yaw_deg"])
+
+
+def learner_from_params(p: dict) -> LifelongLearner:
+    model_cfg = model_cfg_from_params(p)
+    if p["model.weights"]:
+        model_cfg["weights"] = p["model.weights"]
+    model_cfg["device"] = p["model.device"]
+    return LifelongLearner(
+        model_cfg, method=p["training.method"], memory_capacity=p["training.memory_capacity"],
+        labeler=labeler_from_params(p), lr=p["training.lr"], momentum=p["training.momentum"],
+        triplets_per_step=p["training.triplets_per_step"], min_frames=p["training.min_frames"],
+        seed=p["training.seed"], reset_memory_per_env=p["training.reset_memory_per_env"],
+        store=p["training.store"], variant=p["training.variant"], bn_mode=p["model.bn_mode"])
+
+
+def make_snapshot(learner: LifelongLearner) -> Snapshot:
+    model, version = learner.snapshot_model()  # eval mode, no gradients, consistent with version
+    return Snapshot(int(version), model)
+
+
+class LoadedState(NamedTuple):
+    learner: LifelongLearner
+    db: KeyframeDatabase | None  # None: no keyframe database beside the state file
+    next_keyframe_id: int
+
+
+def read_state(path: str, p: dict) -> LoadedState:
+    """Learner state file + its keyframe database (when present), checked against ``p``."""
+    # The node's labeler parameters win over the file's (they may have been retuned);
+    # another backbone / dim / input size than configured is refused.
+    learner = LifelongLearner.load(path, labeler=labeler_from_params(p), expect_model_cfg=model_cfg_from_params(p),
+                                   device=p["model.device"])
+    db, extra = None, {}
+    side = sidecar_path(path)
+    if os.path.exists(side):
+        db, extra = KeyframeDatabase.load(side, p["retrieval.within_environment"], p["reembed.thumbnail_quality"],
+                                          p["reembed.enabled"])
+        if db.dim != p["model.dim"]:
+            raise ValueError(f"keyframe database {side} has dim {db.dim}, model.dim is {p['model.dim']}")
+    return LoadedState(learner, db, int(extra.get("next_keyframe_id", 0)))
+
+
+class Trainer:
+    """``run()`` is the thread body, until ``stop`` is set (see module docstring).
+
+    Callables: ``set_environment(name)`` (admission takes a loaded state's
+    environment), ``wake_reembedder()`` (a new snapshot or a load),
+    ``drop(reason, detail)``.
+    """
+
+    def __init__(self, params: dict, learner: LifelongLearner, pushes: DropOldestQueue, retrieval: RetrievalState,
+                 selector: KeyframeSelector, stats: Stats, log, set_environment: Callable[[str], None],
+                 wake_reembedder: Callable[[], None], drop: Callable[[str, str], None],
+                 stop: threading.Event):
+        self.p = params
+        self.learner = learner
+        self.pushes = pushes
+        self.retrieval = retrieval
+        self.selector = selector
+        self.stats = stats
+        self.log = log
+        self.set_environment = set_environment
+        self.wake_reembedder = wake_reembedder
+        self.drop = drop
+        self.stop = stop
+        self.wake = threading.Condition()  # pushes, commands, stop
+        self._commands: list[Command] = []
+        self.latest: Snapshot = retrieval.query  # newest snapshot
+        self.training_error: str | None = None
+        self.last_losses: dict[str, float] = {}
+        self._last_save_mono = time.monotonic()
+        self._saved_marker = (self.version, len(retrieval.db))
+
+    # ---------------------------------------------------------------- views
+    @property
+    def version(self) -> int:
+        return int(self.learner.version)
+
+    @property
+    def learner_env(self) -> str | None:
+        return self.learner.env_name if self.learner.env_active else None
+
+    def memory_fill(self) -> int:
+        return int(len(self.learner.memory))
+
+    def unsaved(self) -> bool:
+        return (self.version, len(self.retrieval.db)) != self._saved_marker
+
+    # ---------------------------------------------------------------- commands
+    def notify(self) -> None:
+        with self.wake:
+            self.wake.notify_all()
+
+    def call(self, fn: Callable, wait_s: float):
+        """Run ``fn`` on the trainer thread between steps; its result (or exception) after at most ``wait_s``."""
+        cmd = Command(fn)
+        with self.wake:
+            self._commands.append(cmd)
+            self.wake.notify_all()
+        return cmd.future.result(timeout=wait_s)
+
+    def fail_pending(self, exc: Exception) -> None:
+        with self.wake:
+            cmds, self._commands = self._commands, []
+        for cmd in cmds:
+            cmd.future.set_exception(exc)
+
+    def _run_commands(self) -> None:
+        with self.wake:
+            cmds, self._commands = self._commands, []
+        for cmd in cmds:
+            try:
+                cmd.future.set_result(cmd.fn())
+            except Exception as exc:
+                cmd.future.set_exception(exc)
+
+    # ---------------------------------------------------------------- save / load
+    def save(self, path: str, include_memory: bool) -> dict:
+        folder = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(folder):
+            raise FileNotFoundError(f"folder for state file {path} does not exist: {folder}")
+        version = self.version
+        self.learner.save(path, include_memory=include_memory)
+        with self.retrieval.lock:
+            arrays = self.retrieval.db.state_arrays(extra={"next_keyframe_id": self.selector.next_id,
+                                                           "environment": self.learner_env or ""})
+        KeyframeDatabase.write_arrays(sidecar_path(path), arrays)
+        self._saved_marker = (version, len(arrays["ids"]))
+        self.stats.count("saves")
+        return {"path": path, "model_version": version}
+
+    def install(self, path: str) -> Snapshot:
+        """Replace learner (+ database when its file exists) by ``path``'s; nothing changes on error."""
+        r = self.retrieval
+        with r.lock:  # the worker must not see a half-swapped learner/database pair
+            state = read_state(path, self.p)
+            self.learner = state.learner
+            db = r.db
+            if state.db is not None:
+                db = state.db
+                self.selector.load_state_dict({"next_id": state.next_keyframe_id})
+            if self.learner_env:
+                self.set_environment(self.learner_env)
+            snap = make_snapshot(self.learner)
+            self.latest = snap
+            r.install(db, snap)
+        self._saved_marker = (snap.version, len(db))
+        return snap
+
+    def load(self, path: str) -> dict:
+        """:meth:`install`, then training restarts and the re-embedder looks at the new pair."""
+        snap = self.install(path)
+        self.training_error = None
+        self.wake_reembedder()
+        self.stats.count("loads")
+        return {"model_version": snap.version, "path": path}
+
+    def _autosave(self) -> None:
+        period = self.p["autosave_period_s"]
+        path = self.p["state_path"]
+        if not path or period <= 0 or time.monotonic() - self._last_save_mono < period:
+            return
+        self._last_save_mono = time.monotonic()
+        if not self.unsaved():
+            return  # nothing new since the last save
+        try:
+            self.save(path, self.p["autosave_include_memory"])
+            self.log.info(f"autosaved state to {path} (model version {self._saved_marker[0]})")
+        except Exception as exc:
+            self.drop("autosave_error", f"{type(exc).__name__}: {exc}")
+
+    # ---------------------------------------------------------------- training
+    def _begin_env(self, name: str) -> None:
+        """Consolidate the learner's active environment (if any) and start ``name``."""
+        prev = self.learner_env
+        self.learner.begin_environment(name)
+        self.stats.count("environments")
+        if prev is None:
+            self.log.info(f"learning environment {name!r}")
+        else:
+            self.log.info(f"environment {prev!r} consolidated; now learning {name!r}")
+
+    def _drain_pushes(self) -> None:
+        for frame, meta in self.pushes.drain():
+            try:
+                if self.learner_env != meta.env:
+                    self._begin_env(meta.env)
+                self.learner.push(frame, meta)
+                self.stats.count("memory_pushes")
+            except Exception as exc:
+                self.drop("memory_push_error", f"{type(exc).__name__}: {exc}")
+
+    def _step(self) -> bool:
+        """One training step; True when it ran (the memory yielded triplets)."""
+        try:
+            out = self.learner.step()
+        except Exception as exc:
+            self.training_error = f"{type(exc).__name__}: {exc}"
+            self.log.error(f"training step failed; training stopped, retrieval continues with model "
+                           f"version {self.retrieval.query.version}:\n{traceback.format_exc()}")
+            return False
+        if out is None:
+            return False
+        self.stats.count("train_steps")
+        self.last_losses = {k: float(v) for k, v in out.items()}
+        # relative to the newest snapshot (a load replaces it with the loaded model's)
+        if self.version - self.latest.version >= self.p["training.snapshot_every_steps"]:
+            self.latest = make_snapshot(self.learner)
+            self.stats.count("snapshots")
+            self.wake_reembedder()
+        return True
+
+    def run(self) -> None:
+        p = self.p
+        min_period = 1.0 / p["training.max_steps_per_s"] if p["training.max_steps_per_s"] > 0 else 0.0
+        last_step = 0.0
+        while not self.stop.is_set():
+            self._run_commands()
+            self._drain_pushes()
+            self._autosave()
+            idle = True
+            if p["training.enabled"] and self.training_error is None:
+                if last_step + min_period - time.monotonic() <= 0:
+                    last_step = time.monotonic()
+                    idle = not self._step()
+            if idle:
+                with self.wake:
+                    self.wake.wait(timeout=0.2 if min_period == 0 else max(0.01, min(0.2, min_period)))

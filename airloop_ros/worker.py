@@ -1,0 +1,149 @@
+"""The worker thread: admitted frame -> pose -> keyframe? -> descriptor -> matches -> trainer.
+
+For each frame from the admission queue: the pose at its stamp (waiting a
+bounded time for odometry to pass it), keyframe selection, the descriptor with
+the query model, the database query and the keyframe's insertion (one hold of
+the retrieval lock, so query and database are one model version), the
+:class:`~airloop_ros.records.Matches` handed to ``on_matches`` (by default the
+candidate output; a verification stage goes in between), and a keyframe with
+a pose handed to the trainer's queue. One bad frame is counted and dropped;
+retrieval goes on.
+
+State, touched by this thread only: the keyframe selector and the automatic
+environment counters; the retrieval pair lives in
+:class:`~airloop_ros.retrieval.RetrievalState` under its lock.
+
+Without re-embedding (``reembed.enabled`` false) the database keeps each
+keyframe's descriptor as first computed, so it holds descriptors of several
+model versions by design, and the query model follows the trainer's newest
+snapshot (taken at a keyframe, under the retrieval lock). With re-embedding
+only the re-embedder moves the query model, together with the descriptors.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from typing import Callable
+
+import numpy as np
+
+from airloop_core.memory import FrameMeta
+
+from .keyframes import KeyframeSelector
+from .pose_history import PoseHistory
+from .queues import DropOldestQueue
+from .records import Frame, Matches, Snapshot
+from .retrieval import RetrievalState
+from .stats import Stats
+
+__all__ = ["Worker"]
+
+
+class Worker:
+    """``run()`` is the thread body (until ``stop`` is set); ``process(frame)`` one frame (see module docstring).
+
+    Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``
+    (the trainer's newest); ``on_matches(Matches)``; ``begin_environment(name)``
+    (automatic environments); ``wake_trainer()`` after a keyframe is queued for
+    it; ``drop(reason, detail)``.
+    """
+
+    def __init__(self, params: dict, frames: DropOldestQueue, pushes: DropOldestQueue, history: PoseHistory,
+                 selector: KeyframeSelector, retrieval: RetrievalState, stats: Stats, log,
+                 embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
+                 on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
+                 wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
+                 stop: threading.Event):
+        self.p = params
+        self.frames = frames
+        self.pushes = pushes
+        self.history = history
+        self.selector = selector
+        self.retrieval = retrieval
+        self.stats = stats
+        self.log = log
+        self.embed = embed
+        self.latest = latest
+        self.on_matches = on_matches
+        self.begin_environment = begin_environment
+        self.wake_trainer = wake_trainer
+        self.drop = drop
+        self.stop = stop
+        self._env = params["environment.initial"]  # environment of the last frame
+        self._env_keyframes = 0  # keyframes in it (auto environments)
+        self._auto_env_count = 0
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            item = self.frames.get(timeout=0.5)
+            if item is None:
+                continue
+            try:
+                self.process(item)
+            except Exception as exc:  # one bad frame must not stop retrieval
+                self.drop("processing_error", f"{type(exc).__name__}: {exc}")
+                self.log.debug(traceback.format_exc())
+            finally:
+                self.stats.count("frames_processed")
+
+    def pose_for(self, f: Frame):
+        """Pose at the frame's stamp; waits (up to odom.wait_s since arrival) for odometry to pass it.
+
+        Waiting even when the newest sample is within tolerance: interpolating
+        with the next sample beats taking the previous one. Without any odometry
+        yet there is nothing to wait for (camera-only use).
+        """
+        stamp = f.stamp_ns * 1e-9
+        latest = self.history.latest_stamp
+        if latest is not None and stamp > latest:
+            remaining = self.p["odom.wait_s"] - (time.monotonic() - f.t_enqueue)
+            if remaining > 0:
+                self.history.wait_until(stamp, remaining)
+        return self.history.lookup(stamp).pose
+
+    def process(self, f: Frame) -> None:
+        if f.env != self._env:
+            self._env, self._env_keyframes = f.env, 0
+        pose = self.pose_for(f)
+        if pose is None:
+            self.stats.count("frames_without_pose")
+        stamp = f.stamp_ns * 1e-9
+        last = self.selector.last_stamp
+        if last is not None and stamp < last:
+            self.selector.reset()  # time jumped back (accepted as a restart by admission)
+        kid = self.selector.consider(stamp, pose)
+        if kid is None:
+            return
+        p = self.p
+        r = self.retrieval
+        if not r.reembed:
+            newest = self.latest()
+            if newest is not r.query:
+                with r.lock:
+                    r.query = newest
+        jpeg, seen = None, f.rgb
+        if r.db.keep_thumbnails:
+            jpeg, seen = r.db.make_thumbnail(f.rgb)
+        with r.lock:
+            snap = r.query
+            desc = self.embed(snap, seen[None])[0]
+            found = r.db.query(desc, f.env, stamp, p["retrieval.max_candidates"], p["retrieval.min_similarity"],
+                               p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
+            pairs = tuple((m, r.db.record(m.id)) for m in found)
+            r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
+            db_size = len(r.db)
+        self.stats.count("keyframes")
+        self.stats.set("database_size", db_size)
+        self.on_matches(Matches(kid, f, seen, pose, snap.version, pairs))
+        if pose is not None and p["training.enabled"]:
+            meta = FrameMeta(id=kid, stamp=stamp, env=f.env, pose=pose)
+            if self.pushes.put((f.rgb, meta)) is not None:
+                self.drop("memory_queue_full", "training falls behind the keyframe rate")
+            self.wake_trainer()
+        self._env_keyframes += 1
+        n = p["environment.auto_every_keyframes"]
+        if n > 0 and self._env_keyframes >= n:
+            self._auto_env_count += 1
+            self.begin_environment(f"{p['environment.initial']}_{self._auto_env_count}")
