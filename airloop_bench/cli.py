@@ -22,7 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-from .config import (CONFIG_FIELDS, LABEL_FIELDS, MEMORY_SIZES, RELATIONAL_METHODS, BenchConfig,
+from .config import (CONFIG_FIELDS, LABEL_FIELDS, RELATIONAL_METHODS, BenchConfig,
                      parse_lambda, quick_overrides)
 
 SUBCOMMANDS = ("run", "ablate-memory", "ablate-relational", "report")
@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("input (exactly one)")
     g.add_argument("--bag", default=S, help="bags_tools bag folder (environments from its env topic)")
     g.add_argument("--dataset", default=S, help="NAME:PATH through bags_tools.converters.NAME "
-                   "(nordland:/work/shared/data/nordland64, corridor:/work/shared/data/corridor)")
+                   "(e.g. nordland:../shared/data/nordland64, corridor:../shared/data/corridor)")
     g.add_argument("--synth", type=int, default=S, metavar="SEED", help="synthetic world of bags_tools.synth")
     g.add_argument("--synth-arg", action="append", default=S, metavar="KEY=VALUE",
                    help="keyword for bags_tools.synth.world.generate (int/float/str), repeatable")

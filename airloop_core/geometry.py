@@ -34,6 +34,9 @@ __all__ = [
 
 # Below this norm a quaternion carries no rotation information.
 _MIN_QUAT_NORM = 1e-12
+# as_pose keeps a quaternion this close to unit norm bit for bit, so validating a
+# pose twice (e.g. on save and on load) never changes it.
+_UNIT_NORM_TOL = 1e-9
 
 
 def _as_quat(q, name: str = "q") -> np.ndarray:
@@ -61,7 +64,7 @@ POSE_REASONS = {
 
 
 def as_pose(pose, name: str = "pose", *, quat_tolerance: float | None = None) -> np.ndarray:
-    """Validated float64 copy of a 7-vector pose with its quaternion normalised.
+    """Validated float64 copy of a 7-vector pose with a unit quaternion.
 
     Raises :class:`InvalidPose` (a ValueError) naming ``name`` and the problem:
     wrong shape, NaN/inf, a zero quaternion, or (when ``quat_tolerance`` is
@@ -80,7 +83,8 @@ def as_pose(pose, name: str = "pose", *, quat_tolerance: float | None = None) ->
         raise InvalidPose("pose_bad_quaternion",
                           f"{name} quaternion norm |q|={n:.6f} differs from 1 by more than {quat_tolerance}")
     out = p.copy()
-    out[3:] /= n
+    if abs(n - 1.0) > _UNIT_NORM_TOL:
+        out[3:] /= n
     return out
 
 

@@ -293,8 +293,6 @@ class DescriptorIndex:
             index.add(vec)
         self._index = index
 
-    replace = replace_descriptors  # name used in early versions of CONTRACTS.md
-
     # ----------------------------------------------------------------- state
     def _config(self) -> dict:
         return {

@@ -10,18 +10,19 @@ environment when ``within_environment`` (poses of different environments
 live in different maps, so a cross-environment "loop" has no meaning), else a
 single index for everything.
 
-Not thread-safe by itself: the engine holds ``lock`` around every use.
+Not thread-safe: callers serialise every use (the node's parts share one lock
+for the database and the query model).
 """
 
 from __future__ import annotations
 
 import io
-import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from airloop_core.atomic import atomic_write_bytes
+from airloop_core.geometry import as_pose
 from airloop_core.index import DescriptorIndex, Match
 
 from .conversions import decode_thumbnail, encode_thumbnail
@@ -51,7 +52,6 @@ class KeyframeDatabase:
         self.within_environment = bool(within_environment)
         self.thumbnail_quality = int(thumbnail_quality)
         self.keep_thumbnails = bool(keep_thumbnails)
-        self.lock = threading.RLock()
         self._indexes: dict[str, DescriptorIndex] = {}
         # index key -> keyframe ids in that index's insertion order
         self._order: dict[str, list[int]] = {}
@@ -114,7 +114,7 @@ class KeyframeDatabase:
             self._order[key] = []
         index.add([kid], np.asarray(descriptor, dtype=np.float32)[None], [float(stamp)])
         self._order[key].append(kid)
-        p = None if pose is None else np.asarray(pose, dtype=np.float64).copy()
+        p = None if pose is None else as_pose(pose, f"keyframe {kid} pose")
         self._records[kid] = KeyframeRecord(kid, int(stamp_ns), stamp, str(env), p, str(frame_id), int(version))
         if self.keep_thumbnails:
             if thumbnail_jpeg is not None:
@@ -150,7 +150,7 @@ class KeyframeDatabase:
     def replace_descriptors(self, new: dict[str, np.ndarray], version: int) -> None:
         """Swap every index's vectors at once (``new[key]`` ordered as ``layout()[key]``).
 
-        The caller embeds outside the lock and catches up keyframes added
+        The caller embeds outside its lock and catches up keyframes added
         meanwhile before calling; a layout mismatch is refused so a stale plan can
         never pair descriptors with the wrong ids.
         """
@@ -172,7 +172,7 @@ class KeyframeDatabase:
         ``extra``: more named scalars/arrays to store with it (the engine's
         keyframe counter and environment); they come back from :meth:`load`'s
         ``extra`` output. Taking the arrays is quick (copies); writing them is
-        :meth:`write_arrays`, which needs no lock.
+        :meth:`write_arrays`, which needs no lock on the database.
         """
         ids, stamps, envs, poses, frames, versions, keys = [], [], [], [], [], [], []
         descs = []

@@ -1,6 +1,6 @@
 """Relational Memory Aware Synapses (RMAS), paper Sec. IV-C.
 
-Equation numbers count every numbered equation of airloop_paper.tex:
+Equation numbers count every numbered equation of the paper (AirLoop, ICRA 2022):
 (7) ``eqn:importance`` penalty, (9) ``eqn:rmas`` importance, (10)
 ``eqn:rmas-approx`` its per-step approximation.
 
@@ -29,8 +29,7 @@ Choices (paper vs. reference code):
     variance differs per parameter, not a constant factor that lambda could
     absorb. Cost: one backward, the same as the main one.
   * ``'per_triplet'``: the exact ``mean_j |g_j|^power``, one backward per
-    triplet (n extra backward passes: with n = 4 an RMAS step measured
-    ~3.7-4x a finetune step, against ~1.4-1.8x with 'mean' at every=1).
+    triplet (n extra backward passes instead of one).
 
 - ``every``: accumulate on one step in ``every`` (1 = every step, the paper),
   counted from the first step of each environment. The importance is then a
@@ -39,13 +38,9 @@ Choices (paper vs. reference code):
 
 Defaults: the paper's form (triplet Gram, squared gradient) with the
 one-backward estimator and ``every=4``. The extra backward is as expensive
-as the main one (a step is ~1 forward + ~2 "backward units"), so
-accumulating at every step makes the RMAS step ~1.4-1.8x and the AirLoop
-step (which also runs the RKD teacher's forward) ~1.8-2.1x a finetune step;
-with ``every=4`` AirLoop measured 1.41x (efficientnet_lite0, all layers
-trained), 1.51x (efficientnet_lite0, 5 frozen stages, cached features) and
-1.75x (tiny backbone, where the teacher's forward alone costs 0.47x) on one
-CPU thread (bench/bench_step.py). Use ``every=1`` for the paper's schedule.
+as the main one, so accumulating at every step costs about one more backward
+per step; ``every=4`` spreads that over four steps (``bench/bench_step.py``
+measures the step cost of each method). Use ``every=1`` for the paper's schedule.
 The reference form is ``gram='batch', power=1``.
 """
 

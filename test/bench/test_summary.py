@@ -1,7 +1,5 @@
 """AP/BWT/FWT through the benchmark's report code, against hand-worked values."""
 
-import math
-
 import pytest
 
 from airloop_bench.summary import mean_matrix, mean_std, summarize

@@ -169,3 +169,10 @@ def test_as_pose_normalises_within_tolerance_only():
     assert ei.value.reason == "pose_bad_quaternion"
     src = np.array([0, 0, 0, 0, 0, 0, 1.0])
     assert g.as_pose(src) is not src  # a copy: callers may keep it
+
+
+def test_as_pose_is_idempotent_bit_for_bit():
+    q = g.quat_normalize([0.1, 0.2, 0.3, 0.9])
+    p = np.r_[1.0, 2.0, 3.0, q]
+    once = g.as_pose(p)
+    assert once.tobytes() == g.as_pose(once).tobytes() == p.tobytes()

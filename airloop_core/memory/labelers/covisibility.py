@@ -38,8 +38,8 @@ estimators and averages them, which makes sIoU exactly symmetric:
 Implementation: point maths in float32, written elementwise so a pair's value
 does not depend on the batch it is computed in (siou(a, b) == siou(b, a)
 bit-exactly). Pairs whose probe box lies outside the target frustum are
-skipped, which is exact (they have no valid probe). Cost on CPU: ~150 ms CPU
-per push against 1000 stored 60x80 frames (bench/bench_memory.py).
+skipped, which is exact (they have no valid probe). ``bench/bench_memory.py``
+measures the cost of a push.
 """
 
 from __future__ import annotations
