@@ -1,7 +1,8 @@
 """``airloop-bags synth``: write the procedural multi-environment world to a bag.
 
     airloop-bags synth OUT [--seed 0] [--envs meadow_summer,city] [--frames-per-env 500]
-                           [--size 120x160] [--rate 10] [--overwrite] [--compressed [png|jpeg]]
+                           [--size 120x160] [--rate 10] [--odom-noise 1.0] [--overwrite]
+                           [--compressed [png|jpeg]]
     airloop-bags synth --list
 """
 
@@ -36,12 +37,23 @@ def parse_envs(text: str) -> list[str]:
     return names
 
 
+def parse_noise(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--odom-noise must be a number >= 0, got {text!r}") from None
+    if not (v >= 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"--odom-noise must be a finite number >= 0, got {text!r}")
+    return v
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the ``synth`` subcommand (handler: :func:`run`)."""
     p = subparsers.add_parser(
         "synth", help="write the built-in procedural multi-environment world to a bag",
         description="Render the procedural world (deterministic from --seed) into a ROS 2 MCAP bag "
-                    "with images, depth, camera info, ground-truth poses and environment switches.")
+                    "with images, depth, camera info, drifting odometry (/odom), exact ground-truth poses "
+                    "(/ground_truth/pose) and environment switches.")
     p.add_argument("out", nargs="?", default=None, help="output rosbag2 folder (or --out)")
     p.add_argument("--out", dest="out_opt", default=None, metavar="OUT", help="output rosbag2 folder")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
@@ -54,6 +66,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=world.DEFAULT_RATE_HZ, help="frame rate of the stamps, Hz")
     p.add_argument("--start-stamp", type=float, default=world.DEFAULT_START_STAMP,
                    help="stamp of the first frame, s")
+    p.add_argument("--odom-noise", type=parse_noise, default=1.0, metavar="SCALE",
+                   help="scale of the odometry drift model (bags_tools/synth/odometry.py): 1 = default drift "
+                        "(metres over a few hundred metres), 0 = perfect odometry equal to the ground truth")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
     p.add_argument("--compressed", nargs="?", const="png", choices=("png", "jpeg"), default=None,
                    help="write CompressedImage (png when given alone) instead of raw images")
@@ -78,7 +93,8 @@ def run(args) -> int:
     from bags_tools import bagio  # the writer is only needed when writing
 
     names = world.resolve_environments(args.envs)
-    records = world.generate(args.seed, names, args.frames_per_env, args.size, args.rate, args.start_stamp)
+    records = world.generate(args.seed, names, args.frames_per_env, args.size, args.rate, args.start_stamp,
+                             odom_noise=args.odom_noise)
     counts = bagio.write_bag(records, out, overwrite=args.overwrite, compressed=args.compressed or False,
                              total=len(names) * args.frames_per_env, desc="synth")
     total = sum(counts.values())

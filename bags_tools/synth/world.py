@@ -14,6 +14,11 @@ Ground truth per frame: ``pose`` = [x, y, z, qx, qy, qz, qw] world <- camera
 body (x forward, y left, z up; roll = pitch = 0), ``depth`` = metres along
 the optical axis (float32; sky = ``render.SKY_DEPTH``), ``K`` = intrinsics of
 the image (90° horizontal field of view; see ``render``).
+
+Odometry per frame (``extra['odom_pose']``, ``extra['odom_pose_covariance']``,
+``extra['odom_twist']``, ``extra['odom_twist_covariance']``): the drifting
+estimate of :mod:`.odometry`, restarted at each environment's first pose and
+reproducible from ``seed``; ``odom_noise=0`` makes it equal the ground truth.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import numpy as np
 
 from ..records import FrameRecord
 from .appearance import Appearance, Condition
+from .odometry import OdometryDrift, OdometryTrack, drift_odometry
 from .places import PLACES, Place, build_place
 from .render import Raycaster, check_size, intrinsics
 from .trajectory import Leg, route_path, sample_route
@@ -122,6 +128,20 @@ def route_poses(seed: int, name: str, frames: int, place: Place | None = None):
     return xyz, yaw, poses
 
 
+def route_odometry(seed: int, name: str, frames: int, rate_hz: float = DEFAULT_RATE_HZ, noise: float = 1.0,
+                   model: OdometryDrift | None = None, place: Place | None = None):
+    """(ground-truth poses (n, 7), :class:`OdometryTrack`) of an environment, without rendering.
+
+    The odometry's random draws come from ``[seed, crc(name), 5]``: the same for
+    an environment whatever others are generated with it.
+    """
+    seed = _check_seed(seed)
+    xyz, yaw, poses = route_poses(seed, name, frames, place)
+    drift = (model or OdometryDrift()).scaled(noise)
+    track = drift_odometry(xyz, yaw, 1.0 / float(rate_hz), drift, np.random.default_rng([seed, _crc(name), 5]))
+    return poses, track
+
+
 class SynthEnvironment:
     """One environment ready to render: its place, ground-truth poses and camera."""
 
@@ -151,11 +171,14 @@ class SynthEnvironment:
 
 def generate(seed: int = 0, environments=None, frames_per_env: int = DEFAULT_FRAMES_PER_ENV,
              size=DEFAULT_SIZE, rate_hz: float = DEFAULT_RATE_HZ,
-             start_stamp: float = DEFAULT_START_STAMP) -> Iterator[FrameRecord]:
+             start_stamp: float = DEFAULT_START_STAMP, odom_noise: float = 1.0,
+             odom_model: OdometryDrift | None = None) -> Iterator[FrameRecord]:
     """Frames of each environment in turn, stamped at ``rate_hz`` without gaps.
 
     stamp_k = start_stamp + k / rate_hz over all frames k of the run; ``index``
-    is the frame's index within its environment; ``extra`` carries ``place``.
+    is the frame's index within its environment; ``extra`` carries ``place``
+    and the odometry (module docstring): ``odom_model`` (default
+    :class:`OdometryDrift`) scaled by ``odom_noise`` (0: perfect odometry).
     """
     seed = _check_seed(seed)
     names = resolve_environments(environments)
@@ -167,6 +190,7 @@ def generate(seed: int = 0, environments=None, frames_per_env: int = DEFAULT_FRA
         raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
     if not np.isfinite(float(start_stamp)) or start_stamp < 0:
         raise ValueError(f"start_stamp must be a finite time >= 0 s, got {start_stamp!r}")
+    drift = (odom_model or OdometryDrift()).scaled(odom_noise)
     places: dict[str, Place] = {}
     paint_cache: dict = {}  # environments of one place and season share their paint
     k = 0
@@ -175,9 +199,15 @@ def generate(seed: int = 0, environments=None, frames_per_env: int = DEFAULT_FRA
         if pname not in places:
             places[pname] = build_place_for(seed, pname)
         env = SynthEnvironment(seed, name, frames_per_env, size, place=places[pname], paint_cache=paint_cache)
+        odom = drift_odometry(env.xyz, env.yaw, 1.0 / rate_hz, drift, np.random.default_rng([seed, _crc(name), 5]))
         for i in range(len(env)):
             image, depth = env.render(i)
             yield FrameRecord(stamp=float(start_stamp) + k / rate_hz, env=name, image=image, index=i,
                               pose=env.poses[i].copy(), depth=depth, K=env.K.copy(), frame_id="camera",
-                              extra={"place": pname})
+                              extra={"place": pname, **_odom_extra(odom, i)})
             k += 1
+
+
+def _odom_extra(track: OdometryTrack, i: int) -> dict:
+    return {"odom_pose": track.poses[i].copy(), "odom_pose_covariance": track.pose_covariance[i].copy(),
+            "odom_twist": track.twist[i].copy(), "odom_twist_covariance": track.twist_covariance[i].copy()}

@@ -269,3 +269,114 @@ def test_cli_writes_a_bag_that_reads_back(tmp_path, capsys):
     assert "exist" in capsys.readouterr().err
     assert cli.main(["synth", str(tmp_path / "x"), "--size", "big"]) == 2
     assert "HEIGHTxWIDTH" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- drifting odometry
+
+
+def _yaw(q):
+    return 2 * np.arctan2(q[..., 2], q[..., 3])
+
+
+def test_default_odometry_drifts_by_metres_and_degrees_while_ground_truth_stays_exact():
+    from airloop_core.metrics.ate import ate
+
+    ates, yaw_err = [], []
+    for name in world.DEFAULT_ENVIRONMENTS:
+        gt, track = world.route_odometry(0, name, world.DEFAULT_FRAMES_PER_ENV)
+        _, _, exact = world.route_poses(0, name, world.DEFAULT_FRAMES_PER_ENV)
+        np.testing.assert_array_equal(gt, exact)
+        np.testing.assert_array_equal(track.poses[0], gt[0])  # odometry starts at the environment's pose
+        ates.append(ate(track.poses, gt).rmse)
+        d = np.rad2deg(_yaw(track.poses[-1, 3:]) - _yaw(gt[-1, 3:]))
+        yaw_err.append(abs((d + 180) % 360 - 180))
+    assert np.median(ates) >= 1.0, ates
+    assert min(ates) > 0.1, ates
+    assert max(yaw_err) >= 2.0, yaw_err
+
+
+def test_zero_noise_gives_perfect_odometry_and_no_covariance():
+    from airloop_core.metrics.ate import ate
+
+    gt, track = world.route_odometry(0, "city", 200, noise=0.0)
+    np.testing.assert_array_equal(track.poses, gt)
+    assert ate(track.poses, gt, align=False).rmse == 0.0
+    assert ate(track.poses, gt).rmse < 1e-9  # the alignment's SVD leaves rounding only
+    assert not track.pose_covariance.any()
+
+
+def test_odometry_is_reproducible_per_seed_and_independent_of_other_environments():
+    a = world.route_odometry(4, "forest", 300)[1].poses
+    b = world.route_odometry(4, "forest", 300)[1].poses
+    c = world.route_odometry(5, "forest", 300)[1].poses
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a - c).max() > 0.1
+    # The bag's records carry the same odometry as route_odometry, whose draws depend on
+    # the seed and the environment's name only.
+    recs = list(world.generate(2, ["city"], 5, SMALL))
+    _, track = world.route_odometry(2, "city", 5)
+    np.testing.assert_array_equal(np.array([r.extra["odom_pose"] for r in recs]), track.poses)
+    np.testing.assert_array_equal(recs[-1].extra["odom_pose_covariance"], track.pose_covariance[-1])
+
+
+def test_covariance_grows_and_matches_the_spread_of_the_random_part():
+    from bags_tools.synth.odometry import OdometryDrift, drift_odometry
+
+    xyz, yaw, _ = world.route_poses(0, "meadow_summer", 150)
+    model = OdometryDrift(scale_bias=0.0, yaw_bias_per_m=0.0)  # the covariance models the random part only
+    ends = []
+    for s in range(300):
+        tr = drift_odometry(xyz, yaw, 0.1, model, np.random.default_rng(s))
+        dyaw = _yaw(tr.poses[-1, 3:]) - yaw[-1]
+        ends.append([tr.poses[-1, 0], tr.poses[-1, 1], (dyaw + np.pi) % (2 * np.pi) - np.pi])
+    cov = tr.pose_covariance
+    assert not cov[0].any()
+    # Yaw uncertainty only grows; position variance about fixed axes may shrink when the
+    # route heads back towards its start (the yaw-position correlation), but grows overall.
+    assert np.all(np.diff(cov[:, 5, 5]) >= 0) and cov[-1, 5, 5] > cov[10, 5, 5] > 0
+    pos_var = cov[:, 0, 0] + cov[:, 1, 1]
+    assert pos_var[-1] > 10 * pos_var[10] > 0
+    for c in cov[1:]:
+        np.testing.assert_allclose(c, c.T, atol=1e-15)
+        assert np.linalg.eigvalsh(c)[0] > 0
+    ends = np.array(ends)
+    emp = np.cov(ends.T)
+    pred = cov[-1][np.ix_([0, 1, 5], [0, 1, 5])]
+    # Linearised propagation vs 300 samples: the same spread up to sampling error and the
+    # linearisation (the position spread is not Gaussian once the yaw error reaches degrees).
+    np.testing.assert_allclose(np.diag(emp), np.diag(pred), rtol=0.35)
+    assert np.all(tr.twist_covariance[1:, 0, 0] > 0)
+
+
+def test_bad_odometry_noise_is_refused():
+    from bags_tools.synth.odometry import OdometryDrift
+
+    with pytest.raises(ValueError, match="noise scale"):
+        OdometryDrift().scaled(-1)
+    with pytest.raises(ValueError, match="forward_sigma"):
+        OdometryDrift(forward_sigma=-0.1)
+    with pytest.raises(ValueError, match="finite"):
+        OdometryDrift(scale_bias=float("nan"))
+
+
+def test_cli_writes_drifting_odom_and_exact_ground_truth(tmp_path, capsys):
+    bagio = pytest.importorskip("bags_tools.bagio")
+    from bags_tools import cli
+
+    out = tmp_path / "drift"
+    assert cli.main(["synth", str(out), "--seed", "1", "--envs", "city", "--frames-per-env", "40",
+                     "--size", "32x48", "--quiet"]) == 0
+    back = list(bagio.read_frames(out))
+    ref = list(world.generate(1, ["city"], 40, (32, 48)))
+    for a, b in zip(back, ref):
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)  # ground truth exact
+    odom_back = np.array([a.extra.get("odom_pose", a.pose) for a in back])
+    odom_ref = np.array([b.extra["odom_pose"] for b in ref])
+    np.testing.assert_allclose(odom_back, odom_ref, atol=1e-9)
+    assert np.abs(odom_ref[-1, :3] - ref[-1].pose[:3]).max() > 1e-3
+    exact = tmp_path / "exact"
+    assert cli.main(["synth", str(exact), "--envs", "city", "--frames-per-env", "6", "--size", "32x48",
+                     "--odom-noise", "0", "--quiet"]) == 0
+    assert all("odom_pose" not in r.extra for r in bagio.read_frames(exact))  # odometry == ground truth
+    assert cli.main(["synth", str(tmp_path / "bad"), "--odom-noise", "-1"]) == 2
+    assert "--odom-noise" in capsys.readouterr().err
