@@ -1,6 +1,7 @@
 """Drive the node over real DDS from Python: harness, probe node, waits with deadlines.
 
-Used by the node tests, the bench and the demo. ``RosHarness`` owns an rclpy
+Part of the testing API (:mod:`airloop_ros.testing`): used by the node tests, the
+benches and the demo. ``RosHarness`` owns an rclpy
 context and a MultiThreadedExecutor spinning in a thread; ``Probe`` publishes
 images / odometry / clock / environment names and records what the node
 publishes. Every wait is a condition polled until a deadline.
@@ -241,7 +242,7 @@ def latest_status(probe: Probe, part: str) -> dict | None:
 
 def drive(probe, engine, route, size_hw=(60, 80), t_offset_ns=0, pace=True, image_fn=None):
     """Publish odometry + image for each route frame; with ``pace`` wait until the node took each image."""
-    from airloop_ros.synthetic import place_image
+    from .synthetic import place_image
     image_fn = image_fn or (lambda k, v: place_image(k, v, size_hw))
     for stamp, pose, k, v in route:
         ns = int(round(stamp * 1e9)) + t_offset_ns

@@ -1,0 +1,13 @@
+"""The node's testing API: what the tests, the benches and the demo drive the node with.
+
+Nothing in the node imports it. ``harness``: an rclpy harness with a probe node
+over real DDS and waits with deadlines; ``synthetic``: deterministic place
+images on a looping route (ground truth from the frame index).
+"""
+
+from .harness import (DEADLINE_SCALE, TINY, Probe, RosHarness, drive, latest_status, wait_for, wait_matched,
+                      wait_settled)
+from .synthetic import circle_route, place_image
+
+__all__ = ["DEADLINE_SCALE", "TINY", "Probe", "RosHarness", "circle_route", "drive", "latest_status",
+           "place_image", "wait_for", "wait_matched", "wait_settled"]
