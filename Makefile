@@ -4,13 +4,17 @@
 PY := .venv/bin/python
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup test demo clean
+.PHONY: setup test lint demo clean
 
 setup:
 	@tools/setup_env.sh
 
 test: setup
 	$(PY) -m pytest -q
+
+# Mechanical checks (ruff.toml): unused imports/variables, undefined names, syntax.
+lint: setup
+	.venv/bin/ruff check .
 
 demo: setup
 	$(PY) -m airloop_ros.demo
