@@ -3,8 +3,10 @@
 Reports topics, types, message counts, first/last log times, duration, rates
 (``(count - 1) / (last - first)``) and the environments (the strings on
 /airloop/environment with the log times at which they start). Every message is
-read, so a truncated or corrupt file fails with BagFormatError instead of a
-partial report; counts that disagree with metadata.yaml fail the same way.
+read, and every CRC of the MCAP file checked first, so a truncated or corrupt
+file fails with BagFormatError naming the first bad record instead of a
+partial report (exit status non-zero); counts that disagree with metadata.yaml
+fail the same way. ``integrity`` says what the CRC check covered.
 """
 
 from __future__ import annotations
@@ -13,14 +15,14 @@ import json
 import sys
 
 from bags_tools import typestore as ts
-from bags_tools.bagio import BagFormatError, open_reader
+from bags_tools.bag_reader import BagFormatError, open_reader
 from bags_tools.progress import progress
 from bags_tools.records import TOPIC_ENVIRONMENT
 
 
 def inspect_bag(path, *, env_topic: str = TOPIC_ENVIRONMENT, quiet: bool | None = None) -> dict:
     """Summary dict of a bag (see module doc); stamps in float seconds."""
-    with open_reader(path) as r:
+    with open_reader(path, verify=True) as r:
         stats = {c.topic: {"type": c.msgtype, "count": 0, "first": None, "last": None, "expected": c.msgcount}
                  for c in r.connections}
         envs = []
@@ -60,6 +62,7 @@ def inspect_bag(path, *, env_topic: str = TOPIC_ENVIRONMENT, quiet: bool | None 
             "duration": (end - start) if firsts else 0.0,
             "topics": topics,
             "environments": envs,
+            "integrity": [i.describe() for i in r.integrity],
         }
 
 
@@ -78,6 +81,8 @@ def format_report(info: dict) -> str:
     lines.append(f"environments: {len(info['environments'])}")
     for e in info["environments"]:
         lines.append(f"  {e['start']:.9f} s  {e['name']}")
+    for text in info.get("integrity", []):
+        lines.append(f"integrity:   {text}")
     return "\n".join(lines)
 
 

@@ -20,7 +20,11 @@ t0 at the start of each pass, as ``ros2 bag play --loop`` does.
 QoS: every topic is published reliable, volatile, keep-last ``--qos-depth``
 (default 100). A reliable publisher serves both reliable and best-effort
 (sensor-data) subscriptions, and replay into tests or learners loses nothing;
-``--best-effort`` switches the data topics to best effort. At the end of the
+``--best-effort`` switches the data topics to best effort. Latched topics (the
+bag recorded a transient-local offered QoS for them, and /airloop/environment
+always) are published reliable and transient local, so a transient-local
+subscriber that joins later still receives their last ``--qos-depth`` messages
+(the first environment name of a bag is not lost to discovery). At the end of the
 bag the player waits (up to 5 s) until reliable subscribers acknowledged
 everything (Fast DDS acknowledges on its heartbeat, so this takes up to ~3 s);
 a stop by signal skips that wait.
@@ -28,6 +32,8 @@ a stop by signal skips that wait.
 ``--wait-for-subscribers N`` holds playback until every topic it publishes
 (/clock included) has at least N subscriptions, failing after
 ``--wait-timeout`` seconds. SIGINT / SIGTERM stop playback cleanly (exit 0).
+Before playing, every CRC of the bag's MCAP file is checked: a corrupt bag
+is refused with the first bad record named, before anything is published.
 Errors (missing or corrupt bag, unknown topic, bad option) are one line on
 stderr and a non-zero exit.
 """
@@ -186,7 +192,7 @@ class Player:
     """Publishes one bag; ``play_pass`` returns the number of messages sent."""
 
     def __init__(self, node, reader, sel: Selection, rate: float, clock_hz: float, best_effort: bool,
-                 depth: int, stop: threading.Event):
+                 depth: int, stop: threading.Event, latched=frozenset()):
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
 
@@ -196,8 +202,11 @@ class Player:
                               reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
         clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, durability=DurabilityPolicy.VOLATILE,
                                reliability=ReliabilityPolicy.RELIABLE)
+        latched_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
         classes = {t: message_class(mt, t) for t, (_, mt) in sel.outputs.items()}
-        self.pubs = {t: node.create_publisher(classes[t], out, data_qos) for t, (out, _) in sel.outputs.items()}
+        self.pubs = {t: node.create_publisher(classes[t], out, latched_qos if t in latched else data_qos)
+                     for t, (out, _) in sel.outputs.items()}
         self.clock_period_ns = int(round(1e9 / clock_hz)) if clock_hz > 0 else 0
         self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, clock_qos) if clock_hz > 0 else None
         self._Clock = Clock
@@ -274,11 +283,26 @@ class Player:
             p.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
 
+def latched_topics(connections) -> set:
+    """Bag topics to publish latched: recorded with a transient-local offered QoS, and the environment."""
+    from rosbags.interfaces import QosDurability
+
+    from bags_tools.records import TOPIC_ENVIRONMENT
+
+    out = set()
+    for c in connections:
+        profiles = getattr(c.ext, "offered_qos_profiles", None) or []
+        if c.topic == TOPIC_ENVIRONMENT or any(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles):
+            out.add(c.topic)
+    return out
+
+
 def run(args) -> int:
     """Play ``args.bag`` (see module docstring). Raises on bad input; returns 0 when done."""
-    from bags_tools import bagio
+    from bags_tools.bag_reader import open_reader
 
-    reader = bagio.open_reader(args.bag)  # FileNotFoundError / BagFormatError before ROS starts
+    # FileNotFoundError / BagFormatError (a bad CRC included) before ROS starts.
+    reader = open_reader(args.bag, verify=True)
     try:
         if reader.message_count == 0:
             raise ValueError(f"bag {args.bag} has no messages")
@@ -308,7 +332,8 @@ def _play(args, reader, sel: Selection) -> int:
     try:
         node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
         try:
-            player = Player(node, reader, sel, args.rate, args.clock_hz, args.best_effort, args.qos_depth, stop)
+            player = Player(node, reader, sel, args.rate, args.clock_hz, args.best_effort, args.qos_depth, stop,
+                            latched_topics(reader.connections))
             try:
                 player.wait_for_subscribers(args.wait_for_subscribers, args.wait_timeout)
             except InterruptedError:

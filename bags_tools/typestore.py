@@ -15,16 +15,14 @@ import cv2
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
+from airloop_core.images import decode_compressed, decode_depth, decode_raw
+
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"
-
-# Image encodings written / understood (sensor_msgs/image_encodings.hpp names).
-_ENCODING_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
-
 
 @lru_cache(maxsize=1)
 def jazzy():
@@ -201,47 +199,22 @@ def pose_from_msg(pose) -> np.ndarray:
 
 
 def image_from_msg(msg) -> np.ndarray:
-    """uint8 frame of a sensor_msgs/Image: rgb8/bgr8 -> (H, W, 3) RGB, mono8 -> (H, W)."""
-    enc = msg.encoding
-    if enc not in _ENCODING_CHANNELS:
-        raise ValueError(
-            f"unsupported image encoding {enc!r} (expected one of {sorted(_ENCODING_CHANNELS)})"
-        )
-    ch = _ENCODING_CHANNELS[enc]
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if step < w * ch or data.size < step * h:
-        raise ValueError(
-            f"image message data too short: {data.size} bytes for {h}x{w} {enc} step {step}"
-        )
-    rows = data[: step * h].reshape(h, step)[:, : w * ch]
-    img = rows.reshape(h, w) if ch == 1 else rows.reshape(h, w, 3)
-    if enc == "bgr8":
-        img = img[:, :, ::-1]
-    return np.ascontiguousarray(img)
+    """uint8 frame of a sensor_msgs/Image: colour -> (H, W, 3) RGB, grey -> (H, W) (kept as stored).
+
+    Decoding and its rejections (:class:`~airloop_core.images.ImageDecodeError`,
+    a ValueError with a reason) are :func:`airloop_core.images.decode_raw`'s.
+    """
+    return decode_raw(msg.encoding, msg.width, msg.height, msg.step, msg.is_bigendian, msg.data, keep_mono=True)
 
 
 def compressed_image_from_msg(msg) -> np.ndarray:
-    """uint8 frame of a sensor_msgs/CompressedImage ((H, W, 3) RGB or (H, W) mono)."""
-    buf = np.asarray(msg.data, dtype=np.uint8)
-    mono = msg.format.strip().startswith("mono8")
-    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"cannot decode compressed image (format {msg.format!r})")
-    return img if mono else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    """uint8 frame of a sensor_msgs/CompressedImage ((H, W, 3) RGB, or (H, W) for a mono8 format)."""
+    return decode_compressed(msg.format, msg.data, keep_mono=True)
 
 
 def depth_from_msg(msg) -> np.ndarray:
-    """float32 (H, W) metres of a 32FC1 sensor_msgs/Image."""
-    if msg.encoding != "32FC1":
-        raise ValueError(f"depth image encoding must be 32FC1, got {msg.encoding!r}")
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if step < w * 4 or data.size < step * h:
-        raise ValueError(f"depth message data too short: {data.size} bytes for {h}x{w} step {step}")
-    rows = data[: step * h].reshape(h, step)[:, : w * 4]
-    dt = ">f4" if msg.is_bigendian else "<f4"
-    return np.ascontiguousarray(rows).view(dt).reshape(h, w).astype(np.float32)
+    """float32 (H, W) metres of a 32FC1 (metres) or 16UC1 (millimetres) sensor_msgs/Image."""
+    return decode_depth(msg.encoding, msg.width, msg.height, msg.step, msg.is_bigendian, msg.data).metres
 
 
 def K_from_camera_info(msg) -> np.ndarray:

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from airloop_core.geometry import interpolate_pose, quat_normalize, quat_to_matrix, matrix_to_quat
-from bags_tools.bagio import write_bag
+from bags_tools.frames import write_bag
 from bags_tools.progress import summary_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")

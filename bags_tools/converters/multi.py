@@ -10,7 +10,7 @@ converter's own arguments), or a (kind, kwargs) pair in Python:
     ros1 BAG --image-topic /camera/fisheye1/image_raw
     bag EXISTING_ROS2_BAG [--env NAME] [--start/--step/--limit]
 
-A ``bag`` part is re-read with :func:`bags_tools.bagio.read_frames` (its
+A ``bag`` part is re-read with :func:`bags_tools.frames.read_frames` (its
 environment names are kept unless ``--env`` renames them all).
 
 Mono images (e.g. a T265 fisheye) are expanded to 3-channel RGB so that all
@@ -29,7 +29,9 @@ import shlex
 
 import numpy as np
 
-from bags_tools.bagio import check_output, open_reader, pick_image_topic, read_frames
+from bags_tools.bag_reader import open_reader
+from bags_tools.bag_writer import check_output
+from bags_tools.frames import pick_image_topic, read_frames
 from bags_tools.converters import common
 from bags_tools.typestore import ns_to_stamp, stamp_to_ns
 from bags_tools.converters.common import RaisingParser, RecordStream, SpecError, write_and_report

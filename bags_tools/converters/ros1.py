@@ -6,11 +6,14 @@ and ``/camera/odom/sample`` (nav_msgs/Odometry).
 
 Two ways in:
 
-- :func:`convert_bag` (the CLI) copies messages through: every selected
-  ROS 1 message is decoded and rebuilt field by field as the Jazzy type of the
-  same name (ROS 1 ``Header.seq`` is dropped, field names matched
-  case-insensitively, so CameraInfo ``K`` -> ``k``), keeping topic names, bag
-  log times, header stamps, encodings (mono8 stays mono8) and pixel bytes.
+- :func:`convert_bag` (the CLI) copies messages through with rosbags' own
+  ROS 1 -> CDR conversion (what ``rosbags-convert`` does for a type whose wire
+  format is the same in both: ROS 1 ``Header.seq`` is dropped, field names may
+  differ in case, CameraInfo ``K`` -> ``k``), keeping topic names, bag log
+  times, header stamps, encodings (mono8 stays mono8) and pixel bytes. A type
+  whose ROS 1 fields differ from Jazzy's is refused: rosbags would migrate it
+  by filling the missing fields with defaults, which would invent data.
+  Latched ROS 1 topics are recorded with a latched (transient-local) QoS.
   Selected by default: all sensor_msgs/Image, CompressedImage, CameraInfo and
   nav_msgs/Odometry topics (``topics=`` picks others; types unknown to Jazzy
   are refused). One /airloop/environment String (``env``, default the bag's
@@ -23,16 +26,17 @@ Two ways in:
 from __future__ import annotations
 
 import argparse
-
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.interfaces import Nodetype
+from rosbags.convert.converter import is_same_wireformat
 
 from bags_tools import typestore as ts
-from bags_tools.bagio import BagWriter, check_output
+from bags_tools.bag_reader import open_anyreader
+from bags_tools.bag_writer import LATCHED_QOS, BagWriter, check_output
 from bags_tools.converters.common import (
     RecordStream,
     add_selection_args,
@@ -49,41 +53,22 @@ DEFAULT_TYPES = (ts.IMAGE, ts.COMPRESSED_IMAGE, ts.CAMERA_INFO, ts.ODOMETRY)
 
 def _open(path) -> AnyReader:
     p = require_file(path, "ROS 1 bag")
-    try:
-        reader = AnyReader([p])
-        reader.open()
-    except AnyReaderError as e:
-        raise ValueError(f"cannot read ROS 1 bag {p}: {str(e).strip().splitlines()[0] if str(e).strip() else e!r}") from None
+    reader = open_anyreader(p, "ROS 1 bag")
     if reader.is2:
         reader.close()
         raise ValueError(f"{p} is a ROS 2 bag, not ROS 1 (it can be used as it is)")
     return reader
 
 
-def migrate(msg, msgtype: str):
-    """Rebuild a decoded ROS 1 message as the Jazzy typestore object of ``msgtype``.
-
-    Fields are taken by (case-insensitive) name; fields the Jazzy type lacks
-    (Header.seq) are dropped; a Jazzy field absent in the ROS 1 message is an error.
-    """
+def cdr_converter(reader: AnyReader, msgtype: str):
+    """``raw ROS 1 bytes -> Jazzy CDR bytes`` for ``msgtype`` (rosbags' conversion; see module doc)."""
     store = ts.jazzy()
     if msgtype not in store.fielddefs:
         raise KeyError(f"message type {msgtype} is not a ROS 2 Jazzy type")
-    src = {k.lower(): k for k in getattr(type(msg), "__dataclass_fields__", {})}
-    kwargs = {}
-    for name, (node, desc) in store.fielddefs[msgtype][1]:
-        key = src.get(name.lower())
-        if key is None:
-            raise ValueError(f"ROS 1 {msgtype} has no field {name!r}")
-        value = getattr(msg, key)
-        if node == Nodetype.NAME:
-            value = migrate(value, desc)
-        elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE) and desc[0][0] == Nodetype.NAME:
-            value = [migrate(v, desc[0][1]) for v in value]
-        elif isinstance(value, np.ndarray):
-            value = value.copy()
-        kwargs[name] = value
-    return store.types[msgtype](**kwargs)
+    if not is_same_wireformat(reader.typestore, store, msgtype, msgtype):
+        raise ValueError(f"ROS 1 {msgtype} has other fields than the Jazzy type; it cannot be copied "
+                         "through without inventing values (leave the topic out)")
+    return partial(store.ros1_to_cdr, typename=msgtype)
 
 
 def select_connections(reader: AnyReader, topics=None):
@@ -116,7 +101,11 @@ def convert_bag(src, out, *, topics=None, env: str | None = None, overwrite: boo
         conns = select_connections(reader, topics)
         total = sum(c.msgcount for c in conns)
         name = env or Path(src).stem
-        with BagWriter(out, overwrite=overwrite) as bag:
+        convert = {c.msgtype: cdr_converter(reader, c.msgtype) for c in conns}
+        latched = {c.topic: LATCHED_QOS for c in conns if getattr(c.ext, "latching", 0)}
+        if env_topic:
+            latched[env_topic] = LATCHED_QOS
+        with BagWriter(out, overwrite=overwrite, qos=latched) as bag:
             first = True
             try:
                 for conn, t, raw in progress(reader.messages(connections=conns), total=total,
@@ -124,8 +113,11 @@ def convert_bag(src, out, *, topics=None, env: str | None = None, overwrite: boo
                     if first and env_topic:
                         bag.write(env_topic, ts.STRING, t, ts.string_msg(name))
                         first = False
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    bag.write(conn.topic, conn.msgtype, t, migrate(msg, conn.msgtype))
+                    try:
+                        cdr = convert[conn.msgtype](raw)
+                    except Exception as e:  # noqa: BLE001 - a message that does not parse
+                        raise ValueError(f"corrupt message on {conn.topic} in ROS 1 bag {src}: {e}") from None
+                    bag.write_cdr(conn.topic, conn.msgtype, t, cdr)
             except AnyReaderError as e:
                 raise ValueError(f"corrupt ROS 1 bag {src}: {e}") from None
             if first:
@@ -188,10 +180,8 @@ def iter_records(path, *, image_topic: str | None = None, odom_topic: str | None
                     continue
                 m = reader.deserialize(raw, c.msgtype)
                 ns = ts.time_ns(m.header.stamp)
-                if c.msgtype == ts.IMAGE:
-                    img = ts.image_from_msg(migrate(m, ts.IMAGE))
-                else:
-                    img = ts.compressed_image_from_msg(m)
+                # ROS 1 images have the same field names: the one decoder reads them as they are.
+                img = ts.image_from_msg(m) if c.msgtype == ts.IMAGE else ts.compressed_image_from_msg(m)
                 pose = poses_at([(ns - t0) / 1e9], track_t, track_p)[0] if dedup else None
                 yield FrameRecord(stamp=ts.ns_to_stamp(ns), env=name, image=img, index=k, pose=pose,
                                   frame_id=m.header.frame_id or "camera")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bags_tools import cli
-from bags_tools.bagio import read_frames
+from bags_tools.frames import read_frames
 
 REPO = Path(__file__).resolve().parents[2]
 

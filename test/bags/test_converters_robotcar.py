@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import quat_to_matrix, yaw_from_quat
-from bags_tools.bagio import read_frames, write_bag
+from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import robotcar
 from bags_tools.converters.common import load_image
 

@@ -8,7 +8,7 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 
 from bags_tools import typestore as ts
-from bags_tools.bagio import read_frames, write_bag
+from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import ros1
 from bags_tools.records import TOPIC_ENVIRONMENT
 
@@ -58,7 +58,7 @@ def test_t265_messages_copied_through(t265, tmp_path):
         for a in ("linear", "angular"):
             v1, v2 = getattr(m1.twist.twist, a), getattr(m2.twist.twist, a)
             assert (v1.x, v1.y, v1.z) == (v2.x, v2.y, v2.z)
-    # read back through bagio: env applies to the first frame even though its header
+    # read back through frames.read_frames: env applies to the first frame even though its header
     # stamp precedes the bag's first log time
     frames = list(read_frames(out, image_topic=IMG, odom_topic=ODOM))
     assert [f.env for f in frames] == ["locoffice"] * 3

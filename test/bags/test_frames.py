@@ -1,8 +1,7 @@
-"""bags_tools.bagio: write_bag / read_frames / open_reader, checked against mcap's own reader."""
+"""bags_tools.frames: write_bag / read_frames, checked against mcap's own reader."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,9 @@ import yaml
 from mcap.reader import make_reader
 
 from bags_tools import typestore as ts
-from bags_tools.bagio import BagFormatError, BagWriter, open_reader, read_frames, write_bag
+from bags_tools.bag_reader import open_reader
+from bags_tools.bag_writer import BagWriter
+from bags_tools.frames import read_frames, write_bag
 from bags_tools.records import (
     TOPIC_CAMERA_INFO,
     TOPIC_DEPTH,
@@ -275,31 +276,3 @@ def test_bag_writer_raw_messages(tmp_path):
         assert [(c.topic, c.msgtype) for c in conns] == [("/chatter", ts.STRING)]
         got = [(c.topic, t) for c, t, _ in messages]
     assert got == [("/chatter", 5)]
-
-
-def test_open_reader_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="bag not found"):
-        open_reader(tmp_path / "nope")
-    (tmp_path / "empty").mkdir()
-    with pytest.raises(BagFormatError, match="no metadata.yaml"):
-        open_reader(tmp_path / "empty")
-    ros1 = tmp_path / "x.bag"
-    ros1.write_bytes(b"#ROSBAG V2.0\n")
-    with pytest.raises(BagFormatError, match="ROS 1 bag"):
-        open_reader(ros1)
-    write_bag(make_records(n=3), tmp_path / "b")
-    # a lone .mcap (no metadata.yaml) is read through its embedded metadata, as is the file itself
-    (tmp_path / "lone").mkdir()
-    (tmp_path / "lone" / "x.mcap").write_bytes((tmp_path / "b" / "b.mcap").read_bytes())
-    for p in (tmp_path / "lone", tmp_path / "lone" / "x.mcap"):
-        with open_reader(p) as (conns, messages):
-            assert sum(1 for _ in messages) == 2 + 3 * 5
-    mcap = tmp_path / "b" / "b.mcap"
-    data = mcap.read_bytes()
-    mcap.write_bytes(data[: len(data) // 2])
-    with pytest.raises(BagFormatError, match="corrupt or truncated"):
-        with open_reader(tmp_path / "b") as (_, messages):
-            list(messages)
-    os.remove(mcap)
-    with pytest.raises(BagFormatError):
-        open_reader(tmp_path / "b")

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from bags_tools.bagio import BagFormatError, write_bag
+from bags_tools.bag_reader import BagFormatError
+from bags_tools.frames import write_bag
 from bags_tools.inspect import format_report, inspect_bag
 from bags_tools.records import TOPIC_ENVIRONMENT, TOPIC_GROUND_TRUTH, TOPIC_IMAGE, TOPIC_ODOM, FrameRecord
 
