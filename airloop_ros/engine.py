@@ -52,7 +52,6 @@ import numpy as np
 import torch
 
 from airloop_core.learner import LifelongLearner
-from airloop_core.model.embed import embed_frames
 
 from .admission import Admission
 from .candidates import CandidateOutput
@@ -61,7 +60,7 @@ from .keyframes import KeyframeSelector
 from .params import validate
 from .pose_history import PoseHistory
 from .queues import DropOldestQueue
-from .records import Candidate, Snapshot, sidecar_path
+from .records import Candidate, Snapshot, embed_snapshot, sidecar_path
 from .reembedder import Reembedder
 from .retrieval import RetrievalState
 from .stats import Stats
@@ -70,11 +69,6 @@ from .trainer import Trainer, learner_from_params, make_snapshot
 from .worker import Worker
 
 __all__ = ["Candidate", "Engine", "sidecar_path"]
-
-
-def embed_snapshot(snap: Snapshot, frames: np.ndarray) -> np.ndarray:
-    """Descriptors of ``frames`` with a snapshot's model (the worker's and re-embedder's ``embed``)."""
-    return embed_frames(snap.model, frames)
 
 
 class Engine:

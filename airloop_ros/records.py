@@ -17,10 +17,11 @@ import numpy as np
 import torch
 
 from airloop_core.index import Match
+from airloop_core.model.embed import embed_frames
 
 from .database import KeyframeRecord
 
-__all__ = ["Candidate", "Command", "Frame", "Matches", "Snapshot", "sidecar_path"]
+__all__ = ["Candidate", "Command", "Frame", "Matches", "Snapshot", "embed_snapshot", "sidecar_path"]
 
 
 def sidecar_path(state_path: str) -> str:
@@ -62,6 +63,11 @@ class Snapshot:
 
     version: int
     model: torch.nn.Module
+
+
+def embed_snapshot(snap: Snapshot, frames: np.ndarray) -> np.ndarray:
+    """Descriptors (B, D) of uint8 ``frames`` with a snapshot's model (the worker's and re-embedder's)."""
+    return embed_frames(snap.model, frames)
 
 
 @dataclass

@@ -1,0 +1,28 @@
+"""Candidate output: one Candidate per kept match, fields from the query frame and the match record."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from airloop_core.index import Match
+from airloop_ros.candidates import CandidateOutput
+from airloop_ros.database import KeyframeRecord
+from airloop_ros.records import Frame, Matches
+from airloop_ros.stats import Stats
+
+
+def test_each_match_becomes_a_candidate_in_order():
+    pose_q, pose_m = np.arange(7.0), np.ones(7)
+    frame = Frame(5_000, "cam", np.zeros((4, 4, 3), np.uint8), "office", t_enqueue=0.0)
+    recs = [KeyframeRecord(1, 1_000, 1e-6, "office", pose_m, "cam", 3), KeyframeRecord(2, 2_000, 2e-6, "office",
+                                                                                       None, "cam", 3)]
+    result = Matches(9, frame, frame.rgb, pose_q, 3, ((Match(1, 1e-6, 0.9), recs[0]), (Match(2, 2e-6, 0.8), recs[1])))
+    got, stats = [], Stats()
+    CandidateOutput(stats, got.append)(result)
+    assert [(c.query_id, c.match_id, c.similarity) for c in got] == [(9, 1, 0.9), (9, 2, 0.8)]
+    c = got[0]
+    assert (c.query_stamp_ns, c.match_stamp_ns, c.environment, c.model_version) == (5_000, 1_000, "office", 3)
+    assert c.query_pose is pose_q and c.match_pose is pose_m and got[1].match_pose is None
+    assert c.latency_s > 0 and stats.counts()["candidates"] == 2
+    CandidateOutput(stats)(result)  # without a callback: counted, nothing else
+    assert stats.counts()["candidates"] == 4

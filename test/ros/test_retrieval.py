@@ -1,0 +1,32 @@
+"""The retrieval pair: database and query model installed together; stale when their versions differ."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.records import Snapshot
+from airloop_ros.retrieval import RetrievalState
+
+
+def db_with(n, version):
+    db = KeyframeDatabase(4, keep_thumbnails=False)
+    for i in range(n):
+        db.add(i, (i + 1) * 10**9, "e", None, "cam", np.eye(4)[i % 4], version, None)
+    db.version = version
+    return db
+
+
+def test_install_replaces_the_pair_and_marks_an_older_database_stale():
+    s3 = Snapshot(3, torch.nn.Linear(1, 1))
+    r = RetrievalState(db_with(0, 0), s3, reembed=True)
+    assert r.stale is False  # empty: nothing to recompute
+    old = db_with(2, 1)
+    r.install(old, s3)
+    assert r.db is old and r.query is s3 and r.stale is True
+    r.install(db_with(2, 3), s3)
+    assert r.stale is False
+    assert r.view() == {"database_size": 2, "database_version": 3, "thumbnail_bytes": 0, "query_model_version": 3}
+    no_reembed = RetrievalState(db_with(2, 1), s3, reembed=False)
+    assert no_reembed.stale is False  # nothing would recompute it

@@ -1,0 +1,104 @@
+"""The worker: keyframes described, queried and stored in one hold of the retrieval lock; the seam to its output."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from airloop_ros.candidates import CandidateOutput
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.keyframes import KeyframeSelector
+from airloop_ros.params import validate
+from airloop_ros.pose_history import PoseHistory
+from airloop_ros.queues import DropOldestQueue
+from airloop_ros.records import Frame, Snapshot, embed_snapshot
+from airloop_ros.retrieval import RetrievalState
+from airloop_ros.stats import Stats
+from airloop_ros.synthetic import circle_route, place_image
+from airloop_ros.testing import TINY
+from airloop_ros.trainer import learner_from_params, make_snapshot
+from airloop_ros.worker import Worker
+
+
+class Rig:
+    """A worker with real collaborators, driven frame by frame on the test's thread."""
+
+    def __init__(self, reembed=False, on_matches=None, **over):
+        self.p = validate(TINY | {"reembed.enabled": reembed, "training.enabled": True} | over)
+        self.learner = learner_from_params(self.p)
+        self.snap = make_snapshot(self.learner)
+        self.newest = self.snap
+        db = KeyframeDatabase(self.p["model.dim"], True, 90, keep_thumbnails=reembed)
+        self.retrieval = RetrievalState(db, self.snap, reembed)
+        self.pushes = DropOldestQueue(64)
+        self.history = PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0)
+        self.stats = Stats()
+        self.results, self.envs, self.wakes = [], [], []
+        self.worker = Worker(
+            self.p, DropOldestQueue(8), self.pushes, self.history, KeyframeSelector(0.5, 15.0, 0.0), self.retrieval,
+            self.stats, logging.getLogger("test"), embed_snapshot, lambda: self.newest,
+            on_matches or self.results.append, self.envs.append, lambda: self.wakes.append(1),
+            lambda reason, detail: self.stats.drop(reason), threading.Event())
+
+    def frame(self, stamp, pose, place, visit, env="default"):
+        ns = int(round(stamp * 1e9))
+        self.history.add(stamp, pose)
+        self.history.add(stamp + 0.001, pose)  # odometry past the image: no waiting
+        self.worker.process(Frame(ns, "cam", place_image(place, visit, (60, 80)), env, 0.0))
+
+
+def test_revisits_hand_their_matches_on_and_keyframes_go_to_the_trainer():
+    rig = Rig()
+    for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
+        rig.frame(stamp, pose, k, v)
+    assert len(rig.retrieval.db) == 16 and len(rig.results) == 16
+    first, second = rig.results[:8], rig.results[8:]
+    assert all(not r.matches for r in first)
+    for r in second:  # the same place one lap earlier, and only it (TINY's similarity threshold)
+        assert [rec.id for _, rec in r.matches] == [r.keyframe_id - 8]
+        assert r.model_version == rig.snap.version and r.pose is not None
+        assert r.image.shape == (60, 80, 3)
+    queued = rig.pushes.drain()
+    assert [m.id for _, m in queued] == list(range(16)) and len(rig.wakes) == 16
+    assert rig.stats.counts()["keyframes"] == 16 and "candidates" not in rig.stats.counts()
+
+
+def test_a_stage_between_worker_and_output_decides_what_is_published():
+    published = []
+    stats = Stats()
+    output = CandidateOutput(stats, published.append)
+
+    def verifier(result):  # stands in for geometric verification: keeps matches of even keyframes only
+        kept = tuple((m, rec) for m, rec in result.matches if rec.id % 2 == 0)
+        output(type(result)(result.keyframe_id, result.frame, result.image, result.pose, result.model_version,
+                            kept))
+
+    rig = Rig(on_matches=verifier)
+    for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
+        rig.frame(stamp, pose, k, v)
+    assert [(c.query_id, c.match_id) for c in published] == [(i, i - 8) for i in range(8, 16, 2)]
+    assert stats.counts()["candidates"] == 4
+
+
+def test_query_model_follows_snapshots_only_without_reembedding():
+    for reembed in (False, True):
+        rig = Rig(reembed=reembed)
+        route = circle_route(8, 1.0, t0_s=10.0)
+        rig.frame(*route[0])
+        model, _ = rig.learner.snapshot_model()
+        rig.newest = Snapshot(7, model)  # the trainer took a newer snapshot
+        rig.frame(*route[1])
+        if reembed:  # only the re-embedder moves it, together with the database
+            assert rig.retrieval.query is rig.snap and rig.results[-1].model_version == 0
+        else:
+            assert rig.retrieval.query is rig.newest and rig.results[-1].model_version == 7
+            assert rig.retrieval.db.versions().tolist() == [0, 7]  # a mixed database, by design
+
+
+def test_automatic_environments_start_after_n_keyframes():
+    rig = Rig(**{"environment.auto_every_keyframes": 3, "environment.initial": "run"})
+    for stamp, pose, k, v in circle_route(8, 1.0, t0_s=10.0)[:7]:
+        rig.frame(stamp, pose, k, v, env=rig.envs[-1] if rig.envs else "run")  # as admission would tag them
+    assert rig.envs == ["run_1", "run_2"]
