@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import threading
 
-import numpy as np
 
 from airloop_ros.candidates import CandidateOutput
 from airloop_ros.database import KeyframeDatabase
