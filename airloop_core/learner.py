@@ -58,7 +58,7 @@ import copy
 import math
 import threading
 import time
-from pathlib import Path
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -67,10 +67,10 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .losses import StepBatch, triplet_loss
 from .losses.base import capture_raw
 from .losses.triplet import DEFAULT_MARGIN
-from .memory import SimilarityMemory, TripletSampler
+from .memory import CROSS_ENV_POLICIES, SimilarityMemory, TripletSampler
 from .memory.frame_meta import FrameMeta
 from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
-from .methods import METHODS, build_regularizers
+from .methods import METHODS, VARIANTS, build_regularizers
 from .model import build_model, frames_to_tensor
 from .model.descriptor import check_bn_mode
 
@@ -101,48 +101,90 @@ def _finite(name: str, v, lo: float = 0.0, strict: bool = False) -> float:
     return f
 
 
+@dataclass
+class LearnerConfig:
+    """The learner's arguments besides the model and the labeler: one typed record, checked on creation.
+
+    The home of their defaults and allowed values: the node's parameters
+    (``airloop_ros.params``) and the benchmark's config (``airloop_bench.config``)
+    take theirs from here. ``lambdas`` / ``method_options`` / ``variant`` go to
+    ``methods.build_regularizers`` (e.g. ``lambdas={'rmas': 50}``,
+    ``method_options={'rmas': {'every': 2}}``, ``variant='reference'``).
+    ``cross_env`` is the memory's policy for frames of different environments
+    when the memory is not reset per environment. ``bn_mode``: 'train' | 'frozen'
+    (module docstring); None = ``model_cfg['bn_mode']`` when given, else 'train'.
+    """
+
+    method: str = "airloop"
+    memory_capacity: int = 1000
+    lr: float = 2e-3
+    momentum: float = 0.0
+    triplets_per_step: int = 4
+    min_frames: int = 32
+    seed: int = 0
+    lambdas: dict = field(default_factory=dict)
+    reset_memory_per_env: bool = True
+    store: str = "frames"
+    margin: float = DEFAULT_MARGIN
+    method_options: dict = field(default_factory=dict)
+    variant: str = "paper"
+    cross_env: str = "unknown"
+    bn_mode: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise KeyError(f"unknown lifelong method {self.method!r}; valid methods: {sorted(METHODS)}")
+        if self.store not in STORES:
+            raise ValueError(f"store must be one of {STORES}, got {self.store!r}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.cross_env not in CROSS_ENV_POLICIES:
+            raise ValueError(f"cross_env must be one of {CROSS_ENV_POLICIES}, got {self.cross_env!r}")
+        if self.bn_mode is not None:
+            check_bn_mode(self.bn_mode)
+        self.lr = _finite("lr", self.lr, strict=True)
+        self.momentum = _finite("momentum", self.momentum)
+        if self.momentum >= 1:
+            raise ValueError(f"momentum must be < 1, got {self.momentum!r}")
+        self.margin = _finite("margin", self.margin, lo=-math.inf)
+        self.triplets_per_step = _positive_int("triplets_per_step", self.triplets_per_step)
+        self.min_frames = _positive_int("min_frames", self.min_frames)
+        self.memory_capacity = _positive_int("memory_capacity", self.memory_capacity)
+        self.seed = int(self.seed)
+        self.reset_memory_per_env = bool(self.reset_memory_per_env)
+        self.lambdas = dict(self.lambdas or {})
+        self.method_options = copy.deepcopy(dict(self.method_options or {}))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LearnerConfig":
+        """The fields of ``d`` that are config fields (a checkpoint's ``config`` has more keys)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
 class LifelongLearner:
     """See the module docstring. ``model_cfg``: keywords of ``airloop_core.model.build_model``.
 
-    ``lambdas`` / ``method_options`` / ``variant`` go to ``methods.build_regularizers``
-    (e.g. ``lambdas={'rmas': 50}``, ``method_options={'rmas': {'every': 2}}``,
-    ``variant='reference'``). ``cross_env`` is the memory's policy for frames of
-    different environments when the memory is not reset per environment.
-    ``bn_mode``: 'train' | 'frozen' (module docstring); None = ``model_cfg['bn_mode']``
-    when given, else 'train' (ValueError when both are given and differ).
+    The other arguments are a :class:`LearnerConfig`, given as ``config`` or as its
+    fields by keyword (``method='rmas', lr=1e-3``; not both).
     """
 
-    def __init__(self, model_cfg: dict, method: str = "airloop", memory_capacity: int = 1000,
-                 labeler=None, lr: float = 2e-3, momentum: float = 0.0, triplets_per_step: int = 4,
-                 min_frames: int = 32, seed: int = 0, lambdas: dict | None = None,
-                 reset_memory_per_env: bool = True, store: str = "frames",
-                 margin: float = DEFAULT_MARGIN, method_options: dict | None = None,
-                 variant: str = "paper", cross_env: str = "unknown", bn_mode: str | None = None) -> None:
+    def __init__(self, model_cfg: dict, config: LearnerConfig | None = None, *, labeler=None,
+                 **config_fields) -> None:
         if not isinstance(model_cfg, dict):
             raise TypeError(f"model_cfg must be a dict of build_model keywords, got {type(model_cfg).__name__}")
-        if method not in METHODS:
-            raise KeyError(f"unknown lifelong method {method!r}; valid methods: {sorted(METHODS)}")
-        if store not in STORES:
-            raise ValueError(f"store must be one of {STORES}, got {store!r}")
+        if config is not None and config_fields:
+            raise TypeError(f"give config or its fields, not both (got {sorted(config_fields)})")
+        if config is not None and not isinstance(config, LearnerConfig):
+            raise TypeError(f"config must be a LearnerConfig, got {type(config).__name__}")
+        cfg = LearnerConfig(**config_fields) if config is None else copy.deepcopy(config)
         if labeler is None:
             raise TypeError("LifelongLearner needs a labeler (PoseLabeler, FrameOffsetLabeler, ...)")
-        self.lr = _finite("lr", lr, strict=True)
-        self.momentum = _finite("momentum", momentum)
-        if self.momentum >= 1:
-            raise ValueError(f"momentum must be < 1, got {momentum!r}")
-        self.margin = _finite("margin", margin, lo=-math.inf)
-        self.triplets_per_step = _positive_int("triplets_per_step", triplets_per_step)
-        self.min_frames = _positive_int("min_frames", min_frames)
-        self.memory_capacity = _positive_int("memory_capacity", memory_capacity)
-        self.seed = int(seed)
-        self.method = method
-        self.store = store
-        self.reset_memory_per_env = bool(reset_memory_per_env)
-        self.variant = variant
-        self.cross_env = cross_env
-        self.lambdas = dict(lambdas or {})
-        self.method_options = copy.deepcopy(dict(method_options or {}))
-        self.regularizers = build_regularizers(method, self.lambdas, self.method_options, variant)
+        for f in fields(LearnerConfig):   # lr, method, store, ...: attributes of the learner
+            if f.name != "bn_mode":       # resolved against model_cfg below
+                setattr(self, f.name, getattr(cfg, f.name))
+        self.regularizers = build_regularizers(self.method, self.lambdas, self.method_options, self.variant)
+        bn_mode = cfg.bn_mode
 
         build_cfg = dict(model_cfg)
         cfg_bn = build_cfg.pop("bn_mode", None)
@@ -154,18 +196,18 @@ class LifelongLearner:
             torch.manual_seed(self.seed)
             self.model = build_model(**build_cfg, bn_mode=self.bn_mode)
         self.model_cfg = dict(self.model.config)
-        if store == "features" and self.model.freeze_stages == 0:
+        if self.store == "features" and self.model.freeze_stages == 0:
             raise ValueError("store='features' needs freeze_stages > 0 (nothing to cache otherwise)")
         self.device = self.model.device
         self.optimizer = torch.optim.SGD([p for _, p in self.model.trainable_named_parameters()],
                                          lr=self.lr, momentum=self.momentum)
 
-        if store == "frames":
+        if self.store == "frames":
             item_shape, item_dtype = (*self.model.input_size, 3), np.uint8
         else:
             item_shape, item_dtype = self.model.trunk_output_shape(), np.float16
         self.labeler = labeler
-        self.memory = SimilarityMemory(self.memory_capacity, item_shape, item_dtype, labeler, cross_env)
+        self.memory = SimilarityMemory(self.memory_capacity, item_shape, item_dtype, labeler, self.cross_env)
         self.sampler = TripletSampler(self.seed, self.triplets_per_step)
 
         self.version = 0              # training steps done
@@ -180,15 +222,15 @@ class LifelongLearner:
 
     # ------------------------------------------------------------------ helpers
     @property
+    def learner_config(self) -> LearnerConfig:
+        """This learner's arguments as they are now (a load may have changed lr, lambdas, bn_mode)."""
+        return LearnerConfig(**{f.name: getattr(self, f.name) for f in fields(LearnerConfig)})
+
+    @property
     def config(self) -> dict:
         """Everything needed to rebuild this learner (saved in checkpoints)."""
         return {
-            "model": dict(self.model_cfg), "method": self.method, "memory_capacity": self.memory_capacity,
-            "lr": self.lr, "momentum": self.momentum, "triplets_per_step": self.triplets_per_step,
-            "min_frames": self.min_frames, "seed": self.seed, "lambdas": dict(self.lambdas),
-            "reset_memory_per_env": self.reset_memory_per_env, "store": self.store, "margin": self.margin,
-            "method_options": copy.deepcopy(self.method_options), "variant": self.variant,
-            "cross_env": self.cross_env, "bn_mode": self.bn_mode,
+            "model": dict(self.model_cfg), **asdict(self.learner_config),
             "labeler": self.labeler.config() if callable(getattr(self.labeler, "config", None)) else None,
         }
 
@@ -470,14 +512,8 @@ class LifelongLearner:
         model_cfg = dict(cfg["model"], weights=False)   # weights come from the checkpoint
         if device is not None:
             model_cfg["device"] = device
-        learner = cls(model_cfg, method=cfg["method"], memory_capacity=cfg["memory_capacity"],
-                      labeler=labeler, lr=cfg["lr"], momentum=cfg["momentum"],
-                      triplets_per_step=cfg["triplets_per_step"], min_frames=cfg["min_frames"],
-                      seed=cfg["seed"], lambdas=cfg["lambdas"],
-                      reset_memory_per_env=cfg["reset_memory_per_env"], store=cfg["store"],
-                      margin=cfg["margin"], method_options=cfg["method_options"],
-                      variant=cfg["variant"], cross_env=cfg["cross_env"],
-                      bn_mode=cfg.get("bn_mode", "train"))
+        learner = cls(model_cfg, LearnerConfig.from_dict(dict(cfg, bn_mode=cfg.get("bn_mode", "train"))),
+                      labeler=labeler)
         learner.load_state_dict(state, source=source)
         return learner
 
