@@ -214,3 +214,63 @@ def test_select_resolves_windows_and_remaps():
     with pytest.raises(ValueError, match="no_pkg/msg/Nope"):
         play.message_class("no_pkg/msg/Nope", "/t")
     assert play.message_class("std_msgs/msg/String", "/t") is String
+
+
+def _frames_bag(path: Path, n: int, env: str) -> None:
+    import numpy as np
+
+    from bags_tools.frames import write_bag
+    from bags_tools.records import FrameRecord
+
+    write_bag([FrameRecord(stamp=1.0 + k, env=env, image=np.full((4, 6, 3), k, np.uint8), index=k)
+               for k in range(n)], path, quiet=True)
+
+
+def test_a_subscriber_that_joins_after_the_first_environment_still_receives_it(ros, tmp_path, spawn):
+    from rclpy.qos import DurabilityPolicy
+
+    from bags_tools.records import TOPIC_ENVIRONMENT, TOPIC_IMAGE
+
+    bag = tmp_path / "envs"
+    _frames_bag(bag, 30, "first_env")  # one environment message, at the first frame; 29 s of images after it
+    ctx, domain = ros
+    env_out, img_out = f"{NS}/late/environment", f"{NS}/late/image"
+    node = rclpy.create_node(f"play_late_{uuid.uuid4().hex[:8]}", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    images, envs = [], []
+    reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, img_out, images.append, reliable)
+    proc = spawn(_player_cmd(bag, "--topics", TOPIC_ENVIRONMENT, TOPIC_IMAGE, "--remap", f"{TOPIC_ENVIRONMENT}:={env_out}",
+                             "--remap", f"{TOPIC_IMAGE}:={img_out}", "--clock-hz", "0"),
+                 cwd=REPO, env=dict(os.environ, ROS_DOMAIN_ID=str(domain)))
+    try:
+        end = time.monotonic() + DEADLINE_S
+        # An image stamped after the first frame: the environment (logged at the first frame) is out.
+        while not any(m.header.stamp.sec >= 2 for m in images) and time.monotonic() < end and proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        assert any(m.header.stamp.sec >= 2 for m in images), proc.stderr.read() if proc.poll() is not None else ""
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(String, env_out, envs.append, latched)
+        while not envs and time.monotonic() < end and proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        assert [m.data for m in envs] == ["first_env"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        ex.remove_node(node)
+        node.destroy_node()
+
+
+def test_a_corrupt_bag_is_refused_before_playing(tmp_path):
+    bag = tmp_path / "c"
+    _frames_bag(bag, 4, "e")
+    mcap = bag / "c.mcap"
+    data = bytearray(mcap.read_bytes())
+    at = data.index(bytes([2]) * 72)  # the pixels of frame 2
+    data[at:at + 72] = bytes([0xFD]) * 72
+    mcap.write_bytes(bytes(data))
+    r = _run_cli(bag)
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
+    assert "chunk CRC mismatch" in r.stderr and "c.mcap" in r.stderr
