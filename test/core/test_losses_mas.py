@@ -1,0 +1,49 @@
+"""losses.MAS: importance is the squared gradient of the mean raw descriptor norm."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from airloop_core.losses import (
+    MAS,
+    StepBatch,
+)
+
+
+def _inputs(n: int, d_in: int = 5, seed: int = 1) -> torch.Tensor:
+    return torch.randn(3 * n, d_in, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def _batch(model, x, n):
+    d = model(x)
+    return StepBatch(inputs=x, descriptors=d, n_triplets=n)
+
+
+def test_mas_importance_squared_gradient_of_mean_raw_norm(toy_net):
+    n = 2
+    m, x = toy_net(), _inputs(n)
+    raw = m(x)
+    b = StepBatch(inputs=x, descriptors=raw / raw.norm(dim=1, keepdim=True), n_triplets=n, raw=raw)
+    mas = MAS()
+    mas.before_step(m, b)
+    imp = mas.env_importance(m)
+
+    def mean_norm():
+        d = m(x).numpy()
+        return np.mean([math.sqrt(sum(v * v for v in row)) for row in d])
+
+    for idx in [(0, 0), (2, 3)]:
+        vals = []
+        for s in (1, -1):
+            with torch.no_grad():
+                m.lin.weight[idx] += s * 1e-6
+                vals.append(mean_norm())
+                m.lin.weight[idx] -= s * 1e-6
+        g = (vals[0] - vals[1]) / 2e-6
+        assert imp["lin.weight"][idx].item() == pytest.approx(g * g, rel=1e-5)
+    with pytest.raises(ValueError, match="raw"):
+        MAS().before_step(m, _batch(m, x, n))
