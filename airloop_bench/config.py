@@ -2,6 +2,10 @@
 
 ``lambdas`` are given per regularizer term (``rmas=100``: every method with an
 ``rmas`` term) or per method and term (``airloop.rkd=1``: only that method).
+
+The learner's settings take their defaults and their checks from
+:class:`airloop_core.learner.LearnerConfig` (:meth:`BenchConfig.learner_config`
+builds one per cell); backbone names come from ``airloop_core.model.BACKBONES``.
 """
 
 from __future__ import annotations
@@ -11,7 +15,10 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from fractions import Fraction
 
+from airloop_core.learner import LearnerConfig
 from airloop_core.methods import METHODS, method_terms
+from airloop_core.model import BACKBONES
+from airloop_core.model.descriptor import BN_MODES
 
 from .groundtruth import LabelConfig
 
@@ -25,6 +32,7 @@ DISPLAY = {
 RELATIONAL_METHODS = ("finetune", "kd", "rkd", "mas", "rmas")
 MEMORY_SIZES = (100, 300, 1000, 3000)
 RECALL_FORMS = ("per_query", "global")
+_LEARNER = LearnerConfig()   # the learner's defaults
 
 
 @dataclass
@@ -51,15 +59,15 @@ class BenchConfig:
     imagenet_norm: bool = True
     bn_mode: str = "train"               # 'frozen': BatchNorm in eval mode during steps (learner docs)
     # ---- learner / schedule
-    memory_size: int = 1000
+    memory_size: int = _LEARNER.memory_capacity
     frames_per_step: int = 8
     steps_per_frame: float | None = None
-    triplets_per_step: int = 4
-    min_frames: int = 32
-    lr: float = 2e-3
-    momentum: float = 0.0
-    variant: str = "paper"
-    cross_env: str = "unknown"
+    triplets_per_step: int = _LEARNER.triplets_per_step
+    min_frames: int = _LEARNER.min_frames
+    lr: float = _LEARNER.lr
+    momentum: float = _LEARNER.momentum
+    variant: str = _LEARNER.variant
+    cross_env: str = _LEARNER.cross_env
     lambdas: dict = field(default_factory=dict)          # {term: v} or {"method.term": v}
     method_options: dict = field(default_factory=dict)   # {term: {kw: v}}
     # ---- evaluation
@@ -84,8 +92,10 @@ class BenchConfig:
             raise ValueError(f"headline must be one of {RECALL_FORMS}, got {self.headline!r}")
         if self.empty_rows not in ("zero", "skip"):
             raise ValueError(f"empty_rows must be 'zero' or 'skip', got {self.empty_rows!r}")
-        if self.bn_mode not in ("train", "frozen"):
-            raise ValueError(f"bn_mode must be 'train' or 'frozen', got {self.bn_mode!r}")
+        if self.bn_mode not in BN_MODES:
+            raise ValueError(f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}")
+        if self.backbone not in BACKBONES:
+            raise KeyError(f"unknown backbone {self.backbone!r}; known backbones: {sorted(BACKBONES)}")
         if self.frames_per_step < 1:
             raise ValueError(f"frames_per_step must be >= 1, got {self.frames_per_step}")
         if self.steps_per_frame is not None and not self.steps_per_frame > 0:
@@ -94,6 +104,17 @@ class BenchConfig:
             self._lambda_target(key)
         if not self.seeds:
             raise ValueError("no seeds given")
+        for method in self.methods:   # lr, momentum, store, variant, ...: the learner's own checks
+            for memory_size in {self.memory_size, *self.memory_sizes}:
+                self.learner_config(method, memory_size, self.seeds[0])
+
+    def learner_config(self, method: str, memory_size: int, seed: int) -> LearnerConfig:
+        """The learner's arguments for one cell (BatchNorm mode travels in ``model_cfg()``)."""
+        return LearnerConfig(method=method, memory_capacity=memory_size, lr=self.lr, momentum=self.momentum,
+                             triplets_per_step=self.triplets_per_step, min_frames=self.min_frames, seed=seed,
+                             lambdas=self.method_lambdas(method), store=self.store,
+                             method_options=self.method_opts(method), variant=self.variant,
+                             cross_env=self.cross_env)
 
     @staticmethod
     def _lambda_target(key: str) -> tuple[str | None, str]:
