@@ -8,6 +8,7 @@ scores an online detector's reported best matches instead.
 """
 
 from .candidates import candidate_metrics
+from .ate import ate
 from .exclusion import exclusion_mask
 from .lifelong import lifelong_summary
 from .pr_curve import pr_curve
@@ -15,6 +16,7 @@ from .recall_at_100p import recall_at_100p_global, recall_at_100p_per_query
 from .recall_at_n import recall_at_n
 
 __all__ = [
+    "ate",
     "candidate_metrics",
     "exclusion_mask",
     "lifelong_summary",

@@ -1,0 +1,24 @@
+"""Pose-graph backend maths (ROS-free, on GTSAM): keyframe graph, robust loop edges, iSAM2.
+
+- :mod:`.covariance`: 6x6 covariance checks and the ROS <-> GTSAM tangent order.
+- :mod:`.graph`: :class:`PoseGraph`, one node per keyframe, odometry and loop edges.
+- :mod:`.io`: TUM trajectories and g2o graphs, written atomically.
+"""
+
+from .covariance import InvalidCovariance, check_covariance, gtsam_to_ros, ros_to_gtsam
+from .graph import REASONS, OdometryNoise, PoseGraph, Rejected
+from .io import read_tum, write_g2o, write_tum
+
+__all__ = [
+    "REASONS",
+    "InvalidCovariance",
+    "OdometryNoise",
+    "PoseGraph",
+    "Rejected",
+    "check_covariance",
+    "gtsam_to_ros",
+    "read_tum",
+    "ros_to_gtsam",
+    "write_g2o",
+    "write_tum",
+]

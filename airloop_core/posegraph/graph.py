@@ -1,0 +1,510 @@
+"""The keyframe pose graph: odometry chain + robust loop edges, optimised with iSAM2.
+
+One graph node per keyframe (its odometry pose is the initial guess). Between
+consecutive keyframes of one odometry segment a ``BetweenFactorPose3`` holds
+the odometry's relative motion; a loop candidate adds a ``BetweenFactorPose3``
+``match -> query`` with the measured ``T_match_query`` under a robust kernel,
+so that a wrong loop with a confident covariance is down-weighted instead of
+bending the map. The first keyframe is anchored by a prior at its odometry
+pose (the map frame starts equal to the odometry frame); a keyframe after an
+odometry reset starts a new segment, anchored by a weak prior where the
+latest map <- odom correction puts it, until a loop ties it to the rest.
+
+Frames and orders:
+- poses are ``[x y z qx qy qz qw]`` (world <- body); ``T_world_query =
+  T_world_match * T_match_query``;
+- covariances arrive in ROS order (x y z rot_x rot_y rot_z) and are
+  permuted into GTSAM's (rot, trans) tangent order (:mod:`.covariance`). A
+  relative-pose covariance is that of the perturbation ``xi`` in
+  ``T = T_hat * Exp(xi)``, i.e. expressed in the frame of the edge's target
+  (query) body: GTSAM's ``BetweenFactor`` convention.
+
+Bad input never reaches GTSAM: every refusal raises :class:`Rejected` with a
+``reason`` (a key of :data:`REASONS`) and is counted in :attr:`PoseGraph.counts`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from airloop_core.geometry import InvalidPose, as_pose, quat_to_matrix
+
+from .covariance import InvalidCovariance, check_covariance, gtsam_to_ros, ros_to_gtsam
+from .io import write_g2o, write_tum
+
+__all__ = ["REASONS", "OdometryNoise", "PoseGraph", "Rejected"]
+
+REASONS = {
+    # keyframes
+    "keyframe_bad_pose": "keyframe pose has NaN/inf, a zero quaternion or a wrong shape",
+    "keyframe_bad_stamp": "keyframe stamp is NaN/inf",
+    "keyframe_duplicate": "a keyframe with this id is already in the graph",
+    "keyframe_out_of_order": "keyframe id or stamp not newer than the newest keyframe",
+    "keyframe_bad_covariance": "keyframe odometry covariance invalid; the noise model was used",
+    "odometry_covariance_inconsistent": "odometry covariance shrank between keyframes; the noise model was used",
+    "odometry_jump": "implausible motion between keyframes (odometry reset); a new segment was started",
+    "odometry_reset": "the caller reported an odometry reset; a new segment was started",
+    "odometry_gap": "odometry was interrupted between keyframes; the edge's covariance was inflated",
+    # loops
+    "loop_unknown_keyframe": "loop names a keyframe id that is not (or no longer expected) in the graph",
+    "loop_stamp_mismatch": "loop's keyframe stamp differs from the keyframe's stamp",
+    "loop_self": "loop joins a keyframe to itself",
+    "loop_duplicate": "a loop between these two keyframes is already in the graph",
+    "loop_bad_pose": "loop relative pose has NaN/inf or a zero quaternion",
+    "loop_bad_covariance": "loop covariance is missing, non-finite, asymmetric or not positive definite",
+    "loop_pending_overflow": "too many loops waiting for their keyframes; the oldest was dropped",
+    "loop_pending_expired": "loop waited for a keyframe that never came (a newer one arrived)",
+    # optimiser
+    "optimizer_error": "GTSAM refused an update; its factors were removed and the graph rebuilt",
+}
+
+ROBUST_KERNELS = ("huber", "cauchy", "dcs", "none")
+
+
+class Rejected(ValueError):
+    """Input refused by :class:`PoseGraph`; ``reason`` is a key of :data:`REASONS`."""
+
+    def __init__(self, reason: str, message: str):
+        if reason not in REASONS:
+            raise KeyError(f"unknown pose-graph rejection reason {reason!r}")
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Standard deviations of an odometry edge when the odometry gives no usable covariance.
+
+    sigma_trans = trans_floor_m + trans_per_m * distance;
+    sigma_rot = rot_floor_rad + rot_per_m * distance + rot_per_rad * |turned angle|.
+    """
+
+    trans_floor_m: float = 0.01
+    trans_per_m: float = 0.05
+    rot_floor_rad: float = float(np.deg2rad(0.1))
+    rot_per_m: float = float(np.deg2rad(0.5))
+    rot_per_rad: float = 0.05
+
+    def __post_init__(self):
+        for k, v in self.__dict__.items():
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"OdometryNoise.{k} must be finite and >= 0, got {v!r}")
+        if self.trans_floor_m <= 0 or self.rot_floor_rad <= 0:
+            raise ValueError("OdometryNoise floors must be > 0 (a zero sigma is a singular noise model)")
+
+    def covariance(self, distance_m: float, angle_rad: float) -> np.ndarray:
+        """Diagonal 6x6 covariance in ROS order for a motion of this size."""
+        st = self.trans_floor_m + self.trans_per_m * distance_m
+        sr = self.rot_floor_rad + self.rot_per_m * distance_m + self.rot_per_rad * abs(angle_rad)
+        return np.diag([st * st] * 3 + [sr * sr] * 3)
+
+
+def _to_pose3(p: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Quaternion(p[6], p[3], p[4], p[5]), gtsam.Point3(*p[:3]))
+
+
+def _from_pose3(T: gtsam.Pose3) -> np.ndarray:
+    q = T.rotation().toQuaternion().coeffs()  # (x, y, z, w)
+    out = np.concatenate([np.asarray(T.translation(), dtype=np.float64), q])
+    if out[6] < 0:
+        out[3:] = -out[3:]
+    return out
+
+
+def _rotation_angle(T: gtsam.Pose3) -> float:
+    return float(np.linalg.norm(gtsam.Rot3.Logmap(T.rotation())))
+
+
+def _rotate_covariance(cov_ros: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A ROS-order covariance about world axes, expressed about the axes of a frame with rotation R."""
+    A = np.zeros((6, 6))
+    A[:3, :3] = R.T
+    A[3:, 3:] = R.T
+    return A @ cov_ros @ A.T
+
+
+class PoseGraph:
+    """Incremental keyframe pose graph (see module docstring).
+
+    Parameters
+    ----------
+    robust_kernel: 'dcs' (dynamic covariance scaling, the default), 'cauchy',
+        'huber' or 'none', applied to loop edges only; ``robust_param`` is its
+        parameter (DCS's Phi; Cauchy's/Huber's threshold on the whitened
+        residual). ``bench/bench_posegraph.py`` compares them with false loops.
+    odometry_noise: :class:`OdometryNoise` used when a keyframe has no usable covariance.
+    prior_sigmas: (trans m, rot rad) of the first keyframe's anchor.
+    reset_sigmas: (trans m, rot rad) of a new segment's anchor after an odometry reset:
+        weak, so that the first loop to the rest of the graph decides where it lies.
+    max_speed_mps / max_turn_rate_rps: motion between consecutive keyframes
+        faster than this is an odometry jump (reset).
+    gap_inflation: covariance factor of an odometry edge across a reported gap.
+    stamp_tolerance_s: how far a loop's stamps may differ from its keyframes'.
+    max_pending: bound on loops waiting for a keyframe not seen yet.
+    relinearize_threshold / extra_iterations: iSAM2 settings (extra update
+        calls after a loop closure let the robust weights settle).
+    """
+
+    def __init__(self, robust_kernel: str = "dcs", robust_param: float = 10.0,
+                 odometry_noise: OdometryNoise | None = None, prior_sigmas=(1e-3, 1e-4),
+                 reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 6.0,
+                 gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
+                 relinearize_threshold: float = 0.01, extra_iterations: int = 3):
+        if robust_kernel not in ROBUST_KERNELS:
+            raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}, got {robust_kernel!r}")
+        if not (np.isfinite(robust_param) and robust_param > 0):
+            raise ValueError(f"robust_param must be > 0, got {robust_param!r}")
+        for name, val in (("max_speed_mps", max_speed_mps), ("max_turn_rate_rps", max_turn_rate_rps),
+                          ("gap_inflation", gap_inflation)):
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"{name} must be > 0, got {val!r}")
+        if not stamp_tolerance_s >= 0:
+            raise ValueError(f"stamp_tolerance_s must be >= 0, got {stamp_tolerance_s!r}")
+        if int(max_pending) < 0 or int(extra_iterations) < 0:
+            raise ValueError("max_pending and extra_iterations must be >= 0")
+        self.robust_kernel = robust_kernel
+        self.robust_param = float(robust_param)
+        self.odometry_noise = odometry_noise or OdometryNoise()
+        self.prior_cov = self._sigmas_cov(prior_sigmas, "prior_sigmas")
+        self.reset_cov = self._sigmas_cov(reset_sigmas, "reset_sigmas")
+        self.max_speed_mps = float(max_speed_mps)
+        self.max_turn_rate_rps = float(max_turn_rate_rps)
+        self.gap_inflation = float(gap_inflation)
+        self.stamp_tolerance_s = float(stamp_tolerance_s)
+        self.extra_iterations = int(extra_iterations)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(float(relinearize_threshold))
+        params.relinearizeSkip = 1
+        # QR: odometry edges mix confident axes (planar z/roll/pitch) with loose ones; the
+        # Cholesky factorisation declared such chains indeterminate where QR solves them.
+        params.setFactorization("QR")
+        self._isam_params = params
+        self._isam = gtsam.ISAM2(params)
+        self.counts: Counter = Counter()
+        # Per keyframe (index = GTSAM key): id, stamp, odometry pose, segment.
+        self._ids: list[int] = []
+        self._stamps: list[float] = []
+        self._odom: list[np.ndarray] = []
+        self._odom_cov: list[np.ndarray | None] = []
+        self._segment: list[int] = []
+        self._index: dict[int, int] = {}
+        # Every accepted factor, for export and for rebuilding after an optimiser error.
+        self._factors: list[tuple] = []  # (kind, i, j, pose7, cov_ros)
+        self._loop_pairs: set[tuple[int, int]] = set()
+        self._pending: deque = deque(maxlen=int(max_pending)) if int(max_pending) > 0 else deque(maxlen=0)
+        self._estimate: gtsam.Values | None = None
+        self.n_loops = 0
+
+    @staticmethod
+    def _sigmas_cov(sig, name: str) -> np.ndarray:
+        st, sr = (float(v) for v in sig)
+        if not (st > 0 and sr > 0 and np.isfinite(st) and np.isfinite(sr)):
+            raise ValueError(f"{name} must be two sigmas > 0 (trans m, rot rad), got {sig!r}")
+        return np.diag([st * st] * 3 + [sr * sr] * 3)
+
+    # ------------------------------------------------------------ state
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @property
+    def keyframe_ids(self) -> list[int]:
+        return list(self._ids)
+
+    @property
+    def n_segments(self) -> int:
+        return (self._segment[-1] + 1) if self._segment else 0
+
+    def _reject(self, reason: str, message: str):
+        self.counts[reason] += 1
+        raise Rejected(reason, message)
+
+    # ------------------------------------------------------------ noise models
+
+    def _noise(self, cov_ros: np.ndarray, robust: bool):
+        gauss = gtsam.noiseModel.Gaussian.Covariance(ros_to_gtsam(cov_ros))
+        if not robust or self.robust_kernel == "none":
+            return gauss
+        m = gtsam.noiseModel.mEstimator
+        kernel = {"huber": m.Huber, "cauchy": m.Cauchy, "dcs": m.DCS}[self.robust_kernel].Create(self.robust_param)
+        return gtsam.noiseModel.Robust.Create(kernel, gauss)
+
+    def _factor(self, kind: str, i: int, j: int, pose7: np.ndarray, cov: np.ndarray):
+        if kind == "prior":
+            return gtsam.PriorFactorPose3(i, _to_pose3(pose7), self._noise(cov, robust=False))
+        return gtsam.BetweenFactorPose3(i, j, _to_pose3(pose7), self._noise(cov, robust=(kind == "loop")))
+
+    # ------------------------------------------------------------ keyframes
+
+    def add_keyframe(self, keyframe_id: int, stamp: float, odom_pose, odom_covariance=None, *,
+                     reset: bool = False, gap: bool = False) -> int:
+        """Add a keyframe with its odometry pose (and, optionally, that pose's 6x6 ROS-order
+        covariance about the odometry frame's axes, growing along the run); returns its index.
+
+        The odometry edge from the previous keyframe takes its covariance from the
+        growth of ``odom_covariance`` between the two (rotated into the previous
+        keyframe's body axes) when both are given and consistent, else from
+        :attr:`odometry_noise`. ``reset``: the odometry restarted (no edge to the
+        previous keyframe); ``gap``: odometry messages were missing in between.
+        """
+        kid = int(keyframe_id)
+        t = float(stamp)
+        if not np.isfinite(t):
+            self._reject("keyframe_bad_stamp", f"keyframe {kid} stamp {stamp!r}")
+        try:
+            pose = as_pose(odom_pose, f"keyframe {kid} pose")
+        except InvalidPose as e:
+            self._reject("keyframe_bad_pose", str(e))
+        if kid in self._index:
+            self._reject("keyframe_duplicate", f"keyframe {kid} is already in the graph")
+        if self._ids and (kid < self._ids[-1] or t <= self._stamps[-1]):
+            self._reject("keyframe_out_of_order",
+                         f"keyframe {kid} at {t:.6f} s after keyframe {self._ids[-1]} at {self._stamps[-1]:.6f} s")
+        cov = None
+        if odom_covariance is not None:
+            raw = np.asarray(odom_covariance, dtype=np.float64)
+            if raw.size == 36 and np.all(raw == 0):
+                # All zero: the odometry's start (nothing accumulated yet) or "unknown"; only an
+                # edge whose other end has a real covariance reads it, as the start.
+                cov = np.zeros((6, 6))
+            else:
+                try:
+                    cov = check_covariance(raw, f"keyframe {kid} odometry covariance")
+                except InvalidCovariance:
+                    self.counts["keyframe_bad_covariance"] += 1
+        idx = len(self._ids)
+        new_factors: list[tuple] = []
+        segment = self._segment[-1] if self._segment else 0
+        map_to_odom = self.map_to_odom()
+        self._odom.append(pose)  # the edge covariance below reads it; rolled back on error
+        try:
+            if idx == 0:
+                new_factors.append(("prior", 0, 0, pose, self.prior_cov))
+                guess = pose
+            else:
+                prev = idx - 1
+                rel = _from_pose3(_to_pose3(self._odom[prev]).between(_to_pose3(pose)))
+                dt = t - self._stamps[prev]
+                dist = float(np.linalg.norm(rel[:3]))
+                angle = _rotation_angle(_to_pose3(rel))
+                jump = dist > self.max_speed_mps * dt or angle > self.max_turn_rate_rps * dt
+                if reset or jump:
+                    self.counts["odometry_reset" if reset else "odometry_jump"] += 1
+                    segment += 1
+                    guess = _from_pose3(_to_pose3(map_to_odom) * _to_pose3(pose))
+                    new_factors.append(("prior", idx, idx, guess, self.reset_cov))
+                else:
+                    edge_cov = self._odometry_edge_covariance(prev, cov, dist, angle)
+                    if gap:
+                        self.counts["odometry_gap"] += 1
+                        edge_cov = edge_cov * self.gap_inflation
+                    new_factors.append(("odom", prev, idx, rel, edge_cov))
+                    guess = _from_pose3(_to_pose3(self._pose_estimate(prev)) * _to_pose3(rel))
+        except BaseException:
+            self._odom.pop()
+            raise
+        self._ids.append(kid)
+        self._stamps.append(t)
+        self._odom_cov.append(cov)
+        self._segment.append(segment)
+        self._index[kid] = idx
+        values = gtsam.Values()
+        values.insert(idx, _to_pose3(guess))
+        self._commit(new_factors, values)
+        self._retry_pending()
+        return idx
+
+    def _odometry_edge_covariance(self, prev: int, cov_j, dist: float, angle: float) -> np.ndarray:
+        """Covariance of the odometry increment prev -> new, about the new keyframe's body axes.
+
+        Odometry covariances (ROS convention: ``p' = p + dt``, ``R' = Exp(dr) R``, about
+        the odometry frame's axes) propagate as ``P_j = F P_i F^T + Q_ij`` with
+        ``F = [[I, -[p_j - p_i]x], [0, I]]``; the increment's ``Q_ij`` is what is left.
+        GTSAM's between error is a perturbation about the target's body axes:
+        ``T_j Exp(xi)`` with ``xi = R_j^T (dt, dr)``.
+        """
+        cov_i = self._odom_cov[prev]
+        model = self.odometry_noise.covariance(dist, angle)
+        if cov_i is None or cov_j is None or not np.any(cov_j):
+            return model
+        d = self._odom[prev + 1][:3] - self._odom[prev][:3] if prev + 1 < len(self._odom) else None
+        if d is None:
+            raise AssertionError("the new keyframe's pose must be stored before its edge covariance")
+        F = np.eye(6)
+        F[:3, 3:] = -np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+        growth = cov_j - F @ cov_i @ F.T
+        scale = max(float(np.abs(cov_j).max()), 1e-300)
+        w, v = np.linalg.eigh(0.5 * (growth + growth.T))
+        if w[0] < -1e-3 * scale:  # rounding and axes the odometry does not propagate are tolerated
+            self.counts["odometry_covariance_inconsistent"] += 1
+            return model
+        # A step too small to show in the accumulated covariance still gets the model's floor.
+        floor = min(self.odometry_noise.trans_floor_m, self.odometry_noise.rot_floor_rad) ** 2
+        growth = (v * np.maximum(w, floor)) @ v.T
+        return _rotate_covariance(growth, quat_to_matrix(self._odom[prev + 1][3:]))
+
+    # ------------------------------------------------------------ loops
+
+    def add_loop(self, query_id: int, match_id: int, relative_pose_match_query, covariance, *,
+                 query_stamp: float | None = None, match_stamp: float | None = None) -> str:
+        """Add the loop edge match -> query with ``T_match_query`` and its ROS-order covariance.
+
+        Returns 'added', or 'pending' when the query keyframe has not arrived yet
+        (its id is newer than every keyframe); raises :class:`Rejected` otherwise.
+        """
+        q, m = int(query_id), int(match_id)
+        try:
+            rel = as_pose(relative_pose_match_query, f"loop {m} -> {q} relative pose")
+        except InvalidPose as e:
+            self._reject("loop_bad_pose", str(e))
+        try:
+            cov = check_covariance(covariance, f"loop {m} -> {q} covariance")
+        except InvalidCovariance as e:
+            self._reject("loop_bad_covariance", str(e))
+        if q == m:
+            self._reject("loop_self", f"loop joins keyframe {q} to itself")
+        for name, s in (("query_stamp", query_stamp), ("match_stamp", match_stamp)):
+            if s is not None and not np.isfinite(float(s)):
+                self._reject("loop_stamp_mismatch", f"loop {m} -> {q} {name} is {s!r}")
+        newest = self._ids[-1] if self._ids else -1
+        missing = [k for k in (q, m) if k not in self._index]
+        if missing and all(k > newest for k in missing) and self._pending.maxlen:
+            # Keyframe ids only grow: an id newer than every keyframe may still arrive.
+            if len(self._pending) == self._pending.maxlen:
+                self.counts["loop_pending_overflow"] += 1
+            self._pending.append((q, m, rel, cov, query_stamp, match_stamp))
+            return "pending"
+        return self._add_loop_now(q, m, rel, cov, query_stamp, match_stamp)
+
+    def _add_loop_now(self, q, m, rel, cov, query_stamp, match_stamp) -> str:
+        for kid in (q, m):
+            if kid not in self._index:
+                self._reject("loop_unknown_keyframe", f"loop {m} -> {q}: keyframe {kid} is not in the graph")
+        iq, im = self._index[q], self._index[m]
+        for name, s, i in (("query", query_stamp, iq), ("match", match_stamp, im)):
+            if s is not None and abs(float(s) - self._stamps[i]) > self.stamp_tolerance_s:
+                self._reject("loop_stamp_mismatch",
+                             f"loop {m} -> {q}: {name} stamp {float(s):.6f} s, keyframe {self._ids[i]} "
+                             f"has {self._stamps[i]:.6f} s")
+        pair = (min(iq, im), max(iq, im))
+        if pair in self._loop_pairs:
+            self._reject("loop_duplicate", f"loop {m} -> {q} is already in the graph")
+        self._loop_pairs.add(pair)
+        self._commit([("loop", im, iq, rel, cov)], gtsam.Values(), iterations=self.extra_iterations)
+        self.n_loops += 1
+        return "added"
+
+    def _retry_pending(self) -> None:
+        if not self._pending:
+            return
+        newest = self._ids[-1]
+        keep = deque(maxlen=self._pending.maxlen)
+        while self._pending:
+            item = self._pending.popleft()
+            missing = [k for k in item[:2] if k not in self._index]
+            if not missing:
+                try:
+                    self._add_loop_now(*item)
+                except Rejected:
+                    pass  # counted by _add_loop_now
+            elif all(k > newest for k in missing):
+                keep.append(item)
+            else:
+                self.counts["loop_pending_expired"] += 1
+        self._pending = keep
+
+    @property
+    def n_pending(self) -> int:
+        return len(self._pending)
+
+    # ------------------------------------------------------------ optimisation
+
+    def _commit(self, factors: list[tuple], values: gtsam.Values, iterations: int = 0) -> None:
+        graph = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            graph.add(self._factor(*f))
+        try:
+            self._isam.update(graph, values)
+            for _ in range(iterations):
+                self._isam.update()
+            self._estimate = self._isam.calculateEstimate()
+        except RuntimeError:
+            self.counts["optimizer_error"] += 1
+            self._rebuild(extra_values=values, dropped=factors)
+            return
+        self._factors.extend(factors)
+
+    def _rebuild(self, extra_values: gtsam.Values, dropped: list[tuple]) -> None:
+        """Start iSAM2 afresh from every accepted factor (the failed ones left out).
+
+        A variable whose only factor was dropped keeps its guess through a weak
+        prior at it, so the system stays determined.
+        """
+        values = gtsam.Values()
+        for i in range(len(self._ids)):
+            if self._estimate is not None and self._estimate.exists(i):
+                values.insert(i, self._estimate.atPose3(i))
+            elif extra_values.exists(i):
+                values.insert(i, extra_values.atPose3(i))
+        constrained = {f[1] for f in self._factors} | {f[2] for f in self._factors}
+        for i in range(len(self._ids)):
+            if i not in constrained:
+                self._factors.append(("prior", i, i, _from_pose3(values.atPose3(i)), self.reset_cov))
+        graph = gtsam.NonlinearFactorGraph()
+        for f in self._factors:
+            graph.add(self._factor(*f))
+        self._isam = gtsam.ISAM2(self._isam_params)
+        self._isam.update(graph, values)
+        self._estimate = self._isam.calculateEstimate()
+        for f in dropped:
+            if f[0] == "loop":
+                self._loop_pairs.discard((min(f[1], f[2]), max(f[1], f[2])))
+
+    # ------------------------------------------------------------ results
+
+    def _pose_estimate(self, idx: int) -> np.ndarray:
+        if self._estimate is not None and self._estimate.exists(idx):
+            return _from_pose3(self._estimate.atPose3(idx))
+        return self._odom[idx]
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keyframe ids (n,) uint64, stamps (n,), optimised poses (n, 7)) in keyframe order."""
+        poses = np.array([self._pose_estimate(i) for i in range(len(self._ids))]).reshape(-1, 7)
+        return np.asarray(self._ids, dtype=np.uint64), np.asarray(self._stamps, dtype=np.float64), poses
+
+    def odometry_trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids, stamps, raw odometry poses) of the keyframes."""
+        return (np.asarray(self._ids, dtype=np.uint64), np.asarray(self._stamps, dtype=np.float64),
+                np.array(self._odom).reshape(-1, 7))
+
+    def map_to_odom(self) -> np.ndarray:
+        """T_map_odom of the newest keyframe's segment: ``T_map_kf * T_odom_kf^-1`` (identity when empty)."""
+        if not self._ids:
+            return np.array([0.0, 0, 0, 0, 0, 0, 1])
+        i = len(self._ids) - 1
+        return _from_pose3(_to_pose3(self._pose_estimate(i)) * _to_pose3(self._odom[i]).inverse())
+
+    def marginal_covariance(self, keyframe_id: int) -> np.ndarray:
+        """ROS-order 6x6 marginal covariance of a keyframe's optimised pose."""
+        if int(keyframe_id) not in self._index:
+            raise KeyError(f"keyframe {keyframe_id} is not in the graph")
+        return gtsam_to_ros(self._isam.marginalCovariance(self._index[int(keyframe_id)]))
+
+    def edges(self) -> list[tuple[str, int, int, np.ndarray, np.ndarray]]:
+        """Every accepted factor as (kind 'prior'|'odom'|'loop', from id, to id, pose7, ROS covariance)."""
+        return [(k, self._ids[i], self._ids[j], p.copy(), c.copy()) for k, i, j, p, c in self._factors]
+
+    def write_tum(self, path):
+        """Optimised keyframe trajectory as TUM (atomic)."""
+        _, stamps, poses = self.trajectory()
+        return write_tum(path, stamps, poses)
+
+    def write_g2o(self, path):
+        """The graph (optimised poses, odometry and loop edges; priors are not part of g2o) as g2o (atomic)."""
+        ids, _, poses = self.trajectory()
+        edges = [(a, b, p, c) for k, a, b, p, c in self.edges() if k != "prior"]
+        return write_g2o(path, ids, poses, edges)
