@@ -10,8 +10,8 @@ environment when ``within_environment`` (poses of different environments
 live in different maps, so a cross-environment "loop" has no meaning), else a
 single index for everything.
 
-Not thread-safe: callers serialise every use (the node's parts share one lock
-for the database and the query model).
+Not thread-safe: callers serialise every use (in the node, the lock of
+:class:`airloop_ros.retrieval.RetrievalState`, which also guards the query model).
 """
 
 from __future__ import annotations
