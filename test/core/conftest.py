@@ -6,6 +6,8 @@ import pytest
 import torch
 from torch import nn
 
+from airloop_core.losses import StepBatch
+
 
 class ToyNet(nn.Module):
     """f(x) = W x + b after a frozen linear trunk; descriptors are NOT normalised."""
@@ -29,6 +31,14 @@ class ToyNet(nn.Module):
 
     def forward(self, x):
         return self.head(self.trunk(x))
+
+    @staticmethod
+    def inputs(n_triplets: int, d_in: int = 5, seed: int = 1) -> torch.Tensor:
+        """Random float64 inputs for ``n_triplets`` (anchor, positive, negative) triplets."""
+        return torch.randn(3 * n_triplets, d_in, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+    def batch(self, x, n_triplets: int) -> StepBatch:
+        return StepBatch(inputs=x, descriptors=self(x), n_triplets=n_triplets)
 
 
 @pytest.fixture

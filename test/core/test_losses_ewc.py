@@ -15,10 +15,6 @@ from airloop_core.losses import (
 )
 
 
-def _inputs(n: int, d_in: int = 5, seed: int = 1) -> torch.Tensor:
-    return torch.randn(3 * n, d_in, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-
-
 def _cos(u, v) -> float:
     dot = sum(a * b for a, b in zip(u, v))
     return dot / (math.sqrt(sum(a * a for a in u)) * math.sqrt(sum(b * b for b in v)))
@@ -26,7 +22,7 @@ def _cos(u, v) -> float:
 
 def test_ewc_importance_is_squared_triplet_gradient(toy_net):
     n = 2
-    m, x = toy_net(), _inputs(n, seed=3)
+    m, x = toy_net(), toy_net.inputs(n, seed=3)
     d = m(x)
     t = triplet_loss(d[:n], d[n:2 * n], d[2 * n:], margin=1.5)
     b = StepBatch(inputs=x, descriptors=d, n_triplets=n, triplet=t)

@@ -14,18 +14,9 @@ from airloop_core.losses import (
 )
 
 
-def _inputs(n: int, d_in: int = 5, seed: int = 1) -> torch.Tensor:
-    return torch.randn(3 * n, d_in, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-
-
-def _batch(model, x, n):
-    d = model(x)
-    return StepBatch(inputs=x, descriptors=d, n_triplets=n)
-
-
 def test_mas_importance_squared_gradient_of_mean_raw_norm(toy_net):
     n = 2
-    m, x = toy_net(), _inputs(n)
+    m, x = toy_net(), toy_net.inputs(n)
     raw = m(x)
     b = StepBatch(inputs=x, descriptors=raw / raw.norm(dim=1, keepdim=True), n_triplets=n, raw=raw)
     mas = MAS()
@@ -46,4 +37,4 @@ def test_mas_importance_squared_gradient_of_mean_raw_norm(toy_net):
         g = (vals[0] - vals[1]) / 2e-6
         assert imp["lin.weight"][idx].item() == pytest.approx(g * g, rel=1e-5)
     with pytest.raises(ValueError, match="raw"):
-        MAS().before_step(m, _batch(m, x, n))
+        MAS().before_step(m, m.batch(x, n))

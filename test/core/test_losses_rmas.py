@@ -13,17 +13,7 @@ import torch
 
 from airloop_core.losses import (
     RMAS,
-    StepBatch,
 )
-
-
-def _inputs(n: int, d_in: int = 5, seed: int = 1) -> torch.Tensor:
-    return torch.randn(3 * n, d_in, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-
-
-def _batch(model, x, n):
-    d = model(x)
-    return StepBatch(inputs=x, descriptors=d, n_triplets=n)
 
 
 def _cos(u, v) -> float:
@@ -54,10 +44,10 @@ def _fd_gram_grad(model, x, n, param, idx, reducer, h=1e-6):
 
 def test_rmas_importance_is_squared_gradient_of_triplet_gram_norm(toy_net):
     n = 3
-    m, x = toy_net(), _inputs(n)
+    m, x = toy_net(), toy_net.inputs(n)
     exact = RMAS(estimator="per_triplet")
     approx = RMAS(estimator="mean")
-    b = _batch(m, x, n)
+    b = m.batch(x, n)
     exact.before_step(m, b)
     approx.before_step(m, b)
     ie = exact.env_importance(m)
@@ -76,9 +66,9 @@ def test_rmas_importance_is_squared_gradient_of_triplet_gram_norm(toy_net):
 
 def test_rmas_reference_form_batch_matrix_abs_gradient(toy_net):
     n = 2
-    m, x = toy_net(), _inputs(n)
+    m, x = toy_net(), toy_net.inputs(n)
     r = RMAS(gram="batch", power=1)
-    r.before_step(m, _batch(m, x, n))
+    r.before_step(m, m.batch(x, n))
     imp = r.env_importance(m)
 
     def batch_norm(desc):
@@ -98,18 +88,18 @@ def test_rmas_reference_form_batch_matrix_abs_gradient(toy_net):
 def test_rmas_running_mean_every_and_penalty_after_consolidate(toy_net):
     n = 2
     m = toy_net()
-    xs = [_inputs(n, seed=s) for s in (10, 11, 12)]
+    xs = [toy_net.inputs(n, seed=s) for s in (10, 11, 12)]
     single = []
     for x in xs:
         r1 = RMAS()
-        r1.before_step(m, _batch(m, x, n))
+        r1.before_step(m, m.batch(x, n))
         single.append(r1.env_importance(m)["lin.weight"])
     r = RMAS(every=1)
     r2 = RMAS(every=2)                 # uses steps 1 and 3 only
     r4 = RMAS()                        # default every=4: step 1 only
     assert r4.every == 4
     for x in xs:
-        b = _batch(m, x, n)
+        b = m.batch(x, n)
         r.before_step(m, b)
         r2.before_step(m, b)
         r4.before_step(m, b)
@@ -118,7 +108,7 @@ def test_rmas_running_mean_every_and_penalty_after_consolidate(toy_net):
     assert torch.allclose(r4.env_importance(m)["lin.weight"], single[0])
     # the schedule restarts with each environment: its first step accumulates
     r4.consolidate(m)
-    r4.before_step(m, _batch(m, xs[1], n))
+    r4.before_step(m, m.batch(xs[1], n))
     assert torch.allclose(r4.env_importance(m)["lin.weight"], single[1])
     assert r.penalty(m, None).item() == 0.0        # first environment: nothing to protect
     r.consolidate(m)
