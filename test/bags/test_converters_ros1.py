@@ -102,3 +102,20 @@ def test_not_a_ros1_bag(tmp_path):
     assert not (tmp_path / "out").exists()
     with pytest.raises(FileNotFoundError, match="missing ROS 1 bag"):
         ros1.convert_bag(tmp_path / "none.bag", tmp_path / "out")
+
+
+def test_a_type_whose_ros1_fields_differ_from_jazzy_is_refused_not_migrated():
+    from types import SimpleNamespace
+
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    same = get_typestore(Stores.ROS1_NOETIC)
+    raw = same.serialize_ros1(same.types["std_msgs/msg/String"](data="hello"), "std_msgs/msg/String")
+    cdr = ros1.cdr_converter(SimpleNamespace(typestore=same), "std_msgs/msg/String")(raw)
+    assert ts.jazzy().deserialize_cdr(cdr, "std_msgs/msg/String").data == "hello"
+    other = get_typestore(Stores.EMPTY)
+    other.register(get_types_from_msg("int32 data", "std_msgs/msg/String"))
+    with pytest.raises(ValueError, match="other fields than the Jazzy type"):
+        ros1.cdr_converter(SimpleNamespace(typestore=other), "std_msgs/msg/String")
+    with pytest.raises(KeyError, match="not a ROS 2 Jazzy type"):
+        ros1.cdr_converter(SimpleNamespace(typestore=other), "my_pkg/msg/Thing")

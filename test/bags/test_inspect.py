@@ -39,8 +39,9 @@ def test_inspect_reports_topics_rates_and_environments(bag):
     assert topics[TOPIC_ENVIRONMENT]["rate_hz"] is None
     assert info["environments"] == [{"name": "env0", "start": 2.0}, {"name": "env1", "start": 2.75},
                                     {"name": "env2", "start": 3.5}]
+    assert info["integrity"] == ["b.mcap: CRCs verified (1 chunks, data section, summary)"]
     text = format_report(info)
-    assert "env1" in text and "4.000 Hz" in text and "/camera/image_raw" in text
+    assert "env1" in text and "4.000 Hz" in text and "/camera/image_raw" in text and "CRCs verified" in text
     json.dumps(info)  # serialisable
 
 
