@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .rejection import ReasonError
+
 __all__ = [
     "InvalidPose",
     "as_pose",
@@ -46,21 +48,17 @@ def _as_quat(q, name: str = "q") -> np.ndarray:
     return q
 
 
-class InvalidPose(ValueError):
-    """A pose refused by :func:`as_pose`; ``reason`` says why (a key of :data:`POSE_REASONS`)."""
-
-    def __init__(self, reason: str, message: str):
-        if reason not in POSE_REASONS:
-            raise KeyError(f"unknown pose rejection reason {reason!r}")
-        super().__init__(message)
-        self.reason = reason
-
-
 POSE_REASONS = {
     "pose_shape": "not a 7-vector [x, y, z, qx, qy, qz, qw]",
     "pose_non_finite": "position or quaternion contains NaN/inf",
     "pose_bad_quaternion": "quaternion norm is zero, or differs from 1 by more than the tolerance",
 }
+
+
+class InvalidPose(ReasonError):
+    """A pose refused by :func:`as_pose`; ``reason`` is a key of :data:`POSE_REASONS`."""
+
+    REASONS = POSE_REASONS
 
 
 def as_pose(pose, name: str = "pose", *, quat_tolerance: float | None = None) -> np.ndarray:

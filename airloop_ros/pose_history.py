@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from airloop_core.geometry import InvalidPose, as_pose, interpolate_pose
+from airloop_core.rejection import ReasonError
 
 __all__ = ["REASONS", "PoseRejected", "PoseLookup", "PoseHistory"]
 
@@ -31,14 +32,10 @@ REASONS = {
 }
 
 
-class PoseRejected(ValueError):
+class PoseRejected(ReasonError):
     """An odometry sample refused by :meth:`PoseHistory.add`; ``reason`` is a key of REASONS."""
 
-    def __init__(self, reason: str, detail: str):
-        if reason not in REASONS:
-            raise KeyError(f"unknown pose rejection reason {reason!r}")
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
+    REASONS = REASONS
 
 
 @dataclass(frozen=True)
@@ -121,7 +118,7 @@ class PoseHistory:
         except InvalidPose as exc:
             if exc.reason == "pose_shape":
                 raise
-            raise PoseRejected(exc.reason, str(exc)) from None
+            raise PoseRejected(exc.reason, exc.detail) from None
 
     def add(self, stamp: float, pose) -> bool:
         """Append a sample; returns True when it reset the history (large backward jump)."""
