@@ -133,8 +133,11 @@ def remove_stale_partials(out_dir) -> list[Path]:
             os.close(fd)
             continue  # a live writer
         try:
-            shutil.rmtree(d)  # while holding the lock: no writer can take it meanwhile
-            removed.append(d)
+            # Only the folder whose lock we hold (not one put under that name meanwhile);
+            # removed while holding the lock, so no writer can take it in between.
+            if os.path.samestat(os.fstat(fd), os.lstat(d / LOCK_NAME)):
+                shutil.rmtree(d)
+                removed.append(d)
         except OSError:
             pass
         finally:
