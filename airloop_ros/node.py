@@ -5,10 +5,10 @@ Topics (relative names resolve in the node's namespace; ``~`` = node name):
 ========================================  =====================================  ==============================
 topic                                     type                                   QoS / when
 ========================================  =====================================  ==============================
-``image.topic`` (/camera/image_raw)       sensor_msgs/Image or CompressedImage   sub, sensor data (best effort, 5)
-``odom.topic`` (/odom)                    nav_msgs/Odometry or PoseStamped       sub, reliable keep-last 100
-``environment.topic``                     std_msgs/String                        sub, reliable keep-last 10
-(/airloop/environment)
+``image.topic`` (camera/image_raw)        sensor_msgs/Image or CompressedImage   sub, sensor data (best effort, 5)
+``odom.topic`` (odom)                     nav_msgs/Odometry or PoseStamped       sub, reliable keep-last 100
+``environment.topic``                     std_msgs/String                        sub, reliable transient-local
+(airloop/environment)                                                            keep-last 1 (latched)
 ``~/loop_candidates``                     airloop_msgs/LoopCandidate             pub, reliable keep-last 100
 ``output.lio_sam.topic``                  std_msgs/Float64MultiArray             pub when output.lio_sam.enabled
 (lio_loop/loop_closure_detection)         [t_query, t_match]
@@ -21,12 +21,23 @@ Services: ``~/begin_environment`` (airloop_msgs/srv/BeginEnvironment),
 own callback group, so while one waits for the trainer the image and odometry
 callbacks keep running (use a MultiThreadedExecutor, as ``main`` does).
 
+The input topics are relative: in the root namespace they are the bags' absolute
+``/camera/image_raw``, ``/odom``, ``/airloop/environment``; under ``-r __ns:=/robot1``
+they become ``/robot1/camera/image_raw`` and so on. The environment topic is latched
+(transient local) on both ends, so a name published before the node started (a bag
+played first, a mission manager up earlier) still arrives; a volatile publisher does
+not match it.
+
+Diagnostics: the inputs status is STALE while an input has been silent for
+``diagnostics.stale_after_s`` wall-clock seconds.
+
 Callbacks only decode and enqueue (:class:`airloop_ros.engine.Engine`); the
 work happens in the engine's threads.
 """
 
 from __future__ import annotations
 
+import time
 import traceback
 
 import numpy as np
@@ -38,7 +49,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -50,11 +61,17 @@ from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_r
 from .engine import Candidate, Engine
 from .params import PARAMS
 
-__all__ = ["AirLoopNode", "CANDIDATE_QOS", "stamp_to_ns", "ns_to_stamp"]
+__all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "stamp_to_ns", "ns_to_stamp"]
 
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 _ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-_ENV_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# Latched: the environment is a state, not an event; a late subscriber needs the current one.
+# Publishers keep the last name only (a late joiner must not replay old switches); the node's
+# reader queues a few so that quick switches are not lost while an image is being decoded.
+ENVIRONMENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+_ENV_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def stamp_to_ns(t) -> int:
@@ -98,6 +115,10 @@ class AirLoopNode(Node):
             raise
         p = self.engine.p
         self._max_pixels = p["image.max_pixels"]
+        # Wall-clock (monotonic) arrival of the last message per input, for STALE in diagnostics;
+        # counted from start so an input that never arrives is stale too. One writer per key.
+        now = time.monotonic()
+        self._last_arrival = {"image": now, "odometry": now}
 
         self.pub_candidates = self.create_publisher(LoopCandidate, "~/loop_candidates", CANDIDATE_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, p["output.lio_sam.topic"], CANDIDATE_QOS)
@@ -122,7 +143,7 @@ class AirLoopNode(Node):
                                      callback_group=odom)
         if p["environment.topic"]:
             # with the images: a switch and the frames around it keep their order
-            self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_QOS,
+            self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
                                      callback_group=images)
 
         services = MutuallyExclusiveCallbackGroup()
@@ -156,6 +177,7 @@ class AirLoopNode(Node):
         self._submit(msg, compressed_msg_to_rgb)
 
     def _submit(self, msg, decode) -> None:
+        self._last_arrival["image"] = time.monotonic()  # a bad message still shows the input is alive
         try:
             rgb = decode(msg, self._max_pixels)
         except ImageDecodeError as exc:
@@ -170,6 +192,7 @@ class AirLoopNode(Node):
         self._submit_pose(msg.header, msg.pose)
 
     def _submit_pose(self, header, pose) -> None:
+        self._last_arrival["odometry"] = time.monotonic()
         self._odom_frame = header.frame_id
         p, q = pose.position, pose.orientation
         self.engine.submit_pose(stamp_to_ns(header.stamp), np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w]))
@@ -273,8 +296,14 @@ class AirLoopNode(Node):
             return [KeyValue(key=k, value=str(x)) for k, x in pairs]
 
         drops = s["drops"]
+        now = time.monotonic()
+        silent = {k: now - t for k, t in self._last_arrival.items()}
+        stale_after = self.engine.p["diagnostics.stale_after_s"]
+        stale = [f"no {k} for {x:.1f} s" for k, x in silent.items() if stale_after > 0 and x >= stale_after]
         inputs = DiagnosticStatus(name=f"{name}: inputs", hardware_id=name)
         inputs.values = kv([
+            ("image_silent_s", f"{silent['image']:.1f}"),
+            ("odom_silent_s", f"{silent['odometry']:.1f}"),
             ("image_rate_hz", f"{r.get('images', 0.0):.2f}"),
             ("odom_rate_hz", f"{r.get('odom', 0.0):.2f}"),
             ("images", c.get("images", 0)),
@@ -284,8 +313,13 @@ class AirLoopNode(Node):
             ("image_queue", s["image_queue"]),
             ("dropped_total", sum(drops.values())),
         ] + [(f"dropped.{k}", n) for k, n in sorted(drops.items())])
-        inputs.level, inputs.message = (DiagnosticStatus.WARN, f"{sum(drops.values())} inputs dropped") \
-            if drops else (DiagnosticStatus.OK, "ok")
+        dropped = f"{sum(drops.values())} inputs dropped" if drops else ""
+        if stale:   # a silent input outranks drops: nothing new is being detected
+            inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + ([dropped] if drops else []))
+        elif drops:
+            inputs.level, inputs.message = DiagnosticStatus.WARN, dropped
+        else:
+            inputs.level, inputs.message = DiagnosticStatus.OK, "ok"
 
         train = DiagnosticStatus(name=f"{name}: training", hardware_id=name)
         train.values = kv([

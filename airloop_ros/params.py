@@ -4,6 +4,12 @@ ROS-free so the engine, the demo, the bench and the tests share one table; the
 node turns each entry into a declared parameter with a ParameterDescriptor
 (description, FloatingPointRange / IntegerRange, choices in the text).
 Names with dots are nested in YAML (``image: {topic: ...}``).
+
+One home for each default and each list of names: the learner's parameters
+(``training.*``, ``model.bn_mode``) take their defaults from
+:class:`airloop_core.learner.LearnerConfig` and map onto its fields
+(:func:`learner_config`); backbone, method, store, variant and BatchNorm mode
+names come from the registries in ``airloop_core``.
 """
 
 from __future__ import annotations
@@ -11,7 +17,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ParamSpec", "PARAMS", "defaults", "validate"]
+from airloop_core.learner import STORES, LearnerConfig
+from airloop_core.methods import METHODS, VARIANTS
+from airloop_core.model import BACKBONES
+from airloop_core.model.descriptor import BN_MODES
+
+__all__ = ["ParamSpec", "PARAMS", "defaults", "validate", "learner_config", "yaml_text"]
 
 
 @dataclass(frozen=True)
@@ -22,19 +33,27 @@ class ParamSpec:
     min: float | None = None
     max: float | None = None
     choices: tuple[str, ...] | None = None
+    learner_field: str | None = None   # the LearnerConfig field this parameter sets
 
 
-_BACKBONES = ("efficientnet_lite0", "vgg19", "tiny")
-_METHODS = ("finetune", "joint", "ewc", "si", "mas", "rmas", "kd", "rkd", "airloop", "ifgir")
+_LEARNER = LearnerConfig()
+
+
+def _learner(name: str, field: str, description: str, min=None, max=None, choices=None, default=None) -> ParamSpec:
+    """A parameter that is a LearnerConfig field; its default is the learner's unless given."""
+    return ParamSpec(name, getattr(_LEARNER, field) if default is None else default, description, min, max,
+                     choices, learner_field=field)
 
 PARAMS: tuple[ParamSpec, ...] = (
     # ---- inputs
-    ParamSpec("image.topic", "/camera/image_raw", "Camera topic (sensor-data QoS: best effort, keep last 5)."),
+    ParamSpec("image.topic", "camera/image_raw", "Camera topic; relative names resolve in the node's namespace "
+              "(sensor-data QoS: best effort, keep last 5)."),
     ParamSpec("image.compressed", False, "Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image."),
     ParamSpec("image.max_pixels", 16777216, "Images with more pixels are dropped (reason too_large).", 1, 2**31 - 1),
     ParamSpec("image.queue_size", 8, "Decoded frames waiting for the worker; when full the oldest is dropped "
               "(reason image_queue_full).", 1, 10000),
-    ParamSpec("odom.topic", "/odom", "Odometry topic used for keyframes and pose labels."),
+    ParamSpec("odom.topic", "odom", "Odometry topic used for keyframes and pose labels (relative: in the node's "
+              "namespace)."),
     ParamSpec("odom.type", "odometry", "Message type on odom.topic.", choices=("odometry", "pose_stamped")),
     ParamSpec("odom.history_size", 2000, "Odometry samples kept for interpolation.", 2, 1000000),
     ParamSpec("odom.tolerance_s", 0.1, "An image stamp this far outside the odometry history takes the nearest "
@@ -57,33 +76,37 @@ PARAMS: tuple[ParamSpec, ...] = (
               0.0, 1e6),
     ParamSpec("keyframes.min_interval_s", 0.0, "Never two keyframes closer in time than this.", 0.0, 1e6),
     # ---- model
-    ParamSpec("model.backbone", "efficientnet_lite0", "Descriptor backbone.", choices=_BACKBONES),
+    ParamSpec("model.backbone", "efficientnet_lite0", "Descriptor backbone.", choices=tuple(BACKBONES)),
     ParamSpec("model.dim", 1024, "Descriptor dimension.", 1, 65536),
     ParamSpec("model.input_height", 120, "Network input height (images are resized to it).", 8, 4096),
     ParamSpec("model.input_width", 160, "Network input width.", 8, 4096),
     ParamSpec("model.imagenet_norm", True, "Normalise inputs as the pretrained backbone expects."),
     ParamSpec("model.freeze_stages", 0, "Backbone stages kept frozen during training.", 0, 64),
-    ParamSpec("model.bn_mode", "frozen", "BatchNorm during online training: 'frozen' keeps the pretrained "
-              "running statistics (affine parameters still learn); 'train' updates them from each 12-image "
-              "batch, which drifts them and lowers recall (docs/results/synth_bnfrozen_sweep).",
-              choices=("frozen", "train")),
+    _learner("model.bn_mode", "bn_mode", "BatchNorm during online training: 'frozen' keeps the pretrained "
+             "running statistics (affine parameters still learn); 'train' updates them from each 12-image "
+             "batch, which drifts them and lowers recall (docs/results/synth_bnfrozen_sweep).",
+             choices=BN_MODES, default="frozen"),
     ParamSpec("model.weights", "", "Backbone weights file; empty = the backbone's default weights."),
     ParamSpec("model.device", "cpu", "Torch device for training and inference (cpu, cuda, cuda:0, ...)."),
     ParamSpec("torch_threads", 0, "torch.set_num_threads for this process; 0 leaves torch's default.", 0, 256),
     # ---- lifelong training
     ParamSpec("training.enabled", True, "Train the model online in a background thread."),
-    ParamSpec("training.method", "airloop", "Lifelong method (airloop_core.methods).", choices=_METHODS),
-    ParamSpec("training.lr", 2e-3, "SGD learning rate.", 0.0, 10.0),
-    ParamSpec("training.momentum", 0.0, "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0),
-    ParamSpec("training.triplets_per_step", 4, "Anchors per step (each with one positive, one negative).", 1, 1024),
-    ParamSpec("training.min_frames", 32, "No training until the memory holds this many keyframes.", 1, 1000000),
-    ParamSpec("training.memory_capacity", 1000, "Replay memory size (FIFO, per environment).", 2, 1000000),
-    ParamSpec("training.reset_memory_per_env", True, "Clear the memory at each new environment (as the paper)."),
-    ParamSpec("training.store", "frames", "What the memory keeps: frames, or the frozen trunk's features "
-              "(needs model.freeze_stages > 0; much faster steps on a CPU).", choices=("frames", "features")),
-    ParamSpec("training.variant", "paper", "Method terms as in the paper or as in the authors' code.",
-              choices=("paper", "reference")),
-    ParamSpec("training.seed", 0, "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
+    _learner("training.method", "method", "Lifelong method (airloop_core.methods).", choices=tuple(METHODS)),
+    _learner("training.lr", "lr", "SGD learning rate.", 0.0, 10.0),
+    _learner("training.momentum", "momentum", "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0),
+    _learner("training.triplets_per_step", "triplets_per_step", "Anchors per step (each with one positive, one "
+             "negative).", 1, 1024),
+    _learner("training.min_frames", "min_frames", "No training until the memory holds this many keyframes.",
+             1, 1000000),
+    _learner("training.memory_capacity", "memory_capacity", "Replay memory size (FIFO, per environment).",
+             2, 1000000),
+    _learner("training.reset_memory_per_env", "reset_memory_per_env", "Clear the memory at each new "
+             "environment (as the paper)."),
+    _learner("training.store", "store", "What the memory keeps: frames, or the frozen trunk's features "
+             "(needs model.freeze_stages > 0; much faster steps on a CPU).", choices=STORES),
+    _learner("training.variant", "variant", "Method terms as in the paper or as in the authors' code.",
+             choices=VARIANTS),
+    _learner("training.seed", "seed", "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
     ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
               1, 1000000),
     ParamSpec("training.max_steps_per_s", 0.0, "Throttle training to leave CPU for inference (0 = no limit).",
@@ -111,8 +134,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("reembed.batch_size", 16, "Thumbnails embedded per forward pass while re-embedding.", 1, 4096),
     # ---- environments
     ParamSpec("environment.initial", "default", "Name of the first environment."),
-    ParamSpec("environment.topic", "/airloop/environment", "std_msgs/String topic switching environments "
-              "(as written into bags); empty disables the subscription."),
+    ParamSpec("environment.topic", "airloop/environment", "std_msgs/String topic switching environments "
+              "(as written into bags), subscribed transient-local (latched: the last name published before "
+              "the node started arrives too; publishers must be transient-local); empty disables it."),
     ParamSpec("environment.auto_every_keyframes", 0, "Start a new environment every N keyframes (0 off).",
               0, 100000000),
     # ---- outputs
@@ -128,9 +152,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
     # ---- diagnostics
-    ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time "
-              "with use_sim_time).",
-              0.05, 3600.0),
+    ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the "
+              "node clock, sim time with use_sim_time).", 0.05, 3600.0),
+    ParamSpec("diagnostics.stale_after_s", 5.0, "The inputs status is STALE when no image or no odometry has "
+              "arrived for this many wall-clock seconds (since start or the last message; 0 off).", 0.0, 1e9),
 )
 
 _BY_NAME = {p.name: p for p in PARAMS}
@@ -168,6 +193,11 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def learner_config(p: dict[str, Any]) -> LearnerConfig:
+    """The learner's arguments from validated parameters (every spec with a ``learner_field``)."""
+    return LearnerConfig(**{s.learner_field: p[s.name] for s in PARAMS if s.learner_field})
+
+
 _HEADER = """\
 # airloop_node parameters: every one, with its default and what it does.
 #   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
@@ -176,6 +206,10 @@ _HEADER = """\
 # test/ros/test_params.py checks the two agree. All are read once at start
 # (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
+# Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,
+# -r __node:=x); input topics are relative and move with the namespace.
+# Presets for typical set-ups beside this file (synthetic.yaml, indoor_robot.yaml,
+# car.yaml) set only what differs from these defaults: --params-file car.yaml.
 """
 
 
@@ -192,7 +226,7 @@ def yaml_text() -> str:
     def num(x, like):
         return str(int(x)) if isinstance(like, int) else f"{x:g}"
 
-    lines = [_HEADER.rstrip("\n"), "airloop_node:", "  ros__parameters:", "    use_sim_time: false"]
+    lines = [_HEADER.rstrip("\n"), "/**:", "  ros__parameters:", "    use_sim_time: false"]
     group = sub = None
     for p in PARAMS:
         parts = p.name.split(".")

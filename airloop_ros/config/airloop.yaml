@@ -5,12 +5,17 @@
 # test/ros/test_params.py checks the two agree. All are read once at start
 # (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
-airloop_node:
+# Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,
+# -r __node:=x); input topics are relative and move with the namespace.
+# Presets for typical set-ups beside this file (synthetic.yaml, indoor_robot.yaml,
+# car.yaml) set only what differs from these defaults: --params-file car.yaml.
+/**:
   ros__parameters:
     use_sim_time: false
     image:
-      # Camera topic (sensor-data QoS: best effort, keep last 5).
-      topic: "/camera/image_raw"
+      # Camera topic; relative names resolve in the node's namespace (sensor-data QoS: best effort,
+      # keep last 5).
+      topic: "camera/image_raw"
       # Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image.
       compressed: false
       # Images with more pixels are dropped (reason too_large). Range [1, 2147483647].
@@ -19,8 +24,8 @@ airloop_node:
       # image_queue_full). Range [1, 10000].
       queue_size: 8
     odom:
-      # Odometry topic used for keyframes and pose labels.
-      topic: "/odom"
+      # Odometry topic used for keyframes and pose labels (relative: in the node's namespace).
+      topic: "odom"
       # Message type on odom.topic. One of: odometry, pose_stamped.
       type: "odometry"
       # Odometry samples kept for interpolation. Range [2, 1000000].
@@ -63,7 +68,7 @@ airloop_node:
       freeze_stages: 0
       # BatchNorm during online training: 'frozen' keeps the pretrained running statistics (affine
       # parameters still learn); 'train' updates them from each 12-image batch, which drifts them
-      # and lowers recall (docs/results/synth_bnfrozen_sweep). One of: frozen, train.
+      # and lowers recall (docs/results/synth_bnfrozen_sweep). One of: train, frozen.
       bn_mode: "frozen"
       # Backbone weights file; empty = the backbone's default weights.
       weights: ""
@@ -136,9 +141,10 @@ airloop_node:
     environment:
       # Name of the first environment.
       initial: "default"
-      # std_msgs/String topic switching environments (as written into bags); empty disables the
-      # subscription.
-      topic: "/airloop/environment"
+      # std_msgs/String topic switching environments (as written into bags), subscribed transient-
+      # local (latched: the last name published before the node started arrives too; publishers must
+      # be transient-local); empty disables it.
+      topic: "airloop/environment"
       # Start a new environment every N keyframes (0 off). Range [0, 100000000].
       auto_every_keyframes: 0
     output:
@@ -167,3 +173,6 @@ airloop_node:
       # Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time
       # with use_sim_time). Range [0.05, 3600].
       period_s: 1.0
+      # The inputs status is STALE when no image or no odometry has arrived for this many wall-clock
+      # seconds (since start or the last message; 0 off). Range [0, 1e+09].
+      stale_after_s: 5.0

@@ -36,7 +36,9 @@ def test_bad_messages_are_dropped_counted_and_warned_once(ros):
     def hook(engine):
         logs["log"] = engine.log = RecordingLog(engine.log)
 
-    node = ros.airloop(training__enabled=False, keyframes__max_interval_s=0.5, engine_hook=hook)
+    # staleness off: this test reads the WARN that drops raise (test_node_diagnostics covers STALE)
+    node = ros.airloop(training__enabled=False, keyframes__max_interval_s=0.5, diagnostics__stale_after_s=0.0,
+                       engine_hook=hook)
     probe = ros.probe()
     eng = node.engine
     wait_for(lambda: node.count_publishers("/camera/image_raw") > 0, 20, "discovery")

@@ -12,6 +12,7 @@ from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState  # noqa: E40
 from std_msgs.msg import String
 
 from airloop_ros.engine import sidecar_path
+from airloop_ros.node import ENVIRONMENT_QOS
 from airloop_ros.synthetic import circle_route
 from airloop_ros.testing import drive, wait_for, wait_matched, wait_settled
 
@@ -74,7 +75,7 @@ def test_services_and_environment_topic(ros, tmp_path):
     r = probe.call(BeginEnvironment, "begin_environment", name="office")
     assert r.success and "already" in r.message
     # the environment topic does the same
-    pub = probe.create_publisher(String, "/airloop/environment", 10)
+    pub = probe.create_publisher(String, "/airloop/environment", ENVIRONMENT_QOS)
     wait_for(lambda: pub.get_subscription_count() > 0, 20, "environment subscription")
     pub.publish(String(data="garage"))
     wait_for(lambda: eng.environment == "garage", 20, "environment from topic")

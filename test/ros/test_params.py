@@ -7,9 +7,14 @@ from pathlib import Path
 import pytest
 import yaml
 
-from airloop_ros.params import PARAMS, defaults, validate
+from airloop_core.learner import STORES, LearnerConfig
+from airloop_core.methods import METHODS, VARIANTS
+from airloop_core.model import BACKBONES
+from airloop_ros.params import PARAMS, defaults, learner_config, validate
 
-YAML = Path(__file__).resolve().parents[2] / "airloop_ros" / "config" / "airloop.yaml"
+CONFIG = Path(__file__).resolve().parents[2] / "airloop_ros" / "config"
+YAML = CONFIG / "airloop.yaml"
+PRESETS = ("synthetic", "indoor_robot", "car")
 
 
 def flatten(d, prefix=""):
@@ -25,12 +30,42 @@ def flatten(d, prefix=""):
 
 def test_yaml_lists_every_parameter_with_its_default():
     doc = yaml.safe_load(YAML.read_text())
-    flat = flatten(doc["airloop_node"]["ros__parameters"])
+    assert list(doc) == ["/**"]  # any namespace, any node name
+    flat = flatten(doc["/**"]["ros__parameters"])
     assert flat.pop("use_sim_time") is False
     assert set(flat) == {p.name for p in PARAMS}
     for p in PARAMS:
         assert flat[p.name] == p.default, p.name
         assert type(flat[p.name]) is type(p.default), p.name  # 300.0 stays a float for ROS typing
+
+
+def test_config_folder_holds_the_parameter_file_and_the_presets():
+    assert sorted(p.name for p in CONFIG.glob("*.yaml")) == sorted(["airloop.yaml"] + [f"{n}.yaml" for n in PRESETS])
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_preset_validates_with_rclpy_types(name):
+    doc = yaml.safe_load((CONFIG / f"{name}.yaml").read_text())
+    assert list(doc) == ["/**"]
+    flat = flatten(doc["/**"]["ros__parameters"])
+    flat.pop("use_sim_time", None)
+    by = {p.name: p for p in PARAMS}
+    for k, v in flat.items():
+        assert k in by, f"{name}.yaml: unknown parameter {k}"
+        # rclpy refuses 1 for a double parameter: the file must say 1.0
+        assert type(v) is type(by[k].default), f"{name}.yaml: {k}={v!r} is not a {type(by[k].default).__name__}"
+        assert v != by[k].default, f"{name}.yaml: {k} repeats the default"
+    validate(flat)
+
+
+def test_synthetic_preset_loads_into_the_node(ros):
+    from airloop_ros.node import AirLoopNode
+    args = ["--ros-args", "--params-file", str(CONFIG / "synthetic.yaml"), "-p", "model.backbone:=tiny",
+            "-p", "model.dim:=32", "-p", "model.input_height:=32", "-p", "model.input_width:=32",
+            "-p", "model.freeze_stages:=2", "-p", "training.enabled:=false"]   # tiny has 4 stages
+    node = ros.add(AirLoopNode(context=ros.context, cli_args=args))
+    assert node.engine.p["keyframes.min_distance_m"] == 1.0 and node.engine.p["training.store"] == "features"
+    assert node.get_parameter("use_sim_time").value is True
 
 
 def test_every_parameter_is_documented_and_ranged():
@@ -61,6 +96,33 @@ def test_validate_refuses_bad_values():
     with pytest.raises(TypeError, match="image.topic"):
         validate({"image.topic": 5})
     assert defaults()["state_path"] == ""
+
+
+def test_names_and_learner_defaults_come_from_airloop_core():
+    by = {p.name: p for p in PARAMS}
+    assert set(by["model.backbone"].choices) == set(BACKBONES)
+    assert set(by["training.method"].choices) == set(METHODS)
+    assert by["training.store"].choices == STORES and by["training.variant"].choices == VARIANTS
+    core = LearnerConfig()
+    for p in PARAMS:
+        if p.learner_field and p.name != "model.bn_mode":  # the node's own BatchNorm default
+            assert p.default == getattr(core, p.learner_field), p.name
+    cfg = learner_config(validate({"training.method": "rmas", "training.lr": 0.01, "model.bn_mode": "train",
+                                   "training.memory_capacity": 50}))
+    assert (cfg.method, cfg.lr, cfg.bn_mode, cfg.memory_capacity) == ("rmas", 0.01, "train", 50)
+    assert learner_config(defaults()).bn_mode == "frozen"
+
+
+def test_engine_builds_its_learner_as_learner_config_says():
+    from airloop_ros.engine import Engine
+    p = {"model.backbone": "tiny", "model.dim": 16, "model.input_height": 32, "model.input_width": 32,
+         "training.method": "mas", "training.lr": 0.005, "training.triplets_per_step": 2,
+         "training.memory_capacity": 40, "training.seed": 7, "autosave_period_s": 0.0}
+    eng = Engine(p)
+    try:
+        assert eng.learner.learner_config == learner_config(eng.p)
+    finally:
+        eng.stop()
 
 
 def test_node_loads_the_yaml_and_declares_descriptors(ros):

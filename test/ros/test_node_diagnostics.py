@@ -1,0 +1,59 @@
+"""Diagnostics over DDS: the inputs status turns STALE while an input is silent, names which one,
+and is OK again once both arrive; hardware_id and status names are the node's name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed")
+
+from airloop_ros.synthetic import place_image  # noqa: E402
+from airloop_ros.testing import latest_status, wait_for  # noqa: E402
+
+STALE, OK = 3, 0
+
+
+def test_silent_inputs_are_stale_until_they_arrive(ros):
+    node = ros.airloop(training__enabled=False, diagnostics__stale_after_s=1.0)
+    probe = ros.probe()
+    wait_for(lambda: (latest_status(probe, "inputs") or {}).get("_level") == STALE, 20, "STALE before any input")
+    d = latest_status(probe, "inputs")
+    assert "no image for" in d["_message"] and "no odometry for" in d["_message"]
+    assert float(d["image_silent_s"]) >= 1.0
+    arr = probe.got(probe.diagnostics)[-1]
+    assert {s.name for s in arr.status} == {f"/airloop_node: {p}" for p in ("inputs", "training", "retrieval")}
+    assert {s.hardware_id for s in arr.status} == {"/airloop_node"}
+
+    # odometry alone: only the camera is still named. Each message is sent once the node has
+    # counted the previous one, with a newer stamp: nothing queues up, nothing is dropped.
+    counts = node.engine.stats.counts
+    pose = np.array([0.0, 0, 0, 0, 0, 0, 1])
+    stamp = [1_000_000_000]
+
+    def send(image=None):
+        key = "images" if image is not None else "odom"
+        if counts().get(key, 0) < send.sent.get(key, 0):
+            return   # the previous one is still on its way
+        stamp[0] += 50_000_000
+        probe.odom(stamp[0], pose)
+        send.sent["odom"] = send.sent.get("odom", 0) + 1
+        if image is not None:
+            probe.image(stamp[0], image)
+            send.sent["images"] = send.sent.get("images", 0) + 1
+    send.sent = {}
+
+    def only_camera_silent():
+        send()
+        d = latest_status(probe, "inputs") or {}
+        return d.get("_level") == STALE and "no odometry" not in d["_message"] and "no image" in d["_message"]
+    wait_for(only_camera_silent, 20, "STALE naming the camera only")
+
+    image = place_image(0, 0, (60, 80))
+
+    def fresh():
+        send(image)
+        d = latest_status(probe, "inputs") or {}
+        return d.get("_level") == OK and d["_message"] == "ok"
+    wait_for(fresh, 20, "OK once both inputs arrive")
+    assert node.engine.stats.drops() == {}
