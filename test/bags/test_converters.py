@@ -49,7 +49,9 @@ def test_nordland_pose_labels_equal_frame_offset_labels(shared_data, tmp_path):
     for season in (back[:30], back[30:]):
         metas_pose = [FrameMeta(id=k, stamp=r.stamp, pose=r.pose) for k, r in enumerate(season)]
         metas_idx = [FrameMeta(id=k, stamp=r.stamp, index=i) for k, (r, i) in enumerate(zip(season, frame_idx))]
-        pl = PoseLabeler(pos_dist_m=4.0, pos_yaw_deg=15, neg_dist_m=5.0, neg_yaw_deg=15)
+        # Poses lie on a 1 m grid of frame indices; the pose rule is strict (d < pos_dist), the
+        # frame-offset rule inclusive (|offset| <= 4): 4.5 m is the same boundary on the grid.
+        pl = PoseLabeler(pos_dist_m=4.5, pos_yaw_deg=15, neg_dist_m=5.0, neg_yaw_deg=15)
         fl = FrameOffsetLabeler(4, 5)
         sp, si = stack_metas(metas_pose), stack_metas(metas_idx)
         for k in range(30):
