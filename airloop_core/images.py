@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .rejection import ReasonError
+
 __all__ = [
     "DEFAULT_MAX_PIXELS",
     "DEPTH_ENCODINGS",
@@ -75,15 +77,10 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _JPEG_STANDALONE = frozenset(range(0xD0, 0xD8)) | {0x01}
 
 
-class ImageDecodeError(ValueError):
+class ImageDecodeError(ReasonError):
     """A payload that cannot be turned into an image; ``reason`` is a key of REASONS."""
 
-    def __init__(self, reason: str, detail: str):
-        if reason not in REASONS:
-            raise KeyError(f"unknown image decode reason {reason!r}")
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
+    REASONS = REASONS
 
 
 @dataclass(frozen=True)

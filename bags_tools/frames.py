@@ -31,7 +31,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from airloop_core.geometry import interpolate_pose, quat_normalize
+from airloop_core.geometry import as_pose, interpolate_pose
 from bags_tools import typestore as ts
 from bags_tools.bag_reader import BagFormatError, BagReader, open_reader
 from bags_tools.bag_writer import LATCHED_QOS, BagWriter
@@ -60,11 +60,6 @@ DEFAULT_TOPICS = {
     "environment": TOPIC_ENVIRONMENT,
 }
 
-# Quaternions further than this from unit norm are renormalised before writing;
-# closer ones are written bit-for-bit so poses round-trip exactly.
-_UNIT_TOL = 1e-9
-
-
 def _resolve_topics(topics: dict | None) -> dict:
     unknown = set(topics or {}) - set(DEFAULT_TOPICS)
     if unknown:
@@ -85,19 +80,6 @@ def _compression_format(compressed) -> str | None:
     if c not in ("png", "jpeg"):
         raise ValueError(f"compressed must be False, True, 'png' or 'jpeg', got {compressed!r}")
     return c
-
-
-def _checked_pose(pose, what: str) -> np.ndarray:
-    p = np.asarray(pose, dtype=np.float64)
-    if p.shape != (7,):
-        raise ValueError(f"{what} must have shape (7,) as [x,y,z,qx,qy,qz,qw], got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{what} contains NaN/inf: {p.tolist()}")
-    n = float(np.linalg.norm(p[3:]))
-    if abs(n - 1.0) > _UNIT_TOL:
-        p = p.copy()
-        p[3:] = quat_normalize(p[3:])  # raises on a zero quaternion
-    return p
 
 
 def write_bag(
@@ -173,9 +155,9 @@ def write_bag(
                         raise ValueError(f"depth has shape {d.shape}, image is {(h, wd)}")
                     bag.write(names["depth"], ts.IMAGE, ns, ts.depth_msg(d, ns, fid))
                 if rec.pose is not None:
-                    gt = _checked_pose(rec.pose, "pose")
+                    gt = as_pose(rec.pose, "pose")
                     odom = rec.extra.get("odom_pose") if rec.extra else None
-                    odom = gt if odom is None else _checked_pose(odom, "extra['odom_pose']")
+                    odom = gt if odom is None else as_pose(odom, "extra['odom_pose']")
                     if names["odom"]:
                         bag.write(names["odom"], ts.ODOMETRY, ns, ts.odometry_msg(odom, ns, odom_frame, fid))
                     if names["ground_truth"]:

@@ -104,8 +104,8 @@ def bench_one(n: int, dim: int, k: int, n_queries: int, approx: bool, seed: int,
         agree_x = np.mean([len(set(m.id for m in r) & set(e.tolist())) / k for r, e in zip(resx, np_resx)])
         rows.append(dict(n=n, dim=dim, data=data, method=name, add_s=add_s, query_ms=q_ms, query_excl_ms=qx_ms,
                          query_excl_time_ms=qs_ms, agree_top_k=float(min(agree, agree_x))))
-        del index
-    del x, xn
+        index = None
+    x = xn = None
     return rows
 
 

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from airloop_core.groundtruth import same_place  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.cli import parse_size  # noqa: E402
 
@@ -54,12 +55,9 @@ def environment_frames(seed: int, name: str, n: int, size) -> tuple[np.ndarray, 
 
 
 def ground_truth(poses: np.ndarray, pos_dist: float, pos_yaw: float, db: np.ndarray | None = None) -> np.ndarray:
-    """(n, m) bool: planar distance <= pos_dist and |wrapped yaw difference| <= pos_yaw (db: poses)."""
+    """(n, m) bool: the pose ground-truth rule (airloop_core.groundtruth), planar distance (db: poses)."""
     db = poses if db is None else db
-    d = np.linalg.norm(poses[:, None, :2] - db[None, :, :2], axis=-1)
-    yaw, yaw_db = (2 * np.arctan2(p[:, 5], p[:, 6]) for p in (poses, db))
-    dyaw = np.abs((np.rad2deg(yaw[:, None] - yaw_db[None, :]) + 180) % 360 - 180)
-    return (d <= pos_dist) & (dyaw <= pos_yaw)
+    return same_place(poses[:, None], db[None, :], pos_dist, pos_yaw, planar=True)
 
 
 def exclusion(n: int, window: int) -> np.ndarray:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from airloop_core.geometry import quat_to_matrix, yaw_from_quat
+from airloop_core.geometry import quat_to_matrix, wrap_angle_deg, yaw_from_quat
 from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import robotcar
 from bags_tools.converters.common import load_image
@@ -51,7 +51,7 @@ def test_ins_interpolated_to_image_times_with_wrapped_yaw(shared_data, tmp_path)
     np.testing.assert_allclose(recs[1].pose[:3], [620_020.0, 5_735_012.5, 112.0], rtol=0, atol=1e-6)
     # INS yaw midway between 179 and -179 is 180 (not 0): ENU yaw = 90 - 180 = -90 deg.
     yaw0 = np.degrees(yaw_from_quat(recs[0].pose[3:]))
-    assert abs(((yaw0 + 90.0) + 180) % 360 - 180) < 1e-6
+    assert abs(wrap_angle_deg(yaw0 + 90.0)) < 1e-6
     assert recs[0].extra["yaw_deg"] == pytest.approx(-90.0, abs=1e-6)
     # 1/4 of the way from -179 to 0 (short arc): -134.25 INS -> 224.25 ENU -> wrapped -135.75
     assert recs[1].extra["yaw_deg"] == pytest.approx(-135.75, abs=1e-6)
