@@ -91,7 +91,7 @@ def _pick_label_kind(groups, requested: str, what: str) -> str:
 
 def load_bag(bag_dir, *, labels: str = "auto", limit: int | None = None) -> Source:
     """All frames of a bags_tools bag; environments from its /airloop/environment topic."""
-    from bags_tools.bagio import read_frames
+    from bags_tools.frames import read_frames
 
     p = Path(bag_dir)
     if not p.exists():

@@ -174,7 +174,7 @@ def main(argv=None) -> int:
 
 
 def _run(args, work: Path, procs, logs, t0) -> int:
-    from bags_tools import bagio
+    from bags_tools import frames as bag_frames
     from bags_tools.synth import world
 
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
@@ -186,7 +186,7 @@ def _run(args, work: Path, procs, logs, t0) -> int:
             gt[int(round(r.stamp * 1e9))] = (r.env, np.asarray(r.pose, dtype=np.float64))
             yield r
     print(f"[demo] rendering {len(envs)} environments x {args.frames_per_env} frames ...", flush=True)
-    bagio.write_bag(recorded(world.generate(args.seed, envs, args.frames_per_env, rate_hz=args.rate)), bag,
+    bag_frames.write_bag(recorded(world.generate(args.seed, envs, args.frames_per_env, rate_hz=args.rate)), bag,
                     overwrite=True, quiet=True, total=len(envs) * args.frames_per_env)
     n_images = len(gt)
 

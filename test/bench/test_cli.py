@@ -120,7 +120,7 @@ def _records(env, n, spread, t0):
 
 
 def test_bag_env_without_test_positives_is_na(tmp_path):
-    from bags_tools.bagio import write_bag
+    from bags_tools.frames import write_bag
 
     # "near": frames 1 m apart (positives); "far": 50 m apart, so no test pair is within 10 m.
     recs = _records("near", 40, 1.0, 1.0) + _records("far", 40, 50.0, 10.0)
@@ -141,7 +141,7 @@ def test_bag_env_without_test_positives_is_na(tmp_path):
 
 
 def test_bag_single_environment_bwt_fwt_na(tmp_path):
-    from bags_tools.bagio import write_bag
+    from bags_tools.frames import write_bag
 
     bag = tmp_path / "bag1"
     write_bag(_records("only", 40, 1.0, 1.0), bag, quiet=True)
