@@ -1,0 +1,216 @@
+"""Local features of one keyframe: keypoints, descriptors and the depth at each keypoint.
+
+Extracted once per keyframe and kept in the keyframe database instead of the
+image. Detection runs on the image resized to ``detect_width`` pixels wide
+(small camera images are upsampled so ORB's 31-pixel patches fit; large ones
+downsampled to bound the cost), but keypoints are stored in the ORIGINAL
+image's pixel frame, so the camera's own intrinsics K apply to them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["FeatureConfig", "LocalFeatures", "FeatureExtractor", "depth_metres", "KINDS"]
+
+KINDS = ("orb", "sift")
+_DESC = {"orb": (32, np.uint8), "sift": (128, np.float32)}
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How features are extracted.
+
+    kind: 'orb' (binary, Hamming) or 'sift' (float, L2).
+    n_features: most keypoints kept per keyframe.
+    detect_width: width (pixels) of the image the detector sees; None = the image's own.
+    depth_edge_ratio: a keypoint's depth is dropped (NaN) when its 3x3 neighbourhood
+      spans more than this fraction of its value (an occlusion edge: the corner's
+      depth is ambiguous there).
+    """
+
+    kind: str = "orb"
+    n_features: int = 500
+    detect_width: int | None = 320
+    depth_edge_ratio: float = 0.1
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"feature kind must be one of {KINDS}, got {self.kind!r}")
+        if isinstance(self.n_features, bool) or not isinstance(self.n_features, (int, np.integer)) \
+                or self.n_features < 8:
+            raise ValueError(f"n_features must be an integer >= 8, got {self.n_features!r}")
+        if self.detect_width is not None and (not isinstance(self.detect_width, (int, np.integer))
+                                              or not 32 <= self.detect_width <= 4096):
+            raise ValueError(f"detect_width must be None or an integer in 32..4096, got {self.detect_width!r}")
+        if not (np.isfinite(self.depth_edge_ratio) and self.depth_edge_ratio > 0):
+            raise ValueError(f"depth_edge_ratio must be > 0, got {self.depth_edge_ratio!r}")
+
+
+@dataclass(frozen=True)
+class LocalFeatures:
+    """One keyframe's features (small: no image).
+
+    keypoints: float32 (N, 2) pixel (u, v) in the original image.
+    descriptors: (N, 32) uint8 for ORB, (N, 128) float32 for SIFT.
+    depth: float32 (N,) metres along the optical axis, NaN where unknown; None
+      when the keyframe had no depth image.
+    image_size: (height, width) of the original image.
+    """
+
+    kind: str
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple
+    depth: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"features kind must be one of {KINDS}, got {self.kind!r}")
+        kp = np.asarray(self.keypoints)
+        if kp.ndim != 2 or kp.shape[1] != 2 or kp.dtype != np.float32:
+            raise ValueError(f"keypoints must be float32 (N, 2), got {kp.dtype} {kp.shape}")
+        width, dtype = _DESC[self.kind]
+        d = np.asarray(self.descriptors)
+        if d.shape != (len(kp), width) or d.dtype != dtype:
+            raise ValueError(f"{self.kind} descriptors must be {np.dtype(dtype).name} ({len(kp)}, {width}), "
+                             f"got {d.dtype} {d.shape}")
+        if self.depth is not None:
+            z = np.asarray(self.depth)
+            if z.shape != (len(kp),) or z.dtype != np.float32:
+                raise ValueError(f"depth must be float32 ({len(kp)},), got {z.dtype} {z.shape}")
+        try:
+            h, w = (int(v) for v in self.image_size)
+        except (TypeError, ValueError):
+            raise ValueError(f"image_size must be (height, width), got {self.image_size!r}") from None
+        if h <= 0 or w <= 0:
+            raise ValueError(f"image_size must be positive, got {self.image_size!r}")
+        object.__setattr__(self, "image_size", (h, w))
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    @property
+    def has_depth(self) -> bool:
+        return self.depth is not None
+
+    @property
+    def valid_depth(self) -> np.ndarray:
+        """bool (N,): keypoints with a usable depth (all False without a depth image)."""
+        if self.depth is None:
+            return np.zeros(len(self), bool)
+        return np.isfinite(self.depth) & (self.depth > 0)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays held (what the keyframe database stores)."""
+        return int(self.keypoints.nbytes + self.descriptors.nbytes + (0 if self.depth is None else self.depth.nbytes))
+
+    def to_arrays(self) -> dict:
+        """Plain numpy arrays (``np.savez``-able, no pickle) that ``from_arrays`` restores."""
+        out = {"kind": np.array(self.kind), "keypoints": self.keypoints, "descriptors": self.descriptors,
+               "image_size": np.array(self.image_size, np.int64)}
+        if self.depth is not None:
+            out["depth"] = self.depth
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "LocalFeatures":
+        missing = [k for k in ("kind", "keypoints", "descriptors", "image_size") if k not in arrays]
+        if missing:
+            raise KeyError(f"feature arrays lack {missing}")
+        depth = arrays["depth"] if "depth" in arrays else None
+        return cls(kind=str(np.asarray(arrays["kind"])), keypoints=np.asarray(arrays["keypoints"]),
+                   descriptors=np.asarray(arrays["descriptors"]), image_size=tuple(np.asarray(arrays["image_size"])),
+                   depth=None if depth is None else np.asarray(depth))
+
+
+def depth_metres(depth) -> np.ndarray:
+    """float32 metres of a depth image: float input is metres, uint16 is millimetres (0 = none).
+
+    Invalid values (NaN, inf, <= 0) become NaN.
+    """
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be a 2-D image (H, W), got shape {d.shape}")
+    if d.dtype == np.uint16:
+        m = d.astype(np.float32) / 1000.0
+    elif np.issubdtype(d.dtype, np.floating):
+        m = d.astype(np.float32, copy=True)
+    else:
+        raise ValueError(f"depth must be float metres or uint16 millimetres, got dtype {d.dtype}")
+    m[~(np.isfinite(m) & (m > 0))] = np.nan
+    return m
+
+
+class FeatureExtractor:
+    """``extract(image, depth=None) -> LocalFeatures`` with one OpenCV detector."""
+
+    def __init__(self, config: FeatureConfig | None = None):
+        self.config = config if config is not None else FeatureConfig()
+        c = self.config
+        if c.kind == "orb":
+            # Small edge threshold: the synthetic/robot images are small and corners near
+            # the border still carry geometry.
+            self._det = cv2.ORB_create(nfeatures=c.n_features, scaleFactor=1.2, nlevels=6, edgeThreshold=15,
+                                       patchSize=31, fastThreshold=10)
+        else:
+            self._det = cv2.SIFT_create(nfeatures=c.n_features)
+
+    def extract(self, image, depth=None) -> LocalFeatures:
+        img = np.asarray(image)
+        if img.ndim == 3 and img.shape[2] == 3:
+            grey = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+        elif img.ndim == 3 and img.shape[2] == 1:
+            grey = img[:, :, 0]
+        elif img.ndim == 2:
+            grey = img
+        else:
+            raise ValueError(f"image must be (H, W, 3) RGB or (H, W) grey, got shape {img.shape}")
+        if grey.dtype != np.uint8:
+            raise ValueError(f"image must be uint8, got {grey.dtype}")
+        h, w = grey.shape
+        if h < 8 or w < 8:
+            raise ValueError(f"image too small for features: {(h, w)}")
+        z = None
+        if depth is not None:
+            z = depth_metres(depth)
+            if z.shape != (h, w):
+                raise ValueError(f"depth shape {z.shape} differs from the image's {(h, w)}")
+        c = self.config
+        scale = 1.0 if c.detect_width is None else c.detect_width / w
+        work = grey if scale == 1.0 else cv2.resize(
+            grey, (int(round(w * scale)), max(8, int(round(h * scale)))),
+            interpolation=cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA)
+        sx, sy = w / work.shape[1], h / work.shape[0]
+        kps, desc = self._det.detectAndCompute(np.ascontiguousarray(work), None)
+        width, dtype = _DESC[c.kind]
+        if desc is None or not kps:
+            pts = np.zeros((0, 2), np.float32)
+            desc = np.zeros((0, width), dtype)
+        else:
+            # pixel centres at integers in both images: u = (u' + 0.5) sx - 0.5
+            pts = np.array([k.pt for k in kps], np.float64)
+            pts = np.stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5], 1).astype(np.float32)
+            desc = np.ascontiguousarray(desc, dtype=dtype)
+        kdepth = None if z is None else self._sample_depth(z, pts)
+        return LocalFeatures(kind=c.kind, keypoints=pts, descriptors=desc, image_size=(h, w), depth=kdepth)
+
+    def _sample_depth(self, z: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        h, w = z.shape
+        if len(pts) == 0:
+            return np.zeros(0, np.float32)
+        u = np.clip(np.rint(pts[:, 0]).astype(np.int64), 0, w - 1)
+        v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
+        centre = z[v, u]
+        du, dv = np.meshgrid(np.arange(-1, 2), np.arange(-1, 2))
+        nb = z[np.clip(v[:, None] + dv.ravel(), 0, h - 1), np.clip(u[:, None] + du.ravel(), 0, w - 1)]
+        with np.errstate(invalid="ignore"):
+            spread = nb.max(1) - nb.min(1)  # NaN when any neighbour is unknown (flagged below)
+            bad = ~np.isfinite(centre) | np.isnan(nb).any(1) | (spread > self.config.depth_edge_ratio * centre)
+        out = centre.astype(np.float32, copy=True)
+        out[bad] = np.nan
+        return out
