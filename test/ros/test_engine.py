@@ -9,7 +9,7 @@ import pytest
 
 from airloop_ros.conversions import decode_thumbnail
 from airloop_ros.engine import Engine, sidecar_path
-from airloop_ros.synthetic import circle_route, place_image
+from airloop_ros.testing.synthetic import circle_route, place_image
 from airloop_ros.testing import TINY, wait_for, wait_settled
 
 

@@ -14,7 +14,7 @@ from airloop_ros.records import Snapshot, embed_snapshot
 from airloop_ros.reembedder import Reembedder
 from airloop_ros.retrieval import RetrievalState
 from airloop_ros.stats import Stats
-from airloop_ros.synthetic import place_image
+from airloop_ros.testing.synthetic import place_image
 from airloop_ros.testing import TINY
 from airloop_ros.trainer import learner_from_params, make_snapshot
 
