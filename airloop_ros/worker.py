@@ -9,9 +9,11 @@ candidate output; a verification stage goes in between), and a keyframe with
 a pose handed to the trainer's queue. One bad frame is counted and dropped;
 retrieval goes on.
 
-State, touched by this thread only: the keyframe selector and the automatic
-environment counters; the retrieval pair lives in
-:class:`~airloop_ros.retrieval.RetrievalState` under its lock.
+State: the automatic environment counters (this thread's only) and the
+keyframe selector, which is this thread's except that a state load (trainer,
+under the retrieval lock) moves its id counter forward and a save reads it;
+the retrieval pair lives in :class:`~airloop_ros.retrieval.RetrievalState`
+under its lock.
 
 Without re-embedding (``reembed.enabled`` false) the database keeps each
 keyframe's descriptor as first computed, so it holds descriptors of several
