@@ -1,21 +1,40 @@
 # A loop-closure candidate: the QUERY keyframe (newer, just observed) is
 # believed to revisit the place of the MATCH keyframe (older, from the database).
 #
-# Edge direction, stated once for every consumer:
-#   from = match (older keyframe, id match_keyframe_id)
-#   to   = query (newer keyframe, id query_keyframe_id)
-# i.e. the pose-graph edge is  match -> query, as in pose_graph_tools
-# PoseGraphEdge (key_from = match_keyframe_id, key_to = query_keyframe_id) and
-# rtabmap Link (from_id = match, to_id = query).
+# Mapping onto the peers' messages (their real field names):
+#
+# pose_graph_tools_msgs/PoseGraphEdge (Kimera-RPGO, Kimera-Multi, Hydra): an edge
+#   key_from -> key_to whose pose is key_to's pose in key_from's frame:
+#     key_from   = match_keyframe_id
+#     key_to     = query_keyframe_id
+#     pose       = relative_pose_match_query
+#     covariance = covariance                  (both are covariances)
+#     type       = LOOPCLOSE; robot_from / robot_to: the consumer's robot ids
+#
+# rtabmap_msgs/Link: rtabmap links a loop closure from the NEW node to the OLD
+#   one (fromId -> toId), transform = toId's pose in fromId's frame:
+#     fromId      = query_keyframe_id          (int32: map into the consumer's ids)
+#     toId        = match_keyframe_id
+#     transform   = inverse(relative_pose_match_query)   (= T_query_match)
+#     type        = 1 (kGlobalClosure)
+#     information = an INFORMATION matrix, not a covariance (see below), for
+#                   the inverted transform
+#
+# Information matrix from the covariance: info = inverse(reshape(covariance, 6, 6)).
+# A consumer that inverts the edge (rtabmap) first carries the covariance over
+# to the inverted pose with the adjoint of T_match_query (cov' = Ad cov Ad^T in
+# its own perturbation convention); GTSAM orders (rotation, translation), so a
+# GTSAM consumer also permutes the blocks. An all-zero covariance (unverified)
+# has no inverse: it carries no geometric information.
 #
 # header.stamp    = the QUERY image's stamp (copied from the sensor header)
 # header.frame_id = the QUERY image's frame
 
 std_msgs/Header header
 
-uint64 query_keyframe_id                 # newer keyframe (edge "to")
+uint64 query_keyframe_id                 # newer keyframe (PoseGraphEdge key_to, rtabmap fromId)
 builtin_interfaces/Time query_stamp      # stamp of the query image
-uint64 match_keyframe_id                 # older keyframe (edge "from")
+uint64 match_keyframe_id                 # older keyframe (PoseGraphEdge key_from, rtabmap toId)
 builtin_interfaces/Time match_stamp      # stamp of the matched image
 
 float32 similarity                       # cosine similarity of the descriptors, in [-1, 1]
