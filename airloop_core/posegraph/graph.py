@@ -132,10 +132,13 @@ class PoseGraph:
 
     Parameters
     ----------
-    robust_kernel: 'dcs' (dynamic covariance scaling, the default), 'cauchy',
+    robust_kernel: 'cauchy' (default), 'dcs' (dynamic covariance scaling),
         'huber' or 'none', applied to loop edges only; ``robust_param`` is its
-        parameter (DCS's Phi; Cauchy's/Huber's threshold on the whitened
-        residual). ``bench/bench_posegraph.py`` compares them with false loops.
+        parameter (Cauchy's/Huber's threshold on the whitened residual, DCS's
+        Phi). A true loop after long drift starts with a large residual too, so
+        the kernel must let it pull over the extra iterations; a false loop
+        stays inconsistent with the rest and keeps a small weight.
+        ``bench/bench_posegraph.py`` compares the kernels with false loops.
     odometry_noise: :class:`OdometryNoise` used when a keyframe has no usable covariance.
     prior_sigmas: (trans m, rot rad) of the first keyframe's anchor.
     reset_sigmas: (trans m, rot rad) of a new segment's anchor after an odometry reset:
@@ -146,14 +149,15 @@ class PoseGraph:
     stamp_tolerance_s: how far a loop's stamps may differ from its keyframes'.
     max_pending: bound on loops waiting for a keyframe not seen yet.
     relinearize_threshold / extra_iterations: iSAM2 settings (extra update
-        calls after a loop closure let the robust weights settle).
+        calls after a loop closure relinearise, so the robust weights follow
+        the graph as it moves).
     """
 
-    def __init__(self, robust_kernel: str = "dcs", robust_param: float = 10.0,
+    def __init__(self, robust_kernel: str = "cauchy", robust_param: float = 5.0,
                  odometry_noise: OdometryNoise | None = None, prior_sigmas=(1e-3, 1e-4),
                  reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 6.0,
                  gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
-                 relinearize_threshold: float = 0.01, extra_iterations: int = 3):
+                 relinearize_threshold: float = 0.01, extra_iterations: int = 20):
         if robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}, got {robust_kernel!r}")
         if not (np.isfinite(robust_param) and robust_param > 0):

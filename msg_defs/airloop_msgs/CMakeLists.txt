@@ -9,6 +9,7 @@ find_package(geometry_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LoopCandidate.msg"
+  "msg/Keyframe.msg"
   "srv/SaveState.srv"
   "srv/LoadState.srv"
   "srv/BeginEnvironment.srv"

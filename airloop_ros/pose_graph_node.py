@@ -1,0 +1,302 @@
+"""``airloop_pose_graph``: the pose-graph backend fed by airloop_node (a thin rclpy node).
+
+The maths is :class:`airloop_core.posegraph.PoseGraph`; this node converts
+messages, holds the parameters and publishes.
+
+topic / service                         type                                QoS / when
+--------------------------------------  ----------------------------------  ----------------------------
+in  airloop_node/keyframes              airloop_msgs/Keyframe               reliable, keep last 1000
+in  airloop_node/loop_candidates        airloop_msgs/LoopCandidate          reliable, keep last 100
+in  odom                                nav_msgs/Odometry                   best effort (matches any), 100
+out ~/path                              nav_msgs/Path (frame map_frame)     reliable, after each change
+out ~/map_to_odom                       geometry_msgs/TransformStamped      reliable, after each change
+out /diagnostics                        diagnostic_msgs/DiagnosticArray     every diagnostics.period_s
+srv ~/write                             airloop_msgs/SaveState              graph + trajectories to a folder
+
+One graph node per keyframe: its pose is the keyframe's odometry pose, so the
+path is in the map frame that starts equal to the odometry frame at the first
+keyframe. Each pose of ``~/path`` is stamped with its keyframe's image stamp.
+Verified candidates become robust loop edges; unverified ones are ignored
+(``candidates.use_unverified``). The odometry topic is only watched: a gap
+longer than ``odom.gap_s`` before a keyframe inflates that keyframe's edge,
+and odometry going back in time or changing frame starts a new segment.
+Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
+and at shutdown when ``output.dir`` is set): ``pose_graph.g2o``,
+``trajectory.tum`` (optimised keyframes), ``odometry.tum`` (raw keyframe
+odometry), written atomically.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import rclpy.node
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from airloop_core.posegraph import PoseGraph, Rejected
+from airloop_core.posegraph.io import write_tum
+
+__all__ = ["PoseGraphNode", "main", "NODE_REASONS"]
+
+KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+OUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+NODE_REASONS = {
+    "loop_unverified": "candidate not geometrically verified (candidates.use_unverified is false)",
+    "odom_time_backwards": "odometry stamp older than the previous one (a reset; next keyframe starts a segment)",
+    "odom_frame_changed": "odometry frame_id changed (a reset; next keyframe starts a segment)",
+    "keyframe_frame_changed": "keyframe frame_id changed (a new odometry; a new segment)",
+}
+
+PARAMS = {
+    "keyframes.topic": "airloop_node/keyframes",
+    "candidates.topic": "airloop_node/loop_candidates",
+    "candidates.use_unverified": False,
+    "odom.topic": "odom",
+    "odom.gap_s": 1.0,
+    "graph.robust_kernel": "cauchy",
+    "graph.robust_param": 5.0,
+    "graph.max_speed_mps": 30.0,
+    "graph.stamp_tolerance_s": 1e-3,
+    "map_frame": "map",
+    "output.dir": "",
+    "diagnostics.period_s": 1.0,
+}
+
+
+def _stamp_s(t) -> float:
+    return float(t.sec) + float(t.nanosec) * 1e-9
+
+
+def _to_time(msg_time, s: float):
+    ns = int(round(s * 1e9))
+    msg_time.sec, msg_time.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+    return msg_time
+
+
+def _pose7(p) -> np.ndarray:
+    return np.array([p.position.x, p.position.y, p.position.z,
+                     p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w], dtype=np.float64)
+
+
+def _fill_pose(msg_pose, p: np.ndarray):
+    msg_pose.position.x, msg_pose.position.y, msg_pose.position.z = (float(v) for v in p[:3])
+    o = msg_pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
+    return msg_pose
+
+
+class PoseGraphNode(rclpy.node.Node):
+    def __init__(self, node_name: str = "airloop_pose_graph", **kwargs):
+        super().__init__(node_name, **kwargs)
+        from airloop_msgs.msg import Keyframe, LoopCandidate
+        from airloop_msgs.srv import SaveState
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
+        from nav_msgs.msg import Odometry, Path as PathMsg
+
+        for name, default in PARAMS.items():
+            self.declare_parameter(name, default)
+        p = {name: self.get_parameter(name).value for name in PARAMS}
+        if p["odom.gap_s"] <= 0:
+            raise ValueError(f"odom.gap_s must be > 0 s, got {p['odom.gap_s']}")
+        if p["diagnostics.period_s"] <= 0:
+            raise ValueError(f"diagnostics.period_s must be > 0 s, got {p['diagnostics.period_s']}")
+        self.p = p
+        self.graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
+                               max_speed_mps=p["graph.max_speed_mps"],
+                               stamp_tolerance_s=p["graph.stamp_tolerance_s"])
+        self.counts: Counter = Counter()
+        self._odom_frame: str | None = None
+        self._kf_frame: str | None = None
+        self._odom_stamps: deque = deque(maxlen=100_000)
+        self._last_odom_stamp: float | None = None
+        self._reset_pending = False
+        self._Path, self._TransformStamped, self._DiagnosticArray = PathMsg, TransformStamped, DiagnosticArray
+
+        self.pub_path = self.create_publisher(PathMsg, "~/path", OUT_QOS)
+        self.pub_tf = self.create_publisher(TransformStamped, "~/map_to_odom", OUT_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUT_QOS)
+        self.create_subscription(Keyframe, p["keyframes.topic"], self._on_keyframe, KEYFRAME_QOS)
+        self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
+        self.create_subscription(Odometry, p["odom.topic"], self._on_odom, ODOM_QOS)
+        self.create_service(SaveState, "~/write", self._on_write)
+        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics)
+
+    # ------------------------------------------------------------ inputs
+
+    def _on_odom(self, msg) -> None:
+        t = _stamp_s(msg.header.stamp)
+        frame = msg.header.frame_id
+        if self._odom_frame is not None and frame != self._odom_frame:
+            self.counts["odom_frame_changed"] += 1
+            self._reset_pending = True
+            self._odom_stamps.clear()
+        elif self._last_odom_stamp is not None and t < self._last_odom_stamp:
+            self.counts["odom_time_backwards"] += 1
+            self._reset_pending = True
+            self._odom_stamps.clear()
+        self._odom_frame = frame
+        self._last_odom_stamp = t
+        self._odom_stamps.append(t)
+
+    def _odometry_gap(self, t0: float, t1: float) -> bool:
+        """Whether the watched odometry left an interval longer than odom.gap_s inside [t0, t1]."""
+        if not self._odom_stamps:
+            return False  # odometry not watched (or not yet): nothing to judge by
+        st = np.fromiter(self._odom_stamps, dtype=np.float64)
+        inside = np.sort(st[(st >= t0) & (st <= t1)])
+        edges = np.concatenate([[t0], inside, [t1]])
+        return bool(np.diff(edges).max() > self.p["odom.gap_s"])
+
+    def _on_keyframe(self, msg) -> None:
+        kid = int(msg.keyframe_id)
+        t = _stamp_s(msg.header.stamp)
+        reset = self._reset_pending
+        if self._kf_frame is not None and msg.header.frame_id != self._kf_frame:
+            self.counts["keyframe_frame_changed"] += 1
+            reset = True
+        gap = False
+        if len(self.graph) and not reset:
+            gap = self._odometry_gap(self.graph.trajectory()[1][-1], t)
+        try:
+            self.graph.add_keyframe(kid, t, _pose7(msg.pose.pose), np.asarray(msg.pose.covariance),
+                                    reset=reset and len(self.graph) > 0, gap=gap)
+        except Rejected as e:
+            self.get_logger().warning(f"keyframe {kid} refused: {e}", throttle_duration_sec=5.0)
+            return
+        self._kf_frame = msg.header.frame_id
+        self._reset_pending = False
+        self.counts["keyframes"] += 1
+        self._publish()
+
+    def _on_candidate(self, msg) -> None:
+        self.counts["candidates"] += 1
+        if not msg.verified and not self.p["candidates.use_unverified"]:
+            self.counts["loop_unverified"] += 1
+            return
+        q, m = int(msg.query_keyframe_id), int(msg.match_keyframe_id)
+        loops_before = self.graph.n_loops
+        try:
+            status = self.graph.add_loop(q, m, _pose7(msg.relative_pose_match_query), np.asarray(msg.covariance),
+                                         query_stamp=_stamp_s(msg.query_stamp), match_stamp=_stamp_s(msg.match_stamp))
+        except Rejected as e:
+            self.get_logger().warning(f"loop {m} -> {q} refused: {e}", throttle_duration_sec=5.0)
+            return
+        if status == "added" and self.graph.n_loops > loops_before:
+            self._publish()
+
+    # ------------------------------------------------------------ outputs
+
+    def _publish(self) -> None:
+        from geometry_msgs.msg import PoseStamped
+
+        _, stamps, poses = self.graph.trajectory()
+        if not len(stamps):
+            return
+        path = self._Path()
+        path.header.frame_id = self.p["map_frame"]
+        _to_time(path.header.stamp, stamps[-1])
+        for s, pose in zip(stamps, poses):
+            ps = PoseStamped()
+            ps.header.frame_id = self.p["map_frame"]
+            _to_time(ps.header.stamp, s)
+            _fill_pose(ps.pose, pose)
+            path.poses.append(ps)
+        self.pub_path.publish(path)
+        tf = self._TransformStamped()
+        tf.header.frame_id = self.p["map_frame"]
+        tf.child_frame_id = self._kf_frame or "odom"
+        _to_time(tf.header.stamp, stamps[-1])
+        c = self.graph.map_to_odom()
+        tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (float(v) for v in c[:3])
+        r = tf.transform.rotation
+        r.x, r.y, r.z, r.w = (float(v) for v in c[3:])
+        self.pub_tf.publish(tf)
+
+    def status(self) -> dict[str, int]:
+        """Every counter: the node's and the graph's (reasons of airloop_core.posegraph.REASONS)."""
+        out = dict(self.counts)
+        out.update(self.graph.counts)
+        out["graph_keyframes"] = len(self.graph)
+        out["loops_added"] = self.graph.n_loops
+        out["loops_pending"] = self.graph.n_pending
+        out["segments"] = self.graph.n_segments
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+        arr = self._DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        st = DiagnosticStatus(name=f"{self.get_name()}: pose_graph", hardware_id=self.get_fully_qualified_name())
+        st.level = DiagnosticStatus.OK
+        s = self.status()
+        st.message = f"{s['graph_keyframes']} keyframes, {s['loops_added']} loops"
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(s.items())]
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    def write_outputs(self, folder) -> Path:
+        """pose_graph.g2o, trajectory.tum and odometry.tum into ``folder`` (created if missing)."""
+        out = Path(folder)
+        out.mkdir(parents=True, exist_ok=True)
+        self.graph.write_g2o(out / "pose_graph.g2o")
+        self.graph.write_tum(out / "trajectory.tum")
+        _, stamps, odom = self.graph.odometry_trajectory()
+        write_tum(out / "odometry.tum", stamps, odom)
+        return out
+
+    def _on_write(self, request, response):
+        folder = request.path or self.p["output.dir"]
+        if not folder:
+            response.success, response.message = False, "no folder: give path or set output.dir"
+            return response
+        try:
+            response.path = str(self.write_outputs(folder))
+            response.success = True
+        except (OSError, ValueError) as e:
+            response.success, response.message = False, f"{type(e).__name__}: {e}"
+        return response
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    executor = None
+    try:
+        try:
+            node = PoseGraphNode()
+        except Exception as exc:  # bad parameters: say what and exit non-zero
+            rclpy.logging.get_logger("airloop_pose_graph").fatal(f"cannot start: {type(exc).__name__}: {exc}")
+            return 1
+        # One thread: the graph is touched by one callback at a time, no lock needed.
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None and node.p["output.dir"]:
+            try:
+                out = node.write_outputs(node.p["output.dir"])
+                print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
+            except (OSError, ValueError) as e:
+                print(f"airloop_pose_graph: could not write {node.p['output.dir']}: {e}", file=sys.stderr)
+        if executor is not None:
+            executor.shutdown(timeout_sec=5.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

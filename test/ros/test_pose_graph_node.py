@@ -1,0 +1,259 @@
+"""airloop_pose_graph over real DDS: a drifting run with verified loops ends closer to the truth."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from airloop_core.metrics.ate import ate
+from airloop_core.posegraph import read_tum
+
+pytest.importorskip("rclpy")
+pytest.importorskip("airloop_msgs.msg", reason="airloop_msgs is not built/installed (tools/setup_env.sh)")
+
+import rclpy  # noqa: E402
+import rclpy.node  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+from airloop_ros.pose_graph_node import CANDIDATE_QOS, KEYFRAME_QOS, OUT_QOS  # noqa: E402
+from airloop_ros.testing import wait_for  # noqa: E402
+
+SPACING = 10
+T0 = 2000.0
+
+
+def _route():
+    from bags_tools.synth import world
+    from bags_tools.synth.loops import true_loops
+
+    gt_all, track = world.route_odometry(3, "forest", 500)
+    stamps_all = T0 + np.arange(500) / world.DEFAULT_RATE_HZ
+    idx = np.arange(0, 500, SPACING)
+    loops = true_loops(gt_all[idx], np.random.default_rng(3))
+    return gt_all, track, stamps_all, idx, loops
+
+
+class Driver(rclpy.node.Node):
+    """Plays the AirLoop node's side (keyframes, candidates) and the odometry; records the backend."""
+
+    def __init__(self, context):
+        super().__init__("pose_graph_driver", context=context)
+        from airloop_msgs.msg import Keyframe, LoopCandidate
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
+        from nav_msgs.msg import Odometry, Path
+
+        self.Keyframe, self.LoopCandidate, self.Odometry = Keyframe, LoopCandidate, Odometry
+        self.pub_kf = self.create_publisher(Keyframe, "/airloop_node/keyframes", KEYFRAME_QOS)
+        self.pub_lc = self.create_publisher(LoopCandidate, "/airloop_node/loop_candidates", CANDIDATE_QOS)
+        self.pub_odom = self.create_publisher(Odometry, "/odom", 100)
+        self.lock = threading.Lock()
+        self.paths, self.tfs, self.diags = [], [], []
+        self.create_subscription(Path, "/airloop_pose_graph/path", self._keep(self.paths), OUT_QOS)
+        self.create_subscription(TransformStamped, "/airloop_pose_graph/map_to_odom", self._keep(self.tfs), OUT_QOS)
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._keep(self.diags), OUT_QOS)
+
+    def _keep(self, store):
+        def cb(msg):
+            with self.lock:
+                store.append(msg)
+        return cb
+
+    @staticmethod
+    def _time(t, s):
+        ns = int(round(s * 1e9))
+        t.sec, t.nanosec = ns // 10**9, ns % 10**9
+        return t
+
+    @staticmethod
+    def _pose(msg_pose, p):
+        msg_pose.position.x, msg_pose.position.y, msg_pose.position.z = (float(v) for v in p[:3])
+        o = msg_pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
+
+    def odom(self, s, pose, frame="odom"):
+        m = self.Odometry()
+        self._time(m.header.stamp, s)
+        m.header.frame_id = frame
+        self._pose(m.pose.pose, pose)
+        self.pub_odom.publish(m)
+
+    def keyframe(self, kid, s, pose, cov, frame="odom"):
+        m = self.Keyframe()
+        self._time(m.header.stamp, s)
+        m.header.frame_id = frame
+        m.keyframe_id = int(kid)
+        m.environment = "forest"
+        self._pose(m.pose.pose, pose)
+        m.pose.covariance = np.asarray(cov, dtype=np.float64).ravel()
+        self.pub_kf.publish(m)
+
+    def candidate(self, q, m_, sq, sm, rel, cov, verified=True):
+        m = self.LoopCandidate()
+        self._time(m.header.stamp, sq)
+        self._time(m.query_stamp, sq)
+        self._time(m.match_stamp, sm)
+        m.query_keyframe_id, m.match_keyframe_id = int(q), int(m_)
+        m.verified = bool(verified)
+        self._pose(m.relative_pose_match_query, rel)
+        m.covariance = np.asarray(cov, dtype=np.float64).ravel()
+        self.pub_lc.publish(m)
+
+    def status(self) -> dict:
+        with self.lock:
+            for arr in reversed(self.diags):
+                for st in arr.status:
+                    if st.name.endswith(": pose_graph"):
+                        return {kv.key: kv.value for kv in st.values}
+        return {}
+
+    def last_path(self):
+        with self.lock:
+            return self.paths[-1] if self.paths else None
+
+
+@pytest.fixture
+def driver():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = Driver(ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    try:
+        yield node
+    finally:
+        ex.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        th.join(10)
+
+
+def _start(spawn, out_dir, *params):
+    args = [sys.executable, "-m", "airloop_ros.pose_graph_node", "--ros-args", "-p", f"output.dir:={out_dir}",
+            "-p", "diagnostics.period_s:=0.2", *sum((["-p", x] for x in params), [])]
+    return spawn(args)
+
+
+def _wait_backend(driver, proc):
+    # Diagnostics that arrive from now on come from this process (an earlier test's is gone),
+    # so the subscription counts below are not stale discovery data of a dead backend.
+    with driver.lock:
+        driver.diags.clear()
+    wait_for(lambda: proc.poll() is None and driver.status() and driver.count_subscribers("/airloop_node/keyframes") >= 1
+             and driver.count_subscribers("/airloop_node/loop_candidates") >= 1
+             and driver.count_subscribers("/odom") >= 1 and driver.count_publishers("/airloop_pose_graph/path") >= 1
+             and driver.count_publishers("/diagnostics") >= 1, 30, "the backend's topics to match")
+
+
+def _pose_array(path):
+    return np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z, p.pose.orientation.x,
+                      p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w] for p in path.poses])
+
+
+def test_verified_loops_bring_the_path_closer_to_the_truth_and_bad_input_is_counted(driver, spawn, tmp_path):
+    gt_all, track, stamps_all, idx, loops = _route()
+    proc = _start(spawn, tmp_path / "out")
+    _wait_backend(driver, proc)
+    zero = np.zeros(36)
+    by_query = {}
+    for e in loops:
+        by_query.setdefault(int(e.query), []).append(e)
+    n_kf = len(idx)
+    for k, frame in enumerate(idx):
+        lo = idx[k - 1] + 1 if k else 0
+        for f in range(lo, frame + 1):
+            driver.odom(stamps_all[f], track.poses[f])
+        driver.keyframe(k, stamps_all[frame], track.poses[frame], track.pose_covariance[frame])
+        if k == 5:
+            driver.keyframe(k, stamps_all[frame], track.poses[frame], track.pose_covariance[frame])  # duplicate
+        for e in by_query.get(k, []):
+            driver.candidate(k, e.match, stamps_all[frame], stamps_all[idx[e.match]], e.relative_pose_match_query,
+                             e.covariance)
+        if k == 30:
+            # Bad candidates: unverified, zero covariance, NaN pose, a keyframe id newer than any
+            # (kept pending, bounded: it may still come), a match stamp off by 0.5 s.
+            rel = loops[0].relative_pose_match_query
+            driver.candidate(k, 2, stamps_all[frame], stamps_all[idx[2]], rel, loops[0].covariance, verified=False)
+            driver.candidate(k, 3, stamps_all[frame], stamps_all[idx[3]], rel, zero)
+            driver.candidate(k, 4, stamps_all[frame], stamps_all[idx[4]], np.full(7, np.nan), loops[0].covariance)
+            driver.candidate(k, 10**6, stamps_all[frame], 0.0, rel, loops[0].covariance)
+            driver.candidate(k, 6, stamps_all[frame], stamps_all[idx[6]] + 0.5, rel, loops[0].covariance)
+    # A NaN keyframe after the run (refused, the graph untouched).
+    driver.keyframe(n_kf, stamps_all[-1] + 1.0, np.full(7, np.nan), zero)
+
+    def done():
+        s = driver.status()
+        return s.get("graph_keyframes") == str(n_kf) and s.get("loops_added") == str(len(loops)) \
+            and s.get("keyframe_bad_pose") == "1"
+    wait_for(done, 60, f"{n_kf} keyframes and {len(loops)} loops in the graph")
+    s = driver.status()
+    assert s["keyframe_duplicate"] == "1"
+    assert s["loop_unverified"] == "1"
+    assert s["loop_bad_covariance"] == "1"
+    assert s["loop_bad_pose"] == "1"
+    assert s["loop_stamp_mismatch"] == "1"
+    # id 10**6 is newer than every keyframe: it waits (bounded), it does not enter the graph
+    assert s["loops_pending"] == "1" and s["segments"] == "1"
+    wait_for(lambda: driver.last_path() is not None and len(driver.last_path().poses) == n_kf
+             and driver.status().get("loops_added") == str(len(loops)), 20, "the final path")
+    path = driver.last_path()
+    est = _pose_array(path)
+    gt = gt_all[idx]
+    raw = track.poses[idx]
+    stamps = [p.header.stamp.sec + p.header.stamp.nanosec * 1e-9 for p in path.poses]
+    np.testing.assert_allclose(stamps, stamps_all[idx], atol=1e-6)
+    assert path.header.frame_id == "map"
+    raw_end = np.linalg.norm(raw[-1, :3] - gt[-1, :3])
+    opt_end = np.linalg.norm(est[-1, :3] - gt[-1, :3])
+    assert opt_end < raw_end
+    assert ate(est, gt).rmse <= 0.5 * ate(raw, gt).rmse
+    with driver.lock:
+        tf = driver.tfs[-1]
+    assert tf.header.frame_id == "map" and tf.child_frame_id == "odom"
+
+    # ~/write on request, then the files again at shutdown (SIGINT).
+    from airloop_msgs.srv import SaveState
+    cli = driver.create_client(SaveState, "/airloop_pose_graph/write")
+    assert cli.wait_for_service(timeout_sec=30)
+    fut = cli.call_async(SaveState.Request(path=str(tmp_path / "asked")))
+    wait_for(fut.done, 30, "~/write")
+    assert fut.result().success, fut.result().message
+    st, poses = read_tum(tmp_path / "asked" / "trajectory.tum")
+    np.testing.assert_allclose(st, stamps_all[idx], atol=1e-6)
+    np.testing.assert_allclose(poses[:, :3], est[:, :3], atol=1e-6)
+    st_odom, odom = read_tum(tmp_path / "asked" / "odometry.tum")
+    np.testing.assert_allclose(odom, raw, atol=1e-6)
+    g2o = (tmp_path / "asked" / "pose_graph.g2o").read_text().splitlines()
+    assert sum(x.startswith("VERTEX_SE3:QUAT") for x in g2o) == n_kf
+    assert sum(x.startswith("EDGE_SE3:QUAT") for x in g2o) == n_kf - 1 + len(loops)
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr.read()
+    assert (tmp_path / "out" / "trajectory.tum").is_file() and (tmp_path / "out" / "pose_graph.g2o").is_file()
+
+
+def test_odometry_reset_and_gap_are_counted(driver, spawn, tmp_path):
+    proc = _start(spawn, tmp_path / "out", "odom.gap_s:=0.5")
+    _wait_backend(driver, proc)
+    cov = np.diag([1e-3] * 3 + [1e-7] * 3).ravel()
+    pose = lambda x: np.array([x, 0, 0, 0, 0, 0, 1.0])  # noqa: E731
+    for k in range(3):
+        driver.odom(T0 + k * 0.1, pose(k * 0.1))
+        driver.keyframe(k, T0 + k * 0.1, pose(k * 0.1), cov * (k + 1))
+    # Silence of 2 s on the odometry, then keyframe 3: a gap.
+    driver.odom(T0 + 2.2, pose(0.3))
+    driver.keyframe(3, T0 + 2.2, pose(0.3), cov * 4)
+    # Odometry goes back in time (a restarted odometry): the next keyframe starts a segment.
+    driver.odom(T0 + 0.05, pose(0.0))
+    wait_for(lambda: driver.status().get("odom_time_backwards") == "1", 30, "odometry reset seen")
+    driver.keyframe(4, T0 + 2.3, pose(0.0), np.zeros(36))
+    wait_for(lambda: driver.status().get("graph_keyframes") == "5", 30, "5 keyframes")
+    s = driver.status()
+    assert s["odometry_gap"] == "1" and s["odometry_reset"] == "1" and s["segments"] == "2"
