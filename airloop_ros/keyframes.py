@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from airloop_core.geometry import as_pose
+
 __all__ = ["KeyframeSelector", "rotation_angle_deg"]
 
 _UINT64_MAX = 2**64 - 1
@@ -83,9 +85,7 @@ class KeyframeSelector:
         if not math.isfinite(t):
             raise ValueError(f"keyframe stamp must be finite, got {stamp}")
         if pose is not None:
-            pose = np.asarray(pose, dtype=np.float64)
-            if pose.shape != (7,) or not np.all(np.isfinite(pose)):
-                raise ValueError(f"keyframe pose must be a finite (7,) array, got {pose!r}")
+            pose = as_pose(pose, "keyframe pose")
         if self._last_stamp is not None:
             dt = t - self._last_stamp
             if dt < 0:

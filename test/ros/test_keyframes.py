@@ -93,6 +93,8 @@ def test_reset_and_bad_input():
         s.consider(float("inf"), None)
     with pytest.raises(ValueError, match="pose"):
         s.consider(6.0, np.array([0, 0, 0, 0, 0, 0, np.nan]))
+    with pytest.raises(ValueError, match="zero norm"):
+        s.consider(6.0, np.zeros(7))
     with pytest.raises(ValueError, match="at least one"):
         KeyframeSelector(0, 0, 0)
     with pytest.raises(ValueError, match="min_distance_m"):
