@@ -8,10 +8,10 @@ features (extract once per keyframe) -> matching -> rgbd (PnP) | monocular
 from .features import KINDS, FeatureConfig, FeatureExtractor, LocalFeatures, depth_metres
 from .frames import OPTICAL_BODY_T_CAMERA, camera_to_body, check_body_T_camera
 from .matching import match_features
-from .verifier import REASONS, VerificationResult, Verifier, VerifierConfig, check_intrinsics
+from .verifier import FALLBACKS, REASONS, VerificationResult, Verifier, VerifierConfig, check_intrinsics
 
 __all__ = [
     "KINDS", "FeatureConfig", "FeatureExtractor", "LocalFeatures", "depth_metres",
     "OPTICAL_BODY_T_CAMERA", "camera_to_body", "check_body_T_camera", "match_features",
-    "REASONS", "VerificationResult", "Verifier", "VerifierConfig", "check_intrinsics",
+    "FALLBACKS", "REASONS", "VerificationResult", "Verifier", "VerifierConfig", "check_intrinsics",
 ]
