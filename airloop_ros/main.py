@@ -1,38 +1,60 @@
-"""Console entry point ``airloop_node``: ``airloop_node --ros-args --params-file airloop.yaml``."""
+"""Console entry point ``airloop_node``: ``airloop_node --ros-args --params-file airloop.yaml``.
+
+:func:`run` is the process life cycle every executable of this package shares: rclpy
+start-up, a node that cannot start exits 1 naming why, spin until Ctrl-C or shutdown,
+then a clean shutdown.
+"""
 
 from __future__ import annotations
 
 import sys
+from typing import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
 
 
-def main(argv: list[str] | None = None) -> int:
+def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], Executor],
+        argv: list[str] | None = None, before_destroy: Callable[[object], None] | None = None) -> int:
+    """Start rclpy with ``argv`` (default ``sys.argv``), build the node, spin it; the exit status.
+
+    ``make_node`` runs after ``rclpy.init`` (so heavy imports come after argument errors);
+    an exception from it is logged as fatal under ``name`` and gives 1. ``before_destroy(node)``
+    runs once spinning has ended (e.g. to write outputs).
+    """
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     executor = None
     try:
-        from .node import AirLoopNode  # imported late: torch start-up after argument errors
-
         try:
-            node = AirLoopNode()
+            node = make_node()
         except Exception as exc:  # bad parameters / unreadable state file: say what and exit non-zero
-            rclpy.logging.get_logger("airloop_node").fatal(f"cannot start: {type(exc).__name__}: {exc}")
+            rclpy.logging.get_logger(name).fatal(f"cannot start: {type(exc).__name__}: {exc}")
             return 1
-        # Threads: image, odometry, services, diagnostics callbacks can run side by side.
-        executor = MultiThreadedExecutor(num_threads=4)
+        executor = make_executor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if node is not None and before_destroy is not None:
+            before_destroy(node)
         if executor is not None:
             executor.shutdown(timeout_sec=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _airloop_node():
+    from .node import AirLoopNode  # imported late: torch start-up after argument errors
+    return AirLoopNode()
+
+
+def main(argv: list[str] | None = None) -> int:
+    # Threads: image, odometry, services, diagnostics callbacks can run side by side.
+    return run("airloop_node", _airloop_node, lambda: MultiThreadedExecutor(num_threads=4), argv)
 
 
 if __name__ == "__main__":
