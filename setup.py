@@ -27,6 +27,7 @@ setup(
     entry_points={
         "console_scripts": [
             "airloop_node = airloop_ros.main:main",
+            "airloop_pose_graph = airloop_ros.pose_graph_node:main",
             "airloop-bags = bags_tools.cli:main",
             "airloop-bench = airloop_bench.cli:main",
         ],

@@ -42,8 +42,13 @@ def test_setup_installs_the_launch_file_and_the_files_it_names(setup_kwargs):
     for files in installed.values():
         for f in files:
             assert (REPO / f).is_file(), f
-    scripts = {s.split("=")[0].strip() for s in setup_kwargs["entry_points"]["console_scripts"]}
+    scripts = dict(tuple(x.strip() for x in s.split("=")) for s in setup_kwargs["entry_points"]["console_scripts"])
     assert mod.NODE_EXECUTABLE in scripts
+    for exe in (mod.NODE_EXECUTABLE, mod.POSE_GRAPH_EXECUTABLE):   # the backend is optional: checked if named
+        if exe in scripts:
+            module, _, func = scripts[exe].partition(":")
+            assert importlib.util.find_spec(module) is not None, scripts[exe]
+            assert f"def {func}(" in (REPO / (module.replace(".", "/") + ".py")).read_text(), scripts[exe]
     assert setup_kwargs["name"] == mod.PACKAGE
 
 
