@@ -173,13 +173,14 @@ def run_seed(seed, args, extractor, verifier, rng):
         for mode in ("rgbd", "mono"):
             fq, fm = feats[q], feats[m]
             if mode == "mono":
-                fq = dataclasses.replace(fq, depth=None)
+                fq = dataclasses.replace(fq, depth=None)  # colour kept: a monocular camera has it
                 fm = dataclasses.replace(fm, depth=None)
             res, cpu = timed_verify(verifier, fq, fm, K)
             row = {"seed": seed, "q": q, "m": m, "revisit": revisit, "accepted": res.accepted, "reason": res.reason,
                    "mode": res.mode, "inliers": res.inliers, "inlier_ratio": res.inlier_ratio,
                    "rmse_px": res.reprojection_rmse_px, "coverage": res.coverage,
-                   "depth_consistency": res.depth_consistency, "wall_s": res.time_s, "cpu_s": cpu}
+                   "depth_consistency": res.depth_consistency, "colour_consistency": res.colour_consistency,
+                   "wall_s": res.time_s, "cpu_s": cpu}
             if res.T_match_query is not None:
                 row.update(evaluate_pair(res, poses[q], poses[m]))
                 sd = np.sqrt(np.diag(res.covariance))

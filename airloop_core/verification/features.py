@@ -59,6 +59,10 @@ class LocalFeatures:
     depth: float32 (N,) metres along the optical axis, NaN where unknown; None
       when the keyframe had no depth image.
     image_size: (height, width) of the original image.
+    colours: uint8 (N, 3) mean RGB of each keypoint's 3x3 neighbourhood, and
+    white: float32 (3,) the image's median RGB (its white balance); both None
+      for grey images. ORB/SIFT see grey only: colour tells apart look-alike
+      structures painted differently.
     """
 
     kind: str
@@ -66,6 +70,8 @@ class LocalFeatures:
     descriptors: np.ndarray
     image_size: tuple
     depth: np.ndarray | None = None
+    colours: np.ndarray | None = None
+    white: np.ndarray | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -82,6 +88,15 @@ class LocalFeatures:
             z = np.asarray(self.depth)
             if z.shape != (len(kp),) or z.dtype != np.float32:
                 raise ValueError(f"depth must be float32 ({len(kp)},), got {z.dtype} {z.shape}")
+        if (self.colours is None) != (self.white is None):
+            raise ValueError("colours and white must be given together")
+        if self.colours is not None:
+            col = np.asarray(self.colours)
+            if col.shape != (len(kp), 3) or col.dtype != np.uint8:
+                raise ValueError(f"colours must be uint8 ({len(kp)}, 3), got {col.dtype} {col.shape}")
+            wb = np.asarray(self.white)
+            if wb.shape != (3,) or wb.dtype != np.float32:
+                raise ValueError(f"white must be float32 (3,), got {wb.dtype} {wb.shape}")
         try:
             h, w = (int(v) for v in self.image_size)
         except (TypeError, ValueError):
@@ -107,14 +122,16 @@ class LocalFeatures:
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays held (what the keyframe database stores)."""
-        return int(self.keypoints.nbytes + self.descriptors.nbytes + (0 if self.depth is None else self.depth.nbytes))
+        return int(sum(a.nbytes for a in (self.keypoints, self.descriptors, self.depth, self.colours, self.white)
+                       if a is not None))
 
     def to_arrays(self) -> dict:
         """Plain numpy arrays (``np.savez``-able, no pickle) that ``from_arrays`` restores."""
         out = {"kind": np.array(self.kind), "keypoints": self.keypoints, "descriptors": self.descriptors,
                "image_size": np.array(self.image_size, np.int64)}
-        if self.depth is not None:
-            out["depth"] = self.depth
+        for name in ("depth", "colours", "white"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
         return out
 
     @classmethod
@@ -122,10 +139,10 @@ class LocalFeatures:
         missing = [k for k in ("kind", "keypoints", "descriptors", "image_size") if k not in arrays]
         if missing:
             raise KeyError(f"feature arrays lack {missing}")
-        depth = arrays["depth"] if "depth" in arrays else None
+        opt = {k: np.asarray(arrays[k]) for k in ("depth", "colours", "white") if k in arrays}
         return cls(kind=str(np.asarray(arrays["kind"])), keypoints=np.asarray(arrays["keypoints"]),
                    descriptors=np.asarray(arrays["descriptors"]), image_size=tuple(np.asarray(arrays["image_size"])),
-                   depth=None if depth is None else np.asarray(depth))
+                   **opt)
 
 
 def depth_metres(depth) -> np.ndarray:
@@ -197,7 +214,17 @@ class FeatureExtractor:
             pts = np.stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5], 1).astype(np.float32)
             desc = np.ascontiguousarray(desc, dtype=dtype)
         kdepth = None if z is None else self._sample_depth(z, pts)
-        return LocalFeatures(kind=c.kind, keypoints=pts, descriptors=desc, image_size=(h, w), depth=kdepth)
+        colours = white = None
+        if img.ndim == 3 and img.shape[2] == 3:
+            if img.dtype != np.uint8:
+                raise ValueError(f"image must be uint8, got {img.dtype}")
+            blur = cv2.blur(np.ascontiguousarray(img), (3, 3))
+            u = np.clip(np.rint(pts[:, 0]).astype(np.int64), 0, w - 1)
+            v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
+            colours = np.ascontiguousarray(blur[v, u], np.uint8).reshape(-1, 3)
+            white = np.median(img[::4, ::4].reshape(-1, 3), axis=0).astype(np.float32)
+        return LocalFeatures(kind=c.kind, keypoints=pts, descriptors=desc, image_size=(h, w), depth=kdepth,
+                             colours=colours, white=white)
 
     def _sample_depth(self, z: np.ndarray, pts: np.ndarray) -> np.ndarray:
         h, w = z.shape

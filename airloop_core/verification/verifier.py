@@ -46,6 +46,7 @@ REASONS = (
     "degenerate_geometry",     # the pose is unobservable from the inliers (ill-conditioned Hessian)
     "low_coverage",            # inliers bunched in few cells (one textured patch can match another place)
     "depth_inconsistent",      # predicted depths disagree with the other keyframe's depth
+    "colour_inconsistent",     # inliers' colours (white-balanced) disagree: a look-alike painted otherwise
     "uncertain_pose",          # the covariance says the pose is too loose (max_translation_std_m / max_rotation_std_deg)
 )
 
@@ -90,6 +91,8 @@ class VerifierConfig:
     min_inlier_coverage: float = 0.0     # fraction of grid cells (both images) that must hold an inlier
     depth_consistency_tol: float = 0.1   # relative depth disagreement tolerated per inlier
     min_depth_consistency: float = 0.0   # fraction of comparable inliers that must agree
+    colour_tol: float = 0.2              # largest white-balanced log-chromaticity difference per inlier
+    min_colour_consistency: float = 0.0  # fraction of inliers whose colours must agree (NaN: no colour, passes)
     max_condition: float = 1e12          # Hessian condition number above which geometry is degenerate
     body_T_camera: np.ndarray = field(default_factory=_default_body_T_camera)
 
@@ -104,14 +107,16 @@ class VerifierConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         for name in ("max_depth_m", "pnp_threshold_px", "essential_threshold_px", "max_reprojection_error_px",
                      "mono_max_error_px", "mono_translation_variance", "min_sigma_px", "max_condition",
-                     "covariance_scale", "max_translation_std_m", "max_rotation_std_deg", "depth_consistency_tol"):
+                     "covariance_scale", "max_translation_std_m", "max_rotation_std_deg", "depth_consistency_tol",
+                     "colour_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if isinstance(self.coverage_grid, bool) or not isinstance(self.coverage_grid, (int, np.integer)) \
                 or not 1 <= self.coverage_grid <= 32:
             raise ValueError(f"coverage_grid must be an integer in 1..32, got {self.coverage_grid!r}")
-        for name in ("min_inlier_ratio", "mono_min_inlier_ratio", "min_inlier_coverage", "min_depth_consistency"):
+        for name in ("min_inlier_ratio", "mono_min_inlier_ratio", "min_inlier_coverage", "min_depth_consistency",
+                     "min_colour_consistency"):
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v!r}")
@@ -143,6 +148,7 @@ class VerificationResult:
     fallback: str | None = None
     coverage: float = 0.0
     depth_consistency: float = float("nan")
+    colour_consistency: float = float("nan")
 
     @property
     def pose7(self) -> np.ndarray | None:
@@ -178,6 +184,22 @@ def grid_coverage(pts: np.ndarray, image_size, grid: int) -> float:
     cu = np.clip((pts[:, 0] + 0.5) * grid // w, 0, grid - 1).astype(np.int64)
     cv = np.clip((pts[:, 1] + 0.5) * grid // h, 0, grid - 1).astype(np.int64)
     return len(np.unique(cv * grid + cu)) / float(grid * grid)
+
+
+def colour_consistency(a: LocalFeatures, ia: np.ndarray, b: LocalFeatures, ib: np.ndarray, tol: float) -> float:
+    """Fraction of pairs (ia, ib) whose chromaticities agree within ``tol`` (NaN: a record has no colour).
+
+    Chromaticity = log colour relative to the image's white (removes a global
+    tint or exposure change) minus its mean over channels (removes brightness).
+    """
+    if a.colours is None or b.colours is None or len(ia) == 0:
+        return float("nan")
+
+    def chroma(rec, idx):
+        lc = np.log(rec.colours[idx].astype(np.float64) + 8.0) - np.log(rec.white.astype(np.float64) + 8.0)
+        return lc - lc.mean(1, keepdims=True)
+
+    return float(np.mean(np.abs(chroma(a, ia) - chroma(b, ib)).max(1) <= tol))
 
 
 class Verifier:
@@ -217,8 +239,7 @@ class Verifier:
         fallback = "few_depth_matches" if (query.has_depth or match.has_depth) else "no_depth"
         if not c.allow_mono:
             return VerificationResult(False, "no_depth", matches=n, fallback=fallback)
-        return self._mono(match.keypoints[im], query.keypoints[iq], match.image_size, query.image_size, K, n,
-                          fallback)
+        return self._mono(match, im, query, iq, K, n, fallback)
 
     def _usable_depth(self, rec: LocalFeatures, idx: np.ndarray) -> np.ndarray:
         if rec.depth is None:
@@ -240,6 +261,7 @@ class Verifier:
         coverage = min(grid_coverage(src.keypoints[idx_src[inl]], src.image_size, c.coverage_grid),
                        grid_coverage(dst.keypoints[idx_dst[inl]], dst.image_size, c.coverage_grid))
         consistency = self._depth_consistency(est.T_a_b, X[inl], dst, idx_dst[inl])
+        colour = colour_consistency(src, idx_src[inl], dst, idx_dst[inl], c.colour_tol)
         T, cov = est.T_a_b, est.covariance
         if invert:
             # est is T_query_match; T_m_q = T_q_m^-1, and a right perturbation of T_q_m
@@ -247,7 +269,8 @@ class Verifier:
             cov = transform_covariance(cov, T)
             T = np.linalg.inv(T)
         return self._judge(T, cov, est.n_inliers, len(X), est.rmse_px, est.cond, n_matches, "rgbd",
-                           c.min_inliers, c.min_inlier_ratio, c.max_reprojection_error_px, None, coverage, consistency)
+                           c.min_inliers, c.min_inlier_ratio, c.max_reprojection_error_px, None, coverage, consistency,
+                           colour)
 
     def _depth_consistency(self, T_src_dst, X_src, dst: LocalFeatures, idx_dst) -> float:
         """Fraction of inliers whose depth predicted in dst agrees with dst's own depth (NaN: none to compare)."""
@@ -259,19 +282,21 @@ class Verifier:
         z_meas = dst.depth[idx_dst[ok]].astype(np.float64)
         return float(np.mean(np.abs(z_pred - z_meas) <= self.config.depth_consistency_tol * z_meas))
 
-    def _mono(self, x_m, x_q, match_size, query_size, K, n_matches, fallback) -> VerificationResult:
+    def _mono(self, match, im, query, iq, K, n_matches, fallback) -> VerificationResult:
         c = self.config
+        x_m, x_q = match.keypoints[im], query.keypoints[iq]
         est = solve_essential(x_m, x_q, K, c.essential_threshold_px, c.ransac_confidence, c.ransac_max_iters,
                               c.min_sigma_px, c.mono_translation_variance)
         if est is None:
             return VerificationResult(False, "essential_failed", matches=n_matches, mode="mono", fallback=fallback)
         return self._judge(est.T_a_b, est.covariance, est.n_inliers, len(x_m), est.rmse_px, est.cond, n_matches,
                            "mono", c.mono_min_inliers, c.mono_min_inlier_ratio, c.mono_max_error_px, fallback,
-                           min(grid_coverage(x_m[est.inliers], match_size, c.coverage_grid),
-                               grid_coverage(x_q[est.inliers], query_size, c.coverage_grid)), float("nan"))
+                           min(grid_coverage(x_m[est.inliers], match.image_size, c.coverage_grid),
+                               grid_coverage(x_q[est.inliers], query.image_size, c.coverage_grid)), float("nan"),
+                           colour_consistency(match, im[est.inliers], query, iq[est.inliers], c.colour_tol))
 
     def _judge(self, T_cam, cov_cam, n_inl, n_tried, rmse, cond, n_matches, mode, min_inl, min_ratio, max_err,
-               fallback, coverage, consistency) -> VerificationResult:
+               fallback, coverage, consistency, colour) -> VerificationResult:
         c = self.config
         cov_cam = np.array(cov_cam, np.float64)
         if mode == "mono":  # only the rotation block is fitted; translation variance is set by config
@@ -291,6 +316,8 @@ class Verifier:
             reason = "low_coverage"
         elif consistency < c.min_depth_consistency:  # NaN (nothing to compare) passes
             reason = "depth_inconsistent"
+        elif colour < c.min_colour_consistency:
+            reason = "colour_inconsistent"
         elif not cond <= c.max_condition:
             reason = "degenerate_geometry"
         elif np.degrees(sd[3:].max()) > c.max_rotation_std_deg or (
@@ -300,4 +327,4 @@ class Verifier:
             reason = "ok"
         return VerificationResult(reason == "ok", reason, T_body, cov_body, n_inl, float(ratio), float(rmse), mode,
                                   matches=n_matches, fallback=fallback, coverage=float(coverage),
-                                  depth_consistency=float(consistency))
+                                  depth_consistency=float(consistency), colour_consistency=float(colour))

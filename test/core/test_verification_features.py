@@ -52,15 +52,28 @@ def test_depth_is_sampled_at_each_keypoint_and_masked_at_edges_and_invalid_value
 def test_record_is_small_and_round_trips_through_npz(tmp_path, frame):
     image, depth, _ = frame
     f = FeatureExtractor(FeatureConfig(n_features=300)).extract(image, depth)
-    assert f.nbytes == len(f) * (2 * 4 + 32 + 4) < image.nbytes
+    # per keypoint: (u, v) float32, 32-byte ORB descriptor, float32 depth, RGB; plus the white balance
+    assert f.nbytes == len(f) * (2 * 4 + 32 + 4 + 3) + 3 * 4 < image.nbytes
     np.savez(tmp_path / "f.npz", **f.to_arrays())
     with np.load(tmp_path / "f.npz", allow_pickle=False) as z:
         g = LocalFeatures.from_arrays(dict(z))
     assert g.kind == "orb" and g.image_size == f.image_size
-    for name in ("keypoints", "descriptors", "depth"):
+    for name in ("keypoints", "descriptors", "depth", "colours", "white"):
         np.testing.assert_array_equal(getattr(g, name), getattr(f, name))
     nodepth = LocalFeatures.from_arrays(dataclasses.replace(f, depth=None).to_arrays())
     assert nodepth.depth is None and not nodepth.valid_depth.any()
+
+
+def test_colours_are_the_image_colour_at_each_keypoint(frame):
+    image, _, _ = frame
+    f = FeatureExtractor().extract(image)
+    u = np.rint(f.keypoints[:, 0]).astype(int)
+    v = np.rint(f.keypoints[:, 1]).astype(int)
+    inner = (u > 0) & (v > 0) & (u < image.shape[1] - 1) & (v < image.shape[0] - 1)
+    patch = np.mean([image[v + dv, u + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=0)
+    assert np.abs(f.colours[inner].astype(float) - patch[inner]).max() <= 1.0
+    grey = FeatureExtractor().extract(image[..., 0])
+    assert grey.colours is None and grey.white is None
 
 
 def test_sift_is_selectable_with_float_descriptors(frame):

@@ -90,7 +90,7 @@ def test_covariance_grows_when_there_are_fewer_inliers(scene):
     m, q, full = _first_accepted(scene)
     keep = np.arange(len(f[q])) % 3 == 0
     thin = dataclasses.replace(f[q], keypoints=f[q].keypoints[keep], descriptors=f[q].descriptors[keep],
-                               depth=f[q].depth[keep])
+                               depth=f[q].depth[keep], colours=f[q].colours[keep])
     lax = Verifier(VerifierConfig(min_inliers=6, min_features=6, min_matches=6, min_inlier_coverage=0.0,
                                   max_translation_std_m=10.0, max_rotation_std_deg=10.0))
     r = lax.verify(thin, f[m], env.K)
