@@ -16,8 +16,9 @@ srv ~/write                             airloop_msgs/SaveState              grap
 One graph node per keyframe: its pose is the keyframe's odometry pose, so the
 path is in the map frame that starts equal to the odometry frame at the first
 keyframe. Each pose of ``~/path`` is stamped with its keyframe's image stamp.
-Verified candidates become robust loop edges; unverified ones are ignored
-(``candidates.use_unverified``). The odometry topic is only watched: a gap
+Verified candidates that pass the consistency gate (``graph.consistency_gate``,
+chi-square on 6 dof, 0 = off) become robust loop edges (``graph.robust_kernel``);
+unverified ones are ignored (``candidates.use_unverified``). The odometry topic is only watched: a gap
 longer than ``odom.gap_s`` before a keyframe inflates that keyframe's edge,
 and odometry going back in time or changing frame starts a new segment.
 Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
@@ -33,13 +34,14 @@ from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import rclpy.node
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from airloop_core.posegraph import PoseGraph, Rejected
 from airloop_core.posegraph.io import write_tum
+
+from .main import run
 
 __all__ = ["PoseGraphNode", "main", "NODE_REASONS"]
 
@@ -63,6 +65,7 @@ PARAMS = {
     "odom.gap_s": 1.0,
     "graph.robust_kernel": "cauchy",
     "graph.robust_param": 5.0,
+    "graph.consistency_gate": 50.0,
     "graph.max_speed_mps": 30.0,
     "graph.stamp_tolerance_s": 1e-3,
     "map_frame": "map",
@@ -112,6 +115,7 @@ class PoseGraphNode(rclpy.node.Node):
         self.p = p
         self.graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
                                max_speed_mps=p["graph.max_speed_mps"],
+                               consistency_gate=p["graph.consistency_gate"] or None,
                                stamp_tolerance_s=p["graph.stamp_tolerance_s"])
         self.counts: Counter = Counter()
         self._odom_frame: str | None = None
@@ -267,35 +271,19 @@ class PoseGraphNode(rclpy.node.Node):
         return response
 
 
-def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = None
+def _write_at_shutdown(node: PoseGraphNode) -> None:
+    if not node.p["output.dir"]:
+        return
     try:
-        try:
-            node = PoseGraphNode()
-        except Exception as exc:  # bad parameters: say what and exit non-zero
-            rclpy.logging.get_logger("airloop_pose_graph").fatal(f"cannot start: {type(exc).__name__}: {exc}")
-            return 1
-        # One thread: the graph is touched by one callback at a time, no lock needed.
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None and node.p["output.dir"]:
-            try:
-                out = node.write_outputs(node.p["output.dir"])
-                print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
-            except (OSError, ValueError) as e:
-                print(f"airloop_pose_graph: could not write {node.p['output.dir']}: {e}", file=sys.stderr)
-        if executor is not None:
-            executor.shutdown(timeout_sec=5.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        out = node.write_outputs(node.p["output.dir"])
+        print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
+    except (OSError, ValueError) as e:
+        print(f"airloop_pose_graph: could not write {node.p['output.dir']}: {e}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    # One thread: the graph is touched by one callback at a time, no lock needed.
+    return run("airloop_pose_graph", PoseGraphNode, SingleThreadedExecutor, argv, before_destroy=_write_at_shutdown)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ nearest earlier revisit within 3 m / 30 deg, measured with sigma 5 cm / 1 deg:
 what a geometric verifier reports) and a share ``--wrong`` of false loops
 (perceptual aliases: a keyframe really >= 10 m away, claimed as a small offset
 with the same confident covariance). The graph is built incrementally in
-keyframe order (iSAM2) with each robust kernel and without one, on the clean
-and the contaminated loop sets; the table gives ATE (RMSE after SE(3)
+keyframe order (iSAM2) with the shipped defaults, each robust kernel alone,
+the consistency gate alone and neither, on the clean and the contaminated
+loop sets; the table gives ATE (RMSE after SE(3)
 alignment, ``airloop_core.metrics.ate``) of the raw odometry and of each
 optimised trajectory, all from one run.
 
@@ -28,15 +29,26 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.metrics.ate import ate  # noqa: E402
-from airloop_core.posegraph import PoseGraph  # noqa: E402
+from airloop_core.posegraph import PoseGraph, Rejected  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.loops import true_loops, wrong_loops  # noqa: E402
 
-KERNELS = (("cauchy", 5.0), ("cauchy", 1.0), ("dcs", 10.0), ("huber", 1.345), ("none", 1.0))
+# label -> PoseGraph options; "default" is PoseGraph() as shipped (Cauchy 5 + consistency gate 50).
+CONFIGS = {
+    "default": {},
+    "cauchy5": {"robust_kernel": "cauchy", "robust_param": 5.0, "consistency_gate": None},
+    "cauchy1": {"robust_kernel": "cauchy", "robust_param": 1.0, "consistency_gate": None},
+    "dcs10": {"robust_kernel": "dcs", "robust_param": 10.0, "consistency_gate": None},
+    "huber": {"robust_kernel": "huber", "robust_param": 1.345, "consistency_gate": None},
+    "gate_only": {"robust_kernel": "none"},
+    "none": {"robust_kernel": "none", "consistency_gate": None},
+}
 
 
-def run_graph(kernel, param, odom, cov, stamps, loops) -> tuple[np.ndarray, float]:
-    g = PoseGraph(robust_kernel=kernel, robust_param=param)
+def run_graph(options, odom, cov, stamps, loops) -> tuple[np.ndarray, float, int]:
+    """(optimised poses, seconds, loops refused) of the graph built in keyframe order."""
+    g = PoseGraph(**options)
+    refused = 0
     by_query: dict[int, list] = {}
     for e in loops:
         by_query.setdefault(e.query, []).append(e)
@@ -44,8 +56,11 @@ def run_graph(kernel, param, odom, cov, stamps, loops) -> tuple[np.ndarray, floa
     for i in range(len(odom)):
         g.add_keyframe(i, stamps[i], odom[i], cov[i])
         for e in by_query.get(i, []):
-            g.add_loop(e.query, e.match, e.relative_pose_match_query, e.covariance)
-    return g.trajectory()[2], time.perf_counter() - t0
+            try:
+                g.add_loop(e.query, e.match, e.relative_pose_match_query, e.covariance)
+            except Rejected:
+                refused += 1
+    return g.trajectory()[2], time.perf_counter() - t0, refused
 
 
 def main(argv=None) -> int:
@@ -72,31 +87,32 @@ def main(argv=None) -> int:
             mixed = sorted(loops + wrong_loops(gt, n_wrong, rng), key=lambda e: e.query)
             row = {"seed": seed, "env": name, "keyframes": len(gt), "true_loops": len(loops),
                    "wrong_loops": n_wrong, "odom_ate": ate(odom, gt).rmse}
-            for kernel, param in KERNELS:
+            for label, options in CONFIGS.items():
                 for tag, ls in (("clean", loops), ("wrong", mixed)):
-                    est, secs = run_graph(kernel, param, odom, cov, stamps, ls)
-                    row[f"{kernel}{param:g}_{tag}"] = ate(est, gt).rmse
-                    row[f"{kernel}{param:g}_{tag}_s"] = secs
+                    est, secs, refused = run_graph(options, odom, cov, stamps, ls)
+                    row[f"{label}_{tag}"] = ate(est, gt).rmse
+                    row[f"{label}_{tag}_s"] = secs
+                    row[f"{label}_{tag}_refused"] = refused
             rows.append(row)
             print(f"seed {seed} {name:14s} kf {len(gt)} loops {len(loops)}+{n_wrong} wrong  odom ATE "
                   f"{row['odom_ate']:.2f} m  " + "  ".join(
-                      f"{k}{p:g}: {row[f'{k}{p:g}_clean']:.2f}/{row[f'{k}{p:g}_wrong']:.2f}" for k, p in KERNELS),
-                  flush=True)
+                      f"{k}: {row[f'{k}_clean']:.2f}/{row[f'{k}_wrong']:.2f}" for k in CONFIGS), flush=True)
     if not rows:
         print("no route with loops", file=sys.stderr)
         return 1
     print(f"\nATE (m), median over {len(rows)} routes (seeds {args.seeds}); clean / with "
           f"{100 * args.wrong:.0f} % false loops; ratio = with false loops / clean:")
     print(f"  raw odometry          {np.median([r['odom_ate'] for r in rows]):.2f}")
-    for k, p in KERNELS:
-        c = np.array([r[f"{k}{p:g}_clean"] for r in rows])
-        w = np.array([r[f"{k}{p:g}_wrong"] for r in rows])
-        print(f"  {k:6s} (param {p:g})  clean {np.median(c):.2f}  with false loops {np.median(w):.2f}  "
+    for k, options in CONFIGS.items():
+        c = np.array([r[f"{k}_clean"] for r in rows])
+        w = np.array([r[f"{k}_wrong"] for r in rows])
+        refused_true = sum(r[f"{k}_clean_refused"] for r in rows)
+        print(f"  {k:9s} {options}\n            clean {np.median(c):.2f}  with false loops {np.median(w):.2f}  "
               f"ratio median {np.median(w / c):.2f} max {np.max(w / c):.2f}  "
               f"optimised <= half odometry: {int(np.sum(c <= 0.5 * np.array([r['odom_ate'] for r in rows])))}"
-              f"/{len(rows)} clean")
-    t = np.median([r["cauchy5_clean_s"] / r["keyframes"] for r in rows])
-    print(f"  time per keyframe (cauchy 5 = default, clean, incl. loops): {1e3 * t:.2f} ms median")
+              f"/{len(rows)} clean; true loops refused {refused_true}")
+    t = np.median([r["default_clean_s"] / r["keyframes"] for r in rows])
+    print(f"  time per keyframe (default, clean, incl. loops): {1e3 * t:.2f} ms median")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

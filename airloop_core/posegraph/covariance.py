@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from airloop_core.rejection import ReasonError
+
 __all__ = ["COVARIANCE_REASONS", "InvalidCovariance", "check_covariance", "gtsam_to_ros", "ros_to_gtsam"]
 
 COVARIANCE_REASONS = {
@@ -24,14 +26,10 @@ _ROS_FROM_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 _GTSAM_FROM_ROS = np.array([3, 4, 5, 0, 1, 2])  # the swap is its own inverse
 
 
-class InvalidCovariance(ValueError):
+class InvalidCovariance(ReasonError):
     """A covariance refused by :func:`check_covariance`; ``reason`` is a key of COVARIANCE_REASONS."""
 
-    def __init__(self, reason: str, message: str):
-        if reason not in COVARIANCE_REASONS:
-            raise KeyError(f"unknown covariance rejection reason {reason!r}")
-        super().__init__(message)
-        self.reason = reason
+    REASONS = COVARIANCE_REASONS
 
 
 def check_covariance(cov, name: str = "covariance", *, min_eigenvalue: float = 1e-12,

@@ -32,6 +32,7 @@ import gtsam
 import numpy as np
 
 from airloop_core.geometry import InvalidPose, as_pose, quat_to_matrix
+from airloop_core.rejection import ReasonError
 
 from .covariance import InvalidCovariance, check_covariance, gtsam_to_ros, ros_to_gtsam
 from .io import write_g2o, write_tum
@@ -54,6 +55,7 @@ REASONS = {
     "loop_stamp_mismatch": "loop's keyframe stamp differs from the keyframe's stamp",
     "loop_self": "loop joins a keyframe to itself",
     "loop_duplicate": "a loop between these two keyframes is already in the graph",
+    "loop_inconsistent": "loop's residual exceeds the consistency gate given the graph's own uncertainty",
     "loop_bad_pose": "loop relative pose has NaN/inf or a zero quaternion",
     "loop_bad_covariance": "loop covariance is missing, non-finite, asymmetric or not positive definite",
     "loop_pending_overflow": "too many loops waiting for their keyframes; the oldest was dropped",
@@ -65,14 +67,10 @@ REASONS = {
 ROBUST_KERNELS = ("huber", "cauchy", "dcs", "none")
 
 
-class Rejected(ValueError):
+class Rejected(ReasonError):
     """Input refused by :class:`PoseGraph`; ``reason`` is a key of :data:`REASONS`."""
 
-    def __init__(self, reason: str, message: str):
-        if reason not in REASONS:
-            raise KeyError(f"unknown pose-graph rejection reason {reason!r}")
-        super().__init__(f"{reason}: {message}")
-        self.reason = reason
+    REASONS = REASONS
 
 
 @dataclass(frozen=True)
@@ -148,6 +146,12 @@ class PoseGraph:
     gap_inflation: covariance factor of an odometry edge across a reported gap.
     stamp_tolerance_s: how far a loop's stamps may differ from its keyframes'.
     max_pending: bound on loops waiting for a keyframe not seen yet.
+    consistency_gate: chi-square threshold (6 dof; default 50, p ~ 1e-8) or None
+        (off): a loop whose residual, against the graph's marginal uncertainty
+        of the two keyframes' relative pose plus the loop's own covariance,
+        exceeds it is refused (``loop_inconsistent``) before it can pull. Only
+        as good as the odometry's covariance: an overconfident one refuses true
+        loops (then raise the gate or turn it off and rely on the kernel).
     relinearize_threshold / extra_iterations: iSAM2 settings (extra update
         calls after a loop closure relinearise, so the robust weights follow
         the graph as it moves).
@@ -157,7 +161,8 @@ class PoseGraph:
                  odometry_noise: OdometryNoise | None = None, prior_sigmas=(1e-3, 1e-4),
                  reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 6.0,
                  gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
-                 relinearize_threshold: float = 0.01, extra_iterations: int = 20):
+                 relinearize_threshold: float = 0.01, extra_iterations: int = 20,
+                 consistency_gate: float | None = 50.0):
         if robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}, got {robust_kernel!r}")
         if not (np.isfinite(robust_param) and robust_param > 0):
@@ -168,6 +173,9 @@ class PoseGraph:
                 raise ValueError(f"{name} must be > 0, got {val!r}")
         if not stamp_tolerance_s >= 0:
             raise ValueError(f"stamp_tolerance_s must be >= 0, got {stamp_tolerance_s!r}")
+        if consistency_gate is not None and not (np.isfinite(consistency_gate) and consistency_gate > 0):
+            raise ValueError(f"consistency_gate must be > 0 (chi-square, 6 dof) or None, got {consistency_gate!r}")
+        self.consistency_gate = None if consistency_gate is None else float(consistency_gate)
         if int(max_pending) < 0 or int(extra_iterations) < 0:
             raise ValueError("max_pending and extra_iterations must be >= 0")
         self.robust_kernel = robust_kernel
@@ -397,10 +405,31 @@ class PoseGraph:
         pair = (min(iq, im), max(iq, im))
         if pair in self._loop_pairs:
             self._reject("loop_duplicate", f"loop {m} -> {q} is already in the graph")
+        if self.consistency_gate is not None:
+            d2 = self._mahalanobis(im, iq, rel, cov)
+            if d2 > self.consistency_gate:
+                self._reject("loop_inconsistent", f"loop {m} -> {q}: chi2 {d2:.1f} > gate {self.consistency_gate:g}")
         self._loop_pairs.add(pair)
         self._commit([("loop", im, iq, rel, cov)], gtsam.Values(), iterations=self.extra_iterations)
         self.n_loops += 1
         return "added"
+
+    def _mahalanobis(self, im: int, iq: int, rel: np.ndarray, cov_ros: np.ndarray) -> float:
+        """Squared Mahalanobis distance of a loop measurement from the graph's prediction.
+
+        Predicted ``T_mq = T_m^-1 T_q``; with right perturbations of both poses its
+        tangent error is ``xi_q - Ad(T_mq^-1) xi_m``, so the prediction's covariance is
+        ``J Sigma J^T`` with J = [-Ad(T_mq^-1), I] over the joint marginal Sigma.
+        """
+        Tm = _to_pose3(self._pose_estimate(im))
+        Tq = _to_pose3(self._pose_estimate(iq))
+        pred = Tm.between(Tq)
+        err = gtsam.Pose3.Logmap(_to_pose3(rel).between(pred))
+        joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([im, iq]))
+        sigma = np.block([[joint.at(im, im), joint.at(im, iq)], [joint.at(iq, im), joint.at(iq, iq)]])
+        J = np.hstack([-pred.inverse().AdjointMap(), np.eye(6)])
+        S = J @ sigma @ J.T + ros_to_gtsam(cov_ros)
+        return float(err @ np.linalg.solve(S, err))
 
     def _retry_pending(self) -> None:
         if not self._pending:

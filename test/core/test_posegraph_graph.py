@@ -8,7 +8,7 @@ import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose
 from airloop_core.metrics.ate import ate
-from airloop_core.posegraph import PoseGraph, read_tum
+from airloop_core.posegraph import PoseGraph, Rejected, read_tum
 from bags_tools.synth import world
 from bags_tools.synth.loops import true_loops, wrong_loops
 
@@ -91,12 +91,33 @@ def test_incremental_result_equals_a_batch_optimisation(scenario):
 def test_robust_kernel_survives_false_loops_that_wreck_plain_least_squares(scenario):
     gt, odom, cov, stamps, loops = scenario
     bad = wrong_loops(gt, max(1, len(loops) // 5), np.random.default_rng(1))
-    clean = ate(_run(PoseGraph(), gt, odom, cov, stamps, loops).trajectory()[2], gt).rmse
-    mixed = loops + bad
-    robust = ate(_run(PoseGraph(), gt, odom, cov, stamps, mixed).trajectory()[2], gt).rmse
-    plain = ate(_run(PoseGraph(robust_kernel="none"), gt, odom, cov, stamps, mixed).trajectory()[2], gt).rmse
+    off = {"consistency_gate": None}  # the kernel alone
+    clean = ate(_run(PoseGraph(**off), gt, odom, cov, stamps, loops).trajectory()[2], gt).rmse
+    mixed = sorted(loops + bad, key=lambda e: e.query)
+    robust = ate(_run(PoseGraph(**off), gt, odom, cov, stamps, mixed).trajectory()[2], gt).rmse
+    plain = ate(_run(PoseGraph(robust_kernel="none", **off), gt, odom, cov, stamps, mixed).trajectory()[2], gt).rmse
     assert robust <= 1.25 * clean + 0.05
     assert plain > 2 * robust
+
+
+def test_consistency_gate_refuses_false_loops_and_keeps_true_ones(scenario):
+    gt, odom, cov, stamps, loops = scenario
+    bad = wrong_loops(gt, max(1, len(loops) // 5), np.random.default_rng(1))
+    g = PoseGraph(robust_kernel="none")
+    refused = []
+    by_query = {}
+    for e in sorted(loops + bad, key=lambda e: e.query):
+        by_query.setdefault(e.query, []).append(e)
+    for i in range(len(gt)):
+        g.add_keyframe(i, stamps[i], odom[i], cov[i])
+        for e in by_query.get(i, []):
+            try:
+                g.add_loop(e.query, e.match, e.relative_pose_match_query, e.covariance)
+            except Rejected as r:
+                assert r.reason == "loop_inconsistent"
+                refused.append(e)
+    assert {(e.query, e.match) for e in refused} == {(e.query, e.match) for e in bad}
+    assert g.n_loops == len(loops) and g.counts["loop_inconsistent"] == len(bad)
 
 
 def test_odometry_reset_starts_a_new_segment_that_a_loop_joins():
