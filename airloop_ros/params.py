@@ -146,8 +146,16 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("output.markers.topic", "~/loop_markers", "Marker topic."),
     ParamSpec("output.markers.frame_id", "", "Frame of the markers; empty = the odometry header frame."),
     # ---- state
-    ParamSpec("state_path", "", "Learner state file (~/save_state, ~/load_state default; loaded on start when "
-              "it exists; a keyframe database is kept beside it as <state_path>.keyframes.npz)."),
+    ParamSpec("state_path", "", "Node state file: learner and keyframe database in one file (~/save_state, "
+              "~/load_state default; loaded on start when it exists). Relative: inside state.directory."),
+    ParamSpec("state.directory", "", "Saves and loads stay inside this folder (relative service paths resolve "
+              "in it; others are refused). Empty: the folder of state_path, or ~/.ros/airloop without one."),
+    ParamSpec("state.allow_any_path", False, "Let ~/save_state and ~/load_state use paths outside "
+              "state.directory (an existing file that is not an AirLoop state is still never overwritten)."),
+    ParamSpec("state.adopt_config", False, "Load a state whose method, memory capacity or other learner "
+              "settings differ from this node's parameters, taking the file's (logged, and shown in the "
+              "diagnostics). Off: such a load is refused, naming the keys. A model configuration that differs "
+              "is always refused."),
     ParamSpec("load_on_start", True, "Load state_path on start when the file exists."),
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),

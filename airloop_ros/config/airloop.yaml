@@ -160,9 +160,20 @@
         topic: "~/loop_markers"
         # Frame of the markers; empty = the odometry header frame.
         frame_id: ""
-    # Learner state file (~/save_state, ~/load_state default; loaded on start when it exists; a
-    # keyframe database is kept beside it as <state_path>.keyframes.npz).
+    # Node state file: learner and keyframe database in one file (~/save_state, ~/load_state
+    # default; loaded on start when it exists). Relative: inside state.directory.
     state_path: ""
+    state:
+      # Saves and loads stay inside this folder (relative service paths resolve in it; others are
+      # refused). Empty: the folder of state_path, or ~/.ros/airloop without one.
+      directory: ""
+      # Let ~/save_state and ~/load_state use paths outside state.directory (an existing file that
+      # is not an AirLoop state is still never overwritten).
+      allow_any_path: false
+      # Load a state whose method, memory capacity or other learner settings differ from this node's
+      # parameters, taking the file's (logged, and shown in the diagnostics). Off: such a load is
+      # refused, naming the keys. A model configuration that differs is always refused.
+      adopt_config: false
     # Load state_path on start when the file exists.
     load_on_start: true
     # Save to state_path this often (wall clock; 0 off). Range [0, 1e+09].
