@@ -147,12 +147,8 @@ def run_cell(splits: list[EnvSplit], label_kind: str, method: str, seed: int, cf
     t_start = time.perf_counter()
     torch.manual_seed(seed)
     memory_size = cfg.memory_size if memory_size is None else memory_size
-    learner = LifelongLearner(
-        cfg.model_cfg(), method=method, memory_capacity=memory_size,
-        labeler=make_train_labeler(label_kind, cfg.label_cfg), lr=cfg.lr, momentum=cfg.momentum,
-        triplets_per_step=cfg.triplets_per_step, min_frames=cfg.min_frames, seed=seed,
-        lambdas=cfg.method_lambdas(method), store=cfg.store, method_options=cfg.method_opts(method),
-        variant=cfg.variant, cross_env=cfg.cross_env)
+    learner = LifelongLearner(cfg.model_cfg(), cfg.learner_config(method, memory_size, seed),
+                              labeler=make_train_labeler(label_kind, cfg.label_cfg))
     evaluator = _Evaluator(learner, splits, cfg)
     rate = cfg.rate()
     timings = {k: [] for k in TIMING_KEYS[1:-1]}

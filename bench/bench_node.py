@@ -69,7 +69,7 @@ def pct(xs, q):
 def bench_dds(args) -> dict:
     if "ROS_DOMAIN_ID" not in os.environ:
         os.environ["ROS_DOMAIN_ID"] = str(np.random.default_rng().integers(1, 200))
-    from airloop_ros.synthetic import circle_route, place_image
+    from airloop_ros.testing import circle_route, place_image
     from airloop_ros.testing import RosHarness, wait_for
 
     route = circle_route(args.places, args.laps, step_m=1.0, dt_s=1.0 / args.rate, t0_s=1000.0)
@@ -161,7 +161,7 @@ def bench_dds(args) -> dict:
 
 def bench_rss(args) -> dict:
     from airloop_ros.engine import Engine
-    from airloop_ros.synthetic import place_image
+    from airloop_ros.testing import place_image
     from airloop_ros.testing import wait_for
 
     params = {

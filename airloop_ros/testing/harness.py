@@ -136,7 +136,7 @@ class Probe(rclpy.node.Node):
         from nav_msgs.msg import Odometry
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import CompressedImage, Image
-        from std_msgs.msg import Float64MultiArray, String
+        from std_msgs.msg import Float64MultiArray
         from visualization_msgs.msg import MarkerArray
 
         from airloop_ros.node import CANDIDATE_QOS
@@ -146,7 +146,6 @@ class Probe(rclpy.node.Node):
         self.pub_compressed = self.create_publisher(CompressedImage, "/camera/image_raw/compressed", reliable)
         self.pub_odom = self.create_publisher(Odometry, "/odom", reliable)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
-        self.pub_env = self.create_publisher(String, "/airloop/environment", 10)
         self.candidates = []
         self.diagnostics = []
         self.lio = []

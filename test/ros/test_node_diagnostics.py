@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed")
 
-from airloop_ros.synthetic import place_image  # noqa: E402
+from airloop_ros.testing import place_image  # noqa: E402
 from airloop_ros.testing import latest_status, wait_for  # noqa: E402
 
 STALE, OK = 3, 0

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from airloop_ros.synthetic import circle_route
+from airloop_ros.testing import circle_route
 from airloop_ros.testing import drive, latest_status, wait_for, wait_matched, wait_settled
 
 

@@ -7,7 +7,7 @@ import threading
 import cv2
 import numpy as np
 
-from airloop_ros.synthetic import circle_route, place_image
+from airloop_ros.testing import circle_route, place_image
 from airloop_ros.testing import drive, latest_status, wait_for, wait_matched, wait_settled
 
 

@@ -13,7 +13,7 @@ from std_msgs.msg import String
 
 from airloop_ros.engine import sidecar_path
 from airloop_ros.node import ENVIRONMENT_QOS
-from airloop_ros.synthetic import circle_route
+from airloop_ros.testing import circle_route
 from airloop_ros.testing import drive, wait_for, wait_matched, wait_settled
 
 
@@ -46,7 +46,7 @@ def test_save_restart_load_continues(ros, tmp_path):
 
     third = circle_route(n_places=16, laps=1.0, t0_s=500.0)  # a third lap, much later
     before = len(probe.got(probe.candidates))
-    drive(probe, b.engine, third, image_fn=lambda k, v: __import__("airloop_ros.synthetic").synthetic.place_image(
+    drive(probe, b.engine, third, image_fn=lambda k, v: __import__("airloop_ros.testing").testing.place_image(
         k, v + 2, (60, 80)))
     wait_for(lambda: b.engine.stats.counts().get("keyframes", 0) == len(third), 30, "keyframes after restart")
     wait_settled(b.engine)
