@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,26 @@ def _unpack(obj):
     if isinstance(obj, tuple):
         return tuple(_unpack(v) for v in obj)
     return obj
+
+
+def is_checkpoint(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a regular file starting with this project's checkpoint header.
+
+    Reads only the header (no digest check): the question is whose file it is,
+    e.g. before overwriting it, not whether it is intact. Symlinks are not followed.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        return os.read(fd, len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> None:

@@ -72,6 +72,7 @@ from .memory.frame_meta import FrameMeta
 from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
 from .methods import METHODS, VARIANTS, build_regularizers
 from .model import build_model, frames_to_tensor
+from .model.embed import embed_frames
 from .model.descriptor import check_bn_mode
 
 STORES = ("frames", "features")
@@ -386,25 +387,15 @@ class LifelongLearner:
         ``model``: a ``snapshot_model()`` copy to use instead of the training model.
         """
         batch_size = _positive_int("batch_size", batch_size)
-        x = frames_to_tensor(frames, self.model.input_size)
         if model is not None:
-            return self._embed_with(model, x, batch_size)
+            return embed_frames(model, frames, batch_size)
         with self._model_lock:
             was_training = self.model.training
             try:
                 self.model.eval()
-                return self._embed_with(self.model, x, batch_size)
+                return embed_frames(self.model, frames, batch_size)
             finally:
                 self.model.train(was_training)
-
-    @staticmethod
-    def _embed_with(model: torch.nn.Module, x: torch.Tensor, batch_size: int) -> np.ndarray:
-        device = next(model.parameters()).device
-        outs = []
-        with torch.inference_mode():
-            for i in range(0, x.shape[0], batch_size):
-                outs.append(model(x[i:i + batch_size].to(device)).float().cpu())
-        return torch.cat(outs).numpy()
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self, include_memory: bool = False) -> dict:
@@ -492,8 +483,15 @@ class LifelongLearner:
         ``device``: where to put the model (default CPU).
         Truncated/corrupt files raise ValueError naming the file.
         """
-        state = load_checkpoint(path)
-        source = f"checkpoint {path}"
+        return cls.from_state(load_checkpoint(path), f"checkpoint {path}", labeler, expect_model_cfg, device)
+
+    @classmethod
+    def from_state(cls, state: dict, source: str = "state", labeler=None, expect_model_cfg: dict | None = None,
+                   device: str | None = None) -> "LifelongLearner":
+        """Rebuild a learner from ``state_dict()`` output already read (see :meth:`load`);
+        ``source`` names it in errors (a container holding a learner state among others)."""
+        if not isinstance(state, dict):
+            raise ValueError(f"{source} holds a {type(state).__name__}, not a learner state")
         if not isinstance(state.get("config"), dict) or "model" not in state["config"]:
             raise ValueError(f"{source} has no learner config")
         cfg = state["config"]

@@ -7,6 +7,12 @@ however full the queue is. Odometry goes into the pose history, whose own lock
 the worker's lookups share. Rejected inputs are counted per reason and warned
 about once (:meth:`Admission.drop`, which every part uses for its drops).
 
+Refused outright, counted per reason (:class:`InputRejected`): a stamp that is
+not positive (0 and negative are no sensor time; a sim clock starting at 0 does
+not make a message stamped 0 valid), a frame id or environment name longer
+than the database's limits (:data:`~airloop_ros.database.MAX_FRAME_ID_BYTES`,
+:data:`~airloop_ros.database.MAX_ENVIRONMENT_BYTES`, UTF-8 bytes).
+
 State: the current environment and the last image stamp, under ``_lock``
 (callbacks may run on several executor threads at once).
 """
@@ -18,13 +24,38 @@ import time
 
 import numpy as np
 
+from airloop_core.rejection import ReasonError
+
 from .conversions import resize_rgb
+from .database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, text_too_long
 from .pose_history import PoseHistory, PoseRejected
 from .queues import DropOldestQueue
 from .records import Frame
-from .stats import Stats
+from .stats import StampGaps, Stats
 
-__all__ = ["Admission"]
+__all__ = ["Admission", "InputRejected"]
+
+
+class InputRejected(ReasonError):
+    """An input refused by admission (its ``reason`` is the drop counter's key)."""
+
+    REASONS = {
+        "stamp_not_positive": "the header stamp is zero or negative",
+        "frame_id_too_long": f"header.frame_id is longer than {MAX_FRAME_ID_BYTES} bytes (UTF-8)",
+        "environment_name_too_long": f"an environment name is longer than {MAX_ENVIRONMENT_BYTES} bytes (UTF-8)",
+        "environment_empty": "an environment name is empty or blank",
+    }
+
+
+def check_environment_name(name) -> str:
+    """``name`` when it is a usable environment name; InputRejected naming the limit otherwise."""
+    if not isinstance(name, str) or not name.strip():
+        raise InputRejected("environment_empty", "environment name must be a non-empty string")
+    n = text_too_long(name, MAX_ENVIRONMENT_BYTES)
+    if n is not None:
+        raise InputRejected("environment_name_too_long", f"environment name is {n} bytes (UTF-8) or more; "
+                            f"the limit is {MAX_ENVIRONMENT_BYTES} bytes")
+    return name
 
 
 class Admission:
@@ -44,8 +75,9 @@ class Admission:
         self.input_size = input_size
         self.reset_backward_jump_s = reset_backward_jump_s
         self._lock = threading.Lock()
-        self._env = initial_env  # environment new frames are tagged with
+        self._env = check_environment_name(initial_env)  # environment new frames are tagged with
         self._last_image_stamp: float | None = None
+        self.stamp_gaps = StampGaps()  # under _lock
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a dropped/rejected input; WARN the first time a reason occurs."""
@@ -55,6 +87,9 @@ class Admission:
     def submit_pose(self, stamp_ns: int, pose) -> bool:
         """Odometry sample (world <- body). False when rejected (counted)."""
         self.stats.count("odom")
+        if stamp_ns <= 0:
+            self.drop("stamp_not_positive", f"odometry stamp {stamp_ns} ns")
+            return False
         try:
             if self.history.add(stamp_ns * 1e-9, pose):
                 self.stats.count("odom_resets")
@@ -74,6 +109,14 @@ class Admission:
     def submit_image(self, stamp_ns: int, frame_id: str, rgb: np.ndarray) -> bool:
         """Decoded RGB frame; resized here so queues hold model-size frames only."""
         self.stats.count("images")
+        if stamp_ns <= 0:
+            self.drop("stamp_not_positive", f"image stamp {stamp_ns} ns")
+            return False
+        n = text_too_long(frame_id, MAX_FRAME_ID_BYTES)
+        if n is not None:
+            self.drop("frame_id_too_long", f"frame_id of {n} bytes (UTF-8) or more; the limit is "
+                      f"{MAX_FRAME_ID_BYTES} bytes")
+            return False
         stamp = stamp_ns * 1e-9
         backwards = ""
         with self._lock:
@@ -83,6 +126,9 @@ class Admission:
                 if not (jump > 0 and last - stamp >= jump):
                     backwards = f"stamp {stamp:.9f} <= previous {last:.9f}"
             if not backwards:
+                if last is not None and stamp <= last:
+                    self.stamp_gaps.reset()  # a restart: the gap across it is no loss
+                self.stamp_gaps.observe(stamp)
                 self._last_image_stamp = stamp
                 env = self._env
         if backwards:
@@ -95,9 +141,11 @@ class Admission:
         return True
 
     def begin_environment(self, name: str) -> tuple[str, bool]:
-        """Tag frames received from now on with ``name``: (previous name, unchanged?)."""
-        if not isinstance(name, str) or not name.strip():
-            raise ValueError("environment name must be a non-empty string")
+        """Tag frames received from now on with ``name``: (previous name, unchanged?).
+
+        InputRejected (a ValueError) for an empty or too long name, naming the limit.
+        """
+        check_environment_name(name)
         with self._lock:
             prev = self._env
             if name == prev:
@@ -106,6 +154,11 @@ class Admission:
         self.stats.count("environment_switches")
         return prev, False
 
+    def stamp_view(self) -> dict:
+        """Stamp gaps of the accepted images (:meth:`StampGaps.view`)."""
+        with self._lock:
+            return self.stamp_gaps.view()
+
     @property
     def environment(self) -> str:
         with self._lock:
@@ -113,5 +166,6 @@ class Admission:
 
     def set_environment(self, name: str) -> None:
         """Take ``name`` without counting a switch (a loaded state's environment)."""
+        check_environment_name(name)
         with self._lock:
             self._env = name

@@ -12,6 +12,17 @@ single index for everything.
 
 Not thread-safe: callers serialise every use (in the node, the lock of
 :class:`airloop_ros.retrieval.RetrievalState`, which also guards the query model).
+
+Strings are bounded (:data:`MAX_FRAME_ID_BYTES`, :data:`MAX_ENVIRONMENT_BYTES`,
+UTF-8) and stored once each: the saved arrays hold a table of the distinct
+strings (UTF-8 bytes + offsets) and per-keyframe int32 indices into it, so one
+long value costs its own length once, not once per row.
+
+Saved form: :meth:`KeyframeDatabase.state_arrays` is a flat dict of named numpy
+arrays, the section of a node state file the database owns (see
+:mod:`airloop_ros.trainer`); a later format adds per-keyframe arrays (row-aligned
+with ``ids``) under new names. :meth:`KeyframeDatabase.load` reads it from a
+node state file, or from an older ``.keyframes.npz`` sidecar.
 """
 
 from __future__ import annotations
@@ -22,14 +33,62 @@ from dataclasses import dataclass
 import numpy as np
 
 from airloop_core.atomic import atomic_write_bytes
+from airloop_core.checkpoint import is_checkpoint, load_checkpoint
 from airloop_core.geometry import as_pose
 from airloop_core.index import DescriptorIndex, Match
 
 from .conversions import decode_thumbnail, encode_thumbnail
 
-__all__ = ["KeyframeRecord", "KeyframeDatabase"]
+__all__ = ["KeyframeRecord", "KeyframeDatabase", "MAX_ENVIRONMENT_BYTES", "MAX_FRAME_ID_BYTES", "text_too_long"]
 
-_FORMAT = 1
+_FORMAT = 2  # 1: fixed-width np.str_ columns (still read)
+_READABLE = (1, 2)
+
+# Limits on the strings a keyframe carries (one message must not be able to bloat
+# every saved row or the memory): a camera frame id, an environment name.
+MAX_FRAME_ID_BYTES = 256
+MAX_ENVIRONMENT_BYTES = 128
+
+
+def text_too_long(value: str, limit: int) -> int | None:
+    """The UTF-8 length of ``value`` when it exceeds ``limit`` bytes, else None."""
+    if len(value) <= limit // 4:  # at most 4 bytes per code point: surely short enough
+        return None
+    if len(value) > limit:  # at least 1 byte per code point; do not encode a huge string
+        return len(value.encode("utf-8", "surrogatepass")) if len(value) <= 4 * limit else len(value)
+    n = len(value.encode("utf-8", "surrogatepass"))
+    return n if n > limit else None
+
+
+def _check_text(what: str, value: str, limit: int) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"{what} must be a str, got {type(value).__name__}")
+    n = text_too_long(value, limit)
+    if n is not None:
+        raise ValueError(f"{what} is {n}{'+' if len(value) > 4 * limit else ''} bytes (UTF-8); the limit is {limit}")
+    return value
+
+
+def _string_table(values: list[str]) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """Distinct strings as UTF-8 bytes + offsets, and each string's index."""
+    index: dict[str, int] = {}
+    for v in values:
+        index.setdefault(v, len(index))
+    blobs = [v.encode("utf-8", "surrogatepass") for v in index]
+    offsets = np.zeros(len(blobs) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(b) for b in blobs], dtype=np.int64)
+    return {"str_offsets": offsets, "str_data": np.frombuffer(b"".join(blobs), dtype=np.uint8)}, index
+
+
+def _read_string_table(a: dict, source: str) -> list[str]:
+    off, data = a["str_offsets"], a["str_data"]
+    if off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(data):
+        raise ValueError(f"keyframe database {source}: string table offsets are inconsistent")
+    raw = data.tobytes()
+    try:
+        return [raw[off[i]:off[i + 1]].decode("utf-8", "surrogatepass") for i in range(len(off) - 1)]
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"keyframe database {source}: string table is not UTF-8 ({exc})") from None
 
 
 @dataclass(frozen=True)
@@ -105,6 +164,8 @@ class KeyframeDatabase:
         """
         kid = int(kid)
         stamp = int(stamp_ns) * 1e-9
+        _check_text("environment name", env, MAX_ENVIRONMENT_BYTES)
+        _check_text("frame_id", frame_id, MAX_FRAME_ID_BYTES)
         if kid in self._records:
             raise ValueError(f"keyframe {kid} is already in the database")
         key = self._key(env)
@@ -190,16 +251,17 @@ class KeyframeDatabase:
                 descs.append(d[row])
         thumbs = [self._thumbs.get(k, b"") for k in ids]
         lengths = np.array([len(t) for t in thumbs], dtype=np.int64)
+        table, where = _string_table(envs + keys + frames)
         out = {f"extra_{k}": np.asarray(v) for k, v in (extra or {}).items()}
-        return out | {
+        return out | table | {
             "format": np.array(_FORMAT),
             "dim": np.array(self.dim),
             "version": np.array(self.version),
             "ids": np.array(ids, dtype=np.uint64),
             "stamps_ns": np.array(stamps, dtype=np.int64),
-            "envs": np.array(envs, dtype=np.str_),
-            "keys": np.array(keys, dtype=np.str_),
-            "frame_ids": np.array(frames, dtype=np.str_),
+            "envs": np.array([where[e] for e in envs], dtype=np.int32),
+            "keys": np.array([where[k] for k in keys], dtype=np.int32),
+            "frame_ids": np.array([where[f] for f in frames], dtype=np.int32),
             "poses": np.array(poses, dtype=np.float64).reshape(-1, 7),
             "model_versions": np.array(versions, dtype=np.int64),
             "descriptors": np.array(descs, dtype=np.float32).reshape(-1, self.dim),
@@ -220,7 +282,14 @@ class KeyframeDatabase:
     @classmethod
     def load(cls, path, within_environment: bool = True, thumbnail_quality: int = 90,
              keep_thumbnails: bool = True) -> tuple["KeyframeDatabase", dict]:
-        """(database, extra) saved by :meth:`save`; ValueError naming the problem on a bad file."""
+        """(database, extra) from a node state file (its ``database`` section) or an
+        ``.npz`` written by :meth:`save`; ValueError naming the problem on a bad file."""
+        if is_checkpoint(path):
+            state = load_checkpoint(path)
+            arrays = state.get("database") if isinstance(state, dict) else None
+            if not isinstance(arrays, dict):
+                raise ValueError(f"{path} holds no keyframe database (a learner checkpoint only?)")
+            return cls.from_arrays(arrays, str(path), within_environment, thumbnail_quality, keep_thumbnails)
         try:
             with np.load(path, allow_pickle=False) as z:
                 a = {k: z[k] for k in z.files}
@@ -228,18 +297,38 @@ class KeyframeDatabase:
             raise
         except Exception as exc:  # zip/npy errors come in many types
             raise ValueError(f"keyframe database {path} is unreadable: {exc}") from None
+        return cls.from_arrays(a, str(path), within_environment, thumbnail_quality, keep_thumbnails)
+
+    @classmethod
+    def from_arrays(cls, a: dict, source: str = "arrays", within_environment: bool = True,
+                    thumbnail_quality: int = 90, keep_thumbnails: bool = True) -> tuple["KeyframeDatabase", dict]:
+        """(database, extra) from :meth:`state_arrays` output (this format or format 1)."""
+        path = source
         need = {"format", "dim", "version", "ids", "stamps_ns", "envs", "frame_ids", "poses",
                 "model_versions", "descriptors", "thumb_lengths", "thumb_data"}
         if not need <= set(a):
             raise ValueError(f"keyframe database {path} lacks {sorted(need - set(a))}")
-        if int(a["format"]) != _FORMAT:
-            raise ValueError(f"keyframe database {path} has format {int(a['format'])}, expected {_FORMAT}")
+        fmt = int(a["format"])
+        if fmt not in _READABLE:
+            raise ValueError(f"keyframe database {path} has format {fmt}, expected one of {list(_READABLE)}")
         n = len(a["ids"])
         for k in ("stamps_ns", "envs", "frame_ids", "poses", "model_versions", "descriptors", "thumb_lengths"):
             if len(a[k]) != n:
                 raise ValueError(f"keyframe database {path}: {k} has {len(a[k])} rows, ids has {n}")
         if int(a["thumb_lengths"].sum()) != len(a["thumb_data"]):
             raise ValueError(f"keyframe database {path}: thumbnail data is truncated")
+        if fmt == 1:
+            envs, frames = [str(e) for e in a["envs"]], [str(f) for f in a["frame_ids"]]
+        else:
+            if not {"str_offsets", "str_data"} <= set(a):
+                raise ValueError(f"keyframe database {path} lacks its string table")
+            table = _read_string_table(a, path)
+            for k in ("envs", "frame_ids"):
+                idx = a[k]
+                if idx.dtype.kind not in "iu" or (n and (idx.min() < 0 or idx.max() >= len(table))):
+                    raise ValueError(f"keyframe database {path}: {k} indexes outside its string table")
+            envs = [table[i] for i in a["envs"]]
+            frames = [table[i] for i in a["frame_ids"]]
         db = cls(int(a["dim"]), within_environment, thumbnail_quality, keep_thumbnails)
         offsets = np.concatenate([[0], np.cumsum(a["thumb_lengths"])])
         data = a["thumb_data"].tobytes()
@@ -247,8 +336,11 @@ class KeyframeDatabase:
         for i in np.argsort(a["ids"], kind="stable"):
             pose = a["poses"][i]
             kid = int(a["ids"][i])
-            db.add(kid, int(a["stamps_ns"][i]), str(a["envs"][i]), None if np.isnan(pose).any() else pose,
-                   str(a["frame_ids"][i]), a["descriptors"][i], int(a["model_versions"][i]), None)
+            try:
+                db.add(kid, int(a["stamps_ns"][i]), envs[i], None if np.isnan(pose).any() else pose,
+                       frames[i], a["descriptors"][i], int(a["model_versions"][i]), None)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"keyframe database {path}: keyframe {kid}: {exc}") from None
             if keep_thumbnails and a["thumb_lengths"][i] > 0:
                 db._thumbs[kid] = data[offsets[i]:offsets[i + 1]]
         db.version = int(a["version"])

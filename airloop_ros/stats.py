@@ -7,7 +7,7 @@ import time
 from collections import Counter, deque
 from typing import Callable
 
-__all__ = ["RateMeter", "Stats"]
+__all__ = ["RateMeter", "StampGaps", "Stats"]
 
 
 class RateMeter:
@@ -103,3 +103,62 @@ class Stats:
             out = {"counts": dict(self._counts), "drops": dict(self._drops), "values": dict(self.values)}
         out["rates"] = {n: self.rate(n) for n in names}
         return out
+
+
+class StampGaps:
+    """Loss an operator cannot otherwise see: gaps between consecutive image stamps.
+
+    ``observe(stamp_s)`` takes the stamps of accepted images in order. The
+    nominal period is a low quantile (``quantile``) of the last ``history``
+    gaps: with frames lost, most gaps are multiples of the period, but some
+    consecutive frames still arrive, and a median would follow the loss.
+    A gap longer than ``k`` nominal periods counts as one gap in the stamps
+    and adds ``round(gap / period) - 1`` missing frames. ``received_ratio``:
+    over the last ``window`` frames, the intervals received per interval the
+    stamps imply (1.0 without loss). Not thread-safe: the admission calls it
+    under its lock. ``reset()`` after a restart (stamps jumped back).
+    """
+
+    def __init__(self, k: float = 2.5, window: int = 50, history: int = 200, quantile: float = 0.1,
+                 min_gaps: int = 5):
+        if k <= 1 or window < 2 or history < 1 or not 0 <= quantile <= 1:
+            raise ValueError(f"StampGaps needs k > 1, window >= 2, history >= 1, quantile in [0, 1]; "
+                             f"got {k}, {window}, {history}, {quantile}")
+        self.k, self.window, self.quantile, self.min_gaps = float(k), int(window), float(quantile), int(min_gaps)
+        self._gaps: deque[float] = deque(maxlen=int(history))
+        self._recent: deque[float] = deque(maxlen=self.window)
+        self.gaps = 0  # cumulative: gaps longer than k periods
+        self.missing = 0  # cumulative: frames the stamps say were never received
+
+    def reset(self) -> None:
+        self._gaps.clear()
+        self._recent.clear()
+
+    def period(self) -> float | None:
+        if len(self._gaps) < self.min_gaps:
+            return None
+        g = sorted(self._gaps)
+        return g[min(len(g) - 1, int(self.quantile * len(g)))]
+
+    def observe(self, stamp_s: float) -> None:
+        if self._recent:
+            gap = stamp_s - self._recent[-1]
+            if gap > 0:
+                period = self.period()
+                if period is not None and period > 0 and gap > self.k * period:
+                    self.gaps += 1
+                    self.missing += max(0, int(round(gap / period)) - 1)
+                self._gaps.append(gap)
+        self._recent.append(stamp_s)
+
+    def received_ratio(self) -> float | None:
+        period = self.period()
+        if period is None or period <= 0 or len(self._recent) < 2:
+            return None
+        expected = (self._recent[-1] - self._recent[0]) / period
+        return min(1.0, (len(self._recent) - 1) / expected) if expected > 0 else None
+
+    def view(self) -> dict:
+        period = self.period()
+        return {"stamp_rate_hz": 1.0 / period if period else 0.0, "gaps": self.gaps, "missing": self.missing,
+                "received_ratio": self.received_ratio()}

@@ -46,6 +46,7 @@ class StatusView:
             "drops": snap["drops"],
             "rates": snap["rates"],
             "values": snap["values"],
+            "image_stamps": self.admission.stamp_view(),
             "environment": self.admission.environment,
             "learner_environment": t.learner_env,
             "model_version": t.version,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 
+import numpy as np
 import pytest
 
 from airloop_core.memory import FrameMeta
@@ -103,7 +105,8 @@ def test_a_failing_step_stops_training_but_not_the_thread(rig):
 
 def test_save_then_install_replaces_learner_database_and_environment(rig, tmp_path):
     state = str(tmp_path / "s.ckpt")
-    a = rig()
+    here = {"state.directory": str(tmp_path)}
+    a = rig(**here)
     a.push_lap(env="garage")
     a.start()
     wait_for(lambda: a.trainer.learner.version >= 2, 60, "training steps")
@@ -112,12 +115,130 @@ def test_save_then_install_replaces_learner_database_and_environment(rig, tmp_pa
     a.selector.next_id = 5
     out = a.trainer.call(lambda: a.trainer.save(state, False), 20)
     assert out["path"] == state and not a.trainer.unsaved()
-    b = rig()
+    b = rig(**here)
     snap = b.trainer.install(state)
     t = b.trainer
     assert snap is t.latest is b.retrieval.query and snap.version == out["model_version"]
     assert len(b.retrieval.db) == 1 and b.selector.next_id == 5 and b.envs == ["garage"]
     assert b.retrieval.stale is True  # its descriptors (version 0) are older than the loaded model
     with pytest.raises(ValueError, match="dim"):
-        rig(**{"model.dim": 32}).trainer.install(state)
-    assert (tmp_path / "s.ckpt").exists() and (tmp_path / (sidecar_path("s.ckpt"))).exists()
+        rig(**here, **{"model.dim": 32}).trainer.install(state)
+    # one file holds both parts: no sidecar, nothing else written
+    assert sorted(os.listdir(tmp_path)) == ["s.ckpt"] and not os.path.exists(sidecar_path(state))
+
+
+# ---------------------------------------------------------------- state files: confinement, atomicity, config
+def _with_keyframe(r, kid=0, env="garage"):
+    r.retrieval.db.add(kid, (kid + 1) * 10**9, env, None, "cam", [1.0] + [0.0] * 63, 0, None)
+
+
+def test_save_refuses_an_unrelated_file_and_paths_outside_the_state_directory(rig, tmp_path):
+    box = tmp_path / "states"
+    box.mkdir()
+    r = rig(**{"state.directory": str(box)})
+    victim = box / "notes.txt"
+    victim.write_bytes(b"precious")
+    with pytest.raises(ValueError, match="refusing to overwrite"):
+        r.trainer.save(str(victim), False)
+    with pytest.raises(ValueError, match="refusing to overwrite"):
+        r.trainer.save("notes.txt", False)  # relative: inside the state directory
+    assert victim.read_bytes() == b"precious" and sorted(os.listdir(box)) == ["notes.txt"]
+    outside = tmp_path / "elsewhere.ckpt"
+    for escape in ("../elsewhere.ckpt", str(outside)):
+        with pytest.raises(ValueError, match="outside the state directory"):
+            r.trainer.save(escape, False)
+        with pytest.raises(ValueError, match="outside the state directory"):
+            r.trainer.load(escape)
+    (box / "link.ckpt").symlink_to(outside)
+    with pytest.raises(ValueError, match="outside the state directory"):
+        r.trainer.save("link.ckpt", False)
+    assert not outside.exists() and r.trainer.stats.counts().get("saves", 0) == 0
+    out = r.trainer.save("mine.ckpt", False)  # relative names land in the directory
+    assert out["path"] == str(box / "mine.ckpt")
+    r.trainer.save("mine.ckpt", False)  # our own checkpoint may be replaced
+    free = rig(**{"state.directory": str(box), "state.allow_any_path": True})
+    assert free.trainer.save(str(outside), False)["path"] == str(outside)
+    with pytest.raises(ValueError, match="refusing to overwrite"):
+        free.trainer.save(str(victim), False)  # allow_any_path still never clobbers a foreign file
+
+
+def test_default_state_directory_follows_state_path(tmp_path):
+    from airloop_ros.trainer import resolve_state_path, state_directory
+    p = validate(TINY | {"state_path": str(tmp_path / "run" / "s.ckpt")})
+    assert state_directory(p) == str(tmp_path / "run")
+    assert resolve_state_path(p, "") == str(tmp_path / "run" / "s.ckpt")
+    assert resolve_state_path(p, "other.ckpt") == str(tmp_path / "run" / "other.ckpt")
+    assert state_directory(validate(TINY)) == os.path.expanduser("~/.ros/airloop")
+
+
+def test_a_failing_database_part_leaves_the_previous_state(rig, tmp_path, monkeypatch):
+    r = rig(**{"state.directory": str(tmp_path)})
+    _with_keyframe(r)
+    state = str(tmp_path / "s.ckpt")
+    r.trainer.save(state, False)
+    before = open(state, "rb").read()
+    _with_keyframe(r, 1)
+
+    def broken(*args, **kwargs):
+        raise ValueError("injected database failure")
+    monkeypatch.setattr(KeyframeDatabase, "state_arrays", broken)
+    with pytest.raises(ValueError, match="injected"):
+        r.trainer.save(state, False)
+    monkeypatch.undo()
+    # and a failure while the file itself is written (the container's last step)
+    import airloop_core.atomic as atomic
+
+    def no_fsync(fd):
+        raise OSError("injected disk failure")
+    monkeypatch.setattr(atomic.os, "fsync", no_fsync)
+    with pytest.raises(OSError, match="injected disk failure"):
+        r.trainer.save(state, False)
+    monkeypatch.undo()
+    assert open(state, "rb").read() == before and sorted(os.listdir(tmp_path)) == ["s.ckpt"]
+    assert r.trainer.unsaved() and r.trainer.stats.counts()["saves"] == 1
+    back = rig(**{"state.directory": str(tmp_path)})
+    back.trainer.install(state)
+    assert back.retrieval.db.ids() == [0]
+
+
+def test_a_state_made_with_other_settings_is_refused_or_adopted(rig, tmp_path):
+    here = {"state.directory": str(tmp_path)}
+    ft = rig(**here, **{"training.method": "finetune"})
+    ft.trainer.save("ft.ckpt", False)
+    big = rig(**here, **{"training.memory_capacity": 20000})
+    big.trainer.save("big.ckpt", False)
+    node = rig(**here)  # airloop, capacity 1000
+    before = node.trainer.learner
+    with pytest.raises(ValueError, match=r"training.method: file 'finetune', node 'airloop'"):
+        node.trainer.load("ft.ckpt")
+    with pytest.raises(ValueError, match=r"training.memory_capacity: file 20000, node 1000"):
+        node.trainer.load("big.ckpt")
+    assert node.trainer.learner is before and node.p["training.method"] == "airloop"
+    other_model = rig(**here, **{"model.input_width": 96, "state.adopt_config": True})
+    with pytest.raises(ValueError, match="model input_size"):
+        other_model.trainer.load("ft.ckpt")  # a model configuration is never adopted
+    adopting = rig(**here, **{"state.adopt_config": True})
+    adopting.trainer.load("ft.ckpt")
+    t = adopting.trainer
+    assert t.learner.method == "finetune" and adopting.p["training.method"] == "finetune"
+    assert "training.method: 'airloop' -> 'finetune'" in t.stats.get("state_adopted")
+
+
+def test_an_old_two_file_state_still_loads(rig, tmp_path):
+    r = rig(**{"state.directory": str(tmp_path)})
+    _with_keyframe(r, 3, env="hall")
+    r.selector.next_id = 4
+    old = str(tmp_path / "old.ckpt")
+    r.trainer.learner.save(old)  # the learner checkpoint alone ...
+    arrays = r.retrieval.db.state_arrays(extra={"next_keyframe_id": 4, "environment": "hall"})
+    # ... and a format-1 sidecar, strings as fixed-width columns
+    table = [bytes(arrays["str_data"][a:b]).decode() for a, b in zip(arrays["str_offsets"][:-1],
+                                                                      arrays["str_offsets"][1:])]
+    legacy = {k: v for k, v in arrays.items() if not k.startswith("str_")}
+    legacy |= {"format": np.array(1),
+               **{k: np.array([table[i] for i in arrays[k]], dtype=str)
+                  for k in ("envs", "keys", "frame_ids")}}
+    KeyframeDatabase.write_arrays(sidecar_path(old), legacy)
+    b = rig(**{"state.directory": str(tmp_path)})
+    b.trainer.install(old)
+    assert b.retrieval.db.ids() == [3] and b.retrieval.db.record(3).env == "hall" and b.selector.next_id == 4
