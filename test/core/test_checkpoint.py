@@ -96,3 +96,13 @@ def test_payload_never_runs_code(tmp_path, capsys):
     _forge(p, buf.getvalue())
     with pytest.raises(ValueError, match="holds a list, not a dict"):
         load_checkpoint(p)
+
+
+def test_is_checkpoint_reads_only_the_header(tmp_path):
+    from airloop_core.checkpoint import is_checkpoint
+    save_checkpoint(tmp_path / "c.ckpt", {"a": 1})
+    (tmp_path / "other.txt").write_bytes(b"not ours")
+    (tmp_path / "link").symlink_to(tmp_path / "c.ckpt")
+    assert is_checkpoint(tmp_path / "c.ckpt")
+    assert not is_checkpoint(tmp_path / "other.txt") and not is_checkpoint(tmp_path / "missing")
+    assert not is_checkpoint(tmp_path / "link") and not is_checkpoint(tmp_path)  # links, folders: not files of ours

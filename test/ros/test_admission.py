@@ -68,3 +68,49 @@ def test_odometry_rejections_are_counted_by_reason():
     assert adm.stats.counts()["odom"] == 3 and adm.stats.counts()["images"] == 1
     drops = adm.stats.drops()
     assert drops["unknown_encoding"] == 1 and sum(drops.values()) == 3
+
+
+def test_non_positive_stamps_are_refused_and_counted():
+    adm, log = make()
+    assert not adm.submit_image(0, "cam", img())
+    assert not adm.submit_image(-5 * 10**9, "cam", img())
+    assert not adm.submit_pose(0, np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    assert not adm.submit_pose(-1, np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    assert adm.stats.drops() == {"stamp_not_positive": 4} and len(adm.frames) == 0
+    assert len(adm.history) == 0 and sum("stamp_not_positive" in w for w in log.warnings) == 1
+    assert adm.submit_image(1, "cam", img()) and adm.submit_pose(1, np.array([0, 0, 0, 0, 0, 0, 1.0]))
+
+
+def test_long_frame_ids_and_environment_names_are_refused_with_the_limit():
+    from airloop_ros.admission import InputRejected
+    from airloop_ros.database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES
+    adm, _ = make()
+    assert not adm.submit_image(1_000, "c" * 100_000, img())
+    assert not adm.submit_image(2_000, "é" * (MAX_FRAME_ID_BYTES // 2 + 1), img())  # counted in UTF-8 bytes
+    assert adm.submit_image(3_000, "é" * (MAX_FRAME_ID_BYTES // 2), img())  # exactly the limit
+    assert adm.stats.drops() == {"frame_id_too_long": 2}
+    with pytest.raises(InputRejected, match=f"limit is {MAX_ENVIRONMENT_BYTES} bytes") as e:
+        adm.begin_environment("x" * 1_000_000)
+    assert e.value.reason == "environment_name_too_long" and adm.environment == "start"
+    assert adm.begin_environment("y" * MAX_ENVIRONMENT_BYTES) == ("start", False)
+    with pytest.raises(InputRejected):
+        Admission(DropOldestQueue(1), PoseHistory(10, 0.1, 1.0, 1e-3, 0), Stats(), Log(), (6, 8), "z" * 129, 0)
+
+
+def test_stamp_gaps_show_frames_the_transport_lost():
+    adm, _ = make(queue_size=1000)
+    t = 1.0
+    for _ in range(30):  # 10 Hz, nothing lost
+        t += 0.1
+        adm.submit_image(round(t * 1e9), "cam", img())
+    v = adm.stamp_view()
+    assert v["gaps"] == 0 and v["missing"] == 0 and v["received_ratio"] > 0.95
+    assert v["stamp_rate_hz"] == pytest.approx(10.0, rel=1e-3)
+    for _ in range(30):  # the same camera, 9 of every 10 frames lost
+        t += 1.0
+        adm.submit_image(round(t * 1e9), "cam", img())
+    v = adm.stamp_view()
+    assert v["gaps"] == 30 and v["missing"] == 30 * 9 and v["received_ratio"] < 0.5
+    assert v["stamp_rate_hz"] == pytest.approx(10.0, rel=1e-3)
+    adm.submit_image(round((t - 50) * 1e9), "cam", img())  # a restart (bag replayed) is not a gap
+    assert adm.stamp_view()["gaps"] == 30

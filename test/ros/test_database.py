@@ -118,3 +118,40 @@ def test_without_thumbnails_cannot_reembed():
     assert not db.can_reembed() and db.thumbnail_bytes() == 0
     with pytest.raises(KeyError, match="thumbnail"):
         db.thumbnails([0])
+
+
+def test_strings_are_stored_once_and_bounded(tmp_path):
+    from airloop_ros.database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES
+
+    def saved_size(db, name):
+        db.save(tmp_path / name)
+        return (tmp_path / name).stat().st_size
+
+    def normal(n, frame_of=lambda i: "cam"):
+        db = KeyframeDatabase(dim=3, keep_thumbnails=False)
+        for i in range(n):
+            db.add(i, i * 10**9, "env", None, frame_of(i), unit([1, i, 0]), 0, None)
+        return db
+    base = saved_size(normal(200), "a.npz")
+    longest = "f" * MAX_FRAME_ID_BYTES
+    one_long = saved_size(normal(200, lambda i: longest if i == 7 else "cam"), "b.npz")
+    # a fixed-width column padded to the longest string would add 200 * 4 * 256 bytes
+    assert one_long - base < 2 * MAX_FRAME_ID_BYTES
+    back, _ = KeyframeDatabase.load(tmp_path / "b.npz")
+    assert back.record(7).frame_id == longest and back.record(8).frame_id == "cam"
+    db = KeyframeDatabase(dim=3)
+    with pytest.raises(ValueError, match=f"frame_id is .* the limit is {MAX_FRAME_ID_BYTES}"):
+        db.add(0, 0, "env", None, "c" * 100_000, unit([1, 0, 0]), 0, None)
+    with pytest.raises(ValueError, match=f"environment name .* the limit is {MAX_ENVIRONMENT_BYTES}"):
+        db.add(0, 0, "e" * (MAX_ENVIRONMENT_BYTES + 1), None, "cam", unit([1, 0, 0]), 0, None)
+    assert len(db) == 0
+    # a crafted file: an index outside the string table, or a string over the limit
+    arrays = normal(2).state_arrays()
+    bad = dict(arrays, frame_ids=np.array([0, 99], np.int32))
+    with pytest.raises(ValueError, match="outside its string table"):
+        KeyframeDatabase.from_arrays(bad)
+    data = np.frombuffer(b"x" * 1000, np.uint8)
+    huge = dict(arrays, str_data=data, str_offsets=np.array([0, 1000], np.int64),
+                envs=np.zeros(2, np.int32), keys=np.zeros(2, np.int32), frame_ids=np.zeros(2, np.int32))
+    with pytest.raises(ValueError, match="limit"):
+        KeyframeDatabase.from_arrays(huge)
