@@ -57,11 +57,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 from airloop_msgs.msg import LoopCandidate
 from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
 
+from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
 from .params import PARAMS
 
-__all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "stamp_to_ns", "ns_to_stamp"]
+__all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "pose_msg_to_array", "stamp_to_ns", "ns_to_stamp"]
 
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 _ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -76,6 +77,12 @@ _ENV_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
 
 def stamp_to_ns(t) -> int:
     return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def pose_msg_to_array(pose) -> np.ndarray:
+    """geometry_msgs/Pose -> ``[x, y, z, qx, qy, qz, qw]`` (validated by the pose history, not here)."""
+    p, q = pose.position, pose.orientation
+    return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
 
 
 def ns_to_stamp(ns: int) -> Time:
@@ -194,8 +201,7 @@ class AirLoopNode(Node):
     def _submit_pose(self, header, pose) -> None:
         self._last_arrival["odometry"] = time.monotonic()
         self._odom_frame = header.frame_id
-        p, q = pose.position, pose.orientation
-        self.engine.submit_pose(stamp_to_ns(header.stamp), np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w]))
+        self.engine.submit_pose(stamp_to_ns(header.stamp), pose_msg_to_array(pose))
 
     def _on_environment(self, msg: String) -> None:
         name = msg.data.strip()
@@ -203,8 +209,12 @@ class AirLoopNode(Node):
             self.engine.drop("environment_empty", "empty environment name on the environment topic")
             return
         if name != self.engine.environment:
-            self.get_logger().info(f"environment topic: switching to {name!r}")
-            self.engine.begin_environment(name)
+            try:
+                self.engine.begin_environment(name)
+            except InputRejected as exc:  # too long: counted, the environment stays
+                self.engine.drop(exc.reason, str(exc))
+                return
+            self.get_logger().info(f"environment topic: switched to {name!r}")
 
     # ---------------------------------------------------------------- services
     def _srv_begin_environment(self, req, resp):
@@ -300,11 +310,17 @@ class AirLoopNode(Node):
         silent = {k: now - t for k, t in self._last_arrival.items()}
         stale_after = self.engine.p["diagnostics.stale_after_s"]
         stale = [f"no {k} for {x:.1f} s" for k, x in silent.items() if stale_after > 0 and x >= stale_after]
+        gaps = s["image_stamps"]
+        ratio = gaps["received_ratio"]
         inputs = DiagnosticStatus(name=f"{name}: inputs", hardware_id=name)
         inputs.values = kv([
             ("image_silent_s", f"{silent['image']:.1f}"),
             ("odom_silent_s", f"{silent['odometry']:.1f}"),
             ("image_rate_hz", f"{r.get('images', 0.0):.2f}"),
+            ("image_stamp_rate_hz", f"{gaps['stamp_rate_hz']:.2f}"),
+            ("image_stamp_gaps", gaps["gaps"]),
+            ("image_frames_missing", gaps["missing"]),
+            ("image_received_ratio", "" if ratio is None else f"{ratio:.2f}"),
             ("odom_rate_hz", f"{r.get('odom', 0.0):.2f}"),
             ("images", c.get("images", 0)),
             ("odom_messages", c.get("odom", 0)),
@@ -314,10 +330,14 @@ class AirLoopNode(Node):
             ("dropped_total", sum(drops.values())),
         ] + [(f"dropped.{k}", n) for k, n in sorted(drops.items())])
         dropped = f"{sum(drops.values())} inputs dropped" if drops else ""
+        # frames lost before they reached the node (DDS, network): only the stamps show it
+        lost = (f"image loss: {ratio:.0%} of the frames the stamps imply arrive "
+                f"({gaps['missing']} missing in {gaps['gaps']} gaps)") if gaps["lossy"] else ""
+        warn = [m for m in (lost, dropped) if m]
         if stale:   # a silent input outranks drops: nothing new is being detected
-            inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + ([dropped] if drops else []))
-        elif drops:
-            inputs.level, inputs.message = DiagnosticStatus.WARN, dropped
+            inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + warn)
+        elif warn:
+            inputs.level, inputs.message = DiagnosticStatus.WARN, "; ".join(warn)
         else:
             inputs.level, inputs.message = DiagnosticStatus.OK, "ok"
 
@@ -335,6 +355,7 @@ class AirLoopNode(Node):
             ("learner_environment", s["learner_environment"] or ""),
             ("environments_learned", c.get("environments", 0)),
             ("error", s["training_error"] or ""),
+            ("state_adopted", v.get("state_adopted", "")),
         ] + [(f"loss.{k}", f"{x:.6g}") for k, x in sorted(s["last_losses"].items())])
         threads = s["threads"]
         if s["training_error"] or not threads.get("airloop-trainer", True):

@@ -117,7 +117,10 @@ class StampGaps:
     over the last ``window`` frames, the intervals received per interval the
     stamps imply (1.0 without loss). Not thread-safe: the admission calls it
     under its lock. ``reset()`` after a restart (stamps jumped back).
+    ``lossy``: the ratio is below ``WARN_BELOW`` (the diagnostics WARN).
     """
+
+    WARN_BELOW = 0.5
 
     def __init__(self, k: float = 2.5, window: int = 50, history: int = 200, quantile: float = 0.1,
                  min_gaps: int = 5):
@@ -160,5 +163,6 @@ class StampGaps:
 
     def view(self) -> dict:
         period = self.period()
+        ratio = self.received_ratio()
         return {"stamp_rate_hz": 1.0 / period if period else 0.0, "gaps": self.gaps, "missing": self.missing,
-                "received_ratio": self.received_ratio()}
+                "received_ratio": ratio, "lossy": ratio is not None and ratio < self.WARN_BELOW}
