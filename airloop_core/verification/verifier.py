@@ -81,7 +81,8 @@ class VerifierConfig:
     allow_mono: bool = True
     mono_min_inliers: int = 40
     mono_min_inlier_ratio: float = 0.4
-    mono_max_error_px: float = 1.0       # Sampson RMS over inliers
+    mono_max_error_px: float = 1.0       # RMS over inliers: Sampson, or reprojection of the rotation-only fit
+    rotation_only_px: float = 1.5        # monocular: a pure rotation this close (median) means no parallax
     mono_translation_variance: float = 1e4   # m^2 per axis: scale unknown
     min_sigma_px: float = 0.3            # floor of the residual standard deviation
     covariance_scale: float = 1.0        # variance inflation for noise the reprojection model omits
@@ -108,6 +109,7 @@ class VerifierConfig:
         for name in ("max_depth_m", "pnp_threshold_px", "essential_threshold_px", "max_reprojection_error_px",
                      "mono_max_error_px", "mono_translation_variance", "min_sigma_px", "max_condition",
                      "covariance_scale", "max_translation_std_m", "max_rotation_std_deg", "depth_consistency_tol",
+                     "rotation_only_px",
                      "colour_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
@@ -131,8 +133,9 @@ class VerificationResult:
     T_match_query: 4x4 pose of the query BODY in the match body's frame (None when
     no estimate was made); covariance: 6x6 SPD (x y z rot_x rot_y rot_z) or None.
     mode: 'rgbd' | 'mono' | None (rejected before estimation). fallback: why the
-    monocular path was taken (one of ``FALLBACKS``), else None. For 'mono' the translation
-    is a unit direction and its variance is ``mono_translation_variance``.
+    monocular path was taken (one of ``FALLBACKS``), else None. For 'mono' the
+    translation is a unit direction, or zero when the views had no parallax, and its
+    variance is ``mono_translation_variance``.
     """
 
     accepted: bool
@@ -286,7 +289,7 @@ class Verifier:
         c = self.config
         x_m, x_q = match.keypoints[im], query.keypoints[iq]
         est = solve_essential(x_m, x_q, K, c.essential_threshold_px, c.ransac_confidence, c.ransac_max_iters,
-                              c.min_sigma_px, c.mono_translation_variance)
+                              c.min_sigma_px, c.mono_translation_variance, c.rotation_only_px)
         if est is None:
             return VerificationResult(False, "essential_failed", matches=n_matches, mode="mono", fallback=fallback)
         return self._judge(est.T_a_b, est.covariance, est.n_inliers, len(x_m), est.rmse_px, est.cond, n_matches,

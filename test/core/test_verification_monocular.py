@@ -86,3 +86,15 @@ def test_real_frames_moving_forward(step):
     assert len(results) >= 2
     for rot_err, dir_err in results:
         assert rot_err < 3.0 and dir_err < 25.0, results
+
+
+def test_without_parallax_the_rotation_is_fitted_alone_and_translation_left_unknown():
+    rng = np.random.default_rng(4)
+    T = T_MQ.copy()
+    T[:3, 3] = [0.01, 0.0, 0.02]  # a revisit from the same spot: no usable baseline
+    x_m, x_q = _two_views(rng, 150, T)
+    x_q = x_q + rng.normal(scale=0.3, size=x_q.shape)
+    est = solve_essential(x_m, x_q, K, threshold_px=1.0)
+    assert _rot_err(est.T_a_b[:3, :3], T[:3, :3]) < 0.3
+    assert np.all(est.T_a_b[:3, 3] == 0) and not est.translation_known
+    assert est.n_inliers > 120 and np.linalg.eigvalsh(est.covariance).min() > 0

@@ -123,7 +123,8 @@ def test_without_depth_it_falls_back_to_monocular(scene):
             gt = _gt(env, m, q)
             _, re = _errors(r.T_match_query, gt)
             assert re < 5.0
-            assert abs(np.linalg.norm(r.T_match_query[:3, 3]) - 1) < 1e-6
+            # a unit direction, or zero when there was no parallax to tell it
+            assert min(abs(np.linalg.norm(r.T_match_query[:3, 3]) - 1), np.linalg.norm(r.T_match_query[:3, 3])) < 1e-6
             d = np.diag(r.covariance)
             assert np.allclose(d[:3], v.config.mono_translation_variance) and np.all(d[3:] < 1e-2)
     assert fallbacks >= 2
