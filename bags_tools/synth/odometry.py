@@ -31,6 +31,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from airloop_core.geometry import wrap_angle_rad
+
 __all__ = ["EXACT_AXIS_VARIANCE", "OdometryDrift", "OdometryTrack", "drift_odometry"]
 
 EXACT_AXIS_VARIANCE = 1e-8  # z (m^2), roll and pitch (rad^2): exact in the model, kept PD
@@ -110,7 +112,7 @@ def drift_odometry(xyz, yaw, dt: float, model: OdometryDrift, rng: np.random.Gen
     fwd = c * dxy[:, 0] + s * dxy[:, 1]
     lat = -s * dxy[:, 0] + c * dxy[:, 1]
     dz = np.diff(xyz[:, 2])
-    dpsi = (np.diff(yaw) + np.pi) % (2 * np.pi) - np.pi
+    dpsi = wrap_angle_rad(np.diff(yaw))
     dist = np.hypot(fwd, lat)
     if model.is_exact:
         twist[1:, 0], twist[1:, 1], twist[1:, 2], twist[1:, 5] = fwd / dt, lat / dt, dz / dt, dpsi / dt
@@ -149,6 +151,6 @@ def drift_odometry(xyz, yaw, dt: float, model: OdometryDrift, rng: np.random.Gen
         twist_cov[k] = tc
     # Height is exact: the odometry starts at the ground truth's height and follows its steps.
     z = xyz[:, 2].copy()
-    th_wrapped = (th + np.pi) % (2 * np.pi) - np.pi
+    th_wrapped = wrap_angle_rad(th)
     poses = np.concatenate([np.stack([x, y, z], axis=1), _yaw_quat(th_wrapped)], axis=1)
     return OdometryTrack(poses, pose_cov, twist, twist_cov)

@@ -116,10 +116,6 @@ class Place:
     def size(self) -> int:
         return int(self.occ.shape[0])
 
-    @property
-    def max_height(self) -> float:
-        return float(self.height.max())
-
 
 def path_distance_field(paths, size: int, px_per_m: int = 8) -> np.ndarray:
     """Distance (m) from every cell centre to the nearest point of any path."""

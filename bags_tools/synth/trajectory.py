@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from airloop_core.geometry import wrap_angle_rad
+
 SPACING_M = 0.1  # dense polyline spacing
 TURN_RADIUS_M = 1.0  # progress per radian turned on the spot
 
@@ -176,7 +178,7 @@ def keyframes(path: np.ndarray, turn_radius: float = TURN_RADIUS_M):
         raise ValueError("route has no length")
     heading = np.arctan2(seg[:, 1], seg[:, 0])
     dturn = np.diff(heading)
-    dturn = (dturn + np.pi) % (2 * np.pi) - np.pi
+    dturn = wrap_angle_rad(dturn)
     dturn[np.isclose(np.abs(dturn), np.pi)] = np.pi  # U-turns turn left, deterministically
     yaw = heading[0] + np.concatenate([[0.0], np.cumsum(dturn)])
     ends = starts + seg
@@ -209,4 +211,4 @@ def sample_route(path: np.ndarray, n_frames: int, sway_deg: float = 10.0, sway_p
     y = np.interp(p, prog, xy[:, 1])
     h = np.interp(p, prog, yaw) + np.deg2rad(sway_deg) * np.sin(2 * np.pi * p / sway_period_m + sway_phase)
     z = z0 + bob_m * np.sin(2 * np.pi * p / bob_period_m)
-    return np.stack([x, y, z], axis=1), (h + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([x, y, z], axis=1), wrap_angle_rad(h)

@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from airloop_core.geometry import wrap_angle_deg, wrap_angle_rad
 from bags_tools.synth import world
 from bags_tools.synth.render import SKY_DEPTH, intrinsics
 from bags_tools.synth.trajectory import Leg, Road, ellipse_road, keyframes, leg_points, route_path
@@ -63,7 +64,7 @@ def test_every_environment_revisits_places(name):
     n = 400
     xyz, yaw, poses = world.route_poses(2, name, n)
     d = np.linalg.norm(xyz[:, None, :2] - xyz[None, :, :2], axis=-1)
-    dyaw = np.abs((np.rad2deg(yaw[:, None] - yaw[None, :]) + 180) % 360 - 180)
+    dyaw = np.abs(wrap_angle_deg(np.rad2deg(yaw[:, None] - yaw[None, :])))
     far_in_time = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) > n // 8
     same_view = (d < 2.0) & (dyaw < 30) & far_in_time
     assert same_view.any(1).mean() > 0.25, "too few queries with a same-heading revisit"
@@ -289,7 +290,7 @@ def test_default_odometry_drifts_by_metres_and_degrees_while_ground_truth_stays_
         np.testing.assert_array_equal(track.poses[0], gt[0])  # odometry starts at the environment's pose
         ates.append(ate(track.poses, gt).rmse)
         d = np.rad2deg(_yaw(track.poses[-1, 3:]) - _yaw(gt[-1, 3:]))
-        yaw_err.append(abs((d + 180) % 360 - 180))
+        yaw_err.append(abs(wrap_angle_deg(d)))
     assert np.median(ates) >= 1.0, ates
     assert min(ates) > 0.1, ates
     assert max(yaw_err) >= 2.0, yaw_err
@@ -328,7 +329,7 @@ def test_covariance_grows_and_matches_the_spread_of_the_random_part():
     for s in range(300):
         tr = drift_odometry(xyz, yaw, 0.1, model, np.random.default_rng(s))
         dyaw = _yaw(tr.poses[-1, 3:]) - yaw[-1]
-        ends.append([tr.poses[-1, 0], tr.poses[-1, 1], (dyaw + np.pi) % (2 * np.pi) - np.pi])
+        ends.append([tr.poses[-1, 0], tr.poses[-1, 1], wrap_angle_rad(dyaw)])
     cov = tr.pose_covariance
     assert not cov[0].any()
     # Yaw uncertainty only grows; position variance about fixed axes may shrink when the
