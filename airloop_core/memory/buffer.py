@@ -285,6 +285,66 @@ class SimilarityMemory:
         self._S[slot, :] = UNKNOWN
         self._S[:, slot] = UNKNOWN
 
+    # ------------------------------------------------------- outside evidence
+    def slot_of(self, frame_id: int) -> int | None:
+        """Slot holding the frame of id ``frame_id`` (None when it is not stored)."""
+        hit = np.flatnonzero(self._id[: self._size] == np.uint64(int(frame_id)))
+        return int(hit[0]) if hit.size else None
+
+    def _set_relations(self, slot: int, others: np.ndarray, labels: np.ndarray) -> None:
+        """Overwrite S[slot, others] (and the column) keeping the counts right."""
+        old = self._S[slot, others]
+        pos_delta = (labels == POSITIVE).astype(np.int32) - (old == POSITIVE)
+        neg_delta = (labels == NEGATIVE).astype(np.int32) - (old == NEGATIVE)
+        self._pos[others] += pos_delta
+        self._neg[others] += neg_delta
+        self._pos[slot] += int(pos_delta.sum())
+        self._neg[slot] += int(neg_delta.sum())
+        self._S[slot, others] = labels
+        self._S[others, slot] = labels
+
+    def mark_positive(self, id_a: int, id_b: int) -> bool:
+        """Relate two stored frames as a positive pair whatever their poses say.
+
+        For evidence the labeler cannot see (a geometrically verified revisit:
+        odometry drifts, geometry does not). False, and nothing changes, when
+        either id is not stored or both are the same frame. A later
+        :meth:`update_poses` of either frame relabels the pair from poses.
+        """
+        a, b = self.slot_of(id_a), self.slot_of(id_b)
+        if a is None or b is None or a == b:
+            return False
+        self._set_relations(a, np.array([b], np.int64), np.array([POSITIVE], np.int8))
+        return True
+
+    def update_poses(self, ids, poses) -> int:
+        """Replace the poses of stored frames (e.g. a pose graph's optimised ones) and relabel them.
+
+        ``ids`` (n,), ``poses`` (n, 7). Each stored frame's row and column of S
+        are recomputed with the labeler against every other stored frame (the
+        ``cross_env`` policy as at push), so S stays what pushing the frames with
+        these poses would give. Ids not stored are skipped; returns how many
+        frames were updated. ValueError (nothing changed) for a bad pose or a
+        length mismatch.
+        """
+        ids = np.asarray(ids).reshape(-1)
+        poses = np.asarray(poses, np.float64)
+        if poses.shape != (len(ids), 7):
+            raise ValueError(f"update_poses needs poses of shape ({len(ids)}, 7), got {poses.shape}")
+        checked = [as_pose(p, f"poses[{k}]") for k, p in enumerate(poses)]
+        slots = [(self.slot_of(int(i)), p) for i, p in zip(ids, checked)]
+        slots = [(s, p) for s, p in slots if s is not None]
+        for s, p in slots:
+            self._pose[s] = p
+        n = self._size
+        for s, _ in slots:
+            others = np.concatenate([np.arange(s, dtype=np.int64), np.arange(s + 1, n, dtype=np.int64)])
+            if self.cross_env != "label":
+                others = others[self._env[others] == self._env[s]]
+            if others.size:
+                self._set_relations(s, others, self._label(self.meta(s), others))
+        return len(slots)
+
     # -------------------------------------------------------------- checkpoint
     def _labeler_config(self) -> str:
         cfg = self.labeler.config() if callable(getattr(self.labeler, "config", None)) else {}

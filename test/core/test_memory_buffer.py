@@ -237,3 +237,67 @@ def test_load_state_dict_refuses_mismatch():
     bad = dict(sd, items=np.zeros((2,) + SHAPE, np.uint8))
     with pytest.raises(ValueError, match="items"):
         SimilarityMemory(5, SHAPE, np.uint8, FrameOffsetLabeler()).load_state_dict(bad)
+
+
+def test_mark_positive_sets_one_pair_and_keeps_counts():
+    metas = random_metas(30, seed=4)
+    m = SimilarityMemory(30, SHAPE, np.uint8, PoseLabeler())
+    for k, meta in enumerate(metas):
+        m.push(item(k), meta)
+    S = m.relations
+    i, j = map(int, np.argwhere(S == NEGATIVE)[0])  # a pair the poses call negative
+    a, b = int(m.ids[i]), int(m.ids[j])
+    before = m.relations.copy()
+    assert m.mark_positive(a, b)
+    after = m.relations
+    assert after[i, j] == POSITIVE and after[j, i] == POSITIVE
+    changed = np.argwhere(after != before)
+    assert sorted(map(tuple, changed.tolist())) == sorted([(i, j), (j, i)])
+    np.testing.assert_array_equal(m.positive_counts, (after == POSITIVE).sum(1))
+    np.testing.assert_array_equal(m.negative_counts, (after == NEGATIVE).sum(1))
+    # unknown id or the same frame: nothing changes
+    assert not m.mark_positive(a, 10_000) and not m.mark_positive(a, a)
+    np.testing.assert_array_equal(m.relations, after)
+
+
+@pytest.mark.parametrize("policy", ["unknown", "label"])
+def test_update_poses_equals_pushing_with_the_new_poses(policy):
+    labeler = PoseLabeler()
+    metas = random_metas(40, seed=5) + random_metas(10, seed=6, env="other")
+    metas = [FrameMeta(id=k, stamp=mt.stamp, env=mt.env, pose=mt.pose) for k, mt in enumerate(metas)]
+    m = SimilarityMemory(50, SHAPE, np.uint8, labeler, cross_env=policy)
+    for k, meta in enumerate(metas):
+        m.push(item(k), meta)
+    rng = np.random.default_rng(0)
+    moved = [3, 17, 44]
+    new_poses = []
+    for k in moved:
+        yaw = rng.uniform(-math.pi, math.pi)
+        new_poses.append(np.r_[rng.uniform(0, 60, 2), 0.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+    before = m.relations.copy()
+    assert m.update_poses(moved + [999], new_poses + [new_poses[0]]) == 3
+    relabelled = list(metas)
+    for k, p in zip(moved, new_poses):
+        relabelled[k] = FrameMeta(id=k, stamp=metas[k].stamp, env=metas[k].env, pose=p)
+    fresh = SimilarityMemory(50, SHAPE, np.uint8, labeler, cross_env=policy)
+    for k, meta in enumerate(relabelled):
+        fresh.push(item(k), meta)
+    assert not np.array_equal(before, fresh.relations)  # the new poses do change labels
+    np.testing.assert_array_equal(m.relations, fresh.relations)
+    np.testing.assert_array_equal(m.positive_counts, fresh.positive_counts)
+    np.testing.assert_array_equal(m.negative_counts, fresh.negative_counts)
+    np.testing.assert_allclose(m.meta(m.slot_of(17)).pose, new_poses[1])
+
+
+def test_update_poses_refuses_bad_input_unchanged():
+    metas = random_metas(10, seed=7)
+    m = SimilarityMemory(10, SHAPE, np.uint8, PoseLabeler())
+    for k, meta in enumerate(metas):
+        m.push(item(k), meta)
+    before = m.relations.copy()
+    with pytest.raises(ValueError, match="shape"):
+        m.update_poses([0, 1], np.zeros((1, 7)))
+    with pytest.raises(ValueError, match=r"poses\[1\]"):
+        m.update_poses([0, 1], [[0, 0, 0, 0, 0, 0, 1], [np.nan, 0, 0, 0, 0, 0, 1]])
+    np.testing.assert_array_equal(m.relations, before)
+    np.testing.assert_allclose(m.meta(0).pose, metas[0].pose)
