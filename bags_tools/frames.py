@@ -13,7 +13,9 @@ Layout of a written bag (:func:`write_bag`), per frame at the frame's stamp ``t`
   when the frame has a pose
 
 Odometry carries ``record.extra['odom_pose']`` when a record has one (e.g. a
-drifting estimate), else ``record.pose``; the ground-truth topic always carries
+drifting estimate), else ``record.pose``, and ``extra['odom_pose_covariance']``
+(6x6), ``extra['odom_twist']`` (6) and ``extra['odom_twist_covariance']`` (6x6)
+when given (zeros, ROS's "unknown", otherwise); the ground-truth topic always carries
 ``record.pose``. Frames: odometry ``header.frame_id = odom_frame`` ('odom'),
 ground truth ``world_frame`` ('world'), both with the camera ``record.frame_id``
 as the body (``child_frame_id``).
@@ -159,7 +161,10 @@ def write_bag(
                     odom = rec.extra.get("odom_pose") if rec.extra else None
                     odom = gt if odom is None else as_pose(odom, "extra['odom_pose']")
                     if names["odom"]:
-                        bag.write(names["odom"], ts.ODOMETRY, ns, ts.odometry_msg(odom, ns, odom_frame, fid))
+                        ex = rec.extra or {}
+                        bag.write(names["odom"], ts.ODOMETRY, ns, ts.odometry_msg(
+                            odom, ns, odom_frame, fid, pose_covariance=ex.get("odom_pose_covariance"),
+                            twist=ex.get("odom_twist"), twist_covariance=ex.get("odom_twist_covariance")))
                     if names["ground_truth"]:
                         bag.write(names["ground_truth"], ts.POSE_STAMPED, ns, ts.pose_stamped_msg(gt, ns, world_frame))
             except ValueError as e:
@@ -236,7 +241,9 @@ def read_frames(
       that topic exists, else odometry), matched by identical header stamp; with
       ``interpolate=True`` a pose between two samples is interpolated (linear
       position, slerp), never extrapolated. ``extra['odom_pose']`` holds the
-      odometry pose when it differs from the chosen pose.
+      odometry pose when it differs from the chosen pose; the odometry message
+      with the image's stamp gives ``extra['odom_pose_covariance']``,
+      ``['odom_twist']`` and ``['odom_twist_covariance']`` when they are not all zero.
     - depth / K: message with the identical stamp (K: else the latest earlier one).
     - env: the last /airloop/environment string logged at or before the image
       message (bag log times), else
@@ -266,6 +273,7 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
         compressed = types[img_topic] == ts.COMPRESSED_IMAGE
         side = {t for t in (odom_topic, ground_truth_topic, camera_info_topic, env_topic) if t in types}
         gt_items, odom_items, infos, envs = [], [], [], []
+        odom_extras: dict[int, dict] = {}  # stamp -> known covariance / twist of that odometry message
         # Pass 1: the small side streams, kept in memory.
         for conn, ns, raw in reader.messages(side):
             msg = reader.deserialize(raw, conn.msgtype)
@@ -275,6 +283,9 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
                 gt_items.append((ts.time_ns(msg.header.stamp), ts.pose_from_msg(msg.pose)))
             elif conn.topic == odom_topic and conn.msgtype == ts.ODOMETRY:
                 odom_items.append((ts.time_ns(msg.header.stamp), ts.pose_from_msg(msg.pose.pose)))
+                extras = ts.odometry_extras_from_msg(msg)
+                if extras:
+                    odom_extras[ts.time_ns(msg.header.stamp)] = extras
             elif conn.topic == camera_info_topic and conn.msgtype == ts.CAMERA_INFO:
                 infos.append((ts.time_ns(msg.header.stamp), ts.K_from_camera_info(msg)))
         gt, odom = _PoseTrack(gt_items), _PoseTrack(odom_items)
@@ -307,6 +318,8 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
                 op = secondary.at(ns, interpolate)
                 if op is not None and (pose is None or not np.array_equal(op, pose)):
                     extra["odom_pose"] = op
+            if ns in odom_extras:
+                extra.update({k: v.copy() for k, v in odom_extras[ns].items()})
             return FrameRecord(stamp=ts.ns_to_stamp(ns), env=env, image=img, index=index,
                                pose=pose, depth=depth, K=K, frame_id=frame_ids.pop(ns, "camera"),
                                extra=extra)

@@ -163,20 +163,33 @@ def _pose_msg(pose7: np.ndarray):
     )
 
 
-def odometry_msg(pose7: np.ndarray, ns: int, frame_id: str, child_frame_id: str):
-    """nav_msgs/Odometry with the pose; twist and covariances zero (unknown)."""
+def _vector(values, n: int, name: str) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size != n or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be {n} finite numbers, got shape {v.shape}"
+                         + ("" if v.size != n else " with NaN/inf"))
+    return v.reshape(-1).copy()
+
+
+def odometry_msg(pose7: np.ndarray, ns: int, frame_id: str, child_frame_id: str,
+                 pose_covariance=None, twist=None, twist_covariance=None):
+    """nav_msgs/Odometry with the pose and, when given, its 6x6 covariance (ROS order
+    x y z rot_x rot_y rot_z), the body-frame twist ``[vx vy vz wx wy wz]`` and its 6x6
+    covariance; what is not given is written as zeros (ROS's "unknown")."""
     vec = _t("geometry_msgs/msg/Vector3")
+    zeros = np.zeros(36, dtype=np.float64)
+    pc = zeros if pose_covariance is None else _vector(pose_covariance, 36, "odometry pose covariance")
+    tw = np.zeros(6) if twist is None else _vector(twist, 6, "odometry twist")
+    tc = zeros.copy() if twist_covariance is None else _vector(twist_covariance, 36, "odometry twist covariance")
     return _t(ODOMETRY)(
         header=header(ns, frame_id),
         child_frame_id=str(child_frame_id),
-        pose=_t("geometry_msgs/msg/PoseWithCovariance")(
-            pose=_pose_msg(pose7), covariance=np.zeros(36, dtype=np.float64)
-        ),
+        pose=_t("geometry_msgs/msg/PoseWithCovariance")(pose=_pose_msg(pose7), covariance=pc),
         twist=_t("geometry_msgs/msg/TwistWithCovariance")(
             twist=_t("geometry_msgs/msg/Twist")(
-                linear=vec(x=0.0, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)
+                linear=vec(x=tw[0], y=tw[1], z=tw[2]), angular=vec(x=tw[3], y=tw[4], z=tw[5])
             ),
-            covariance=np.zeros(36, dtype=np.float64),
+            covariance=tc,
         ),
     )
 
@@ -196,6 +209,19 @@ def pose_from_msg(pose) -> np.ndarray:
     """``[x,y,z,qx,qy,qz,qw]`` of a geometry_msgs/Pose."""
     p, q = pose.position, pose.orientation
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+
+
+def odometry_extras_from_msg(msg) -> dict[str, np.ndarray]:
+    """The parts of a nav_msgs/Odometry beyond its pose that are known (not all zero):
+    ``odom_pose_covariance`` (6, 6), ``odom_twist`` (6,) and ``odom_twist_covariance`` (6, 6)."""
+    t = msg.twist.twist
+    parts = {
+        "odom_pose_covariance": np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6),
+        "odom_twist": np.array([t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z],
+                               dtype=np.float64),
+        "odom_twist_covariance": np.asarray(msg.twist.covariance, dtype=np.float64).reshape(6, 6),
+    }
+    return {k: v.copy() for k, v in parts.items() if np.any(v)}
 
 
 def image_from_msg(msg) -> np.ndarray:

@@ -276,3 +276,47 @@ def test_bag_writer_raw_messages(tmp_path):
         assert [(c.topic, c.msgtype) for c in conns] == [("/chatter", ts.STRING)]
         got = [(c.topic, t) for c, t, _ in messages]
     assert got == [("/chatter", 5)]
+
+
+def test_odometry_covariance_and_twist_reach_the_bag(tmp_path):
+    """The synthetic world's odometry covariance/twist are on /odom as the records carry them
+    (read by mcap's own reader) and come back in read_frames; records without them get zeros."""
+    from bags_tools.synth import world
+
+    recs = list(world.generate(3, ["city"], 6))
+    plain = make_records(n=2, depth=False)
+    plain = [FrameRecord(stamp=recs[-1].stamp + 1.0 + r.stamp, env="plain", image=recs[0].image, index=i, pose=r.pose)
+             for i, r in enumerate(plain)]
+    write_bag(recs + plain, tmp_path / "b")
+    msgs, _ = mcap_messages(tmp_path / "b")
+    odom = [m for topic, _, _, m in msgs if topic == TOPIC_ODOM]
+    assert len(odom) == len(recs) + len(plain)
+    for rec, m in zip(recs, odom):
+        cov = np.asarray(m.pose.covariance).reshape(6, 6)
+        np.testing.assert_array_equal(cov, rec.extra["odom_pose_covariance"])
+        np.testing.assert_array_equal(np.asarray(m.twist.covariance).reshape(6, 6),
+                                      rec.extra["odom_twist_covariance"])
+        t = m.twist.twist
+        np.testing.assert_array_equal([t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z],
+                                      rec.extra["odom_twist"])
+    assert np.any(np.asarray(odom[len(recs) - 1].pose.covariance))  # drift accumulated: a real covariance
+    for m in odom[len(recs):]:
+        assert not np.any(np.asarray(m.pose.covariance)) and not np.any(np.asarray(m.twist.covariance))
+    back = list(read_frames(tmp_path / "b"))
+    for rec, b in zip(recs, back):
+        for key in ("odom_pose_covariance", "odom_twist", "odom_twist_covariance"):
+            if np.any(rec.extra[key]):
+                np.testing.assert_array_equal(b.extra[key], rec.extra[key])
+            else:
+                assert key not in b.extra  # all zero reads as unknown
+    assert all(k not in b.extra for b in back[len(recs):] for k in ("odom_pose_covariance", "odom_twist"))
+
+
+def test_bad_odometry_covariance_is_refused_naming_it(tmp_path):
+    recs = make_records(n=2, depth=False)
+    recs[1].extra["odom_pose_covariance"] = np.full((6, 6), np.nan)
+    with pytest.raises(ValueError, match=r"record 1 .*odometry pose covariance"):
+        write_bag(recs, tmp_path / "b")
+    recs[1].extra["odom_pose_covariance"] = np.eye(5)
+    with pytest.raises(ValueError, match=r"record 1 .*odometry pose covariance must be 36"):
+        write_bag(recs, tmp_path / "c")
