@@ -75,25 +75,29 @@ class VerifierConfig:
     essential_threshold_px: float = 1.0  # USAC essential-matrix inlier threshold
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 1000
-    min_inliers: int = 25
-    min_inlier_ratio: float = 0.3        # inliers / correspondences tried
-    max_reprojection_error_px: float = 1.5   # RMS over inliers
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.55       # inliers / correspondences tried
+    max_reprojection_error_px: float = 1.2   # RMS over inliers
     allow_mono: bool = True
-    mono_min_inliers: int = 40
-    mono_min_inlier_ratio: float = 0.4
+    mono_min_inliers: int = 30
+    mono_min_inlier_ratio: float = 0.5
     mono_max_error_px: float = 1.0       # RMS over inliers: Sampson, or reprojection of the rotation-only fit
     rotation_only_px: float = 1.5        # monocular: a pure rotation this close (median) means no parallax
     mono_translation_variance: float = 1e4   # m^2 per axis: scale unknown
     min_sigma_px: float = 0.3            # floor of the residual standard deviation
-    covariance_scale: float = 1.0        # variance inflation for noise the reprojection model omits
+    # variance inflation for what the pixel-noise model omits (noise of the 3-D points, of the match's
+    # keypoints); calibrated with bench/bench_verification.py so the errors' NEES fits chi-square
+    covariance_scale: float = 3.0
+    mono_covariance_scale: float = 5.0   # the same for the monocular rotation
     max_translation_std_m: float = 0.15  # RGB-D: largest translation standard deviation accepted
-    max_rotation_std_deg: float = 1.5    # largest rotation standard deviation accepted (both modes)
+    max_rotation_std_deg: float = 3.0    # RGB-D: largest rotation standard deviation accepted
+    mono_max_rotation_std_deg: float = 5.0
     coverage_grid: int = 4               # cells per side of the inlier-coverage grid
-    min_inlier_coverage: float = 0.0     # fraction of grid cells (both images) that must hold an inlier
+    min_inlier_coverage: float = 0.2     # fraction of grid cells (both images) that must hold an inlier
     depth_consistency_tol: float = 0.1   # relative depth disagreement tolerated per inlier
-    min_depth_consistency: float = 0.0   # fraction of comparable inliers that must agree
+    min_depth_consistency: float = 0.5   # fraction of comparable inliers that must agree
     colour_tol: float = 0.2              # largest white-balanced log-chromaticity difference per inlier
-    min_colour_consistency: float = 0.0  # fraction of inliers whose colours must agree (NaN: no colour, passes)
+    min_colour_consistency: float = 0.5  # fraction of inliers whose colours must agree (NaN: no colour, passes)
     max_condition: float = 1e12          # Hessian condition number above which geometry is degenerate
     body_T_camera: np.ndarray = field(default_factory=_default_body_T_camera)
 
@@ -108,7 +112,8 @@ class VerifierConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         for name in ("max_depth_m", "pnp_threshold_px", "essential_threshold_px", "max_reprojection_error_px",
                      "mono_max_error_px", "mono_translation_variance", "min_sigma_px", "max_condition",
-                     "covariance_scale", "max_translation_std_m", "max_rotation_std_deg", "depth_consistency_tol",
+                     "covariance_scale", "mono_covariance_scale", "max_translation_std_m", "max_rotation_std_deg",
+                     "mono_max_rotation_std_deg", "depth_consistency_tol",
                      "rotation_only_px",
                      "colour_tol"):
             v = getattr(self, name)
@@ -303,7 +308,7 @@ class Verifier:
         c = self.config
         cov_cam = np.array(cov_cam, np.float64)
         if mode == "mono":  # only the rotation block is fitted; translation variance is set by config
-            cov_cam[3:, 3:] *= c.covariance_scale
+            cov_cam[3:, 3:] *= c.mono_covariance_scale
         else:
             cov_cam *= c.covariance_scale
         T_body, cov_body = camera_to_body(T_cam, cov_cam, c.body_T_camera)
@@ -323,8 +328,8 @@ class Verifier:
             reason = "colour_inconsistent"
         elif not cond <= c.max_condition:
             reason = "degenerate_geometry"
-        elif np.degrees(sd[3:].max()) > c.max_rotation_std_deg or (
-                mode == "rgbd" and sd[:3].max() > c.max_translation_std_m):
+        elif np.degrees(sd[3:].max()) > (c.max_rotation_std_deg if mode == "rgbd" else c.mono_max_rotation_std_deg) \
+                or (mode == "rgbd" and sd[:3].max() > c.max_translation_std_m):
             reason = "uncertain_pose"
         else:
             reason = "ok"
