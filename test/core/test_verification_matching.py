@@ -66,6 +66,7 @@ def test_degenerate_and_bad_input(views):
         match_features(orb, orb.descriptors)
     with pytest.raises(ValueError, match="ratio"):
         match_features(orb, orb, ratio=1.5)
-    empty = dataclasses.replace(orb, keypoints=orb.keypoints[:0], descriptors=orb.descriptors[:0])
+    empty = dataclasses.replace(orb, keypoints=orb.keypoints[:0], descriptors=orb.descriptors[:0],
+                                colours=orb.colours[:0])
     iq, im = match_features(empty, orb)
     assert iq.shape == (0,) and im.shape == (0,)
