@@ -36,6 +36,7 @@ another model configuration is always refused (the node was built for its own).
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import os
 import threading
 import time
@@ -225,7 +226,7 @@ class Trainer:
     def __init__(self, params: dict, learner: LifelongLearner, pushes: DropOldestQueue, retrieval: RetrievalState,
                  selector: KeyframeSelector, stats: Stats, log, set_environment: Callable[[str], None],
                  wake_reembedder: Callable[[], None], drop: Callable[[str, str], None],
-                 stop: threading.Event):
+                 stop: threading.Event, busy: Callable[[], bool] | None = None):
         self.p = params
         self.learner = learner
         self.pushes = pushes
@@ -237,6 +238,9 @@ class Trainer:
         self.wake_reembedder = wake_reembedder
         self.drop = drop
         self.stop = stop
+        # True while retrieval or verification has work queued: no step starts then (they come first
+        # on a small CPU; training takes the idle time)
+        self.busy = busy or (lambda: False)
         self.wake = threading.Condition()  # pushes, commands, stop
         self._commands: list[Command] = []
         self.latest: Snapshot = retrieval.query  # newest snapshot
@@ -267,11 +271,15 @@ class Trainer:
 
     def call(self, fn: Callable, wait_s: float):
         """Run ``fn`` on the trainer thread between steps; its result (or exception) after at most ``wait_s``."""
+        return self.submit(fn).result(timeout=wait_s)
+
+    def submit(self, fn: Callable) -> cf.Future:
+        """:meth:`call` without waiting: ``fn`` runs on the trainer thread; its Future."""
         cmd = Command(fn)
         with self.wake:
             self._commands.append(cmd)
             self.wake.notify_all()
-        return cmd.future.result(timeout=wait_s)
+        return cmd.future
 
     def fail_pending(self, exc: Exception) -> None:
         with self.wake:
@@ -401,14 +409,15 @@ class Trainer:
         min_period = 1.0 / p["training.max_steps_per_s"] if p["training.max_steps_per_s"] > 0 else 0.0
         last_step = 0.0
         while not self.stop.is_set():
+            self._drain_pushes()  # first: a command about a keyframe (a verified loop) finds it stored
             self._run_commands()
-            self._drain_pushes()
             self._autosave()
             idle = True
-            if p["training.enabled"] and self.training_error is None:
+            if p["training.enabled"] and self.training_error is None and not self.busy():
                 if last_step + min_period - time.monotonic() <= 0:
                     last_step = time.monotonic()
                     idle = not self._step()
             if idle:
                 with self.wake:
-                    self.wake.wait(timeout=0.2 if min_period == 0 else max(0.01, min(0.2, min_period)))
+                    self.wake.wait(timeout=0.02 if self.busy() else
+                                   0.2 if min_period == 0 else max(0.01, min(0.2, min_period)))
