@@ -115,7 +115,9 @@ class StampGaps:
     A gap longer than ``k`` nominal periods counts as one gap in the stamps
     and adds ``round(gap / period) - 1`` missing frames. ``received_ratio``:
     over the last ``window`` frames, the intervals received per interval the
-    stamps imply (1.0 without loss). Not thread-safe: the admission calls it
+    stamps imply (1.0 without loss). Loss that lasts for most of ``history``
+    gaps becomes the new nominal period (a camera may really have slowed
+    down); the cumulative counters keep what was seen. Not thread-safe: the admission calls it
     under its lock. ``reset()`` after a restart (stamps jumped back).
     ``lossy``: the ratio is below ``WARN_BELOW`` (the diagnostics WARN).
     """

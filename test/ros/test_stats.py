@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from airloop_ros.stats import RateMeter, Stats
@@ -47,3 +48,22 @@ def test_stats_counts_drops_values_snapshot():
     assert snap["rates"]["images"] == pytest.approx(4 / 0.8)  # meter born at the first count (0.2)
     assert snap["values"]["loss"] == 0.25 and s.get("missing", 7) == 7
     assert s.rate("never") == 0.0
+
+
+def test_stamp_gaps_period_survives_heavy_loss_and_jitter():
+    from airloop_ros.stats import StampGaps
+    g = StampGaps(k=2.5, window=50, history=200)
+    assert g.view()["received_ratio"] is None  # nothing known yet
+    rng = np.random.default_rng(3)
+    t = 100.0
+    for _ in range(40):  # 20 Hz with 10 % jitter
+        t += 0.05 * (1 + rng.uniform(-0.1, 0.1))
+        g.observe(t)
+    assert 18 < g.view()["stamp_rate_hz"] < 23 and g.view()["gaps"] == 0
+    for i in range(150):  # 4 of every 5 frames lost: the median gap follows the loss, the low quantile does not
+        t += 0.25
+        g.observe(t)
+    v = g.view()
+    assert 18 < v["stamp_rate_hz"] < 23 and v["gaps"] == 150 and v["lossy"] and v["received_ratio"] < 0.3
+    with pytest.raises(ValueError, match="k > 1"):
+        StampGaps(k=1.0)

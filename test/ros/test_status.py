@@ -20,3 +20,6 @@ def test_status_reports_each_part():
     assert st["memory_fill"] == 0 and st["memory_capacity"] == eng.p["training.memory_capacity"]
     assert st["training_error"] is None and st["last_losses"] == {} and st["threads"] == {}
     assert st["next_keyframe_id"] == 0 and st["training_enabled"] is False
+    # one accepted image: no gap statistics yet (too few stamps to know the period)
+    assert st["image_stamps"] == {"stamp_rate_hz": 0.0, "gaps": 0, "missing": 0, "received_ratio": None,
+                                  "lossy": False}
