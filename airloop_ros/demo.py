@@ -1,34 +1,40 @@
-"""``make demo``: a synthetic bag replayed through two airloop nodes, with and without learning.
+"""``make demo``: a drifting synthetic run replayed through two airloop nodes, each feeding its own backend.
 
     .venv/bin/python -m airloop_ros.demo [--envs meadow_summer,meadow_winter,city]
-        [--frames-per-env 240] [--play-rate 1.0] [--backbone efficientnet_lite0]
-        [--threshold 0.9] [--workdir DIR] [--keep]
+        [--frames-per-env 240] [--play-rate 1.0] [--odom-noise 1.0] [--out DIR] [--keep]
 
 1. Renders the procedural world of ``bags_tools.synth`` into a bag (images,
-   odometry, ground truth, environment switches).
-2. Starts two node processes (``python -m airloop_ros.main``) on the same
-   topics with ``use_sim_time``: ``/airloop_learning`` (lifelong training on)
-   and ``/airloop_frozen`` (training off, the pretrained backbone as is). Both
-   publish every keyframe's best match (``retrieval.min_similarity = -1``), so
-   the thresholds can be compared offline on the same replay.
-3. Replays the bag with ``bags_tools.play`` (/clock included), prints the
-   accepted candidates (similarity >= ``--threshold``) as they arrive, then
-   saves each node's state to learn which keyframes it made.
-4. Prints, per environment and node, precision and recall at the threshold and
-   the recall at 100 % precision (best threshold in hindsight), against ground
-   truth from the poses: a match is right when the two keyframes are within
-   ``--gt-dist`` metres and ``--gt-yaw`` degrees; a keyframe is a revisit when
-   some earlier keyframe of its environment outside the exclusion window is.
+   depth, camera info, drifting odometry with its covariance, ground truth,
+   environment switches).
+2. Starts two nodes (``python -m airloop_ros.main``) with the synthetic preset
+   (``airloop_ros/config/synthetic.yaml``) and only what the demo must set:
+   ``/airloop_learning`` (lifelong training on) and ``/airloop_frozen``
+   (``training.enabled`` false), and one pose-graph backend per node
+   (``python -m airloop_ros.pose_graph_node`` as ``/<node>_graph``, reading
+   that node's ``keyframes`` and ``loop_candidates``).
+3. Replays the bag with ``bags_tools.play`` (/clock included, 10 Hz stamps),
+   prints the candidates as they arrive, saves each node's state (to learn
+   its keyframes) and asks each backend to write its graph and trajectories.
+4. Prints, per environment and node: candidate precision / recall / R@100P
+   (top-1 matches against ground truth from the poses), verified precision and
+   relative pose error of verified candidates (median / p95, metres and
+   degrees, against the ground-truth body ``T_match_query``), and the ATE
+   (RMSE after a rigid alignment, :mod:`airloop_core.metrics.ate`) of the raw
+   keyframe odometry and of the optimised keyframe path; writes a PNG plot
+   (ground truth, odometry, optimised) and prints its path.
 
 Everything happens in a ROS domain of its own (random unless ``--domain-id``);
-every process started is stopped at the end (SIGINT, then kill).
-``bags_tools`` (bag writing, the synthetic world, the player) is used here only:
-the node itself does not depend on it.
+every process started is stopped at the end (SIGINT, then kill). The replay
+machinery (:class:`Replay`, :func:`run_replay`) is shared with
+``bench/bench_slam.py``. ``bags_tools`` is used here only: the node itself
+does not depend on it.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import math
 import os
 import random
 import shutil
@@ -38,26 +44,54 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
+from airloop_core.geometry import relative_pose
 from airloop_core.groundtruth import same_place
 from airloop_core.metrics import candidate_metrics
+from airloop_core.metrics.ate import associate, ate
 
 NODES = ("airloop_learning", "airloop_frozen")
+PRESET = Path(__file__).resolve().parent / "config" / "synthetic.yaml"
+# The synthetic preset's retrieval exclusion (bench/bench_node.py scores with it too).
 EXCLUDE_S = 10.0
 EXCLUDE_N = 10
+PLAY_TOPICS = ("/camera/image_raw", "/odom", "/airloop/environment", "/camera/depth/image_raw", "/camera/camera_info")
 
 
 @dataclass(frozen=True)
 class Match:
+    """One published candidate: stamps, similarity and, when verified, ``pose`` = T_match_query (7,)."""
+
     query_stamp_ns: int
     match_stamp_ns: int
     similarity: float
+    verified: bool = False
+    pose: tuple | None = None
 
 
+def preset_params(path=PRESET) -> dict:
+    """The node's parameters with ``path``'s ``/**`` values over the defaults (flat dotted names)."""
+    from airloop_ros.params import defaults
+
+    doc = yaml.safe_load(Path(path).read_text()) or {}
+    out = dict(defaults())
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                flat(v, f"{prefix}{k}.")
+            else:
+                out[f"{prefix}{k}"] = v
+    flat(((doc.get("/**") or {}).get("ros__parameters")) or {})
+    return out
+
+
+# ------------------------------------------------------------------------------------ scoring
 def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match], threshold: float,
              gt_dist: float, gt_yaw_deg: float, exclude_s: float, exclude_n: int) -> dict[str, dict]:
     """Per-environment precision/recall of top-1 matches.
@@ -104,22 +138,156 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
     return out
 
 
-# ------------------------------------------------------------------------------------ driver
-def _node_cmd(name: str, args, state: Path, learning: bool) -> list[str]:
-    p = {
-        "use_sim_time": "true", "model.backbone": args.backbone, "model.freeze_stages": str(args.freeze_stages),
-        "training.store": "features" if args.freeze_stages > 0 else "frames",
-        "training.enabled": "true" if learning else "false", "training.max_steps_per_s": str(args.max_steps_per_s),
-        "training.min_frames": "24", "retrieval.min_similarity": "-1.0",
-        "retrieval.exclude_recent_s": str(EXCLUDE_S), "retrieval.exclude_recent_keyframes": str(EXCLUDE_N),
-        "keyframes.min_distance_m": "1.0", "keyframes.min_rotation_deg": "20.0", "keyframes.max_interval_s": "0.0",
-        "labels.pos_dist_m": "2.0", "labels.pos_yaw_deg": "30.0", "labels.neg_dist_m": "8.0",
-        "labels.neg_yaw_deg": "60.0", "state_path": str(state), "load_on_start": "false",
-        "autosave_period_s": "0.0", "torch_threads": "1", "image.queue_size": "64", "odom.wait_s": "1.0",
-        "training.snapshot_every_steps": "5", "reembed.min_version_delta": str(args.reembed_delta),
-        "diagnostics.period_s": "0.5",
-    }
-    cmd = [sys.executable, "-m", "airloop_ros.main", "--ros-args", "-r", f"__node:={name}"]
+def pose_error(estimate, truth) -> tuple[float, float]:
+    """(metres, degrees) between two relative poses (7,): translation and rotation angle of truth^-1 estimate."""
+    e = relative_pose(truth, estimate)
+    return float(np.linalg.norm(e[:3])), float(np.degrees(2.0 * math.atan2(np.linalg.norm(e[3:6]), abs(e[6]))))
+
+
+def evaluate_verified(matches: list[Match], gt: dict[int, tuple[str, np.ndarray]], gt_dist: float,
+                      gt_yaw_deg: float) -> dict[str, dict]:
+    """Per environment (of the query): verified candidates, the share that are true loops
+    (``precision``, the rule of :func:`evaluate`) and their pose error against the ground-truth
+    body ``T_match_query`` (``t_median``/``t_p95`` metres, ``r_median``/``r_p95`` degrees).
+    Candidates whose stamps have no ground truth are counted in ``unknown``."""
+    per: dict[str, dict] = {}
+    for m in matches:
+        if not m.verified:
+            continue
+        q, r = gt.get(m.query_stamp_ns), gt.get(m.match_stamp_ns)
+        env = q[0] if q is not None else "?"
+        d = per.setdefault(env, {"verified": 0, "correct": 0, "unknown": 0, "t": [], "r": []})
+        d["verified"] += 1
+        if q is None or r is None or m.pose is None:
+            d["unknown"] += 1
+            continue
+        d["correct"] += int(q[0] == r[0] and bool(same_place(q[1], r[1], gt_dist, gt_yaw_deg)))
+        t_err, r_err = pose_error(np.asarray(m.pose, dtype=np.float64), relative_pose(r[1], q[1]))
+        d["t"].append(t_err)
+        d["r"].append(r_err)
+    out = {}
+    for env, d in per.items():
+        t, rr = np.asarray(d["t"]), np.asarray(d["r"])
+        known = d["verified"] - d["unknown"]
+        nan = float("nan")
+        out[env] = {"verified": d["verified"], "correct": d["correct"], "unknown": d["unknown"],
+                    "precision": d["correct"] / known if known else nan,
+                    "t_median": float(np.median(t)) if t.size else nan,
+                    "t_p95": float(np.percentile(t, 95)) if t.size else nan,
+                    "r_median": float(np.median(rr)) if rr.size else nan,
+                    "r_p95": float(np.percentile(rr, 95)) if rr.size else nan}
+    return out
+
+
+def trajectory_ate(stamps, optimised, odometry, gt_stamps, gt_envs, gt_poses,
+                   max_diff: float = 1e-3) -> dict[str, dict]:
+    """Per environment: ATE (RMSE after a rigid alignment) of the raw keyframe ``odometry`` and the
+    ``optimised`` keyframe path (both (n, 7) at ``stamps`` seconds; ``optimised`` may be None)
+    against the ground truth (``gt_stamps`` s, ``gt_envs``, ``gt_poses`` (m, 7)), each aligned
+    on its own. Keyframes are associated to ground truth by stamp (within ``max_diff`` s); an
+    environment is each its own run (the synthetic odometry restarts there), so each is aligned
+    alone. Returns ``{env: {'n', 'ate_odom', 'ate_opt', 'gt', 'odom', 'opt'}}`` with the aligned
+    positions (n, 3) for plotting; environments with fewer than 3 keyframes are left out."""
+    st = np.asarray(stamps, dtype=np.float64).ravel()
+    odo = np.asarray(odometry, dtype=np.float64).reshape(-1, 7)
+    opt = None if optimised is None else np.asarray(optimised, dtype=np.float64).reshape(-1, 7)
+    if len(odo) != len(st) or (opt is not None and len(opt) != len(st)):
+        raise ValueError(f"{len(st)} stamps but {len(odo)} odometry and "
+                         f"{'no' if opt is None else len(opt)} optimised poses")
+    gpos = np.asarray(gt_poses, dtype=np.float64).reshape(-1, 7)
+    genv = np.asarray(gt_envs)
+    ia, ib = associate(st, gt_stamps, max_diff)
+    out = {}
+    for env in dict.fromkeys(genv[ib].tolist()):
+        sel = genv[ib] == env
+        a, b = ia[sel], ib[sel]
+        if len(a) < 3:
+            continue
+        g = gpos[b, :3]
+        row = {"n": int(len(a)), "gt": g}
+        for key, traj in (("odom", odo), ("opt", opt)):
+            if traj is None:
+                row[f"ate_{key}"], row[key] = float("nan"), None
+                continue
+            try:
+                res = ate(traj[a], gpos[b])
+            except ValueError:  # collinear keyframes: no alignment defined
+                row[f"ate_{key}"], row[key] = float("nan"), None
+                continue
+            row[f"ate_{key}"] = res.rmse
+            row[key] = traj[a, :3] @ res.rotation.T + res.translation
+        out[env] = row
+    return out
+
+
+def write_plot(path, trajectories: dict[str, dict[str, dict]]) -> Path:
+    """PNG of ground truth, odometry and optimised x-y paths: one row per node, one column per
+    environment (``trajectories[node][env]`` as returned by :func:`trajectory_ate`); atomic."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from airloop_core.atomic import atomic_write_bytes
+
+    nodes = list(trajectories)
+    envs = list(dict.fromkeys(e for n in nodes for e in trajectories[n]))
+    if not nodes or not envs:
+        raise ValueError("nothing to plot: no node has a trajectory")
+    fig, axes = plt.subplots(len(nodes), len(envs), figsize=(4.2 * len(envs), 4.0 * len(nodes)), squeeze=False)
+    for i, node in enumerate(nodes):
+        for j, env in enumerate(envs):
+            ax = axes[i][j]
+            row = trajectories[node].get(env)
+            ax.set_title(f"{node}: {env}", fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            if row is None:
+                ax.text(0.5, 0.5, "no keyframes", ha="center", transform=ax.transAxes)
+                continue
+            ax.plot(row["gt"][:, 0], row["gt"][:, 1], "k-", lw=1.5, label="ground truth")
+            if row.get("odom") is not None:
+                ax.plot(row["odom"][:, 0], row["odom"][:, 1], "r--", lw=1,
+                        label=f"odometry (ATE {row['ate_odom']:.2f} m)")
+            if row.get("opt") is not None:
+                ax.plot(row["opt"][:, 0], row["opt"][:, 1], "b-", lw=1,
+                        label=f"optimised (ATE {row['ate_opt']:.2f} m)")
+            ax.legend(fontsize=7, loc="best")
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+# ------------------------------------------------------------------------------------ processes
+def node_cmd(name: str, state: Path, learning: bool, params_file=PRESET, extra: dict | None = None) -> list[str]:
+    """The node under ``name`` with the preset and only what a replay must set."""
+    p = {"state_path": str(state), "load_on_start": "false", "autosave_period_s": "0.0",
+         "training.enabled": "true" if learning else "false", "diagnostics.period_s": "0.5"}
+    p.update({k: str(v) for k, v in (extra or {}).items()})
+    # The params file first: a later one would override the -p flags.
+    cmd = [sys.executable, "-m", "airloop_ros.main", "--ros-args", "-r", f"__node:={name}",
+           "--params-file", str(params_file)]
+    for k, v in p.items():
+        cmd += ["-p", f"{k}:={v}"]
+    return cmd
+
+
+def backend_name(node: str) -> str:
+    return f"{node}_graph"
+
+
+def backend_cmd(node: str, out_dir: Path, candidates_topic: str | None = None,
+                extra: dict | None = None) -> list[str]:
+    """A pose-graph backend ``/<node>_graph`` reading ``/<node>/keyframes`` and its candidates."""
+    p = {"use_sim_time": "true", "keyframes.topic": f"/{node}/keyframes",
+         "candidates.topic": candidates_topic or f"/{node}/loop_candidates", "odom.topic": "/odom",
+         "output.dir": str(out_dir), "diagnostics.period_s": "0.5"}
+    p.update({k: str(v) for k, v in (extra or {}).items()})
+    cmd = [sys.executable, "-m", "airloop_ros.pose_graph_node", "--ros-args", "-r", f"__node:={backend_name(node)}"]
     for k, v in p.items():
         cmd += ["-p", f"{k}:={v}"]
     return cmd
@@ -135,187 +303,312 @@ def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> None:
             proc.wait(10)
 
 
+class Replay:
+    """The processes of one replay (each logging to ``work/<name>.log``); all stopped by :meth:`close`."""
+
+    def __init__(self, work: Path):
+        self.work = Path(work)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs = []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        fh = open(self.work / f"{name}.log", "w")
+        self._logs.append(fh)
+        p = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT)
+        self.procs[name] = p
+        return p
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None and name != "play":
+                raise RuntimeError(f"{name} exited early (code {p.returncode}); see {self.work / (name + '.log')}")
+
+    def close(self) -> None:
+        for p in reversed(list(self.procs.values())):
+            _stop(p)
+        for fh in self._logs:
+            fh.close()
+
+
+def diag_status(probe, hardware_id: str, part: str) -> dict | None:
+    """key -> value of the newest diagnostics status of ``hardware_id`` whose name ends with ``part``."""
+    for arr in reversed(probe.got(probe.diagnostics)):
+        for st in arr.status:
+            if st.hardware_id == hardware_id and st.name.endswith(part):
+                return {kv.key: kv.value for kv in st.values}
+    return None
+
+
+@dataclass
+class ReplayResult:
+    """What one replay gave, per node: candidates, keyframes (stamp_ns, env), model version, inputs
+    diagnostics, and the backend's trajectories (stamps s, optimised, odometry; None when it wrote
+    no keyframes) and its counters."""
+
+    matches: dict[str, list[Match]] = field(default_factory=dict)
+    keyframes: dict[str, list[tuple[int, str]]] = field(default_factory=dict)
+    model_version: dict[str, int] = field(default_factory=dict)
+    inputs: dict[str, dict] = field(default_factory=dict)
+    backend: dict[str, tuple | None] = field(default_factory=dict)
+    backend_status: dict[str, dict] = field(default_factory=dict)
+
+
+def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: float = 1.0,
+               n_images: int, node_extra: dict | None = None, backend_extra: dict | None = None,
+               candidate_topic_of=None, relay=None, on_candidate=None, log=print) -> ReplayResult:
+    """Start ``nodes`` (name -> learning on) and one backend each, replay ``bag``, settle, collect.
+
+    ``candidate_topic_of(node)`` names the topic the backend reads candidates from (default: the
+    node's own); ``relay(probe, node)`` is called before the replay (e.g. to republish the node's
+    candidates there); ``on_candidate(node, msg)`` sees every candidate of a node.
+    """
+    from airloop_msgs.msg import LoopCandidate
+    from airloop_msgs.srv import SaveState
+
+    from airloop_ros.database import KeyframeDatabase
+    from airloop_ros.node import CANDIDATE_QOS
+    from airloop_ros.testing import RosHarness, wait_for
+
+    rp = Replay(work)
+    h = None
+    res = ReplayResult()
+    states = {n: work / f"{n}.ckpt" for n in nodes}
+    try:
+        for name, learning in nodes.items():
+            rp.start(name, node_cmd(name, states[name], learning, extra=node_extra))
+            topic = candidate_topic_of(name) if candidate_topic_of else None
+            rp.start(backend_name(name), backend_cmd(name, work / backend_name(name), topic, backend_extra))
+        h = RosHarness()
+        probe = h.probe("airloop_replay")
+        lock = threading.Lock()
+        for name in nodes:
+            res.matches[name] = []
+
+            def cb(msg, name=name):
+                pose = (msg.relative_pose_match_query.position, msg.relative_pose_match_query.orientation)
+                m = Match(msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec,
+                          msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, float(msg.similarity),
+                          bool(msg.verified),
+                          (pose[0].x, pose[0].y, pose[0].z, pose[1].x, pose[1].y, pose[1].z, pose[1].w)
+                          if msg.verified else None)
+                with lock:
+                    res.matches[name].append(m)
+                if on_candidate:
+                    on_candidate(name, msg)
+            probe.create_subscription(LoopCandidate, f"/{name}/loop_candidates", cb, CANDIDATE_QOS)
+            if relay:
+                relay(probe, name)
+        ids = [f"/{n}" for n in nodes] + [f"/{backend_name(n)}" for n in nodes]
+
+        def up():
+            rp.check_alive()
+            seen = {st.hardware_id for arr in probe.got(probe.diagnostics) for st in arr.status}
+            return all(i in seen for i in ids)
+        wait_for(up, 180, "nodes and backends up")
+        topics = [t for t in PLAY_TOPICS if probe.count_subscribers(t) >= len(nodes)]
+        log(f"[replay] nodes and backends up; replaying {n_images} frames at {play_rate}x on {' '.join(topics)}")
+        play = rp.start("play", [sys.executable, "-m", "bags_tools.play", str(bag), "--rate", str(play_rate),
+                                 "--topics", *topics, "--wait-for-subscribers", str(len(nodes)),
+                                 "--wait-timeout", "60", "--quiet"])
+        deadline = time.monotonic() + max(600.0, 3 * n_images / 10.0 / play_rate)
+        wait_for(lambda: (rp.check_alive(), play.poll() is not None)[1], deadline - time.monotonic(), "the replay")
+        if play.returncode != 0:
+            raise RuntimeError(f"bag player failed (code {play.returncode}); see {work / 'play.log'}")
+
+        # Settled: for every node nothing queued and its counts unchanged for 2 s; then the same
+        # for every backend (images the DDS layer dropped never arrive; counted as missing).
+        history: dict = {}
+
+        def steady(key, value):
+            if history.get(key, (None,))[0] != value:
+                history[key] = (value, time.monotonic())
+            return time.monotonic() - history[key][1] > 2.0
+
+        def settled():
+            rp.check_alive()
+            ok = True
+            for n in nodes:
+                s, r = diag_status(probe, f"/{n}", "inputs"), diag_status(probe, f"/{n}", "retrieval")
+                b = diag_status(probe, f"/{backend_name(n)}", "pose_graph")
+                if not s or not r or not b:
+                    return False
+                ok &= s.get("image_queue") == "0" and steady(n, (s.get("images"), r.get("keyframes")))
+                ok &= steady(backend_name(n), (b.get("keyframes"), b.get("candidates")))
+            return ok
+        wait_for(settled, 300, "nodes and backends finished the replay")
+        for name in nodes:
+            probe.target = f"/{name}"
+            r = probe.call(SaveState, "save_state", timeout=120, path="", include_memory=False)
+            if not r.success:
+                raise RuntimeError(f"{name}: save_state failed: {r.message}")
+            db, _ = KeyframeDatabase.load(states[name])
+            res.keyframes[name] = [(db.record(i).stamp_ns, db.record(i).env) for i in db.ids()]
+            res.model_version[name] = int(r.model_version)
+            res.inputs[name] = diag_status(probe, f"/{name}", "inputs") or {}
+            res.backend_status[name] = diag_status(probe, f"/{backend_name(name)}", "pose_graph") or {}
+            probe.target = f"/{backend_name(name)}"
+            out = work / backend_name(name)
+            w = probe.call(SaveState, "write", timeout=60, path=str(out), include_memory=False)
+            res.backend[name] = _read_backend(out) if w.success else None
+        return res
+    finally:
+        if h is not None:
+            h.close()
+        rp.close()
+
+
+def _read_backend(folder: Path):
+    from airloop_core.posegraph.io import read_tum
+
+    st, opt = read_tum(folder / "trajectory.tum")
+    st2, odo = read_tum(folder / "odometry.tum")
+    if not len(st):
+        return None
+    if not np.array_equal(st, st2):
+        raise RuntimeError(f"{folder}: trajectory.tum and odometry.tum name different keyframes")
+    return st, opt, odo
+
+
+def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_noise: float = 1.0):
+    """Write the synthetic world's bag; returns (gt {stamp_ns: (env, pose7)}, odometry {stamp_ns: pose7})."""
+    from bags_tools import frames as bag_frames
+    from bags_tools.synth import world
+
+    gt: dict[int, tuple[str, np.ndarray]] = {}
+    odom: dict[int, np.ndarray] = {}
+
+    def recorded(records):
+        for r in records:
+            ns = int(round(r.stamp * 1e9))
+            gt[ns] = (r.env, np.asarray(r.pose, dtype=np.float64))
+            odom[ns] = np.asarray(r.extra.get("odom_pose", r.pose), dtype=np.float64)
+            yield r
+    bag_frames.write_bag(recorded(world.generate(seed, envs, frames_per_env, odom_noise=odom_noise)), bag,
+                         overwrite=True, quiet=True, total=len(envs) * frames_per_env)
+    return gt, odom
+
+
+def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict) -> dict[str, dict]:
+    """:func:`trajectory_ate` of a node's backend; when the backend got no keyframes, of the node's
+    own keyframes with the bag's odometry (optimised = None)."""
+    ns_sorted = sorted(gt)
+    g_st = np.array(ns_sorted, dtype=np.float64) * 1e-9
+    g_env = [gt[n][0] for n in ns_sorted]
+    g_pose = np.array([gt[n][1] for n in ns_sorted])
+    b = res.backend.get(name)
+    if b is not None:
+        st, opt, odo = b
+        return trajectory_ate(st, opt, odo, g_st, g_env, g_pose)
+    kfs = [ns for ns, _ in res.keyframes.get(name, []) if ns in odom]
+    return trajectory_ate(np.array(kfs, dtype=np.float64) * 1e-9, None, np.array([odom[n] for n in kfs]),
+                          g_st, g_env, g_pose)
+
+
+# ------------------------------------------------------------------------------------ driver
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Replay a synthetic bag through the node, with and without learning.")
+    ap = argparse.ArgumentParser(description="Replay a drifting synthetic bag through two nodes and their "
+                                             "pose-graph backends, with and without learning.")
     ap.add_argument("--envs", default="meadow_summer,meadow_winter,city")
     ap.add_argument("--frames-per-env", type=int, default=240)
-    ap.add_argument("--rate", type=float, default=10.0, help="frame rate of the bag stamps (Hz)")
-    ap.add_argument("--play-rate", type=float, default=0.5, help="replay speed factor")
-    ap.add_argument("--backbone", default="efficientnet_lite0")
-    ap.add_argument("--freeze-stages", type=int, default=5)
-    ap.add_argument("--max-steps-per-s", type=float, default=0.0, help="0: train as fast as the CPU allows")
-    ap.add_argument("--reembed-delta", type=int, default=20, help="reembed.min_version_delta of the nodes")
-    ap.add_argument("--threshold", type=float, default=0.9)
+    ap.add_argument("--play-rate", type=float, default=1.0, help="replay speed factor (the bag is 10 Hz)")
+    ap.add_argument("--odom-noise", type=float, default=1.0, help="odometry drift scale (0: perfect odometry)")
+    ap.add_argument("--threshold", type=float, default=-1.0,
+                    help="similarity a published candidate needs to count (default: every published one)")
     ap.add_argument("--gt-dist", type=float, default=3.0)
     ap.add_argument("--gt-yaw", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workdir", default=None)
-    ap.add_argument("--keep", action="store_true", help="keep the work folder (bag, states, logs)")
+    ap.add_argument("--out", default=None, help="folder for the plot (default: a new temporary folder)")
+    ap.add_argument("--keep", action="store_true", help="keep the work folder (bag, states, logs, graphs)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID for the demo (default: a random one in 1..200, away from real robots)")
     args = ap.parse_args(argv)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain_id if args.domain_id is not None
                                       else random.SystemRandom().randint(1, 200))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    work = Path(args.workdir or tempfile.mkdtemp(prefix="airloop_demo_"))
-    work.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="airloop_demo_"))
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="airloop_demo_out_"))
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    procs: list[subprocess.Popen] = []
-    logs = []
     try:
-        return _run(args, work, procs, logs, t0)
+        return _run(args, work, out, t0)
     finally:
-        for p in procs:
-            _stop(p)
-        for fh in logs:
-            fh.close()
-        if not args.keep and args.workdir is None:
+        if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
+        else:
+            print(f"[demo] work folder kept: {work}")
 
 
-def _run(args, work: Path, procs, logs, t0) -> int:
-    from bags_tools import frames as bag_frames
-    from bags_tools.synth import world
-
+def _run(args, work: Path, out: Path, t0: float) -> int:
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     bag = work / "synth_bag"
-    gt: dict[int, tuple[str, np.ndarray]] = {}
+    print(f"[demo] rendering {len(envs)} environments x {args.frames_per_env} frames "
+          f"(odometry drift x{args.odom_noise}) ...", flush=True)
+    gt, odom = render_bag(bag, args.seed, envs, args.frames_per_env, args.odom_noise)
 
-    def recorded(records):
-        for r in records:
-            gt[int(round(r.stamp * 1e9))] = (r.env, np.asarray(r.pose, dtype=np.float64))
-            yield r
-    print(f"[demo] rendering {len(envs)} environments x {args.frames_per_env} frames ...", flush=True)
-    bag_frames.write_bag(recorded(world.generate(args.seed, envs, args.frames_per_env, rate_hz=args.rate)), bag,
-                    overwrite=True, quiet=True, total=len(envs) * args.frames_per_env)
-    n_images = len(gt)
-
-    from airloop_msgs.msg import LoopCandidate
-
-    from airloop_ros.database import KeyframeDatabase
-    from airloop_ros.engine import sidecar_path
-    from airloop_ros.node import CANDIDATE_QOS
-    from airloop_ros.testing import RosHarness, wait_for
-
-    states = {n: work / f"{n}.ckpt" for n in NODES}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    def show(name, msg):
+        if msg.similarity < args.threshold:
+            return
+        e, pq = gt.get(msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec, ("?", None))
+        _, pm = gt.get(msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, ("?", None))
+        d = float(np.linalg.norm(pq[:3] - pm[:3])) if pq is not None and pm is not None else float("nan")
+        print(f"[{name}] {e}: keyframe {msg.query_keyframe_id} -> {msg.match_keyframe_id} "
+              f"sim {msg.similarity:.3f}{' verified' if msg.verified else ''} model v{msg.model_version} "
+              f"(poses {d:.1f} m apart)", flush=True)
+    res = run_replay(work, bag, {n: n == NODES[0] for n in NODES}, play_rate=args.play_rate, n_images=len(gt),
+                     on_candidate=show, log=lambda s: print(s, flush=True))
+    p = preset_params()
+    excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
+    summaries, trajs = {}, {}
     for name in NODES:
-        fh = open(work / f"{name}.log", "w")
-        logs.append(fh)
-        procs.append(subprocess.Popen(_node_cmd(name, args, states[name], name == NODES[0]), env=env,
-                                      stdout=fh, stderr=subprocess.STDOUT))
-    h = RosHarness()
-    try:
-        probe = h.probe("airloop_demo")
-        got: dict[str, list[Match]] = {n: [] for n in NODES}
-        lock = threading.Lock()
-
-        def listener(name):
-            def cb(msg: LoopCandidate):
-                m = Match(msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec,
-                          msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, float(msg.similarity))
-                with lock:
-                    got[name].append(m)
-                if m.similarity >= args.threshold:
-                    e, pq = gt.get(m.query_stamp_ns, ("?", None))
-                    _, pm = gt.get(m.match_stamp_ns, ("?", None))
-                    d = float(np.linalg.norm(pq[:3] - pm[:3])) if pq is not None and pm is not None else float("nan")
-                    print(f"[{name}] {e}: keyframe {msg.query_keyframe_id} -> {msg.match_keyframe_id} "
-                          f"sim {m.similarity:.3f} model v{msg.model_version} (poses {d:.1f} m apart)", flush=True)
-            return cb
-        for name in NODES:
-            probe.create_subscription(LoopCandidate, f"/{name}/loop_candidates", listener(name), CANDIDATE_QOS)
-
-        def ready():
-            for p in procs:
-                if p.poll() is not None:
-                    raise RuntimeError(f"a node exited early (code {p.returncode}); see {work}/*.log")
-            return all(any(st.hardware_id == f"/{n}" for arr in probe.got(probe.diagnostics) for st in arr.status)
-                       for n in NODES)
-        wait_for(ready, 120, "both nodes up")
-        print(f"[demo] nodes up after {time.monotonic() - t0:.0f} s; replaying {n_images} frames "
-              f"at {args.play_rate}x ...", flush=True)
-        play = subprocess.Popen([sys.executable, "-m", "bags_tools.play", str(bag), "--rate", str(args.play_rate),
-                                 "--topics", "/camera/image_raw", "/odom", "/airloop/environment",
-                                 "--wait-for-subscribers", "2", "--wait-timeout", "60"],
-                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        procs.append(play)
-        _, err = play.communicate(timeout=max(600.0, 3 * n_images / args.rate / args.play_rate))
-        if play.returncode != 0:
-            raise RuntimeError(f"bag player failed: {err.strip()}")
-
-        def status(name, part):
-            for arr in reversed(probe.got(probe.diagnostics)):
-                for st in arr.status:
-                    if st.hardware_id == f"/{name}" and st.name.endswith(part):
-                        return {kv.key: kv.value for kv in st.values}
-            return None
-
-        # Done when, for both nodes, nothing is queued and the keyframe count stopped moving for
-        # four diagnostics periods (images the DDS layer dropped never arrive; counted as missing).
-        history: dict = {n: [] for n in NODES}
-
-        def settled():
-            for n in NODES:
-                s, r = status(n, "inputs"), status(n, "retrieval")
-                if not s or not r:
-                    return False
-                if not history[n] or history[n][-1] != (s["images"], r["keyframes"], s["image_queue"]):
-                    history[n].append((s["images"], r["keyframes"], s["image_queue"]))
-                    history[n + "_t"] = time.monotonic()
-            return all(history[n][-1][2] == "0" and time.monotonic() - history[n + "_t"] > 2.0 for n in NODES)
-        wait_for(settled, 300, "both nodes finished the replay")
-        summaries = {}
-        for name in NODES:
-            r = _call_save(probe, name)
-            db, _ = KeyframeDatabase.load(sidecar_path(str(states[name])))
-            kfs = [(db.record(i).stamp_ns, db.record(i).env, gt[db.record(i).stamp_ns][1])
-                   for i in db.ids()]
-            with lock:
-                matches = list(got[name])
-            summaries[name] = (evaluate(kfs, matches, args.threshold, args.gt_dist, args.gt_yaw, EXCLUDE_S,
-                                        EXCLUDE_N), int(r.model_version), status(name, "inputs"))
-        _print_summary(summaries, envs, args, time.monotonic() - t0, n_images)
-        return 0
-    finally:
-        h.close()
+        kfs = [(ns, env, gt[ns][1]) for ns, env in res.keyframes[name] if ns in gt]
+        summaries[name] = (evaluate(kfs, res.matches[name], args.threshold, args.gt_dist, args.gt_yaw,
+                                    excl_s, excl_n),
+                           evaluate_verified(res.matches[name], gt, args.gt_dist, args.gt_yaw))
+        trajs[name] = node_trajectories(res, name, gt, odom)
+    print(format_summary(summaries, trajs, res, envs, args, excl_s, excl_n, len(gt)))
+    if any(trajs[n] for n in NODES):
+        plot = write_plot(out / "trajectories.png", trajs)
+        print(f"[demo] trajectory plot: {plot}")
+    print(f"[demo] done in {time.monotonic() - t0:.0f} s")
+    return 0
 
 
-def _call_save(probe, name):
-    from airloop_msgs.srv import SaveState
-    old = probe.target
-    probe.target = f"/{name}"
-    try:
-        r = probe.call(SaveState, "save_state", timeout=120, path="", include_memory=False)
-    finally:
-        probe.target = old
-    if not r.success:
-        raise RuntimeError(f"{name}: save_state failed: {r.message}")
-    return r
-
-
-def _print_summary(summaries, envs, args, elapsed, n_images) -> None:
-    def f(x):
-        return "  -  " if x != x else f"{x:5.2f}"
-    print()
-    print(f"Summary (top-1 match per keyframe; threshold {args.threshold}; ground truth: within "
-          f"{args.gt_dist} m and {args.gt_yaw} deg, exclusion {EXCLUDE_S} s / {EXCLUDE_N} keyframes)")
-    print(f"{'environment':<16}{'node':<18}{'keyframes':>10}{'revisits':>9}{'accepted':>9}"
-          f"{'precision':>10}{'recall':>8}{'R@100P':>8}")
+def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl_n, n_images) -> str:
+    """The demo's closing table (text)."""
+    def f(x, w=6):
+        return f"{'-':>{w}}" if x != x else f"{x:{w}.2f}"
+    lines = ["", f"Summary (top-1 candidates with similarity >= {args.threshold}; ground truth: within "
+                 f"{args.gt_dist} m and {args.gt_yaw} deg, exclusion {excl_s} s / {excl_n} keyframes; "
+                 "ATE: RMSE after rigid alignment, per environment)",
+             f"{'environment':<15}{'node':<17}{'kf':>4}{'revis':>6}{'cand':>5}{'prec':>6}{'rec':>6}{'R@100P':>7}"
+             f"{'verif':>6}{'v.prec':>7}{'m med':>6}{'m p95':>6}{'deg med':>8}{'deg p95':>8}"
+             f"{'ATE odom':>9}{'ATE opt':>8}"]
     for env in envs:
-        for name in NODES:
-            res = summaries[name][0].get(env)
-            if res is None:
+        for name in summaries:
+            c = summaries[name][0].get(env)
+            if c is None:
                 continue
-            print(f"{env:<16}{name:<18}{res['keyframes']:>10}{res['revisits']:>9}{res['predicted']:>9}"
-                  f"{f(res['precision']):>10}{f(res['recall']):>8}{f(res['r_at_100p']):>8}")
-    for name in NODES:
-        _, version, inputs = summaries[name]
-        drops = {k[len('dropped.'):]: v for k, v in (inputs or {}).items() if k.startswith("dropped.")}
-        got = (inputs or {}).get("images", "?")
-        print(f"{name}: final model version {version}; images received {got} of {n_images}; "
-              f"dropped inputs {drops or 'none'}")
-    print(f"[demo] done in {elapsed:.0f} s")
+            v = summaries[name][1].get(env, {})
+            t = trajs[name].get(env, {})
+            nan = float("nan")
+            lines.append(f"{env:<15}{name:<17}{c['keyframes']:>4}{c['revisits']:>6}{c['predicted']:>5}"
+                         f"{f(c['precision'])}{f(c['recall'])}{f(c['r_at_100p'], 7)}{v.get('verified', 0):>6}"
+                         f"{f(v.get('precision', nan), 7)}{f(v.get('t_median', nan))}{f(v.get('t_p95', nan))}"
+                         f"{f(v.get('r_median', nan), 8)}{f(v.get('r_p95', nan), 8)}"
+                         f"{f(t.get('ate_odom', nan), 9)}{f(t.get('ate_opt', nan), 8)}")
+    for name in summaries:
+        inputs = res.inputs.get(name) or {}
+        drops = {k[len('dropped.'):]: v for k, v in inputs.items() if k.startswith("dropped.")}
+        b = res.backend_status.get(name) or {}
+        lines.append(f"{name}: final model version {res.model_version.get(name)}; images received "
+                     f"{inputs.get('images', '?')} of {n_images}; dropped inputs {drops or 'none'}; backend "
+                     f"{b.get('graph_keyframes', '?')} keyframes, {b.get('loops_added', '?')} loops added "
+                     f"of {b.get('candidates', '?')} candidates ({b.get('loop_unverified', 0)} unverified)")
+        if res.backend.get(name) is None:
+            lines.append(f"{name}: its backend received no keyframes (the node publishes none on "
+                         f"/{name}/keyframes): ATE opt is '-', ATE odom is of the node's keyframes")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

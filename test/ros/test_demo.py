@@ -1,4 +1,4 @@
-"""Demo scoring against hand-worked ground truth (the full demo is `make demo`, not a unit test)."""
+"""Demo scoring, trajectory errors and plot against hand-worked data (the full demo is `make demo`, not a test)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from airloop_ros.demo import Match, evaluate
+from airloop_core.geometry import matrix_to_pose, pose_to_matrix, relative_pose
+from airloop_core.metrics.ate import ate
+from airloop_ros.demo import (
+    NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, node_cmd, pose_error, preset_params,
+    trajectory_ate, write_plot,
+)
 
 
 def kf(t_s, env, x, y, yaw_deg):
@@ -42,3 +47,110 @@ def test_evaluate_hand_worked():
 def test_evaluate_without_revisits_or_matches():
     res = evaluate(KFS[:2], [], threshold=0.5, gt_dist=1.0, gt_yaw_deg=30, exclude_s=10, exclude_n=0)
     assert res["A"]["revisits"] == 0 and math.isnan(res["A"]["recall"]) and math.isnan(res["A"]["precision"])
+
+
+# ------------------------------------------------------------------ verified candidates, ATE, plot
+
+
+def yaw_pose(x, y, yaw_deg):
+    h = math.radians(yaw_deg) / 2
+    return np.array([x, y, 0, 0, 0, math.sin(h), math.cos(h)])
+
+
+def test_pose_error_of_a_known_perturbation():
+    truth = yaw_pose(1.0, 2.0, 30)
+    est = matrix_to_pose(pose_to_matrix(truth) @ pose_to_matrix(yaw_pose(0.3, -0.4, 10)))
+    t, r = pose_error(est, truth)
+    assert t == pytest.approx(0.5) and r == pytest.approx(10.0)
+    assert pose_error(truth, truth) == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+def test_evaluate_verified_precision_and_pose_error():
+    gt = {1: ("A", yaw_pose(0, 0, 0)), 2: ("A", yaw_pose(10, 0, 90)), 3: ("A", yaw_pose(0.5, 0.2, 5)),
+          4: ("B", yaw_pose(0, 0, 0))}
+    exact = tuple(relative_pose(gt[1][1], gt[3][1]))  # T_match_query, match 1, query 3
+    off = tuple(matrix_to_pose(pose_to_matrix(exact) @ pose_to_matrix(yaw_pose(0.2, 0, 4))))
+    matches = [Match(3, 1, 0.9, True, exact), Match(3, 1, 0.8, True, off),
+               Match(2, 1, 0.95, True, tuple(relative_pose(gt[1][1], gt[2][1]))),  # 10 m apart: a false loop
+               Match(3, 1, 0.7, False, None),                                      # unverified: not counted
+               Match(4, 99, 0.9, True, exact)]                                     # match has no ground truth
+    res = evaluate_verified(matches, gt, gt_dist=3.0, gt_yaw_deg=30)
+    a, b = res["A"], res["B"]
+    assert (a["verified"], a["correct"], a["unknown"]) == (3, 2, 0) and a["precision"] == pytest.approx(2 / 3)
+    assert a["t_median"] == pytest.approx(0.0, abs=1e-9)  # errors 0, 0.2, 0 (the false loop's pose is exact)
+    assert a["t_p95"] == pytest.approx(np.percentile([0, 0, 0.2], 95))
+    assert a["r_p95"] == pytest.approx(np.percentile([0, 0, 4.0], 95))
+    assert (b["verified"], b["unknown"]) == (1, 1) and math.isnan(b["precision"]) and math.isnan(b["t_median"])
+
+
+def _drifting_square(n=40, drift_deg_per_step=0.6):
+    """Ground truth around a 10 m square and an odometry whose heading drifts; stamps 10 Hz."""
+    side = n // 4
+    gt, odo = [], []
+    x = y = ox = oy = 0.0
+    oyaw = 0.0
+    for k in range(n):
+        yaw = 90.0 * (k // side)
+        gt.append(yaw_pose(x, y, yaw))
+        odo.append(yaw_pose(ox, oy, oyaw))
+        step = 10.0 / side
+        x, y = x + step * math.cos(math.radians(yaw)), y + step * math.sin(math.radians(yaw))
+        oyaw = yaw + drift_deg_per_step * (k + 1)
+        ox, oy = ox + step * math.cos(math.radians(oyaw)), oy + step * math.sin(math.radians(oyaw))
+    st = 100.0 + 0.1 * np.arange(n)
+    return st, np.array(gt), np.array(odo)
+
+
+def test_trajectory_ate_per_environment_against_the_metric():
+    st, gt, odo = _drifting_square()
+    rigid = pose_to_matrix(yaw_pose(5.0, -3.0, 40))
+    moved = np.array([matrix_to_pose(rigid @ pose_to_matrix(p)) for p in gt])  # optimised = truth, other frame
+    g_st = np.r_[st, st + 10.0]
+    g_env = ["A"] * len(st) + ["B"] * len(st)
+    g_pose = np.r_[gt, gt]
+    # Keyframes: every 2nd frame of A, stamps a few microseconds off (TUM rounding), plus all of B.
+    kf = np.r_[np.arange(0, len(st), 2), len(st) + np.arange(len(st))]
+    kst = g_st[kf] + 2e-6
+    opt = np.r_[moved[kf[kf < len(st)]], moved]
+    odom = np.r_[odo[kf[kf < len(st)]], odo]
+    res = trajectory_ate(kst, opt, odom, g_st, g_env, g_pose)
+    assert set(res) == {"A", "B"} and res["A"]["n"] == len(st) // 2 and res["B"]["n"] == len(st)
+    assert res["A"]["ate_opt"] == pytest.approx(0.0, abs=1e-6) and res["B"]["ate_opt"] == pytest.approx(0.0, abs=1e-6)
+    a = kf[kf < len(st)]
+    assert res["A"]["ate_odom"] == pytest.approx(ate(odo[a], gt[a]).rmse) and res["A"]["ate_odom"] > 0.5
+    np.testing.assert_allclose(res["A"]["opt"], gt[a, :3], atol=1e-6)  # aligned onto the ground truth
+    no_opt = trajectory_ate(kst, None, odom, g_st, g_env, g_pose)
+    assert math.isnan(no_opt["A"]["ate_opt"]) and no_opt["A"]["opt"] is None
+    assert no_opt["A"]["ate_odom"] == pytest.approx(res["A"]["ate_odom"])
+    assert trajectory_ate(kst[:2], None, odom[:2], g_st, g_env, g_pose) == {}  # too few to align
+    with pytest.raises(ValueError, match="stamps but"):
+        trajectory_ate(kst, opt[:-1], odom, g_st, g_env, g_pose)
+
+
+def test_write_plot_writes_a_png(tmp_path):
+    st, gt, odo = _drifting_square()
+    g_env = ["A"] * len(st)
+    res = trajectory_ate(st, gt, odo, st, g_env, gt)
+    out = write_plot(tmp_path / "plots" / "t.png", {NODES[0]: res, NODES[1]: {}})
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    import matplotlib.image
+    img = matplotlib.image.imread(out)
+    assert img.shape[0] > 500 and img.shape[1] > 300  # two rows (nodes), one column
+    with pytest.raises(ValueError, match="nothing to plot"):
+        write_plot(tmp_path / "e.png", {})
+
+
+def test_commands_use_the_preset_once_and_set_only_what_a_replay_must(tmp_path):
+    cmd = node_cmd("airloop_frozen", tmp_path / "s.ckpt", learning=False)
+    assert cmd.count("--params-file") == 1 and cmd[cmd.index("--params-file") + 1] == str(PRESET)
+    assert cmd.index("--params-file") < cmd.index("-p")  # a params file after -p would override them
+    flags = dict(c.split(":=", 1) for c in cmd if ":=" in c)
+    assert flags["training.enabled"] == "false" and flags["state_path"] == str(tmp_path / "s.ckpt")
+    assert flags["__node"] == "airloop_frozen" and len(flags) <= 7
+    b = dict(c.split(":=", 1) for c in backend_cmd("airloop_frozen", tmp_path / "g") if ":=" in c)
+    assert b["__node"] == "airloop_frozen_graph" and b["keyframes.topic"] == "/airloop_frozen/keyframes"
+    assert b["candidates.topic"] == "/airloop_frozen/loop_candidates" and b["output.dir"] == str(tmp_path / "g")
+    p = preset_params()
+    assert p["retrieval.exclude_recent_s"] == 10.0 and p["use_sim_time"] is True
+    assert p["labels.pos_dist_m"] == 2.0  # a default the preset leaves alone
