@@ -11,11 +11,14 @@ the node's temporal exclusion) are drawn as a retriever would surface them:
 - the frame at the nearest ground-truth pose if it is a true revisit (what a
   good retriever should return).
 
-A pair is a TRUE REVISIT when the body positions are within ``--revisit-m`` and
-the headings within ``--revisit-deg`` (same place: meadow environments share
-a layout, so cross-environment pairs count). An accepted pair is CORRECT when
-its pose is within 0.5 m and 5 degrees of the ground truth
-``relative_pose(pose_match, pose_query)`` (body frames).
+A pair is a TRUE REVISIT when both frames are of the same place (the meadow
+environments share one layout, so cross-condition pairs count; city and
+forest are places of their own) and the body positions are within
+``--revisit-m`` and the headings within ``--revisit-deg``. An accepted pair
+is CORRECT when it is of one place and its pose is within 0.5 m and 5 degrees
+of the ground truth ``relative_pose(pose_match, pose_query)`` (body frames).
+Recall is also given per kind of revisit: same environment, and across
+conditions (another meadow environment).
 
 Reported, RGB-D (depth at the match) and monocular (the same pairs with depth
 dropped): acceptance precision (correct / accepted) and recall (correct true
@@ -91,6 +94,7 @@ def draw_pairs(poses, stamps, thumbs, args, rng):
 
 
 def is_revisit(pose_q, pose_m, args) -> bool:
+    """Same-place pairs only: callers check the place."""
     d = np.linalg.norm(pose_q[:2] - pose_m[:2])
     dy = abs(wrap_angle_deg(np.degrees(yaw_from_quat(pose_q[3:]) - yaw_from_quat(pose_m[3:]))))
     return bool(d <= args.revisit_m and dy <= args.revisit_deg)
@@ -110,7 +114,7 @@ def evaluate_pair(res, pose_q, pose_m):
     row["baseline_m"] = baseline
     if res.mode == "mono":
         t = res.T_match_query[:3, 3]
-        row["dir_err_deg"] = float(np.degrees(np.arccos(np.clip(t @ gt[:3, 3] / max(baseline, 1e-9)
+        row["dir_err_deg"] = float("nan") if not np.any(t) else float(np.degrees(np.arccos(np.clip(t @ gt[:3, 3] / max(baseline, 1e-9)
                                                                 / max(np.linalg.norm(t), 1e-9), -1, 1))))
     else:
         delta = np.r_[E[:3, 3], cv2.Rodrigues(E[:3, :3])[0].ravel()]
@@ -133,7 +137,7 @@ def summarise(rows, mode):
     if mode == "rgbd":
         correct = [r for r in acc if r["t_err_m"] <= POS_TOL_M and r["r_err_deg"] <= ROT_TOL_DEG]
         out["accepted_mono_fallback"] = sum(r["mode"] == "mono" for r in acc)
-        acc_rgbd = [r for r in acc if r["mode"] == "rgbd"]
+        acc_rgbd = [r for r in acc if r["mode"] == "rgbd" and r["same_place"]]
         out["t_err_m_median_p95"] = stats([r["t_err_m"] for r in acc_rgbd])
         out["r_err_deg_median_p95"] = stats([r["r_err_deg"] for r in acc_rgbd])
         out["nees_median"] = stats([r["nees"] for r in acc_rgbd], (50,))
@@ -141,14 +145,19 @@ def summarise(rows, mode):
         correct += [r for r in acc if r["mode"] == "mono" and r["r_err_deg"] <= ROT_TOL_DEG]
     else:
         correct = [r for r in acc if r["r_err_deg"] <= ROT_TOL_DEG]
-        out["r_err_deg_median_p95"] = stats([r["r_err_deg"] for r in acc])
-        out["dir_err_deg_median_p95 (baseline > 0.5 m)"] = stats(
-            [r["dir_err_deg"] for r in acc if r["baseline_m"] > 0.5])
+        out["r_err_deg_median_p95"] = stats([r["r_err_deg"] for r in acc if r["same_place"]])
+        out["dir_err_deg_median_p95 (baseline > 0.5 m, translation given)"] = stats(
+            [r["dir_err_deg"] for r in acc if r["same_place"] and r["baseline_m"] > 0.5
+             and np.isfinite(r["dir_err_deg"])])
     ids = {id(r) for r in correct}
     out["correct"] = len(correct)
     out["precision"] = round(len(correct) / len(acc), 4) if acc else None
     out["recall"] = round(sum(id(r) in ids for r in rev) / len(rev), 4) if rev else None
     out["accepted_non_revisits"] = sum(not r["revisit"] for r in acc)
+    out["accepted_other_place"] = sum(not r["same_place"] for r in acc)
+    for kind, pick in (("same_env", lambda r: not r["cross_condition"]), ("cross_condition", lambda r: r["cross_condition"])):
+        sub = [r for r in rev if pick(r)]
+        out[f"recall_{kind}"] = [sum(id(r) in ids for r in sub), len(sub)]
     times = [r["cpu_s"] for r in rows]
     out["cpu_ms_median_p99"] = [round(1e3 * x, 2) for x in stats(times, (50, 99))]
     out["wall_ms_median_p99"] = [round(1e3 * x, 2) for x in stats([r["wall_s"] for r in rows], (50, 99))]
@@ -158,6 +167,8 @@ def summarise(rows, mode):
 def run_seed(seed, args, extractor, verifier, rng):
     recs = list(world.generate(seed, environments=args.envs, frames_per_env=args.frames_per_env))
     poses = np.array([r.pose for r in recs])
+    places = [r.extra["place"] for r in recs]
+    envs = [r.env for r in recs]
     stamps = np.array([r.stamp for r in recs])
     K = recs[0].K
     feats, ext_cpu = [], []
@@ -169,20 +180,26 @@ def run_seed(seed, args, extractor, verifier, rng):
     pairs = draw_pairs(poses, stamps, thumbs, args, rng)
     rows = {"rgbd": [], "mono": []}
     for q, m in pairs:
-        revisit = is_revisit(poses[q], poses[m], args)
+        same_place = places[q] == places[m]
+        revisit = same_place and is_revisit(poses[q], poses[m], args)
         for mode in ("rgbd", "mono"):
             fq, fm = feats[q], feats[m]
             if mode == "mono":
                 fq = dataclasses.replace(fq, depth=None)  # colour kept: a monocular camera has it
                 fm = dataclasses.replace(fm, depth=None)
             res, cpu = timed_verify(verifier, fq, fm, K)
-            row = {"seed": seed, "q": q, "m": m, "revisit": revisit, "accepted": res.accepted, "reason": res.reason,
+            row = {"seed": seed, "q": q, "m": m, "revisit": revisit, "same_place": same_place,
+                   "cross_condition": envs[q] != envs[m], "accepted": res.accepted, "reason": res.reason,
                    "mode": res.mode, "inliers": res.inliers, "inlier_ratio": res.inlier_ratio,
                    "rmse_px": res.reprojection_rmse_px, "coverage": res.coverage,
                    "depth_consistency": res.depth_consistency, "colour_consistency": res.colour_consistency,
                    "wall_s": res.time_s, "cpu_s": cpu}
-            if res.T_match_query is not None:
+            if res.T_match_query is not None and same_place:
                 row.update(evaluate_pair(res, poses[q], poses[m]))
+            elif res.T_match_query is not None:  # no common frame: wrong by definition
+                row.update({"t_err_m": float("inf"), "r_err_deg": float("inf"), "baseline_m": float("inf"),
+                            "dir_err_deg": float("inf"), "nees": float("inf")})
+            if res.T_match_query is not None:
                 sd = np.sqrt(np.diag(res.covariance))
                 row["sd_t_max"] = float(sd[:3].max())
                 row["sd_r_max_deg"] = float(np.degrees(sd[3:].max()))
