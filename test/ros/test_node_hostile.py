@@ -22,6 +22,12 @@ from airloop_ros.trainer import learner_from_params, write_state  # noqa: E402
 IMG = place_image(0, 0, (60, 80))
 
 
+def values(node, part: str) -> dict:
+    """key -> value of the node's diagnostics status named ``<node>: <part>`` (built now, not waited for)."""
+    st, = [s for s in node.diagnostics().status if s.name.endswith(f": {part}")]
+    return {kv.key: kv.value for kv in st.values}
+
+
 def send(probe, eng, ns, frame_id="camera"):
     """One image over DDS; returns once the node's callback has taken it (accepted or not)."""
     before = eng.stats.counts().get("images", 0)
@@ -61,7 +67,7 @@ def test_frames_lost_before_the_node_show_in_the_diagnostics(ros):
     for _ in range(30):  # a 10 Hz camera, every frame delivered
         t += 0.1
         send(probe, eng, round(t * 1e9))
-    ok = {kv.key: kv.value for kv in node.diagnostics().status[0].values}
+    ok = values(node, "inputs")
     assert ok["image_stamp_gaps"] == "0" and ok["image_received_ratio"] == "1.00"
     for _ in range(30):  # the same camera, 9 of every 10 frames lost on the way
         t += 1.0
@@ -106,7 +112,7 @@ def test_state_services_stay_in_their_directory_and_refuse_foreign_settings(ros,
     assert not r.success and "training.method: file 'finetune', node 'airloop'" in r.message
     r = probe.call(LoadState, "load_state", path="big.ckpt")
     assert not r.success and "training.memory_capacity: file 20000, node 1000" in r.message
-    train = {kv.key: kv.value for kv in node.diagnostics().status[1].values}
+    train = values(node, "training")
     assert train["method"] == "airloop" and train["memory_capacity"] == "1000" and train["state_adopted"] == ""
     assert node.engine.learner.method == "airloop" and node.engine.learner.memory_capacity == 1000
 
@@ -119,6 +125,6 @@ def test_state_services_stay_in_their_directory_and_refuse_foreign_settings(ros,
 def test_adopting_a_state_shows_in_the_diagnostics(ros, tmp_path):
     _state(tmp_path / "ft.ckpt", **{"training.method": "finetune"})
     node = ros.airloop(training__enabled=False, state_path=str(tmp_path / "ft.ckpt"), state__adopt_config=True)
-    train = {kv.key: kv.value for kv in node.diagnostics().status[1].values}
+    train = values(node, "training")
     assert train["method"] == "finetune" and "'airloop' -> 'finetune'" in train["state_adopted"]
     assert node.engine.learner.method == "finetune"
