@@ -5,13 +5,17 @@ The last stage of the worker's path, called on the worker thread with the
 matches first (geometric verification) is built with this output as the place
 it passes the kept matches on to, and is handed to the worker as its
 ``on_matches`` instead. State: ``on_candidate`` only (set before start or
-replaced whole; a reference swap is atomic).
+replaced whole; a reference swap is atomic). Matches that a verifier checked
+(``Matches.checks``) become verified candidates with the verifier's body-frame
+pose and covariance when accepted.
 """
 
 from __future__ import annotations
 
 import time
 from typing import Callable
+
+import numpy as np
 
 from .records import Candidate, Matches
 from .stats import Stats
@@ -26,8 +30,15 @@ class CandidateOutput:
 
     def __call__(self, result: Matches) -> None:
         f = result.frame
-        for m, rec in result.matches:
+        checks = result.checks or (None,) * len(result.matches)
+        for (m, rec), check in zip(result.matches, checks):
+            verified = check is not None and check.accepted
             c = Candidate(result.keyframe_id, f.stamp_ns, f.frame_id, result.pose, m.id, rec.stamp_ns, rec.pose,
-                          float(m.similarity), f.env, result.model_version, time.monotonic() - f.t_enqueue)
+                          float(m.similarity), f.env, result.model_version, time.monotonic() - f.t_enqueue,
+                          verified=verified, relative_pose=check.pose7 if verified else None,
+                          covariance=np.asarray(check.covariance, np.float64) if verified else None,
+                          mode=(check.mode or "") if verified else "")
             self.stats.count("candidates")
+            if verified:
+                self.stats.count("candidates_verified")
             self.on_candidate(c)

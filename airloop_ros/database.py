@@ -21,7 +21,11 @@ long value costs its own length once, not once per row.
 Saved form: :meth:`KeyframeDatabase.state_arrays` is a flat dict of named numpy
 arrays, the section of a node state file the database owns (see
 :mod:`airloop_ros.trainer`); a later format adds per-keyframe arrays (row-aligned
-with ``ids``) under new names. :meth:`KeyframeDatabase.load` reads it from a
+with ``ids``) under new names. The verification features of the keyframes that
+have them (:meth:`KeyframeDatabase.set_features`) are such arrays (``feat_*``:
+per-keyframe counts, -1 for none, and the concatenated keypoints, descriptors,
+depths and colours); a state without them loads, its keyframes without
+features (verification then starts with new keyframes). :meth:`KeyframeDatabase.load` reads it from a
 node state file, or from an older ``.keyframes.npz`` sidecar.
 """
 
@@ -36,6 +40,7 @@ from airloop_core.atomic import atomic_write_bytes
 from airloop_core.checkpoint import is_checkpoint, load_checkpoint
 from airloop_core.geometry import as_pose
 from airloop_core.index import DescriptorIndex, Match
+from airloop_core.verification import LocalFeatures
 
 from .conversions import decode_thumbnail, encode_thumbnail
 
@@ -116,6 +121,7 @@ class KeyframeDatabase:
         self._order: dict[str, list[int]] = {}
         self._records: dict[int, KeyframeRecord] = {}
         self._thumbs: dict[int, bytes] = {}
+        self._features: dict[int, LocalFeatures] = {}  # verification features, per keyframe that has them
         self.version = 0  # model version of the descriptors (after a full re-embed: all of them)
 
     # ------------------------------------------------------------------ basics
@@ -140,6 +146,21 @@ class KeyframeDatabase:
 
     def thumbnail_bytes(self) -> int:
         return sum(len(b) for b in self._thumbs.values())
+
+    def set_features(self, kid: int, features: LocalFeatures) -> None:
+        """Keep a stored keyframe's verification features (KeyError for an unknown keyframe)."""
+        if int(kid) not in self._records:
+            raise KeyError(f"keyframe {kid} is not in the database")
+        if not isinstance(features, LocalFeatures):
+            raise TypeError(f"features must be LocalFeatures, got {type(features).__name__}")
+        self._features[int(kid)] = features
+
+    def features(self, kid: int) -> LocalFeatures | None:
+        """The keyframe's verification features, None when it has none."""
+        return self._features.get(int(kid))
+
+    def feature_bytes(self) -> int:
+        return sum(f.nbytes for f in self._features.values())
 
     def versions(self) -> np.ndarray:
         return np.array([r.version for r in self._records.values()], dtype=np.int64)
@@ -253,7 +274,7 @@ class KeyframeDatabase:
         lengths = np.array([len(t) for t in thumbs], dtype=np.int64)
         table, where = _string_table(envs + keys + frames)
         out = {f"extra_{k}": np.asarray(v) for k, v in (extra or {}).items()}
-        return out | table | {
+        return out | table | self._feature_arrays(ids) | {
             "format": np.array(_FORMAT),
             "dim": np.array(self.dim),
             "version": np.array(self.version),
@@ -268,6 +289,71 @@ class KeyframeDatabase:
             "thumb_lengths": lengths,
             "thumb_data": np.frombuffer(b"".join(thumbs), dtype=np.uint8),
         }
+
+    def _feature_arrays(self, ids: list[int]) -> dict[str, np.ndarray]:
+        """Verification features row-aligned with ``ids`` (one kind: the most common; others are not saved)."""
+        feats = [self._features.get(k) for k in ids]
+        kinds = [f.kind for f in feats if f is not None]
+        if not kinds:
+            return {}
+        kind = max(set(kinds), key=kinds.count)
+        kept = [f if f is not None and f.kind == kind else None for f in feats]
+        have = [f for f in kept if f is not None]
+        width = have[0].descriptors.shape[1]
+
+        def cat(name, shape, dtype, fill):
+            parts = [getattr(f, name) if getattr(f, name) is not None else np.full((len(f),) + shape, fill, dtype)
+                     for f in have]
+            return np.concatenate(parts).astype(dtype).reshape((-1,) + shape)
+
+        return {
+            "feat_kind": np.array(kind),
+            "feat_counts": np.array([-1 if f is None else len(f) for f in kept], dtype=np.int64),
+            "feat_image_size": np.array([(0, 0) if f is None else f.image_size for f in kept], np.int64).reshape(-1, 2),
+            "feat_has_depth": np.array([f is not None and f.depth is not None for f in kept]),
+            "feat_has_colour": np.array([f is not None and f.colours is not None for f in kept]),
+            "feat_white": np.array([np.zeros(3) if f is None or f.white is None else f.white for f in kept],
+                                   np.float32).reshape(-1, 3),
+            "feat_keypoints": cat("keypoints", (2,), np.float32, 0),
+            "feat_descriptors": cat("descriptors", (width,), have[0].descriptors.dtype, 0),
+            "feat_depth": cat("depth", (), np.float32, np.nan),
+            "feat_colours": cat("colours", (3,), np.uint8, 0),
+        }
+
+    def _load_features(self, a: dict, ids: np.ndarray, path: str) -> None:
+        if "feat_counts" not in a:
+            return  # a state from before verification: no features
+        need = ["feat_kind", "feat_image_size", "feat_has_depth", "feat_has_colour", "feat_white", "feat_keypoints",
+                "feat_descriptors", "feat_depth", "feat_colours"]
+        missing = [k for k in need if k not in a]
+        if missing:
+            raise ValueError(f"keyframe database {path}: features lack {missing}")
+        counts = np.asarray(a["feat_counts"])
+        n = len(ids)
+        for k in ("feat_counts", "feat_image_size", "feat_has_depth", "feat_has_colour", "feat_white"):
+            if len(a[k]) != n:
+                raise ValueError(f"keyframe database {path}: {k} has {len(a[k])} rows, ids has {n}")
+        total = int(counts[counts > 0].sum())
+        for k in ("feat_keypoints", "feat_descriptors", "feat_depth", "feat_colours"):
+            if len(a[k]) != total:
+                raise ValueError(f"keyframe database {path}: {k} has {len(a[k])} rows, the counts add up to {total}")
+        kind = str(np.asarray(a["feat_kind"]))
+        start = 0
+        for i, c in enumerate(counts.tolist()):
+            if c < 0:
+                continue
+            sl = slice(start, start + c)
+            start += c
+            try:
+                f = LocalFeatures(kind=kind, keypoints=np.asarray(a["feat_keypoints"][sl]),
+                                  descriptors=np.asarray(a["feat_descriptors"][sl]),
+                                  image_size=tuple(int(v) for v in a["feat_image_size"][i]),
+                                  depth=np.asarray(a["feat_depth"][sl]) if a["feat_has_depth"][i] else None,
+                                  colours=np.asarray(a["feat_colours"][sl]) if a["feat_has_colour"][i] else None,
+                                  white=np.asarray(a["feat_white"][i]) if a["feat_has_colour"][i] else None)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"keyframe database {path}: features of keyframe {int(ids[i])}: {exc}") from None
+            self._features[int(ids[i])] = f
 
     @staticmethod
     def write_arrays(path, arrays: dict[str, np.ndarray]) -> None:
@@ -343,6 +429,7 @@ class KeyframeDatabase:
                 raise ValueError(f"keyframe database {path}: keyframe {kid}: {exc}") from None
             if keep_thumbnails and a["thumb_lengths"][i] > 0:
                 db._thumbs[kid] = data[offsets[i]:offsets[i + 1]]
+        db._load_features(a, a["ids"], path)
         db.version = int(a["version"])
         extra = {k[len("extra_"):]: (v.item() if v.ndim == 0 else v) for k, v in a.items() if k.startswith("extra_")}
         return db, extra

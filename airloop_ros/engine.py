@@ -14,9 +14,15 @@ and imports nothing from here:
   ``on_matches``, keyframe to the trainer's queue. Frames are tagged on
   arrival, so an environment switch is in order with the frames however full
   the queues are.
-* candidate output -- :mod:`~airloop_ros.candidates` (on the worker thread):
-  one :class:`Candidate` per match to ``on_candidate``. The worker hands it
-  its matches through ``on_matches``: a verification stage goes in between.
+* verification thread (``verification.enabled``) -- :mod:`~airloop_ros.verifier`:
+  the worker's ``on_matches``; features once per keyframe (kept in the
+  database), the top matches checked geometrically against the keyframe's
+  depth (:mod:`~airloop_ros.depth_pairing`, paired by stamp) or monocularly,
+  the kept ones on to the candidate output; a verified loop also becomes a
+  positive pair of the training memory (a trainer command).
+* candidate output -- :mod:`~airloop_ros.candidates` (verification thread, or
+  the worker's without verification): one :class:`Candidate` per match to
+  ``on_candidate``.
 * trainer thread -- :mod:`~airloop_ros.trainer`: owns the learner; memory
   pushes, steps, inference snapshots, save / load commands, autosave.
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.reembedder`:
@@ -51,11 +57,14 @@ from typing import Callable
 import numpy as np
 import torch
 
+from airloop_core.geometry import pose_to_matrix
+from airloop_core.images import DepthImage
 from airloop_core.learner import LifelongLearner
 
 from .admission import Admission
 from .candidates import CandidateOutput
 from .database import KeyframeDatabase
+from .depth_pairing import DepthPairing
 from .keyframes import KeyframeSelector
 from .params import validate
 from .pose_history import PoseHistory
@@ -66,6 +75,7 @@ from .retrieval import RetrievalState
 from .stats import Stats
 from .status import StatusView
 from .trainer import Trainer, learner_from_params, make_snapshot
+from .verifier import VerificationStage
 from .worker import Worker
 
 __all__ = ["Candidate", "Engine", "sidecar_path"]
@@ -75,7 +85,7 @@ class Engine:
     """Online loop-closure detection with lifelong learning (see module docstring).
 
     ``params``: overrides of :data:`airloop_ros.params.PARAMS` (validated).
-    ``on_candidate(Candidate)`` is called from the worker thread.
+    ``on_candidate(Candidate)`` is called from the verification thread (the worker's without verification).
     ``logger``: anything with debug/info/warning/error (a logging.Logger or an
     rclpy logger). ``log``, ``on_candidate`` and ``_embed`` may be replaced
     before :meth:`start` (tests, benches): the setters hand the new one to the
@@ -106,15 +116,22 @@ class Engine:
         self.admission = Admission(self._frames, self.history, self.stats, log, self.input_size,
                                    p["environment.initial"], p["odom.reset_backward_jump_s"])
         self.output = CandidateOutput(self.stats, on_candidate)
+        self.pairing = (DepthPairing(p["depth.buffer_size"], int(round(p["depth.tolerance_s"] * 1e9)),
+                                     self.admission.drop) if p["depth.topic"] else None)
+        self.verifier = (VerificationStage(p, self.retrieval, self.pairing, self.stats, log, self.output,
+                                           self.admission.drop, self._stop, on_verified=self._on_verified)
+                         if p["verification.enabled"] else None)
         self.trainer = Trainer(p, learner, self._pushes, self.retrieval, self.selector, self.stats, log,
                                set_environment=self.admission.set_environment,
                                wake_reembedder=lambda: self.reembedder.notify(),
-                               drop=self.admission.drop, stop=self._stop)
+                               drop=self.admission.drop, stop=self._stop, busy=self._busy)
+        self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
         self.reembedder = Reembedder(p, self.retrieval, self.stats, log, embed_snapshot,
                                      latest=lambda: self.trainer.latest, stop=self._stop)
         self.worker = Worker(p, self._frames, self._pushes, self.history, self.selector, self.retrieval,
                              self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
-                             on_matches=self.output, begin_environment=self.admission.begin_environment,
+                             on_matches=self.verifier or self.output,
+                             begin_environment=self.admission.begin_environment,
                              wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop)
         self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
                                   self._pushes, self.selector, self.alive)
@@ -134,8 +151,9 @@ class Engine:
     @log.setter
     def log(self, logger) -> None:
         self._log = logger
-        for part in (self.admission, self.trainer, self.reembedder, self.worker):
-            part.log = logger
+        for part in (self.admission, self.trainer, self.reembedder, self.worker, self.verifier):
+            if part is not None:
+                part.log = logger
 
     @property
     def on_candidate(self) -> Callable[[Candidate], None]:
@@ -144,6 +162,15 @@ class Engine:
     @on_candidate.setter
     def on_candidate(self, fn: Callable[[Candidate], None]) -> None:
         self.output.on_candidate = fn
+
+    @property
+    def on_keyframe(self) -> Callable:
+        """``fn(Matches)`` for every keyframe (worker thread), before its matches are checked."""
+        return self.worker.on_keyframe
+
+    @on_keyframe.setter
+    def on_keyframe(self, fn: Callable) -> None:
+        self.worker.on_keyframe = fn
 
     @property
     def _embed(self) -> Callable[[Snapshot, np.ndarray], np.ndarray]:
@@ -200,7 +227,83 @@ class Engine:
 
     def submit_image(self, stamp_ns: int, frame_id: str, rgb: np.ndarray) -> bool:
         """Decoded RGB frame; resized here so queues hold model-size frames only."""
+        if self.pairing is not None:
+            self.pairing.note_image(stamp_ns)
         return self.admission.submit_image(stamp_ns, frame_id, rgb)
+
+    def submit_depth(self, stamp_ns: int, depth: DepthImage) -> bool:
+        """A decoded depth image (:func:`airloop_core.images.decode_depth`) for the keyframe of its stamp."""
+        if self.pairing is None:
+            return False
+        if not depth.valid.any():
+            self.drop("depth_no_valid_pixels", "depth image without one valid pixel (NaN, zero or negative)")
+            return False
+        metres = np.where(depth.valid, depth.metres, np.float32(np.nan)).astype(np.float32)
+        self.pairing.add(int(stamp_ns), metres)
+        self.stats.count("depth_images")
+        return True
+
+    def set_camera_info(self, K, width: int, height: int) -> bool:
+        """The colour camera's K (3x3) for the image size it was calibrated at; False (counted) when unusable."""
+        return self.verifier is not None and self.verifier.set_camera_info(K, width, height)
+
+    # ================================================================ verified loops, optimised poses
+    def _busy(self) -> bool:
+        """Retrieval or verification has work waiting: training does not start a step."""
+        return len(self._frames) > 0 or (self.verifier is not None and self.verifier.pending() > 0)
+
+    def _on_verified(self, query_id: int, match_id: int) -> None:
+        """A verified loop is a positive pair whatever the poses say (verification.positive_labels)."""
+        if not (self.p["verification.positive_labels"] and self.p["training.enabled"]):
+            return
+
+        def mark():
+            ok = self.trainer.learner.memory.mark_positive(query_id, match_id)
+            self.stats.count("positive_labels" if ok else "positive_labels_not_stored")
+        self.trainer.submit(mark)
+
+    def update_keyframe_poses(self, stamps_ns, poses) -> int:
+        """Relabel the training memory with optimised keyframe poses (labels.pose_source backend).
+
+        ``stamps_ns`` (n,) keyframe image stamps, ``poses`` (n, 7) world <- body
+        in the backend's map frame. Stamps of no keyframe are skipped; poses that
+        moved less than 1 mm / 0.01 degree since last time are not sent again.
+        The newest matched keyframe's map <- odom correction moves the odometry
+        poses of keyframes pushed later (until the next update). The relabelling
+        runs on the trainer thread (a command); returns how many poses were sent.
+        """
+        poses = np.asarray(poses, np.float64).reshape(-1, 7)
+        stamps = [int(s) for s in stamps_ns]
+        if len(stamps) != len(poses):
+            raise ValueError(f"update_keyframe_poses: {len(stamps)} stamps but {len(poses)} poses")
+        with self.retrieval.lock:
+            db = self.retrieval.db
+            by_stamp = {db.record(k).stamp_ns: k for k in db.ids()}
+            found = [(by_stamp[s], i) for i, s in enumerate(stamps) if s in by_stamp]
+            odom = {k: db.record(k).pose for k, _ in found}
+        ids, send = [], []
+        for kid, i in found:
+            old = self._backend_poses.get(kid)
+            if old is not None and np.abs(old[:3] - poses[i, :3]).max() < 1e-3 \
+                    and abs(abs(float(np.dot(old[3:], poses[i, 3:]))) - 1.0) < 1e-8:
+                continue
+            ids.append(kid)
+            send.append(poses[i])
+        if found:
+            newest, i = max(found)
+            if odom[newest] is not None:
+                self.worker.label_correction = pose_to_matrix(poses[i]) @ np.linalg.inv(pose_to_matrix(odom[newest]))
+        if not ids or not self.p["training.enabled"]:
+            return 0
+        for kid, pose in zip(ids, send):
+            self._backend_poses[kid] = pose.copy()
+        ids_a, poses_a = np.array(ids, np.uint64), np.array(send)
+
+        def relabel():
+            n = self.trainer.learner.memory.update_poses(ids_a, poses_a)
+            self.stats.count("backend_pose_updates", n)
+        self.trainer.submit(relabel)
+        return len(ids)
 
     def begin_environment(self, name: str) -> dict:
         """Frames received from now on belong to environment ``name``.
@@ -244,6 +347,8 @@ class Engine:
         if self._threads:
             raise RuntimeError("engine already started")
         parts = [("airloop-worker", self.worker), ("airloop-trainer", self.trainer)]
+        if self.verifier is not None:
+            parts.append(("airloop-verifier", self.verifier))
         if self.p["reembed.enabled"]:
             parts.append(("airloop-reembed", self.reembedder))
         self._threads = [threading.Thread(target=self._guard(part.run), name=name, daemon=True)
@@ -256,6 +361,8 @@ class Engine:
         self._stop.set()
         self._frames.close()
         self._pushes.close()
+        if self.verifier is not None:
+            self.verifier.close()
         self.trainer.notify()
         self.reembedder.notify()
         for t in self._threads:
@@ -287,4 +394,7 @@ class Engine:
     # ================================================================ status
     def status(self) -> dict:
         """One consistent view for diagnostics and tests (:class:`airloop_ros.status.StatusView`)."""
-        return self._status()
+        out = self._status()
+        if self.verifier is not None:
+            out.update(self.verifier.view())
+        return out

@@ -9,7 +9,12 @@ topic                                     type                                  
 ``odom.topic`` (odom)                     nav_msgs/Odometry or PoseStamped       sub, reliable keep-last 100
 ``environment.topic``                     std_msgs/String                        sub, reliable transient-local
 (airloop/environment)                                                            keep-last 1 (latched)
+``depth.topic`` (camera/depth/image_raw)  sensor_msgs/Image 32FC1 / 16UC1        sub, sensor data (best effort, 5)
+``camera_info.topic`` (camera/camera_info) sensor_msgs/CameraInfo                sub, reliable keep-last 5
+``labels.backend_path_topic``             nav_msgs/Path                          sub when labels.pose_source is
+(airloop_pose_graph/path)                                                        backend, reliable keep-last 5
 ``~/loop_candidates``                     airloop_msgs/LoopCandidate             pub, reliable keep-last 100
+``~/keyframes``                           airloop_msgs/Keyframe                  pub, reliable keep-last 1000
 ``output.lio_sam.topic``                  std_msgs/Float64MultiArray             pub when output.lio_sam.enabled
 (lio_loop/loop_closure_detection)         [t_query, t_match]
 ``output.markers.topic`` (~/loop_markers) visualization_msgs/MarkerArray         pub when output.markers.enabled
@@ -50,11 +55,14 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CompressedImage, Image
+from nav_msgs.msg import Path
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from airloop_msgs.msg import LoopCandidate
+from airloop_core.images import decode_depth
+
+from airloop_msgs.msg import Keyframe, LoopCandidate
 from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
 
 from .admission import InputRejected
@@ -65,6 +73,8 @@ from .params import PARAMS
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "pose_msg_to_array", "stamp_to_ns", "ns_to_stamp"]
 
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE)
 _ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 # Latched: the environment is a state, not an event; a late subscriber needs the current one.
 # Publishers keep the last name only (a late joiner must not replay old switches); the node's
@@ -132,6 +142,8 @@ class AirLoopNode(Node):
                         if p["output.lio_sam.enabled"] else None)
         self.pub_markers = (self.create_publisher(MarkerArray, p["output.markers.topic"], CANDIDATE_QOS)
                             if p["output.markers.enabled"] else None)
+        self.pub_keyframes = self.create_publisher(Keyframe, "~/keyframes", KEYFRAME_QOS)
+        self.engine.on_keyframe = self._publish_keyframe
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
         # One group per input: each topic's callbacks run in order (stamps are checked against the
@@ -148,6 +160,15 @@ class AirLoopNode(Node):
         else:
             self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, _ODOM_QOS,
                                      callback_group=odom)
+        if p["depth.topic"] and p["verification.enabled"]:
+            self.create_subscription(Image, p["depth.topic"], self._on_depth, qos_profile_sensor_data,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
+        if p["verification.enabled"]:
+            self.create_subscription(CameraInfo, p["camera_info.topic"], self._on_camera_info, _INFO_QOS,
+                                     callback_group=odom)
+        if p["labels.pose_source"] == "backend":
+            self.create_subscription(Path, p["labels.backend_path_topic"], self._on_backend_path, _INFO_QOS,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
         if p["environment.topic"]:
             # with the images: a switch and the frames around it keep their order
             self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
@@ -191,6 +212,26 @@ class AirLoopNode(Node):
             self.engine.reject_image(exc.reason, str(exc))
             return
         self.engine.submit_image(stamp_to_ns(msg.header.stamp), msg.header.frame_id, rgb)
+
+    def _on_depth(self, msg: Image) -> None:
+        try:
+            depth = decode_depth(msg.encoding, msg.width, msg.height, msg.step, bool(msg.is_bigendian), msg.data,
+                                 max_pixels=self._max_pixels)
+        except ImageDecodeError as exc:
+            self.engine.drop(f"depth_{exc.reason}" if not exc.reason.startswith("depth_") else exc.reason, str(exc))
+            return
+        self.engine.submit_depth(stamp_to_ns(msg.header.stamp), depth)
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        self.engine.set_camera_info(np.asarray(msg.k, np.float64).reshape(3, 3), int(msg.width), int(msg.height))
+
+    def _on_backend_path(self, msg: Path) -> None:
+        try:
+            stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
+            poses = [pose_msg_to_array(ps.pose) for ps in msg.poses]
+            self.engine.update_keyframe_poses(stamps, np.array(poses).reshape(-1, 7))
+        except ValueError as exc:  # a bad pose in the path: counted, labels stay
+            self.engine.drop("backend_path_invalid", str(exc))
 
     def _on_odometry(self, msg: Odometry) -> None:
         self._submit_pose(msg.header, msg.pose.pose)
@@ -257,6 +298,21 @@ class AirLoopNode(Node):
         return resp
 
     # ---------------------------------------------------------------- outputs
+    def _publish_keyframe(self, kf) -> None:
+        """One airloop_msgs/Keyframe per keyframe (worker thread): identity, stamp, odometry pose."""
+        m = Keyframe()
+        m.header.stamp = ns_to_stamp(kf.frame.stamp_ns)
+        m.header.frame_id = self._odom_frame
+        m.keyframe_id = int(kf.keyframe_id)
+        m.environment = kf.frame.env
+        if kf.pose is not None:
+            p = kf.pose
+            m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z = (float(v) for v in p[:3])
+            o = m.pose.pose.orientation
+            o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
+        # covariance: the odometry's is not kept per sample; all zero = unknown (Keyframe.msg)
+        self.pub_keyframes.publish(m)
+
     def _publish_candidate(self, c: Candidate) -> None:
         m = LoopCandidate()
         m.header.stamp = ns_to_stamp(c.query_stamp_ns)
@@ -268,7 +324,15 @@ class AirLoopNode(Node):
         m.similarity = float(np.clip(c.similarity, -1.0, 1.0))
         m.environment = c.environment
         m.model_version = int(c.model_version)
-        m.verified = False  # appearance only: relative pose identity, covariance zero (see LoopCandidate.msg)
+        m.verified = bool(c.verified)
+        if c.verified:
+            p = c.relative_pose
+            rp = m.relative_pose_match_query
+            rp.position.x, rp.position.y, rp.position.z = (float(v) for v in p[:3])
+            rp.orientation.x, rp.orientation.y, rp.orientation.z, rp.orientation.w = (float(v) for v in p[3:])
+            m.covariance = [float(v) for v in np.asarray(c.covariance, np.float64).reshape(36)]
+        else:  # appearance only: relative pose identity, covariance zero (see LoopCandidate.msg)
+            m.relative_pose_match_query.orientation.w = 1.0
         self.pub_candidates.publish(m)
         if self.pub_lio is not None:
             self.pub_lio.publish(Float64MultiArray(data=[c.query_stamp_ns * 1e-9, c.match_stamp_ns * 1e-9]))
@@ -296,6 +360,32 @@ class AirLoopNode(Node):
             self.pub_diag.publish(self.diagnostics())
         except Exception:  # diagnostics must never take the node down
             self.get_logger().error(f"diagnostics failed:\n{traceback.format_exc()}")
+
+    def _verification_status(self, name: str, s: dict) -> DiagnosticStatus:
+        c = s["counts"]
+        st = DiagnosticStatus(name=f"{name}: verification", hardware_id=name)
+        by_prefix = sorted((k, n) for k, n in c.items() if k.startswith(("verification_rejected.",
+                                                                         "verification_skipped.",
+                                                                         "verification_mono.")))
+        tried, accepted = c.get("verifications", 0), c.get("verifications_accepted", 0)
+        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
+            ("tried", tried),
+            ("accepted", accepted),
+            ("rejected", tried - accepted),
+            ("candidates_verified", c.get("candidates_verified", 0)),
+            ("queue", s.get("verification_queue", 0)),
+            ("time_median_ms", f"{1e3 * s.get('verification_time_median_s', 0.0):.2f}"),
+            ("time_p99_ms", f"{1e3 * s.get('verification_time_p99_s', 0.0):.2f}"),
+            ("time_window", s.get("verification_time_window", 0)),
+            ("depth_images", c.get("depth_images", 0)),
+            ("without_depth", c.get("verification_without_depth", 0)),
+            ("positive_labels", c.get("positive_labels", 0)),
+        ] + by_prefix]
+        if c.get("verification_skipped.no_camera_info", 0) and not c.get("verifications", 0):
+            st.level, st.message = DiagnosticStatus.WARN, "no valid CameraInfo: nothing verified"
+        else:
+            st.level, st.message = DiagnosticStatus.OK, "ok"
+        return st
 
     def diagnostics(self) -> DiagnosticArray:
         s = self.engine.status()
@@ -384,6 +474,9 @@ class AirLoopNode(Node):
         dead = [t for t, alive in threads.items() if not alive and t != "airloop-trainer"]
         ret.level, ret.message = (DiagnosticStatus.ERROR, f"threads died: {dead}") if dead \
             else (DiagnosticStatus.OK, "ok")
-        arr = DiagnosticArray(status=[inputs, train, ret])
+        statuses = [inputs, train, ret]
+        if self.engine.p["verification.enabled"]:
+            statuses.append(self._verification_status(name, s))
+        arr = DiagnosticArray(status=statuses)
         arr.header.stamp = self.get_clock().now().to_msg()
         return arr

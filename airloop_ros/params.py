@@ -67,6 +67,18 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "
               "are a restart (bag looped): history and keyframe timing reset. Smaller backward steps are "
               "dropped. 0 disables the reset.", 0.0, 1e9),
+    ParamSpec("depth.topic", "camera/depth/image_raw", "Depth image topic (sensor_msgs/Image, 32FC1 metres or "
+              "16UC1 millimetres, the colour camera's size and intrinsics) for metric verification; relative; "
+              "empty: monocular verification only."),
+    ParamSpec("depth.tolerance_s", 0.02, "A depth image pairs with the colour image whose stamp is this close.",
+              0.0, 10.0),
+    ParamSpec("depth.buffer_size", 30, "Depth images kept waiting for their colour keyframe (oldest leave "
+              "first; one that never met a colour image is counted: depth_unmatched).", 1, 10000),
+    ParamSpec("depth.wait_s", 0.3, "How long verification waits for a keyframe's depth image to arrive.",
+              0.0, 10.0),
+    ParamSpec("camera_info.topic", "camera/camera_info", "sensor_msgs/CameraInfo of the colour camera (K); "
+              "relative. Verification needs it: keyframes before the first valid one are not verified "
+              "(reason no_camera_info)."),
     # ---- keyframes
     ParamSpec("keyframes.min_distance_m", 0.5, "New keyframe after moving this far from the last one (0 off).",
               0.0, 1e6),
@@ -118,6 +130,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("labels.pos_yaw_deg", 30.0, "... and this heading difference.", 0.0, 180.0),
     ParamSpec("labels.neg_dist_m", 6.0, "Negative pair: at least this far apart ...", 0.0, 1e6),
     ParamSpec("labels.neg_yaw_deg", 60.0, "... or at least this heading difference.", 0.0, 180.0),
+    ParamSpec("labels.pose_source", "odometry", "Poses the memory is labelled from: the odometry, or the pose "
+              "graph backend's optimised keyframe poses (labels.backend_path_topic) as they arrive.",
+              choices=("odometry", "backend")),
+    ParamSpec("labels.backend_path_topic", "airloop_pose_graph/path", "nav_msgs/Path of optimised keyframe "
+              "poses (stamped with the keyframe image stamps) read with labels.pose_source backend; relative."),
     # ---- retrieval
     ParamSpec("retrieval.min_similarity", 0.8, "Cosine similarity a match needs to be published.", -1.0, 1.0),
     ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
@@ -125,6 +142,24 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),
     ParamSpec("retrieval.max_candidates", 1, "Matches published per keyframe (best first).", 1, 100),
     ParamSpec("retrieval.within_environment", True, "Match only keyframes of the same environment."),
+    # ---- geometric verification
+    ParamSpec("verification.enabled", True, "Check the top retrieval matches geometrically (local features, "
+              "USAC PnP with depth, essential matrix without) in a thread of its own."),
+    ParamSpec("verification.required", True, "Publish only verified candidates (false: unverified ones too, "
+              "with verified = false)."),
+    ParamSpec("verification.top_k", 3, "Retrieval matches verified per keyframe (best first); at most "
+              "retrieval.max_candidates verified ones are published.", 1, 100),
+    ParamSpec("verification.queue_size", 16, "Keyframes waiting for verification; when full the oldest is "
+              "dropped (reason verification_queue_full).", 1, 10000),
+    ParamSpec("verification.features", "orb", "Local features.", choices=("orb", "sift")),
+    ParamSpec("verification.n_features", 500, "Most keypoints per keyframe.", 8, 100000),
+    ParamSpec("verification.detect_width", 320, "Width (pixels) the detector sees the keyframe image at.",
+              32, 4096),
+    ParamSpec("verification.body_T_camera", [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5], "Camera pose in the body "
+              "frame the odometry describes, [x y z qx qy qz qw]; default the optical-frame rotation (camera z "
+              "forward, x right, y down) with zero offset, what airloop-bags synth renders."),
+    ParamSpec("verification.positive_labels", True, "A verified loop is a positive pair in the training "
+              "memory whatever the odometry says."),
     # ---- database consistency
     ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances, so query and database "
               "descriptors always come from one model version."),
@@ -170,7 +205,7 @@ _BY_NAME = {p.name: p for p in PARAMS}
 
 
 def defaults() -> dict[str, Any]:
-    return {p.name: p.default for p in PARAMS}
+    return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in PARAMS}
 
 
 def validate(values: dict[str, Any]) -> dict[str, Any]:
@@ -193,6 +228,13 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
             v = float(v)
         elif isinstance(d, str) and not isinstance(v, str):
             raise TypeError(f"parameter {name} must be a string, got {v!r}")
+        elif isinstance(d, list):
+            try:
+                v = [float(x) for x in v]
+            except (TypeError, ValueError):
+                raise TypeError(f"parameter {name} must be a list of numbers, got {v!r}") from None
+            if len(v) != len(d):
+                raise ValueError(f"parameter {name} must have {len(d)} numbers, got {len(v)}")
         if spec.min is not None and v < spec.min or spec.max is not None and v > spec.max:
             raise ValueError(f"parameter {name}={v!r} outside [{spec.min}, {spec.max}]")
         if spec.choices is not None and v not in spec.choices:

@@ -44,6 +44,11 @@ class Candidate:
     environment: str
     model_version: int
     latency_s: float  # image enqueue -> candidate ready (monotonic clock)
+    # Geometric verification (airloop_ros.verifier); unverified: no pose, no covariance.
+    verified: bool = False
+    relative_pose: np.ndarray | None = None  # T_match_query of the BODY poses, [x y z qx qy qz qw]
+    covariance: np.ndarray | None = None  # 6x6 of xi in T_match_query = T_hat Exp(xi), (x y z rot_x rot_y rot_z)
+    mode: str = ""  # 'rgbd' | 'mono' when verified
 
 
 @dataclass
@@ -95,3 +100,5 @@ class Matches:
     pose: np.ndarray | None
     model_version: int
     matches: tuple[tuple[Match, KeyframeRecord], ...]
+    # one verification result per match (same order) once a verifier checked them; () = unchecked
+    checks: tuple = ()

@@ -4,7 +4,8 @@ For each frame from the admission queue: the pose at its stamp (waiting a
 bounded time for odometry to pass it), keyframe selection, the descriptor with
 the query model, the database query and the keyframe's insertion (one hold of
 the retrieval lock, so query and database are one model version), the
-:class:`~airloop_ros.records.Matches` handed to ``on_matches`` (by default the
+:class:`~airloop_ros.records.Matches` handed to ``on_keyframe`` (the node
+publishes the keyframe) and ``on_matches`` (by default the
 candidate output; a verification stage goes in between), and a keyframe with
 a pose handed to the trainer's queue. One bad frame is counted and dropped;
 retrieval goes on.
@@ -31,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from airloop_core.geometry import matrix_to_pose, pose_to_matrix
 from airloop_core.memory import FrameMeta
 
 from .keyframes import KeyframeSelector
@@ -49,7 +51,9 @@ class Worker:
     Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``
     (the trainer's newest); ``on_matches(Matches)``; ``begin_environment(name)``
     (automatic environments); ``wake_trainer()`` after a keyframe is queued for
-    it; ``drop(reason, detail)``.
+    it; ``drop(reason, detail)``; ``on_keyframe(Matches)`` for every keyframe, before its matches.
+    With verification on, ``max(retrieval.max_candidates, verification.top_k)``
+    matches are retrieved (the verifier publishes at most max_candidates).
     """
 
     def __init__(self, params: dict, frames: DropOldestQueue, pushes: DropOldestQueue, history: PoseHistory,
@@ -57,7 +61,7 @@ class Worker:
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
-                 stop: threading.Event):
+                 stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None):
         self.p = params
         self.frames = frames
         self.pushes = pushes
@@ -73,6 +77,14 @@ class Worker:
         self.wake_trainer = wake_trainer
         self.drop = drop
         self.stop = stop
+        self.on_keyframe = on_keyframe or (lambda m: None)
+        # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
+        # pushed for training before the backend has optimised them get their odometry pose moved by it,
+        # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
+        self.label_correction: np.ndarray | None = None
+        # verification checks the top verification.top_k matches: retrieve that many
+        self._k = max(params["retrieval.max_candidates"],
+                      params["verification.top_k"] if params["verification.enabled"] else 0)
         self._env = params["environment.initial"]  # environment of the last frame
         self._env_keyframes = 0  # keyframes in it (auto environments)
         self._auto_env_count = 0
@@ -131,16 +143,20 @@ class Worker:
         with r.lock:
             snap = r.query
             desc = self.embed(snap, seen[None])[0]
-            found = r.db.query(desc, f.env, stamp, p["retrieval.max_candidates"], p["retrieval.min_similarity"],
+            found = r.db.query(desc, f.env, stamp, self._k, p["retrieval.min_similarity"],
                                p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
             pairs = tuple((m, r.db.record(m.id)) for m in found)
             r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
-        self.on_matches(Matches(kid, f, seen, pose, snap.version, pairs))
+        result = Matches(kid, f, seen, pose, snap.version, pairs)
+        self.on_keyframe(result)
+        self.on_matches(result)
         if pose is not None and p["training.enabled"]:
-            meta = FrameMeta(id=kid, stamp=stamp, env=f.env, pose=pose)
+            correction = self.label_correction
+            label_pose = pose if correction is None else matrix_to_pose(correction @ pose_to_matrix(pose))
+            meta = FrameMeta(id=kid, stamp=stamp, env=f.env, pose=label_pose)
             if self.pushes.put((f.rgb, meta)) is not None:
                 self.drop("memory_queue_full", "training falls behind the keyframe rate")
             self.wake_trainer()

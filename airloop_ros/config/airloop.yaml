@@ -44,6 +44,21 @@
       # history and keyframe timing reset. Smaller backward steps are dropped. 0 disables the reset.
       # Range [0, 1e+09].
       reset_backward_jump_s: 5.0
+    depth:
+      # Depth image topic (sensor_msgs/Image, 32FC1 metres or 16UC1 millimetres, the colour camera's
+      # size and intrinsics) for metric verification; relative; empty: monocular verification only.
+      topic: "camera/depth/image_raw"
+      # A depth image pairs with the colour image whose stamp is this close. Range [0, 10].
+      tolerance_s: 0.02
+      # Depth images kept waiting for their colour keyframe (oldest leave first; one that never met
+      # a colour image is counted: depth_unmatched). Range [1, 10000].
+      buffer_size: 30
+      # How long verification waits for a keyframe's depth image to arrive. Range [0, 10].
+      wait_s: 0.3
+    camera_info:
+      # sensor_msgs/CameraInfo of the colour camera (K); relative. Verification needs it: keyframes
+      # before the first valid one are not verified (reason no_camera_info).
+      topic: "camera/camera_info"
     keyframes:
       # New keyframe after moving this far from the last one (0 off). Range [0, 1e+06].
       min_distance_m: 0.5
@@ -117,6 +132,12 @@
       neg_dist_m: 6.0
       # ... or at least this heading difference. Range [0, 180].
       neg_yaw_deg: 60.0
+      # Poses the memory is labelled from: the odometry, or the pose graph backend's optimised
+      # keyframe poses (labels.backend_path_topic) as they arrive. One of: odometry, backend.
+      pose_source: "odometry"
+      # nav_msgs/Path of optimised keyframe poses (stamped with the keyframe image stamps) read with
+      # labels.pose_source backend; relative.
+      backend_path_topic: "airloop_pose_graph/path"
     retrieval:
       # Cosine similarity a match needs to be published. Range [-1, 1].
       min_similarity: 0.8
@@ -128,6 +149,30 @@
       max_candidates: 1
       # Match only keyframes of the same environment.
       within_environment: true
+    verification:
+      # Check the top retrieval matches geometrically (local features, USAC PnP with depth,
+      # essential matrix without) in a thread of its own.
+      enabled: true
+      # Publish only verified candidates (false: unverified ones too, with verified = false).
+      required: true
+      # Retrieval matches verified per keyframe (best first); at most retrieval.max_candidates
+      # verified ones are published. Range [1, 100].
+      top_k: 3
+      # Keyframes waiting for verification; when full the oldest is dropped (reason
+      # verification_queue_full). Range [1, 10000].
+      queue_size: 16
+      # Local features. One of: orb, sift.
+      features: "orb"
+      # Most keypoints per keyframe. Range [8, 100000].
+      n_features: 500
+      # Width (pixels) the detector sees the keyframe image at. Range [32, 4096].
+      detect_width: 320
+      # Camera pose in the body frame the odometry describes, [x y z qx qy qz qw]; default the
+      # optical-frame rotation (camera z forward, x right, y down) with zero offset, what airloop-
+      # bags synth renders.
+      body_T_camera: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
+      # A verified loop is a positive pair in the training memory whatever the odometry says.
+      positive_labels: true
     reembed:
       # Re-embed stored keyframes when the model advances, so query and database descriptors always
       # come from one model version.

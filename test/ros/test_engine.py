@@ -14,7 +14,9 @@ from airloop_ros.testing import TINY, wait_for, wait_settled
 
 
 def params(**kw):
-    p = dict(TINY)
+    # appearance-only candidates on the worker thread: these tests count them when the worker settles
+    # (verification: test_verifier.py)
+    p = dict(TINY, **{"verification.enabled": False})
     p.update({k.replace("__", "."): v for k, v in kw.items()})
     return p
 

@@ -1,0 +1,230 @@
+"""The verification thread: a keyframe's retrieval matches -> geometrically checked ones -> the output.
+
+Plugged in as the worker's ``on_matches``: :meth:`VerificationStage.__call__`
+only enqueues (bounded, drop-oldest: ``verification_queue_full``), so neither
+the worker nor any callback thread runs OpenCV. The thread, per keyframe:
+
+1. the depth image of its stamp from :class:`~airloop_ros.depth_pairing.DepthPairing`
+   (waiting up to ``depth.wait_s``; none: monocular), resized to the keyframe
+   image (the model-size frame the worker described: what every keyframe keeps);
+2. local features, once, stored with the keyframe in the database
+   (:meth:`KeyframeDatabase.set_features`, under the retrieval lock), so later
+   keyframes verify against them and they are saved with the state;
+3. the top ``verification.top_k`` matches verified with
+   :class:`airloop_core.verification.Verifier` against the camera's K (from
+   CameraInfo, scaled to the keyframe image);
+4. the matches passed on to the output with their results (``Matches.checks``):
+   only the accepted ones with ``verification.required``, at most
+   ``retrieval.max_candidates``; each accepted loop also to
+   ``on_verified(query_id, match_id)`` (the training memory's positive pair).
+
+State: the camera model (K and its image size) and the timing window, under
+this part's ``_lock``; the queue has its own. Counts (``Stats``):
+``verifications``, ``verifications_accepted``, ``verification_rejected.<reason>``
+(a :data:`airloop_core.verification.REASONS` entry), ``verification_mode.<rgbd|mono>``
+(verifications that reached an estimate), ``verification_mono.<fallback>``,
+``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import traceback
+from collections import deque
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from airloop_core.geometry import pose_to_matrix
+from airloop_core.verification import (FeatureConfig, FeatureExtractor, LocalFeatures, Verifier, VerifierConfig,
+                                       check_intrinsics)
+
+from .depth_pairing import DepthPairing
+from .queues import DropOldestQueue
+from .records import Matches
+from .retrieval import RetrievalState
+from .stats import Stats
+
+__all__ = ["VerificationStage", "SKIP_REASONS", "scale_intrinsics"]
+
+# Why a keyframe or a match was not verified (counted as verification_skipped.<reason>).
+SKIP_REASONS = {
+    "no_camera_info": "no valid CameraInfo received yet: K unknown",
+    "match_without_features": "the matched keyframe has no features (before verification started, or a "
+                              "state saved without them)",
+    "feature_kind_mismatch": "the matched keyframe's features are of another kind (verification.features changed)",
+    "features_failed": "feature extraction raised on this keyframe",
+}
+
+# Timing window of the median / p99 in the status.
+_TIMES = 500
+
+
+def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
+    """K of an image resized from ``from_hw`` to ``to_hw`` (pixel centres at integers: u' = (u + .5) s - .5)."""
+    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
+    k = np.array(K, np.float64)
+    k[0, 0] *= sx
+    k[0, 1] *= sx
+    k[1, 1] *= sy
+    k[0, 2] = (k[0, 2] + 0.5) * sx - 0.5
+    k[1, 2] = (k[1, 2] + 0.5) * sy - 0.5
+    return k
+
+
+class VerificationStage:
+    """``__call__(Matches)`` (worker thread), ``run()`` (its own thread), ``set_camera_info``, ``view()``."""
+
+    def __init__(self, params: dict, retrieval: RetrievalState, pairing: DepthPairing | None, stats: Stats, log,
+                 output: Callable[[Matches], None], drop: Callable[[str, str], None], stop: threading.Event,
+                 on_verified: Callable[[int, int], None] | None = None):
+        p = params
+        self.p = p
+        self.retrieval = retrieval
+        self.pairing = pairing
+        self.stats = stats
+        self.log = log
+        self.output = output
+        self.drop = drop
+        self.stop = stop
+        self.on_verified = on_verified
+        self.queue = DropOldestQueue(p["verification.queue_size"])
+        self.extractor = FeatureExtractor(FeatureConfig(kind=p["verification.features"],
+                                                        n_features=p["verification.n_features"],
+                                                        detect_width=p["verification.detect_width"]))
+        body = pose_to_matrix(np.asarray(p["verification.body_T_camera"], np.float64))
+        self.verifier = Verifier(VerifierConfig(body_T_camera=body))
+        self._lock = threading.Lock()
+        self._camera: tuple[np.ndarray, tuple[int, int]] | None = None  # K, (height, width) it is for
+        self._times: deque[float] = deque(maxlen=_TIMES)
+        self._busy = False
+
+    # ---------------------------------------------------------------- inputs (other threads)
+    def set_camera_info(self, K, width: int, height: int) -> bool:
+        """The colour camera's intrinsics (CameraInfo.k, width, height); False (counted) when unusable."""
+        why = check_intrinsics(K, (int(height), int(width))) if width > 0 and height > 0 else \
+            f"image size {width}x{height}"
+        if why is not None:
+            self.drop("camera_info_invalid", why)
+            return False
+        with self._lock:
+            self._camera = (np.asarray(K, np.float64).reshape(3, 3).copy(), (int(height), int(width)))
+        return True
+
+    def __call__(self, result: Matches) -> None:
+        if self.queue.put(result) is not None:
+            self.drop("verification_queue_full", "verification falls behind the keyframe rate")
+
+    def pending(self) -> int:
+        """Keyframes queued or being verified (the trainer yields while > 0)."""
+        return len(self.queue) + int(self._busy)
+
+    def close(self) -> None:
+        self.queue.close()
+
+    def view(self) -> dict:
+        with self._lock:
+            t = np.array(self._times)
+        return {"verification_queue": len(self.queue),
+                "verification_time_median_s": float(np.median(t)) if t.size else 0.0,
+                "verification_time_p99_s": float(np.percentile(t, 99)) if t.size else 0.0,
+                "verification_time_window": int(t.size)}
+
+    # ---------------------------------------------------------------- thread
+    def run(self) -> None:
+        while not self.stop.is_set():
+            item = self.queue.get(timeout=0.5)
+            if item is None:
+                continue
+            self._busy = True
+            try:
+                self.process(item)
+            except Exception as exc:  # one bad keyframe must not stop verification
+                self.drop("verification_error", f"{type(exc).__name__}: {exc}")
+                self.log.debug(traceback.format_exc())
+            finally:
+                self._busy = False
+
+    def _skip(self, reason: str, n: int = 1) -> None:
+        self.stats.count(f"verification_skipped.{reason}", n)
+
+    def _depth_for(self, result: Matches, camera_hw) -> np.ndarray | None:
+        """The keyframe's depth at the keyframe image's size, or None (monocular; reason counted)."""
+        if self.pairing is None:
+            return None
+        depth = self.pairing.take(result.frame.stamp_ns, self.p["depth.wait_s"])
+        if depth is None:
+            self.stats.count("verification_without_depth")
+            return None
+        if camera_hw is not None and depth.shape != tuple(camera_hw):
+            self.drop("depth_size_mismatch", f"depth image {depth.shape[1]}x{depth.shape[0]} is not the colour "
+                                             f"camera's {camera_hw[1]}x{camera_hw[0]} (CameraInfo)")
+            return None
+        h, w = result.frame.rgb.shape[:2]
+        if depth.shape != (h, w):
+            depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)  # nearest: no edge mixing
+        return depth
+
+    def process(self, result: Matches) -> None:
+        with self._lock:
+            camera = self._camera
+        rgb = result.frame.rgb
+        depth = self._depth_for(result, None if camera is None else camera[1])
+        try:
+            feats = self.extractor.extract(rgb, depth)
+        except ValueError as exc:
+            self._skip("features_failed")
+            self.log.debug(f"features of keyframe {result.keyframe_id}: {exc}")
+            feats = None
+        r = self.retrieval
+        if feats is not None:
+            with r.lock:
+                if result.keyframe_id in r.db:  # a load may have replaced the database meanwhile
+                    r.db.set_features(result.keyframe_id, feats)
+        top = result.matches[:self.p["verification.top_k"]]
+        checks: list = [None] * len(result.matches)
+        if camera is None:
+            if top:
+                self._skip("no_camera_info", len(top))
+        elif feats is not None:
+            K = scale_intrinsics(camera[0], camera[1], rgb.shape[:2])
+            for i, (m, _rec) in enumerate(top):
+                with r.lock:
+                    mf = r.db.features(m.id) if m.id in r.db else None
+                checks[i] = self._verify(feats, mf, K)
+        self._publish(result, checks)
+
+    def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray):
+        if match is None:
+            self._skip("match_without_features")
+            return None
+        if match.kind != query.kind:
+            self._skip("feature_kind_mismatch")
+            return None
+        res = self.verifier.verify(query, match, K)
+        self.stats.count("verifications")
+        with self._lock:
+            self._times.append(res.time_s)
+        if res.mode:
+            self.stats.count(f"verification_mode.{res.mode}")
+        if res.mode == "mono" and res.fallback:
+            self.stats.count(f"verification_mono.{res.fallback}")
+        if res.accepted:
+            self.stats.count("verifications_accepted")
+        else:
+            self.stats.count(f"verification_rejected.{res.reason}")
+        return res
+
+    def _publish(self, result: Matches, checks: list) -> None:
+        pairs = list(zip(result.matches, checks))
+        if self.p["verification.required"]:
+            pairs = [(m, c) for m, c in pairs if c is not None and c.accepted]
+        pairs = pairs[:self.p["retrieval.max_candidates"]]
+        for (m, _rec), c in pairs:
+            if c is not None and c.accepted and self.on_verified is not None:
+                self.on_verified(result.keyframe_id, int(m.id))
+        if pairs or not self.p["verification.required"]:
+            self.output(dataclasses.replace(result, matches=tuple(m for m, _ in pairs),
+                                            checks=tuple(c for _, c in pairs)))

@@ -1,0 +1,160 @@
+"""The verification stage in the engine: synthetic revisits with depth and K -> verified candidates whose
+body-frame pose matches the ground truth; monocular without depth; bad input counted; features saved."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from airloop_core.geometry import quat_normalize, relative_pose
+from airloop_core.images import DepthImage
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.engine import Engine
+from airloop_ros.testing import TINY, wait_for, wait_settled
+from airloop_ros.verifier import scale_intrinsics
+from bags_tools.synth import world
+
+FRAMES = 110
+
+
+@pytest.fixture(scope="module")
+def city():
+    """A synthetic route through the city with revisits (frames 64+ pass earlier places)."""
+    return list(world.generate(7, ["city"], FRAMES))
+
+
+def params(**kw):
+    p = dict(TINY)
+    p.update({"model.input_height": 120, "model.input_width": 160, "retrieval.min_similarity": -1.0,
+              "retrieval.exclude_recent_s": 3.0, "verification.enabled": True, "training.enabled": False,
+              "depth.wait_s": 5.0})
+    p.update({k.replace("__", "."): v for k, v in kw.items()})
+    return p
+
+
+@pytest.fixture
+def make():
+    made = []
+
+    def factory(**kw):
+        e = Engine(params(**kw))
+        made.append(e)
+        return e
+    yield factory
+    for e in made:
+        e.stop(final_save=False)
+
+
+def ns(rec) -> int:
+    return int(round(rec.stamp * 1e9))
+
+
+def feed(eng, recs, depth=True, depth_of=None):
+    for r in recs:
+        eng.submit_pose(ns(r), r.pose)
+        if depth:
+            d = r.depth if depth_of is None else depth_of(r)
+            eng.submit_depth(ns(r), DepthImage(d, np.isfinite(d) & (d > 0)))
+        eng.submit_image(ns(r), "camera", r.image)
+        wait_settled(eng, what="worker processed the frame")
+        # one keyframe at a time through verification too: nothing dropped, results deterministic
+        wait_for(lambda: eng.verifier.pending() == 0, 60, "verification finished")
+
+
+def pose_error(c, by_stamp):
+    gt = relative_pose(by_stamp[c.match_stamp_ns].pose, by_stamp[c.query_stamp_ns].pose)
+    dt = np.linalg.norm(c.relative_pose[:3] - gt[:3])
+    dq = abs(float(np.dot(quat_normalize(c.relative_pose[3:]), quat_normalize(gt[3:]))))
+    return dt, np.degrees(2 * np.arccos(min(1.0, dq)))
+
+
+def test_scale_intrinsics_keeps_pixel_centres():
+    K = np.array([[80.0, 0, 79.5], [0, 80.0, 59.5], [0, 0, 1]])
+    half = scale_intrinsics(K, (120, 160), (60, 80))
+    np.testing.assert_allclose(half, [[40, 0, 39.5], [0, 40, 29.5], [0, 0, 1]])
+    np.testing.assert_allclose(scale_intrinsics(half, (60, 80), (120, 160)), K)
+
+
+def test_rgbd_revisits_are_verified_with_the_ground_truth_body_pose(make, city):
+    eng = make()
+    got = []
+    eng.on_candidate = got.append
+    assert eng.set_camera_info(city[0].K, 160, 120)
+    eng.start()
+    feed(eng, city)
+    c = eng.stats.counts()
+    assert c["verifications"] >= c["verifications_accepted"] > 0
+    assert got and all(x.verified and x.mode == "rgbd" for x in got)  # verification.required: only verified
+    by_stamp = {ns(r): r for r in city}
+    for x in got:
+        dt, dr = pose_error(x, by_stamp)
+        assert dt < 0.5 and dr < 5.0, (x.query_id, x.match_id, dt, dr)
+        cov = x.covariance
+        assert cov.shape == (6, 6) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert sum(v for k, v in c.items() if k.startswith("verification_rejected.")) == \
+        c["verifications"] - c["verifications_accepted"]
+    s = eng.status()
+    assert 0 < s["verification_time_median_s"] <= s["verification_time_p99_s"]
+    with eng._db_lock:
+        assert all(eng.db.features(k) is not None and eng.db.features(k).has_depth for k in eng.db.ids())
+
+
+def test_bad_input_is_counted_and_verification_goes_on(make, city):
+    eng = make(verification__required=False)
+    got = []
+    eng.on_candidate = got.append
+    assert not eng.set_camera_info(np.zeros((3, 3)), 160, 120)  # zero focal length
+    assert not eng.set_camera_info(city[0].K, 0, 0)
+    assert eng.status()["drops"]["camera_info_invalid"] == 2
+    nan = np.full((120, 160), np.nan, np.float32)
+    assert not eng.submit_depth(ns(city[0]), DepthImage(nan, np.zeros((120, 160), bool)))
+    assert eng.status()["drops"]["depth_no_valid_pixels"] == 1
+    eng.start()
+
+    def holes(r):  # zero, negative and NaN depth: invalid pixels, their keypoints have no depth
+        z = r.depth.copy()
+        z[:, :40] = 0.0
+        z[:, 40:60] = -1.0
+        z[:20] = np.nan
+        return z
+    # before a valid CameraInfo: keyframes get features, matches go out unverified, skips counted
+    feed(eng, city[:64], depth_of=holes)
+    c = eng.stats.counts()
+    assert c.get("verification_skipped.no_camera_info", 0) > 0 and "verifications" not in c
+    assert got and not any(x.verified for x in got)
+    assert eng.set_camera_info(city[0].K, 160, 120)
+    feed(eng, city[64:84], depth_of=holes)
+    assert eng.stats.counts().get("verification_mode.rgbd", 0) > 0
+    assert any(x.verified and x.mode == "rgbd" for x in got)
+    # depth of another size than the camera's: dropped with its reason, the keyframe without depth
+    feed(eng, city[84:100], depth_of=lambda r: r.depth[::2, ::2].copy())
+    assert eng.status()["drops"]["depth_size_mismatch"] == 16
+    with eng._db_lock:
+        assert not eng.db.features(eng.db.ids()[-1]).has_depth
+    assert all(eng.alive().values()) and "verification_error" not in eng.status()["drops"]
+
+
+def test_features_are_saved_with_the_state_and_old_states_load(make, city, tmp_path):
+    eng = make(state_path=str(tmp_path / "state.ckpt"))
+    eng.set_camera_info(city[0].K, 160, 120)
+    eng.start()
+    feed(eng, city[:30])
+    eng.save_state()
+    db, _ = KeyframeDatabase.load(str(tmp_path / "state.ckpt"))
+    with eng._db_lock:
+        ids = eng.db.ids()
+        assert db.ids() == ids
+        for k in ids:
+            a, b = eng.db.features(k), db.features(k)
+            for name in ("keypoints", "descriptors", "depth", "colours", "white"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+            assert a.image_size == b.image_size and a.kind == b.kind
+        arrays = eng.db.state_arrays()
+    old = {k: v for k, v in arrays.items() if not k.startswith("feat_")}
+    back, _ = KeyframeDatabase.from_arrays(old)
+    assert back.ids() == ids and all(back.features(k) is None for k in ids)
+    broken = dict(arrays, feat_keypoints=arrays["feat_keypoints"][:-1])
+    with pytest.raises(ValueError, match="feat_keypoints"):
+        KeyframeDatabase.from_arrays(broken)
+
+
