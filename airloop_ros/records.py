@@ -3,8 +3,9 @@
 Plain records, below every part of :mod:`airloop_ros.engine` (admission,
 worker, trainer, re-embedder, candidate output, status): the parts import them
 from here and never from the engine, so the engine composes the parts and no
-import goes back up. :func:`sidecar_path` is here for the same reason: the
-trainer writes the file, the engine loads it on start and the demo reads it.
+import goes back up. :func:`sidecar_path` is here for the same reason: where
+states written before one-file states kept their keyframe database (the
+trainer still reads it; nothing writes it any more).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ __all__ = ["Candidate", "Command", "Frame", "Matches", "Snapshot", "embed_snapsh
 
 
 def sidecar_path(state_path: str) -> str:
-    """Where the keyframe database of a learner state file lives."""
+    """Where an older (two-file) state kept its keyframe database, beside the learner file."""
     return f"{state_path}.keyframes.npz"
 
 
