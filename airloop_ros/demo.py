@@ -281,13 +281,17 @@ def backend_name(node: str) -> str:
 
 
 def backend_cmd(node: str, out_dir: Path, candidates_topic: str | None = None,
-                extra: dict | None = None) -> list[str]:
-    """A pose-graph backend ``/<node>_graph`` reading ``/<node>/keyframes`` and its candidates."""
-    p = {"use_sim_time": "true", "keyframes.topic": f"/{node}/keyframes",
+                extra: dict | None = None, name: str | None = None) -> list[str]:
+    """A pose-graph backend ``/<name>`` (default ``<node>_graph``) reading ``/<node>/keyframes``
+    and ``candidates_topic`` (default the node's own candidates)."""
+    # Wall time, not use_sim_time: the backend takes its stamps from the messages, and its
+    # diagnostics timer (what the replay waits on) would stand still between /clock ticks.
+    p = {"keyframes.topic": f"/{node}/keyframes",
          "candidates.topic": candidates_topic or f"/{node}/loop_candidates", "odom.topic": "/odom",
          "output.dir": str(out_dir), "diagnostics.period_s": "0.5"}
     p.update({k: str(v) for k, v in (extra or {}).items()})
-    cmd = [sys.executable, "-m", "airloop_ros.pose_graph_node", "--ros-args", "-r", f"__node:={backend_name(node)}"]
+    cmd = [sys.executable, "-m", "airloop_ros.pose_graph_node", "--ros-args", "-r",
+           f"__node:={name or backend_name(node)}"]
     for k, v in p.items():
         cmd += ["-p", f"{k}:={v}"]
     return cmd
@@ -343,8 +347,8 @@ def diag_status(probe, hardware_id: str, part: str) -> dict | None:
 @dataclass
 class ReplayResult:
     """What one replay gave, per node: candidates, keyframes (stamp_ns, env), model version, inputs
-    diagnostics, and the backend's trajectories (stamps s, optimised, odometry; None when it wrote
-    no keyframes) and its counters."""
+    diagnostics; per backend name: its trajectories (stamps s, optimised, odometry; None when it
+    had no keyframes) and its counters."""
 
     matches: dict[str, list[Match]] = field(default_factory=dict)
     keyframes: dict[str, list[tuple[int, str]]] = field(default_factory=dict)
@@ -356,12 +360,16 @@ class ReplayResult:
 
 def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: float = 1.0,
                n_images: int, node_extra: dict | None = None, backend_extra: dict | None = None,
-               candidate_topic_of=None, relay=None, on_candidate=None, log=print) -> ReplayResult:
-    """Start ``nodes`` (name -> learning on) and one backend each, replay ``bag``, settle, collect.
+               extra_backends: dict[str, tuple[str, str]] | None = None, relay=None, on_candidate=None,
+               include_memory: bool = False, log=print) -> ReplayResult:
+    """Start ``nodes`` (name -> learning on) and one backend each (:func:`backend_name`), replay
+    ``bag``, settle, collect.
 
-    ``candidate_topic_of(node)`` names the topic the backend reads candidates from (default: the
-    node's own); ``relay(probe, node)`` is called before the replay (e.g. to republish the node's
-    candidates there); ``on_candidate(node, msg)`` sees every candidate of a node.
+    ``node_extra``: more -p values for every node, or a function node name -> such a dict;
+    ``include_memory``: the saved states (``work/<node>.ckpt``) keep the training memory.
+    ``extra_backends``: more backends, name -> (node, candidates topic); ``relay(probe)`` is called
+    before the replay (e.g. to republish a node's candidates on such a topic);
+    ``on_candidate(node, msg)`` sees every candidate of a node.
     """
     from airloop_msgs.msg import LoopCandidate
     from airloop_msgs.srv import SaveState
@@ -375,10 +383,13 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
     res = ReplayResult()
     states = {n: work / f"{n}.ckpt" for n in nodes}
     try:
+        backends = {backend_name(n): (n, None) for n in nodes}
+        backends.update(extra_backends or {})
         for name, learning in nodes.items():
-            rp.start(name, node_cmd(name, states[name], learning, extra=node_extra))
-            topic = candidate_topic_of(name) if candidate_topic_of else None
-            rp.start(backend_name(name), backend_cmd(name, work / backend_name(name), topic, backend_extra))
+            extra = node_extra(name) if callable(node_extra) else node_extra
+            rp.start(name, node_cmd(name, states[name], learning, extra=extra))
+        for bname, (node, topic) in backends.items():
+            rp.start(bname, backend_cmd(node, work / bname, topic, backend_extra, name=bname))
         h = RosHarness()
         probe = h.probe("airloop_replay")
         lock = threading.Lock()
@@ -397,9 +408,9 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
                 if on_candidate:
                     on_candidate(name, msg)
             probe.create_subscription(LoopCandidate, f"/{name}/loop_candidates", cb, CANDIDATE_QOS)
-            if relay:
-                relay(probe, name)
-        ids = [f"/{n}" for n in nodes] + [f"/{backend_name(n)}" for n in nodes]
+        if relay:
+            relay(probe)
+        ids = [f"/{n}" for n in nodes] + [f"/{b}" for b in backends]
 
         def up():
             rp.check_alive()
@@ -430,27 +441,31 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
             ok = True
             for n in nodes:
                 s, r = diag_status(probe, f"/{n}", "inputs"), diag_status(probe, f"/{n}", "retrieval")
-                b = diag_status(probe, f"/{backend_name(n)}", "pose_graph")
-                if not s or not r or not b:
+                if not s or not r:
                     return False
                 ok &= s.get("image_queue") == "0" and steady(n, (s.get("images"), r.get("keyframes")))
-                ok &= steady(backend_name(n), (b.get("keyframes"), b.get("candidates")))
+            for bname in backends:
+                b = diag_status(probe, f"/{bname}", "pose_graph")
+                if not b:
+                    return False
+                ok &= steady(bname, (b.get("keyframes"), b.get("candidates")))
             return ok
         wait_for(settled, 300, "nodes and backends finished the replay")
         for name in nodes:
             probe.target = f"/{name}"
-            r = probe.call(SaveState, "save_state", timeout=120, path="", include_memory=False)
+            r = probe.call(SaveState, "save_state", timeout=120, path="", include_memory=include_memory)
             if not r.success:
                 raise RuntimeError(f"{name}: save_state failed: {r.message}")
             db, _ = KeyframeDatabase.load(states[name])
             res.keyframes[name] = [(db.record(i).stamp_ns, db.record(i).env) for i in db.ids()]
             res.model_version[name] = int(r.model_version)
             res.inputs[name] = diag_status(probe, f"/{name}", "inputs") or {}
-            res.backend_status[name] = diag_status(probe, f"/{backend_name(name)}", "pose_graph") or {}
-            probe.target = f"/{backend_name(name)}"
-            out = work / backend_name(name)
+        for bname in backends:
+            res.backend_status[bname] = diag_status(probe, f"/{bname}", "pose_graph") or {}
+            probe.target = f"/{bname}"
+            out = work / bname
             w = probe.call(SaveState, "write", timeout=60, path=str(out), include_memory=False)
-            res.backend[name] = _read_backend(out) if w.success else None
+            res.backend[bname] = _read_backend(out) if w.success else None
         return res
     finally:
         if h is not None:
@@ -489,14 +504,15 @@ def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_
     return gt, odom
 
 
-def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict) -> dict[str, dict]:
-    """:func:`trajectory_ate` of a node's backend; when the backend got no keyframes, of the node's
-    own keyframes with the bag's odometry (optimised = None)."""
+def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict, backend: str | None = None
+                      ) -> dict[str, dict]:
+    """:func:`trajectory_ate` of a node's backend (``backend``, default :func:`backend_name`); when
+    the backend got no keyframes, of the node's own keyframes with the bag's odometry (optimised None)."""
     ns_sorted = sorted(gt)
     g_st = np.array(ns_sorted, dtype=np.float64) * 1e-9
     g_env = [gt[n][0] for n in ns_sorted]
     g_pose = np.array([gt[n][1] for n in ns_sorted])
-    b = res.backend.get(name)
+    b = res.backend.get(backend or backend_name(name))
     if b is not None:
         st, opt, odo = b
         return trajectory_ate(st, opt, odo, g_st, g_env, g_pose)
@@ -600,12 +616,12 @@ def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl
     for name in summaries:
         inputs = res.inputs.get(name) or {}
         drops = {k[len('dropped.'):]: v for k, v in inputs.items() if k.startswith("dropped.")}
-        b = res.backend_status.get(name) or {}
+        b = res.backend_status.get(backend_name(name)) or {}
         lines.append(f"{name}: final model version {res.model_version.get(name)}; images received "
                      f"{inputs.get('images', '?')} of {n_images}; dropped inputs {drops or 'none'}; backend "
                      f"{b.get('graph_keyframes', '?')} keyframes, {b.get('loops_added', '?')} loops added "
                      f"of {b.get('candidates', '?')} candidates ({b.get('loop_unverified', 0)} unverified)")
-        if res.backend.get(name) is None:
+        if res.backend.get(backend_name(name)) is None:
             lines.append(f"{name}: its backend received no keyframes (the node publishes none on "
                          f"/{name}/keyframes): ATE opt is '-', ATE odom is of the node's keyframes")
     return "\n".join(lines)
