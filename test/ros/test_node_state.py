@@ -27,7 +27,8 @@ def test_save_restart_load_continues(ros, tmp_path):
     wait_for(lambda: a.engine.learner_version() >= 4, 60, "a few training steps")
     saved = probe.call(SaveState, "save_state", path="", include_memory=False)
     assert saved.success, saved.message
-    assert saved.path == state and os.path.exists(state) and os.path.exists(sidecar_path(state))
+    # one file holds learner and keyframe database (no sidecar beside it)
+    assert saved.path == state and os.path.exists(state) and not os.path.exists(sidecar_path(state))
     version = int(saved.model_version)
     assert version >= 4
     next_id = a.engine.selector.next_id
@@ -36,7 +37,9 @@ def test_save_restart_load_continues(ros, tmp_path):
 
     # restart: loads state_path on start; training off so the version must stay exactly `version`
     # every keyframe publishes its best match (threshold off): the check is which match it is
-    b = ros.airloop(state_path=state, training__enabled=False, retrieval__min_similarity=-1.0)
+    # appearance retrieval is what is checked here: no camera info, so no geometric verification
+    b = ros.airloop(state_path=state, training__enabled=False, retrieval__min_similarity=-1.0,
+                    verification__enabled=False)
     assert b.engine.learner_version() == version
     wait_matched(b, probe)
     assert b.engine.selector.next_id == next_id
@@ -64,7 +67,7 @@ def test_save_restart_load_continues(ros, tmp_path):
 
 
 def test_services_and_environment_topic(ros, tmp_path):
-    node = ros.airloop(training__enabled=True, training__min_frames=100)
+    node = ros.airloop(training__enabled=True, training__min_frames=100, state__directory=str(tmp_path))
     probe = ros.probe()
     eng = node.engine
     r = probe.call(BeginEnvironment, "begin_environment", name="  ")
