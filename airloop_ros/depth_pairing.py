@@ -10,10 +10,9 @@ whole synchroniser, sized for the few frames verification lags behind.
 
 Drops (through ``drop(reason, detail)``): ``depth_unmatched`` when a depth
 image leaves the buffer and no colour image was ever seen within tolerance
-of its stamp (a depth stream without its camera, or clocks apart);
-``depth_queue_full`` is not a reason: older depth images leaving the buffer
-after their colour image came is the normal case (most colour frames are not
-keyframes).
+of its stamp (a depth stream without its camera, or clocks apart). Depth
+images leaving after their colour image came are not counted: that is the
+normal case (most colour frames are not keyframes).
 """
 
 from __future__ import annotations
@@ -44,6 +43,7 @@ class DepthPairing:
         self._depth: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp -> metres, arrival order
         self._images: deque[int] = deque(maxlen=4 * self.capacity + 64)  # recent colour stamps
         self._newest_depth: int | None = None
+        self.received = 0  # depth images added so far (a depth stream exists once > 0)
 
     def __len__(self) -> int:
         with self._cond:
@@ -56,6 +56,7 @@ class DepthPairing:
         """A decoded depth image (float32 (H, W) metres, NaN where invalid)."""
         evicted = []
         with self._cond:
+            self.received += 1
             self._depth[int(stamp_ns)] = depth
             self._depth.move_to_end(int(stamp_ns))
             while len(self._depth) > self.capacity:

@@ -50,7 +50,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               "(sensor-data QoS: best effort, keep last 5)."),
     ParamSpec("image.compressed", False, "Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image."),
     ParamSpec("image.max_pixels", 16777216, "Images with more pixels are dropped (reason too_large).", 1, 2**31 - 1),
-    ParamSpec("image.queue_size", 8, "Decoded frames waiting for the worker; when full the oldest is dropped "
+    ParamSpec("image.queue_size", 64, "Decoded frames waiting for the worker; when full the oldest is dropped "
               "(reason image_queue_full).", 1, 10000),
     ParamSpec("odom.topic", "odom", "Odometry topic used for keyframes and pose labels (relative: in the node's "
               "namespace)."),
@@ -80,7 +80,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               "relative. Verification needs it: keyframes before the first valid one are not verified "
               "(reason no_camera_info)."),
     # ---- keyframes
-    ParamSpec("keyframes.min_distance_m", 0.5, "New keyframe after moving this far from the last one (0 off).",
+    ParamSpec("keyframes.min_distance_m", 1.5, "New keyframe after moving this far from the last one (0 off).",
               0.0, 1e6),
     ParamSpec("keyframes.min_rotation_deg", 15.0, "New keyframe after turning this much (3-D angle; 0 off).",
               0.0, 180.0),
@@ -149,8 +149,12 @@ PARAMS: tuple[ParamSpec, ...] = (
               "with verified = false)."),
     ParamSpec("verification.top_k", 3, "Retrieval matches verified per keyframe (best first); at most "
               "retrieval.max_candidates verified ones are published.", 1, 100),
-    ParamSpec("verification.queue_size", 16, "Keyframes waiting for verification; when full the oldest is "
+    ParamSpec("verification.queue_size", 32, "Keyframes waiting for verification; when full the oldest is "
               "dropped (reason verification_queue_full).", 1, 10000),
+    ParamSpec("verification.mono", "without_depth", "Monocular (essential-matrix) fits are accepted: "
+              "without_depth = only while no depth image has arrived (with a depth camera, a pair with too "
+              "little depth is rejected: reason mono_with_depth_stream); always; never.",
+              choices=("without_depth", "always", "never")),
     ParamSpec("verification.features", "orb", "Local features.", choices=("orb", "sift")),
     ParamSpec("verification.n_features", 500, "Most keypoints per keyframe.", 8, 100000),
     ParamSpec("verification.detect_width", 320, "Width (pixels) the detector sees the keyframe image at.",

@@ -21,7 +21,8 @@ the worker nor any callback thread runs OpenCV. The thread, per keyframe:
 State: the camera model (K and its image size) and the timing window, under
 this part's ``_lock``; the queue has its own. Counts (``Stats``):
 ``verifications``, ``verifications_accepted``, ``verification_rejected.<reason>``
-(a :data:`airloop_core.verification.REASONS` entry), ``verification_mode.<rgbd|mono>``
+(a :data:`airloop_core.verification.REASONS` entry, or ``mono_with_depth_stream``:
+a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mono>``
 (verifications that reached an estimate), ``verification_mono.<fallback>``,
 ``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
 """
@@ -114,7 +115,10 @@ class VerificationStage:
         return True
 
     def __call__(self, result: Matches) -> None:
-        if self.queue.put(result) is not None:
+        # the depth is taken now if it is there (it arrives with its image): a queue that lags
+        # behind must not let the depth buffer evict it meanwhile
+        depth = None if self.pairing is None else self.pairing.take(result.frame.stamp_ns, 0.0)
+        if self.queue.put((result, depth)) is not None:
             self.drop("verification_queue_full", "verification falls behind the keyframe rate")
 
     def pending(self) -> int:
@@ -140,7 +144,7 @@ class VerificationStage:
                 continue
             self._busy = True
             try:
-                self.process(item)
+                self.process(*item)
             except Exception as exc:  # one bad keyframe must not stop verification
                 self.drop("verification_error", f"{type(exc).__name__}: {exc}")
                 self.log.debug(traceback.format_exc())
@@ -150,11 +154,12 @@ class VerificationStage:
     def _skip(self, reason: str, n: int = 1) -> None:
         self.stats.count(f"verification_skipped.{reason}", n)
 
-    def _depth_for(self, result: Matches, camera_hw) -> np.ndarray | None:
+    def _depth_for(self, result: Matches, depth: np.ndarray | None, camera_hw) -> np.ndarray | None:
         """The keyframe's depth at the keyframe image's size, or None (monocular; reason counted)."""
         if self.pairing is None:
             return None
-        depth = self.pairing.take(result.frame.stamp_ns, self.p["depth.wait_s"])
+        if depth is None:
+            depth = self.pairing.take(result.frame.stamp_ns, self.p["depth.wait_s"])
         if depth is None:
             self.stats.count("verification_without_depth")
             return None
@@ -167,11 +172,12 @@ class VerificationStage:
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)  # nearest: no edge mixing
         return depth
 
-    def process(self, result: Matches) -> None:
+    def process(self, result: Matches, depth: np.ndarray | None = None) -> None:
+        """Verify one keyframe's matches (``depth``: its depth image when already paired)."""
         with self._lock:
             camera = self._camera
         rgb = result.frame.rgb
-        depth = self._depth_for(result, None if camera is None else camera[1])
+        depth = self._depth_for(result, depth, None if camera is None else camera[1])
         try:
             feats = self.extractor.extract(rgb, depth)
         except ValueError as exc:
@@ -204,6 +210,8 @@ class VerificationStage:
             self._skip("feature_kind_mismatch")
             return None
         res = self.verifier.verify(query, match, K)
+        if res.accepted and res.mode == "mono" and not self._mono_allowed():
+            res = dataclasses.replace(res, accepted=False, reason="mono_with_depth_stream")
         self.stats.count("verifications")
         with self._lock:
             self._times.append(res.time_s)
@@ -216,6 +224,13 @@ class VerificationStage:
         else:
             self.stats.count(f"verification_rejected.{res.reason}")
         return res
+
+    def _mono_allowed(self) -> bool:
+        """verification.mono: 'always', 'never', or 'without_depth' (only while no depth stream exists)."""
+        policy = self.p["verification.mono"]
+        if policy == "without_depth":
+            return self.pairing is None or self.pairing.received == 0
+        return policy == "always"
 
     def _publish(self, result: Matches, checks: list) -> None:
         pairs = list(zip(result.matches, checks))

@@ -22,7 +22,7 @@
       max_pixels: 16777216
       # Decoded frames waiting for the worker; when full the oldest is dropped (reason
       # image_queue_full). Range [1, 10000].
-      queue_size: 8
+      queue_size: 64
     odom:
       # Odometry topic used for keyframes and pose labels (relative: in the node's namespace).
       topic: "odom"
@@ -61,7 +61,7 @@
       topic: "camera/camera_info"
     keyframes:
       # New keyframe after moving this far from the last one (0 off). Range [0, 1e+06].
-      min_distance_m: 0.5
+      min_distance_m: 1.5
       # New keyframe after turning this much (3-D angle; 0 off). Range [0, 180].
       min_rotation_deg: 15.0
       # New keyframe after this much time even without motion (0 off). Range [0, 1e+06].
@@ -160,7 +160,11 @@
       top_k: 3
       # Keyframes waiting for verification; when full the oldest is dropped (reason
       # verification_queue_full). Range [1, 10000].
-      queue_size: 16
+      queue_size: 32
+      # Monocular (essential-matrix) fits are accepted: without_depth = only while no depth image
+      # has arrived (with a depth camera, a pair with too little depth is rejected: reason
+      # mono_with_depth_stream); always; never. One of: without_depth, always, never.
+      mono: "without_depth"
       # Local features. One of: orb, sift.
       features: "orb"
       # Most keypoints per keyframe. Range [8, 100000].

@@ -12,8 +12,6 @@
       snapshot_every_steps: 5
     reembed:
       min_version_delta: 20
-    image:
-      queue_size: 64              # a replay bursts faster than a camera: queue instead of dropping
     odom:
       wait_s: 1.0
     keyframes:                    # the world's 1 m route steps: a keyframe per place, not per frame
