@@ -26,3 +26,26 @@ def test_each_match_becomes_a_candidate_in_order():
     assert c.latency_s > 0 and stats.counts()["candidates"] == 2
     CandidateOutput(stats)(result)  # without a callback: counted, nothing else
     assert stats.counts()["candidates"] == 4
+
+
+def test_checked_matches_carry_the_verifier_pose_and_covariance_when_accepted():
+    from airloop_core.geometry import pose_to_matrix
+    from airloop_core.verification import VerificationResult
+
+    frame = Frame(5_000, "cam", np.zeros((4, 4, 3), np.uint8), "office", t_enqueue=0.0)
+    rec = KeyframeRecord(1, 1_000, 1e-6, "office", np.r_[0, 0, 0, 0, 0, 0, 1.0], "cam", 3)
+    pose = np.r_[1.0, 2.0, 0.5, 0.0, 0.0, np.sin(0.2), np.cos(0.2)]
+    cov = np.diag([0.01, 0.02, 0.03, 1e-4, 2e-4, 3e-4])
+    ok = VerificationResult(True, "ok", pose_to_matrix(pose), cov, mode="rgbd")
+    no = VerificationResult(False, "too_few_inliers", pose_to_matrix(pose), cov, mode="rgbd")
+    result = Matches(9, frame, frame.rgb, None, 3, ((Match(1, 1e-6, 0.9), rec), (Match(1, 1e-6, 0.8), rec)),
+                     checks=(ok, no))
+    got, stats = [], Stats()
+    CandidateOutput(stats, got.append)(result)
+    a, b = got
+    assert a.verified and a.mode == "rgbd"
+    np.testing.assert_allclose(a.relative_pose, pose, atol=1e-12)
+    np.testing.assert_array_equal(a.covariance, cov)
+    # a rejected check publishes as unverified: no pose, no covariance
+    assert not b.verified and b.relative_pose is None and b.covariance is None and b.mode == ""
+    assert stats.counts()["candidates_verified"] == 1 and stats.counts()["candidates"] == 2

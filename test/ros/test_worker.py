@@ -101,3 +101,42 @@ def test_automatic_environments_start_after_n_keyframes():
     for stamp, pose, k, v in circle_route(8, 1.0, t0_s=10.0)[:7]:
         rig.frame(stamp, pose, k, v, env=rig.envs[-1] if rig.envs else "run")  # as admission would tag them
     assert rig.envs == ["run_1", "run_2"]
+
+
+def test_every_keyframe_is_announced_before_its_matches_and_verification_widens_the_query():
+    order = []
+    rig = Rig(on_matches=lambda m: order.append(("matches", m.keyframe_id)),
+              **{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4})
+    rig.worker.on_keyframe = lambda m: order.append(("keyframe", m.keyframe_id))
+    for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
+        rig.frame(stamp, pose, k, v)
+    assert order == [(what, k) for k in range(16) for what in ("keyframe", "matches")]
+    # the verifier checks the top 4 and publishes at most max_candidates: the worker retrieves 4
+    rig2 = Rig(**{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4,
+                  "retrieval.exclude_recent_keyframes": 0, "retrieval.exclude_recent_s": 0.0})
+    for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
+        rig2.frame(stamp, pose, k, v)
+    assert [len(r.matches) for r in rig2.results] == [min(i, 4) for i in range(16)]
+    rig3 = Rig(**{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4,
+                  "verification.enabled": False, "retrieval.exclude_recent_keyframes": 0,
+                  "retrieval.exclude_recent_s": 0.0})
+    for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
+        rig3.frame(stamp, pose, k, v)
+    assert [len(r.matches) for r in rig3.results] == [min(i, 1) for i in range(16)]
+
+
+def test_backend_correction_moves_the_poses_pushed_for_training():
+    import numpy as np
+
+    from airloop_core.geometry import pose_to_matrix
+    rig = Rig()
+    shift = pose_to_matrix(np.r_[3.0, 0, 0, 0, 0, 0, 1])
+    rig.worker.label_correction = shift
+    route = circle_route(4, 2.0, t0_s=10.0)
+    for stamp, pose, k, v in route:
+        rig.frame(stamp, pose, k, v)
+    pushed = rig.pushes.drain()
+    for (_, meta), (_, pose, _, _) in zip(pushed, route):
+        np.testing.assert_allclose(meta.pose[:3], np.asarray(pose[:3]) + [3.0, 0, 0], atol=1e-9)
+    # the database keeps the odometry pose (what the Keyframe message and the backend see)
+    np.testing.assert_allclose(rig.retrieval.db.record(0).pose[:3], route[0][1][:3], atol=1e-9)

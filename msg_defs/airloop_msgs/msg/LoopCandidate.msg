@@ -41,10 +41,24 @@ float32 similarity                       # cosine similarity of the descriptors,
 string environment                       # environment the query was seen in
 uint64 model_version                     # training step of the model that made both descriptors
 
-# Relative pose T_match_query: the query camera's pose expressed in the match
-# camera's frame (so  T_world_query = T_world_match * T_match_query).
-# Only meaningful when verified is true (a geometric verifier filled it in);
-# otherwise pose is identity and covariance is all zeros.
+# Relative pose T_match_query: the query keyframe's BODY pose expressed in the
+# match keyframe's body frame, the frame the odometry describes, so that
+#   T_world_query = T_world_match * T_match_query
+# holds for the poses the node receives: the candidate is directly a pose-graph
+# edge. The camera's mounting is the node parameter verification.body_T_camera
+# (default: the standard optical-frame rotation, camera z forward / x right /
+# y down in a body x forward / y left / z up, zero offset: what airloop-bags
+# synth renders).
+# verified = true: a geometric verifier accepted the pair and filled pose and
+# covariance (RGB-D: PnP on the match's depth, metric; monocular, no depth:
+# essential matrix, rotation and the DIRECTION of translation only).
+# verified = false (only published with verification.required false, or
+# verification off): pose is identity and covariance is all zeros.
 bool verified
 geometry_msgs/Pose relative_pose_match_query
-float64[36] covariance                   # row-major 6x6 (x y z rot_x rot_y rot_z); all zero when unverified
+# Row-major 6x6 covariance of xi in  T_match_query = T_hat * Exp(xi)  (a right
+# perturbation, i.e. about the QUERY body's axes), order x y z rot_x rot_y rot_z
+# (ROS order; metres, radians). Monocular: the translation variances are huge
+# (the scale is unknown; 1e4 m^2 by default): use the rotation, not the
+# translation. All zero when unverified.
+float64[36] covariance
