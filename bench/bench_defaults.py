@@ -6,8 +6,9 @@
 
 1. writes the bag with ``airloop-bags synth BAG --seed S --frames-per-env N --envs E`` (if absent);
 2. starts ``airloop_node`` with no ``-p`` overrides (in a ROS domain of its own);
-3. replays the bag with ``airloop-bags play BAG --rate R`` while recording the candidates,
-   ``/ground_truth/pose`` and ``/diagnostics``;
+3. replays the bag with ``airloop-bags play BAG --rate R`` while recording the candidates and
+   ``/diagnostics``; the ground truth is the bag's ``/ground_truth/pose``, read from the file
+   (what DDS drops under load must not leave a candidate unchecked);
 4. waits until the node is idle, then reports: verified candidates, the share whose
    ``T_match_query`` is within 0.5 m and 5 degrees of the ground truth's (body frames:
    ``relative_pose(gt_match, gt_query)``), unverified candidates, drops by reason (over the whole
@@ -42,6 +43,21 @@ def pose_error(estimate, truth) -> tuple[float, float]:
     return dt, float(np.degrees(2 * np.arccos(min(1.0, dq))))
 
 
+def read_ground_truth(bag: Path) -> dict[int, np.ndarray]:
+    """header stamp (ns) -> [x y z qx qy qz qw] of every /ground_truth/pose message of the bag."""
+    from bags_tools.bag_reader import BagReader
+    out = {}
+    with BagReader(bag) as r:
+        for conn, _t, raw in r.messages(["/ground_truth/pose"]):
+            m = r.deserialize(raw, conn.msgtype)
+            p, q = m.pose.position, m.pose.orientation
+            out[int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)] = np.array(
+                [p.x, p.y, p.z, q.x, q.y, q.z, q.w], np.float64)
+    if not out:
+        raise ValueError(f"bag {bag} has no /ground_truth/pose messages")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", default="/tmp/w")
@@ -63,17 +79,16 @@ def main(argv=None) -> int:
                         "--frames-per-env", str(args.frames_per_env), "--envs", args.envs], check=True)
 
     from airloop_msgs.msg import LoopCandidate
-    from geometry_msgs.msg import PoseStamped
 
     from airloop_core.geometry import relative_pose
     from airloop_ros.demo import Replay, diag_status
-    from airloop_ros.node import CANDIDATE_QOS, pose_msg_to_array, stamp_to_ns
+    from airloop_ros.node import CANDIDATE_QOS, stamp_to_ns
     from airloop_ros.testing import RosHarness, wait_for
 
     load_before = os.getloadavg()
     rp = Replay(out)
     h = None
-    cands, gt = [], {}
+    cands, gt = [], read_ground_truth(bag)
     lock = threading.Lock()
     try:
         node_cmd = [str(VENV_BIN / "airloop_node")]
@@ -86,12 +101,7 @@ def main(argv=None) -> int:
         def on_cand(msg):
             with lock:
                 cands.append(msg)
-
-        def on_gt(msg):
-            with lock:
-                gt[stamp_to_ns(msg.header.stamp)] = pose_msg_to_array(msg.pose)
         probe.create_subscription(LoopCandidate, "/airloop_node/loop_candidates", on_cand, CANDIDATE_QOS)
-        probe.create_subscription(PoseStamped, "/ground_truth/pose", on_gt, 1000)
 
         def up():
             rp.check_alive()
