@@ -3,7 +3,7 @@
 Part of the testing API (:mod:`airloop_ros.testing`): used by the node tests, the
 benches and the demo. ``RosHarness`` owns an rclpy
 context and a MultiThreadedExecutor spinning in a thread; ``Probe`` publishes
-images / odometry / clock / environment names and records what the node
+images / odometry / clock and records what the node
 publishes. Every wait is a condition polled until a deadline.
 """
 
