@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from airloop_ros.conversions import decode_thumbnail
-from airloop_ros.engine import Engine, sidecar_path
+from airloop_ros.engine import Engine
 from airloop_ros.testing.synthetic import circle_route, place_image
 from airloop_ros.testing import TINY, wait_for, wait_settled
 
@@ -146,7 +146,7 @@ def test_autosave_and_final_save(engine_factory, tmp_path):
     eng = engine_factory(training__enabled=False, state_path=state, autosave_period_s=0.05)
     eng.start()
     feed(eng, circle_route(4, 1.0, t0_s=10.0))
-    wait_for(lambda: os.path.exists(sidecar_path(state)) and eng.stats.counts().get("saves", 0) >= 1, 20,
+    wait_for(lambda: os.path.exists(state) and eng.stats.counts().get("saves", 0) >= 1, 20,
              "an autosave")
     feed(eng, circle_route(4, 1.0, t0_s=100.0))
     eng.stop()  # final save covers the keyframes since the last autosave
@@ -157,12 +157,12 @@ def test_autosave_and_final_save(engine_factory, tmp_path):
 
 def test_load_refuses_another_backbone(tmp_path, engine_factory):
     state = str(tmp_path / "s.ckpt")
-    eng = engine_factory(training__enabled=False)
+    eng = engine_factory(training__enabled=False, state__directory=str(tmp_path))
     eng.start()
     eng.save_state(state)
     with pytest.raises(ValueError, match="dim"):
         Engine(params(state_path=state, model__dim=32))
-    other = engine_factory(training__enabled=False, model__dim=32)
+    other = engine_factory(training__enabled=False, model__dim=32, state__directory=str(tmp_path))
     other.start()
     with pytest.raises(ValueError, match="dim"):
         other.load_state(state)
@@ -193,7 +193,7 @@ def test_database_that_cannot_reembed_keeps_query_and_database_on_one_version(en
     # recomputed, so a newer snapshot must not become the query model (it would compare descriptors of
     # two model versions)
     state = str(tmp_path / "s.ckpt")
-    old = engine_factory(training__enabled=False, reembed__enabled=False)
+    old = engine_factory(training__enabled=False, reembed__enabled=False, state__directory=str(tmp_path))
     old.start()
     feed(old, circle_route(8, 1.0, t0_s=10.0))
     old.save_state(state)
@@ -215,3 +215,31 @@ def test_database_that_cannot_reembed_keeps_query_and_database_on_one_version(en
     assert {c.model_version for c in cands} == {0}
     assert set(eng.db.versions().tolist()) == {0}
     assert st["counts"].get("reembeds", 0) == 0
+
+
+def test_verified_loops_become_positive_pairs_in_the_training_memory(engine_factory):
+    from airloop_core.images import DepthImage
+    from bags_tools.synth import world
+    recs = list(world.generate(7, ["city"], 80))  # frames 64+ revisit the start
+    # labels that never call two keyframes positive from poses (1 cm): only the geometry does
+    eng = engine_factory(verification__enabled=True, training__enabled=True, training__min_frames=100000,
+                         labels__pos_dist_m=0.01, labels__neg_dist_m=0.02, model__input_height=120,
+                         model__input_width=160, retrieval__min_similarity=-1.0, retrieval__exclude_recent_s=3.0,
+                         depth__wait_s=5.0)
+    got = []
+    eng.on_candidate = got.append
+    assert eng.set_camera_info(recs[0].K, 160, 120)
+    eng.start()
+    for r in recs:
+        ns = int(round(r.stamp * 1e9))
+        eng.submit_pose(ns, r.pose)
+        eng.submit_depth(ns, DepthImage(r.depth, np.isfinite(r.depth) & (r.depth > 0)))
+        eng.submit_image(ns, "camera", r.image)
+        wait_settled(eng)
+        wait_for(lambda: eng.verifier.pending() == 0, 60, "verification done")
+    assert got and all(c.verified for c in got)
+    wait_for(lambda: eng.stats.counts().get("positive_labels", 0) == len(got), 30, "positive labels")
+    mem = eng.trainer.learner.memory
+    for c in got:
+        assert mem.relations[mem.slot_of(c.query_id), mem.slot_of(c.match_id)] == 1
+    assert int((mem.relations == 1).sum()) == 2 * len({(c.query_id, c.match_id) for c in got})
