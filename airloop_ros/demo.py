@@ -504,10 +504,22 @@ def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_
     return gt, odom
 
 
-def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict, backend: str | None = None
-                      ) -> dict[str, dict]:
+def odometry_mismatch(stamps, odometry, odom: dict, tol_m: float = 0.01) -> np.ndarray:
+    """(n,) bool: keyframes whose odometry pose (as the backend got it) is more than ``tol_m`` from
+    the bag's /odom at the nearest stamp (``odom``: stamp_ns -> pose7), i.e. a wrong keyframe pose."""
+    keys = np.array(sorted(odom), dtype=np.int64)
+    ns = np.rint(np.asarray(stamps, dtype=np.float64) * 1e9).astype(np.int64)
+    hi = np.clip(np.searchsorted(keys, ns), 1, len(keys) - 1)
+    near = np.where(np.abs(keys[hi] - ns) < np.abs(keys[hi - 1] - ns), keys[hi], keys[hi - 1])
+    ref = np.array([odom[int(k)][:3] for k in near]).reshape(-1, 3)
+    return np.linalg.norm(np.asarray(odometry, dtype=np.float64).reshape(-1, 7)[:, :3] - ref, axis=1) > tol_m
+
+
+def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict, backend: str | None = None,
+                      skip_mismatch: bool = False) -> dict[str, dict]:
     """:func:`trajectory_ate` of a node's backend (``backend``, default :func:`backend_name`); when
-    the backend got no keyframes, of the node's own keyframes with the bag's odometry (optimised None)."""
+    the backend got no keyframes, of the node's own keyframes with the bag's odometry (optimised None).
+    ``skip_mismatch``: leave out the keyframes of :func:`odometry_mismatch`."""
     ns_sorted = sorted(gt)
     g_st = np.array(ns_sorted, dtype=np.float64) * 1e-9
     g_env = [gt[n][0] for n in ns_sorted]
@@ -515,6 +527,9 @@ def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict, backen
     b = res.backend.get(backend or backend_name(name))
     if b is not None:
         st, opt, odo = b
+        if skip_mismatch:
+            keep = ~odometry_mismatch(st, odo, odom)
+            st, opt, odo = st[keep], opt[keep], odo[keep]
         return trajectory_ate(st, opt, odo, g_st, g_env, g_pose)
     kfs = [ns for ns, _ in res.keyframes.get(name, []) if ns in odom]
     return trajectory_ate(np.array(kfs, dtype=np.float64) * 1e-9, None, np.array([odom[n] for n in kfs]),
@@ -582,7 +597,7 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
                                     excl_s, excl_n),
                            evaluate_verified(res.matches[name], gt, args.gt_dist, args.gt_yaw))
         trajs[name] = node_trajectories(res, name, gt, odom)
-    print(format_summary(summaries, trajs, res, envs, args, excl_s, excl_n, len(gt)))
+    print(format_summary(summaries, trajs, res, envs, args, excl_s, excl_n, len(gt), odom))
     if any(trajs[n] for n in NODES):
         plot = write_plot(out / "trajectories.png", trajs)
         print(f"[demo] trajectory plot: {plot}")
@@ -590,7 +605,7 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
     return 0
 
 
-def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl_n, n_images) -> str:
+def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl_n, n_images, odom=None) -> str:
     """The demo's closing table (text)."""
     def f(x, w=6):
         return f"{'-':>{w}}" if x != x else f"{x:{w}.2f}"
@@ -621,7 +636,14 @@ def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl
                      f"{inputs.get('images', '?')} of {n_images}; dropped inputs {drops or 'none'}; backend "
                      f"{b.get('graph_keyframes', '?')} keyframes, {b.get('loops_added', '?')} loops added "
                      f"of {b.get('candidates', '?')} candidates ({b.get('loop_unverified', 0)} unverified)")
-        if res.backend.get(backend_name(name)) is None:
+        b = res.backend.get(backend_name(name))
+        if b is not None and odom is not None:
+            bad = odometry_mismatch(b[0], b[2], odom)
+            if bad.any():
+                lines.append(f"{name}: WARNING {int(bad.sum())} keyframe(s) published with a pose more than 1 cm "
+                             f"from the bag's /odom at their stamp (first at {b[0][np.argmax(bad)]:.3f} s: "
+                             f"{np.round(b[2][np.argmax(bad), :3], 2).tolist()}); included in the ATE above")
+        if b is None:
             lines.append(f"{name}: its backend received no keyframes (the node publishes none on "
                          f"/{name}/keyframes): ATE opt is '-', ATE odom is of the node's keyframes")
     return "\n".join(lines)

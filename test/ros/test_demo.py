@@ -10,7 +10,8 @@ import pytest
 from airloop_core.geometry import matrix_to_pose, pose_to_matrix, relative_pose
 from airloop_core.metrics.ate import ate
 from airloop_ros.demo import (
-    NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, node_cmd, pose_error, preset_params,
+    NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, node_cmd, odometry_mismatch, pose_error,
+    preset_params,
     trajectory_ate, write_plot,
 )
 
@@ -154,3 +155,10 @@ def test_commands_use_the_preset_once_and_set_only_what_a_replay_must(tmp_path):
     p = preset_params()
     assert p["retrieval.exclude_recent_s"] == 10.0 and p["use_sim_time"] is True
     assert p["labels.pos_dist_m"] == 2.0  # a default the preset leaves alone
+
+
+def test_odometry_mismatch_flags_a_keyframe_posed_off_the_bag_odometry():
+    odom = {100_000_000 * k: yaw_pose(float(k), 0.0, 0) for k in range(1, 6)}
+    stamps = np.array([0.1, 0.2000001, 0.3, 0.5])  # TUM-rounded stamps
+    poses = np.array([odom[100_000_000][:], odom[200_000_000], yaw_pose(0, 0, 0), odom[500_000_000]])
+    np.testing.assert_array_equal(odometry_mismatch(stamps, poses, odom), [False, False, True, False])
