@@ -75,7 +75,7 @@ def drive(sensors, eng, recs, depth=True):
 def node_params(**kw):
     base = dict(model__input_height=120, model__input_width=160, retrieval__min_similarity=-1.0,
                 retrieval__exclude_recent_s=3.0, keyframes__min_distance_m=0.5, training__enabled=False,
-                depth__wait_s=5.0)
+                depth__wait_s=5.0, verification__enabled=True)
     base.update(kw)
     return base
 

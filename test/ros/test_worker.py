@@ -106,14 +106,15 @@ def test_automatic_environments_start_after_n_keyframes():
 def test_every_keyframe_is_announced_before_its_matches_and_verification_widens_the_query():
     order = []
     rig = Rig(on_matches=lambda m: order.append(("matches", m.keyframe_id)),
-              **{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4})
+              **{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4,
+                 "verification.enabled": True})
     rig.worker.on_keyframe = lambda m: order.append(("keyframe", m.keyframe_id))
     for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
         rig.frame(stamp, pose, k, v)
     assert order == [(what, k) for k in range(16) for what in ("keyframe", "matches")]
     # the verifier checks the top 4 and publishes at most max_candidates: the worker retrieves 4
     rig2 = Rig(**{"retrieval.min_similarity": -1.0, "retrieval.max_candidates": 1, "verification.top_k": 4,
-                  "retrieval.exclude_recent_keyframes": 0, "retrieval.exclude_recent_s": 0.0})
+                  "verification.enabled": True, "retrieval.exclude_recent_keyframes": 0, "retrieval.exclude_recent_s": 0.0})
     for stamp, pose, k, v in circle_route(8, 2.0, t0_s=10.0):
         rig2.frame(stamp, pose, k, v)
     assert [len(r.matches) for r in rig2.results] == [min(i, 4) for i in range(16)]
