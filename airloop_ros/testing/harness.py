@@ -40,6 +40,9 @@ TINY = {
     "labels.pos_yaw_deg": 30.0,
     "labels.neg_dist_m": 2.0,
     "labels.neg_yaw_deg": 60.0,
+    # the place images carry no camera info: tests of appearance retrieval check it alone
+    # (verification tests turn it back on with depth and CameraInfo)
+    "verification.enabled": False,
     "odom.wait_s": 2.0,
     "autosave_period_s": 0.0,
     "diagnostics.period_s": 0.2,
