@@ -9,7 +9,8 @@ export OMP_NUM_THREADS ?= 1
 setup:
 	@tools/setup_env.sh
 
-test: setup
+# The lint runs first: a tree with unused imports or undefined names is not green.
+test: lint
 	$(PY) -m pytest -q
 
 # Mechanical checks (ruff.toml): unused imports/variables, undefined names, syntax.

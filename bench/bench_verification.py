@@ -54,7 +54,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg, yaw_from_quat  # noqa: E402
 from airloop_core.verification import (  # noqa: E402
-    FeatureConfig, FeatureExtractor, LocalFeatures, Verifier, VerifierConfig)
+    FeatureConfig, FeatureExtractor, Verifier, VerifierConfig)
 from bags_tools.synth import world  # noqa: E402
 
 POS_TOL_M, ROT_TOL_DEG = 0.5, 5.0

@@ -90,13 +90,13 @@ def run(args) -> int:
     out = args.out or args.out_opt
     if not out:
         raise ValueError("synth needs an output bag folder (OUT or --out)")
-    from bags_tools import bagio  # the writer is only needed when writing
+    from bags_tools import frames as bag_frames  # the writer is only needed when writing
 
     names = world.resolve_environments(args.envs)
     records = world.generate(args.seed, names, args.frames_per_env, args.size, args.rate, args.start_stamp,
                              odom_noise=args.odom_noise)
-    counts = bagio.write_bag(records, out, overwrite=args.overwrite, compressed=args.compressed or False,
-                             total=len(names) * args.frames_per_env, desc="synth")
+    counts = bag_frames.write_bag(records, out, overwrite=args.overwrite, compressed=args.compressed or False,
+                                  total=len(names) * args.frames_per_env, desc="synth")
     total = sum(counts.values())
     print(f"wrote {out}: {len(names)} environments x {args.frames_per_env} frames, {total} messages "
           f"({', '.join(f'{t} {n}' for t, n in sorted(counts.items()))})", file=sys.stderr)

@@ -249,14 +249,14 @@ def test_bad_arguments_are_named():
 
 
 def test_cli_writes_a_bag_that_reads_back(tmp_path, capsys):
-    bagio = pytest.importorskip("bags_tools.bagio")
+    bag_frames = pytest.importorskip("bags_tools.frames")
     from bags_tools import cli
 
     out = tmp_path / "synth_bag"
     args = ["synth", str(out), "--seed", "3", "--envs", "meadow_night,forest", "--frames-per-env", "4",
             "--size", "32x48", "--rate", "20"]
     assert cli.main(args) == 0
-    back = list(bagio.read_frames(out))
+    back = list(bag_frames.read_frames(out))
     ref = list(world.generate(3, ["meadow_night", "forest"], 4, (32, 48), 20.0))
     assert [r.env for r in back] == [r.env for r in ref]
     assert [r.index for r in back] == [r.index for r in ref]
@@ -361,13 +361,13 @@ def test_bad_odometry_noise_is_refused():
 
 
 def test_cli_writes_drifting_odom_and_exact_ground_truth(tmp_path, capsys):
-    bagio = pytest.importorskip("bags_tools.bagio")
+    bag_frames = pytest.importorskip("bags_tools.frames")
     from bags_tools import cli
 
     out = tmp_path / "drift"
     assert cli.main(["synth", str(out), "--seed", "1", "--envs", "city", "--frames-per-env", "40",
                      "--size", "32x48", "--quiet"]) == 0
-    back = list(bagio.read_frames(out))
+    back = list(bag_frames.read_frames(out))
     ref = list(world.generate(1, ["city"], 40, (32, 48)))
     for a, b in zip(back, ref):
         np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)  # ground truth exact
@@ -378,6 +378,6 @@ def test_cli_writes_drifting_odom_and_exact_ground_truth(tmp_path, capsys):
     exact = tmp_path / "exact"
     assert cli.main(["synth", str(exact), "--envs", "city", "--frames-per-env", "6", "--size", "32x48",
                      "--odom-noise", "0", "--quiet"]) == 0
-    assert all("odom_pose" not in r.extra for r in bagio.read_frames(exact))  # odometry == ground truth
+    assert all("odom_pose" not in r.extra for r in bag_frames.read_frames(exact))  # odometry == ground truth
     assert cli.main(["synth", str(tmp_path / "bad"), "--odom-noise", "-1"]) == 2
     assert "--odom-noise" in capsys.readouterr().err
