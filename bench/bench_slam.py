@@ -181,8 +181,11 @@ def run_seed(seed: int, args, work: Path) -> dict:
         if args.pose_source == "odometry":
             return extra
         return {**extra, "labels.pose_source": "backend", "labels.backend_path_topic": f"/{backend_name(name)}/path"}
-    res = run_replay(work, bag, {n: n == NODES[0] for n in NODES}, play_rate=args.play_rate, n_images=len(gt),
-                     node_extra=node_extra, extra_backends={INJECTED: (NODES[0], RELAY_TOPIC)}, relay=relay,
+    nodes = [n for n in NODES if n.split("_", 1)[1] in args.nodes]
+    injected = NODES[0] in nodes  # the relay forwards the learning node's candidates
+    res = run_replay(work, bag, {n: n == NODES[0] for n in nodes}, play_rate=args.play_rate, n_images=len(gt),
+                     node_extra=node_extra, extra_backends={INJECTED: (NODES[0], RELAY_TOPIC)} if injected else None,
+                     relay=relay if injected else None,
                      include_memory=True, log=lambda s: print(f"[seed {seed}] {s}", flush=True))
     p = preset_params()
     p.update(extra)  # strings; the values used below are converted
@@ -192,7 +195,7 @@ def run_seed(seed: int, args, work: Path) -> dict:
            "pose_source": args.pose_source,
            "relay": {"forwarded": relay.forwarded, "injected": relay.injected,
                      "no_wrong_match": relay.no_wrong_match}}
-    for name in NODES:
+    for name in nodes:
         kfs = [(ns, env, gt[ns][1]) for ns, env in res.keyframes[name] if ns in gt]
         cand = evaluate(kfs, res.matches[name], -1.0, args.gt_dist, args.gt_yaw, excl_s, excl_n)
         ver = evaluate_verified(res.matches[name], gt, args.gt_dist, args.gt_yaw)
@@ -202,7 +205,7 @@ def run_seed(seed: int, args, work: Path) -> dict:
                "backend": {k: res.backend_status.get(backend_name(name), {}).get(k)
                            for k in ("graph_keyframes", "candidates", "loops_added", "loop_unverified")},
                "candidates": cand, "verified": ver}
-        backends = [("clean", backend_name(name))] + ([("injected", INJECTED)] if name == NODES[0] else [])
+        backends = [("clean", backend_name(name))] + ([("injected", INJECTED)] if name == NODES[0] and injected else [])
         for label, bname in backends:
             traj = node_trajectories(res, name, gt, odom, backend=bname)
             good = node_trajectories(res, name, gt, odom, backend=bname, skip_mismatch=True)
@@ -286,6 +289,8 @@ def main(argv=None) -> int:
                     help="extra -p for both nodes (e.g. labels.pose_source:=backend)")
     ap.add_argument("--pose-source", choices=("odometry", "backend"), default="odometry",
                     help="labels.pose_source of the nodes (backend: each reads its own backend's path)")
+    ap.add_argument("--nodes", nargs="+", choices=("learning", "frozen"), default=["learning", "frozen"],
+                    help="which nodes share the replay (one alone leaves it the whole machine)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args(argv)
