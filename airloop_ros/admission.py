@@ -84,14 +84,15 @@ class Admission:
         if self.stats.drop(reason):
             self.log.warning(f"dropping input ({reason}): {detail} [further drops of this kind only counted]")
 
-    def submit_pose(self, stamp_ns: int, pose) -> bool:
-        """Odometry sample (world <- body). False when rejected (counted)."""
+    def submit_pose(self, stamp_ns: int, pose, covariance=None) -> bool:
+        """Odometry sample (world <- body) with its 6x6 covariance (36 values, ROS order) when the
+        message has one. False when rejected (counted)."""
         self.stats.count("odom")
         if stamp_ns <= 0:
             self.drop("stamp_not_positive", f"odometry stamp {stamp_ns} ns")
             return False
         try:
-            if self.history.add(stamp_ns * 1e-9, pose):
+            if self.history.add(stamp_ns * 1e-9, pose, covariance):
                 self.stats.count("odom_resets")
                 self.log.warning(f"odometry jumped back to {stamp_ns * 1e-9:.3f} s: pose history reset")
             return True

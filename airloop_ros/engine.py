@@ -217,9 +217,9 @@ class Engine:
         """Count a dropped/rejected input; WARN the first time a reason occurs."""
         self.admission.drop(reason, detail)
 
-    def submit_pose(self, stamp_ns: int, pose) -> bool:
-        """Odometry sample (world <- body). False when rejected (counted)."""
-        return self.admission.submit_pose(stamp_ns, pose)
+    def submit_pose(self, stamp_ns: int, pose, covariance=None) -> bool:
+        """Odometry sample (world <- body), with its 6x6 covariance when it has one. False when rejected (counted)."""
+        return self.admission.submit_pose(stamp_ns, pose, covariance)
 
     def reject_image(self, reason: str, detail: str) -> None:
         """An image message that did not decode (counted as received, then dropped)."""

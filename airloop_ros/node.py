@@ -234,15 +234,15 @@ class AirLoopNode(Node):
             self.engine.drop("backend_path_invalid", str(exc))
 
     def _on_odometry(self, msg: Odometry) -> None:
-        self._submit_pose(msg.header, msg.pose.pose)
+        self._submit_pose(msg.header, msg.pose.pose, np.asarray(msg.pose.covariance, np.float64))
 
     def _on_pose_stamped(self, msg: PoseStamped) -> None:
-        self._submit_pose(msg.header, msg.pose)
+        self._submit_pose(msg.header, msg.pose, None)  # PoseStamped has no covariance
 
-    def _submit_pose(self, header, pose) -> None:
+    def _submit_pose(self, header, pose, covariance) -> None:
         self._last_arrival["odometry"] = time.monotonic()
         self._odom_frame = header.frame_id
-        self.engine.submit_pose(stamp_to_ns(header.stamp), pose_msg_to_array(pose))
+        self.engine.submit_pose(stamp_to_ns(header.stamp), pose_msg_to_array(pose), covariance)
 
     def _on_environment(self, msg: String) -> None:
         name = msg.data.strip()
@@ -299,18 +299,19 @@ class AirLoopNode(Node):
 
     # ---------------------------------------------------------------- outputs
     def _publish_keyframe(self, kf) -> None:
-        """One airloop_msgs/Keyframe per keyframe (worker thread): identity, stamp, odometry pose."""
+        """One airloop_msgs/Keyframe per keyframe with a pose (worker thread): identity, stamp,
+        odometry pose and covariance (the worker does not hand on a keyframe without a pose)."""
         m = Keyframe()
         m.header.stamp = ns_to_stamp(kf.frame.stamp_ns)
         m.header.frame_id = self._odom_frame
         m.keyframe_id = int(kf.keyframe_id)
         m.environment = kf.frame.env
-        if kf.pose is not None:
-            p = kf.pose
-            m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z = (float(v) for v in p[:3])
-            o = m.pose.pose.orientation
-            o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
-        # covariance: the odometry's is not kept per sample; all zero = unknown (Keyframe.msg)
+        p = kf.pose
+        m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z = (float(v) for v in p[:3])
+        o = m.pose.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
+        if kf.pose_covariance is not None:  # none (PoseStamped odometry): all zero = unknown (Keyframe.msg)
+            m.pose.covariance = [float(v) for v in np.asarray(kf.pose_covariance).reshape(36)]
         self.pub_keyframes.publish(m)
 
     def _publish_candidate(self, c: Candidate) -> None:
@@ -415,6 +416,7 @@ class AirLoopNode(Node):
             ("images", c.get("images", 0)),
             ("odom_messages", c.get("odom", 0)),
             ("frames_without_pose", c.get("frames_without_pose", 0)),
+            ("keyframes_without_pose", c.get("keyframes_without_pose", 0)),  # not published on ~/keyframes
             ("odom_resets", c.get("odom_resets", 0)),
             ("image_queue", s["image_queue"]),
             ("dropped_total", sum(drops.values())),

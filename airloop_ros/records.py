@@ -101,5 +101,7 @@ class Matches:
     pose: np.ndarray | None
     model_version: int
     matches: tuple[tuple[Match, KeyframeRecord], ...]
+    # the odometry's 6x6 pose covariance at the keyframe (ROS order); None: it had none
+    pose_covariance: np.ndarray | None = None
     # one verification result per match (same order) once a verifier checked them; () = unchecked
     checks: tuple = ()

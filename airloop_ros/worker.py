@@ -5,7 +5,7 @@ bounded time for odometry to pass it), keyframe selection, the descriptor with
 the query model, the database query and the keyframe's insertion (one hold of
 the retrieval lock, so query and database are one model version), the
 :class:`~airloop_ros.records.Matches` handed to ``on_keyframe`` (the node
-publishes the keyframe) and ``on_matches`` (by default the
+publishes the keyframe; only one with a pose) and ``on_matches`` (by default the
 candidate output; a verification stage goes in between), and a keyframe with
 a pose handed to the trainer's queue. One bad frame is counted and dropped;
 retrieval goes on.
@@ -36,7 +36,7 @@ from airloop_core.geometry import matrix_to_pose, pose_to_matrix
 from airloop_core.memory import FrameMeta
 
 from .keyframes import KeyframeSelector
-from .pose_history import PoseHistory
+from .pose_history import PoseHistory, PoseLookup
 from .queues import DropOldestQueue
 from .records import Frame, Matches, Snapshot
 from .retrieval import RetrievalState
@@ -51,7 +51,8 @@ class Worker:
     Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``
     (the trainer's newest); ``on_matches(Matches)``; ``begin_environment(name)``
     (automatic environments); ``wake_trainer()`` after a keyframe is queued for
-    it; ``drop(reason, detail)``; ``on_keyframe(Matches)`` for every keyframe, before its matches.
+    it; ``drop(reason, detail)``; ``on_keyframe(Matches)`` for every keyframe
+    that has a pose, before its matches (one without is counted as ``keyframes_without_pose``).
     With verification on, ``max(retrieval.max_candidates, verification.top_k)``
     matches are retrieved (the verifier publishes at most max_candidates).
     """
@@ -102,8 +103,8 @@ class Worker:
             finally:
                 self.stats.count("frames_processed")
 
-    def pose_for(self, f: Frame):
-        """Pose at the frame's stamp; waits (up to odom.wait_s since arrival) for odometry to pass it.
+    def pose_for(self, f: Frame) -> PoseLookup:
+        """Pose (and covariance) at the frame's stamp; waits (up to odom.wait_s since arrival) for odometry to pass it.
 
         Waiting even when the newest sample is within tolerance: interpolating
         with the next sample beats taking the previous one. Without any odometry
@@ -115,12 +116,13 @@ class Worker:
             remaining = self.p["odom.wait_s"] - (time.monotonic() - f.t_enqueue)
             if remaining > 0:
                 self.history.wait_until(stamp, remaining)
-        return self.history.lookup(stamp).pose
+        return self.history.lookup(stamp)
 
     def process(self, f: Frame) -> None:
         if f.env != self._env:
             self._env, self._env_keyframes = f.env, 0
-        pose = self.pose_for(f)
+        found_pose = self.pose_for(f)
+        pose = found_pose.pose
         if pose is None:
             self.stats.count("frames_without_pose")
         stamp = f.stamp_ns * 1e-9
@@ -150,8 +152,17 @@ class Worker:
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
-        result = Matches(kid, f, seen, pose, snap.version, pairs)
-        self.on_keyframe(result)
+        result = Matches(kid, f, seen, pose, snap.version, pairs, pose_covariance=found_pose.covariance)
+        if pose is not None:
+            self.on_keyframe(result)
+        else:
+            # A pose-graph backend would take a made-up pose for odometry; the keyframe stays in the
+            # database (camera-only retrieval), only its publication as a graph node is skipped.
+            # Counted, not a drop: camera-only use has no pose ever and is no input fault.
+            if not self.stats.counts().get("keyframes_without_pose"):
+                self.log.warning(f"keyframe {kid} at {stamp:.3f} s has no odometry pose: not published on "
+                                 "~/keyframes [further ones only counted: keyframes_without_pose]")
+            self.stats.count("keyframes_without_pose")
         self.on_matches(result)
         if pose is not None and p["training.enabled"]:
             correction = self.label_correction

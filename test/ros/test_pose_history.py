@@ -140,3 +140,52 @@ def test_constructor_validation():
         PoseHistory(tolerance_s=-1)
     with pytest.raises(ValueError, match="max_gap_s"):
         PoseHistory(max_gap_s=float("nan"))
+
+
+def odom_cov(scale):
+    """A symmetric PSD 6x6 with a position/yaw cross term, scaled (odometry's growing covariance)."""
+    c = np.diag([0.01, 0.02, 0.03, 0.001, 0.002, 0.003])
+    c[0, 5] = c[5, 0] = 0.002
+    return scale * c
+
+
+def test_covariance_is_interpolated_with_the_pose_or_taken_from_the_nearest_sample():
+    h = PoseHistory(tolerance_s=0.1, max_gap_s=1.0)
+    h.add(10.0, yaw_pose(0, 0, 0), odom_cov(1.0).reshape(36))  # ROS order, row-major 36
+    h.add(11.0, yaw_pose(2, 0, 0), odom_cov(3.0))  # 6x6 taken too
+    r = h.lookup(10.25)
+    assert r.status == "interpolated"
+    np.testing.assert_allclose(r.covariance, odom_cov(1.5))  # same weight as the position
+    np.testing.assert_allclose(h.lookup(11.0).covariance, odom_cov(3.0))
+    np.testing.assert_allclose(h.lookup(11.05).covariance, odom_cov(3.0))  # nearest
+    np.testing.assert_allclose(h.lookup(9.95).covariance, odom_cov(1.0))
+    # a copy: the caller cannot change the history
+    r.covariance[:] = 0
+    np.testing.assert_allclose(h.lookup(10.25).covariance, odom_cov(1.5))
+    assert h.lookup(12.0).covariance is None  # no pose, no covariance
+
+
+def test_samples_without_covariance_look_up_without_one():
+    h = PoseHistory()
+    h.add(1.0, yaw_pose(0, 0, 0))  # PoseStamped odometry: no covariance
+    h.add(2.0, yaw_pose(1, 0, 0), odom_cov(1.0))
+    assert h.lookup(1.0).covariance is None
+    assert h.lookup(1.5).pose is not None and h.lookup(1.5).covariance is None
+    np.testing.assert_allclose(h.lookup(2.0).covariance, odom_cov(1.0))
+    # all zero ("unknown" in ROS) passes through as it is
+    h.add(3.0, yaw_pose(2, 0, 0), np.zeros(36))
+    np.testing.assert_array_equal(h.lookup(3.0).covariance, np.zeros((6, 6)))
+
+
+@pytest.mark.parametrize("cov, match", [
+    (np.zeros(35), "35 values"),
+    (np.r_[np.nan, np.zeros(35)], "NaN"),
+    (-odom_cov(1.0), "negative variance"),
+    (np.triu(odom_cov(1.0) + 0.001), "not symmetric"),
+])
+def test_bad_covariances_are_refused_with_their_reason(cov, match):
+    h = PoseHistory()
+    with pytest.raises(PoseRejected, match=match) as e:
+        h.add(1.0, yaw_pose(0, 0, 0), cov)
+    assert e.value.reason == "pose_bad_covariance" and e.value.reason in REASONS
+    assert len(h) == 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 
+import numpy as np
 
 from airloop_ros.candidates import CandidateOutput
 from airloop_ros.database import KeyframeDatabase
@@ -141,3 +142,22 @@ def test_backend_correction_moves_the_poses_pushed_for_training():
         np.testing.assert_allclose(meta.pose[:3], np.asarray(pose[:3]) + [3.0, 0, 0], atol=1e-9)
     # the database keeps the odometry pose (what the Keyframe message and the backend see)
     np.testing.assert_allclose(rig.retrieval.db.record(0).pose[:3], route[0][1][:3], atol=1e-9)
+
+
+def test_a_keyframe_without_a_pose_is_not_handed_on_and_one_with_a_pose_carries_its_covariance():
+    rig = Rig()
+    handed = []
+    rig.worker.on_keyframe = handed.append
+    # no odometry yet (it arrives after the camera's first image): a keyframe, but no pose to publish
+    rig.worker.process(Frame(5_000_000_000, "cam", place_image(0, 0, (60, 80)), "default", 0.0))
+    assert len(rig.retrieval.db) == 1 and handed == []
+    assert rig.stats.counts()["keyframes_without_pose"] == 1 and rig.stats.drops() == {}
+    assert len(rig.results) == 1 and rig.results[0].pose is None  # retrieval still ran
+    cov = np.diag([0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
+    rig.history.add(10.0, np.array([0.0, 0, 0, 0, 0, 0, 1]), cov)
+    rig.history.add(11.0, np.array([2.0, 0, 0, 0, 0, 0, 1]), 3 * cov)
+    rig.worker.process(Frame(10_500_000_000, "cam", place_image(1, 0, (60, 80)), "default", 0.0))
+    assert [m.keyframe_id for m in handed] == [1]
+    np.testing.assert_allclose(handed[0].pose[:3], [1.0, 0, 0])
+    np.testing.assert_allclose(handed[0].pose_covariance, 2 * cov)
+    assert rig.stats.counts()["keyframes_without_pose"] == 1 and rig.stats.drops() == {}
