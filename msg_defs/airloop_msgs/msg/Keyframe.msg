@@ -1,6 +1,8 @@
 # A keyframe of airloop_node: the identity that LoopCandidate messages name, and
 # the odometry pose the node attached to it, for a pose-graph backend
-# (airloop_pose_graph) to make one graph node per keyframe.
+# (airloop_pose_graph) to make one graph node per keyframe. Keyframes the node
+# has no odometry pose for (e.g. images before the first odometry) are not
+# published (counted as keyframes_without_pose in the node's diagnostics).
 #
 # header.stamp    = the keyframe image's stamp (= LoopCandidate.query_stamp when
 #                   this keyframe is a candidate's query, match_stamp when its match)
