@@ -10,7 +10,7 @@ in  airloop_node/loop_candidates        airloop_msgs/LoopCandidate          reli
 in  odom                                nav_msgs/Odometry                   best effort (matches any), 100
 out ~/path                              nav_msgs/Path (frame map_frame)     reliable, after each change
 out ~/map_to_odom                       geometry_msgs/TransformStamped      reliable, after each change
-out /diagnostics                        diagnostic_msgs/DiagnosticArray     every diagnostics.period_s
+out /diagnostics                        diagnostic_msgs/DiagnosticArray     every diagnostics.period_s (steady clock)
 srv ~/write                             airloop_msgs/SaveState              graph + trajectories to a folder
 
 One graph node per keyframe: its pose is the keyframe's odometry pose, so the
@@ -18,6 +18,9 @@ path is in the map frame that starts equal to the odometry frame at the first
 keyframe. Each pose of ``~/path`` is stamped with its keyframe's image stamp.
 Verified candidates that pass the consistency gate (``graph.consistency_gate``,
 chi-square on 6 dof, 0 = off) become robust loop edges (``graph.robust_kernel``);
+one the graph cannot check alone (between untied segments, or predicted looser
+than ``graph.hold_sigma_m``) waits, bounded, for a second consistent loop
+(``loops_held``; :class:`airloop_core.posegraph.PoseGraph`);
 unverified ones are ignored (``candidates.use_unverified``). The odometry topic is only watched: a gap
 longer than ``odom.gap_s`` before a keyframe inflates that keyframe's edge,
 and odometry going back in time or changing frame starts a new segment.
@@ -25,6 +28,11 @@ Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
 and at shutdown when ``output.dir`` is set): ``pose_graph.g2o``,
 ``trajectory.tum`` (optimised keyframes), ``odometry.tum`` (raw keyframe
 odometry), written atomically.
+
+The diagnostics timer runs on the steady clock: with ``use_sim_time`` a ROS-time
+timer stands still until ``/clock`` ticks, and a backend must report its state
+while the bag is paused or not yet playing. Message stamps stay the data's
+(keyframe stamps); only ``/diagnostics``' header takes the node's clock.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy.node
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -68,6 +77,8 @@ PARAMS = {
     "graph.consistency_gate": 50.0,
     "graph.max_speed_mps": 30.0,
     "graph.stamp_tolerance_s": 1e-3,
+    "graph.hold_sigma_m": 2.0,
+    "graph.hold_keyframes": 20,
     "map_frame": "map",
     "output.dir": "",
     "diagnostics.period_s": 1.0,
@@ -116,7 +127,8 @@ class PoseGraphNode(rclpy.node.Node):
         self.graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
                                max_speed_mps=p["graph.max_speed_mps"],
                                consistency_gate=p["graph.consistency_gate"] or None,
-                               stamp_tolerance_s=p["graph.stamp_tolerance_s"])
+                               stamp_tolerance_s=p["graph.stamp_tolerance_s"],
+                               hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"])
         self.counts: Counter = Counter()
         self._odom_frame: str | None = None
         self._kf_frame: str | None = None
@@ -132,7 +144,8 @@ class PoseGraphNode(rclpy.node.Node):
         self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
         self.create_subscription(Odometry, p["odom.topic"], self._on_odom, ODOM_QOS)
         self.create_service(SaveState, "~/write", self._on_write)
-        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics)
+        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # ------------------------------------------------------------ inputs
 
@@ -232,6 +245,7 @@ class PoseGraphNode(rclpy.node.Node):
         out["graph_keyframes"] = len(self.graph)
         out["loops_added"] = self.graph.n_loops
         out["loops_pending"] = self.graph.n_pending
+        out["loops_held"] = self.graph.n_held
         out["segments"] = self.graph.n_segments
         return out
 

@@ -33,7 +33,8 @@ from airloop_core.posegraph import PoseGraph, Rejected  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.loops import true_loops, wrong_loops  # noqa: E402
 
-# label -> PoseGraph options; "default" is PoseGraph() as shipped (Cauchy 5 + consistency gate 50).
+# label -> PoseGraph options; "default" is PoseGraph() as shipped (Cauchy 5 + consistency gate 50, loops the
+# gate cannot check held for a second consistent one); with consistency_gate None nothing is held.
 CONFIGS = {
     "default": {},
     "cauchy5": {"robust_kernel": "cauchy", "robust_param": 5.0, "consistency_gate": None},
@@ -46,9 +47,9 @@ CONFIGS = {
 
 
 def run_graph(options, odom, cov, stamps, loops) -> tuple[np.ndarray, float, int]:
-    """(optimised poses, seconds, loops refused) of the graph built in keyframe order."""
+    """(optimised poses, seconds, loops left out) of the graph built in keyframe order; left out:
+    refused, or held for a corroborating loop that never came (expired or still held at the end)."""
     g = PoseGraph(**options)
-    refused = 0
     by_query: dict[int, list] = {}
     for e in loops:
         by_query.setdefault(e.query, []).append(e)
@@ -59,8 +60,8 @@ def run_graph(options, odom, cov, stamps, loops) -> tuple[np.ndarray, float, int
             try:
                 g.add_loop(e.query, e.match, e.relative_pose_match_query, e.covariance)
             except Rejected:
-                refused += 1
-    return g.trajectory()[2], time.perf_counter() - t0, refused
+                pass  # counted below, with those held and never added
+    return g.trajectory()[2], time.perf_counter() - t0, len(loops) - g.n_loops
 
 
 def main(argv=None) -> int:
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
         print(f"  {k:9s} {options}\n            clean {np.median(c):.2f}  with false loops {np.median(w):.2f}  "
               f"ratio median {np.median(w / c):.2f} max {np.max(w / c):.2f}  "
               f"optimised <= half odometry: {int(np.sum(c <= 0.5 * np.array([r['odom_ate'] for r in rows])))}"
-              f"/{len(rows)} clean; true loops refused {refused_true}")
+              f"/{len(rows)} clean; true loops left out {refused_true}")
     t = np.median([r["default_clean_s"] / r["keyframes"] for r in rows])
     print(f"  time per keyframe (default, clean, incl. loops): {1e3 * t:.2f} ms median")
     if args.json:

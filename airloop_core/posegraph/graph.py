@@ -56,6 +56,10 @@ REASONS = {
     "loop_self": "loop joins a keyframe to itself",
     "loop_duplicate": "a loop between these two keyframes is already in the graph",
     "loop_inconsistent": "loop's residual exceeds the consistency gate given the graph's own uncertainty",
+    "loop_held": "the graph cannot check this loop alone (its keyframes are in segments no loop ties yet, "
+                 "or too loosely tied); it waits for a second loop consistent with it",
+    "loop_held_expired": "a held loop saw no consistent second loop within hold_keyframes keyframes; dropped",
+    "loop_held_overflow": "too many held loops; the oldest was dropped",
     "loop_bad_pose": "loop relative pose has NaN/inf or a zero quaternion",
     "loop_bad_covariance": "loop covariance is missing, non-finite, asymmetric or not positive definite",
     "loop_pending_overflow": "too many loops waiting for their keyframes; the oldest was dropped",
@@ -152,6 +156,16 @@ class PoseGraph:
         exceeds it is refused (``loop_inconsistent``) before it can pull. Only
         as good as the odometry's covariance: an overconfident one refuses true
         loops (then raise the gate or turn it off and rely on the kernel).
+        The gate passes a residual up to ``sqrt(gate)`` times the prediction's
+        sigma, so it can only refuse a wrong loop where the graph ties the two
+        keyframes well: a loop between segments no loop joins yet, or whose
+        predicted relative translation has a sigma (graph part, largest axis)
+        above ``hold_sigma_m``, is held (``loop_held``) until a second loop
+        arrives that is pairwise consistent with it (the cycle loop A, graph,
+        loop B, graph within the gate, both graph parts within
+        ``hold_sigma_m``; PCM-like); then both go in (the second through the
+        gate). Held loops are bounded (``max_held``) and expire
+        ``hold_keyframes`` keyframes after their newer keyframe. Off with the gate.
     relinearize_threshold / extra_iterations: iSAM2 settings (extra update
         calls after a loop closure relinearise, so the robust weights follow
         the graph as it moves).
@@ -162,7 +176,8 @@ class PoseGraph:
                  reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 6.0,
                  gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
                  relinearize_threshold: float = 0.01, extra_iterations: int = 20,
-                 consistency_gate: float | None = 50.0):
+                 consistency_gate: float | None = 50.0, hold_sigma_m: float = 2.0, hold_keyframes: int = 20,
+                 max_held: int = 20):
         if robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}, got {robust_kernel!r}")
         if not (np.isfinite(robust_param) and robust_param > 0):
@@ -176,6 +191,13 @@ class PoseGraph:
         if consistency_gate is not None and not (np.isfinite(consistency_gate) and consistency_gate > 0):
             raise ValueError(f"consistency_gate must be > 0 (chi-square, 6 dof) or None, got {consistency_gate!r}")
         self.consistency_gate = None if consistency_gate is None else float(consistency_gate)
+        if not (np.isfinite(hold_sigma_m) and hold_sigma_m > 0):
+            raise ValueError(f"hold_sigma_m must be > 0, got {hold_sigma_m!r}")
+        if int(hold_keyframes) < 1 or int(max_held) < 1:
+            raise ValueError(f"hold_keyframes and max_held must be >= 1, got {hold_keyframes!r}, {max_held!r}")
+        self.hold_sigma_m = float(hold_sigma_m)
+        self.hold_keyframes = int(hold_keyframes)
+        self._held: deque = deque(maxlen=int(max_held))  # (q, m, rel, cov) by index, oldest first
         if int(max_pending) < 0 or int(extra_iterations) < 0:
             raise ValueError("max_pending and extra_iterations must be >= 0")
         self.robust_kernel = robust_kernel
@@ -327,8 +349,15 @@ class PoseGraph:
         values = gtsam.Values()
         values.insert(idx, _to_pose3(guess))
         self._commit(new_factors, values)
+        self._expire_held(idx)
         self._retry_pending()
         return idx
+
+    def _expire_held(self, newest: int) -> None:
+        keep = [h for h in self._held if newest - max(h[0], h[1]) <= self.hold_keyframes]
+        if len(keep) < len(self._held):
+            self.counts["loop_held_expired"] += len(self._held) - len(keep)
+        self._held = deque(keep, maxlen=self._held.maxlen)
 
     def _odometry_edge_covariance(self, prev: int, cov_j, dist: float, angle: float) -> np.ndarray:
         """Covariance of the odometry increment prev -> new, about the new keyframe's body axes.
@@ -365,8 +394,10 @@ class PoseGraph:
                  query_stamp: float | None = None, match_stamp: float | None = None) -> str:
         """Add the loop edge match -> query with ``T_match_query`` and its ROS-order covariance.
 
-        Returns 'added', or 'pending' when the query keyframe has not arrived yet
-        (its id is newer than every keyframe); raises :class:`Rejected` otherwise.
+        Returns 'added'; 'held' when the graph cannot check it alone and no held loop
+        corroborates it yet (see ``hold_sigma_m``; 'added' again, for both, once one does);
+        or 'pending' when the query keyframe has not arrived yet (its id is newer than
+        every keyframe); raises :class:`Rejected` otherwise.
         """
         q, m = int(query_id), int(match_id)
         try:
@@ -403,33 +434,119 @@ class PoseGraph:
                              f"loop {m} -> {q}: {name} stamp {float(s):.6f} s, keyframe {self._ids[i]} "
                              f"has {self._stamps[i]:.6f} s")
         pair = (min(iq, im), max(iq, im))
-        if pair in self._loop_pairs:
+        if pair in self._loop_pairs or any((min(h[0], h[1]), max(h[0], h[1])) == pair for h in self._held):
             self._reject("loop_duplicate", f"loop {m} -> {q} is already in the graph")
-        if self.consistency_gate is not None:
-            d2 = self._mahalanobis(im, iq, rel, cov)
+        if self.consistency_gate is None:
+            self._insert_loop(iq, im, rel, cov)
+            return "added"
+        checkable = self._checkable(im, iq)
+        if checkable is not None:
+            d2 = self._chi2(checkable, rel, cov)
             if d2 > self.consistency_gate:
                 self._reject("loop_inconsistent", f"loop {m} -> {q}: chi2 {d2:.1f} > gate {self.consistency_gate:g}")
-        self._loop_pairs.add(pair)
+            if self._max_sigma_m(checkable[1]) <= self.hold_sigma_m:
+                self._insert_loop(iq, im, rel, cov)
+                return "added"
+        # The gate could not have refused a wrong loop here: a second, consistent loop must vouch for it.
+        for k, (hq, hm, hrel, hcov) in enumerate(self._held):
+            if self._pair_consistent((im, iq, rel, cov), (hm, hq, hrel, hcov)):
+                del self._held[k]
+                self._insert_loop(hq, hm, hrel, hcov)
+                return self._add_loop_now(q, m, rel, cov, None, None)  # now checkable: through the gate
+        if len(self._held) == self._held.maxlen:
+            self.counts["loop_held_overflow"] += 1
+        self.counts["loop_held"] += 1
+        self._held.append((iq, im, rel, cov))
+        return "held"
+
+    def _insert_loop(self, iq: int, im: int, rel: np.ndarray, cov: np.ndarray) -> None:
+        self._loop_pairs.add((min(iq, im), max(iq, im)))
         self._commit([("loop", im, iq, rel, cov)], gtsam.Values(), iterations=self.extra_iterations)
         self.n_loops += 1
-        return "added"
 
-    def _mahalanobis(self, im: int, iq: int, rel: np.ndarray, cov_ros: np.ndarray) -> float:
+    def _components(self) -> list[int]:
+        """Per segment, the smallest segment it is tied to by accepted loops (union-find)."""
+        root = list(range(self.n_segments))
+
+        def find(a):
+            while root[a] != a:
+                root[a] = root[root[a]]
+                a = root[a]
+            return a
+        for kind, i, j, _, _ in self._factors:
+            if kind == "loop":
+                a, b = find(self._segment[i]), find(self._segment[j])
+                root[max(a, b)] = min(a, b)
+        return [find(a) for a in range(len(root))]
+
+    def _checkable(self, i: int, j: int, comp: list[int] | None = None):
+        """(predicted T_ij, its covariance from the graph in GTSAM order) or None where no loop ties
+        the two keyframes' segments (the graph knows nothing of their relative pose)."""
+        comp = self._components() if comp is None else comp
+        if comp[self._segment[i]] != comp[self._segment[j]]:
+            return None
+        Ti, Tj = _to_pose3(self._pose_estimate(i)), _to_pose3(self._pose_estimate(j))
+        pred = Ti.between(Tj)
+        if i == j:
+            return pred, np.zeros((6, 6))
+        joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([i, j]))
+        sigma = np.block([[joint.at(i, i), joint.at(i, j)], [joint.at(j, i), joint.at(j, j)]])
+        J = np.hstack([-pred.inverse().AdjointMap(), np.eye(6)])
+        return pred, J @ sigma @ J.T
+
+    @staticmethod
+    def _max_sigma_m(cov_gtsam: np.ndarray) -> float:
+        return float(np.sqrt(max(np.linalg.eigvalsh(cov_gtsam[3:, 3:]).max(), 0.0)))
+
+    @staticmethod
+    def _chi2(predicted, rel: np.ndarray, cov_ros: np.ndarray) -> float:
         """Squared Mahalanobis distance of a loop measurement from the graph's prediction.
 
         Predicted ``T_mq = T_m^-1 T_q``; with right perturbations of both poses its
         tangent error is ``xi_q - Ad(T_mq^-1) xi_m``, so the prediction's covariance is
         ``J Sigma J^T`` with J = [-Ad(T_mq^-1), I] over the joint marginal Sigma.
         """
-        Tm = _to_pose3(self._pose_estimate(im))
-        Tq = _to_pose3(self._pose_estimate(iq))
-        pred = Tm.between(Tq)
+        pred, P = predicted
         err = gtsam.Pose3.Logmap(_to_pose3(rel).between(pred))
-        joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([im, iq]))
-        sigma = np.block([[joint.at(im, im), joint.at(im, iq)], [joint.at(iq, im), joint.at(iq, iq)]])
-        J = np.hstack([-pred.inverse().AdjointMap(), np.eye(6)])
-        S = J @ sigma @ J.T + ros_to_gtsam(cov_ros)
+        S = P + ros_to_gtsam(cov_ros)
         return float(err @ np.linalg.solve(S, err))
+
+    def _pair_consistent(self, a: tuple, b: tuple) -> bool:
+        """Whether loops a and b (each (from, to, T_from_to, ROS cov), graph indices) close a
+        consistent cycle: ``T_a^-1 * T_graph(a.from -> b.from) * T_b * T_graph(b.to -> a.to) = I``
+        within the gate, each graph part tied and within ``hold_sigma_m``. Loop b may run the
+        other way round (its ends swapped)."""
+        comp = self._components()
+        same = lambda i, j: comp[self._segment[i]] == comp[self._segment[j]]  # noqa: E731
+        (fa, ta, za, ca), (fb, tb, zb, cb) = a, b
+        inv_b = not (same(fa, fb) and same(ta, tb))
+        if inv_b:
+            fb, tb = tb, fb
+        g1, g2 = self._checkable(fa, fb, comp), self._checkable(tb, ta, comp)
+        if g1 is None or g2 is None or max(self._max_sigma_m(g1[1]), self._max_sigma_m(g2[1])) > self.hold_sigma_m:
+            return False
+        # (pose, GTSAM-order covariance of its right perturbation, inverted in the cycle)
+        terms = [(_to_pose3(za), ros_to_gtsam(ca), True), (g1[0], g1[1], False),
+                 (_to_pose3(zb), ros_to_gtsam(cb), inv_b), (g2[0], g2[1], False)]
+
+        def cycle(xis):
+            T = gtsam.Pose3()
+            for (X, _, inv), xi in zip(terms, xis):
+                Xp = X.compose(gtsam.Pose3.Expmap(xi))
+                T = T.compose(Xp.inverse() if inv else Xp)
+            return gtsam.Pose3.Logmap(T)
+        zero = [np.zeros(6)] * 4
+        err = cycle(zero)
+        S = np.zeros((6, 6))
+        eps = 1e-6
+        for k, (_, C, _) in enumerate(terms):
+            J = np.zeros((6, 6))
+            for d in range(6):
+                xis = list(zero)
+                xis[k] = np.eye(6)[d] * eps
+                J[:, d] = (cycle(xis) - err) / eps
+            S += J @ C @ J.T
+        return float(err @ np.linalg.solve(S, err)) <= self.consistency_gate
 
     def _retry_pending(self) -> None:
         if not self._pending:
@@ -453,6 +570,11 @@ class PoseGraph:
     @property
     def n_pending(self) -> int:
         return len(self._pending)
+
+    @property
+    def n_held(self) -> int:
+        """Loops waiting for a second loop consistent with them (see ``hold_sigma_m``)."""
+        return len(self._held)
 
     # ------------------------------------------------------------ optimisation
 

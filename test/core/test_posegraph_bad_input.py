@@ -157,3 +157,7 @@ def test_bad_parameters_are_named():
         PoseGraph(robust_param=0)
     with pytest.raises(ValueError, match="reset_sigmas"):
         PoseGraph(reset_sigmas=(0, 1))
+    with pytest.raises(ValueError, match="hold_sigma_m"):
+        PoseGraph(hold_sigma_m=float("nan"))
+    with pytest.raises(ValueError, match="hold_keyframes"):
+        PoseGraph(hold_keyframes=0)

@@ -130,7 +130,15 @@ def test_odometry_reset_starts_a_new_segment_that_a_loop_joins():
     _, _, est = g.trajectory()
     # Anchored where the last correction (identity) puts it, and chained by odometry after.
     np.testing.assert_allclose(est[4:, 0], [-46, -45, -44, -43], atol=1e-6)
-    g.add_loop(5, 3, relative_pose(truth[3], truth[5]), np.eye(6) * 1e-6)
+    # One loop between untied segments: nothing in the graph can check it, so it waits for a
+    # second one. An inconsistent second loop (claims keyframe 6 is 3 m off) does not vouch for it.
+    assert g.add_loop(5, 3, relative_pose(truth[3], truth[5]), np.eye(6) * 1e-6) == "held"
+    assert g.add_loop(6, 2, relative_pose(truth[2], truth[6]) + [3.0, 0, 0, 0, 0, 0, 0], np.eye(6) * 1e-6) == "held"
+    assert g.n_loops == 0 and g.n_held == 2 and g.counts["loop_held"] == 2
+    np.testing.assert_allclose(g.trajectory()[2][4:, 0], [-46, -45, -44, -43], atol=1e-6)
+    # A consistent one (given the other way round: match in the newer segment) releases the first.
+    assert g.add_loop(1, 7, relative_pose(truth[7], truth[1]), np.eye(6) * 1e-6) == "added"
+    assert g.n_loops == 2 and g.n_held == 1
     _, _, est = g.trajectory()
     np.testing.assert_allclose(est[:, 0], np.arange(8.0), atol=1e-3)
     np.testing.assert_allclose(g.map_to_odom()[:3], [50.0, 0, 0], atol=1e-3)

@@ -257,3 +257,22 @@ def test_odometry_reset_and_gap_are_counted(driver, spawn, tmp_path):
     wait_for(lambda: driver.status().get("graph_keyframes") == "5", 30, "5 keyframes")
     s = driver.status()
     assert s["odometry_gap"] == "1" and s["odometry_reset"] == "1" and s["segments"] == "2"
+
+
+def test_diagnostics_run_on_the_steady_clock_under_sim_time_without_clock(driver, spawn, tmp_path):
+    # use_sim_time and nobody publishes /clock: a ROS-time timer would never fire.
+    proc = _start(spawn, tmp_path / "out", "use_sim_time:=true")
+    _wait_backend(driver, proc)  # waits for a diagnostics message from this backend
+    assert driver.count_publishers("/clock") == 0
+    with driver.lock:
+        n = len(driver.diags)
+    wait_for(lambda: len(driver.diags) >= n + 2, 30, "diagnostics to keep coming without /clock")
+    cov = np.diag([1e-3] * 3 + [1e-7] * 3).ravel()
+    for k in range(2):
+        driver.keyframe(k, T0 + k, np.array([k * 0.5, 0, 0, 0, 0, 0, 1.0]), cov * (k + 1))
+    wait_for(lambda: driver.status().get("graph_keyframes") == "2", 30, "2 keyframes on /diagnostics")
+    wait_for(lambda: driver.last_path() is not None and len(driver.last_path().poses) == 2, 30, "the path")
+    path = driver.last_path()
+    # stamps stay the data's, not the (unset) sim time
+    assert [p.header.stamp.sec for p in path.poses] == [int(T0), int(T0) + 1]
+    assert path.header.stamp.sec == int(T0) + 1
