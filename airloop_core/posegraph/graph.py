@@ -146,7 +146,10 @@ class PoseGraph:
     reset_sigmas: (trans m, rot rad) of a new segment's anchor after an odometry reset:
         weak, so that the first loop to the rest of the graph decides where it lies.
     max_speed_mps / max_turn_rate_rps: motion between consecutive keyframes
-        faster than this is an odometry jump (reset).
+        faster than this is an odometry jump (reset). Rotation alone is weak
+        evidence of a reset (robots and the synthetic world pivot on the spot,
+        a quarter turn between keyframes 0.2 s apart), so the turn-rate default
+        only catches absurd spins; each false reset would cost an odometry edge.
     gap_inflation: covariance factor of an odometry edge across a reported gap.
     stamp_tolerance_s: how far a loop's stamps may differ from its keyframes'.
     max_pending: bound on loops waiting for a keyframe not seen yet.
@@ -173,7 +176,7 @@ class PoseGraph:
 
     def __init__(self, robust_kernel: str = "cauchy", robust_param: float = 5.0,
                  odometry_noise: OdometryNoise | None = None, prior_sigmas=(1e-3, 1e-4),
-                 reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 6.0,
+                 reset_sigmas=(1000.0, 3.0), max_speed_mps: float = 30.0, max_turn_rate_rps: float = 60.0,
                  gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
                  relinearize_threshold: float = 0.01, extra_iterations: int = 20,
                  consistency_gate: float | None = 50.0, hold_sigma_m: float = 2.0, hold_keyframes: int = 20,

@@ -168,3 +168,13 @@ def test_writes_tum_and_g2o_that_read_back(tmp_path, scenario):
         from airloop_core.posegraph import gtsam_to_ros
         np.testing.assert_allclose(gtsam_to_ros(np.linalg.inv(R.T @ R)), c, rtol=1e-5, atol=1e-12)
     assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_a_fast_pivot_on_the_spot_is_not_an_odometry_reset():
+    # a quarter turn between keyframes 0.2 s apart (7.9 rad/s), as the synthetic world's corners
+    g = PoseGraph()
+    for i in range(4):
+        h = (np.pi / 4) * i  # yaw i * 90 deg as a quaternion about z
+        g.add_keyframe(i, 0.2 * i, np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.sin(h), np.cos(h)]))
+    assert g.counts["odometry_jump"] == 0 and g.n_segments == 1
+    assert sum(e[0] == "odom" for e in g.edges()) == 3

@@ -1,7 +1,8 @@
 """One confident wrong loop on a drifted route (what bench_slam's seed 32 met end to end).
 
-The route turns sharply between keyframes 0.2 s apart, so the graph splits into segments
-(odometry jumps) that only loops tie; the keyframes carry no covariance (the noise model is
+The route turns sharply between keyframes 0.2 s apart; with a turn-rate limit of 6 rad/s (the
+backend's default then) the graph splits into segments (odometry jumps) that only loops tie, as
+real odometry resets split it; the keyframes carry no covariance (the noise model is
 used), as the node sent them. A wrong loop (a keyframe really >= 10 m away, a small claimed
 offset, a verified candidate's covariance) is the first to join its two segments: no
 marginal can refuse it, and alone it moves a whole segment by metres.
@@ -26,9 +27,12 @@ def route():
     return gt_all[idx], track.poses[idx], 1000.0 + idx * 0.1, loops
 
 
+SEGMENTED = {"max_turn_rate_rps": 6.0}
+
+
 def _run(route, loops, **options):
     gt, odom, stamps, _ = route
-    g = PoseGraph(**options)
+    g = PoseGraph(**{**SEGMENTED, **options})
     by_query: dict[int, list] = {}
     for e in loops:
         by_query.setdefault(e.query, []).append(e)
@@ -63,3 +67,25 @@ def test_a_lone_confident_wrong_loop_is_held_and_expires_instead_of_bending_the_
     assert g.counts["loop_held_expired"] == clean.counts["loop_held_expired"] + 1
     pairs = {(min(a, b), max(a, b)) for k, a, b, _, _ in g.edges() if k == "loop"}
     assert (min(wrong[0].query, wrong[0].match), max(wrong[0].query, wrong[0].match)) not in pairs
+
+
+def test_with_the_default_turn_rate_the_route_stays_one_segment_and_the_wrong_loop_does_no_harm(route):
+    gt, odom, stamps, loops = route
+    wrong = wrong_loops(gt, 1, np.random.default_rng(0), sigma_m=0.03, sigma_deg=0.5)
+    results = {}
+    for name, edges in (("clean", loops), ("mixed", sorted(loops + wrong, key=lambda e: e.query))):
+        g = PoseGraph()
+        by_query: dict[int, list] = {}
+        for e in edges:
+            by_query.setdefault(e.query, []).append(e)
+        for i in range(len(gt)):
+            g.add_keyframe(i, stamps[i], odom[i])
+            for e in by_query.get(i, []):
+                try:
+                    g.add_loop(e.query, e.match, e.relative_pose_match_query, e.covariance)
+                except Rejected:
+                    pass
+        assert g.n_segments == 1 and g.counts["odometry_jump"] == 0
+        results[name] = ate(g.trajectory()[2], gt).rmse
+    assert results["mixed"] <= 1.05 * results["clean"]
+    assert results["clean"] < ate(odom, gt).rmse
