@@ -127,7 +127,7 @@ class Engine:
                                drop=self.admission.drop, stop=self._stop, busy=self._busy)
         self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
         self.reembedder = Reembedder(p, self.retrieval, self.stats, log, embed_snapshot,
-                                     latest=lambda: self.trainer.latest, stop=self._stop)
+                                     latest=lambda: self.trainer.latest, stop=self._stop, busy=self._busy)
         self.worker = Worker(p, self._frames, self._pushes, self.history, self.selector, self.retrieval,
                              self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
                              on_matches=self.verifier or self.output,

@@ -43,8 +43,10 @@ class Reembedder:
 
     def __init__(self, params: dict, retrieval: RetrievalState, stats: Stats, log,
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
-                 stop: threading.Event):
+                 stop: threading.Event, busy: Callable[[], bool] | None = None):
         self.p = params
+        # Re-embedding is training's cost: it yields the CPU to retrieval and verification.
+        self.busy = busy or (lambda: False)
         self.retrieval = retrieval
         self.stats = stats
         self.log = log
@@ -53,6 +55,12 @@ class Reembedder:
         self.stop = stop
         self._cond = threading.Condition()
         self._blocked = None
+
+    def _yield(self) -> bool:
+        """Wait while retrieval or verification has work queued; False once stopping."""
+        while self.busy() and not self.stop.is_set():
+            self.stop.wait(0.02)
+        return not self.stop.is_set()
 
     def notify(self) -> None:
         with self._cond:
@@ -112,6 +120,8 @@ class Reembedder:
             return {k: ids[n_done.get(k, 0):] for k, ids in layout.items() if len(ids) > n_done.get(k, 0)}
 
         while True:
+            if not self._yield():
+                return False
             with r.lock:
                 if r.db is not db:
                     return False  # a load replaced the database meanwhile: this work is stale
@@ -126,7 +136,7 @@ class Reembedder:
                     break
             for key, ids in left.items():
                 for i in range(0, len(ids), bs):
-                    if self.stop.is_set():
+                    if not self._yield():
                         return False
                     with r.lock:
                         if r.db is not db:

@@ -110,3 +110,43 @@ def test_a_load_during_the_work_makes_it_stale():
     re, r, _ = holder
     assert re.reembed_now() is False
     assert r.db is other and r.query is s0 and db.version == 0 and other.version == 0
+
+
+def test_each_chunk_waits_while_retrieval_or_verification_is_busy():
+    p, s0, s5 = snapshots()
+    db = filled(p, s0, 5)  # batch size 2: chunks 2 + 2, then the last one under the lock
+    events = []
+    busy_answers = iter([True, True, False] * 10)
+
+    def busy():
+        b = next(busy_answers)
+        events.append("busy" if b else "free")
+        return b
+
+    def embed(snap, frames):
+        events.append("embed")
+        return embed_snapshot(snap, frames)
+
+    log = Log()
+    r = RetrievalState(db, s0, True)
+    re = Reembedder(p, r, Stats(), log, embed, lambda: s5, threading.Event(), busy=busy)
+    assert re.reembed_now() is True and r.query is s5
+    # every embed comes right after a "free" answer: no chunk starts while the worker has work
+    for i, e in enumerate(events):
+        if e == "embed" and events[i - 1] != "embed":
+            assert events[i - 1] == "free", events
+    assert events.count("busy") >= 2 * events.count("free") - 2
+
+
+def test_a_stop_while_waiting_for_the_cpu_abandons_the_work():
+    p, s0, s5 = snapshots()
+    db = filled(p, s0, 5)
+    stop = threading.Event()
+
+    def busy():
+        stop.set()  # the node shuts down while retrieval is busy
+        return True
+
+    r = RetrievalState(db, s0, True)
+    re = Reembedder(p, r, Stats(), Log(), embed_snapshot, lambda: s5, stop, busy=busy)
+    assert re.reembed_now() is False and r.query is s0 and db.version == 0
