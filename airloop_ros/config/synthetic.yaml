@@ -12,11 +12,7 @@
       snapshot_every_steps: 5
     reembed:
       min_version_delta: 20
-    odom:
-      wait_s: 1.0
-    keyframes:                    # the world's 1 m route steps: a keyframe per place, not per frame
-      min_distance_m: 1.0
-      min_rotation_deg: 20.0
+    keyframes:                    # no keyframe while standing still (the default's 5 s timer)
       max_interval_s: 0.0
     labels:
       neg_dist_m: 8.0             # a negative is clearly elsewhere in this world

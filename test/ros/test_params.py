@@ -64,7 +64,7 @@ def test_synthetic_preset_loads_into_the_node(ros):
             "-p", "model.dim:=32", "-p", "model.input_height:=32", "-p", "model.input_width:=32",
             "-p", "model.freeze_stages:=2", "-p", "training.enabled:=false"]   # tiny has 4 stages
     node = ros.add(AirLoopNode(context=ros.context, cli_args=args))
-    assert node.engine.p["keyframes.min_distance_m"] == 1.0 and node.engine.p["training.store"] == "features"
+    assert node.engine.p["keyframes.max_interval_s"] == 0.0 and node.engine.p["training.store"] == "features"
     assert node.get_parameter("use_sim_time").value is True
 
 
