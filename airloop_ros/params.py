@@ -162,8 +162,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("verification.body_T_camera", [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5], "Camera pose in the body "
               "frame the odometry describes, [x y z qx qy qz qw]; default the optical-frame rotation (camera z "
               "forward, x right, y down) with zero offset, what airloop-bags synth renders."),
-    ParamSpec("verification.positive_labels", True, "A verified loop is a positive pair in the training "
-              "memory whatever the odometry says."),
+    ParamSpec("verification.positive_labels", False, "A verified loop is a positive pair in the training "
+              "memory whatever the odometry says. Off by default: its effect on recall was within noise "
+              "(bench/bench_slam.py, docs/results/slam)."),
     # ---- database consistency
     ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances, so query and database "
               "descriptors always come from one model version."),

@@ -175,8 +175,9 @@
       # optical-frame rotation (camera z forward, x right, y down) with zero offset, what airloop-
       # bags synth renders.
       body_T_camera: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
-      # A verified loop is a positive pair in the training memory whatever the odometry says.
-      positive_labels: true
+      # A verified loop is a positive pair in the training memory whatever the odometry says. Off by
+      # default: its effect on recall was within noise (bench/bench_slam.py, docs/results/slam).
+      positive_labels: false
     reembed:
       # Re-embed stored keyframes when the model advances, so query and database descriptors always
       # come from one model version.

@@ -222,7 +222,8 @@ def test_verified_loops_become_positive_pairs_in_the_training_memory(engine_fact
     from bags_tools.synth import world
     recs = list(world.generate(7, ["city"], 80))  # frames 64+ revisit the start
     # labels that never call two keyframes positive from poses (1 cm): only the geometry does
-    eng = engine_factory(verification__enabled=True, training__enabled=True, training__min_frames=100000,
+    eng = engine_factory(verification__enabled=True, verification__positive_labels=True, training__enabled=True,
+                         training__min_frames=100000,
                          labels__pos_dist_m=0.01, labels__neg_dist_m=0.02, model__input_height=120,
                          model__input_width=160, retrieval__min_similarity=-1.0, retrieval__exclude_recent_s=3.0,
                          depth__wait_s=5.0)
