@@ -120,6 +120,7 @@ class KeyframeDatabase:
         # index key -> keyframe ids in that index's insertion order
         self._order: dict[str, list[int]] = {}
         self._records: dict[int, KeyframeRecord] = {}
+        self._by_stamp: dict[int, int] = {}  # image stamp (ns) -> keyframe id (the newest at that stamp)
         self._thumbs: dict[int, bytes] = {}
         self._features: dict[int, LocalFeatures] = {}  # verification features, per keyframe that has them
         self.version = 0  # model version of the descriptors (after a full re-embed: all of them)
@@ -139,6 +140,10 @@ class KeyframeDatabase:
             return self._records[int(kid)]
         except KeyError:
             raise KeyError(f"keyframe {kid} is not in the database") from None
+
+    def id_at_stamp(self, stamp_ns: int) -> int | None:
+        """The keyframe whose image is stamped ``stamp_ns`` (the newest if several), or None."""
+        return self._by_stamp.get(int(stamp_ns))
 
     def ids(self) -> list[int]:
         """Every keyframe id, ascending (= insertion order)."""
@@ -198,6 +203,7 @@ class KeyframeDatabase:
         self._order[key].append(kid)
         p = None if pose is None else as_pose(pose, f"keyframe {kid} pose")
         self._records[kid] = KeyframeRecord(kid, int(stamp_ns), stamp, str(env), p, str(frame_id), int(version))
+        self._by_stamp[int(stamp_ns)] = kid
         if self.keep_thumbnails:
             if thumbnail_jpeg is not None:
                 self._thumbs[kid] = bytes(thumbnail_jpeg)

@@ -278,8 +278,11 @@ class Engine:
             raise ValueError(f"update_keyframe_poses: {len(stamps)} stamps but {len(poses)} poses")
         with self.retrieval.lock:
             db = self.retrieval.db
-            by_stamp = {db.record(k).stamp_ns: k for k in db.ids()}
-            found = [(by_stamp[s], i) for i, s in enumerate(stamps) if s in by_stamp]
+            found = []  # (keyframe id, index into poses) for the stamps that are keyframes
+            for i, s in enumerate(stamps):
+                k = db.id_at_stamp(s)
+                if k is not None:
+                    found.append((k, i))
             odom = {k: db.record(k).pose for k, _ in found}
         ids, send = [], []
         for kid, i in found:

@@ -155,3 +155,9 @@ def test_strings_are_stored_once_and_bounded(tmp_path):
                 envs=np.zeros(2, np.int32), keys=np.zeros(2, np.int32), frame_ids=np.zeros(2, np.int32))
     with pytest.raises(ValueError, match="limit"):
         KeyframeDatabase.from_arrays(huge)
+
+
+def test_keyframe_by_image_stamp():
+    db = filled()
+    assert db.id_at_stamp(10_000_000_000) == 1 and db.id_at_stamp(20_000_000_000) == 2
+    assert db.id_at_stamp(0) == 0 and db.id_at_stamp(5) is None
