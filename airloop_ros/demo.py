@@ -356,12 +356,19 @@ class ReplayResult:
     inputs: dict[str, dict] = field(default_factory=dict)
     backend: dict[str, tuple | None] = field(default_factory=dict)
     backend_status: dict[str, dict] = field(default_factory=dict)
+    cpu_s: dict[str, float] = field(default_factory=dict)  # node process CPU (user + system) at the end
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: float = 1.0,
                n_images: int, node_extra: dict | None = None, backend_extra: dict | None = None,
                extra_backends: dict[str, tuple[str, str]] | None = None, relay=None, on_candidate=None,
-               include_memory: bool = False, log=print) -> ReplayResult:
+               include_memory: bool = False, node_argv=None, log=print) -> ReplayResult:
     """Start ``nodes`` (name -> learning on) and one backend each (:func:`backend_name`), replay
     ``bag``, settle, collect.
 
@@ -369,7 +376,8 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
     ``include_memory``: the saved states (``work/<node>.ckpt``) keep the training memory.
     ``extra_backends``: more backends, name -> (node, candidates topic); ``relay(probe)`` is called
     before the replay (e.g. to republish a node's candidates on such a topic);
-    ``on_candidate(node, msg)`` sees every candidate of a node.
+    ``on_candidate(node, msg)`` sees every candidate of a node; ``node_argv(cmd)`` rewrites each
+    node's command line (a benchmark starting the node another way).
     """
     from airloop_msgs.msg import LoopCandidate
     from airloop_msgs.srv import SaveState
@@ -387,7 +395,8 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
         backends.update(extra_backends or {})
         for name, learning in nodes.items():
             extra = node_extra(name) if callable(node_extra) else node_extra
-            rp.start(name, node_cmd(name, states[name], learning, extra=extra))
+            cmd = node_cmd(name, states[name], learning, extra=extra)
+            rp.start(name, node_argv(cmd) if node_argv else cmd)
         for bname, (node, topic) in backends.items():
             rp.start(bname, backend_cmd(node, work / bname, topic, backend_extra, name=bname))
         h = RosHarness()
@@ -451,6 +460,8 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
                 ok &= steady(bname, (b.get("keyframes"), b.get("candidates")))
             return ok
         wait_for(settled, 300, "nodes and backends finished the replay")
+        for name in nodes:
+            res.cpu_s[name] = process_cpu_s(rp.procs[name].pid)
         for name in nodes:
             probe.target = f"/{name}"
             r = probe.call(SaveState, "save_state", timeout=120, path="", include_memory=include_memory)

@@ -11,7 +11,7 @@ import sys
 from typing import Callable
 
 import rclpy
-from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 
 
 def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], Executor],
@@ -53,8 +53,9 @@ def _airloop_node():
 
 
 def main(argv: list[str] | None = None) -> int:
-    # Threads: image, odometry, services, diagnostics callbacks can run side by side.
-    return run("airloop_node", _airloop_node, lambda: MultiThreadedExecutor(num_threads=4), argv)
+    # One executor thread: callbacks only decode and enqueue, and blocking services run on the
+    # node's service thread (airloop_ros/service_worker.py says why not a MultiThreadedExecutor).
+    return run("airloop_node", _airloop_node, SingleThreadedExecutor, argv)
 
 
 if __name__ == "__main__":

@@ -22,9 +22,10 @@ topic                                     type                                  
 ========================================  =====================================  ==============================
 
 Services: ``~/begin_environment`` (airloop_msgs/srv/BeginEnvironment),
-``~/save_state`` (SaveState), ``~/load_state`` (LoadState). They run in their
-own callback group, so while one waits for the trainer the image and odometry
-callbacks keep running (use a MultiThreadedExecutor, as ``main`` does).
+``~/save_state`` (SaveState), ``~/load_state`` (LoadState). The node is spun by a
+SingleThreadedExecutor (``main``); save and load wait for the trainer on the
+:class:`~airloop_ros.service_worker.ServiceWorker` thread while their coroutine callbacks
+are suspended, so the image and odometry callbacks keep running meanwhile.
 
 The input topics are relative: in the root namespace they are the bags' absolute
 ``/camera/image_raw``, ``/odom``, ``/airloop/environment``; under ``-r __ns:=/robot1``
@@ -51,7 +52,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -69,6 +70,7 @@ from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
 from .params import PARAMS
+from .service_worker import ServiceWorker
 
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "pose_msg_to_array", "stamp_to_ns", "ns_to_stamp"]
 
@@ -174,7 +176,10 @@ class AirLoopNode(Node):
             self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
                                      callback_group=images)
 
-        services = MutuallyExclusiveCallbackGroup()
+        # Reentrant: a save suspended on the service thread does not keep the next request
+        # ready-but-blocked (which makes rclpy's wait loop spin); the thread serialises them.
+        self._service_worker = ServiceWorker(self)
+        services = ReentrantCallbackGroup()
         self.create_service(BeginEnvironment, "~/begin_environment", self._srv_begin_environment,
                             callback_group=services)
         self.create_service(SaveState, "~/save_state", self._srv_save_state, callback_group=services)
@@ -194,6 +199,8 @@ class AirLoopNode(Node):
             f"odometry {p['odom.topic']}, model version {self.engine.learner_version()}")
 
     def destroy_node(self):
+        if getattr(self, "_service_worker", None) is not None:  # None when construction failed early
+            self._service_worker.stop()
         self.engine.stop()
         return super().destroy_node()
 
@@ -274,9 +281,9 @@ class AirLoopNode(Node):
             resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
         return resp
 
-    def _srv_save_state(self, req, resp):
+    async def _srv_save_state(self, req, resp):
         try:
-            out = self.engine.save_state(req.path, bool(req.include_memory))
+            out = await self._service_worker.run(lambda: self.engine.save_state(req.path, bool(req.include_memory)))
             resp.success, resp.path, resp.model_version = True, out["path"], int(out["model_version"])
             resp.message = f"saved model version {out['model_version']}"
             self.get_logger().info(f"state saved to {out['path']} (model version {out['model_version']})")
@@ -285,9 +292,9 @@ class AirLoopNode(Node):
             self.get_logger().error(f"save_state failed: {resp.message}")
         return resp
 
-    def _srv_load_state(self, req, resp):
+    async def _srv_load_state(self, req, resp):
         try:
-            out = self.engine.load_state(req.path)
+            out = await self._service_worker.run(lambda: self.engine.load_state(req.path))
             resp.success, resp.model_version = True, int(out["model_version"])
             resp.message = f"loaded {out['path']} (model version {out['model_version']})"
             self.get_logger().info(resp.message)

@@ -2,7 +2,7 @@
 
 Part of the testing API (:mod:`airloop_ros.testing`): used by the node tests, the
 benches and the demo. ``RosHarness`` owns an rclpy
-context and a MultiThreadedExecutor spinning in a thread; ``Probe`` publishes
+context and a SingleThreadedExecutor spinning in a thread (as ``airloop_node`` runs); ``Probe`` publishes
 images / odometry / clock and records what the node
 publishes. Every wait is a condition polled until a deadline.
 """
@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 import rclpy
 import rclpy.node
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
@@ -79,12 +79,12 @@ def wait_settled(engine, timeout: float = 20.0, what: str = "worker settled") ->
 
 
 class RosHarness:
-    """One rclpy context, a MultiThreadedExecutor spinning in a thread, and the nodes added to it."""
+    """One rclpy context, a SingleThreadedExecutor spinning in a thread, and the nodes added to it."""
 
     def __init__(self):
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes = []
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
