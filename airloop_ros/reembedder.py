@@ -1,14 +1,17 @@
-"""The re-embedder thread (``reembed.enabled``): database descriptors follow the model, in one swap.
+"""The re-embedder thread (``reembed.enabled``): database descriptors follow the model, a slice at a time.
 
 When the trainer's newest snapshot is ``reembed.min_version_delta`` steps
-ahead of the database (or a loaded database is stale), every stored
-keyframe's descriptor is recomputed from its thumbnail with that snapshot in
-``reembed.batch_size`` chunks outside the retrieval lock (retrieval goes on
-with the old pair meanwhile); the keyframes added in the meantime are caught
-up the same way, and once fewer than one chunk is left the rest is done under
-the lock, where descriptors and query model are swapped together. Queries and
-database therefore always come from one model version (the ``model_version``
-of each candidate).
+ahead of the query model, the query model moves to it at once (new keyframes
+are described with it from then on); the stored keyframes follow in slices
+(:meth:`Reembedder.step`): at most ``reembed.batch_size`` of the stalest
+keyframes (oldest model version first) have their thumbnails read from the
+store and embedded with the query model outside the retrieval lock, and only
+writing their new descriptors takes the lock. Retrieval goes on between
+slices (and the re-embedder yields to it, like the trainer, while retrieval
+or verification has work queued), against a database whose keyframes may be
+at several versions: each match's record carries its descriptor's version
+beside the query's ``model_version``. A slice never touches more than
+``batch_size`` keyframes, whatever the database's size.
 
 A database holding keyframes without thumbnails (saved by a node that did not
 re-embed) cannot be recomputed: its query model then stays where it is -- a
@@ -16,8 +19,9 @@ newer model would describe queries differently from the stored keyframes --
 training goes on, and a WARN plus the ``reembeds_blocked`` count (once per
 database) say so, until a load installs another database.
 
-State: the wake condition ``_cond`` and the database found unable to
-re-embed (``_blocked``, read and written under the retrieval lock).
+State: the wake condition ``_cond``, the database found unable to re-embed
+(``_blocked``) and the start of the current catch-up (``_since``), all this
+thread's except ``_blocked`` (read and written under the retrieval lock).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ __all__ = ["Reembedder"]
 
 
 class Reembedder:
-    """``run()`` is the thread body, until ``stop`` is set; :meth:`reembed_now` one full re-embed.
+    """``run()`` is the thread body, until ``stop`` is set; :meth:`step` one slice; :meth:`reembed_now` all of them.
 
     Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``.
     """
@@ -55,6 +59,7 @@ class Reembedder:
         self.stop = stop
         self._cond = threading.Condition()
         self._blocked = None
+        self._since: float | None = None
 
     def _yield(self) -> bool:
         """Wait while retrieval or verification has work queued; False once stopping."""
@@ -74,80 +79,90 @@ class Reembedder:
                 return False
             if r.stale:
                 return True
-            return latest.version - r.db.version >= self.p["reembed.min_version_delta"] and latest is not r.query
+            return latest is not r.query and latest.version - r.query.version >= self.p["reembed.min_version_delta"]
 
     def run(self) -> None:
         while not self.stop.is_set():
             with self._cond:
                 self._cond.wait_for(lambda: self.stop.is_set() or self.due(), timeout=1.0)
-            if self.stop.is_set():
-                return
-            if not self.due():
-                continue
-            self.reembed_now(self.latest())
+            while self._yield() and self.due():
+                if not self.step():
+                    break
 
-    def reembed_now(self, snap: Snapshot | None = None) -> bool:
-        """Re-embed the whole database with ``snap`` (default the newest) and make it the query model.
+    def _can_follow(self, db) -> bool:
+        """Under the lock: False (warned once per database) when ``db`` holds keyframes without thumbnails."""
+        if db.can_reembed():
+            return True
+        if self._blocked is not db:
+            self._blocked = db
+            self.stats.count("reembeds_blocked")
+            self.log.warning(f"keyframes in the database have no thumbnail (saved without re-embedding): "
+                             f"their descriptors cannot be recomputed, so queries stay on model version "
+                             f"{self.retrieval.query.version} while training goes on")
+        return False
 
-        True when done; False when there was nothing to recompute (an empty
-        database takes ``snap`` as its query model at once), the database
-        cannot be re-embedded (the pair is left as it is), a load replaced the
-        database meanwhile, or the engine stopped.
-        """
-        snap = snap or self.latest()
-        t0 = time.monotonic()
+    def step(self, snap: Snapshot | None = None) -> int:
+        """One slice: the query model moves to ``snap`` (default: the newest snapshot, once it is
+        ``reembed.min_version_delta`` ahead; never back to an older one), then up to
+        ``reembed.batch_size`` of the stalest keyframes are re-embedded with it. Returns how many
+        were (0: nothing stale, the database cannot be re-embedded, or a load replaced it meanwhile)."""
         r = self.retrieval
         with r.lock:
             db = r.db
-            r.stale = False
-            if not len(db):
-                r.query = snap
-                db.version = snap.version
-                return False
-            if not db.can_reembed():
-                if self._blocked is not db:
-                    self._blocked = db
-                    self.stats.count("reembeds_blocked")
-                    self.log.warning(f"keyframes in the database have no thumbnail (saved without re-embedding): "
-                                     f"their descriptors cannot be recomputed, so queries stay on model version "
-                                     f"{r.query.version} while training goes on")
-                return False
-        bs = self.p["reembed.batch_size"]
-        done: dict[str, list[np.ndarray]] = {}
-        n_done: dict[str, int] = {}
-
-        def todo(layout):
-            return {k: ids[n_done.get(k, 0):] for k, ids in layout.items() if len(ids) > n_done.get(k, 0)}
-
-        while True:
-            if not self._yield():
-                return False
+            if not self._can_follow(db):
+                return 0
+            target = snap or self.latest()
+            ahead = target.version - r.query.version
+            due = snap is not None or ahead >= self.p["reembed.min_version_delta"] or not len(db)
+            if target is not r.query and ahead >= 0 and due:
+                r.query = target
+                if not len(db):
+                    db.version = target.version
+            query = r.query
+            ids = db.stalest(self.p["reembed.batch_size"], query.version)
+            if not ids:
+                return 0
+            refs = db.thumbnail_refs(ids)
+        if self._since is None:
+            self._since = time.monotonic()
+        # reading and embedding outside the lock: the store is append-only, the rows are only ever
+        # written by this thread
+        try:
+            descs = self.embed(query, db.read_thumbnails(refs))
+        except (OSError, ValueError):
             with r.lock:
                 if r.db is not db:
-                    return False  # a load replaced the database meanwhile: this work is stale
-                left = todo(db.layout())
-                if sum(len(v) for v in left.values()) <= bs:
-                    for key, ids in left.items():  # the last few, under the lock
-                        done.setdefault(key, []).append(self.embed(snap, db.thumbnails(ids)))
-                        n_done[key] = n_done.get(key, 0) + len(ids)
-                    out = {k: np.concatenate(v) for k, v in done.items()}
-                    db.replace_descriptors(out, snap.version)
-                    r.query = snap
-                    break
-            for key, ids in left.items():
-                for i in range(0, len(ids), bs):
-                    if not self._yield():
-                        return False
-                    with r.lock:
-                        if r.db is not db:
-                            return False
-                        thumbs = db.thumbnails(ids[i:i + bs])
-                    done.setdefault(key, []).append(self.embed(snap, thumbs))
-                    n_done[key] = n_done.get(key, 0) + len(thumbs)
-        dt = time.monotonic() - t0
-        n = sum(n_done.values())
-        self.stats.count("reembeds")
-        self.stats.set("last_reembed_s", dt)
-        self.stats.set("last_reembed_keyframes", n)
-        self.log.debug(f"re-embedded {n} keyframes with model version {snap.version} in {dt:.2f} s")
-        return True
+                    return 0  # a load replaced the database and closed its store meanwhile
+            raise
+        with r.lock:
+            if r.db is not db:
+                return 0  # a load replaced the database meanwhile: this work is stale
+            n = db.update_descriptors(ids, descs, query.version)
+            lag = db.lag(query.version)
+        self.stats.count("reembed_slices")
+        self.stats.count("reembedded_keyframes", n)
+        self.stats.set("database_behind", lag["behind"])
+        self.stats.set("database_max_age", lag["max_age"])
+        if lag["behind"] == 0:
+            dt = time.monotonic() - self._since
+            self._since = None
+            self.stats.count("reembeds")
+            self.stats.set("last_reembed_s", dt)
+            self.log.debug(f"database caught up with model version {query.version} in {dt:.2f} s")
+        return n
+
+    def reembed_now(self, snap: Snapshot | None = None) -> bool:
+        """Move the query model to ``snap`` (default the newest) and re-embed, slice by slice, until every
+        keyframe is at its version. True when that happened; False when there was nothing to recompute
+        (an empty database takes ``snap`` as its query model at once), the database cannot be
+        re-embedded (the pair is left as it is), a load replaced the database, or the engine stopped."""
+        snap = snap or self.latest()
+        r = self.retrieval
+        done = 0
+        while self._yield():
+            n = self.step(snap)
+            if not n:
+                break
+            done += n
+        with r.lock:
+            return bool(done) and not r.stale

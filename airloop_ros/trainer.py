@@ -17,12 +17,17 @@ error and last losses, the autosave bookkeeping. Only this thread changes them
 once started (a load runs here too), so other threads read them without the
 lock, as single reference reads.
 
-A node state is one file (:func:`write_state`): a checkpoint
+A node state is a file (:func:`write_state`): a checkpoint
 (:mod:`airloop_core.checkpoint`: header, sha256, pickle-free payload) holding
 ``{'kind': 'airloop_node_state', 'format', 'learner': <learner state>,
-'database': <the database's named arrays>}``, written atomically, so a save
-leaves the previous state or the new one, never half of one. Older states
-(a learner checkpoint with a ``.keyframes.npz`` sidecar beside it) still load.
+'database': <the database's named arrays>}``, written atomically, plus the
+keyframe store beside it that the arrays commit a prefix of
+(:mod:`airloop_ros.keyframe_store`: thumbnails and features). A save makes the
+store durable first and writes the file last, so it leaves the previous state
+or the new one, never half of one; the state's other stores (and
+temporaries a killed save left) are removed after a save or load, or at start
+when no state exists yet. Older states (blobs inside the file, or a learner
+checkpoint with a ``.keyframes.npz`` sidecar beside it) still load.
 
 Where states may go (:func:`resolve_state_path`): inside ``state.directory``
 (default: the folder of ``state_path``, else ``~/.ros/airloop``) unless
@@ -43,11 +48,15 @@ import time
 import traceback
 from typing import Callable, NamedTuple
 
+import numpy as np
+
+from airloop_core.atomic import remove_stale_temporaries
 from airloop_core.checkpoint import is_checkpoint, load_checkpoint, save_checkpoint
 from airloop_core.learner import LifelongLearner
 from airloop_core.memory import PoseLabeler
 
 from .database import KeyframeDatabase
+from .keyframe_store import KeyframeStore, remove_unreferenced
 from .keyframes import KeyframeSelector
 from .params import PARAMS
 from .queues import DropOldestQueue
@@ -207,7 +216,7 @@ def read_state(path: str, p: dict) -> LoadedState:
     db, extra = None, {}
     db_args = (p["retrieval.within_environment"], p["reembed.thumbnail_quality"], p["reembed.enabled"])
     if arrays is not None:
-        db, extra = KeyframeDatabase.from_arrays(arrays, source, *db_args)
+        db, extra = KeyframeDatabase.from_arrays(arrays, source, *db_args, state_path=path)
     elif os.path.exists(side):
         db, extra = KeyframeDatabase.load(side, *db_args)
     if db is not None and db.dim != p["model.dim"]:
@@ -248,6 +257,14 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self._last_save_mono = time.monotonic()
         self._saved_marker = (self.version, len(retrieval.db))
+        own = state_file(params)
+        if own and not os.path.exists(own):
+            # no state yet: what a killed earlier run left of one (stores, temporaries) is nobody's
+            remove_unreferenced(own, None)
+            remove_stale_temporaries(own)
+            db = retrieval.db
+            if not len(db) and not db.has_store() and os.path.isdir(os.path.dirname(own)):
+                db.use_store(KeyframeStore.create(own))  # beside the state from the start: no copy at the first save
 
     # ---------------------------------------------------------------- views
     @property
@@ -308,10 +325,26 @@ class Trainer:
         _check_overwritable(target)
         version = self.version
         learner_state = self.learner.state_dict(include_memory=include_memory)
-        with self.retrieval.lock:
-            arrays = self.retrieval.db.state_arrays(extra={"next_keyframe_id": self.selector.next_id,
-                                                           "environment": self.learner_env or ""})
-        write_state(target, learner_state, arrays)
+        r = self.retrieval
+        with r.lock:
+            db = r.db
+            arrays = db.state_arrays(extra={"next_keyframe_id": self.selector.next_id,
+                                            "environment": self.learner_env or ""})
+        # The store first (durable, outside the lock: appends go on past the committed length), then
+        # the state file that commits it; the state's other stores go only once it is in place.
+        length = int(arrays["store_length"])
+        store = db.persist_store(target, length)
+        arrays["store_id"] = np.array(store.id)
+        try:
+            write_state(target, learner_state, arrays)
+        except BaseException:
+            if store is not db.store:
+                store.close()
+            raise
+        with r.lock:
+            if r.db is db:
+                db.continue_in(store, length)  # a copy: later keyframes go into it too
+        remove_unreferenced(target, store.id)
         self._saved_marker = (version, len(arrays["ids"]))
         self.stats.count("saves")
         return {"path": target, "model_version": version}
@@ -331,7 +364,12 @@ class Trainer:
                 self.set_environment(self.learner_env)
             snap = make_snapshot(self.learner)
             self.latest = snap
+            old = r.db
             r.install(db, snap)
+            if old is not db and old.has_store() and (not db.has_store() or old.store is not db.store):
+                old.close_store()  # no part reads the replaced database any more (all go through r.db)
+        if state.db is not None and state.db.has_store() and state.db.store.path is not None:
+            remove_unreferenced(path, state.db.store.id)
         if state.adopted:
             for name, (_, theirs) in state.adopted.items():
                 self.p[name] = theirs  # the parameters the status and diagnostics report

@@ -1,10 +1,13 @@
-"""Keyframe database: per-environment retrieval, re-embedding swap, save/load round trip."""
+"""Keyframe database: per-environment retrieval, per-keyframe versions, blobs in the store, save/load."""
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
 
+from airloop_core.verification import LocalFeatures
 from airloop_ros.database import KeyframeDatabase
 
 
@@ -15,6 +18,10 @@ def unit(v):
 
 def thumb(value):
     return np.full((12, 16, 3), value, np.uint8)
+
+
+def thumb_jpeg(value):
+    return KeyframeDatabase(1).make_thumbnail(thumb(value))[0]
 
 
 def filled(within=True):
@@ -55,42 +62,132 @@ def test_duplicate_id_refused_and_records():
         db.record(9)
 
 
-def test_replace_descriptors_changes_ranking_and_versions():
+def test_update_descriptors_moves_single_keyframes_and_their_versions():
     db = filled()
-    layout = db.layout()
-    assert layout == {"a": [0, 1], "b": [2]}
+    assert db.layout() == {"a": [0, 1], "b": [2]}
     th = db.thumbnails([0, 1])
     assert th.shape == (2, 12, 16, 3) and abs(int(th[1].mean()) - 20) <= 2
-    # new model swaps the directions of keyframes 0 and 1
-    db.replace_descriptors({"a": np.stack([unit([0, 1, 0]), unit([1, 0, 0])]), "b": unit([0, 0, 1])[None]}, 9)
-    m = db.query(unit([1, 0, 0]), "a", 100.0, 1, 0.0, 0, 0)
-    assert m[0].id == 1
-    assert db.version == 9 and set(db.versions().tolist()) == {9}
-    with pytest.raises(ValueError, match="covers"):
-        db.replace_descriptors({"a": np.zeros((2, 3))}, 10)
-    with pytest.raises(ValueError, match="rows"):
-        db.replace_descriptors({"a": np.ones((1, 3)), "b": np.ones((1, 3))}, 10)
-    assert db.version == 9
+    assert db.version == 5 and db.version_counts() == {5: 2, 6: 1}
+    assert db.stalest(10, below=9) == [0, 1, 2] and db.stalest(1, below=9) == [0] and db.stalest(5, below=6) == [0, 1]
+    # a new model turns keyframe 1 towards (1, 0, 0); keyframe 0 keeps its old descriptor
+    assert db.update_descriptors([1], unit([1, 0, 0])[None], 9) == 1
+    m = db.query(unit([1, 0, 0]), "a", 100.0, 2, 0.0, 0, 0)
+    assert {x.id for x in m} == {0, 1} and db.record(1).version == 9 and db.record(0).version == 5
+    assert db.versions().tolist() == [5, 9, 6] and db.version == 5
+    assert db.lag(9) == {"behind": 2, "max_age": 4, "mean_age": (4 + 3) / 3}
+    assert db.stalest(10, below=9) == [0, 2]  # oldest version first; keyframe 1 is at 9 already
+    # already at that version (or newer), or gone: skipped
+    assert db.update_descriptors([1, 99], np.stack([unit([0, 1, 0])] * 2), 9) == 0
+    with pytest.raises(ValueError, match="shape"):
+        db.update_descriptors([0, 2], unit([1, 0, 0])[None], 10)
+    assert db.update_descriptors([0, 2], np.stack([unit([0, 1, 0]), unit([0, 0, 1])]), 9) == 2
+    assert db.version == 9 and db.lag(9)["behind"] == 0
+    assert db.query(unit([0, 1, 0]), "a", 100.0, 1, 0.0, 0, 0)[0].id == 0
+
+
+def format2_arrays(db):
+    """A state's database arrays as format 2 wrote them (blobs inside): what older files hold."""
+    a = db.state_arrays()
+    ids = [int(k) for k in a["ids"]]
+    thumbs = [db.store.read(int(o), k, 1) if o >= 0 else b"" for k, o in zip(ids, a["thumb_offsets"])]
+    for k in ("thumb_offsets", "feat_offsets", "store_id", "store_length", "thumb_bytes", "feat_bytes"):
+        del a[k]
+    a["format"] = np.array(2)
+    a["thumb_lengths"] = np.array([len(t) for t in thumbs], np.int64)
+    a["thumb_data"] = np.frombuffer(b"".join(thumbs), np.uint8)
+    return a
+
+
+def orb(n, seed):
+    rng = np.random.default_rng(seed)
+    return LocalFeatures("orb", rng.random((n, 2), np.float32) * 50, rng.integers(0, 256, (n, 32), np.uint8),
+                         (120, 160), depth=rng.random(n, np.float32),
+                         colours=rng.integers(0, 256, (n, 3), np.uint8), white=np.ones(3, np.float32))
+
+
+def same_features(a, b):
+    for name in ("keypoints", "descriptors", "depth", "colours", "white"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.kind == b.kind and a.image_size == b.image_size
 
 
 def test_save_load_roundtrip(tmp_path):
     db = filled()
-    db.version = 6
+    db.set_features(2, orb(40, 1))
+    db.update_descriptors([1], unit([0, 1, 1])[None], 8)  # per-keyframe versions: 5, 8, 6
     path = tmp_path / "kf.npz"
     db.save(path, extra={"next_keyframe_id": 3, "environment": "b"})
+    arrays = dict(np.load(path))
+    assert not {"thumb_data", "feat_keypoints"} & set(arrays)  # blobs are in the store, not the state
+    assert (tmp_path / f"kf.npz.{arrays['store_id']}.kfstore").exists()
     back, extra = KeyframeDatabase.load(path)
     assert extra == {"next_keyframe_id": 3, "environment": "b"}
-    assert len(back) == 3 and back.version == 6 and back.layout() == db.layout()
+    assert len(back) == 3 and back.version == 5 and back.layout() == db.layout()
+    assert back.versions().tolist() == [5, 8, 6] and back.lag(8) == db.lag(8)
     assert back.record(1).pose is None
     np.testing.assert_allclose(back.record(2).pose, [1, 0, 0, 0, 0, 0, 1])
     assert back.record(2).version == 6 and back.record(2).stamp_ns == 20_000_000_000
-    assert back.can_reembed()
+    assert back.can_reembed() and back.thumbnail_bytes() == db.thumbnail_bytes() > 0
     np.testing.assert_array_equal(back.thumbnails([0, 2]), db.thumbnails([0, 2]))
+    same_features(back.features(2), db.features(2))
+    assert back.features(0) is None
     q = unit([1, 0.05, 0])
     assert back.query(q, "a", 100.0, 1, 0.0, 0, 0)[0].id == 0
     # loaded into a global layout: ids in time order
     glob, _ = KeyframeDatabase.load(path, within_environment=False)
     assert glob.layout() == {"": [0, 1, 2]}
+
+
+def test_a_crash_mid_save_leaves_the_previous_state_and_the_next_save_cleans_up(tmp_path):
+    path = tmp_path / "kf.npz"
+    db = filled()
+    db.save(path)
+    first = dict(np.load(path))
+    store_file = tmp_path / f"kf.npz.{first['store_id']}.kfstore"
+    db.add(3, 30 * 10**9, "a", None, "cam", unit([0, 0, 1]), 7, thumb(40))
+    db.set_features(3, orb(10, 2))
+    # the next save died after making the store durable, before the state file was renamed in;
+    # a copy to a new store died half-written (its temporary is left)
+    arrays = db.state_arrays()
+    db.persist_store(path, int(arrays["store_length"]))
+    (tmp_path / f".kf.npz.{'b' * 16}.kfstore.zz9_zz9_.tmp").write_bytes(b"half")
+    assert store_file.stat().st_size > int(first["store_length"])
+    # a fresh process: the previous state loads whole; writing cuts the store back to what it committed
+    db.close_store()
+    back, _ = KeyframeDatabase.load(path)
+    assert back.ids() == [0, 1, 2] and back.features(2) is None
+    np.testing.assert_array_equal(back.thumbnails([1]), filled().thumbnails([1]))
+    back.add(3, 30 * 10**9, "a", None, "cam", unit([0, 0, 1]), 7, thumb(40))
+    assert store_file.stat().st_size == int(first["store_length"]) + 24 + len(thumb_jpeg(40))
+    back.save(path)
+    assert sorted(os.listdir(tmp_path)) == ["kf.npz", store_file.name]  # no temporaries, one store
+    again, _ = KeyframeDatabase.load(path)
+    assert again.ids() == [0, 1, 2, 3]
+
+
+def test_older_states_with_blobs_inside_still_load(tmp_path):
+    db = filled()
+    db.set_features(1, orb(25, 3))
+    old = format2_arrays(db)
+    feats = db.features(1)
+    old |= {  # format 2's feature arrays: keyframe 1 has 25 features, the others none
+        "feat_kind": np.array("orb"), "feat_counts": np.array([-1, 25, -1]),
+        "feat_image_size": np.array([(0, 0), (120, 160), (0, 0)]), "feat_has_depth": np.array([False, True, False]),
+        "feat_has_colour": np.array([False, True, False]), "feat_white": np.stack([np.zeros(3), feats.white,
+                                                                                    np.zeros(3)]).astype(np.float32),
+        "feat_keypoints": feats.keypoints, "feat_descriptors": feats.descriptors, "feat_depth": feats.depth,
+        "feat_colours": feats.colours}
+    np.savez(tmp_path / "old.npz", **old)
+    back, _ = KeyframeDatabase.load(tmp_path / "old.npz")
+    assert back.ids() == [0, 1, 2] and back.versions().tolist() == [5, 5, 6] and back.can_reembed()
+    np.testing.assert_array_equal(back.thumbnails([0, 1, 2]), db.thumbnails([0, 1, 2]))
+    same_features(back.features(1), feats)
+    assert back.features(0) is None
+    no_features = {k: v for k, v in old.items() if not k.startswith("feat_")}
+    back, _ = KeyframeDatabase.from_arrays(no_features)
+    assert all(back.features(k) is None for k in back.ids())
+    with pytest.raises(ValueError, match="feat_keypoints"):
+        KeyframeDatabase.from_arrays(dict(old, feat_keypoints=feats.keypoints[:-1]))
 
 
 def test_load_refuses_bad_files(tmp_path):
@@ -100,7 +197,7 @@ def test_load_refuses_bad_files(tmp_path):
         KeyframeDatabase.load(bad)
     with pytest.raises(FileNotFoundError):
         KeyframeDatabase.load(tmp_path / "missing.npz")
-    arrays = filled().state_arrays()
+    arrays = format2_arrays(filled())
     arrays["thumb_data"] = arrays["thumb_data"][:-5]
     np.savez(tmp_path / "trunc.npz", **arrays)
     with pytest.raises(ValueError, match="truncated"):
@@ -110,6 +207,17 @@ def test_load_refuses_bad_files(tmp_path):
     np.savez(tmp_path / "lack.npz", **arrays)
     with pytest.raises(ValueError, match="lacks"):
         KeyframeDatabase.load(tmp_path / "lack.npz")
+    db = filled()
+    db.save(tmp_path / "kf.npz")
+    arrays = dict(np.load(tmp_path / "kf.npz"))
+    np.savez(tmp_path / "far.npz", **dict(arrays, thumb_offsets=arrays["thumb_offsets"] + 10**9))
+    with pytest.raises(ValueError, match="outside its store"):
+        KeyframeDatabase.load(tmp_path / "far.npz")
+    np.savez(tmp_path / "nostore.npz", **arrays)  # its store is kf.npz's, not beside this name
+    with pytest.raises(ValueError, match="missing"):
+        KeyframeDatabase.load(tmp_path / "nostore.npz")
+    with pytest.raises(ValueError, match="needs state_path or store"):
+        KeyframeDatabase.from_arrays(arrays)
 
 
 def test_without_thumbnails_cannot_reembed():
@@ -146,15 +254,16 @@ def test_strings_are_stored_once_and_bounded(tmp_path):
         db.add(0, 0, "e" * (MAX_ENVIRONMENT_BYTES + 1), None, "cam", unit([1, 0, 0]), 0, None)
     assert len(db) == 0
     # a crafted file: an index outside the string table, or a string over the limit
-    arrays = normal(2).state_arrays()
+    src = normal(2)
+    arrays = src.state_arrays()
     bad = dict(arrays, frame_ids=np.array([0, 99], np.int32))
     with pytest.raises(ValueError, match="outside its string table"):
-        KeyframeDatabase.from_arrays(bad)
+        KeyframeDatabase.from_arrays(bad, store=src.store)
     data = np.frombuffer(b"x" * 1000, np.uint8)
     huge = dict(arrays, str_data=data, str_offsets=np.array([0, 1000], np.int64),
                 envs=np.zeros(2, np.int32), keys=np.zeros(2, np.int32), frame_ids=np.zeros(2, np.int32))
     with pytest.raises(ValueError, match="limit"):
-        KeyframeDatabase.from_arrays(huge)
+        KeyframeDatabase.from_arrays(huge, store=src.store)
 
 
 def test_keyframe_by_image_stamp():

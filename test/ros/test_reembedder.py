@@ -1,22 +1,28 @@
-"""The re-embedder: descriptors and query model swap together, or not at all."""
+"""The re-embedder: the query model moves, the database follows in bounded slices between queries."""
 
 from __future__ import annotations
 
 import copy
+import logging
 import threading
 
 import numpy as np
 import torch
 
+from airloop_ros.candidates import CandidateOutput
 from airloop_ros.database import KeyframeDatabase
+from airloop_ros.keyframes import KeyframeSelector
 from airloop_ros.params import validate
-from airloop_ros.records import Snapshot, embed_snapshot
+from airloop_ros.pose_history import PoseHistory
+from airloop_ros.queues import DropOldestQueue
+from airloop_ros.records import Frame, Snapshot, embed_snapshot
 from airloop_ros.reembedder import Reembedder
 from airloop_ros.retrieval import RetrievalState
 from airloop_ros.stats import Stats
 from airloop_ros.testing.synthetic import place_image
 from airloop_ros.testing import TINY
 from airloop_ros.trainer import learner_from_params, make_snapshot
+from airloop_ros.worker import Worker
 
 
 class Log:
@@ -55,17 +61,101 @@ def make(p, db, query, latest, embed=embed_snapshot):
     return Reembedder(p, r, Stats(), log, embed, lambda: latest, threading.Event()), r, log
 
 
-def test_whole_database_and_query_model_move_to_the_new_snapshot_together():
-    p, s0, s5 = snapshots()
+def test_the_query_model_moves_at_once_and_the_database_follows_slice_by_slice():
+    p, s0, s5 = snapshots()  # batch size 2
     db = filled(p, s0, 5)
     re, r, _ = make(p, db, s0, s5)
     assert re.due()
+    assert re.step() == 2  # one slice: the query model moved, the two stalest keyframes followed
+    assert r.query is s5 and db.versions().tolist() == [5, 5, 0, 0, 0] and db.version == 0
+    assert r.stale and re.due() and db.lag(5) == {"behind": 3, "max_age": 5, "mean_age": 3.0}
     assert re.reembed_now() is True
-    assert r.query is s5 and db.version == 5 and set(db.versions().tolist()) == {5}
+    assert r.query is s5 and db.version == 5 and set(db.versions().tolist()) == {5} and not r.stale
     for key, ids in db.layout().items():  # every row is the new model on the stored thumbnail
         np.testing.assert_allclose(db._indexes[key].descriptors(), embed_snapshot(s5, db.thumbnails(ids)), atol=1e-5)
-    assert re.stats.counts()["reembeds"] == 1 and re.stats.get("last_reembed_keyframes") == 5
+    c = re.stats.counts()
+    assert c["reembeds"] == 1 and c["reembed_slices"] == 3 and c["reembedded_keyframes"] == 5
     assert not re.due()
+
+
+def test_a_slice_touches_at_most_batch_size_keyframes_the_stalest_first():
+    p, s0, s5 = snapshots()
+    db = filled(p, s0, 7)
+    mid = Snapshot(3, s5.model)
+    db.update_descriptors([0, 1, 2], embed_snapshot(mid, db.thumbnails([0, 1, 2])), 3)  # 0-2 at 3, 3-6 at 0
+    seen = []
+
+    def embed(snap, frames):
+        seen.append(len(frames))
+        return embed_snapshot(snap, frames)
+
+    re, r, _ = make(p, db, s0, s5, embed)
+    before = {k: db._indexes[k].descriptors().copy() for k in db.layout()}
+    assert re.step() == 2 and seen == [2]
+    assert db.versions().tolist() == [3, 3, 3, 5, 5, 0, 0]  # version 0 first, in the order they arrived
+    changed = sum(int((np.abs(db._indexes[k].descriptors() - d).max(axis=1) > 1e-6).sum()) for k, d in before.items())
+    assert changed == 2  # no other row was rebuilt into something else
+    while re.step():
+        assert max(seen) <= p["reembed.batch_size"]
+    assert db.versions().tolist() == [5] * 7 and sum(seen) == 7
+
+
+def test_retrieval_runs_between_and_during_slices_and_says_which_versions_it_mixed():
+    """A query from another thread while a slice embeds (outside the lock) completes, and the worker's
+    candidates carry the query's true model version while their matches report their own."""
+    p = validate(TINY | {"reembed.batch_size": 3, "reembed.min_version_delta": 1, "retrieval.min_similarity": -1.0,
+                         "retrieval.exclude_recent_s": 0.0, "retrieval.exclude_recent_keyframes": 0,
+                         "retrieval.max_candidates": 8, "verification.enabled": False,
+                         "training.enabled": False})
+    s0 = make_snapshot(learner_from_params(p))
+    model = copy.deepcopy(s0.model)
+    with torch.no_grad():
+        for t in model.parameters():
+            t.add_(0.05 * torch.randn_like(t))
+    s5 = Snapshot(5, model)
+    r = RetrievalState(KeyframeDatabase(p["model.dim"], True, 90, keep_thumbnails=True), s0, True)
+    newest = [s0]
+    got = []
+    worker = Worker(p, DropOldestQueue(8), DropOldestQueue(8), PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0),
+                    KeyframeSelector(0.5, 15.0, 0.0), r, Stats(), logging.getLogger("test"), embed_snapshot,
+                    lambda: newest[0], CandidateOutput(Stats(), got.append), lambda env: None, lambda: None,
+                    lambda reason, detail: None, threading.Event())
+
+    def frame(i, place):
+        t = 10.0 + i
+        worker.history.add(t, np.array([i, 0, 0, 0, 0, 0, 1.0]))
+        worker.history.add(t + 0.001, np.array([i, 0, 0, 0, 0, 0, 1.0]))
+        worker.process(Frame(int(t * 1e9), "cam", place_image(place, 0, (60, 80)), "default", 0.0))
+
+    for i in range(6):
+        frame(i, i)
+    queried = []
+
+    def embed(snap, frames):  # runs outside the retrieval lock: another thread can query meanwhile
+        def query():
+            with r.lock:  # held by the re-embedder during a slice's embedding, this would wait
+                queried.append(len(r.db.query(embed_snapshot(r.query, frames[:1])[0], "default", 100.0, 3,
+                                              -1.0, 0.0, 0)))
+        t = threading.Thread(target=query)
+        t.start()
+        t.join(timeout=30)
+        assert not t.is_alive(), "a query waited for the re-embedder's slice"
+        return embed_snapshot(snap, frames)
+
+    re = Reembedder(p, r, Stats(), Log(), embed, lambda: newest[0], threading.Event())
+    newest[0] = s5
+    assert re.step() == 3 and queried == [3]  # keyframes 0-2 now at version 5, 3-5 still at 0
+    got.clear()
+    frame(6, 1)  # between slices: a revisit of place 1, described with the query model
+    assert r.db.record(6).version == 5
+    np.testing.assert_allclose(r.db._indexes["default"].descriptors()[6],
+                               embed_snapshot(s5, r.db.thumbnails([6]))[0], atol=1e-5)
+    assert got and all(c.model_version == 5 for c in got)  # the query descriptor's true version
+    versions = {c.match_id: r.db.record(c.match_id).version for c in got}
+    assert set(versions.values()) == {0, 5}  # the pair mixed versions; each match says its own
+    while re.step():
+        pass
+    assert set(r.db.versions().tolist()) == {5}
 
 
 def test_database_without_thumbnails_keeps_its_query_model():

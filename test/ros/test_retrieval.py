@@ -1,4 +1,4 @@
-"""The retrieval pair: database and query model installed together; stale when their versions differ."""
+"""The retrieval pair: database and query model installed together; stale while descriptors lag the query model."""
 
 from __future__ import annotations
 
@@ -27,6 +27,11 @@ def test_install_replaces_the_pair_and_marks_an_older_database_stale():
     assert r.db is old and r.query is s3 and r.stale is True
     r.install(db_with(2, 3), s3)
     assert r.stale is False
-    assert r.view() == {"database_size": 2, "database_version": 3, "thumbnail_bytes": 0, "query_model_version": 3}
+    assert r.view() == {"database_size": 2, "database_version": 3, "thumbnail_bytes": 0, "query_model_version": 3,
+                        "database_behind": 0, "database_max_age": 0}
+    mixed = db_with(2, 1)
+    mixed.update_descriptors([1], np.eye(4)[2][None], 3)  # one keyframe caught up with the query model
+    r.install(mixed, s3)
+    assert r.stale is True and r.view()["database_behind"] == 1 and r.view()["database_max_age"] == 2
     no_reembed = RetrievalState(db_with(2, 1), s3, reembed=False)
     assert no_reembed.stale is False  # nothing would recompute it
