@@ -1,24 +1,54 @@
-"""Benchmark DescriptorIndex (faiss IndexFlatIP) against numpy brute force.
+"""Benchmark DescriptorIndex at scale: exact vs the approximate kinds.
 
-For each (n, dim): time to add n random descriptors, then single-query latency
-(one query vector, top-k, what the live loop-closure node does per frame),
-plain and with temporal exclusion, for the index and for numpy
-(``X @ q`` + ``argpartition``). Also checks that both return the same ids.
+For each data set and size n (dim 256 by default) this builds the index the
+way the node would hold it and measures, for every mode side by side in one
+run:
 
-Default sizes: 1e4 and 1e5 at dim 1024 (the paper's descriptor size) and 1e6
-at dim 256 (1e6 x 1024 float32 is 4 GB per copy; index + numpy copy + batch
-would need ~12 GB). ``--approx`` adds the HNSW mode for n <= 1e5.
+* build: seconds to add all n entries in one call (for an approximate kind
+  this is the switch-over / rebuild: k-means training + adding), split into
+  train and add; and the p50 / p99 of a single-entry ``add`` afterwards (the
+  node's per-keyframe cost);
+* query: p50 / p99 of a single query, top-10, with the temporal exclusion the
+  node uses (``exclude_recent_s`` = 10 s at 10 Hz stamps, ``now_stamp`` = the
+  newest stamp);
+* recall@10 against the exact top-10 under the same exclusion, and the
+  largest difference between a returned similarity and the exact float64
+  cosine (the re-rank makes it float32 rounding);
+* memory per keyframe: the index's own arrays plus the serialised faiss index
+  (``faiss.serialize_index``), and the process RSS growth as a cross-check.
 
-Run single-threaded for a like-for-like comparison:
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py
+Data sets (both are reported; neither alone is the truth):
+
+* ``gaussian``: i.i.d. Gaussian directions, queries likewise. The worst case
+  for any approximate search: no structure to exploit, and the "nearest"
+  neighbours are barely nearer than the rest.
+* ``places``: n/10 places, centres i.i.d. on the unit sphere; the robot
+  visits each place twice, 5 consecutive keyframes per visit, each keyframe a
+  noisy view of its place (noise 0.75 of the centre's norm: cosine about 0.8
+  to the centre, about 0.64 between two views). Queries are fresh views of
+  random places (revisits). Loop-closure descriptors behave like this: a
+  revisit is much closer to its place than to the rest of the map.
+
+The 1e7 row is ON PAPER: memory per keyframe measured at the largest n times
+1e7, and the build time extrapolated from the measured train and add rates
+(train cost grows with nlist^2, add cost with n * nlist; nlist at 1e7 as
+DescriptorIndex would choose it). HNSW is built up to ``--hnsw-max`` entries
+only (single-threaded HNSW insertion at 1e6 takes long); its larger-n build
+time is extrapolated from its measured insertion rate (n log n).
+
+Run single-threaded, as the node runs:
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --out docs/results/index
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import math
 import os
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,115 +57,287 @@ import faiss
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from airloop_core.atomic import atomic_write_text  # noqa: E402
 from airloop_core.index import DescriptorIndex  # noqa: E402
 
-
-def _parse_sizes(text: str) -> list[tuple[int, int]]:
-    out = []
-    for item in text.split(","):
-        n, dim = item.split(":")
-        out.append((int(float(n)), int(dim)))
-    return out
+K = 10
+EXCLUDE_S = 10.0
+HZ = 10.0
 
 
-def _median_ms(fn, queries) -> tuple[float, list]:
+def _rss_mb() -> tuple[float, float]:
+    """(current, peak) resident set size of this process, MiB."""
+    cur = peak = float("nan")
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                cur = int(line.split()[1]) / 1024
+            elif line.startswith("VmHWM:"):
+                peak = int(line.split()[1]) / 1024
+    return cur, peak
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return x
+
+
+def make_data(kind: str, n: int, dim: int, n_queries: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(database (n, dim), queries (q, dim)), float32 unit rows, built in chunks
+    so that no float64 or second full-size temporary is made."""
+    rng = np.random.default_rng(seed)
+    x = np.empty((n, dim), dtype=np.float32)
+    chunk = 65536
+    if kind == "gaussian":
+        for a in range(0, n, chunk):
+            b = min(n, a + chunk)
+            x[a:b] = rng.standard_normal((b - a, dim), dtype=np.float32)
+            _unit_rows(x[a:b])
+        q = _unit_rows(rng.standard_normal((n_queries, dim), dtype=np.float32))
+        return x, q
+    if kind != "places":
+        raise ValueError(f"unknown data set {kind!r}")
+    views, visits = 5, 2
+    n_places = max(1, n // (views * visits))
+    centres = _unit_rows(rng.standard_normal((n_places, dim), dtype=np.float32))
+    order = np.concatenate([rng.permutation(n_places) for _ in range(visits)])
+    place_of = np.repeat(order, views)
+    place_of = np.concatenate([place_of, rng.integers(0, n_places, n - len(place_of))])[:n]
+    sigma = np.float32(0.75 / math.sqrt(dim))
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        x[a:b] = centres[place_of[a:b]] + sigma * rng.standard_normal((b - a, dim), dtype=np.float32)
+        _unit_rows(x[a:b])
+    picks = rng.integers(0, n_places, n_queries)
+    q = _unit_rows(centres[picks] + sigma * rng.standard_normal((n_queries, dim), dtype=np.float32))
+    return x, q
+
+
+def _query_args(stamps: np.ndarray) -> dict:
+    return {"k": K, "exclude_recent_s": EXCLUDE_S, "now_stamp": float(stamps[-1])}
+
+
+def _time_queries(index: DescriptorIndex, queries: np.ndarray, qargs: dict) -> tuple[np.ndarray, list]:
+    for q in queries[:5]:  # warm caches / lazily built faiss tables
+        index.query(q, **qargs)
     times, results = [], []
     for q in queries:
         t0 = time.perf_counter()
-        results.append(fn(q))
+        r = index.query(q, **qargs)
         times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times)), results
+        results.append(r)
+    return 1e3 * np.asarray(times), results
 
 
-def _numpy_topk(x: np.ndarray, q: np.ndarray, k: int, limit: int | None = None) -> np.ndarray:
-    """Top-k rows of x by inner product; rows >= limit are excluded."""
-    s = x[:limit] @ q if limit is not None else x @ q
-    top = np.argpartition(-s, k - 1)[:k]
-    return top[np.argsort(-s[top])]
+def _pct(ms: np.ndarray) -> dict:
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max())}
 
 
-def _make_data(rng, n: int, dim: int, n_queries: int, data: str) -> tuple[np.ndarray, np.ndarray]:
-    """Database and queries. 'gaussian': i.i.d. directions (worst case for
-    approximate search: no structure). 'walk': a random walk, like a video
-    stream's descriptors (neighbours in time are similar); queries are noisy
-    copies of stored frames (revisits)."""
-    if data == "gaussian":
-        x = rng.standard_normal((n, dim), dtype=np.float32)
-        queries = rng.standard_normal((n_queries, dim), dtype=np.float32)
-    else:
-        x = rng.standard_normal((n, dim), dtype=np.float32)
-        np.cumsum(x, axis=0, out=x)
-        x /= np.linalg.norm(x, axis=1, keepdims=True)
-        picks = rng.integers(0, n, n_queries)
-        queries = x[picks] + 0.02 * rng.standard_normal((n_queries, dim), dtype=np.float32)
-    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
-    return x, queries
+def _recall(results: list, truth: list) -> float:
+    per = [len({m.id for m in r} & {m.id for m in t}) / max(1, len(t)) for r, t in zip(results, truth)]
+    return float(np.mean(per))
 
 
-def bench_one(n: int, dim: int, k: int, n_queries: int, approx: bool, seed: int, data: str) -> list[dict]:
-    rng = np.random.default_rng(seed)
-    x, queries = _make_data(rng, n, dim, n_queries, data)
-    ids = np.arange(n, dtype=np.uint64)
-    stamps = np.arange(n, dtype=np.float64) * 0.1  # 10 Hz stream
-    excl_n = 100  # roughly 10 s of frames at 10 Hz
-    rows = []
+def _score_error(results: list, x: np.ndarray, queries: np.ndarray) -> float:
+    worst = 0.0
+    for r, q in zip(results, queries):
+        for m in r:
+            exact = float(x[m.id].astype(np.float64) @ q.astype(np.float64))
+            worst = max(worst, abs(m.similarity - exact))
+    return worst
 
-    # numpy brute force: "add" = normalise and keep the matrix
+
+def _index_bytes(index: DescriptorIndex) -> dict:
+    n = len(index)
+    own = n * (index.dim * 4 + 8 + 8 + 8)  # float vectors, ids, stamps, faiss slots
+    faiss_bytes = 0 if index._approx is None else int(faiss.serialize_index(index._approx).nbytes)
+    return {"own_bytes_per_kf": own / n, "faiss_bytes_per_kf": faiss_bytes / n,
+            "bytes_per_kf": (own + faiss_bytes) / n}
+
+
+def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tuple[str, int]]) -> list[dict]:
+    n = len(x)
+    gc.collect()
+    rss0, _ = _rss_mb()
+    index = make_index()
     t0 = time.perf_counter()
-    xn = x / np.linalg.norm(x, axis=1, keepdims=True)
-    np_add = time.perf_counter() - t0
-    np_q, np_res = _median_ms(lambda q: _numpy_topk(xn, q, k), queries)
-    np_qx, np_resx = _median_ms(lambda q: _numpy_topk(xn, q, k, n - excl_n), queries)
-    rows.append(dict(n=n, dim=dim, data=data, method="numpy brute force", add_s=np_add, query_ms=np_q,
-                     query_excl_ms=np_qx, agree_top_k=1.0))
-
-    modes = [("faiss IndexFlatIP (exact)", True)]
-    if approx and n <= 100_000:
-        modes.append(("faiss HNSW32 (approx)", False))
-    for name, exact in modes:
-        index = DescriptorIndex(dim, exact=exact)
+    index.add(np.arange(n, dtype=np.uint64), x, stamps)
+    build_s = time.perf_counter() - t0
+    rss1, peak = _rss_mb()
+    assert index.mode == (label if label != "exact" else "exact"), (index.mode, label)
+    qargs = _query_args(stamps)
+    base = {"label": label, "n": n, "dim": x.shape[1], "build_s": build_s,
+            "train_s": None if index.last_build is None else index.last_build["train_s"],
+            "faiss_add_s": None if index.last_build is None else index.last_build["add_s"],
+            "nlist": None if index.last_build is None else index.last_build["nlist"],
+            "rss_growth_bytes_per_kf": (rss1 - rss0) * 2**20 / n, "rss_peak_mb": peak, **_index_bytes(index)}
+    rows = []
+    settings = sweep or [("", 0)]
+    for name, value in settings:
+        if name:
+            setattr(index, name, value)
+        ms, res = _time_queries(index, queries, qargs)
+        row = dict(base, setting=f"{name}={value}" if name else "", **_pct(ms))
+        row["recall_at_10"] = 1.0 if truth is None else _recall(res, truth)
+        row["max_score_error"] = _score_error(res, x, queries)
+        rows.append(row)
+        if truth is None:
+            truth = res
+        print(f"  {label:<9} {row['setting']:<13} build {build_s:8.2f} s  p50 {row['p50_ms']:7.3f}  "
+              f"p99 {row['p99_ms']:7.3f} ms  recall@10 {row['recall_at_10']:.3f}  "
+              f"{row['bytes_per_kf']:7.0f} B/kf  score err {row['max_score_error']:.1e}", flush=True)
+    # the node's per-keyframe add after the build: single entries, stamped on
+    add_ms = []
+    last = float(stamps[-1])
+    for j in range(200):
+        v = x[j % n] + np.float32(1e-3)
         t0 = time.perf_counter()
-        index.add(ids, x, stamps)
-        add_s = time.perf_counter() - t0
-        q_ms, res = _median_ms(lambda q: index.query(q, k=k), queries)
-        qx_ms, resx = _median_ms(lambda q: index.query(q, k=k, exclude_recent_n=excl_n), queries)
-        qs_ms, _ = _median_ms(lambda q: index.query(q, k=k, exclude_recent_s=10.0), queries)
-        agree = np.mean([len(set(m.id for m in r) & set(e.tolist())) / k for r, e in zip(res, np_res)])
-        agree_x = np.mean([len(set(m.id for m in r) & set(e.tolist())) / k for r, e in zip(resx, np_resx)])
-        rows.append(dict(n=n, dim=dim, data=data, method=name, add_s=add_s, query_ms=q_ms, query_excl_ms=qx_ms,
-                         query_excl_time_ms=qs_ms, agree_top_k=float(min(agree, agree_x))))
-        index = None
-    x = xn = None
+        index.add([n + j], v, [last + (j + 1) / HZ])
+        add_ms.append(1e3 * (time.perf_counter() - t0))
+    add = np.asarray(add_ms)
+    for row in rows:
+        row["add_one_p50_ms"] = float(np.percentile(add, 50))
+        row["add_one_p99_ms"] = float(np.percentile(add, 99))
+    del index
+    gc.collect()
+    return rows, truth
+
+
+def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
+        nprobes: list[int], efs: list[int]) -> list[dict]:
+    print(f"# data={data} n={n} dim={dim}", flush=True)
+    x, queries = make_data(data, n, dim, n_queries, seed)
+    stamps = np.arange(n, dtype=np.float64) / HZ
+    rows, truth = bench_mode("exact", lambda: DescriptorIndex(dim, exact=True), x, queries, stamps, None, [])
+    for kind in kinds:
+        if kind == "hnsw" and n > hnsw_max:
+            continue
+        sweep = [("ef_search", v) for v in efs] if kind == "hnsw" else [("nprobe", v) for v in nprobes]
+        r, _ = bench_mode(kind, lambda: DescriptorIndex(dim, exact=False, approx=kind), x, queries, stamps,
+                          truth, sweep)
+        rows += r
+    for r in rows:
+        r["data"] = data
     return rows
+
+
+def on_paper(rows: list[dict], target_n: int) -> list[dict]:
+    """1e7 (or target_n) extrapolated from the largest measured n per (data, label)."""
+    out = []
+    best = {}
+    for r in rows:
+        key = (r["data"], r["label"])
+        if key not in best or r["n"] > best[key]["n"]:
+            best[key] = r
+    for (data, label), r in sorted(best.items()):
+        scale = target_n / r["n"]
+        if label == "exact":
+            build = r["build_s"] * scale
+        elif label == "hnsw":
+            build = r["build_s"] * scale * math.log(target_n) / math.log(r["n"])
+        else:
+            nl_then = r["nlist"]
+            nl_now = DescriptorIndex(r["dim"], exact=False, approx=label)._nlist_for(target_n)
+            build = r["train_s"] * (nl_now / nl_then) ** 2 + r["faiss_add_s"] * scale * (nl_now / nl_then)
+        out.append({"data": data, "label": label, "n": target_n, "from_n": r["n"],
+                    "bytes_per_kf": r["bytes_per_kf"], "ram_gb": r["bytes_per_kf"] * target_n / 1e9,
+                    "build_s_extrapolated": build})
+    return out
+
+
+def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "results.json", json.dumps({"meta": meta, "rows": rows, "on_paper": paper}, indent=1))
+    lines = [
+        "# DescriptorIndex at scale (`bench/bench_index.py`)",
+        "",
+        f"Command: `{meta['command']}`  ",
+        f"Machine: {meta['machine']}; faiss {meta['faiss']}, numpy {meta['numpy']}; "
+        f"OMP_NUM_THREADS={meta['omp']} (faiss threads {meta['faiss_threads']}), the node's setting; "
+        f"git {meta['git']}. The machine's 2 cores were shared with other jobs: latencies are upper-ish bounds.",
+        "",
+        f"Query: one descriptor, top-{K}, `exclude_recent_s={EXCLUDE_S:g}` at {HZ:g} Hz stamps (what the node asks); "
+        f"{meta['queries']} queries per row, after 5 warm-up queries. recall@10 = overlap with the exact top-10 "
+        "under the same exclusion. score err = largest |returned similarity - float64 cosine|. "
+        "B/kf = the index's arrays (float32 vectors, ids, stamps, slots) + the serialised faiss index, per "
+        "keyframe; RSS B/kf = process RSS growth during the build per keyframe (allocator effects included). "
+        "build = one `add` of all n entries (for IVF: train + add = the switch-over / rebuild cost); "
+        "add1 = a single-entry `add` afterwards (p50 / p99).",
+        "",
+        "| data | n | mode | setting | build s (train) | add1 p50/p99 ms | p50 ms | p99 ms | recall@10 | score err | B/kf | RSS B/kf |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        train = "" if r["train_s"] is None else f" ({r['train_s']:.1f})"
+        lines.append(
+            f"| {r['data']} | {r['n']:.0e} | {r['label']} | {r['setting']} | {r['build_s']:.1f}{train} | "
+            f"{r['add_one_p50_ms']:.2f} / {r['add_one_p99_ms']:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
+            f"{r['recall_at_10']:.3f} | {r['max_score_error']:.1e} | {r['bytes_per_kf']:.0f} | "
+            f"{r['rss_growth_bytes_per_kf']:.0f} |")
+    lines += [
+        "",
+        f"## {paper[0]['n']:.0e} keyframes ON PAPER (extrapolated, not measured)" if paper else "",
+        "",
+        "RAM = measured B/kf at the largest measured n times the target n. Build time extrapolated from the "
+        "measured rates at that n: IVF train x (nlist ratio)^2 + add x (n ratio) x (nlist ratio); HNSW "
+        "x n log n; exact x n.",
+        "",
+        "| data | mode | from n | B/kf | RAM GB (extrapolated) | build s (extrapolated) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p in paper:
+        lines.append(f"| {p['data']} | {p['label']} | {p['from_n']:.0e} | {p['bytes_per_kf']:.0f} | "
+                     f"{p['ram_gb']:.1f} | {p['build_s_extrapolated']:.0f} |")
+    if meta.get("notes"):
+        lines += ["", "## Notes", "", *meta["notes"]]
+    atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="1e4:1024,1e5:1024,1e6:256", help="comma list of n:dim")
-    ap.add_argument("--k", type=int, default=10)
-    ap.add_argument("--queries", type=int, default=30, help="queries per measurement (median reported)")
-    ap.add_argument("--approx", action="store_true", help="also time the HNSW mode (n <= 1e5)")
+    ap.add_argument("--sizes", default="1e5,1e6", help="comma list of n")
+    ap.add_argument("--dim", type=int, default=256)
+    ap.add_argument("--data", default="places,gaussian", help="comma list of: places, gaussian")
+    ap.add_argument("--kinds", default="ivf_pq,ivf_flat,hnsw", help="approximate kinds to compare with exact")
+    ap.add_argument("--queries", type=int, default=300, help="single queries per row (p99 needs >= 100)")
+    ap.add_argument("--hnsw-max", type=float, default=1e5, help="build HNSW only up to this n")
+    ap.add_argument("--nprobe", default="16,32,64", help="IVF nprobe values (32 = the default)")
+    ap.add_argument("--ef", default="64,128", help="HNSW efSearch values (64 = the default)")
+    ap.add_argument("--paper-n", type=float, default=1e7)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--data", choices=("gaussian", "walk"), default="gaussian",
-                    help="gaussian: i.i.d. random (worst case for HNSW); walk: video-like random walk")
-    ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
+    ap.add_argument("--out", type=Path, help="write README.md + results.json here")
     args = ap.parse_args(argv)
-
-    print(f"# {platform.processor() or platform.machine()}, faiss {faiss.__version__}, numpy {np.__version__}, "
-          f"faiss threads {faiss.omp_get_max_threads()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
-    print(f"# data={args.data}, k={args.k}, median of {args.queries} single queries; excl = exclude_recent_n=100 / exclude_recent_s=10")
-    header = f"{'n':>9} {'dim':>5}  {'method':<27} {'add s':>8} {'query ms':>9} {'excl_n ms':>9} {'excl_s ms':>9} {'top-k agree':>11}"
-    print(header)
+    sizes = [int(float(s)) for s in args.sizes.split(",")]
+    kinds = [k for k in args.kinds.split(",") if k]
+    nprobes = [int(v) for v in args.nprobe.split(",")]
+    efs = [int(v) for v in args.ef.split(",")]
+    try:
+        git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except OSError:
+        git = "?"
+    meta = {"command": "OMP_NUM_THREADS=" + str(os.environ.get("OMP_NUM_THREADS")) + " " + " ".join(
+                [".venv/bin/python", "bench/bench_index.py", *(argv if argv is not None else sys.argv[1:])]),
+            "machine": f"{platform.machine()} {os.cpu_count()} cores", "faiss": faiss.__version__,
+            "numpy": np.__version__, "omp": os.environ.get("OMP_NUM_THREADS"),
+            "faiss_threads": faiss.omp_get_max_threads(), "git": git, "queries": args.queries}
+    print(f"# {meta}", flush=True)
     rows = []
-    for n, dim in _parse_sizes(args.sizes):
-        for r in bench_one(n, dim, args.k, args.queries, args.approx, args.seed, args.data):
-            rows.append(r)
-            qs = r.get("query_excl_time_ms")
-            print(f"{r['n']:>9} {r['dim']:>5}  {r['method']:<27} {r['add_s']:>8.3f} {r['query_ms']:>9.3f} "
-                  f"{r['query_excl_ms']:>9.3f} {'-' if qs is None else f'{qs:.3f}':>9} {r['agree_top_k']:>11.3f}",
-                  flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    for data in args.data.split(","):
+        for n in sizes:
+            rows += run(data, n, args.dim, kinds, args.queries, int(args.hnsw_max), args.seed, nprobes, efs)
+            if args.out:  # an increment per finished size
+                write_results(args.out, rows, on_paper(rows, int(args.paper_n)), meta)
+    paper = on_paper(rows, int(args.paper_n))
+    for p in paper:
+        print(f"  on paper {p['n']:.0e} {p['data']:<8} {p['label']:<9} {p['ram_gb']:6.1f} GB (from {p['from_n']:.0e}), "
+              f"build {p['build_s_extrapolated']:.0f} s (extrapolated)")
+    _, peak = _rss_mb()
+    meta["rss_peak_mb"] = peak
+    print(f"# peak RSS {peak:.0f} MiB")
+    if args.out:
+        write_results(args.out, rows, paper, meta)
     return 0
 
 

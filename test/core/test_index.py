@@ -43,9 +43,9 @@ def data():
     return db, ids, stamps, queries
 
 
-def _filled(data, exact=True):
+def _filled(data, exact=True, **kw):
     db, ids, stamps, _ = data
-    index = DescriptorIndex(DIM, exact=exact)
+    index = DescriptorIndex(DIM, exact=exact, **kw)
     # in three chunks, including a single scalar entry, to exercise growth
     index.add(ids[:150], db[:150], stamps[:150])
     index.add(int(ids[150]), db[150], float(stamps[150]))
@@ -123,7 +123,8 @@ def test_exclusion_with_unordered_stamps_uses_scattered_mask(data):
 @pytest.mark.parametrize("restrictive", [False, True])
 def test_approximate_mode_agrees_and_never_starves(data, restrictive):
     db, ids, stamps, queries = data
-    index = _filled(data, exact=False)
+    index = _filled(data, exact=False, approx="hnsw")
+    assert index.mode == "hnsw"
     if not restrictive:
         for q in queries:
             got = index.query(q, k=5)
@@ -142,12 +143,12 @@ def test_approximate_mode_agrees_and_never_starves(data, restrictive):
         big_ids = np.arange(3000, dtype=np.uint64)
         st = np.full(3000, 100.0)
         st[rng.choice(3000, 20, replace=False)] = 0.0
-        index = DescriptorIndex(DIM, exact=False, hnsw_m=4, ef_construction=10, ef_search=8)
+        index = DescriptorIndex(DIM, exact=False, approx="hnsw", hnsw_m=4, ef_construction=10, ef_search=8)
         index.add(big_ids, big, st)
         q = queries[0]
         bits = np.packbits(st == 0.0, bitorder="little")
         params = faiss.SearchParametersHNSW(sel=faiss.IDSelectorBitmap(3000, faiss.swig_ptr(bits)), efSearch=20)
-        _, raw = index._index.search(_unit(q)[None].astype(np.float32), 20, params=params)
+        _, raw = index._approx.search(_unit(q)[None].astype(np.float32), 20, params=params)
         assert (raw >= 0).sum() < 20  # the fallback below is really exercised
         got = index.query(q, k=25, exclude_recent_s=50.0, now_stamp=100.0)
         assert len(got) == 20
@@ -180,12 +181,15 @@ def test_replace_descriptors_changes_results(data):
 @pytest.mark.parametrize("exact", [True, False])
 def test_state_roundtrip(data, exact, tmp_path):
     db, ids, stamps, queries = data
-    index = _filled(data, exact=exact)
+    kw = {} if exact else {"approx": "hnsw"}
+    index = _filled(data, exact=exact, **kw)
     state = index.state_dict()
     path = tmp_path / "index.pkl"
     path.write_bytes(pickle.dumps(state))
-    restored = DescriptorIndex(DIM, exact=exact)
+    restored = DescriptorIndex(DIM, exact=exact, **kw)
+    assert restored.mode == "exact"  # nothing in it yet
     restored.load_state_dict(pickle.loads(path.read_bytes()))
+    assert restored.mode == index.mode == ("exact" if exact else "hnsw")
     assert len(restored) == len(index)
     np.testing.assert_array_equal(restored.ids(), ids)
     np.testing.assert_array_equal(restored.stamps(), stamps)
