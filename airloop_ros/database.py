@@ -182,7 +182,6 @@ class KeyframeDatabase:
         self._indexes: dict[str, DescriptorIndex] = {}
         # index key -> keyframe ids in that index's insertion order
         self._order: dict[str, list[int]] = {}
-        self._pos: dict[int, int] = {}  # keyframe id -> its row in its index
         self._records: dict[int, KeyframeRecord] = {}
         self._by_stamp: dict[int, int] = {}  # image stamp (ns) -> keyframe id (the newest at that stamp)
         self._thumb_at: dict[int, int] = {}  # keyframe id -> store offset of its thumbnail
@@ -367,7 +366,6 @@ class KeyframeDatabase:
         return index
 
     def _place(self, kid: int, key: str) -> None:
-        self._pos[kid] = len(self._order[key])
         self._order[key].append(kid)
 
     def _record(self, kid: int, stamp_ns: int, env: str, pose, frame_id: str, version: int) -> None:
@@ -430,11 +428,7 @@ class KeyframeDatabase:
             by_key.setdefault(self._key(r.env), []).append((row, kid))
         n = 0
         for key, rows in by_key.items():
-            index = self._indexes[key]
-            # DescriptorIndex replaces all of its vectors at once: the index is rebuilt (O(its size)).
-            vec = index.descriptors()
-            vec[[self._pos[kid] for _, kid in rows]] = descs[[row for row, _ in rows]]
-            index.replace_descriptors(vec)
+            self._indexes[key].update_descriptors([kid for _, kid in rows], descs[[row for row, _ in rows]])
             for _, kid in rows:
                 r = self._records[kid]
                 self._records[kid] = KeyframeRecord(r.id, r.stamp_ns, r.stamp, r.env, r.pose, r.frame_id, version)
