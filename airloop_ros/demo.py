@@ -496,8 +496,10 @@ def _read_backend(folder: Path):
     return st, opt, odo
 
 
-def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_noise: float = 1.0):
-    """Write the synthetic world's bag; returns (gt {stamp_ns: (env, pose7)}, odometry {stamp_ns: pose7})."""
+def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_noise: float = 1.0,
+               start_stamp: float | None = None):
+    """Write the synthetic world's bag (first frame at ``start_stamp``, default the world's);
+    returns (gt {stamp_ns: (env, pose7)}, odometry {stamp_ns: pose7})."""
     from bags_tools import frames as bag_frames
     from bags_tools.synth import world
 
@@ -510,7 +512,9 @@ def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_
             gt[ns] = (r.env, np.asarray(r.pose, dtype=np.float64))
             odom[ns] = np.asarray(r.extra.get("odom_pose", r.pose), dtype=np.float64)
             yield r
-    bag_frames.write_bag(recorded(world.generate(seed, envs, frames_per_env, odom_noise=odom_noise)), bag,
+    start = world.DEFAULT_START_STAMP if start_stamp is None else start_stamp
+    bag_frames.write_bag(recorded(world.generate(seed, envs, frames_per_env, odom_noise=odom_noise,
+                                                 start_stamp=start)), bag,
                          overwrite=True, quiet=True, total=len(envs) * frames_per_env)
     return gt, odom
 

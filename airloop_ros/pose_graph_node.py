@@ -27,7 +27,16 @@ and odometry going back in time or changing frame starts a new segment.
 Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
 and at shutdown when ``output.dir`` is set): ``pose_graph.g2o``,
 ``trajectory.tum`` (optimised keyframes), ``odometry.tum`` (raw keyframe
-odometry), written atomically.
+odometry), written atomically, then ``manifest.json`` (their sizes and SHA-256) last.
+
+Multi-session: ``graph.load_dir`` (a folder this node wrote, e.g. yesterday's
+``output.dir``) starts the graph from that session
+(:meth:`airloop_core.posegraph.PoseGraph.load_session`): its keyframes, odometry and
+loop edges in yesterday's map frame; today's first keyframe starts a segment of its
+own, which loops to yesterday's keyframes tie into the old map. Keyframe ids and
+stamps must continue past yesterday's (airloop_node loaded from yesterday's state
+numbers its keyframes on). A folder whose files do not match its manifest (a write
+torn by a crash) or each other is refused at start, naming the file.
 
 The diagnostics timer runs on the steady clock: with ``use_sim_time`` a ROS-time
 timer stands still until ``/clock`` ticks, and a backend must report its state
@@ -48,7 +57,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from airloop_core.posegraph import PoseGraph, Rejected
-from airloop_core.posegraph.io import write_tum
+from airloop_core.posegraph.io import read_session
 
 from .main import run
 
@@ -79,6 +88,7 @@ PARAMS = {
     "graph.stamp_tolerance_s": 1e-3,
     "graph.hold_sigma_m": 2.0,
     "graph.hold_keyframes": 20,
+    "graph.load_dir": "",
     "map_frame": "map",
     "output.dir": "",
     "diagnostics.period_s": 1.0,
@@ -129,6 +139,8 @@ class PoseGraphNode(rclpy.node.Node):
                                consistency_gate=p["graph.consistency_gate"] or None,
                                stamp_tolerance_s=p["graph.stamp_tolerance_s"],
                                hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"])
+        if p["graph.load_dir"]:
+            self.graph.load_session(*read_session(p["graph.load_dir"]))
         self.counts: Counter = Counter()
         self._odom_frame: str | None = None
         self._kf_frame: str | None = None
@@ -247,6 +259,7 @@ class PoseGraphNode(rclpy.node.Node):
         out["loops_pending"] = self.graph.n_pending
         out["loops_held"] = self.graph.n_held
         out["segments"] = self.graph.n_segments
+        out["session_keyframes_loaded"] = self.graph.n_loaded
         return out
 
     def _publish_diagnostics(self) -> None:
@@ -263,14 +276,8 @@ class PoseGraphNode(rclpy.node.Node):
         self.pub_diag.publish(arr)
 
     def write_outputs(self, folder) -> Path:
-        """pose_graph.g2o, trajectory.tum and odometry.tum into ``folder`` (created if missing)."""
-        out = Path(folder)
-        out.mkdir(parents=True, exist_ok=True)
-        self.graph.write_g2o(out / "pose_graph.g2o")
-        self.graph.write_tum(out / "trajectory.tum")
-        _, stamps, odom = self.graph.odometry_trajectory()
-        write_tum(out / "odometry.tum", stamps, odom)
-        return out
+        """pose_graph.g2o, trajectory.tum, odometry.tum and manifest.json into ``folder`` (created if missing)."""
+        return self.graph.write_session(folder)
 
     def _on_write(self, request, response):
         folder = request.path or self.p["output.dir"]

@@ -30,7 +30,7 @@ Reported per seed and node (all from the same replay):
   same-environment keyframe pair with the raw keyframe odometry vs the optimised poses.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_slam.py [--seeds 31 32 33] [--envs meadow_summer,city]
-        [--frames-per-env 500] [--play-rate 1.0] [--wrong 0.1] [--pose-source odometry|backend]
+        [--frames-per-env 500] [--odom-noise 1.0] [--play-rate 1.0] [--wrong 0.1] [--pose-source odometry|backend]
         [--json out.json] [--node-param K:=V ...]
 """
 
@@ -173,7 +173,7 @@ def run_seed(seed: int, args, work: Path) -> dict:
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     bag = work / "bag"
     t0 = time.monotonic()
-    gt, odom = render_bag(bag, seed, envs, args.frames_per_env)
+    gt, odom = render_bag(bag, seed, envs, args.frames_per_env, odom_noise=args.odom_noise)
     relay = WrongCandidateRelay(NODES[0], gt, args.wrong, seed)
     extra = dict(kv.split(":=", 1) for kv in args.node_param)
 
@@ -191,7 +191,7 @@ def run_seed(seed: int, args, work: Path) -> dict:
     p.update(extra)  # strings; the values used below are converted
     excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
     pos_d, pos_y = float(p["labels.pos_dist_m"]), float(p["labels.pos_yaw_deg"])
-    out = {"seed": seed, "envs": envs, "frames": len(gt), "wall_s": None, "nodes": {},
+    out = {"seed": seed, "envs": envs, "frames": len(gt), "odom_noise": args.odom_noise, "wall_s": None, "nodes": {},
            "pose_source": args.pose_source,
            "relay": {"forwarded": relay.forwarded, "injected": relay.injected,
                      "no_wrong_match": relay.no_wrong_match}}
@@ -281,6 +281,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[31, 32, 33])
     ap.add_argument("--envs", default="meadow_summer,city")
     ap.add_argument("--frames-per-env", type=int, default=500)
+    ap.add_argument("--odom-noise", type=float, default=1.0,
+                    help="scale of the synthetic odometry drift model (airloop-bags synth --odom-noise)")
     ap.add_argument("--play-rate", type=float, default=1.0)
     ap.add_argument("--wrong", type=float, default=0.1, help="share of injected wrong candidates (0 <= x < 1)")
     ap.add_argument("--gt-dist", type=float, default=3.0)

@@ -2,12 +2,12 @@
 
 - :mod:`.covariance`: 6x6 covariance checks and the ROS <-> GTSAM tangent order.
 - :mod:`.graph`: :class:`PoseGraph`, one node per keyframe, odometry and loop edges.
-- :mod:`.io`: TUM trajectories and g2o graphs, written atomically.
+- :mod:`.io`: TUM trajectories, g2o graphs and session folders, written atomically.
 """
 
 from .covariance import InvalidCovariance, check_covariance, gtsam_to_ros, ros_to_gtsam
 from .graph import REASONS, OdometryNoise, PoseGraph, Rejected
-from .io import read_tum, write_g2o, write_tum
+from .io import read_g2o, read_session, read_tum, write_g2o, write_session, write_tum
 
 __all__ = [
     "REASONS",
@@ -17,8 +17,11 @@ __all__ = [
     "Rejected",
     "check_covariance",
     "gtsam_to_ros",
+    "read_g2o",
+    "read_session",
     "read_tum",
     "ros_to_gtsam",
     "write_g2o",
+    "write_session",
     "write_tum",
 ]

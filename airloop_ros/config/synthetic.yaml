@@ -18,3 +18,5 @@
       neg_dist_m: 8.0             # a negative is clearly elsewhere in this world
     retrieval:                    # a lap of the world is short: exclude less than the default
       exclude_recent_s: 10.0
+      within_environment: true    # the demo's worlds (meadow, city) are different places, scored apart;
+                                  # bench/bench_multisession.py turns it off for the sessions of one meadow

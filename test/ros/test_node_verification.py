@@ -8,76 +8,22 @@ import pytest
 
 pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed")
 
-from airloop_msgs.msg import Keyframe  # noqa: E402
 from nav_msgs.msg import Path  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from airloop_core.geometry import quat_normalize, relative_pose  # noqa: E402
 from airloop_ros.testing import latest_status, wait_for  # noqa: E402
+from airloop_ros.testing.sensors import Sensors, ns  # noqa: E402
+from airloop_ros.testing.sensors import drive_frames as drive  # noqa: E402
+from airloop_ros.testing.sensors import verifying_params as node_params  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 
-RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 N = 90
 
 
 @pytest.fixture(scope="module")
 def city():
     return list(world.generate(7, ["city"], N))
-
-
-def ns(rec) -> int:
-    return int(round(rec.stamp * 1e9))
-
-
-class Sensors:
-    """Depth, CameraInfo and Path publishers beside the harness probe, with the node's subscriptions matched."""
-
-    def __init__(self, probe, node, verifying=True):
-        self.probe = probe
-        self.depth = probe.create_publisher(Image, "/camera/depth/image_raw", RELIABLE)
-        self.info = probe.create_publisher(CameraInfo, "/camera/camera_info", RELIABLE)
-        self.path = probe.create_publisher(Path, "/airloop_pose_graph/path", RELIABLE)
-        self.keyframes = []
-        probe.create_subscription(Keyframe, "/airloop_node/keyframes", self.keyframes.append, RELIABLE)
-        wait_for(lambda: (not verifying or self.depth.get_subscription_count() > 0
-                          and self.info.get_subscription_count() > 0)
-                 and probe.pub_image.get_subscription_count() > 0 and probe.pub_odom.get_subscription_count() > 0,
-                 20, "the node's subscriptions")
-
-    def camera_info(self, K, width=160, height=120):
-        m = CameraInfo(width=width, height=height)
-        m.k = [float(v) for v in np.asarray(K, np.float64).reshape(9)]
-        self.info.publish(m)
-
-    def depth_image(self, stamp_ns, z, encoding="32FC1"):
-        m = Image(height=z.shape[0], width=z.shape[1], encoding=encoding, step=z.shape[1] * z.itemsize)
-        m.header.stamp = self.probe.stamp(stamp_ns)
-        m.data = np.ascontiguousarray(z).tobytes()
-        self.depth.publish(m)
-
-
-def drive(sensors, eng, recs, depth=True):
-    """Odometry, depth and image of each frame; each keyframe verified before the next frame is sent."""
-    for r in recs:
-        before = eng.stats.counts().get("frames_processed", 0)
-        sensors.probe.odom(ns(r), r.pose)
-        if depth:
-            sensors.depth_image(ns(r), r.depth.astype(np.float32))
-            d0 = eng.stats.counts().get("depth_images", 0)
-            wait_for(lambda: eng.stats.counts().get("depth_images", 0) > d0, 20, "depth taken")
-        sensors.probe.image(ns(r), r.image)
-        wait_for(lambda: eng.stats.counts().get("frames_processed", 0) > before, 20, "frame processed")
-        wait_for(lambda: eng.verifier.pending() == 0, 30, "verification done")
-
-
-def node_params(**kw):
-    base = dict(model__input_height=120, model__input_width=160, retrieval__min_similarity=-1.0,
-                retrieval__exclude_recent_s=3.0, keyframes__min_distance_m=0.5, training__enabled=False,
-                depth__wait_s=5.0, verification__enabled=True)
-    base.update(kw)
-    return base
 
 
 def test_verified_candidates_carry_the_ground_truth_body_pose_and_keyframes_are_published(ros, city):

@@ -1,0 +1,140 @@
+"""Two sessions over DDS: yesterday's meadow saved, today's drive over the same places started from it.
+
+Session 1: airloop_node and airloop_pose_graph run the first stretch of the synthetic summer
+meadow (odometry = ground truth, so yesterday's map frame is the world's); both save their state.
+Session 2, a day later, under another environment name: a new node from yesterday's state file
+and a new backend from yesterday's graph folder drive the later stretch of the route, which
+passes yesterday's places again from other poses, with an odometry that starts 20 m and 30 deg
+away (today's odometry frame is not yesterday's). The node finds verified loops against
+yesterday's keyframes (retrieval across environments, the default), the backend ties today into
+yesterday's map.
+
+Today is the same weather on purpose: across conditions (winter, fog, night) the verifier's ORB
+and SIFT features do not match in this world (``bench/bench_multisession.py``'s README figures),
+so no cross-condition loop could be verified.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed")
+
+from airloop_msgs.srv import SaveState  # noqa: E402
+
+from airloop_core.geometry import as_pose, matrix_to_pose, pose_to_matrix, quat_normalize, relative_pose  # noqa: E402
+from airloop_core.groundtruth import pose_differences  # noqa: E402
+from airloop_ros.testing import wait_for  # noqa: E402
+from bags_tools.synth import world  # noqa: E402
+
+from airloop_ros.testing.sensors import Sensors, ns  # noqa: E402
+from airloop_ros.testing.sensors import drive_frames as drive  # noqa: E402
+from airloop_ros.testing.sensors import verifying_params as node_params  # noqa: E402
+
+DAY = 86400.0
+SEED = 5
+
+
+def _offset_pose(T, pose):
+    return matrix_to_pose(T @ pose_to_matrix(pose))
+
+
+@pytest.fixture(scope="module")
+def days():
+    run = list(world.generate(SEED, ["meadow_summer"], 480))
+    yesterday = run[:240:2]
+    pos = np.array([r.pose for r in yesterday])
+    # today: the rest of the route where it passes yesterday's places (within 1.5 m and 20 deg),
+    # a day later
+    today = []
+    for r in run[240:]:
+        d, dyaw = pose_differences(pos, r.pose)
+        if np.min(d + 100 * (dyaw >= 20)) < 1.5:
+            today.append(dataclasses.replace(r, stamp=r.stamp + DAY))
+    assert len(today) >= 20, "the two stretches share places"
+    return yesterday, today[:40]
+
+
+def _backend(ros, name, **params):
+    from rclpy.parameter import Parameter
+
+    from airloop_ros.pose_graph_node import PoseGraphNode
+    overrides = [Parameter(k.replace("__", "."), value=v) for k, v in params.items()]
+    return ros.add(PoseGraphNode(name, context=ros.context, parameter_overrides=overrides))
+
+
+def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into_yesterdays_map(ros, days, tmp_path):
+    summer, fog = days  # yesterday, today
+    state = tmp_path / "state.ckpt"
+    day1_graph = tmp_path / "day1_graph"
+    params = node_params(state_path=str(state), environment__initial="meadow_summer",
+                         retrieval__exclude_recent_s=5.0, verification__top_k=5)
+    # ---- session 1
+    node = ros.airloop(**params)
+    backend = _backend(ros, "airloop_pose_graph", output__dir=str(day1_graph))
+    probe = ros.probe()
+    s = Sensors(probe, node)
+    s.camera_info(summer[0].K)
+    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    drive(s, node.engine, summer)
+    k1 = node.engine.stats.counts()["keyframes"]
+    n1 = node.engine.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == n1, 20, "yesterday's candidates delivered")
+    published = k1 - node.engine.stats.counts().get("keyframes_without_pose", 0)
+    wait_for(lambda: len(s.keyframes) == published and backend.status().get("graph_keyframes") == published, 20,
+             "yesterday's keyframes in the graph")
+    r = probe.call(SaveState, "save_state", path="", include_memory=True)
+    assert r.success, r.message
+    backend.write_outputs(day1_graph)
+    ros.remove(node)
+    ros.remove(backend)
+    day1 = {ns(x) for x in summer}
+    c1 = len(probe.got(probe.candidates))
+
+    # ---- session 2: another process would do the same; a fresh node and backend here
+    node = ros.airloop(**{**params, "environment__initial": "meadow_summer_day2", "load_on_start": True})
+    assert len(node.engine.retrieval.db) == k1  # yesterday's keyframes are searchable
+    backend = _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
+    assert backend.status()["session_keyframes_loaded"] == published
+    old_loops = backend.status()["loops_added"]  # yesterday's, loaded with its graph
+    s = Sensors(probe, node)
+    s.camera_info(fog[0].K)
+    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    T = pose_to_matrix(as_pose([20.0, -5.0, 0.0, 0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)]))
+    today = [dataclasses.replace(x, pose=_offset_pose(T, x.pose)) for x in fog]
+    truth = {ns(x): x.pose for x in fog} | {ns(x): x.pose for x in summer}
+    drive(s, node.engine, today)
+    n = node.engine.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "today's candidates delivered")
+    cross = [c for c in probe.got(probe.candidates) if c.verified and ns_of(c.match_stamp) in day1
+             and ns_of(c.query_stamp) not in day1]
+    assert len(cross) >= 2, f"verified loops to yesterday ({n} candidates in all)"
+    errors = []
+    for c in cross:  # body-frame relative pose: the odometry offset does not enter it
+        gt = relative_pose(truth[ns_of(c.match_stamp)], truth[ns_of(c.query_stamp)])
+        p, o = c.relative_pose_match_query.position, c.relative_pose_match_query.orientation
+        errors.append(np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]))
+        dq = abs(float(np.dot(quat_normalize([o.x, o.y, o.z, o.w]), quat_normalize(gt[3:]))))
+        assert np.degrees(2 * np.arccos(min(1.0, dq))) < 5.0
+    # every one the right place (a wrong loop is metres off), most of them to centimetres
+    assert max(errors) < 1.0 and np.median(errors) < 0.3, errors
+    c2 = node.engine.stats.counts()  # this process's keyframes: today's only
+    k2 = published + c2["keyframes"] - c2.get("keyframes_without_pose", 0)
+    wait_for(lambda: backend.status().get("graph_keyframes") == k2 and backend.status()["loops_added"] >= old_loops + 2,
+             20, "today's keyframes and loops in the graph")
+    st = backend.status()
+    assert st["session_start"] == 1 and st["segments"] == 2
+    # today's optimised keyframes lie in yesterday's (the world's) frame, not 20 m off
+    ids, stamps, poses = backend.graph.trajectory()
+    new = stamps > world.DEFAULT_START_STAMP + DAY / 2
+    keys = np.array(sorted(truth))
+    err = [np.linalg.norm(p[:3] - truth[int(keys[np.argmin(np.abs(keys - int(round(t * 1e9))))])][:3])
+           for t, p in zip(stamps[new], poses[new])]
+    assert np.median(err) < 0.5, f"today's keyframes are {np.median(err):.2f} m (median) from the truth"
+
+
+def ns_of(t) -> int:
+    return t.sec * 10**9 + t.nanosec
