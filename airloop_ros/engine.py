@@ -28,6 +28,9 @@ and imports nothing from here:
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.reembedder`:
   recomputes the database's descriptors with a newer snapshot and swaps them
   with the query model in one step.
+* fleet (``fleet.enabled``) -- :mod:`~airloop_ros.fleet`: the other robots'
+  shared keyframes (added by the node's subscription callback), queried by the
+  worker, verified by the verification thread; this robot's keyframes out.
 * status -- :mod:`~airloop_ros.status`: one view of all of them.
 
 The database and the query model are one pair
@@ -65,6 +68,7 @@ from .admission import Admission
 from .candidates import CandidateOutput
 from .database import KeyframeDatabase
 from .depth_pairing import DepthPairing
+from .fleet import FleetStore
 from .keyframes import KeyframeSelector
 from .params import validate
 from .pose_history import PoseHistory
@@ -115,11 +119,14 @@ class Engine:
         self.retrieval = RetrievalState(db, make_snapshot(learner), p["reembed.enabled"])
         self.admission = Admission(self._frames, self.history, self.stats, log, self.input_size,
                                    p["environment.initial"], p["odom.reset_backward_jump_s"])
-        self.output = CandidateOutput(self.stats, on_candidate)
+        self.fleet = (FleetStore.from_params(p, self.retrieval.query.model, self.stats, self.admission.drop)
+                      if p["fleet.enabled"] else None)
+        self.output = CandidateOutput(self.stats, on_candidate, robot_id=self.fleet.robot_id if self.fleet else "")
         self.pairing = (DepthPairing(p["depth.buffer_size"], int(round(p["depth.tolerance_s"] * 1e9)),
                                      self.admission.drop) if p["depth.topic"] else None)
         self.verifier = (VerificationStage(p, self.retrieval, self.pairing, self.stats, log, self.output,
-                                           self.admission.drop, self._stop, on_verified=self._on_verified)
+                                           self.admission.drop, self._stop, on_verified=self._on_verified,
+                                           fleet=self.fleet)
                          if p["verification.enabled"] else None)
         self.trainer = Trainer(p, learner, self._pushes, self.retrieval, self.selector, self.stats, log,
                                set_environment=self.admission.set_environment,
@@ -132,7 +139,8 @@ class Engine:
                              self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
                              on_matches=self.verifier or self.output,
                              begin_environment=self.admission.begin_environment,
-                             wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop)
+                             wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop,
+                             fleet=self.fleet)
         self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
                                   self._pushes, self.selector, self.alive)
         self._log = log
@@ -400,4 +408,6 @@ class Engine:
         out = self._status()
         if self.verifier is not None:
             out.update(self.verifier.view())
+        if self.fleet is not None:
+            out.update(self.fleet.view())
         return out

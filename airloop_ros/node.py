@@ -19,6 +19,8 @@ topic                                     type                                  
 (lio_loop/loop_closure_detection)         [t_query, t_match]
 ``output.markers.topic`` (~/loop_markers) visualization_msgs/MarkerArray         pub when output.markers.enabled
 ``/diagnostics``                          diagnostic_msgs/DiagnosticArray        pub every diagnostics.period_s (wall)
+``fleet.topic``                           airloop_msgs/SharedKeyframe            pub + sub when fleet.enabled,
+(/airloop/fleet/keyframes, absolute)                                             reliable keep-last 100
 ========================================  =====================================  ==============================
 
 Services: ``~/begin_environment`` (airloop_msgs/srv/BeginEnvironment),
@@ -36,6 +38,12 @@ not match it.
 
 Diagnostics: the inputs status is STALE while an input has been silent for
 ``diagnostics.stale_after_s`` wall-clock seconds.
+
+Fleet (``fleet.enabled``, :mod:`airloop_ros.fleet`): the node shares its keyframes on
+``fleet.topic`` as ``fleet.robot_id`` (default: the namespace, ``/robot1`` -> ``robot1``),
+stores the other robots' and publishes verified inter-robot candidates on
+``~/loop_candidates`` with ``query_robot`` / ``match_robot`` set; refused keyframes are
+counted (``dropped.fleet_*``), the ``<node>: fleet`` status lists the robots heard.
 
 Callbacks only decode and enqueue (:class:`airloop_ros.engine.Engine`); the
 work happens in the engine's threads.
@@ -64,18 +72,25 @@ from visualization_msgs.msg import Marker, MarkerArray
 from airloop_core.images import decode_depth
 
 from airloop_msgs.msg import Keyframe, LoopCandidate
+from airloop_msgs.msg import SharedKeyframe as SharedKeyframeMsg
 from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
 
 from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
+from .fleet import encode as encode_shared
+from .fleet import robot_id_from_namespace
 from .params import PARAMS
 from .service_worker import ServiceWorker
 
-__all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "pose_msg_to_array", "stamp_to_ns", "ns_to_stamp"]
+__all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "FLEET_QOS", "pose_msg_to_array", "stamp_to_ns",
+           "ns_to_stamp"]
 
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+# Volatile: a robot joining later learns the others' places from their keyframes to come, not from a replay
+# of old ones (each writer would otherwise hold its history of large messages for every late joiner).
+FLEET_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 _INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE)
 _ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 # Latched: the environment is a state, not an event; a late subscriber needs the current one.
@@ -125,6 +140,8 @@ class AirLoopNode(Node):
         for spec in PARAMS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
+        if values["fleet.enabled"] and not values["fleet.robot_id"]:
+            values["fleet.robot_id"] = robot_id_from_namespace(self.get_namespace())
         self._odom_frame = ""
         self._marker_frame = values["output.markers.frame_id"]
         try:
@@ -175,6 +192,12 @@ class AirLoopNode(Node):
             # with the images: a switch and the frames around it keep their order
             self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
                                      callback_group=images)
+        self.pub_fleet = None
+        if self.engine.fleet is not None:
+            self.pub_fleet = self.create_publisher(SharedKeyframeMsg, p["fleet.topic"], FLEET_QOS)
+            self.engine.fleet.on_share = self._publish_shared
+            self.create_subscription(SharedKeyframeMsg, p["fleet.topic"], self._on_shared, FLEET_QOS,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
 
         # Reentrant: a save suspended on the service thread does not keep the next request
         # ready-but-blocked (which makes rclpy's wait loop spin); the thread serialises them.
@@ -264,6 +287,12 @@ class AirLoopNode(Node):
                 return
             self.get_logger().info(f"environment topic: switched to {name!r}")
 
+    def _on_shared(self, msg) -> None:
+        try:
+            self.engine.fleet.receive(msg)
+        except Exception as exc:  # a bug in decoding must not stop the subscription
+            self.engine.drop("fleet_decode_error", f"{type(exc).__name__}: {exc}")
+
     # ---------------------------------------------------------------- services
     def _srv_begin_environment(self, req, resp):
         name = req.name.strip()
@@ -321,6 +350,10 @@ class AirLoopNode(Node):
             m.pose.covariance = [float(v) for v in np.asarray(kf.pose_covariance).reshape(36)]
         self.pub_keyframes.publish(m)
 
+    def _publish_shared(self, kf) -> None:
+        """This robot's keyframe on the fleet topic (verification thread; the worker's without verification)."""
+        self.pub_fleet.publish(encode_shared(kf, SharedKeyframeMsg()))
+
     def _publish_candidate(self, c: Candidate) -> None:
         m = LoopCandidate()
         m.header.stamp = ns_to_stamp(c.query_stamp_ns)
@@ -332,6 +365,8 @@ class AirLoopNode(Node):
         m.similarity = float(np.clip(c.similarity, -1.0, 1.0))
         m.environment = c.environment
         m.model_version = int(c.model_version)
+        m.query_robot = getattr(c, "query_robot", "")  # empty: this robot (LoopCandidate.msg)
+        m.match_robot = getattr(c, "match_robot", "")
         m.verified = bool(c.verified)
         if c.verified:
             p = c.relative_pose
@@ -393,6 +428,37 @@ class AirLoopNode(Node):
             st.level, st.message = DiagnosticStatus.WARN, "no valid CameraInfo: nothing verified"
         else:
             st.level, st.message = DiagnosticStatus.OK, "ok"
+        return st
+
+    def _fleet_status(self, name: str, s: dict) -> DiagnosticStatus:
+        c = s["counts"]
+        robots = s["fleet_robots"]
+        refused = {k: n for k, n in s["drops"].items() if k.startswith("fleet_")}
+        st = DiagnosticStatus(name=f"{name}: fleet", hardware_id=name)
+        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
+            ("robot_id", s["fleet_robot_id"]),
+            ("session", s["fleet_session"]),
+            ("model_family", s["fleet_model_family"]),
+            ("robots", len(robots)),
+            ("shared", c.get("fleet_shared", 0)),
+            ("shared_without_features", c.get("fleet_shared_without_features", 0)),
+            ("received", c.get("fleet_received", 0)),
+            ("stored", c.get("fleet_keyframes", 0)),
+            ("own_ignored", c.get("fleet_own_ignored", 0)),
+            ("evicted", c.get("fleet_evicted", 0)),
+            ("robot_restarts", c.get("fleet_robot_restarts", 0)),
+            ("refused", sum(refused.values())),
+            ("verifications_inter_robot", c.get("verifications_inter_robot", 0)),
+            ("verifications_inter_robot_accepted", c.get("verifications_inter_robot_accepted", 0)),
+            ("candidates_inter_robot", c.get("candidates_inter_robot", 0)),
+        ] + [(f"keyframes.{r}", n) for r, n in robots.items()]
+            + [(f"refused.{k}", n) for k, n in sorted(refused.items())]]
+        if refused:
+            st.level, st.message = DiagnosticStatus.WARN, f"{sum(refused.values())} shared keyframes refused"
+        elif not robots:
+            st.level, st.message = DiagnosticStatus.OK, "no other robot heard yet"
+        else:
+            st.level, st.message = DiagnosticStatus.OK, f"{len(robots)} other robots"
         return st
 
     def diagnostics(self) -> DiagnosticArray:
@@ -486,6 +552,8 @@ class AirLoopNode(Node):
         statuses = [inputs, train, ret]
         if self.engine.p["verification.enabled"]:
             statuses.append(self._verification_status(name, s))
+        if self.engine.fleet is not None:
+            statuses.append(self._fleet_status(name, s))
         arr = DiagnosticArray(status=statuses)
         arr.header.stamp = self.get_clock().now().to_msg()
         return arr

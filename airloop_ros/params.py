@@ -185,6 +185,26 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("output.markers.enabled", False, "Also publish visualization_msgs/MarkerArray loop edges."),
     ParamSpec("output.markers.topic", "~/loop_markers", "Marker topic."),
     ParamSpec("output.markers.frame_id", "", "Frame of the markers; empty = the odometry header frame."),
+    # ---- fleet (several robots sharing keyframes over DDS: airloop_ros/fleet.py)
+    ParamSpec("fleet.enabled", False, "Share this robot's keyframes on fleet.topic, keep the other robots' "
+              "(bounded, per robot), query each new keyframe against them too and publish verified "
+              "inter-robot candidates on ~/loop_candidates (match_robot set)."),
+    ParamSpec("fleet.robot_id", "", "This robot's id in the fleet (at most 64 bytes UTF-8); empty: the node's "
+              "namespace without its leading slash (/robot1 -> robot1; the root namespace has none: set it)."),
+    ParamSpec("fleet.topic", "/airloop/fleet/keyframes", "airloop_msgs/SharedKeyframe topic shared by all "
+              "robots (absolute; reliable, keep last 100)."),
+    ParamSpec("fleet.model_family", "", "Name of the descriptor model; keyframes of another family are refused "
+              "(reason fleet_model_family_mismatch). Empty: backbone, dimension, input size and a hash of the "
+              "initial weights (model.weights, training.seed; before any state is loaded): robots agree when "
+              "they start from the same weights."),
+    ParamSpec("fleet.share_features", True, "Share the verification features (keypoints, local descriptors, "
+              "depths) with each keyframe; false: descriptors only (the others cannot verify against them)."),
+    ParamSpec("fleet.top_k", 3, "Other robots' keyframes retrieved and verified per own keyframe (best "
+              "first, at least retrieval.min_similarity); the verified ones are published.", 1, 100),
+    ParamSpec("fleet.max_keyframes_per_robot", 2000, "Keyframes kept per other robot; the oldest leave "
+              "first (counted: fleet_evicted).", 1, 10000000),
+    ParamSpec("fleet.max_robots", 16, "Other robots kept; keyframes of more are refused (reason "
+              "fleet_too_many_robots).", 1, 10000),
     # ---- state
     ParamSpec("state_path", "", "Node state file: learner and keyframe database in one file (~/save_state, "
               "~/load_state default; loaded on start when it exists). Relative: inside state.directory."),

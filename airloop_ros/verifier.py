@@ -25,6 +25,16 @@ this part's ``_lock``; the queue has its own. Counts (``Stats``):
 a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mono>``
 (verifications that reached an estimate), ``verification_mono.<fallback>``,
 ``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
+
+With a fleet (``fleet.enabled``): each keyframe's features, with K at its image
+size, complete its share (:meth:`FleetStore.own_features`), and the other
+robots' matches in the keyframe's :class:`Matches` (records
+:class:`~airloop_ros.fleet.SharedKeyframe`, carrying their own features) are
+verified too, against the features they came with, when their camera is this
+one (K and image size; else ``verification_skipped.foreign_camera_differs``);
+counted as well under ``verifications_inter_robot`` (``_accepted``). They are
+published besides the own ones (at most ``fleet.top_k``) and never become
+training labels (their ids are another robot's).
 """
 
 from __future__ import annotations
@@ -43,6 +53,7 @@ from airloop_core.verification import (FeatureConfig, FeatureExtractor, LocalFea
                                        check_intrinsics)
 
 from .depth_pairing import DepthPairing
+from .fleet import SharedKeyframe
 from .queues import DropOldestQueue
 from .records import Matches
 from .retrieval import RetrievalState
@@ -57,6 +68,8 @@ SKIP_REASONS = {
                               "state saved without them)",
     "feature_kind_mismatch": "the matched keyframe's features are of another kind (verification.features changed)",
     "features_failed": "feature extraction raised on this keyframe",
+    "foreign_camera_differs": "another robot's keyframe comes from a camera with other intrinsics or image size "
+                              "(one K verifies both sides)",
 }
 
 # Timing window of the median / p99 in the status.
@@ -80,7 +93,7 @@ class VerificationStage:
 
     def __init__(self, params: dict, retrieval: RetrievalState, pairing: DepthPairing | None, stats: Stats, log,
                  output: Callable[[Matches], None], drop: Callable[[str, str], None], stop: threading.Event,
-                 on_verified: Callable[[int, int], None] | None = None):
+                 on_verified: Callable[[int, int], None] | None = None, fleet=None):
         p = params
         self.p = p
         self.retrieval = retrieval
@@ -91,6 +104,7 @@ class VerificationStage:
         self.drop = drop
         self.stop = stop
         self.on_verified = on_verified
+        self.fleet = fleet
         self.queue = DropOldestQueue(p["verification.queue_size"])
         self.extractor = FeatureExtractor(FeatureConfig(kind=p["verification.features"],
                                                         n_features=p["verification.n_features"],
@@ -189,18 +203,45 @@ class VerificationStage:
             with r.lock:
                 if result.keyframe_id in r.db:  # a load may have replaced the database meanwhile
                     r.db.set_features(result.keyframe_id, feats)
-        top = result.matches[:self.p["verification.top_k"]]
+        K = None if camera is None else scale_intrinsics(camera[0], camera[1], rgb.shape[:2])
+        if self.fleet is not None:
+            self.fleet.own_features(result.keyframe_id, feats, K)
+        own = [i for i, (_m, rec) in enumerate(result.matches) if not isinstance(rec, SharedKeyframe)]
+        foreign = [i for i, (_m, rec) in enumerate(result.matches) if isinstance(rec, SharedKeyframe)]
+        top = own[:self.p["verification.top_k"]] + foreign[:self._fleet_top_k()]
         checks: list = [None] * len(result.matches)
         if camera is None:
             if top:
                 self._skip("no_camera_info", len(top))
         elif feats is not None:
-            K = scale_intrinsics(camera[0], camera[1], rgb.shape[:2])
-            for i, (m, _rec) in enumerate(top):
+            for i in top:
+                m, rec = result.matches[i]
+                if isinstance(rec, SharedKeyframe):
+                    checks[i] = self._verify_foreign(feats, rec, K)
+                    continue
                 with r.lock:
                     mf = r.db.features(m.id) if m.id in r.db else None
                 checks[i] = self._verify(feats, mf, K)
         self._publish(result, checks)
+
+    def _fleet_top_k(self) -> int:
+        return self.fleet.top_k if self.fleet is not None else 0
+
+    def _verify_foreign(self, query: LocalFeatures, rec: SharedKeyframe, K: np.ndarray):
+        """Another robot's keyframe against this one: one K must describe both cameras."""
+        if rec.features is None or rec.K is None:
+            self._skip("match_without_features")
+            return None
+        if tuple(rec.features.image_size) != tuple(query.image_size) or not np.allclose(rec.K, K, rtol=1e-3,
+                                                                                         atol=1e-3):
+            self._skip("foreign_camera_differs")
+            return None
+        res = self._verify(query, rec.features, K)
+        if res is not None:
+            self.stats.count("verifications_inter_robot")
+            if res.accepted:
+                self.stats.count("verifications_inter_robot_accepted")
+        return res
 
     def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray):
         if match is None:
@@ -236,9 +277,11 @@ class VerificationStage:
         pairs = list(zip(result.matches, checks))
         if self.p["verification.required"]:
             pairs = [(m, c) for m, c in pairs if c is not None and c.accepted]
-        pairs = pairs[:self.p["retrieval.max_candidates"]]
-        for (m, _rec), c in pairs:
-            if c is not None and c.accepted and self.on_verified is not None:
+        own = [(m, c) for m, c in pairs if not isinstance(m[1], SharedKeyframe)]
+        pairs = own[:self.p["retrieval.max_candidates"]] + \
+            [(m, c) for m, c in pairs if isinstance(m[1], SharedKeyframe)][:self._fleet_top_k()]
+        for (m, rec), c in pairs:
+            if c is not None and c.accepted and self.on_verified is not None and not isinstance(rec, SharedKeyframe):
                 self.on_verified(result.keyframe_id, int(m.id))
         if pairs or not self.p["verification.required"]:
             self.output(dataclasses.replace(result, matches=tuple(m for m, _ in pairs),

@@ -21,6 +21,12 @@ keyframe's descriptor as first computed, so it holds descriptors of several
 model versions by design, and the query model follows the trainer's newest
 snapshot (taken at a keyframe, under the retrieval lock). With re-embedding
 only the re-embedder moves the query model, together with the descriptors.
+
+With a fleet (:class:`~airloop_ros.fleet.FleetStore`, ``fleet.enabled``) each
+keyframe is also handed to it to share, and queried against the other robots'
+keyframes (the fleet's own lock, after the retrieval lock is released): those
+matches follow the own ones in :attr:`Matches.matches`, their records
+:class:`~airloop_ros.fleet.SharedKeyframe`.
 """
 
 from __future__ import annotations
@@ -62,7 +68,7 @@ class Worker:
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
-                 stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None):
+                 stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None):
         self.p = params
         self.frames = frames
         self.pushes = pushes
@@ -79,6 +85,7 @@ class Worker:
         self.drop = drop
         self.stop = stop
         self.on_keyframe = on_keyframe or (lambda m: None)
+        self.fleet = fleet
         # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
@@ -152,6 +159,9 @@ class Worker:
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
+        if self.fleet is not None:
+            self.fleet.own_keyframe(kid, f.stamp_ns, f.frame_id, f.env, desc, snap.version)
+            pairs += tuple(self.fleet.query(desc, f.env))
         result = Matches(kid, f, seen, pose, snap.version, pairs, pose_covariance=found_pose.covariance)
         if pose is not None:
             self.on_keyframe(result)

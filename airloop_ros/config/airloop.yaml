@@ -210,6 +210,33 @@
         topic: "~/loop_markers"
         # Frame of the markers; empty = the odometry header frame.
         frame_id: ""
+    fleet:
+      # Share this robot's keyframes on fleet.topic, keep the other robots' (bounded, per robot),
+      # query each new keyframe against them too and publish verified inter-robot candidates on
+      # ~/loop_candidates (match_robot set).
+      enabled: false
+      # This robot's id in the fleet (at most 64 bytes UTF-8); empty: the node's namespace without
+      # its leading slash (/robot1 -> robot1; the root namespace has none: set it).
+      robot_id: ""
+      # airloop_msgs/SharedKeyframe topic shared by all robots (absolute; reliable, keep last 100).
+      topic: "/airloop/fleet/keyframes"
+      # Name of the descriptor model; keyframes of another family are refused (reason
+      # fleet_model_family_mismatch). Empty: backbone, dimension, input size and a hash of the
+      # initial weights (model.weights, training.seed; before any state is loaded): robots agree
+      # when they start from the same weights.
+      model_family: ""
+      # Share the verification features (keypoints, local descriptors, depths) with each keyframe;
+      # false: descriptors only (the others cannot verify against them).
+      share_features: true
+      # Other robots' keyframes retrieved and verified per own keyframe (best first, at least
+      # retrieval.min_similarity); the verified ones are published. Range [1, 100].
+      top_k: 3
+      # Keyframes kept per other robot; the oldest leave first (counted: fleet_evicted). Range [1,
+      # 10000000].
+      max_keyframes_per_robot: 2000
+      # Other robots kept; keyframes of more are refused (reason fleet_too_many_robots). Range [1,
+      # 10000].
+      max_robots: 16
     # Node state file: learner and keyframe database in one file (~/save_state, ~/load_state
     # default; loaded on start when it exists). Relative: inside state.directory.
     state_path: ""

@@ -10,6 +10,7 @@ find_package(geometry_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LoopCandidate.msg"
   "msg/Keyframe.msg"
+  "msg/SharedKeyframe.msg"
   "srv/SaveState.srv"
   "srv/LoadState.srv"
   "srv/BeginEnvironment.srv"

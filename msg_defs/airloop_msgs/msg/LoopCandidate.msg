@@ -9,7 +9,8 @@
 #     key_to     = query_keyframe_id
 #     pose       = relative_pose_match_query
 #     covariance = covariance                  (both are covariances)
-#     type       = LOOPCLOSE; robot_from / robot_to: the consumer's robot ids
+#     type       = LOOPCLOSE
+#     robot_from = match_robot, robot_to = query_robot   (empty: the publishing robot)
 #
 # rtabmap_msgs/Link: rtabmap links a loop closure from the NEW node to the OLD
 #   one (fromId -> toId), transform = toId's pose in fromId's frame:
@@ -40,6 +41,19 @@ builtin_interfaces/Time match_stamp      # stamp of the matched image
 float32 similarity                       # cosine similarity of the descriptors, in [-1, 1]
 string environment                       # environment the query was seen in
 uint64 model_version                     # training step of the model that made both descriptors
+
+# Robots (a fleet of nodes sharing keyframes, fleet.enabled; like pose_graph_tools_msgs/
+# PoseGraphEdge robot_from / robot_to). Empty = this robot, the node that published the
+# candidate: both are empty for a loop within one robot's own keyframes. An INTER-ROBOT
+# candidate names both: query_robot = this node's fleet.robot_id, match_robot = the robot
+# whose shared keyframe (airloop_msgs/SharedKeyframe) matched; match_keyframe_id and
+# match_stamp are then that robot's ids and stamps, and relative_pose_match_query is the
+# query body's pose in the OTHER robot's body frame at match_stamp, and model_version is
+# this node's query model (the match descriptor came from the other robot's model of the
+# same model_family, at its SharedKeyframe.model_version). A single-robot backend
+# must skip candidates whose match_robot is not empty.
+string query_robot
+string match_robot
 
 # Relative pose T_match_query: the query keyframe's BODY pose expressed in the
 # match keyframe's body frame, the frame the odometry describes, so that

@@ -1,0 +1,203 @@
+"""The fleet store in-process: the wire format through real CDR serialisation, each bad keyframe refused
+with its counted reason, replays / restarts told apart, per-robot bounds, and the query across robots."""
+
+from __future__ import annotations
+
+import array
+
+import numpy as np
+import pytest
+
+pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed")
+
+from airloop_msgs.msg import SharedKeyframe as Msg  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
+from airloop_core.verification import FeatureConfig, FeatureExtractor  # noqa: E402
+from airloop_ros.fleet import FleetRejected, FleetStore, SharedKeyframe, decode, encode  # noqa: E402
+from airloop_ros.fleet import robot_id_from_namespace  # noqa: E402
+from airloop_ros.stats import Stats  # noqa: E402
+from bags_tools.synth import world  # noqa: E402
+
+DIM = 16
+FAMILY = "tiny-d16-60x80-0123456789abcdef"
+
+
+@pytest.fixture(scope="module")
+def feats():
+    rec = next(iter(world.generate(3, ["meadow_summer"], 2)))
+    f = FeatureExtractor(FeatureConfig(kind="orb", n_features=300, detect_width=320)).extract(rec.image, rec.depth)
+    assert len(f) > 50 and f.depth is not None and f.colours is not None
+    return f, rec.K
+
+
+def unit(seed, dim=DIM):
+    v = np.random.default_rng(seed).normal(size=dim).astype(np.float32)
+    return v / np.linalg.norm(v)
+
+
+def shared(robot="robot2", kid=0, session=7, desc=None, env="meadow", features=None, K=None, family=FAMILY):
+    return SharedKeyframe(robot, session, kid, 1_700_000_000_000_000_000 + kid * 10**8, "camera", env, family, 3,
+                          unit(kid) if desc is None else desc, features, K)
+
+
+def wire(kf) -> Msg:
+    """Encoded and sent through CDR as DDS would carry it."""
+    return deserialize_message(serialize_message(encode(kf, Msg())), Msg)
+
+
+def store(**kw):
+    base = dict(dim=DIM, family=FAMILY, stats=Stats(), session=1, top_k=2)
+    base.update(kw)
+    return FleetStore("robot1", **base)
+
+
+def test_robot_id_from_the_namespace():
+    assert robot_id_from_namespace("/robot1") == "robot1"
+    assert robot_id_from_namespace("/fleet/a") == "fleet/a"
+    assert robot_id_from_namespace("/") == ""
+    with pytest.raises(ValueError, match="fleet.robot_id"):
+        FleetStore("", DIM, FAMILY)
+
+
+def test_wire_round_trip_keeps_descriptor_features_depth_and_camera(feats):
+    f, K = feats
+    kf = shared(features=f, K=K)
+    got = decode(wire(kf))
+    assert (got.robot_id, got.session, got.keyframe_id, got.stamp_ns, got.environment, got.model_version) == \
+        ("robot2", 7, 0, kf.stamp_ns, "meadow", 3)
+    assert abs(np.linalg.norm(got.descriptor) - 1) < 1e-6
+    assert np.abs(got.descriptor - kf.descriptor).max() < 1e-3  # half floats
+    g = got.features
+    np.testing.assert_array_equal(g.keypoints, f.keypoints)
+    np.testing.assert_array_equal(g.descriptors, f.descriptors)
+    np.testing.assert_array_equal(g.colours, f.colours)
+    np.testing.assert_array_equal(np.isnan(g.depth), np.isnan(f.depth))
+    ok = ~np.isnan(f.depth)
+    np.testing.assert_allclose(g.depth[ok], f.depth[ok], rtol=1e-3)  # half floats: 11-bit mantissa
+    np.testing.assert_allclose(got.K, K)
+    assert g.image_size == f.image_size
+    # descriptor only: no features, nothing to verify against
+    bare = decode(wire(shared()))
+    assert bare.features is None and bare.K is None
+
+
+def _reason(s: FleetStore, msg) -> str | None:
+    before = dict(s.stats.drops())
+    s.receive(msg)
+    new = {k: n - before.get(k, 0) for k, n in s.stats.drops().items() if n != before.get(k, 0)}
+    assert len(new) <= 1, new
+    return next(iter(new), None)
+
+
+def test_each_bad_keyframe_is_refused_with_its_counted_reason(feats):
+    f, K = feats
+    s = store()
+    good = wire(shared(kid=5, features=f, K=K))
+
+    def bad(**fields):
+        m = wire(shared(kid=5, features=f, K=K))
+        for k, v in fields.items():
+            setattr(m, k, v)
+        return m
+
+    nan = np.full(DIM, np.nan, "<f2").tobytes()
+    cases = {
+        "fleet_robot_id_empty": bad(robot_id=""),
+        "fleet_robot_id_too_long": bad(robot_id="r" * 1_000_000),
+        "fleet_model_family_mismatch": bad(model_family="efficientnet_lite0-d16-60x80-ffff"),
+        "fleet_descriptor_dim_mismatch": wire(shared(kid=5, desc=unit(1, DIM * 2))),
+        "fleet_descriptor_malformed": bad(descriptor_fp16=nan[:-2]),
+        "fleet_descriptor_not_finite": bad(descriptor_fp16=nan),
+        "fleet_descriptor_zero": bad(descriptor_fp16=bytes(2 * DIM)),
+        "fleet_environment_invalid": bad(environment="e" * 1000),
+        "fleet_features_malformed": bad(keypoints=array.array("f", [1.0, 2.0, 3.0])),
+        "fleet_camera_invalid": bad(k=[0.0] * 9),
+    }
+    # local descriptors one feature short, depth of another length, inf depth, a keypoint outside the image
+    short = bad(local_descriptors=bytes(good.local_descriptors)[:-32])
+    depth = bad(depth_fp16=bytes(good.depth_fp16)[:-2])
+    inf = bytearray(good.depth_fp16)
+    inf[0:2] = np.array([np.inf], "<f2").tobytes()
+    kp = array.array("f", good.keypoints)
+    kp[0] = 1e6
+    for m in (short, depth, bad(depth_fp16=bytes(inf)), bad(keypoints=kp), bad(feature_kind="akaze")):
+        assert _reason(s, m) == "fleet_features_malformed"
+    for reason, m in cases.items():
+        assert _reason(s, m) == reason, reason
+    assert s.view()["fleet_robots"] == {}  # nothing refused was stored
+    # the genuine one is stored; sent again it is a duplicate, an older one a replay
+    assert _reason(s, good) is None and s.view()["fleet_robots"] == {"robot2": 1}
+    assert _reason(s, wire(shared(kid=5, features=f, K=K))) == "fleet_duplicate"
+    assert _reason(s, wire(shared(kid=4))) == "fleet_replayed"
+    assert s.view()["fleet_robots"] == {"robot2": 1}
+    # our own keyframes echoed back are ignored, not refused; our id from another session is a conflict
+    assert _reason(s, wire(shared(robot="robot1", session=1))) is None
+    assert s.stats.counts()["fleet_own_ignored"] == 1
+    assert _reason(s, wire(shared(robot="robot1", session=99))) == "fleet_robot_id_conflict"
+    assert set(s.stats.drops()) <= set(FleetRejected.REASONS)
+
+
+def test_a_restarted_robot_replaces_its_keyframes_and_its_old_session_is_a_replay():
+    s = store()
+    for k in range(3):
+        assert s.add(shared(kid=k, session=7))
+    assert s.add(shared(kid=0, session=8))  # ids begin again: a restart, not a replay
+    assert s.view()["fleet_robots"] == {"robot2": 1}
+    c = s.stats.counts()
+    assert c["fleet_robot_restarts"] == 1 and c["fleet_evicted"] == 3
+    with pytest.raises(FleetRejected) as e:
+        s.add(shared(kid=9, session=7))
+    assert e.value.reason == "fleet_replayed"
+
+
+def test_stores_are_bounded_per_robot_and_in_robots():
+    s = store(max_per_robot=3, max_robots=2, top_k=1)
+    for k in range(5):
+        s.add(shared(kid=k))
+    assert s.view()["fleet_robots"] == {"robot2": 3} and s.stats.counts()["fleet_evicted"] == 2
+    # the evicted keyframes are gone from retrieval, the kept ones found exactly
+    assert s.query(unit(0), "meadow")[0][1].keyframe_id != 0
+    assert s.query(unit(4), "meadow")[0][0].id == 4
+    s.add(shared(robot="robot3", kid=0))
+    with pytest.raises(FleetRejected) as e:
+        s.add(shared(robot="robot4", kid=0))
+    assert e.value.reason == "fleet_too_many_robots"
+
+
+def test_query_returns_the_best_across_robots_within_the_environment():
+    s = store(top_k=2, min_similarity=0.5)
+    q = unit(100)
+    near = q + 0.05 * unit(101)
+    s.add(shared(robot="robot2", kid=0, desc=near / np.linalg.norm(near)))
+    s.add(shared(robot="robot3", kid=0, desc=q.copy()))
+    s.add(shared(robot="robot3", kid=1, desc=unit(102)))  # unrelated: below min_similarity
+    s.add(shared(robot="robot2", kid=1, desc=q.copy(), env="city"))  # same look, another environment
+    got = s.query(q, "meadow")
+    assert [(kf.robot_id, m.id) for m, kf in got] == [("robot3", 0), ("robot2", 0)]
+    assert got[0][0].similarity > got[1][0].similarity > 0.5
+    assert [(kf.robot_id, m.id) for m, kf in s.query(q, "city")] == [("robot2", 1)]
+    across = store(top_k=3, within_environment=False)
+    for kf in (shared(kid=0, desc=q.copy()), shared(kid=1, desc=q.copy(), env="city")):
+        across.add(kf)
+    assert len(across.query(q, "meadow")) == 2
+
+
+def test_own_keyframes_are_shared_once_their_features_exist(feats):
+    f, K = feats
+    s = store(pending_size=1)
+    out = []
+    s.on_share = out.append
+    s.own_keyframe(0, 10**18, "camera", "meadow", unit(0), 4)
+    assert out == []  # waits for the verification thread
+    s.own_features(0, f, K)
+    assert len(out) == 1 and out[0].features is f and out[0].robot_id == "robot1" and out[0].session == 1
+    # keyframes whose verification never comes go out without features once the wait list is full
+    for k in range(1, 12):
+        s.own_keyframe(k, 10**18 + k, "camera", "meadow", unit(k), 4)
+    assert len(out) == 3 and all(kf.features is None for kf in out[1:])
+    assert s.stats.counts()["fleet_shared_without_features"] == 2
+    descriptor_only = store(share_features=False)
+    descriptor_only.on_share = out.append
+    descriptor_only.own_keyframe(0, 10**18, "camera", "meadow", unit(0), 4)
+    assert len(out) == 4 and out[-1].features is None and out[-1].descriptor.shape == (DIM,)
