@@ -26,21 +26,21 @@ and imports nothing from here:
 * trainer thread -- :mod:`~airloop_ros.trainer`: owns the learner; memory
   pushes, steps, inference snapshots, save / load commands, autosave.
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.reembedder`:
-  recomputes the database's descriptors with a newer snapshot and swaps them
-  with the query model in one step.
+  moves the query model to a newer snapshot and recomputes the database's
+  descriptors with it in bounded slices (the stalest first), between queries.
 * fleet (``fleet.enabled``) -- :mod:`~airloop_ros.fleet`: the other robots'
   shared keyframes (added by the node's subscription callback), queried by the
   worker, verified by the verification thread; this robot's keyframes out.
 * status -- :mod:`~airloop_ros.status`: one view of all of them.
 
 The database and the query model are one pair
-(:class:`~airloop_ros.retrieval.RetrievalState`, one lock), only ever replaced
-together: with re-embedding on, queries and database always come from one
-model version (the ``model_version`` of each candidate); a database that
+(:class:`~airloop_ros.retrieval.RetrievalState`, one lock): with re-embedding
+on, the database follows the query model a slice at a time, so a query may
+meet descriptors of older versions; ``model_version`` is always the query
+descriptor's version and each match's record carries its own; a database that
 cannot be re-embedded keeps its query model. Without re-embedding the
 database keeps every keyframe's first descriptor (several versions, by
-design) and the query model follows the trainer's snapshots; ``model_version``
-is then the query descriptor's version.
+design) and the query model follows the trainer's snapshots.
 
 The parts are sibling modules of ``airloop_ros`` rather than a package:
 they sit beside the pieces they are built from (queues, keyframes, database,
@@ -387,6 +387,7 @@ class Engine:
                 self.log.info(f"saved state to {path} on shutdown")
             except Exception as exc:
                 self.log.error(f"saving state on shutdown failed: {exc}")
+        self.retrieval.db.release_store()  # a node started after this one may write to the state's store
         self._threads = []
 
     def _guard(self, fn):

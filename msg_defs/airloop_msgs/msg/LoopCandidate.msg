@@ -40,7 +40,12 @@ builtin_interfaces/Time match_stamp      # stamp of the matched image
 
 float32 similarity                       # cosine similarity of the descriptors, in [-1, 1]
 string environment                       # environment the query was seen in
-uint64 model_version                     # training step of the model that made both descriptors
+uint64 model_version                     # training step of the model that made the QUERY descriptor
+# Model version of the MATCH keyframe's stored descriptor. The database re-embeds its
+# keyframes a slice at a time after the model moves (reembed.*), so it can be older than
+# model_version: equal = like compared with like; older = the pair mixed versions (the
+# match is re-embedded later). Without re-embedding: the version the match was first described with.
+uint64 match_model_version
 
 # Robots (a fleet of nodes sharing keyframes, fleet.enabled; like pose_graph_tools_msgs/
 # PoseGraphEdge robot_from / robot_to). Empty = this robot, the node that published the
