@@ -35,7 +35,11 @@ single-threaded HNSW insertion is slow at a million entries; a filtered IVF
 search scans the probed cells and skips excluded ids, with no graph to
 dead-end in; and IVF supports removal and re-assignment of a re-embedded
 slice, which a faiss HNSW graph does not (a rebuild). The coarse PQ scores
-are never returned: the exact re-rank replaces them.
+are never returned: the exact re-rank replaces them. The cost of IVF is
+recall: on descriptors with little large-scale structure the true neighbours
+spread over many cells and ``nprobe`` must grow with the map to hold the
+top-k; HNSW holds recall better per query but costs memory and a slow
+build. See the bench results before raising the map size.
 
 Training an IVF quantizer needs enough vectors: ``39 * nlist`` (faiss's own
 minimum for a well-trained k-means), with ``nlist >= 16``, and for PQ

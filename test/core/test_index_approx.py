@@ -47,7 +47,24 @@ def places():
 def _approx_index(kind, **kw):
     kw.setdefault("approx_threshold", 1000)
     kw.setdefault("retrain_growth", None)
+    if kind == "hnsw":  # a sparser graph builds faster; still ample for 12k points
+        kw.setdefault("hnsw_m", 8)
+        kw.setdefault("ef_construction", 20)
     return DescriptorIndex(DIM, exact=None, approx=kind, **kw)
+
+
+_BUILT: dict = {}
+
+
+def _built(kind, places):
+    """One read-only index per kind over the places set (IVF-PQ training
+    dominates this file's run time); tests that edit build their own."""
+    if kind not in _BUILT:
+        db, ids, stamps, _ = places
+        index = _approx_index(kind)
+        index.add(ids, db, stamps)
+        _BUILT[kind] = index
+    return _BUILT[kind]
 
 
 def _check_exact_scores(index, q, got, eligible_ids=None):
@@ -141,8 +158,7 @@ def test_below_training_size_stays_exact():
 @pytest.mark.parametrize("kind", ["ivf_pq", "hnsw"])
 def test_reranked_scores_are_exact_cosines(places, kind):
     db, ids, stamps, queries = places
-    index = _approx_index(kind)
-    index.add(ids, db, stamps)
+    index = _built(kind, places)
     assert index.mode == kind
     hits = 0
     for q in queries:
@@ -159,8 +175,7 @@ def test_reranked_scores_are_exact_cosines(places, kind):
 @pytest.mark.parametrize("kind", APPROX_KINDS)
 def test_exclusion_in_approximate_mode(places, kind):
     db, ids, stamps, queries = places
-    index = _approx_index(kind)
-    index.add(ids, db, stamps)
+    index = _built(kind, places)
     assert index.mode == kind
     pos = np.arange(N)
     for q in list(queries[:5]) + [db[-1], db[-50]]:  # newest frames: their own neighbours are recent
@@ -254,8 +269,7 @@ def test_replace_descriptors_retrains(places):
 
 def test_state_roundtrip_auto_mode(places, tmp_path):
     db, ids, stamps, queries = places
-    index = _approx_index("ivf_pq")
-    index.add(ids, db, stamps)
+    index = _built("ivf_pq", places)
     path = tmp_path / "index.pkl"
     path.write_bytes(pickle.dumps(index.state_dict()))
     restored = _approx_index("ivf_pq")
