@@ -52,7 +52,8 @@ class CandidateOutput:
             verified = check is not None and check.accepted
             fields = dict(verified=verified, relative_pose=check.pose7 if verified else None,
                           covariance=np.asarray(check.covariance, np.float64) if verified else None,
-                          mode=(check.mode or "") if verified else "")
+                          mode=(check.mode or "") if verified else "",
+                          match_model_version=int(rec.model_version if isinstance(rec, SharedKeyframe) else rec.version))
             if isinstance(rec, SharedKeyframe):
                 fields.update(query_robot=self.robot_id, match_robot=rec.robot_id)
                 self.stats.count("candidates_inter_robot")

@@ -365,6 +365,7 @@ class AirLoopNode(Node):
         m.similarity = float(np.clip(c.similarity, -1.0, 1.0))
         m.environment = c.environment
         m.model_version = int(c.model_version)
+        m.match_model_version = int(c.match_model_version)
         m.query_robot = getattr(c, "query_robot", "")  # empty: this robot (LoopCandidate.msg)
         m.match_robot = getattr(c, "match_robot", "")
         m.verified = bool(c.verified)

@@ -141,7 +141,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "the query.", 0.0, 1e9),
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),
     ParamSpec("retrieval.max_candidates", 1, "Matches published per keyframe (best first).", 1, 100),
-    ParamSpec("retrieval.within_environment", True, "Match only keyframes of the same environment."),
+    ParamSpec("retrieval.within_environment", False, "Match only keyframes of the same environment (true when "
+              "environments are different places with maps of their own); false: environments are conditions "
+              "of one site (season, light) and a session started from a saved state matches its keyframes."),
     # ---- geometric verification
     ParamSpec("verification.enabled", True, "Check the top retrieval matches geometrically (local features, "
               "USAC PnP with depth, essential matrix without) in a thread of its own."),
@@ -166,12 +168,14 @@ PARAMS: tuple[ParamSpec, ...] = (
               "memory whatever the odometry says. Off by default: its effect on recall was within noise "
               "(bench/bench_slam.py, docs/results/slam)."),
     # ---- database consistency
-    ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances, so query and database "
-              "descriptors always come from one model version."),
-    ParamSpec("reembed.min_version_delta", 50, "Re-embed once the model is this many steps ahead of the "
-              "database.", 1, 100000000),
+    ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances: the query model moves "
+              "to the newer snapshot and the stored descriptors follow, a slice at a time, the stalest first "
+              "(candidates give both versions: model_version, match_model_version)."),
+    ParamSpec("reembed.min_version_delta", 50, "Move the query model to a newer snapshot (and start re-embedding "
+              "towards it) once that is this many steps ahead of the query model.", 1, 100000000),
     ParamSpec("reembed.thumbnail_quality", 90, "JPEG quality of the stored keyframe thumbnails.", 1, 100),
-    ParamSpec("reembed.batch_size", 16, "Thumbnails embedded per forward pass while re-embedding.", 1, 4096),
+    ParamSpec("reembed.batch_size", 16, "Keyframes per re-embedding slice (one forward pass; the most one slice "
+              "touches, whatever the database's size).", 1, 4096),
     # ---- environments
     ParamSpec("environment.initial", "default", "Name of the first environment."),
     ParamSpec("environment.topic", "airloop/environment", "std_msgs/String topic switching environments "

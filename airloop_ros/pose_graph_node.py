@@ -21,7 +21,9 @@ chi-square on 6 dof, 0 = off) become robust loop edges (``graph.robust_kernel``)
 one the graph cannot check alone (between untied segments, or predicted looser
 than ``graph.hold_sigma_m``) waits, bounded, for a second consistent loop
 (``loops_held``; :class:`airloop_core.posegraph.PoseGraph`);
-unverified ones are ignored (``candidates.use_unverified``). The odometry topic is only watched: a gap
+unverified ones are ignored (``candidates.use_unverified``), and so are inter-robot
+candidates (``match_robot`` / ``query_robot`` set: counted ``loop_other_robot``; a fleet
+graph would need one key space per robot). The odometry topic is only watched: a gap
 longer than ``odom.gap_s`` before a keyframe inflates that keyframe's edge,
 and odometry going back in time or changing frame starts a new segment.
 Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
@@ -73,6 +75,8 @@ NODE_REASONS = {
     "odom_time_backwards": "odometry stamp older than the previous one (a reset; next keyframe starts a segment)",
     "odom_frame_changed": "odometry frame_id changed (a reset; next keyframe starts a segment)",
     "keyframe_frame_changed": "keyframe frame_id changed (a new odometry; a new segment)",
+    "loop_other_robot": "candidate names another robot's keyframe (query_robot / match_robot set): this "
+                        "single-robot graph holds only its own robot's keyframes",
 }
 
 PARAMS = {
@@ -210,6 +214,9 @@ class PoseGraphNode(rclpy.node.Node):
         self.counts["candidates"] += 1
         if not msg.verified and not self.p["candidates.use_unverified"]:
             self.counts["loop_unverified"] += 1
+            return
+        if msg.query_robot or msg.match_robot:  # ids of another robot would alias this robot's keyframes
+            self.counts["loop_other_robot"] += 1
             return
         q, m = int(msg.query_keyframe_id), int(msg.match_keyframe_id)
         loops_before = self.graph.n_loops

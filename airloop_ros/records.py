@@ -43,13 +43,14 @@ class Candidate:
     match_pose: np.ndarray | None
     similarity: float
     environment: str
-    model_version: int
+    model_version: int  # of the query descriptor
     latency_s: float  # image enqueue -> candidate ready (monotonic clock)
     # Geometric verification (airloop_ros.verifier); unverified: no pose, no covariance.
     verified: bool = False
     relative_pose: np.ndarray | None = None  # T_match_query of the BODY poses, [x y z qx qy qz qw]
     covariance: np.ndarray | None = None  # 6x6 of xi in T_match_query = T_hat Exp(xi), (x y z rot_x rot_y rot_z)
     mode: str = ""  # 'rgbd' | 'mono' when verified
+    match_model_version: int = 0  # of the match's stored descriptor (older while re-embedding catches up)
 
 
 @dataclass

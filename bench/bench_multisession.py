@@ -66,13 +66,12 @@ def session_pair(seed: int, learning: bool, args, bags: dict, work: Path) -> dic
     gt1, _ = bags["day1"]
     run_replay(w1, w1.parent / "bag_day1", {name: learning}, n_images=len(gt1), node_extra=CROSS,
                include_memory=True, log=log)
-    state = w2 / "from_day1.ckpt"
-    for f in w1.iterdir():  # the state file and what lies beside it (database sections)
+    for f in w1.iterdir():  # yesterday's state file and its keyframe store, where today's node looks
         if f.name.startswith(f"{name}.ckpt"):
-            shutil.copy2(f, w2 / f.name.replace(f"{name}.ckpt", "from_day1.ckpt"))
+            shutil.copy2(f, w2 / f.name)
     gt2, _ = bags["day2"]
     res = run_replay(w2, w2.parent / "bag_day2", {name: learning}, n_images=len(gt2),
-                     node_extra={**CROSS, "load_on_start": "true", "state_path": str(state)},
+                     node_extra={**CROSS, "load_on_start": "true"},
                      backend_extra={"graph.load_dir": str(w1 / bname)}, include_memory=True, log=log)
     gt = {**gt1, **gt2}
     day1 = set(gt1)

@@ -147,8 +147,10 @@
       exclude_recent_keyframes: 10
       # Matches published per keyframe (best first). Range [1, 100].
       max_candidates: 1
-      # Match only keyframes of the same environment.
-      within_environment: true
+      # Match only keyframes of the same environment (true when environments are different places
+      # with maps of their own); false: environments are conditions of one site (season, light) and
+      # a session started from a saved state matches its keyframes.
+      within_environment: false
     verification:
       # Check the top retrieval matches geometrically (local features, USAC PnP with depth,
       # essential matrix without) in a thread of its own.
@@ -179,14 +181,17 @@
       # default: its effect on recall was within noise (bench/bench_slam.py, docs/results/slam).
       positive_labels: false
     reembed:
-      # Re-embed stored keyframes when the model advances, so query and database descriptors always
-      # come from one model version.
+      # Re-embed stored keyframes when the model advances: the query model moves to the newer
+      # snapshot and the stored descriptors follow, a slice at a time, the stalest first (candidates
+      # give both versions: model_version, match_model_version).
       enabled: true
-      # Re-embed once the model is this many steps ahead of the database. Range [1, 100000000].
+      # Move the query model to a newer snapshot (and start re-embedding towards it) once that is
+      # this many steps ahead of the query model. Range [1, 100000000].
       min_version_delta: 50
       # JPEG quality of the stored keyframe thumbnails. Range [1, 100].
       thumbnail_quality: 90
-      # Thumbnails embedded per forward pass while re-embedding. Range [1, 4096].
+      # Keyframes per re-embedding slice (one forward pass; the most one slice touches, whatever the
+      # database's size). Range [1, 4096].
       batch_size: 16
     environment:
       # Name of the first environment.

@@ -49,3 +49,15 @@ def test_checked_matches_carry_the_verifier_pose_and_covariance_when_accepted():
     # a rejected check publishes as unverified: no pose, no covariance
     assert not b.verified and b.relative_pose is None and b.covariance is None and b.mode == ""
     assert stats.counts()["candidates_verified"] == 1 and stats.counts()["candidates"] == 2
+
+
+def test_a_match_described_by_an_older_model_says_so():
+    # the query was described with model 5; the match's stored descriptor is still at 3 (re-embedding
+    # catches up a slice at a time): the candidate carries both
+    frame = Frame(5_000, "cam", np.zeros((4, 4, 3), np.uint8), "office", t_enqueue=0.0)
+    old = KeyframeRecord(1, 1_000, 1e-6, "office", None, "cam", 3)
+    new = KeyframeRecord(2, 2_000, 2e-6, "office", None, "cam", 5)
+    got = []
+    CandidateOutput(Stats(), got.append)(Matches(9, frame, frame.rgb, None, 5,
+                                                 ((Match(1, 1e-6, 0.9), old), (Match(2, 2e-6, 0.8), new))))
+    assert [(c.model_version, c.match_model_version) for c in got] == [(5, 3), (5, 5)]

@@ -7,7 +7,6 @@ import os
 import numpy as np
 import pytest
 
-from airloop_ros.conversions import decode_thumbnail
 from airloop_ros.engine import Engine
 from airloop_ros.testing.synthetic import circle_route, place_image
 from airloop_ros.testing import TINY, wait_for, wait_settled
@@ -47,7 +46,8 @@ def engine_factory():
 
 def test_reembedding_makes_database_match_the_query_model(engine_factory):
     eng = engine_factory(training__enabled=True, reembed__min_version_delta=3, training__snapshot_every_steps=3,
-                         labels__pos_dist_m=1.5, labels__neg_dist_m=4.0, retrieval__min_similarity=-1.0)
+                         labels__pos_dist_m=1.5, labels__neg_dist_m=4.0, retrieval__min_similarity=-1.0,
+                         retrieval__within_environment=True)  # one index per environment: "default" below
     cands = []
     eng.on_candidate = cands.append
     eng.start()
@@ -55,30 +55,27 @@ def test_reembedding_makes_database_match_the_query_model(engine_factory):
     wait_for(lambda: eng.stats.counts().get("reembeds", 0) >= 1, 60, "a re-embed")
     with eng._db_lock:
         snap = eng._query
-        assert eng.db.version == snap.version >= 3
+        assert snap.version >= 3
         ids = eng.db.layout()["default"]
         stored = eng.db._indexes["default"].descriptors()
-        thumbs = np.stack([decode_thumbnail(eng.db._thumbs[i]) for i in ids])
-        assert set(eng.db.versions().tolist()) == {snap.version}
-        n_re = eng.stats.get("last_reembed_keyframes")
-    # independent recomputation: the snapshot applied to each stored thumbnail
+        thumbs = eng.db.thumbnails(ids)
+        versions = eng.db.versions()
+    # independent recomputation: every row at the query model's version is that snapshot applied to
+    # the stored thumbnail (re-embedded in slices, or added since by the worker): one model, one input
     import torch
 
     from airloop_core.model import frames_to_tensor
+    at_query = versions == snap.version
+    assert at_query.sum() >= 3
     with torch.no_grad():
-        expect = snap.model(frames_to_tensor(thumbs, (60, 80))).numpy()
-    # every row, re-embedded or added since by the worker, is the query model applied to the stored
-    # thumbnail: one model, one input per keyframe
-    assert 3 <= n_re <= len(ids)
-    np.testing.assert_allclose(stored, expect, atol=1e-5)
-    # a later keyframe's candidate carries the version shared by query and database
+        expect = snap.model(frames_to_tensor(thumbs[at_query], (60, 80))).numpy()
+    np.testing.assert_allclose(stored[at_query], expect, atol=1e-5)
+    # a later keyframe's candidate is described by the query model of its time
     n = len(cands)
     feed(eng, circle_route(16, 0.25, t0_s=100.0), visit_offset=5)
     wait_for(lambda: len(cands) >= n + 4, 20, "candidates")
     for c in cands[n:]:
         assert c.model_version >= snap.version
-    st = eng.status()
-    assert st["database_version"] == st["query_model_version"]
 
 
 def test_without_reembedding_query_model_follows_snapshots(engine_factory):

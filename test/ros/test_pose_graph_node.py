@@ -93,8 +93,9 @@ class Driver(rclpy.node.Node):
         m.pose.covariance = np.asarray(cov, dtype=np.float64).ravel()
         self.pub_kf.publish(m)
 
-    def candidate(self, q, m_, sq, sm, rel, cov, verified=True):
+    def candidate(self, q, m_, sq, sm, rel, cov, verified=True, match_robot=""):
         m = self.LoopCandidate()
+        m.match_robot = match_robot
         self._time(m.header.stamp, sq)
         self._time(m.query_stamp, sq)
         self._time(m.match_stamp, sm)
@@ -185,6 +186,9 @@ def test_verified_loops_bring_the_path_closer_to_the_truth_and_bad_input_is_coun
             driver.candidate(k, 4, stamps_all[frame], stamps_all[idx[4]], np.full(7, np.nan), loops[0].covariance)
             driver.candidate(k, 10**6, stamps_all[frame], 0.0, rel, loops[0].covariance)
             driver.candidate(k, 6, stamps_all[frame], stamps_all[idx[6]] + 0.5, rel, loops[0].covariance)
+            # another robot's keyframe 2 (a fleet node's inter-robot candidate): not this graph's keyframe 2
+            driver.candidate(k, 2, stamps_all[frame], stamps_all[idx[2]], rel, loops[0].covariance,
+                             match_robot="robot2")
     # A NaN keyframe after the run (refused, the graph untouched).
     driver.keyframe(n_kf, stamps_all[-1] + 1.0, np.full(7, np.nan), zero)
 
@@ -196,6 +200,7 @@ def test_verified_loops_bring_the_path_closer_to_the_truth_and_bad_input_is_coun
     s = driver.status()
     assert s["keyframe_duplicate"] == "1"
     assert s["loop_unverified"] == "1"
+    assert s["loop_other_robot"] == "1"
     assert s["loop_bad_covariance"] == "1"
     assert s["loop_bad_pose"] == "1"
     assert s["loop_stamp_mismatch"] == "1"

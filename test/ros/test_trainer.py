@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import threading
 
 import numpy as np
@@ -123,8 +124,13 @@ def test_save_then_install_replaces_learner_database_and_environment(rig, tmp_pa
     assert b.retrieval.stale is True  # its descriptors (version 0) are older than the loaded model
     with pytest.raises(ValueError, match="dim"):
         rig(**here, **{"model.dim": 32}).trainer.install(state)
-    # one file holds both parts: no sidecar, nothing else written
-    assert sorted(os.listdir(tmp_path)) == ["s.ckpt"] and not os.path.exists(sidecar_path(state))
+    # the state file holds both parts, its keyframe store lies beside it: no sidecar, nothing else
+    assert state_files(tmp_path) == ["<store>", "s.ckpt"] and not os.path.exists(sidecar_path(state))
+
+
+def state_files(folder) -> list[str]:
+    """The folder's files, each keyframe store of s.ckpt (s.ckpt.<id>.kfstore) shown as "<store>"."""
+    return sorted("<store>" if re.fullmatch(r"s\.ckpt\.[0-9a-f]+\.kfstore", f) else f for f in os.listdir(folder))
 
 
 # ---------------------------------------------------------------- state files: confinement, atomicity, config
@@ -194,7 +200,7 @@ def test_a_failing_database_part_leaves_the_previous_state(rig, tmp_path, monkey
     with pytest.raises(OSError, match="injected disk failure"):
         r.trainer.save(state, False)
     monkeypatch.undo()
-    assert open(state, "rb").read() == before and sorted(os.listdir(tmp_path)) == ["s.ckpt"]
+    assert open(state, "rb").read() == before and set(state_files(tmp_path)) == {"<store>", "s.ckpt"}
     assert r.trainer.unsaved() and r.trainer.stats.counts()["saves"] == 1
     back = rig(**{"state.directory": str(tmp_path)})
     back.trainer.install(state)

@@ -150,11 +150,16 @@ def test_features_are_saved_with_the_state_and_old_states_load(make, city, tmp_p
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
             assert a.image_size == b.image_size and a.kind == b.kind
         arrays = eng.db.state_arrays()
-    old = {k: v for k, v in arrays.items() if not k.startswith("feat_")}
+    # an older state (format 2: thumbnails inside, no features): loads, its keyframes without features
+    thumbs = [eng.db.store.read(int(o), int(k), 1) for k, o in zip(arrays["ids"], arrays["thumb_offsets"])]
+    old = {k: v for k, v in arrays.items() if not k.startswith("feat_")
+           and k not in ("thumb_offsets", "store_id", "store_length", "thumb_bytes")}
+    old.update(format=np.array(2), thumb_lengths=np.array([len(t) for t in thumbs], np.int64),
+               thumb_data=np.frombuffer(b"".join(thumbs), np.uint8))
     back, _ = KeyframeDatabase.from_arrays(old)
     assert back.ids() == ids and all(back.features(k) is None for k in ids)
-    broken = dict(arrays, feat_keypoints=arrays["feat_keypoints"][:-1])
-    with pytest.raises(ValueError, match="feat_keypoints"):
+    broken = dict(arrays, feat_offsets=arrays["feat_offsets"][:-1])
+    with pytest.raises(ValueError, match="feat_offsets"):
         KeyframeDatabase.from_arrays(broken)
 
 
