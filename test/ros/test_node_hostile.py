@@ -118,7 +118,11 @@ def test_state_services_stay_in_their_directory_and_refuse_foreign_settings(ros,
 
     r = probe.call(SaveState, "save_state", path="mine.ckpt", include_memory=False)
     assert r.success and r.path == str(box / "mine.ckpt")
-    assert sorted(os.listdir(box)) == ["big.ckpt", "ft.ckpt", "mine.ckpt", "notes.txt"]  # no sidecar
+    # no sidecar: each state is its file plus the keyframe store beside it (<state>.<id>.kfstore)
+    files = sorted(os.listdir(box))
+    assert [f for f in files if not f.endswith(".kfstore")] == ["big.ckpt", "ft.ckpt", "mine.ckpt", "notes.txt"]
+    assert {f.split(".ckpt.")[0] for f in files if f.endswith(".kfstore")} <= {"big", "ft", "mine"}
+    assert any(f.startswith("mine.ckpt.") for f in files)
     np.testing.assert_equal(probe.call(LoadState, "load_state", path="mine.ckpt").success, True)
 
 
