@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
-__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "remove_stale_temporaries"]
+__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "remove_stale_temporaries", "unlink_if_unlocked"]
 
 _SUFFIX = ".tmp"
 # tempfile.mkstemp's random part: 8 characters of this alphabet.
@@ -53,28 +53,39 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
         return removed
     for name in names:
         cand = folder / name
-        try:
-            fd = os.open(cand, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-        except OSError:
-            continue  # vanished, a symlink, or not ours to read
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                continue
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                continue  # a live writer holds it
-            # Only unlink the very file we locked (the name may have been reused meanwhile).
-            now = os.lstat(cand)
-            if (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
-                os.unlink(cand)
-                removed.append(cand)
-        except OSError:
-            continue
-        finally:
-            os.close(fd)
+        if unlink_if_unlocked(cand):
+            removed.append(cand)
     return removed
+
+
+def unlink_if_unlocked(path: str | os.PathLike) -> bool:
+    """Remove the regular file ``path`` unless a live process holds its lock; whether it did.
+
+    The file is locked before it is unlinked, and only the very file that was locked goes
+    (the name may have been reused meanwhile). Never raises: a file that vanished, is a
+    symlink or is not ours to read is left alone.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return False  # a live writer holds it
+        now = os.lstat(path)
+        if (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino):
+            return False
+        os.unlink(path)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
 
 
 def _locked_temporary(target: Path, folder: Path) -> tuple[int, str]:

@@ -46,7 +46,7 @@ import threading
 import zlib
 from pathlib import Path
 
-from airloop_core.atomic import atomic_open, remove_stale_temporaries
+from airloop_core.atomic import atomic_open, remove_stale_temporaries, unlink_if_unlocked
 
 __all__ = ["FEATURES", "HEADER_BYTES", "KeyframeStore", "THUMBNAIL", "remove_unreferenced", "store_name"]
 
@@ -94,21 +94,8 @@ def remove_unreferenced(state_path: str | os.PathLike, keep: str | None) -> list
         removed += remove_stale_temporaries(path)
         if sid == keep or not path.exists():
             continue
-        try:
-            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-        except OSError:
-            continue
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                continue  # a live node writes to it
-            os.unlink(path)
+        if unlink_if_unlocked(path):  # a store a live node writes to is locked: kept
             removed.append(path)
-        except OSError:
-            continue
-        finally:
-            os.close(fd)
     return removed
 
 
