@@ -83,17 +83,16 @@ def session_pair(seed: int, learning: bool, args, bags: dict, work: Path) -> dic
     revisit = {ns for ns, _ in kf2 if len(p1) and same_place(gt2[ns][1], p1, args.gt_dist, args.gt_yaw).any()}
     cross = [m for m in res.matches[name] if m.query_stamp_ns in gt2 and m.match_stamp_ns in day1]
     ver = [m for m in cross if m.verified]
-    correct, t_err, r_err = set(), [], []
+    correct, t_err, r_err, n_correct = set(), [], [], 0
     for m in ver:
         q, r = gt[m.query_stamp_ns][1], gt[m.match_stamp_ns][1]
         if same_place(q, r, args.gt_dist, args.gt_yaw):
             correct.add(m.query_stamp_ns)
+            n_correct += 1
         if m.pose is not None:
             te, re = pose_error(np.asarray(m.pose), relative_pose(r, q))
             t_err.append(te)
             r_err.append(re)
-    n_correct = sum(1 for m in ver if same_place(gt[m.query_stamp_ns][1], gt[m.match_stamp_ns][1],
-                                                 args.gt_dist, args.gt_yaw))
     out = {"keyframes_day2": len(kf2), "revisits_day2": len(revisit), "cross_candidates": len(cross),
            "cross_verified": len(ver), "cross_verified_correct": n_correct,
            "verified_precision": n_correct / len(ver) if ver else float("nan"),
