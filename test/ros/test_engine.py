@@ -52,14 +52,22 @@ def test_reembedding_makes_database_match_the_query_model(engine_factory):
     eng.on_candidate = cands.append
     eng.start()
     feed(eng, circle_route(16, 2.0, t0_s=10.0))
-    wait_for(lambda: eng.stats.counts().get("reembeds", 0) >= 1, 60, "a re-embed")
-    with eng._db_lock:
-        snap = eng._query
-        assert snap.version >= 3
-        ids = eng.db.layout()["default"]
-        stored = eng.db._indexes["default"].descriptors()
-        thumbs = eng.db.thumbnails(ids)
-        versions = eng.db.versions()
+    seen = {}
+
+    def reembedded():  # a re-embed done and >= 3 rows at the query model's version, read under one lock
+        if eng.stats.counts().get("reembeds", 0) < 1:
+            return False
+        with eng._db_lock:
+            snap, versions = eng._query, eng.db.versions()
+            if (versions == snap.version).sum() < 3:
+                return False
+            ids = eng.db.layout()["default"]
+            seen.update(snap=snap, versions=versions, stored=eng.db._indexes["default"].descriptors(),
+                        thumbs=eng.db.thumbnails(ids))
+        return True
+    wait_for(reembedded, 60, "a re-embed reaching the query model")
+    snap, versions, stored, thumbs = seen["snap"], seen["versions"], seen["stored"], seen["thumbs"]
+    assert snap.version >= 3
     # independent recomputation: every row at the query model's version is that snapshot applied to
     # the stored thumbnail (re-embedded in slices, or added since by the worker): one model, one input
     import torch
