@@ -12,6 +12,7 @@ from typing import Callable
 
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 
 def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], Executor],
@@ -36,6 +37,11 @@ def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], 
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # Ctrl-C shut the context down while the executor was building its wait set: rclpy
+        # raises this instead of ExternalShutdownException. Any other RCLError is real.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None and before_destroy is not None:
             before_destroy(node)
