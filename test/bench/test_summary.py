@@ -1,4 +1,4 @@
-"""AP/BWT/FWT through the benchmark's report code, against hand-worked values."""
+"""AP/ACC/BWT/FWT through the benchmark's report code, against hand-worked values."""
 
 import pytest
 
@@ -18,6 +18,8 @@ def test_complete_matrix_hand_values():
     assert s["bwt"] == pytest.approx(-0.4 / 3)
     # FWT = (0.2 + 0.1 + 0.3) / 3
     assert s["fwt"] == pytest.approx(0.2)
+    # ACC = mean of the final row = (0.3 + 0.5 + 0.7) / 3
+    assert s["acc"] == pytest.approx(0.5)
     assert s["notes"] == []
 
 
@@ -28,7 +30,16 @@ def test_single_na_cell_is_excluded_not_zero():
     assert s["ap"] == pytest.approx((0.5 + 0.4 + 0.6 + 0.3 + 0.7) / 5)
     assert s["bwt"] == pytest.approx((-0.1 - 0.2) / 2)   # the (2,1) term is dropped
     assert s["fwt"] == pytest.approx(0.2)
+    assert s["acc"] == pytest.approx((0.3 + 0.7) / 2)
     assert any("(2, 1)" in n for n in s["notes"])
+
+
+def test_na_in_final_row_left_out_of_acc():
+    r = [row[:] for row in R]
+    r[2][0] = None
+    s = summarize(r)
+    assert s["acc"] == pytest.approx((0.5 + 0.7) / 2)   # not (0 + 0.5 + 0.7) / 3
+    assert s["ap"] == pytest.approx((0.5 + 0.4 + 0.6 + 0.5 + 0.7) / 5)
 
 
 def test_na_column_environment_without_positives():
@@ -42,21 +53,34 @@ def test_na_column_environment_without_positives():
 
 def test_all_na_gives_none():
     s = summarize([[None, None], [None, None]])
-    assert s["ap"] is None and s["bwt"] is None and s["fwt"] is None
+    assert s["ap"] is None and s["acc"] is None and s["bwt"] is None and s["fwt"] is None
 
 
 def test_one_environment_bwt_fwt_na_with_note():
     s = summarize([[0.42]])
-    assert s["ap"] == pytest.approx(0.42)
+    assert s["ap"] == pytest.approx(0.42) and s["acc"] == pytest.approx(0.42)
     assert s["bwt"] is None and s["fwt"] is None
     assert any("one environment" in n for n in s["notes"])
 
 
-def test_joint_uses_final_row_only():
-    s = summarize([[0.2, 0.4, None]], joint=True)
-    assert s["ap"] == pytest.approx(0.3)
+def test_joint_ap_is_eq14_with_its_evaluation_as_every_row():
+    # T = 2, final row [0.3, 0.1]: rows [0.3], [0.3, 0.1] -> AP = (0.3 + 0.3 + 0.1) / 3
+    s = summarize([[0.3, 0.1]], joint=True)
+    assert s["ap"] == pytest.approx(0.7 / 3)
+    assert s["acc"] == pytest.approx(0.2)            # plain mean of the one evaluation
     assert s["bwt"] is None and s["fwt"] is None
-    with pytest.raises(ValueError, match="one row"):
+    # the same number as a sequential method whose every row is that evaluation
+    assert s["ap"] == pytest.approx(summarize([[0.3, 0.1], [0.3, 0.1]])["ap"])
+
+
+def test_joint_na_environment_drops_out_with_its_terms():
+    # T = 3, env 2 N/A: lower-triangle terms 0.2 | 0.2, 0.4 | 0.2, 0.4 -> 1.4 / 5
+    s = summarize([[0.2, 0.4, None]], joint=True)
+    assert s["ap"] == pytest.approx(1.4 / 5)
+    assert s["acc"] == pytest.approx(0.3)
+    assert any("[2]" in n for n in s["notes"])
+    assert summarize([[None, None]], joint=True)["ap"] is None
+    with pytest.raises(ValueError, match="one non-empty row"):
         summarize(R, joint=True)
 
 
