@@ -17,7 +17,7 @@ setup(
         (f"share/{PACKAGE}/config", glob("airloop_ros/config/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
-    package_data={"airloop_ros": ["config/*.yaml"]},
+    package_data={"airloop_ros": ["config/*.yaml"], "airloop_bench": ["presets/*.yaml"]},
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="AirLoop maintainers",

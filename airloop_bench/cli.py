@@ -7,7 +7,9 @@ Subcommands (all share the options below):
 - ``ablate-relational``: Table III (finetune, kd, rkd, mas, rmas);
 - ``report``: rebuild results.json / results.md / plots from the cell files of ``--out``.
 
-Options are read as defaults < ``--quick`` < ``--config`` YAML < command line.
+Options are read as defaults < ``--preset`` < ``--quick`` < ``--config`` YAML < command line.
+Presets are YAML files of ``airloop_bench/presets/`` (``--preset forgetting``: the
+lifelong benchmark with forgetting to prevent, see its header).
 YAML keys are the option names with '_' (e.g. ``memory_size: 300``,
 ``lambdas: {rmas: 100, airloop.rkd: 1}``, ``test_pos_offset: 2``).
 
@@ -22,8 +24,14 @@ import json
 import sys
 from pathlib import Path
 
-from .config import (CONFIG_FIELDS, LABEL_FIELDS, RELATIONAL_METHODS, BenchConfig,
+from .config import (CONFIG_FIELDS, EVALUATE_SPLITS, LABEL_FIELDS, RELATIONAL_METHODS, BenchConfig,
                      parse_lambda, quick_overrides)
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+
+
+def presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 SUBCOMMANDS = ("run", "ablate-memory", "ablate-relational", "report")
 DEFAULT_METHODS = {"run": BenchConfig().methods, "ablate-memory": ("airloop",),
@@ -43,6 +51,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("command", choices=SUBCOMMANDS)
     p.add_argument("--out", required=True, help="run folder (created; reruns resume from its cell files)")
     p.add_argument("--config", help="YAML file with option values")
+    p.add_argument("--preset", choices=presets(), help="a packaged YAML configuration (airloop_bench/presets/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     g = p.add_argument_group("input (exactly one)")
     g.add_argument("--bag", default=S, help="bags_tools bag folder (environments from its env topic)")
@@ -58,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--test-fraction", type=float, default=S, help="held-out fraction per environment (0.3)")
     g.add_argument("--split-mode", choices=("tail", "blocks"), default=S)
     g.add_argument("--split-block", type=int, default=S, help="block length (frames) for --split-mode blocks")
+    g.add_argument("--validation", action="store_true", default=S,
+                   help="also hold out a validation part (as large as the test part) from training")
+    g.add_argument("--evaluate", choices=EVALUATE_SPLITS, default=S,
+                   help="measure R on the validation or the test part (test; val needs --validation)")
     g = p.add_argument_group("labels")
     for name in sorted(LABEL_FIELDS):
         g.add_argument("--" + name.replace("_", "-"), type=float if ("dist" in name or "yaw" in name) else int, default=S)
@@ -74,6 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--memory-size", type=int, default=S, help="memory capacity M (1000)")
     g.add_argument("--frames-per-step", type=int, default=S, help="push K frames, then one step (8)")
     g.add_argument("--steps-per-frame", type=float, default=S, help="overrides --frames-per-step (e.g. 0.5, 2)")
+    g.add_argument("--epochs", type=int, default=S, help="training passes per environment (1; paper 3)")
     g.add_argument("--triplets-per-step", type=int, default=S, help="triplets per step (4 = 12 images)")
     g.add_argument("--min-frames", type=int, default=S, help="no step before N frames are stored (32)")
     g.add_argument("--lr", type=float, default=S)
@@ -91,7 +105,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--methods", nargs="+", default=S)
     g.add_argument("--seeds", type=int, nargs="+", default=S)
     g.add_argument("--memory-sizes", type=int, nargs="+", default=S)
-    g.add_argument("--threads", type=int, default=S, help="torch threads (1)")
+    g.add_argument("--threads", type=int, default=S, help="torch threads per cell (1)")
+    g.add_argument("--jobs", type=int, default=S, help="cells computed at once, in separate processes (1)")
     g.add_argument("--quick", action="store_true", default=S, help="tiny backbone, few frames (tests)")
     return p
 
@@ -114,13 +129,17 @@ def _yaml_values(path: str) -> dict:
 
 def build_config(args: argparse.Namespace) -> tuple[BenchConfig, dict]:
     """(config, synth kwargs) from defaults < --quick < YAML < command line."""
-    cli = {k: v for k, v in vars(args).items() if k not in ("command", "out", "config", "no_progress")}
+    cli = {k: v for k, v in vars(args).items() if k not in ("command", "out", "config", "preset", "no_progress")}
+    preset_vals = _yaml_values(str(PRESET_DIR / f"{args.preset}.yaml")) if args.preset else {}
     yaml_vals = _yaml_values(args.config) if args.config else {}
     values: dict = {}
-    if cli.get("quick") or yaml_vals.get("quick"):
+    lambdas = dict(preset_vals.pop("lambdas", {}) or {})
+    synth_args = dict(preset_vals.pop("synth_args", {}) or {})
+    values.update(preset_vals)
+    if cli.get("quick") or yaml_vals.get("quick") or preset_vals.get("quick"):
         values.update(quick_overrides(), quick=True)
-    lambdas = dict(yaml_vals.pop("lambdas", {}) or {})
-    synth_args = dict(yaml_vals.pop("synth_args", {}) or {})
+    lambdas.update(yaml_vals.pop("lambdas", {}) or {})
+    synth_args.update(yaml_vals.pop("synth_args", {}) or {})
     values.update(yaml_vals)
     for text in cli.pop("lambda_", []):
         k, v = parse_lambda(text)
@@ -204,20 +223,44 @@ def execute(command: str, cfg: BenchConfig, out: Path, synth_args: dict, progres
     out.mkdir(parents=True, exist_ok=True)
     store = CellStore(out)
     plan = _plan(command, cfg)
-    computed, reused = [], []
-    n_frames = sum(len(s.train) for s in splits)
-    outer = tqdm(plan, desc="cells", file=sys.stderr, disable=not progress, position=0)
-    for abl, mem, method, seed in outer:
+    computed, reused, todo = [], [], []
+    for abl, mem, method, seed in plan:
         key = cell_key(abl, method, seed)
-        fp = cfg.fingerprint(method, mem)
-        if store.get(key, fp, desc) is not None:
+        if store.get(key, cfg.fingerprint(method, mem), desc) is not None:
             reused.append(key)
-            continue
-        outer.set_postfix_str(key)
-        with tqdm(total=n_frames, desc=key, file=sys.stderr, disable=not progress, leave=False, position=1) as bar:
-            result = run_cell(splits, source.label_kind, method, seed, cfg, mem, progress=bar.update)
-        store.put(key, fp, abl, result, desc)
+        else:
+            todo.append((abl, mem, method, seed))
+    n_frames = sum(len(s.train) for s in splits) * cfg.epochs
+    outer = tqdm(total=len(plan), initial=len(reused), desc="cells", file=sys.stderr, disable=not progress,
+                 position=0)
+
+    def done(abl, mem, method, seed, result):
+        key = cell_key(abl, method, seed)
+        store.put(key, cfg.fingerprint(method, mem), abl, result, desc)
         computed.append(key)
+        outer.update(1)
+
+    if cfg.jobs > 1 and len(todo) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from .parallel import init_worker, worker_cell
+
+        # spawn: a fork of a process holding torch threads is not safe
+        with ProcessPoolExecutor(max_workers=min(cfg.jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=init_worker, initargs=(splits, source.label_kind, cfg)) as pool:
+            futures = {pool.submit(worker_cell, method, seed, mem): (abl, mem, method, seed)
+                       for abl, mem, method, seed in todo}
+            for f in as_completed(futures):
+                done(*futures[f], f.result())
+    else:
+        for abl, mem, method, seed in todo:
+            outer.set_postfix_str(cell_key(abl, method, seed))
+            with tqdm(total=n_frames, desc=cell_key(abl, method, seed), file=sys.stderr, disable=not progress,
+                      leave=False, position=1) as bar:
+                done(abl, mem, method, seed, run_cell(splits, source.label_kind, method, seed, cfg, mem,
+                                                      progress=bar.update))
+    outer.close()
     results = build_results(out, cfg.to_dict(), provenance(), desc, [s.name for s in splits], notes, computed, reused)
     write_report(out, results)
     write_plots(out, results, store.all())

@@ -32,6 +32,7 @@ DISPLAY = {
 RELATIONAL_METHODS = ("finetune", "kd", "rkd", "mas", "rmas")
 MEMORY_SIZES = (100, 300, 1000, 3000)
 RECALL_FORMS = ("per_query", "global")
+EVALUATE_SPLITS = ("test", "val")
 _LEARNER = LearnerConfig()   # the learner's defaults
 
 
@@ -48,6 +49,8 @@ class BenchConfig:
     test_fraction: float = 0.3
     split_mode: str = "tail"
     split_block: int = 50
+    validation: bool = False             # hold out a validation part too (splits.py); training excludes it
+    evaluate: str = "test"               # which held-out part R is measured on: 'test' | 'val'
     # ---- labels
     label_cfg: LabelConfig = field(default_factory=LabelConfig)
     # ---- model
@@ -62,6 +65,7 @@ class BenchConfig:
     memory_size: int = _LEARNER.memory_capacity
     frames_per_step: int = 8
     steps_per_frame: float | None = None
+    epochs: int = 1                      # training passes per environment (protocol.py)
     triplets_per_step: int = _LEARNER.triplets_per_step
     min_frames: int = _LEARNER.min_frames
     lr: float = _LEARNER.lr
@@ -79,6 +83,7 @@ class BenchConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     memory_sizes: tuple[int, ...] = MEMORY_SIZES
     threads: int = 1
+    jobs: int = 1                        # cells computed in parallel processes
     quick: bool = False
 
     def validate(self) -> None:
@@ -98,6 +103,14 @@ class BenchConfig:
             raise KeyError(f"unknown backbone {self.backbone!r}; known backbones: {sorted(BACKBONES)}")
         if self.frames_per_step < 1:
             raise ValueError(f"frames_per_step must be >= 1, got {self.frames_per_step}")
+        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"epochs must be an integer >= 1, got {self.epochs!r}")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
+            raise ValueError(f"jobs must be an integer >= 1, got {self.jobs!r}")
+        if self.evaluate not in EVALUATE_SPLITS:
+            raise ValueError(f"evaluate must be one of {EVALUATE_SPLITS}, got {self.evaluate!r}")
+        if self.evaluate == "val" and not self.validation:
+            raise ValueError("evaluate 'val' needs a validation split: set validation (--validation)")
         if self.steps_per_frame is not None and not self.steps_per_frame > 0:
             raise ValueError(f"steps_per_frame must be > 0, got {self.steps_per_frame}")
         for key in self.lambdas:
@@ -166,11 +179,13 @@ class BenchConfig:
     def fingerprint(self, method: str, memory_size: int) -> str:
         """Hash of everything that changes one cell's result (not the method list, seeds, threads)."""
         d = self.to_dict()
-        for k in ("methods", "seeds", "memory_sizes", "threads", "lambdas", "method_options",
+        for k in ("methods", "seeds", "memory_sizes", "threads", "jobs", "lambdas", "method_options",
                   "headline", "memory_size"):
             d.pop(k)
-        if d["bn_mode"] == "train":
-            d.pop("bn_mode")   # the default: keeps cell files made before the option valid
+        # options at their defaults leave the hash alone: cell files made before they existed stay valid
+        for k, default in (("bn_mode", "train"), ("epochs", 1), ("validation", False), ("evaluate", "test")):
+            if d[k] == default:
+                d.pop(k)
         d["cell_method"] = method
         d["cell_lambdas"] = self.method_lambdas(method)
         d["cell_options"] = self.method_opts(method)

@@ -6,6 +6,17 @@ frame (reference: 1/8, i.e. push 8 frames, then one step on 4 triplets = 12
 images). After each environment the model evaluates EVERY environment's test
 set (seen and unseen) -> ``R[i][j]`` for both recall forms.
 
+Epochs (``cfg.epochs`` = E, the paper's schedule runs 3 per environment):
+after the online pass, E - 1 more passes over the environment's frames in
+the same order owe the same steps per frame, but push nothing: the memory
+already holds the environment (when M >= its frames), and pushing a frame
+again would store a duplicate of it as a new place. So E scales the
+training budget, not the data.
+
+Held-out split: ``cfg.evaluate`` picks validation or test
+(``cfg.validation``, :mod:`.splits`); ``EnvSplit.test`` holds whichever is
+evaluated, and training is identical in both cases.
+
 ``joint`` (upper bound, paper Table I): the training frames of all
 environments are cut into chunks of 8 consecutive frames, the chunks are
 shuffled (seeded) and streamed once through ONE environment (one memory
@@ -37,7 +48,7 @@ from airloop_core.model import frames_to_tensor
 from .config import BenchConfig
 from .evaluate import evaluate_all_vs_all, evaluate_query_db
 from .groundtruth import make_train_labeler, test_ground_truth
-from .splits import split_env
+from .splits import split_env, split_env_with_validation
 from .streams import Source
 
 TIMING_KEYS = ("store", "sample", "forward", "penalty", "backward", "importance", "update", "step", "whole")
@@ -69,12 +80,19 @@ def prepare(source: Source, cfg: BenchConfig) -> list[EnvSplit]:
         if cfg.max_frames_per_env is not None:
             recs = recs[: cfg.max_frames_per_env]
         if source.label_kind == "explicit":
+            if cfg.validation:
+                raise ValueError(f"{source.name}: a validation split is not defined for an explicit "
+                                 "query/database ground truth (corridor); run without --validation")
             query, gt = source.explicit[name]
             nq = len(query) if cfg.max_frames_per_env is None else min(len(query), cfg.max_frames_per_env)
             out.append(EnvSplit(name, list(recs), list(query[:nq]), list(recs), gt[:nq, :len(recs)]))
             continue
-        train, test = split_env(recs, cfg.test_fraction, cfg.split_mode, cfg.split_block)
-        out.append(EnvSplit(name, train, test, None, test_ground_truth(source.label_kind, test, cfg.label_cfg)))
+        if cfg.validation:
+            train, val, test = split_env_with_validation(recs, cfg.test_fraction, cfg.split_mode, cfg.split_block)
+            held = val if cfg.evaluate == "val" else test
+        else:
+            train, held = split_env(recs, cfg.test_fraction, cfg.split_mode, cfg.split_block)
+        out.append(EnvSplit(name, train, held, None, test_ground_truth(source.label_kind, held, cfg.label_cfg)))
     if source.label_kind == "offset" and len(out) > 1 and cfg.cross_eval:
         # Frame-aligned routes (Nordland): the same index is the same place in every
         # environment, so env j's test queries can also be matched against the other
@@ -164,15 +182,17 @@ def run_cell(splits: list[EnvSplit], label_kind: str, method: str, seed: int, cf
         nonlocal frame_id
         learner.begin_environment(env_name)
         theta0 = flat_params()
+        pushed_before = counters["frames"]
         credit = Fraction(0)
         env_loss = []
-        for r in records:
-            meta = FrameMeta(id=frame_id, stamp=float(r.stamp), env=r.env, pose=r.pose, index=r.index)
-            frame_id += 1
-            t0 = time.perf_counter()
-            learner.push(r.image, meta)
-            push_s.append(time.perf_counter() - t0)
-            counters["frames"] += 1
+        for r in (r for _ in range(cfg.epochs) for r in records):
+            if counters["frames"] < pushed_before + len(records):   # first pass: the online stream
+                meta = FrameMeta(id=frame_id, stamp=float(r.stamp), env=r.env, pose=r.pose, index=r.index)
+                frame_id += 1
+                t0 = time.perf_counter()
+                learner.push(r.image, meta)
+                push_s.append(time.perf_counter() - t0)
+                counters["frames"] += 1
             credit += rate
             while credit >= 1:
                 credit -= 1

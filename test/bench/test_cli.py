@@ -54,14 +54,18 @@ def test_outputs_exist_and_are_consistent(run_dir):
                 stat = table[method][form][metric]
                 assert stat["mean"] == pytest.approx(np.mean(vals))
                 assert stat["std"] == pytest.approx(np.std(vals, ddof=1))
-            row = f"| {label} | " + " | ".join(fmt(table[method][form][m]) for m in ("ap", "bwt", "fwt"))
+            acc = [np.mean(c["R"][form][-1]) for c in cells]   # ACC: mean of the final row
+            assert table[method][form]["acc"]["mean"] == pytest.approx(np.mean(acc))
+            row = f"| {label} | " + " | ".join(fmt(table[method][form][m]) for m in ("ap", "acc", "bwt", "fwt"))
             assert row in md
-    # joint: one final row over both environments, AP only
+    # joint: one final row over both environments; AP = eq. 14 with that row as both rows
+    # ((R_T0) + (R_T0 + R_T1)) / 3, ACC = plain mean of the row; no BWT/FWT
     j = res["cells"]["main__joint__s0"]["R"]["per_query"]
     assert len(j) == 1 and len(j[0]) == 2
-    assert table["joint"]["per_query"]["ap"]["mean"] == pytest.approx(
-        np.mean([np.mean(res["cells"][f"main__joint__s{s}"]["R"]["per_query"][0]) for s in (0, 1)]))
-    assert "| Joint |" in md and "| - | - |" in md
+    finals = [res["cells"][f"main__joint__s{s}"]["R"]["per_query"][0] for s in (0, 1)]
+    assert table["joint"]["per_query"]["ap"]["mean"] == pytest.approx(np.mean([(2 * r[0] + r[1]) / 3 for r in finals]))
+    assert table["joint"]["per_query"]["acc"]["mean"] == pytest.approx(np.mean([np.mean(r) for r in finals]))
+    assert "| Joint (AP: eq. 14 with its one evaluation as every row) |" in md and "| - | - |" in md
     # timings table from the learner's step timings
     t = res["summary"]["timings"]["main"]["airloop"]
     assert t["whole"]["mean"] > 0 and t["store"]["mean"] > 0

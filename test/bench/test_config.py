@@ -30,3 +30,22 @@ def test_rate_and_inputs():
     assert BenchConfig(synth=0, steps_per_frame=0.5).rate() == Fraction(1, 2)
     with pytest.raises(ValueError, match="exactly one input"):
         BenchConfig(synth=0, bag="x").validate()
+
+
+def test_schedule_and_split_options_checked():
+    import pytest
+
+    from airloop_bench.config import BenchConfig
+
+    for bad, match in (({"epochs": 0}, "epochs"), ({"epochs": 1.5}, "epochs"), ({"jobs": 0}, "jobs"),
+                       ({"evaluate": "train"}, "evaluate"), ({"evaluate": "val"}, "validation")):
+        with pytest.raises(ValueError, match=match):
+            BenchConfig(synth=0, **bad).validate()
+    base = BenchConfig(synth=0)
+    # options at their defaults leave the fingerprint alone (older cell files stay valid) ...
+    assert BenchConfig(synth=0, epochs=1, validation=False, evaluate="test", jobs=4).fingerprint("finetune", 10) \
+        == base.fingerprint("finetune", 10)
+    # ... and every other value changes it
+    fps = {BenchConfig(synth=0, **kw).fingerprint("finetune", 10)
+           for kw in ({}, {"epochs": 3}, {"validation": True}, {"validation": True, "evaluate": "val"})}
+    assert len(fps) == 4

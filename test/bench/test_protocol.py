@@ -41,3 +41,41 @@ def test_joint_stream_keeps_8_frame_chunks_and_every_frame_once():
     for s, e in zip(starts, starts[1:] + [len(stream)]):
         assert (e - s) % JOINT_CHUNK == 0 or stream[e - 1].index == 23  # last, short chunk of an env
     assert [r.index for r in _joint_stream(splits, seed=3)] == [r.index for r in stream]  # seeded
+
+
+def test_validation_split_trains_on_the_same_frames_whichever_part_is_evaluated():
+    import pytest
+
+    src = Source("t", [("a", _env("a", 40))], "offset")
+    kw = dict(dataset="x:y", test_fraction=0.25, split_mode="blocks", split_block=5, validation=True)
+    on_val = prepare(src, BenchConfig(evaluate="val", **kw))[0]
+    on_test = prepare(src, BenchConfig(evaluate="test", **kw))[0]
+    assert [r.index for r in on_val.train] == [r.index for r in on_test.train]
+    assert [r.index for r in on_val.test] == [10, 11, 12, 13, 14, 30, 31, 32, 33, 34]
+    assert [r.index for r in on_test.test] == [15, 16, 17, 18, 19, 35, 36, 37, 38, 39]
+    held_out = {r.index for r in on_val.test} | {r.index for r in on_test.test}
+    assert not held_out & {r.index for r in on_val.train}
+    # without validation the test part is the same, and training keeps the validation frames
+    plain = prepare(src, BenchConfig(dataset="x:y", test_fraction=0.25, split_mode="blocks", split_block=5))[0]
+    assert [r.index for r in plain.test] == [r.index for r in on_test.test] and len(plain.train) == 30
+    explicit = Source("c", [("a", _env("a", 8))], "explicit", explicit={"a": (_env("a", 4), np.eye(4, 8, dtype=bool))})
+    with pytest.raises(ValueError, match="validation split is not defined"):
+        prepare(explicit, BenchConfig(dataset="x:y", validation=True))
+
+
+def test_epochs_scale_the_steps_and_push_every_frame_once():
+    from airloop_bench.config import quick_overrides
+    from airloop_bench.protocol import run_cell
+
+    rng = np.random.default_rng(0)
+    recs = [FrameRecord(stamp=float(i), env="a", image=rng.integers(0, 255, (32, 48, 3), dtype=np.uint8),
+                        index=i) for i in range(40)]
+    splits = prepare(Source("t", [("a", recs)], "offset"), BenchConfig(dataset="x:y", test_fraction=0.25))
+    base = {**quick_overrides(), "dataset": "x:y", "steps_per_frame": 0.5, "min_frames": 8}
+    one = run_cell(splits, "offset", "finetune", 0, BenchConfig(**base))
+    three = run_cell(splits, "offset", "finetune", 0, BenchConfig(**base, epochs=3))
+    assert one["counters"]["frames"] == three["counters"]["frames"] == 30
+    owed = lambda c: c["counters"]["steps"] + c["counters"]["skipped_steps"]  # noqa: E731
+    assert owed(one) == 15 and owed(three) == 45
+    # no step before min_frames are stored: only the first pass skips
+    assert three["counters"]["skipped_steps"] == one["counters"]["skipped_steps"] > 0

@@ -1,0 +1,57 @@
+"""``--preset``, ``--jobs``, ``--epochs`` and ``--validation`` through the command line."""
+
+import json
+
+import pytest
+
+from airloop_bench.cli import _parser, build_config, main
+
+pytest.importorskip("bags_tools.synth.world")
+
+TINY = ["--quick", "--synth", "0", "--synth-arg", "frames_per_env=40", "--methods", "finetune", "airloop",
+        "--seeds", "0", "1", "--no-progress", "--split-mode", "blocks", "--split-block", "5",
+        "--test-fraction", "0.25", "--validation", "--epochs", "2", "--steps-per-frame", "0.5"]
+
+
+def _cfg(*argv):
+    return build_config(_parser().parse_args(["run", "--out", "x", *argv]))
+
+
+def test_forgetting_preset_then_quick_then_command_line():
+    cfg, synth_args = _cfg("--preset", "forgetting")
+    assert cfg.epochs == 3 and cfg.validation and cfg.evaluate == "test" and cfg.bn_mode == "frozen"
+    assert synth_args["environments"][:4] == ["meadow_summer", "meadow_night", "meadow_fog", "meadow_winter"]
+    assert cfg.seeds == (0, 1, 2, 3, 4) and cfg.freeze_stages == 8
+    quick, synth_args = _cfg("--preset", "forgetting", "--quick", "--evaluate", "val", "--epochs", "2")
+    # --quick shrinks the model and the frames but keeps the preset's sequence and schedule
+    assert quick.backbone == "tiny" and quick.max_frames_per_env == 60 and len(synth_args["environments"]) == 6
+    assert quick.evaluate == "val" and quick.epochs == 2 and quick.validation
+
+
+def test_bad_schedule_options_exit_2(tmp_path, capsys):
+    assert main(["run", "--out", str(tmp_path), "--synth", "0", "--evaluate", "val"]) == 2
+    assert "validation" in capsys.readouterr().err
+    assert main(["run", "--out", str(tmp_path), "--synth", "0", "--jobs", "0"]) == 2
+    assert "jobs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["run", "--out", "x", "--preset", "no_such_preset"])
+
+
+def test_parallel_cells_equal_serial_cells(tmp_path):
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    assert main(["run", "--out", str(serial), *TINY]) == 0
+    assert main(["run", "--out", str(parallel), *TINY, "--jobs", "2"]) == 0
+    a, b = (json.loads((d / "results.json").read_text()) for d in (serial, parallel))
+    assert sorted(a["cells"]) == sorted(b["cells"]) == ["main__airloop__s0", "main__airloop__s1",
+                                                        "main__finetune__s0", "main__finetune__s1"]
+    for key in a["cells"]:
+        assert a["cells"][key]["R"] == b["cells"][key]["R"], key
+        assert a["cells"][key]["counters"] == b["cells"][key]["counters"]
+    # two epochs: every training frame pushed once, twice its steps owed
+    c = a["cells"]["main__finetune__s0"]
+    n_train = sum(t["n_train"] for t in c["test_sizes"])
+    assert c["counters"]["frames"] == n_train
+    assert c["counters"]["steps"] + c["counters"]["skipped_steps"] == 2 * n_train // 2
+    # --jobs is not part of a cell's identity: the serial folder reruns with --jobs 2 and reuses everything
+    assert main(["run", "--out", str(serial), *TINY, "--jobs", "2"]) == 0
+    assert json.loads((serial / "results.json").read_text())["this_invocation"]["computed_cells"] == []
