@@ -1,5 +1,10 @@
 """Benchmark configuration: one flat dataclass, filled from defaults < YAML < command line.
 
+``method_settings`` (YAML only) gives a method its own schedule, e.g.
+``{airloop: {lr: 0.01, variant: reference}}`` (the keys of
+``METHOD_SETTINGS``; ``lambdas`` there replaces the global ones for that
+method): each method of a table runs with the settings tuned for it.
+
 ``lambdas`` are given per regularizer term (``rmas=100``: every method with an
 ``rmas`` term) or per method and term (``airloop.rkd=1``: only that method).
 
@@ -33,6 +38,8 @@ RELATIONAL_METHODS = ("finetune", "kd", "rkd", "mas", "rmas")
 MEMORY_SIZES = (100, 300, 1000, 3000)
 RECALL_FORMS = ("per_query", "global")
 EVALUATE_SPLITS = ("test", "val")
+# what ``method_settings`` may set per method (the tuned schedule; the model and data stay shared)
+METHOD_SETTINGS = ("lr", "momentum", "variant", "bn_mode", "steps_per_frame", "epochs", "lambdas")
 _LEARNER = LearnerConfig()   # the learner's defaults
 
 
@@ -74,6 +81,8 @@ class BenchConfig:
     cross_env: str = _LEARNER.cross_env
     lambdas: dict = field(default_factory=dict)          # {term: v} or {"method.term": v}
     method_options: dict = field(default_factory=dict)   # {term: {kw: v}}
+    # per-method schedule, e.g. {"airloop": {"lr": 0.01}}: each method run with its own tuned settings
+    method_settings: dict = field(default_factory=dict)
     # ---- evaluation
     empty_rows: str = "zero"
     cross_eval: bool = True              # offset data with >1 env: also cross-environment R
@@ -97,29 +106,51 @@ class BenchConfig:
             raise ValueError(f"headline must be one of {RECALL_FORMS}, got {self.headline!r}")
         if self.empty_rows not in ("zero", "skip"):
             raise ValueError(f"empty_rows must be 'zero' or 'skip', got {self.empty_rows!r}")
-        if self.bn_mode not in BN_MODES:
-            raise ValueError(f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}")
         if self.backbone not in BACKBONES:
             raise KeyError(f"unknown backbone {self.backbone!r}; known backbones: {sorted(BACKBONES)}")
         if self.frames_per_step < 1:
             raise ValueError(f"frames_per_step must be >= 1, got {self.frames_per_step}")
-        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
-            raise ValueError(f"epochs must be an integer >= 1, got {self.epochs!r}")
+        self.validate_schedule()
         if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
             raise ValueError(f"jobs must be an integer >= 1, got {self.jobs!r}")
         if self.evaluate not in EVALUATE_SPLITS:
             raise ValueError(f"evaluate must be one of {EVALUATE_SPLITS}, got {self.evaluate!r}")
         if self.evaluate == "val" and not self.validation:
             raise ValueError("evaluate 'val' needs a validation split: set validation (--validation)")
-        if self.steps_per_frame is not None and not self.steps_per_frame > 0:
-            raise ValueError(f"steps_per_frame must be > 0, got {self.steps_per_frame}")
         for key in self.lambdas:
             self._lambda_target(key)
         if not self.seeds:
             raise ValueError("no seeds given")
         for method in self.methods:   # lr, momentum, store, variant, ...: the learner's own checks
             for memory_size in {self.memory_size, *self.memory_sizes}:
-                self.learner_config(method, memory_size, self.seeds[0])
+                self.for_method(method).learner_config(method, memory_size, self.seeds[0])
+
+    def validate_schedule(self) -> None:
+        """Checks of the settings a method may override (``METHOD_SETTINGS``)."""
+        if self.bn_mode not in BN_MODES:
+            raise ValueError(f"bn_mode must be one of {BN_MODES}, got {self.bn_mode!r}")
+        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"epochs must be an integer >= 1, got {self.epochs!r}")
+        if self.steps_per_frame is not None and not self.steps_per_frame > 0:
+            raise ValueError(f"steps_per_frame must be > 0, got {self.steps_per_frame}")
+        if not isinstance(self.method_settings, dict):
+            raise ValueError(f"method_settings must map method -> {{setting: value}}, got {self.method_settings!r}")
+        for method, own in self.method_settings.items():
+            if method not in METHODS:
+                raise KeyError(f"method_settings: unknown method {method!r}; valid methods: {sorted(METHODS)}")
+            bad = sorted(set(own) - set(METHOD_SETTINGS)) if isinstance(own, dict) else own
+            if bad:
+                raise ValueError(f"method_settings.{method}: {bad} cannot be set per method; "
+                                 f"these can: {list(METHOD_SETTINGS)}")
+            if own:
+                self.for_method(method).validate_schedule()
+
+    def for_method(self, method: str) -> "BenchConfig":
+        """This config with ``method_settings[method]`` applied (the config one cell runs with)."""
+        from dataclasses import replace
+
+        own = self.method_settings.get(method, {})
+        return replace(self, **own, method_settings={}) if own else self
 
     def learner_config(self, method: str, memory_size: int, seed: int) -> LearnerConfig:
         """The learner's arguments for one cell (BatchNorm mode travels in ``model_cfg()``)."""
@@ -178,7 +209,9 @@ class BenchConfig:
 
     def fingerprint(self, method: str, memory_size: int) -> str:
         """Hash of everything that changes one cell's result (not the method list, seeds, threads)."""
-        d = self.to_dict()
+        cell = self.for_method(method)
+        d = cell.to_dict()
+        d.pop("method_settings")
         for k in ("methods", "seeds", "memory_sizes", "threads", "jobs", "lambdas", "method_options",
                   "headline", "memory_size"):
             d.pop(k)
@@ -187,8 +220,8 @@ class BenchConfig:
             if d[k] == default:
                 d.pop(k)
         d["cell_method"] = method
-        d["cell_lambdas"] = self.method_lambdas(method)
-        d["cell_options"] = self.method_opts(method)
+        d["cell_lambdas"] = cell.method_lambdas(method)
+        d["cell_options"] = cell.method_opts(method)
         d["cell_memory_size"] = int(memory_size)
         blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

@@ -163,6 +163,7 @@ def run_cell(splits: list[EnvSplit], label_kind: str, method: str, seed: int, cf
     ``progress``: optional callable(n_frames) advancing a progress bar.
     """
     t_start = time.perf_counter()
+    cfg = cfg.for_method(method)   # the method's own tuned schedule, if it has one
     torch.manual_seed(seed)
     memory_size = cfg.memory_size if memory_size is None else memory_size
     learner = LifelongLearner(cfg.model_cfg(), cfg.learner_config(method, memory_size, seed),

@@ -183,7 +183,14 @@ def markdown(results: dict) -> str:
             f"Backbone {cfg['backbone']} at {cfg['input_size'][0]}x{cfg['input_size'][1]} (HxW), "
             f"freeze_stages={cfg['freeze_stages']}, store={cfg['store']}, memory M={cfg['memory_size']}, "
             f"{cfg['rate_steps_per_frame']} training steps per frame, {cfg['triplets_per_step']} triplets/step, "
-            f"lr={cfg['lr']}, momentum={cfg['momentum']}, variant={cfg['variant']}.", ""]
+            f"lr={cfg['lr']}, momentum={cfg['momentum']}, variant={cfg['variant']}, "
+            f"bn_mode={cfg.get('bn_mode', 'train')}, epochs={cfg.get('epochs', 1)}, "
+            f"evaluated on the {'validation' if cfg.get('evaluate') == 'val' else 'test'} split.", ""]
+    for m, own in sorted((cfg.get("method_settings") or {}).items()):
+        out += [f"- {DISPLAY.get(m, m)} runs with its own settings: "
+                + ", ".join(f"{k}={v}" for k, v in sorted(own.items())) + "."]
+    if cfg.get("method_settings"):
+        out.append("")
     main = s["tables"].get("main", {})
     if main:
         methods = _order(main)

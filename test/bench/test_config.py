@@ -49,3 +49,26 @@ def test_schedule_and_split_options_checked():
     fps = {BenchConfig(synth=0, **kw).fingerprint("finetune", 10)
            for kw in ({}, {"epochs": 3}, {"validation": True}, {"validation": True, "evaluate": "val"})}
     assert len(fps) == 4
+
+
+def test_method_settings_give_each_method_its_own_schedule():
+    import pytest
+
+    from airloop_bench.config import BenchConfig
+
+    cfg = BenchConfig(synth=0, lr=0.002, method_settings={"airloop": {"lr": 0.01, "variant": "reference",
+                                                                      "lambdas": {"rkd": 0.5}}})
+    cfg.validate()
+    a = cfg.learner_config("airloop", 100, 0)   # the global config's own learner ...
+    assert a.lr == 0.002
+    own = cfg.for_method("airloop")             # ... and the one an airloop cell runs with
+    assert own.lr == 0.01 and own.variant == "reference" and own.method_lambdas("airloop") == {"rkd": 0.5}
+    assert cfg.for_method("finetune") is cfg
+    # a cell's fingerprint is that of the settings it runs with
+    plain = BenchConfig(synth=0, lr=0.01, variant="reference", lambdas={"rkd": 0.5})
+    assert cfg.fingerprint("airloop", 100) == plain.fingerprint("airloop", 100)
+    assert cfg.fingerprint("finetune", 100) == BenchConfig(synth=0, lr=0.002).fingerprint("finetune", 100)
+    for bad, match in (({"nope": {"lr": 1}}, "unknown method"), ({"airloop": {"backbone": "tiny"}}, "per method"),
+                       ({"airloop": {"epochs": 0}}, "epochs")):
+        with pytest.raises((KeyError, ValueError), match=match):
+            BenchConfig(synth=0, method_settings=bad).validate()
