@@ -14,7 +14,8 @@ value is defined (a ratio with nothing to count is NaN and left out).
 How: by default one replay per node (the learning node alone, then the frozen one alone; which
 goes first alternates by seed), so the two do not share the CPU; ``--together`` runs both in one
 replay exactly as ``make demo`` does. Every replay reports the images its node received of the
-bag's and the inputs it dropped (by reason), and its wall time, so a starved run shows.
+bag's, the frames its stamps show missing, the inputs it dropped (by reason: images, verification
+jobs), its CPU and wall time, so a starved run shows.
 Then, paired over seeds, learning minus frozen: the mean difference and its Student-t 95 %
 interval (``airloop_core.metrics.paired.paired_difference``) of the mean-over-environments
 R@100P (the headline), of the other means, and of each environment's R@100P; "within noise"
@@ -170,7 +171,8 @@ def tables(results: list[dict], pairs: dict, envs: list[str]) -> str:
                          else _f(vals[k]) for k, _ in METRICS]
                 lines.append(f"| {r['seed']} | {name} | {env} | {' | '.join(map(str, counts))} | "
                              + " | ".join(cells) + " |")
-    lines += ["", "Replays (a node that dropped images or received fewer than the bag's frames was starved)", "",
+    lines += ["", ("Replays (a node that received fewer images than the bag's frames, or dropped inputs, e.g. "
+               "verification_queue_full, was short of CPU)"), "",
               "| seed | node | replayed with | images / frames | missing by stamps | dropped | keyframes "
               "| model version | node CPU s | replay wall s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
