@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -248,7 +249,7 @@ def execute(command: str, cfg: BenchConfig, out: Path, synth_args: dict, progres
 
         # spawn: a fork of a process holding torch threads is not safe
         with ProcessPoolExecutor(max_workers=min(cfg.jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=init_worker, initargs=(splits, source.label_kind, cfg)) as pool:
+                                 initializer=init_worker, initargs=(splits, source.label_kind, cfg, os.getpid())) as pool:
             futures = {pool.submit(worker_cell, method, seed, mem): (abl, mem, method, seed)
                        for abl, mem, method, seed in todo}
             for f in as_completed(futures):

@@ -1,6 +1,11 @@
 """``--preset``, ``--jobs``, ``--epochs`` and ``--validation`` through the command line."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -55,3 +60,56 @@ def test_parallel_cells_equal_serial_cells(tmp_path):
     # --jobs is not part of a cell's identity: the serial folder reruns with --jobs 2 and reuses everything
     assert main(["run", "--out", str(serial), *TINY, "--jobs", "2"]) == 0
     assert json.loads((serial / "results.json").read_text())["this_invocation"]["computed_cells"] == []
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_workers_leave_when_the_parent_is_killed(tmp_path):
+    # many epochs so the cells are still running when the parent dies
+    argv = [sys.executable, "-m", "airloop_bench", "run", "--out", str(tmp_path / "run"), *TINY, "--jobs", "2",
+            "--epochs", "1000"]
+    parent = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(workers) < 2:
+            # the pool's workers are the children that run spawn_main (not the resource tracker)
+            workers = [c for c in _children(parent.pid)
+                       if b"spawn_main" in open(f"/proc/{c}/cmdline", "rb").read()]
+            time.sleep(0.2)
+        assert len(workers) == 2, "the pool never started its two workers"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "a worker outlived its parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        for w in workers:
+            try:
+                os.kill(w, signal.SIGKILL)
+            except OSError:
+                pass

@@ -1,0 +1,164 @@
+"""Tune the lifelong schedule on the VALIDATION split, for Finetune and AirLoop alike.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/tune_lifelong.py --out DIR [--preset forgetting]
+        [--seeds 100 101] [--jobs 2]
+
+Every configuration is one ``airloop_bench run --preset P --evaluate val`` folder
+(``DIR/<method>/<config>/``; a rerun reuses finished cells), trained on the
+training part of each environment and scored on its validation part, which the
+test part never influences. The tuning seeds differ from the preset's test
+seeds, so no test-seed model is ever looked at while choosing.
+
+Search (coordinate descent, the same stages for both methods; each stage keeps
+the best configuration so far and varies one group of settings):
+
+1. optimiser: lr x momentum, BatchNorm frozen, 1 step per frame;
+2. BatchNorm mode: ``train`` (batch statistics) against stage 1's ``frozen``;
+3. loss form (methods with terms only): variant paper | reference x a common
+   scale of the method's default lambdas;
+4. steps per frame: 0.5 and 2 against stage 1's 1.
+
+When the best lr is the smallest of the grid, lr / 3 is tried too (down to
+``MIN_LR``). A reference row, the untrained start (lr 1e-9, BatchNorm
+frozen: nothing moves), shows whether training helps at all.
+
+Criterion: mean over the tuning seeds of ACC, the final-row mean of the
+per-query recall@100%precision R matrix (what a user has at the end of the
+sequence). Writes ``DIR/tuning.md`` (every configuration's validation ACC, AP,
+BWT), ``DIR/tuning.json`` and ``DIR/chosen.yaml`` (``method_settings`` for
+``airloop_bench run --config``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import yaml
+
+from airloop_bench.cli import main as bench_main
+from airloop_core.methods import build_regularizers
+
+METHODS = ("finetune", "airloop")
+LRS = (0.001, 0.003, 0.01, 0.03)
+MOMENTA = (0, 0.9)
+VARIANTS = ("paper", "reference")
+LAMBDA_SCALES = (0.1, 1, 10)
+STEPS_PER_FRAME = (0.5, 2)
+MIN_LR = 1e-4
+UNTRAINED_LR = 1e-9   # the reference row: nothing moves (BatchNorm frozen), the pretrained start
+
+
+def name(c: dict) -> str:
+    return f"lr{c['lr']}_m{c['momentum']}_bn{c['bn_mode']}_spf{c['spf']}_v{c['variant']}_ls{c['ls']}"
+
+
+def bench_args(method: str, c: dict) -> list[str]:
+    # the preset's own values (1 step per frame, paper variant) are not repeated: a YAML int 1 and a
+    # command-line 1.0 are different configurations to the cell fingerprint
+    args = ["--lr", str(c["lr"]), "--momentum", str(c["momentum"]), "--bn-mode", c["bn_mode"]]
+    if c["spf"] != 1:
+        args += ["--steps-per-frame", str(c["spf"])]
+    if c["variant"] != "paper":
+        args += ["--variant", c["variant"]]
+    if c["ls"] != 1:
+        for reg in build_regularizers(method, variant=c["variant"]):
+            args += ["--lambda", f"{method}.{reg.name}={reg.weight * c['ls']:g}"]
+    return args
+
+
+def settings(method: str, c: dict) -> dict:
+    """``method_settings`` entry of configuration ``c``."""
+    out = {"lr": c["lr"], "momentum": c["momentum"], "bn_mode": c["bn_mode"], "steps_per_frame": c["spf"],
+           "variant": c["variant"]}
+    if c["ls"] != 1:
+        out["lambdas"] = {reg.name: reg.weight * c["ls"] for reg in build_regularizers(method, variant=c["variant"])}
+    return out
+
+
+def evaluate(out: Path, preset: str, method: str, c: dict, seeds, jobs: int) -> dict:
+    folder = out / method / name(c)
+    argv = ["run", "--preset", preset, "--evaluate", "val", "--methods", method, "--seeds", *map(str, seeds),
+            "--jobs", str(jobs), "--no-progress", "--out", str(folder), *bench_args(method, c)]
+    if bench_main(argv) != 0:
+        raise SystemExit(f"tune_lifelong: airloop_bench failed for {method} {name(c)}")
+    res = json.loads((folder / "results.json").read_text())
+    table = res["summary"]["tables"]["main"][method]["per_query"]
+    return {"method": method, "config": name(c), **c,
+            **{k: table[k]["mean"] for k in ("acc", "ap", "bwt", "fwt")},
+            "acc_per_seed": [res["cells"][f"main__{method}__s{s}"]["summary"]["per_query"]["acc"] for s in seeds]}
+
+
+def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[dict, list[dict]]:
+    rows: dict[str, dict] = {}
+
+    def score(c: dict, stage: str) -> dict:
+        if name(c) not in rows:
+            rows[name(c)] = {**evaluate(out, preset, method, c, seeds, jobs), "stage": stage}
+            r = rows[name(c)]
+            log(f"{method} {stage:<10} {name(c):<48} val ACC {r['acc']:.4f} AP {r['ap']:.4f} BWT {r['bwt']:+.4f}")
+        return rows[name(c)]
+
+    def best(cands: list[dict], stage: str) -> dict:
+        return max(cands, key=lambda c: score(c, stage)["acc"])
+
+    base = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1}
+    grid = [{**base, "lr": lr, "momentum": m} for lr in LRS for m in MOMENTA]
+    c = best(grid, "optimiser")
+    while c["lr"] == min(g["lr"] for g in grid) and c["lr"] / 3 >= MIN_LR:   # best at the edge: extend it
+        grid += [{**base, "lr": float(f"{c['lr'] / 3:.2g}"), "momentum": m} for m in MOMENTA]
+        c = best(grid, "optimiser")
+    c = best([c, {**c, "bn_mode": "train"}], "batchnorm")
+    if build_regularizers(method):
+        c = best([{**c, "variant": v, "ls": s} for v in VARIANTS for s in LAMBDA_SCALES], "loss form")
+    c = best([c] + [{**c, "spf": s} for s in STEPS_PER_FRAME], "steps/frame")
+    return c, list(rows.values())
+
+
+def markdown(chosen: dict, rows: list[dict], preset: str, seeds) -> str:
+    lines = [f"# Validation search (preset {preset}, tuning seeds {', '.join(map(str, seeds))})", "",
+             "Every configuration trained on the training part and scored on the validation part; "
+             "criterion: mean validation ACC (per-query recall@100%P, final-row mean). Chosen:", ""]
+    for m, c in chosen.items():
+        lines.append(f"- **{m}**: `{name(c)}`")
+    lines += ["", "| method | stage | configuration | ACC | AP | BWT | FWT | ACC per seed |", "|---" * 8 + "|"]
+    for r in rows:
+        mark = " **(chosen)**" if r["method"] in chosen and name(chosen[r["method"]]) == r["config"] else ""
+        lines.append(f"| {r['method']} | {r['stage']} | `{r['config']}`{mark} | {r['acc']:.3f} | {r['ap']:.3f} | "
+                     f"{r['bwt']:+.3f} | {r['fwt']:.3f} | {', '.join(f'{v:.3f}' for v in r['acc_per_seed'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--preset", default="forgetting")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS))
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args(argv)
+    from airloop_core.atomic import atomic_write_text
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    chosen, rows = {}, []
+    untrained = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "lr": UNTRAINED_LR, "momentum": 0}
+    rows.append({**evaluate(args.out, args.preset, "finetune", untrained, args.seeds, args.jobs),
+                 "stage": "reference", "method": "untrained"})
+    for method in args.methods:
+        c, r = search(args.out, args.preset, method, args.seeds, args.jobs, log)
+        chosen[method], rows = c, rows + r
+    atomic_write_text(args.out / "tuning.json", json.dumps({"preset": args.preset, "seeds": args.seeds,
+                                                            "chosen": chosen, "rows": rows}, indent=1))
+    atomic_write_text(args.out / "tuning.md", markdown(chosen, rows, args.preset, args.seeds))
+    atomic_write_text(args.out / "chosen.yaml", yaml.safe_dump(
+        {"method_settings": {m: settings(m, c) for m, c in chosen.items()}}, sort_keys=True))
+    log(f"tune_lifelong: chosen {', '.join(f'{m} {name(c)}' for m, c in chosen.items())}; see {args.out / 'tuning.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
