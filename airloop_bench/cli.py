@@ -93,6 +93,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--min-frames", type=int, default=S, help="no step before N frames are stored (32)")
     g.add_argument("--lr", type=float, default=S)
     g.add_argument("--momentum", type=float, default=S)
+    g.add_argument("--margin", type=float, default=S, help="triplet margin on cosine similarity (1.0, reference)")
     g.add_argument("--variant", choices=("paper", "reference"), default=S, help="loss forms (methods.VARIANTS)")
     g.add_argument("--cross-env", choices=("unknown", "negative", "label"), default=S)
     g.add_argument("--lambda", dest="lambda_", action="append", default=S, metavar="TERM=V",

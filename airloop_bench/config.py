@@ -39,7 +39,7 @@ MEMORY_SIZES = (100, 300, 1000, 3000)
 RECALL_FORMS = ("per_query", "global")
 EVALUATE_SPLITS = ("test", "val")
 # what ``method_settings`` may set per method (the tuned schedule; the model and data stay shared)
-METHOD_SETTINGS = ("lr", "momentum", "variant", "bn_mode", "steps_per_frame", "epochs", "lambdas")
+METHOD_SETTINGS = ("lr", "momentum", "margin", "variant", "bn_mode", "steps_per_frame", "epochs", "lambdas")
 _LEARNER = LearnerConfig()   # the learner's defaults
 
 
@@ -77,6 +77,7 @@ class BenchConfig:
     min_frames: int = _LEARNER.min_frames
     lr: float = _LEARNER.lr
     momentum: float = _LEARNER.momentum
+    margin: float = _LEARNER.margin      # triplet margin (cosine)
     variant: str = _LEARNER.variant
     cross_env: str = _LEARNER.cross_env
     lambdas: dict = field(default_factory=dict)          # {term: v} or {"method.term": v}
@@ -155,6 +156,7 @@ class BenchConfig:
     def learner_config(self, method: str, memory_size: int, seed: int) -> LearnerConfig:
         """The learner's arguments for one cell (BatchNorm mode travels in ``model_cfg()``)."""
         return LearnerConfig(method=method, memory_capacity=memory_size, lr=self.lr, momentum=self.momentum,
+                             margin=self.margin,
                              triplets_per_step=self.triplets_per_step, min_frames=self.min_frames, seed=seed,
                              lambdas=self.method_lambdas(method), store=self.store,
                              method_options=self.method_opts(method), variant=self.variant,
@@ -216,7 +218,8 @@ class BenchConfig:
                   "headline", "memory_size"):
             d.pop(k)
         # options at their defaults leave the hash alone: cell files made before they existed stay valid
-        for k, default in (("bn_mode", "train"), ("epochs", 1), ("validation", False), ("evaluate", "test")):
+        for k, default in (("bn_mode", "train"), ("epochs", 1), ("validation", False), ("evaluate", "test"),
+                           ("margin", _LEARNER.margin)):
             if d[k] == default:
                 d.pop(k)
         d["cell_method"] = method

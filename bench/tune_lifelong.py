@@ -12,11 +12,12 @@ seeds, so no test-seed model is ever looked at while choosing.
 Search (coordinate descent, the same stages for both methods; each stage keeps
 the best configuration so far and varies one group of settings):
 
-1. optimiser: lr x momentum, BatchNorm frozen, 1 step per frame;
-2. BatchNorm mode: ``train`` (batch statistics) against stage 1's ``frozen``;
-3. loss form (methods with terms only): variant paper | reference x a common
+1. lr x triplet margin, momentum 0, BatchNorm frozen, 1 step per frame;
+2. momentum 0.9 against 0;
+3. BatchNorm mode: ``train`` (batch statistics) against ``frozen``;
+4. loss form (methods with terms only): variant paper | reference x a common
    scale of the method's default lambdas;
-4. steps per frame: 0.5 and 2 against stage 1's 1.
+5. steps per frame: 0.5 against 1 (2 was left out for CPU time).
 
 When the best lr is the smallest of the grid, lr / 3 is tried too (down to
 ``MIN_LR``). A reference row, the untrained start (lr 1e-9, BatchNorm
@@ -42,23 +43,26 @@ from airloop_bench.cli import main as bench_main
 from airloop_core.methods import build_regularizers
 
 METHODS = ("finetune", "airloop")
-LRS = (0.001, 0.003, 0.01, 0.03)
-MOMENTA = (0, 0.9)
+LRS = (0.001, 0.003, 0.01)
+MARGINS = (0.1, 0.3)
 VARIANTS = ("paper", "reference")
 LAMBDA_SCALES = (0.1, 1, 10)
-STEPS_PER_FRAME = (0.5, 2)
+STEPS_PER_FRAME = (0.5,)
 MIN_LR = 1e-4
 UNTRAINED_LR = 1e-9   # the reference row: nothing moves (BatchNorm frozen), the pretrained start
 
 
 def name(c: dict) -> str:
-    return f"lr{c['lr']}_m{c['momentum']}_bn{c['bn_mode']}_spf{c['spf']}_v{c['variant']}_ls{c['ls']}"
+    tail = "" if c["margin"] == 1 else f"_mg{c['margin']}"
+    return f"lr{c['lr']}_m{c['momentum']}_bn{c['bn_mode']}_spf{c['spf']}_v{c['variant']}_ls{c['ls']}{tail}"
 
 
 def bench_args(method: str, c: dict) -> list[str]:
     # the preset's own values (1 step per frame, paper variant) are not repeated: a YAML int 1 and a
     # command-line 1.0 are different configurations to the cell fingerprint
     args = ["--lr", str(c["lr"]), "--momentum", str(c["momentum"]), "--bn-mode", c["bn_mode"]]
+    if c["margin"] != 1:
+        args += ["--margin", str(c["margin"])]
     if c["spf"] != 1:
         args += ["--steps-per-frame", str(c["spf"])]
     if c["variant"] != "paper":
@@ -71,8 +75,8 @@ def bench_args(method: str, c: dict) -> list[str]:
 
 def settings(method: str, c: dict) -> dict:
     """``method_settings`` entry of configuration ``c``."""
-    out = {"lr": c["lr"], "momentum": c["momentum"], "bn_mode": c["bn_mode"], "steps_per_frame": c["spf"],
-           "variant": c["variant"]}
+    out = {"lr": c["lr"], "momentum": c["momentum"], "margin": c["margin"], "bn_mode": c["bn_mode"],
+           "steps_per_frame": c["spf"], "variant": c["variant"]}
     if c["ls"] != 1:
         out["lambdas"] = {reg.name: reg.weight * c["ls"] for reg in build_regularizers(method, variant=c["variant"])}
     return out
@@ -104,12 +108,13 @@ def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[
     def best(cands: list[dict], stage: str) -> dict:
         return max(cands, key=lambda c: score(c, stage)["acc"])
 
-    base = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1}
-    grid = [{**base, "lr": lr, "momentum": m} for lr in LRS for m in MOMENTA]
-    c = best(grid, "optimiser")
+    base = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "momentum": 0}
+    grid = [{**base, "lr": lr, "margin": mg} for lr in LRS for mg in MARGINS]
+    c = best(grid, "lr, margin")
     while c["lr"] == min(g["lr"] for g in grid) and c["lr"] / 3 >= MIN_LR:   # best at the edge: extend it
-        grid += [{**base, "lr": float(f"{c['lr'] / 3:.2g}"), "momentum": m} for m in MOMENTA]
-        c = best(grid, "optimiser")
+        grid += [{**base, "lr": float(f"{c['lr'] / 3:.2g}"), "margin": mg} for mg in MARGINS]
+        c = best(grid, "lr, margin")
+    c = best([c, {**c, "momentum": 0.9}], "momentum")
     c = best([c, {**c, "bn_mode": "train"}], "batchnorm")
     if build_regularizers(method):
         c = best([{**c, "variant": v, "ls": s} for v in VARIANTS for s in LAMBDA_SCALES], "loss form")
@@ -145,7 +150,8 @@ def main(argv=None) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     chosen, rows = {}, []
-    untrained = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "lr": UNTRAINED_LR, "momentum": 0}
+    untrained = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "lr": UNTRAINED_LR, "momentum": 0,
+                 "margin": 1}
     rows.append({**evaluate(args.out, args.preset, "finetune", untrained, args.seeds, args.jobs),
                  "stage": "reference", "method": "untrained"})
     for method in args.methods:

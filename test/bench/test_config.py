@@ -43,12 +43,14 @@ def test_schedule_and_split_options_checked():
             BenchConfig(synth=0, **bad).validate()
     base = BenchConfig(synth=0)
     # options at their defaults leave the fingerprint alone (older cell files stay valid) ...
-    assert BenchConfig(synth=0, epochs=1, validation=False, evaluate="test", jobs=4).fingerprint("finetune", 10) \
-        == base.fingerprint("finetune", 10)
+    assert BenchConfig(synth=0, epochs=1, validation=False, evaluate="test", jobs=4, margin=1.0).fingerprint(
+        "finetune", 10) == base.fingerprint("finetune", 10)
     # ... and every other value changes it
     fps = {BenchConfig(synth=0, **kw).fingerprint("finetune", 10)
-           for kw in ({}, {"epochs": 3}, {"validation": True}, {"validation": True, "evaluate": "val"})}
-    assert len(fps) == 4
+           for kw in ({}, {"epochs": 3}, {"validation": True}, {"validation": True, "evaluate": "val"},
+                      {"margin": 0.2})}
+    assert len(fps) == 5
+    assert BenchConfig(synth=0, margin=0.2).learner_config("finetune", 10, 0).margin == 0.2
 
 
 def test_method_settings_give_each_method_its_own_schedule():
