@@ -235,9 +235,9 @@ LABEL_FIELDS = {f.name for f in fields(LabelConfig)}
 
 
 def quick_overrides() -> dict:
-    """``--quick``: tiny random backbone, few frames; finishes in seconds."""
+    """``--quick``: tiny random backbone, few frames, one pass; a smoke run of any preset."""
     return {"backbone": "tiny", "dim": 32, "input_size": (32, 48), "freeze_stages": 0, "store": "frames",
-            "imagenet_norm": False, "max_frames_per_env": 60, "memory_size": 100, "min_frames": 16}
+            "imagenet_norm": False, "max_frames_per_env": 60, "memory_size": 100, "min_frames": 16, "epochs": 1}
 
 
 def parse_lambda(text: str) -> tuple[str, float]:

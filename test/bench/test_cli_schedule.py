@@ -27,10 +27,11 @@ def test_forgetting_preset_then_quick_then_command_line():
     assert cfg.epochs == 3 and cfg.validation and cfg.evaluate == "test" and cfg.bn_mode == "frozen"
     assert synth_args["environments"][:4] == ["meadow_summer", "meadow_night", "meadow_fog", "meadow_winter"]
     assert cfg.seeds == (0, 1, 2, 3, 4) and cfg.freeze_stages == 8
-    quick, synth_args = _cfg("--preset", "forgetting", "--quick", "--evaluate", "val", "--epochs", "2")
-    # --quick shrinks the model and the frames but keeps the preset's sequence and schedule
+    quick, synth_args = _cfg("--preset", "forgetting", "--quick", "--evaluate", "val")
+    # --quick shrinks the model, the frames and the passes but keeps the preset's sequence and split
     assert quick.backbone == "tiny" and quick.max_frames_per_env == 60 and len(synth_args["environments"]) == 6
-    assert quick.evaluate == "val" and quick.epochs == 2 and quick.validation
+    assert quick.evaluate == "val" and quick.epochs == 1 and quick.validation and quick.bn_mode == "frozen"
+    assert _cfg("--preset", "forgetting", "--quick", "--epochs", "2")[0].epochs == 2   # the command line wins
 
 
 def test_bad_schedule_options_exit_2(tmp_path, capsys):
