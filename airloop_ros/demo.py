@@ -552,9 +552,8 @@ def node_trajectories(res: ReplayResult, name: str, gt: dict, odom: dict, backen
 
 
 # ------------------------------------------------------------------------------------ driver
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Replay a drifting synthetic bag through two nodes and their "
-                                             "pose-graph backends, with and without learning.")
+def add_world_arguments(ap: argparse.ArgumentParser) -> None:
+    """The demo world's and scoring's options (shared with bench/bench_demo.py)."""
     ap.add_argument("--envs", default="meadow_summer,meadow_winter,city")
     ap.add_argument("--frames-per-env", type=int, default=240)
     ap.add_argument("--play-rate", type=float, default=1.0, help="replay speed factor (the bag is 10 Hz)")
@@ -563,6 +562,12 @@ def main(argv=None) -> int:
                     help="similarity a published candidate needs to count (default: every published one)")
     ap.add_argument("--gt-dist", type=float, default=3.0)
     ap.add_argument("--gt-yaw", type=float, default=30.0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Replay a drifting synthetic bag through two nodes and their "
+                                             "pose-graph backends, with and without learning.")
+    add_world_arguments(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for the plot (default: a new temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder (bag, states, logs, graphs)")

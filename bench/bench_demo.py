@@ -47,7 +47,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
-from airloop_ros.demo import NODES, evaluate, evaluate_verified, preset_params, render_bag, run_replay  # noqa: E402
+from airloop_ros.demo import (  # noqa: E402
+    NODES, add_world_arguments, evaluate, evaluate_verified, preset_params, render_bag, run_replay,
+)
 
 LEARNING, FROZEN = NODES
 # (key, label): what each node is scored on, per environment and as the mean over environments.
@@ -214,14 +216,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53, 54, 55],
                     help="world seeds (default: seeds no test or other benchmark uses)")
-    ap.add_argument("--envs", default="meadow_summer,meadow_winter,city")
-    ap.add_argument("--frames-per-env", type=int, default=240)
-    ap.add_argument("--odom-noise", type=float, default=1.0, help="odometry drift scale (0: perfect odometry)")
-    ap.add_argument("--play-rate", type=float, default=1.0, help="replay speed factor (the bag is 10 Hz)")
-    ap.add_argument("--threshold", type=float, default=-1.0,
-                    help="similarity a published candidate needs to count (default: every published one)")
-    ap.add_argument("--gt-dist", type=float, default=3.0)
-    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    add_world_arguments(ap)
     ap.add_argument("--together", action="store_true",
                     help="both nodes in one replay, as `make demo` does (default: one replay per node)")
     ap.add_argument("--node-param", action="append", default=[], metavar="KEY:=VALUE",
