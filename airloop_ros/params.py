@@ -7,8 +7,8 @@ Names with dots are nested in YAML (``image: {topic: ...}``).
 
 One home for each default and each list of names: the learner's parameters
 (``training.*``, ``model.bn_mode``) take their defaults from
-:class:`airloop_core.learner.LearnerConfig` and map onto its fields
-(:func:`learner_config`); backbone, method, store, variant and BatchNorm mode
+:class:`airloop_core.learner.LearnerConfig`, except those the lifelong
+benchmark tuned (``TUNED``), and map onto its fields (:func:`learner_config`); backbone, method, store, variant and BatchNorm mode
 names come from the registries in ``airloop_core``.
 """
 
@@ -37,6 +37,12 @@ class ParamSpec:
 
 
 _LEARNER = LearnerConfig()
+
+
+# The node's training defaults come from the lifelong benchmark: AirLoop's settings chosen on the
+# validation split by bench/tune_lifelong.py (docs/results/forgetting_tuning/chosen.yaml; a test
+# checks the two agree). The learner's own defaults stay the authors' code's.
+TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 0.5}
 
 
 def _learner(name: str, field: str, description: str, min=None, max=None, choices=None, default=None) -> ParamSpec:
@@ -104,8 +110,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     # ---- lifelong training
     ParamSpec("training.enabled", True, "Train the model online in a background thread."),
     _learner("training.method", "method", "Lifelong method (airloop_core.methods).", choices=tuple(METHODS)),
-    _learner("training.lr", "lr", "SGD learning rate.", 0.0, 10.0),
-    _learner("training.momentum", "momentum", "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0),
+    _learner("training.lr", "lr", "SGD learning rate.", 0.0, 10.0, default=TUNED["lr"]),
+    _learner("training.momentum", "momentum", "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0,
+             default=TUNED["momentum"]),
+    _learner("training.margin", "margin", "Triplet margin on cosine similarity (reference code 1.0).", 0.0, 2.0,
+             default=TUNED["margin"]),
     _learner("training.triplets_per_step", "triplets_per_step", "Anchors per step (each with one positive, one "
              "negative).", 1, 1024),
     _learner("training.min_frames", "min_frames", "No training until the memory holds this many keyframes.",
@@ -117,10 +126,13 @@ PARAMS: tuple[ParamSpec, ...] = (
     _learner("training.store", "store", "What the memory keeps: frames, or the frozen trunk's features "
              "(needs model.freeze_stages > 0; much faster steps on a CPU).", choices=STORES),
     _learner("training.variant", "variant", "Method terms as in the paper or as in the authors' code.",
-             choices=VARIANTS),
+             choices=VARIANTS, default=TUNED["variant"]),
     _learner("training.seed", "seed", "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
     ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
               1, 1000000),
+    ParamSpec("training.steps_per_keyframe", TUNED["steps_per_frame"], "Training steps owed per keyframe "
+              "stored in the memory, as the lifelong benchmark schedules them (a step the memory cannot yet "
+              "serve still uses its credit); 0 = train as fast as the CPU allows.", 0.0, 1000.0),
     ParamSpec("training.max_steps_per_s", 0.0, "Throttle training to leave CPU for inference (0 = no limit).",
               0.0, 1000.0),
     ParamSpec("training.queue_size", 256, "Keyframes waiting to be pushed into the memory; when full the oldest "

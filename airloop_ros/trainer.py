@@ -58,7 +58,7 @@ from airloop_core.memory import PoseLabeler
 from .database import KeyframeDatabase
 from .keyframe_store import KeyframeStore, remove_unreferenced
 from .keyframes import KeyframeSelector
-from .params import PARAMS
+from .params import PARAMS, learner_config
 from .queues import DropOldestQueue
 from .records import Command, Snapshot, sidecar_path
 from .retrieval import RetrievalState
@@ -92,12 +92,8 @@ def learner_from_params(p: dict) -> LifelongLearner:
     if p["model.weights"]:
         model_cfg["weights"] = p["model.weights"]
     model_cfg["device"] = p["model.device"]
-    return LifelongLearner(
-        model_cfg, method=p["training.method"], memory_capacity=p["training.memory_capacity"],
-        labeler=labeler_from_params(p), lr=p["training.lr"], momentum=p["training.momentum"],
-        triplets_per_step=p["training.triplets_per_step"], min_frames=p["training.min_frames"],
-        seed=p["training.seed"], reset_memory_per_env=p["training.reset_memory_per_env"],
-        store=p["training.store"], variant=p["training.variant"], bn_mode=p["model.bn_mode"])
+    # every learner setting through params.learner_config: one mapping from parameters to the learner
+    return LifelongLearner(model_cfg, learner_config(p), labeler=labeler_from_params(p))
 
 
 def make_snapshot(learner: LifelongLearner) -> Snapshot:
@@ -255,6 +251,8 @@ class Trainer:
         self.latest: Snapshot = retrieval.query  # newest snapshot
         self.training_error: str | None = None
         self.last_losses: dict[str, float] = {}
+        # steps owed by stored keyframes (training.steps_per_keyframe); trainer thread only
+        self.step_credit = 0.0
         self._last_save_mono = time.monotonic()
         self._saved_marker = (self.version, len(retrieval.db))
         own = state_file(params)
@@ -419,6 +417,7 @@ class Trainer:
                     self._begin_env(meta.env)
                 self.learner.push(frame, meta)
                 self.stats.count("memory_pushes")
+                self.step_credit += self.p["training.steps_per_keyframe"]
             except Exception as exc:
                 self.drop("memory_push_error", f"{type(exc).__name__}: {exc}")
 
@@ -451,9 +450,14 @@ class Trainer:
             self._run_commands()
             self._autosave()
             idle = True
-            if p["training.enabled"] and self.training_error is None and not self.busy():
+            per_keyframe = p["training.steps_per_keyframe"]
+            if (p["training.enabled"] and self.training_error is None and not self.busy()
+                    and (per_keyframe == 0 or self.step_credit >= 1)):
                 if last_step + min_period - time.monotonic() <= 0:
                     last_step = time.monotonic()
+                    if per_keyframe:
+                        self.step_credit -= 1   # spent even when the memory cannot serve it yet, as in the benchmark
+                        self.stats.count("train_steps_owed")
                     idle = not self._step()
             if idle:
                 with self.wake:

@@ -26,14 +26,17 @@ frozen: nothing moves), shows whether training helps at all.
 Criterion: mean over the tuning seeds of ACC, the final-row mean of the
 per-query recall@100%precision R matrix (what a user has at the end of the
 sequence). Writes ``DIR/tuning.md`` (every configuration's validation ACC, AP,
-BWT), ``DIR/tuning.json`` and ``DIR/chosen.yaml`` (``method_settings`` for
-``airloop_bench run --config``).
+BWT), ``DIR/tuning.json``, ``DIR/chosen.yaml`` (``method_settings`` for
+``airloop_bench run --config``) and ``DIR/table1.yaml`` (the same for every row
+of Table I: EWC, SI and Joint with Finetune's settings, RKD, RMAS and IFGIR*
+with AirLoop's; their own lambdas are not tuned).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -43,6 +46,9 @@ from airloop_bench.cli import main as bench_main
 from airloop_core.methods import build_regularizers
 
 METHODS = ("finetune", "airloop")
+# Table I rows -> the tuned method whose settings they run with (the baselines without terms take
+# finetune's; AirLoop's ablations and IFGIR* take AirLoop's, the lambda scale applied to their own terms)
+FAMILIES = {"finetune": ("finetune", "ewc", "si", "joint"), "airloop": ("airloop", "rkd", "rmas", "ifgir")}
 LRS = (0.001, 0.003, 0.01)
 MARGINS = (0.1, 0.3)
 VARIANTS = ("paper", "reference")
@@ -50,6 +56,10 @@ LAMBDA_SCALES = (0.1, 1, 10)
 STEPS_PER_FRAME = (0.5,)
 MIN_LR = 1e-4
 UNTRAINED_LR = 1e-9   # the reference row: nothing moves (BatchNorm frozen), the pretrained start
+
+
+def _f(x, spec: str = ".4f") -> str:
+    return "N/A" if x is None else format(x, spec)
 
 
 def name(c: dict) -> str:
@@ -102,11 +112,12 @@ def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[
         if name(c) not in rows:
             rows[name(c)] = {**evaluate(out, preset, method, c, seeds, jobs), "stage": stage}
             r = rows[name(c)]
-            log(f"{method} {stage:<10} {name(c):<48} val ACC {r['acc']:.4f} AP {r['ap']:.4f} BWT {r['bwt']:+.4f}")
+            log(f"{method} {stage:<10} {name(c):<48} val ACC {_f(r['acc'])} AP {_f(r['ap'])} BWT {_f(r['bwt'], '+.4f')}")
         return rows[name(c)]
 
     def best(cands: list[dict], stage: str) -> dict:
-        return max(cands, key=lambda c: score(c, stage)["acc"])
+        # a diverged configuration (NaN descriptors: N/A cells, ACC None) is never chosen
+        return max(cands, key=lambda c: -math.inf if score(c, stage)["acc"] is None else score(c, stage)["acc"])
 
     base = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "momentum": 0}
     grid = [{**base, "lr": lr, "margin": mg} for lr in LRS for mg in MARGINS]
@@ -131,8 +142,9 @@ def markdown(chosen: dict, rows: list[dict], preset: str, seeds) -> str:
     lines += ["", "| method | stage | configuration | ACC | AP | BWT | FWT | ACC per seed |", "|---" * 8 + "|"]
     for r in rows:
         mark = " **(chosen)**" if r["method"] in chosen and name(chosen[r["method"]]) == r["config"] else ""
-        lines.append(f"| {r['method']} | {r['stage']} | `{r['config']}`{mark} | {r['acc']:.3f} | {r['ap']:.3f} | "
-                     f"{r['bwt']:+.3f} | {r['fwt']:.3f} | {', '.join(f'{v:.3f}' for v in r['acc_per_seed'])} |")
+        lines.append(f"| {r['method']} | {r['stage']} | `{r['config']}`{mark} | {_f(r['acc'], '.3f')} | "
+                     f"{_f(r['ap'], '.3f')} | {_f(r['bwt'], '+.3f')} | {_f(r['fwt'], '.3f')} | "
+                     f"{', '.join(_f(v, '.3f') for v in r['acc_per_seed'])} |")
     return "\n".join(lines) + "\n"
 
 
@@ -162,6 +174,9 @@ def main(argv=None) -> int:
     atomic_write_text(args.out / "tuning.md", markdown(chosen, rows, args.preset, args.seeds))
     atomic_write_text(args.out / "chosen.yaml", yaml.safe_dump(
         {"method_settings": {m: settings(m, c) for m, c in chosen.items()}}, sort_keys=True))
+    # Table I's other rows take the tuned settings of the method they are a variant of
+    table = {m: settings(m, chosen[tuned]) for tuned, family in FAMILIES.items() if tuned in chosen for m in family}
+    atomic_write_text(args.out / "table1.yaml", yaml.safe_dump({"method_settings": table}, sort_keys=True))
     log(f"tune_lifelong: chosen {', '.join(f'{m} {name(c)}' for m, c in chosen.items())}; see {args.out / 'tuning.md'}")
     return 0
 

@@ -98,9 +98,11 @@
       # rkd, airloop, ifgir.
       method: "airloop"
       # SGD learning rate. Range [0, 10].
-      lr: 0.002
+      lr: 0.003
       # SGD momentum (reference code 0, paper 0.9). Range [0, 1].
       momentum: 0.0
+      # Triplet margin on cosine similarity (reference code 1.0). Range [0, 2].
+      margin: 0.1
       # Anchors per step (each with one positive, one negative). Range [1, 1024].
       triplets_per_step: 4
       # No training until the memory holds this many keyframes. Range [1, 1000000].
@@ -113,11 +115,15 @@
       # 0; much faster steps on a CPU). One of: frames, features.
       store: "frames"
       # Method terms as in the paper or as in the authors' code. One of: paper, reference.
-      variant: "paper"
+      variant: "reference"
       # Seed of the triplet sampler and the model initialisation. Range [0, 2147483647].
       seed: 0
       # Copy the training weights for inference every N steps. Range [1, 1000000].
       snapshot_every_steps: 10
+      # Training steps owed per keyframe stored in the memory, as the lifelong benchmark schedules
+      # them (a step the memory cannot yet serve still uses its credit); 0 = train as fast as the
+      # CPU allows. Range [0, 1000].
+      steps_per_keyframe: 0.5
       # Throttle training to leave CPU for inference (0 = no limit). Range [0, 1000].
       max_steps_per_s: 0.0
       # Keyframes waiting to be pushed into the memory; when full the oldest is dropped (reason

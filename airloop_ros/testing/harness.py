@@ -31,6 +31,7 @@ TINY = {
     "model.weights": "",
     "training.min_frames": 8,
     "training.snapshot_every_steps": 2,
+    "training.steps_per_keyframe": 0.0,   # tests wait on model versions: train freely (test_trainer checks the schedule)
     "keyframes.min_distance_m": 0.5,
     "keyframes.max_interval_s": 0.0,
     "retrieval.min_similarity": 0.996,

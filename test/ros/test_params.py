@@ -10,9 +10,10 @@ import yaml
 from airloop_core.learner import STORES, LearnerConfig
 from airloop_core.methods import METHODS, VARIANTS
 from airloop_core.model import BACKBONES
-from airloop_ros.params import PARAMS, defaults, learner_config, validate
+from airloop_ros.params import PARAMS, TUNED, defaults, learner_config, validate
 
 CONFIG = Path(__file__).resolve().parents[2] / "airloop_ros" / "config"
+ROOT = Path(__file__).resolve().parents[2]
 YAML = CONFIG / "airloop.yaml"
 PRESETS = ("synthetic", "indoor_robot", "car")
 
@@ -105,7 +106,8 @@ def test_names_and_learner_defaults_come_from_airloop_core():
     assert by["training.store"].choices == STORES and by["training.variant"].choices == VARIANTS
     core = LearnerConfig()
     for p in PARAMS:
-        if p.learner_field and p.name != "model.bn_mode":  # the node's own BatchNorm default
+        # the node's own BatchNorm default, and the settings the lifelong benchmark tuned
+        if p.learner_field and p.name != "model.bn_mode" and p.learner_field not in TUNED:
             assert p.default == getattr(core, p.learner_field), p.name
     cfg = learner_config(validate({"training.method": "rmas", "training.lr": 0.01, "model.bn_mode": "train",
                                    "training.memory_capacity": 50}))
@@ -163,3 +165,16 @@ def test_out_of_range_parameter_is_refused_by_rclpy(ros):
 def test_yaml_file_is_the_generated_text():
     from airloop_ros.params import yaml_text
     assert YAML.read_text() == yaml_text(), "regenerate: python -m airloop_ros.params > airloop_ros/config/airloop.yaml"
+
+
+def test_training_defaults_are_the_benchmarks_choice():
+    """The node's training defaults are AirLoop's settings chosen on the validation split."""
+    chosen_file = ROOT / "docs" / "results" / "forgetting_tuning" / "chosen.yaml"
+    chosen = yaml.safe_load(chosen_file.read_text())["method_settings"]["airloop"]
+    by = {p.learner_field: p for p in PARAMS if p.learner_field}
+    by["steps_per_frame"] = next(p for p in PARAMS if p.name == "training.steps_per_keyframe")
+    assert set(TUNED) <= set(chosen)
+    for field in TUNED:
+        assert by[field].default == chosen[field], field
+    assert by["bn_mode"].default == chosen["bn_mode"]
+    assert "lambdas" not in chosen   # the node has no lambda parameters: the default lambdas must be the chosen

@@ -248,3 +248,26 @@ def test_an_old_two_file_state_still_loads(rig, tmp_path):
     b = rig(**{"state.directory": str(tmp_path)})
     b.trainer.install(old)
     assert b.retrieval.db.ids() == [3] and b.retrieval.db.record(3).env == "hall" and b.selector.next_id == 4
+
+
+def test_steps_per_keyframe_owes_steps_as_the_benchmark_does(rig):
+    r = rig(**{"training.steps_per_keyframe": 0.5, "training.min_frames": 4})
+    r.start()
+    r.push_lap()   # 16 keyframes -> 8 steps owed, the first ones before min_frames spent unserved
+    wait_for(lambda: r.trainer.stats.counts().get("memory_pushes") == 16 and r.trainer.step_credit < 1, 60,
+             "16 pushes and their steps")
+    assert r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps_owed"), 20) == 8
+    steps = r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps", 0), 20)
+    assert 0 < steps <= 8
+    # the next keyframes owe their own steps, no more
+    r.push_lap(t0=100.0)
+    wait_for(lambda: r.trainer.stats.counts().get("memory_pushes") == 32 and r.trainer.step_credit < 1, 60,
+             "32 pushes and their steps")
+    assert r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps_owed"), 20) == 16
+
+
+def test_steps_per_keyframe_zero_trains_freely(rig):
+    r = rig(**{"training.steps_per_keyframe": 0.0, "training.min_frames": 4})
+    r.start()
+    r.push_lap()
+    wait_for(lambda: r.trainer.stats.counts().get("train_steps", 0) > 16, 120, "more steps than keyframes")

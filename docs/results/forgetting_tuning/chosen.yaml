@@ -1,0 +1,15 @@
+method_settings:
+  airloop:
+    bn_mode: frozen
+    lr: 0.003
+    margin: 0.1
+    momentum: 0
+    steps_per_frame: 0.5
+    variant: reference
+  finetune:
+    bn_mode: frozen
+    lr: 0.003
+    margin: 0.1
+    momentum: 0
+    steps_per_frame: 1
+    variant: paper
