@@ -73,7 +73,7 @@ def test_epochs_scale_the_steps_and_push_every_frame_once():
     splits = prepare(Source("t", [("a", recs)], "offset"), BenchConfig(dataset="x:y", test_fraction=0.25))
     base = {**quick_overrides(), "dataset": "x:y", "steps_per_frame": 0.5, "min_frames": 8}
     one = run_cell(splits, "offset", "finetune", 0, BenchConfig(**base))
-    three = run_cell(splits, "offset", "finetune", 0, BenchConfig(**base, epochs=3))
+    three = run_cell(splits, "offset", "finetune", 0, BenchConfig(**{**base, "epochs": 3}))
     assert one["counters"]["frames"] == three["counters"]["frames"] == 30
     owed = lambda c: c["counters"]["steps"] + c["counters"]["skipped_steps"]  # noqa: E731
     assert owed(one) == 15 and owed(three) == 45
