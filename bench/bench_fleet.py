@@ -32,7 +32,6 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +51,7 @@ from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS  # noqa: E402
+from airloop_ros.testing.sensors import ns, render_route  # noqa: E402
 from bags_tools.synth.world import SynthEnvironment  # noqa: E402
 
 TOPIC = "/airloop/fleet/keyframes"
@@ -63,19 +63,6 @@ NODE_ARGS = ["-p", "model.backbone:=tiny", "-p", "model.dim:=64", "-p", "model.i
              "-p", "retrieval.exclude_recent_s:=1000000.0", "-p", "verification.top_k:=1",
              "-p", "fleet.enabled:=true", "-p", "fleet.top_k:=3", "-p", "autosave_period_s:=0.0",
              "-p", "diagnostics.period_s:=0.5", "-p", "torch_threads:=1"]
-
-
-@dataclass
-class Frame:
-    stamp: float
-    image: np.ndarray
-    depth: np.ndarray
-    pose: np.ndarray
-    K: np.ndarray
-
-
-def ns(rec) -> int:
-    return int(round(rec.stamp * 1e9))
 
 
 def messages(rec):
@@ -265,8 +252,7 @@ def main(argv=None) -> int:
     t = time.monotonic()
     # the first frames of the meadow's route sampled at 1000 frames (about 0.35 m apart), 10 Hz stamps
     env = SynthEnvironment(a.seed, "meadow_summer", 1000)
-    recs = [Frame(1_700_000_000.0 + 0.1 * i, *env.render(i), env.poses[i].copy(), env.K.copy())
-            for i in range(frames)]
+    recs = render_route(env, frames)
     print(f"rendered {frames} frames in {time.monotonic() - t:.1f} s", flush=True)
     out = {"command": " ".join(["bench/bench_fleet.py", *(argv if argv is not None else sys.argv[1:])]),
            "seed": a.seed, "cpus": os.cpu_count(), "runs": []}

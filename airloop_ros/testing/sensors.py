@@ -3,6 +3,8 @@ with world frames (``bags_tools.synth`` records: image, depth, pose, K)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from airloop_msgs.msg import Keyframe
 from nav_msgs.msg import Path
@@ -11,13 +13,29 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from .harness import wait_for
 
-__all__ = ["RELIABLE", "Sensors", "drive_frames", "ns", "verifying_params"]
+__all__ = ["RELIABLE", "Frame", "Sensors", "drive_frames", "ns", "render_route", "verifying_params"]
 
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def ns(rec) -> int:
     return int(round(rec.stamp * 1e9))
+
+
+@dataclass
+class Frame:
+    """One rendered frame of a ``bags_tools.synth.world.SynthEnvironment``, with its bag stamp."""
+
+    stamp: float
+    image: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    K: np.ndarray
+
+
+def render_route(env, frames: int, t0: float = 1_700_000_000.0, period_s: float = 0.1) -> list[Frame]:
+    """The first ``frames`` frames of ``env``'s route, stamped ``t0 + k * period_s`` (10 Hz by default)."""
+    return [Frame(t0 + period_s * i, *env.render(i), env.poses[i].copy(), env.K.copy()) for i in range(frames)]
 
 
 class Sensors:

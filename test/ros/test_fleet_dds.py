@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 from airloop_core.geometry import quat_normalize, relative_pose  # noqa: E402
 from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS  # noqa: E402
 from airloop_ros.testing import wait_for  # noqa: E402
+from airloop_ros.testing.sensors import ns, render_route  # noqa: E402
 from bags_tools.synth.world import SynthEnvironment  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -46,25 +46,11 @@ NODE_ARGS = ["-p", "model.backbone:=tiny", "-p", "model.dim:=32", "-p", "model.i
              "-p", "torch_threads:=1"]
 
 
-@dataclass
-class Frame:
-    stamp: float
-    image: np.ndarray
-    depth: np.ndarray
-    pose: np.ndarray
-    K: np.ndarray
-
-
 @pytest.fixture(scope="module")
 def meadow():
     # the first frames of the meadow's route sampled at 1000 frames (about 0.35 m apart), 10 Hz stamps
     env = SynthEnvironment(5, "meadow_summer", 1000)
-    return [Frame(1_700_000_000.0 + 0.1 * i, *env.render(i), env.poses[i].copy(), env.K.copy())
-            for i in range(OFFSET + 2 * STEPS)]
-
-
-def ns(rec) -> int:
-    return int(round(rec.stamp * 1e9))
+    return render_route(env, OFFSET + 2 * STEPS)
 
 
 class FleetProbe:
