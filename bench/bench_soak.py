@@ -27,6 +27,7 @@ import math
 import os
 import platform
 import random
+import shutil
 import sys
 import tempfile
 import time
@@ -116,6 +117,7 @@ def main() -> None:
                 time.sleep(delay)
     finally:
         ros.close()
+        shutil.rmtree(folder, ignore_errors=True)
     after = [s for s in samples if s["t"] >= args.warmup]
     out = {"platform": platform.platform(), "args": {k: (str(v) if isinstance(v, Path) else v)
                                                      for k, v in vars(args).items()}, "samples": samples}
