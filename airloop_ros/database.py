@@ -1,8 +1,10 @@
 """The node's keyframe database: descriptors for retrieval, the rest on disk.
 
 Per keyframe it keeps id, stamp, environment, pose (or NaN), the camera frame
-id and the model version of its descriptor in RAM, beside the descriptor
-indexes; its JPEG thumbnail (at the model's input size, so the descriptor can
+id and the model version of its descriptor in RAM, as one row of numpy columns
+(no Python object per keyframe: saving and loading are column copies, and a
+loaded state is checked column by column), beside the descriptor indexes; its
+JPEG thumbnail (at the model's input size, so the descriptor can
 be recomputed when the model improves) and its verification features live in
 a :class:`~airloop_ros.keyframe_store.KeyframeStore` (an append-only file;
 RAM holds one offset per blob).
@@ -88,17 +90,6 @@ def _check_text(what: str, value: str, limit: int) -> str:
     return value
 
 
-def _string_table(values: list[str]) -> tuple[dict[str, np.ndarray], dict[str, int]]:
-    """Distinct strings as UTF-8 bytes + offsets, and each string's index."""
-    index: dict[str, int] = {}
-    for v in values:
-        index.setdefault(v, len(index))
-    blobs = [v.encode("utf-8", "surrogatepass") for v in index]
-    offsets = np.zeros(len(blobs) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(b) for b in blobs], dtype=np.int64)
-    return {"str_offsets": offsets, "str_data": np.frombuffer(b"".join(blobs), dtype=np.uint8)}, index
-
-
 def _read_string_table(a: dict, source: str) -> list[str]:
     off, data = a["str_offsets"], a["str_data"]
     if off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(data):
@@ -156,7 +147,7 @@ def unpack_features(data: bytes) -> LocalFeatures:
     return LocalFeatures(kind=kind, image_size=(h, w), **out)
 
 
-@dataclass(frozen=True, slots=True)  # one per keyframe in RAM: no per-instance __dict__
+@dataclass(frozen=True, slots=True)  # made on request from the database's columns (never stored)
 class KeyframeRecord:
     id: int
     stamp_ns: int  # the image header stamp exactly (outputs copy it)
@@ -167,8 +158,34 @@ class KeyframeRecord:
     version: int  # model version of the keyframe's descriptor (when the record was taken)
 
 
+# Per-keyframe columns (row = arrival order): name -> (dtype, shape of one row, value before it is set).
+_COLUMNS = {
+    "ids": (np.uint64, (), 0),
+    "stamps_ns": (np.int64, (), 0),
+    "envs": (np.int32, (), 0),  # index into _strings
+    "frames": (np.int32, (), 0),  # index into _strings
+    "poses": (np.float64, (7,), np.nan),  # all NaN: no pose
+    "versions": (np.int64, (), 0),  # model version of the row's descriptor
+    "reached": (np.int64, (), 0),  # when the row reached that version (a counter): stalest() order
+    "thumbs": (np.int64, (), -1),  # store offset of the thumbnail, -1: none
+    "feats": (np.int64, (), -1),  # store offset of the verification features, -1: none
+}
+
+
+def _rows_of(column: np.ndarray, sorter, ids: np.ndarray) -> np.ndarray:
+    """Row of each of ``ids`` (all present) in an id column, through ``sorter`` (None: the column is sorted)."""
+    pos = np.searchsorted(column, ids, sorter=sorter)
+    return pos if sorter is None else sorter[pos]
+
+
 class KeyframeDatabase:
-    """Keyframes for retrieval (see module docstring). ``store``: where blobs go (default: a temporary one)."""
+    """Keyframes for retrieval (see module docstring). ``store``: where blobs go (default: a temporary one).
+
+    RAM per keyframe is a row of fixed-width numpy columns (:data:`_COLUMNS`,
+    about 112 bytes, grown by half when full) beside the index's descriptor;
+    :class:`KeyframeRecord` objects are made on request. Each distinct
+    environment / frame id string is held once (``_strings``).
+    """
 
     def __init__(self, dim: int, within_environment: bool = True, thumbnail_quality: int = 90,
                  keep_thumbnails: bool = True, store: KeyframeStore | None = None):
@@ -180,18 +197,59 @@ class KeyframeDatabase:
         self.keep_thumbnails = bool(keep_thumbnails)
         self._store = store
         self._indexes: dict[str, DescriptorIndex] = {}
-        # index key -> keyframe ids in that index's insertion order
-        self._order: dict[str, list[int]] = {}
-        self._records: dict[int, KeyframeRecord] = {}
-        self._by_stamp: dict[int, int] = {}  # image stamp (ns) -> keyframe id (the newest at that stamp)
-        self._thumb_at: dict[int, int] = {}  # keyframe id -> store offset of its thumbnail
-        self._feat_at: dict[int, int] = {}  # keyframe id -> store offset of its verification features
+        self._cols = {name: np.full((0, *shape), fill, dtype) for name, (dtype, shape, fill) in _COLUMNS.items()}
+        self._n = 0
+        # ids strictly increasing / stamps non-decreasing in arrival order (always, for the node's keyframes):
+        # lookups by bisection; otherwise by a scan
+        self._ids_sorted = True
+        self._stamps_sorted = True
+        self._n_thumbs = 0
         self._thumb_bytes = 0
         self._feat_bytes = 0
-        # model version -> {keyframe id: None} (insertion-ordered): who is how stale, without a scan
-        self._by_version: dict[int, dict[int, None]] = {}
+        self._version_counts: dict[int, int] = {}  # model version -> rows at it
+        self._reached = 0  # next value of the "reached" column
         self._empty_version = 0
-        self._strings: dict[str, str] = {}  # environments and frame ids, one object each
+        self._strings: list[str] = []  # environments and frame ids, each distinct value once
+        self._string_at: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ columns
+    def _col(self, name: str) -> np.ndarray:
+        """The live rows of column ``name`` (a view)."""
+        return self._cols[name][:self._n]
+
+    def _grow(self, extra: int) -> None:
+        need = self._n + extra
+        cap = len(self._cols["ids"])
+        if need <= cap:
+            return
+        cap = max(need, cap + cap // 2, 64)
+        for name, (dtype, shape, fill) in _COLUMNS.items():
+            col = np.full((cap, *shape), fill, dtype)
+            col[:self._n] = self._cols[name][:self._n]
+            self._cols[name] = col
+
+    def _intern(self, s: str) -> int:
+        i = self._string_at.get(s)
+        if i is None:
+            i = self._string_at[s] = len(self._strings)
+            self._strings.append(s)
+        return i
+
+    def _row(self, kid) -> int | None:
+        """Row of keyframe ``kid``, None when it is not stored."""
+        kid = int(kid)
+        if self._n == 0 or not 0 <= kid < 1 << 64:
+            return None
+        ids = self._col("ids")
+        if self._ids_sorted:
+            i = int(np.searchsorted(ids, np.uint64(kid)))
+            return i if i < self._n and int(ids[i]) == kid else None
+        hit = np.flatnonzero(ids == np.uint64(kid))
+        return int(hit[0]) if len(hit) else None
+
+    def _sorter(self):
+        """None when the id column is sorted, else the argsort that sorts it (for :func:`_rows_of`)."""
+        return None if self._ids_sorted else np.argsort(self._col("ids"), kind="stable")
 
     # ------------------------------------------------------------------ basics
     def _key(self, env: str) -> str:
@@ -224,24 +282,46 @@ class KeyframeDatabase:
             self._store.close()
 
     def __len__(self) -> int:
-        return len(self._records)
+        return self._n
 
     def __contains__(self, kid: int) -> bool:
-        return int(kid) in self._records
+        return self._row(kid) is not None
 
     def record(self, kid: int) -> KeyframeRecord:
-        try:
-            return self._records[int(kid)]
-        except KeyError:
-            raise KeyError(f"keyframe {kid} is not in the database") from None
+        row = self._row(kid)
+        if row is None:
+            raise KeyError(f"keyframe {kid} is not in the database")
+        c = self._cols
+        pose = c["poses"][row]
+        stamp_ns = int(c["stamps_ns"][row])
+        return KeyframeRecord(int(kid), stamp_ns, stamp_ns * 1e-9, self._strings[c["envs"][row]],
+                              None if np.isnan(pose[0]) else pose.copy(), self._strings[c["frames"][row]],
+                              int(c["versions"][row]))
 
     def id_at_stamp(self, stamp_ns: int) -> int | None:
         """The keyframe whose image is stamped ``stamp_ns`` (the newest if several), or None."""
-        return self._by_stamp.get(int(stamp_ns))
+        found = self.ids_at_stamps([stamp_ns])
+        return found[0]
+
+    def ids_at_stamps(self, stamps_ns) -> list[int | None]:
+        """:meth:`id_at_stamp` of each of ``stamps_ns`` (one vectorised lookup for a whole path)."""
+        s = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        if self._n == 0 or len(s) == 0:
+            return [None] * len(s)
+        st, ids = self._col("stamps_ns"), self._col("ids")
+        if self._stamps_sorted:
+            row = np.searchsorted(st, s, side="right") - 1  # the newest at an equal stamp
+        else:
+            order = np.argsort(st, kind="stable")  # equal stamps keep arrival order: the newest is last
+            row = order[np.maximum(np.searchsorted(st, s, side="right", sorter=order) - 1, 0)]
+        row = np.maximum(row, 0)
+        hit = st[row] == s
+        return [int(k) if h else None for k, h in zip(ids[row].tolist(), hit.tolist())]
 
     def ids(self) -> list[int]:
         """Every keyframe id, ascending (= insertion order)."""
-        return sorted(self._records)
+        ids = self._col("ids")
+        return (ids if self._ids_sorted else np.sort(ids)).tolist()
 
     def thumbnail_bytes(self) -> int:
         """Bytes of the thumbnails in the store (not in RAM)."""
@@ -249,18 +329,20 @@ class KeyframeDatabase:
 
     def set_features(self, kid: int, features: LocalFeatures) -> None:
         """Keep a stored keyframe's verification features (KeyError for an unknown keyframe)."""
-        if int(kid) not in self._records:
+        row = self._row(kid)
+        if row is None:
             raise KeyError(f"keyframe {kid} is not in the database")
         if not isinstance(features, LocalFeatures):
             raise TypeError(f"features must be LocalFeatures, got {type(features).__name__}")
         blob = pack_features(features)
-        self._feat_at[int(kid)] = self.store.append(int(kid), FEATURES, blob)
+        self._cols["feats"][row] = self.store.append(int(kid), FEATURES, blob)
         self._feat_bytes += len(blob)
 
     def features(self, kid: int) -> LocalFeatures | None:
         """The keyframe's verification features (read from the store), None when it has none."""
-        off = self._feat_at.get(int(kid))
-        if off is None:
+        row = self._row(kid)
+        off = -1 if row is None else int(self._cols["feats"][row])
+        if off < 0:
             return None
         return unpack_features(self.store.read(off, int(kid), FEATURES))
 
@@ -271,7 +353,7 @@ class KeyframeDatabase:
     @property
     def version(self) -> int:
         """The oldest model version among the descriptors (an empty database: the version it was given)."""
-        return min(self._by_version) if self._by_version else self._empty_version
+        return min(self._version_counts) if self._version_counts else self._empty_version
 
     @version.setter
     def version(self, value: int) -> None:
@@ -279,18 +361,19 @@ class KeyframeDatabase:
 
     def versions(self) -> np.ndarray:
         """Model version of each keyframe's descriptor, in :meth:`ids` order."""
-        return np.array([self._records[k].version for k in self.ids()], dtype=np.int64)
+        v = self._col("versions")
+        return v.copy() if self._ids_sorted else v[np.argsort(self._col("ids"), kind="stable")]
 
     def version_counts(self) -> dict[int, int]:
         """Model version -> how many descriptors are at it."""
-        return {v: len(ks) for v, ks in sorted(self._by_version.items())}
+        return dict(sorted(self._version_counts.items()))
 
     def lag(self, newest: int) -> dict:
         """How far the descriptors are behind model version ``newest``: ``behind`` (keyframes at an
         older version), ``max_age`` and ``mean_age`` (in versions, over all keyframes)."""
-        n = len(self._records)
-        behind = sum(len(ks) for v, ks in self._by_version.items() if v < newest)
-        ages = [(newest - v) * len(ks) for v, ks in self._by_version.items() if v < newest]
+        n = self._n
+        behind = sum(c for v, c in self._version_counts.items() if v < newest)
+        ages = [(newest - v) * c for v, c in self._version_counts.items() if v < newest]
         oldest = self.version if n else newest
         return {"behind": behind, "max_age": max(0, int(newest - oldest)),
                 "mean_age": float(sum(ages) / n) if n else 0.0}
@@ -299,22 +382,34 @@ class KeyframeDatabase:
         """Up to ``n`` keyframe ids whose descriptors are older than version ``below``: the oldest
         version first, and within one version those that reached it first."""
         out: list[int] = []
-        for v in sorted(self._by_version):
-            if v >= below or len(out) >= n:
+        versions, reached, ids = self._col("versions"), self._col("reached"), self._col("ids")
+        for v in sorted(self._version_counts):
+            need = n - len(out)
+            if v >= below or need <= 0:
                 break
-            for kid in self._by_version[v]:
-                out.append(kid)
-                if len(out) >= n:
-                    break
+            rows = np.flatnonzero(versions == v)
+            r = reached[rows]
+            if len(rows) > 1 and not (np.diff(r) > 0).all():  # some rows re-reached it: not in row order
+                if len(rows) > need:
+                    keep = np.argpartition(r, need - 1)[:need]
+                    rows, r = rows[keep], r[keep]
+                rows = rows[np.argsort(r, kind="stable")]
+            out += ids[rows[:need]].tolist()
         return out
 
-    def _set_version(self, kid: int, old: int | None, new: int) -> None:
-        if old is not None:
-            bucket = self._by_version[old]
-            del bucket[kid]
-            if not bucket:
-                del self._by_version[old]
-        self._by_version.setdefault(new, {})[kid] = None
+    def _move_versions(self, rows: np.ndarray, new: int) -> None:
+        """Rows ``rows`` (distinct) now hold descriptors of version ``new``, reached in this order."""
+        old = self._cols["versions"][rows]
+        for v, c in zip(*np.unique(old, return_counts=True)):
+            left = self._version_counts[int(v)] - int(c)
+            if left:
+                self._version_counts[int(v)] = left
+            else:
+                del self._version_counts[int(v)]
+        self._version_counts[new] = self._version_counts.get(new, 0) + len(rows)
+        self._cols["versions"][rows] = new
+        self._cols["reached"][rows] = np.arange(self._reached, self._reached + len(rows))
+        self._reached += len(rows)
 
     # ------------------------------------------------------------------ add / query
     def make_thumbnail(self, rgb: np.ndarray) -> tuple[bytes, np.ndarray]:
@@ -336,25 +431,39 @@ class KeyframeDatabase:
         """
         kid = int(kid)
         p = self._checked(kid, env, frame_id, pose)
+        stamp_ns, version = int(stamp_ns), int(version)
         jpeg = None
         if self.keep_thumbnails:
             if thumbnail_jpeg is not None:
                 jpeg = bytes(thumbnail_jpeg)
             elif thumbnail_rgb is not None:
                 jpeg = encode_thumbnail(thumbnail_rgb, self.thumbnail_quality)
-        key = self._key(env)
-        self._index(key).add([kid], np.asarray(descriptor, dtype=np.float32)[None], [int(stamp_ns) * 1e-9])
-        self._place(kid, key)
-        self._record(kid, stamp_ns, env, p, frame_id, version)
+        self._index(self._key(env)).add([kid], np.asarray(descriptor, dtype=np.float32)[None], [stamp_ns * 1e-9])
+        self._grow(1)
+        row, c = self._n, self._cols
+        if row:
+            self._ids_sorted &= kid > int(c["ids"][row - 1])
+            self._stamps_sorted &= stamp_ns >= int(c["stamps_ns"][row - 1])
+        c["ids"][row], c["stamps_ns"][row] = kid, stamp_ns
+        c["envs"][row], c["frames"][row] = self._intern(str(env)), self._intern(str(frame_id))
+        if p is not None:
+            c["poses"][row] = p
+        c["versions"][row], c["reached"][row] = version, self._reached
+        self._reached += 1
+        self._version_counts[version] = self._version_counts.get(version, 0) + 1
+        self._n += 1
         if jpeg is not None:
-            self._thumb_at[kid] = self.store.append(kid, THUMBNAIL, jpeg)
+            c["thumbs"][row] = self.store.append(kid, THUMBNAIL, jpeg)
             self._thumb_bytes += len(jpeg)
+            self._n_thumbs += 1
 
     def _checked(self, kid: int, env: str, frame_id: str, pose) -> np.ndarray | None:
         """A new keyframe's validated pose (None: none); ValueError/TypeError naming what is wrong."""
         _check_text("environment name", env, MAX_ENVIRONMENT_BYTES)
         _check_text("frame_id", frame_id, MAX_FRAME_ID_BYTES)
-        if kid in self._records:
+        if not 0 <= kid < 1 << 64:
+            raise ValueError(f"keyframe id {kid} is not a uint64")
+        if self._row(kid) is not None:
             raise ValueError(f"keyframe {kid} is already in the database")
         return None if pose is None else as_pose(pose, f"keyframe {kid} pose")
 
@@ -362,20 +471,7 @@ class KeyframeDatabase:
         index = self._indexes.get(key)
         if index is None:
             index = self._indexes[key] = DescriptorIndex(self.dim, exact=True)
-            self._order[key] = []
         return index
-
-    def _place(self, kid: int, key: str) -> None:
-        self._order[key].append(kid)
-
-    def _record(self, kid: int, stamp_ns: int, env: str, pose, frame_id: str, version: int) -> None:
-        # one string object per distinct value (each message brings its own copy of the same frame id)
-        env, frame_id = self._strings.setdefault(str(env), str(env)), self._strings.setdefault(str(frame_id),
-                                                                                               str(frame_id))
-        self._records[kid] = KeyframeRecord(kid, int(stamp_ns), int(stamp_ns) * 1e-9, env, pose, frame_id,
-                                            int(version))
-        self._set_version(kid, None, int(version))
-        self._by_stamp[int(stamp_ns)] = kid
 
     def query(self, descriptor, env: str, stamp: float, k: int, min_similarity: float,
               exclude_recent_s: float, exclude_recent_n: int) -> list[Match]:
@@ -390,15 +486,18 @@ class KeyframeDatabase:
     # ------------------------------------------------------------------ re-embedding
     def layout(self) -> dict[str, list[int]]:
         """Index key -> ids in insertion order (a copy)."""
-        return {k: list(v) for k, v in self._order.items()}
+        return {k: index.ids().tolist() for k, index in self._indexes.items()}
 
     def thumbnail_refs(self, ids) -> list[tuple[int, int]]:
         """(keyframe id, store offset) of each thumbnail: read them with :meth:`read_thumbnails` outside the
         caller's lock (the store is append-only). KeyError when one was not kept."""
-        missing = [int(i) for i in ids if int(i) not in self._thumb_at]
+        ids = [int(i) for i in ids]
+        rows = [self._row(i) for i in ids]
+        offs = [-1 if r is None else int(self._cols["thumbs"][r]) for r in rows]
+        missing = [i for i, o in zip(ids, offs) if o < 0]
         if missing:
             raise KeyError(f"no thumbnail stored for keyframes {missing[:5]} (keep_thumbnails off?)")
-        return [(int(i), self._thumb_at[int(i)]) for i in ids]
+        return list(zip(ids, offs))
 
     def read_thumbnails(self, refs: list[tuple[int, int]]) -> np.ndarray:
         """Decoded thumbnails (n, h, w, 3) at :meth:`thumbnail_refs`."""
@@ -410,7 +509,7 @@ class KeyframeDatabase:
         return self.read_thumbnails(self.thumbnail_refs(ids))
 
     def can_reembed(self) -> bool:
-        return len(self._thumb_at) == len(self._records)
+        return self._n_thumbs == self._n
 
     def update_descriptors(self, ids, descriptors, version: int) -> int:
         """New descriptors (``descriptors[i]`` for ``ids[i]``) from model ``version``; returns how many
@@ -420,20 +519,18 @@ class KeyframeDatabase:
         if descs.shape != (len(ids), self.dim):
             raise ValueError(f"descriptors have shape {descs.shape}, expected ({len(ids)}, {self.dim})")
         version = int(version)
-        by_key: dict[str, list[tuple[int, int]]] = {}
-        for row, kid in enumerate(ids):
-            r = self._records.get(kid)
-            if r is None or r.version >= version:
+        c = self._cols
+        by_key: dict[str, list[tuple[int, int, int]]] = {}
+        for j, kid in enumerate(ids):
+            row = self._row(kid)
+            if row is None or c["versions"][row] >= version:
                 continue
-            by_key.setdefault(self._key(r.env), []).append((row, kid))
+            by_key.setdefault(self._key(self._strings[c["envs"][row]]), []).append((j, row, kid))
         n = 0
-        for key, rows in by_key.items():
-            self._indexes[key].update_descriptors([kid for _, kid in rows], descs[[row for row, _ in rows]])
-            for _, kid in rows:
-                r = self._records[kid]
-                self._records[kid] = KeyframeRecord(r.id, r.stamp_ns, r.stamp, r.env, r.pose, r.frame_id, version)
-                self._set_version(kid, r.version, version)
-            n += len(rows)
+        for key, got in by_key.items():
+            self._indexes[key].update_descriptors([kid for _, _, kid in got], descs[[j for j, _, _ in got]])
+            self._move_versions(np.array([row for _, row, _ in got]), version)
+            n += len(got)
         return n
 
     # ------------------------------------------------------------------ persistence
@@ -442,40 +539,51 @@ class KeyframeDatabase:
 
         ``extra``: more named scalars/arrays to store with it (the engine's
         keyframe counter and environment); they come back from :meth:`load`'s
-        ``extra`` output. Taking the arrays is quick (copies); the state is
-        these arrays plus the store's first ``store_length`` bytes, made durable
-        by :meth:`KeyframeStore.persist` before the arrays are written.
+        ``extra`` output. Taking the arrays is quick (column copies and one
+        copy of each index's descriptors); the state is these arrays plus the
+        store's first ``store_length`` bytes, made durable by
+        :meth:`KeyframeStore.persist` before the arrays are written.
+        Rows are grouped by index, each in its insertion order.
         """
-        ids, stamps, envs, poses, frames, versions, keys = [], [], [], [], [], [], []
-        descs = []
-        for key, order in self._order.items():
-            d = self._indexes[key].descriptors()
-            for row, kid in enumerate(order):
-                r = self._records[kid]
-                ids.append(kid)
-                stamps.append(r.stamp_ns)
-                envs.append(r.env)
-                poses.append(r.pose if r.pose is not None else np.full(7, np.nan))
-                frames.append(r.frame_id)
-                versions.append(r.version)
-                keys.append(key)
-            descs.append(d)
-        table, where = _string_table(envs + keys + frames)
+        n = self._n
+        sorter = self._sorter()
+        parts = [(key, index.ids(), index.descriptors()) for key, index in self._indexes.items()]
+        if len(parts) == 1 and sorter is None:
+            rows = np.arange(n)  # the index holds every row in arrival order
+        else:
+            rows = np.concatenate([_rows_of(self._col("ids"), sorter, ids) for _, ids, _ in parts] or
+                                  [np.empty(0, np.int64)])
+        if len(rows) != n:
+            raise RuntimeError(f"keyframe database: the indexes hold {len(rows)} rows, the records {n}")
+        strings, at = list(self._strings), dict(self._string_at)
+        keys = np.empty(n, np.int32)
+        start = 0
+        for key, ids, _ in parts:
+            if key not in at:  # "" of a global index, when no keyframe names it
+                at[key] = len(strings)
+                strings.append(key)
+            keys[start:start + len(ids)] = at[key]
+            start += len(ids)
+        table = _encode_strings(strings)
+        descs = [d for _, _, d in parts]
+        c = {name: self._col(name)[rows] for name in ("ids", "stamps_ns", "envs", "frames", "poses", "versions",
+                                                        "thumbs", "feats")}
         out = {f"extra_{k}": np.asarray(v) for k, v in (extra or {}).items()}
         return out | table | {
             "format": np.array(_FORMAT),
             "dim": np.array(self.dim),
             "version": np.array(self.version),
-            "ids": np.array(ids, dtype=np.uint64),
-            "stamps_ns": np.array(stamps, dtype=np.int64),
-            "envs": np.array([where[e] for e in envs], dtype=np.int32),
-            "keys": np.array([where[k] for k in keys], dtype=np.int32),
-            "frame_ids": np.array([where[f] for f in frames], dtype=np.int32),
-            "poses": np.array(poses, dtype=np.float64).reshape(-1, 7),
-            "model_versions": np.array(versions, dtype=np.int64),
-            "descriptors": (np.concatenate(descs) if descs else np.empty((0, self.dim))).astype(np.float32),
-            "thumb_offsets": np.array([self._thumb_at.get(k, -1) for k in ids], dtype=np.int64),
-            "feat_offsets": np.array([self._feat_at.get(k, -1) for k in ids], dtype=np.int64),
+            "ids": c["ids"],
+            "stamps_ns": c["stamps_ns"],
+            "envs": c["envs"],
+            "keys": keys,
+            "frame_ids": c["frames"],
+            "poses": c["poses"],
+            "model_versions": c["versions"],
+            "descriptors": (descs[0] if len(descs) == 1 else np.concatenate(descs) if descs
+                            else np.empty((0, self.dim), np.float32)),
+            "thumb_offsets": c["thumbs"],
+            "feat_offsets": c["feats"],
             "store_id": np.array(self.store.id),
             "store_length": np.array(self.store.length, dtype=np.int64),
             "thumb_bytes": np.array(self._thumb_bytes, dtype=np.int64),
@@ -543,6 +651,14 @@ class KeyframeDatabase:
         store lies beside it, opened as the state committed it), or the open
         ``store`` itself. Older formats carry their blobs; they are copied into
         a temporary store.
+
+        Every row is checked as :meth:`add` checks a new keyframe, column by
+        column rather than row by row: ids unique uint64, strings within their
+        limits (each distinct string once), poses either absent (all NaN) or
+        what :func:`~airloop_core.geometry.as_pose` accepts (a row it would
+        change or refuse goes through it, so its rule and messages stay the
+        one home), descriptors through the index's own checks. A ValueError
+        names the file and the first bad keyframe.
         """
         path = source
         need = {"format", "dim", "version", "ids", "stamps_ns", "envs", "frame_ids", "poses",
@@ -558,24 +674,38 @@ class KeyframeDatabase:
                 raise ValueError(f"keyframe database {path} lacks {sorted(blob_keys - set(a))}")
         elif ("thumb_lengths" in a) != ("thumb_data" in a):
             raise ValueError(f"keyframe database {path} has only one of thumb_lengths / thumb_data")
-        n = len(a["ids"])
+        ids = np.asarray(a["ids"])
+        n = len(ids)
         columns = ("stamps_ns", "envs", "frame_ids", "poses", "model_versions", "descriptors") + \
             (("thumb_offsets", "feat_offsets") if fmt >= 3 else ("thumb_lengths",) if "thumb_lengths" in a else ())
         for k in columns:
             if len(a[k]) != n:
                 raise ValueError(f"keyframe database {path}: {k} has {len(a[k])} rows, ids has {n}")
-        if fmt == 1:
-            envs, frames = [str(e) for e in a["envs"]], [str(f) for f in a["frame_ids"]]
-        else:
-            if not {"str_offsets", "str_data"} <= set(a):
-                raise ValueError(f"keyframe database {path} lacks its string table")
-            table = _read_string_table(a, path)
-            for k in ("envs", "frame_ids"):
-                idx = a[k]
-                if idx.dtype.kind not in "iu" or (n and (idx.min() < 0 or idx.max() >= len(table))):
-                    raise ValueError(f"keyframe database {path}: {k} indexes outside its string table")
-            envs = [table[i] for i in a["envs"]]
-            frames = [table[i] for i in a["frame_ids"]]
+        for k in ("ids", "stamps_ns", "model_versions"):
+            col = np.asarray(a[k])
+            if col.ndim != 1 or (n and col.dtype.kind not in "iu"):
+                raise ValueError(f"keyframe database {path}: {k} must be a 1-D integer column, "
+                                 f"got {col.dtype} of shape {col.shape}")
+        if n and ids.dtype.kind == "i" and ids.min() < 0:
+            raise ValueError(f"keyframe database {path}: keyframe id {int(ids.min())} is not a uint64")
+        ids = ids.astype(np.uint64)
+        # Ids grow with time, so id order is insertion order whatever the index layout was.
+        order = np.argsort(ids, kind="stable")
+        sorted_ids = ids[order]
+        dup = np.flatnonzero(sorted_ids[1:] == sorted_ids[:-1])
+        if len(dup):
+            kid = int(sorted_ids[dup[0]])
+            raise ValueError(f"keyframe database {path}: keyframe {kid}: keyframe {kid} is already in the database")
+        table, envs, frames = _loaded_strings(a, fmt, n, path)
+        envs, frames = envs[order], frames[order]  # from here on, rows in id order
+        sizes = np.array([len(s.encode("utf-8", "surrogatepass")) for s in table], np.int64)
+        for what, idx, limit in (("environment name", envs, MAX_ENVIRONMENT_BYTES),
+                                 ("frame_id", frames, MAX_FRAME_ID_BYTES)):
+            over = np.flatnonzero(sizes[idx] > limit) if n else ()
+            if len(over):
+                raise ValueError(f"keyframe database {path}: keyframe {int(sorted_ids[over[0]])}: {what} is "
+                                 f"{int(sizes[idx[over[0]]])} bytes (UTF-8); the limit is {limit}")
+        poses = _loaded_poses(np.asarray(a["poses"]), n, sorted_ids, order, path)
         if fmt >= 3:
             length, sid = int(a["store_length"]), str(np.asarray(a["store_id"]))
             for k in ("thumb_offsets", "feat_offsets"):
@@ -598,26 +728,38 @@ class KeyframeDatabase:
         db = cls(int(a["dim"]), within_environment, thumbnail_quality, keep_thumbnails, store=store)
         if fmt < 3 and "thumb_data" in a and int(a["thumb_lengths"].sum()) != len(a["thumb_data"]):
             raise ValueError(f"keyframe database {path}: thumbnail data is truncated")
-        # Ids grow with time, so id order is insertion order whatever the index layout was.
-        order = np.argsort(a["ids"], kind="stable")
-        ids, stamps_ns, poses = np.asarray(a["ids"]), np.asarray(a["stamps_ns"]), np.asarray(a["poses"])
-        versions = np.asarray(a["model_versions"])
-        rows: dict[str, list[int]] = {}  # index key -> rows, added to each index in one call
-        for i in order.tolist():
-            kid = int(ids[i])
+        # the columns, rows in id order; the strings re-interned (a crafted table may repeat one)
+        remap = np.array([db._intern(s) for s in table], np.int32)
+        db._grow(n)
+        db._n = n
+        c = db._cols
+        c["ids"][:n] = sorted_ids
+        c["stamps_ns"][:n] = np.asarray(a["stamps_ns"])[order]
+        c["envs"][:n] = remap[envs] if n else 0
+        c["frames"][:n] = remap[frames] if n else 0
+        c["poses"][:n] = poses
+        c["versions"][:n] = np.asarray(a["model_versions"])[order]
+        c["reached"][:n] = np.arange(n)  # in id order, as they arrived
+        db._reached = n
+        db._stamps_sorted = bool((np.diff(c["stamps_ns"][:n]) >= 0).all())
+        db._version_counts = {int(v): int(k) for v, k in zip(*np.unique(c["versions"][:n], return_counts=True))}
+        # one index per key, its rows in id order, added in one call
+        key_at: dict[str, int] = {}
+        key_of = np.array([key_at.setdefault(db._key(s), len(key_at)) for s in db._strings], np.int64)
+        key_of = key_of[c["envs"][:n]]
+        key_names = list(key_at)
+        identity = bool((order == np.arange(n)).all())
+        descriptors = a["descriptors"]
+        firsts, kinds = np.unique(key_of, return_index=True)[::-1] if n else ((), ())
+        for i in kinds[np.argsort(firsts)] if n else ():  # indexes made in the order their keys first appear
+            key = key_names[int(i)]
+            rows = np.flatnonzero(key_of == i)  # rows of the id-ordered columns
+            whole = len(rows) == n and identity  # the saved rows as they are (one index, saved in id order)
             try:
-                pose = db._checked(kid, envs[i], frames[i], None if np.isnan(poses[i]).any() else poses[i])
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"keyframe database {path}: keyframe {kid}: {exc}") from None
-            db._record(kid, int(stamps_ns[i]), envs[i], pose, frames[i], int(versions[i]))
-            rows.setdefault(db._key(envs[i]), []).append(i)
-        for key, rs in rows.items():
-            try:
-                db._index(key).add(ids[rs], np.asarray(a["descriptors"][rs], np.float32), stamps_ns[rs] * 1e-9)
+                db._index(key).add(sorted_ids[rows], descriptors if whole else np.asarray(descriptors)[order[rows]],
+                                   c["stamps_ns"][rows] * 1e-9)
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"keyframe database {path}: descriptors of index {key!r}: {exc}") from None
-            for i in rs:
-                db._place(int(ids[i]), key)
         if fmt >= 3:
             db._attach_blobs(a, order)
         else:
@@ -626,33 +768,81 @@ class KeyframeDatabase:
         extra = {k[len("extra_"):]: (v.item() if v.ndim == 0 else v) for k, v in a.items() if k.startswith("extra_")}
         return db, extra
 
-    def _attach_blobs(self, a: dict, order) -> None:
+    def _attach_blobs(self, a: dict, order: np.ndarray) -> None:
         """Format 3: offsets into the store (checked lazily, record by record, when read)."""
-        ids, th, ft = a["ids"], a["thumb_offsets"], a["feat_offsets"]
-        for i in order:
-            kid = int(ids[i])
-            if th[i] >= 0 and self.keep_thumbnails:
-                self._thumb_at[kid] = int(th[i])
-            if ft[i] >= 0:
-                self._feat_at[kid] = int(ft[i])
+        n = self._n
+        if self.keep_thumbnails:
+            self._cols["thumbs"][:n] = np.asarray(a["thumb_offsets"])[order]
+            self._n_thumbs = int((self._cols["thumbs"][:n] >= 0).sum())
+        self._cols["feats"][:n] = np.asarray(a["feat_offsets"])[order]
         self._thumb_bytes = int(a.get("thumb_bytes", 0)) if self.keep_thumbnails else 0
         self._feat_bytes = int(a.get("feat_bytes", 0))
 
-    def _import_blobs(self, a: dict, order, path: str) -> None:
+    def _import_blobs(self, a: dict, order: np.ndarray, path: str) -> None:
         """Formats 1-2: thumbnails and features held in the arrays, copied into the store."""
-        if "thumb_lengths" not in a:
-            order = ()  # a state without thumbnails
-        else:
-            offsets = np.concatenate([[0], np.cumsum(a["thumb_lengths"])])
+        if self.keep_thumbnails and "thumb_lengths" in a:
+            lengths = np.asarray(a["thumb_lengths"])
+            offsets = np.concatenate([[0], np.cumsum(lengths)])
             data = a["thumb_data"].tobytes()
-        for i in order:
-            kid = int(a["ids"][i])
-            if self.keep_thumbnails and a["thumb_lengths"][i] > 0:
-                jpeg = data[offsets[i]:offsets[i + 1]]
-                self._thumb_at[kid] = self.store.append(kid, THUMBNAIL, jpeg)
-                self._thumb_bytes += len(jpeg)
+            for row, i in enumerate(order.tolist()):
+                if lengths[i] > 0:
+                    jpeg = data[offsets[i]:offsets[i + 1]]
+                    self._cols["thumbs"][row] = self.store.append(int(self._cols["ids"][row]), THUMBNAIL, jpeg)
+                    self._thumb_bytes += len(jpeg)
+                    self._n_thumbs += 1
         for kid, f in _read_feature_arrays(a, a["ids"], path):
             self.set_features(kid, f)
+
+
+def _encode_strings(values: list[str]) -> dict[str, np.ndarray]:
+    """Distinct strings (in this order) as the saved table: UTF-8 bytes + offsets."""
+    blobs = [v.encode("utf-8", "surrogatepass") for v in values]
+    offsets = np.zeros(len(blobs) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(b) for b in blobs], dtype=np.int64)
+    return {"str_offsets": offsets, "str_data": np.frombuffer(b"".join(blobs), dtype=np.uint8)}
+
+
+def _loaded_strings(a: dict, fmt: int, n: int, path: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(string table, each row's environment index, each row's frame id index) of saved arrays."""
+    if fmt == 1:  # fixed-width np.str_ columns
+        table: list[str] = []
+        cols = []
+        for k in ("envs", "frame_ids"):
+            uniq, inv = np.unique(np.asarray(a[k]).astype(str), return_inverse=True)
+            cols.append(inv.reshape(-1).astype(np.int64) + len(table))
+            table += [str(s) for s in uniq]
+        return table, cols[0], cols[1]
+    if not {"str_offsets", "str_data"} <= set(a):
+        raise ValueError(f"keyframe database {path} lacks its string table")
+    table = _read_string_table(a, path)
+    cols = []
+    for k in ("envs", "frame_ids"):
+        idx = np.asarray(a[k])
+        if idx.ndim != 1 or (n and (idx.dtype.kind not in "iu" or idx.min() < 0 or idx.max() >= len(table))):
+            raise ValueError(f"keyframe database {path}: {k} indexes outside its string table")
+        cols.append(idx.astype(np.int64))
+    return table, cols[0], cols[1]
+
+
+def _loaded_poses(poses: np.ndarray, n: int, sorted_ids: np.ndarray, order: np.ndarray, path: str) -> np.ndarray:
+    """Saved poses in id order: all-NaN rows (no pose) kept, the others as :func:`as_pose` returns them."""
+    if poses.shape != (n, 7) or (n and poses.dtype.kind not in "fiu"):
+        raise ValueError(f"keyframe database {path}: poses must be ({n}, 7) numbers, got {poses.dtype} "
+                         f"of shape {poses.shape}")
+    p = poses.astype(np.float64)[order]
+    absent = np.isnan(p).all(axis=1)
+    norms = np.sqrt(np.einsum("ij,ij->i", p[:, 3:], p[:, 3:]))
+    # as_pose returns a finite pose with |q| within its 1e-9 of 1 unchanged; half that margin keeps rounding
+    # of this norm from deciding a borderline row: those, and every row it would change or refuse, go through it
+    fine = np.isfinite(p).all(axis=1) & (np.abs(norms - 1.0) <= 0.5e-9)
+    for row in np.flatnonzero(~(fine | absent)).tolist():
+        kid = int(sorted_ids[row])
+        try:
+            p[row] = as_pose(p[row], f"keyframe {kid} pose")
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"keyframe database {path}: keyframe {kid}: {exc}") from None
+    p[absent] = np.nan
+    return p
 
 
 def _read_feature_arrays(a: dict, ids: np.ndarray, path: str):

@@ -286,11 +286,8 @@ class Engine:
             raise ValueError(f"update_keyframe_poses: {len(stamps)} stamps but {len(poses)} poses")
         with self.retrieval.lock:
             db = self.retrieval.db
-            found = []  # (keyframe id, index into poses) for the stamps that are keyframes
-            for i, s in enumerate(stamps):
-                k = db.id_at_stamp(s)
-                if k is not None:
-                    found.append((k, i))
+            # (keyframe id, index into poses) for the stamps that are keyframes: one lookup for the path
+            found = [(k, i) for i, k in enumerate(db.ids_at_stamps(stamps)) if k is not None]
             odom = {k: db.record(k).pose for k, _ in found}
         ids, send = [], []
         for kid, i in found:

@@ -22,6 +22,18 @@ removed (:func:`remove_unreferenced`). Opening a store for a state drops any
 bytes past the committed length (a torn append, or records no state refers
 to).
 
+Opening a store for a state reads its header and size only, no walk over its
+records: loading a state never costs time in proportion to the store (gigabytes
+at 1e5 keyframes). That is safe because nothing is trusted without a check at
+the moment it is used: the state's digest vouches for its offsets and the
+committed length, a store shorter than that length is refused at open, and
+every :meth:`KeyframeStore.read` checks the record at the offset (magic,
+keyframe id, kind, length within the file, CRC-32 of the payload), so a record
+damaged after the state was written fails the one read that touches it, naming
+it, instead of failing the whole load. A full walk (:meth:`KeyframeStore.scan`)
+would add nothing the reads do not check, and would still miss damage that
+comes later.
+
 A node without a state keeps its blobs in an anonymous temporary file (on
 disk, gone when closed); its first save copies it next to the state and
 continues in the copy (:meth:`KeyframeStore.persist`).

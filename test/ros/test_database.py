@@ -270,3 +270,114 @@ def test_keyframe_by_image_stamp():
     db = filled()
     assert db.id_at_stamp(10_000_000_000) == 1 and db.id_at_stamp(20_000_000_000) == 2
     assert db.id_at_stamp(0) == 0 and db.id_at_stamp(5) is None
+
+
+def saved_state(tmp_path, db=None):
+    """(arrays of a saved state, the state's path): what a crafted file is made from."""
+    db = db or filled()
+    path = tmp_path / "kf.npz"
+    db.save(path)
+    db.close_store()
+    return dict(np.load(path)), path
+
+
+def test_a_loaded_state_is_checked_row_by_row_and_the_bad_keyframe_named(tmp_path):
+    from airloop_ros.database import MAX_ENVIRONMENT_BYTES
+    arrays, path = saved_state(tmp_path)
+
+    def refused(match, **changes):
+        np.savez(path, **dict(arrays, **changes))
+        with pytest.raises(ValueError, match=match):
+            KeyframeDatabase.load(path)
+    poses = arrays["poses"].copy()
+    poses[2, 1] = np.nan  # one NaN is a broken pose, not "no pose" (that is a row of NaN)
+    refused(r"keyframe 2: .*keyframe 2 pose contains NaN", poses=poses)
+    poses = arrays["poses"].copy()
+    poses[0, 3:] = 0.0
+    refused(r"keyframe 0: .*keyframe 0 pose quaternion has zero norm", poses=poses)
+    poses[0] = np.inf
+    refused(r"keyframe 0: .*NaN/inf", poses=poses)
+    refused(r"poses must be \(3, 7\)", poses=arrays["poses"][:, :6])
+    # an environment name over the limit, used by keyframe 1 only
+    long_env = "e" * (MAX_ENVIRONMENT_BYTES + 1)
+    strings = [bytes(arrays["str_data"][a:b]).decode() for a, b in zip(arrays["str_offsets"], arrays["str_offsets"][1:])]
+    data = np.frombuffer("".join(strings + [long_env]).encode(), np.uint8)
+    offsets = np.append(arrays["str_offsets"], arrays["str_offsets"][-1] + len(long_env))
+    envs = arrays["envs"].copy()
+    envs[list(arrays["ids"]).index(1)] = len(strings)
+    refused(rf"keyframe 1: environment name is {MAX_ENVIRONMENT_BYTES + 1} bytes .* the limit is "
+            rf"{MAX_ENVIRONMENT_BYTES}", str_data=data, str_offsets=offsets, envs=envs)
+    refused(r"keyframe 1: keyframe 1 is already in the database", ids=np.array([0, 1, 1], np.uint64))
+    refused(r"ids must be a 1-D integer column", ids=np.array([0.0, 1.0, 2.0]))
+    refused(r"model_versions must be a 1-D integer column", model_versions=np.array(["a", "b", "c"]))
+    refused(r"keyframe id -1 is not a uint64", ids=np.array([-1, 1, 2]))
+    descs = arrays["descriptors"].copy()
+    descs[1] = np.nan
+    refused(r"descriptors of index 'a'.*NaN", descriptors=descs)
+    # what a valid file holds comes back as add() would have taken it: a quaternion off unit norm is
+    # renormalised exactly as as_pose does; rows of NaN are keyframes without a pose
+    from airloop_core.geometry import as_pose
+    poses = arrays["poses"].copy()
+    poses[0, 3:] = [0, 0, 0.3, 2.0]
+    np.savez(path, **dict(arrays, poses=poses))
+    back, _ = KeyframeDatabase.load(path)
+    np.testing.assert_array_equal(back.record(0).pose, as_pose(poses[0]))
+    assert back.record(1).pose is None
+    np.testing.assert_array_equal(back.record(2).pose, poses[2])
+    back.close_store()
+
+
+def test_keyframes_added_out_of_order_are_found_saved_and_loaded(tmp_path):
+    db = KeyframeDatabase(dim=3)
+    # ids and stamps that do not grow (a database merged from elsewhere): lookups fall back to scans
+    for kid, stamp, env in ((5, 50, "a"), (2, 20, "b"), (9, 20, "a"), (1, 90, "a")):
+        db.add(kid, stamp, env, np.array([kid, 0, 0, 0, 0, 0, 1.0]), "cam", unit([1, kid, 0]), kid, thumb(kid))
+    assert db.ids() == [1, 2, 5, 9] and 9 in db and 3 not in db and len(db) == 4
+    assert db.versions().tolist() == [1, 2, 5, 9] and db.record(9).env == "a" and db.record(2).pose[0] == 2
+    assert db.id_at_stamp(20) == 9 and db.id_at_stamp(90) == 1 and db.id_at_stamp(21) is None
+    assert db.ids_at_stamps([20, 50, 7, 90]) == [9, 5, None, 1]
+    assert db.layout() == {"a": [5, 9, 1], "b": [2]}
+    assert db.stalest(3, below=9) == [1, 2, 5]
+    with pytest.raises(ValueError, match="keyframe 2 is already"):
+        db.add(2, 99, "a", None, "cam", unit([0, 0, 1]), 0, None)
+    path = tmp_path / "kf.npz"
+    db.save(path)
+    back, _ = KeyframeDatabase.load(path)
+    # loaded in id order (ids stand for arrival order in a saved state)
+    assert back.ids() == [1, 2, 5, 9] and back.layout() == {"a": [1, 5, 9], "b": [2]}
+    assert back.versions().tolist() == [1, 2, 5, 9] and back.id_at_stamp(20) == 9
+    np.testing.assert_array_equal(back.thumbnails([9, 1]), db.thumbnails([9, 1]))
+    for kid in (1, 2, 5, 9):
+        a, b = db.record(kid), back.record(kid)
+        assert (a.stamp_ns, a.env, a.frame_id, a.version) == (b.stamp_ns, b.env, b.frame_id, b.version)
+        np.testing.assert_array_equal(a.pose, b.pose)
+    back.close_store()
+
+
+def test_stalest_follows_the_order_keyframes_reached_their_version():
+    db = KeyframeDatabase(dim=3, keep_thumbnails=False)
+    for kid in range(6):
+        db.add(kid, kid, "a", None, "cam", unit([1, kid, 1]), 0, None)
+    db.update_descriptors([4, 1], np.stack([unit([1, 0, 0])] * 2), 3)  # 4 reached version 3 before 1
+    db.update_descriptors([0], unit([1, 0, 0])[None], 3)
+    assert db.stalest(10, below=9) == [2, 3, 5, 4, 1, 0]
+    assert db.stalest(4, below=9) == [2, 3, 5, 4] and db.stalest(10, below=3) == [2, 3, 5]
+    assert db.version_counts() == {0: 3, 3: 3} and db.version == 0
+
+
+def test_bookkeeping_per_keyframe_is_a_row_of_columns_not_python_objects():
+    import tracemalloc
+    db = KeyframeDatabase(dim=4, keep_thumbnails=False)
+    pose = np.array([1, 2, 3, 0, 0, 0, 1.0])
+    vecs = np.random.default_rng(0).standard_normal((6000, 4)).astype(np.float32)
+    for kid in range(1000):  # the first growth steps, before measuring
+        db.add(kid, kid * 10**8, "env", pose, "camera", vecs[kid], 0, None)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for kid in range(1000, 6000):
+        db.add(kid, kid * 10**8, "env", pose, "camera", vecs[kid], 0, None)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    # database columns (112 B) and the index's id, stamp, slot and 4-float vector (40 B), each grown by
+    # half when full; a Python record, pose array and dict entries per keyframe were ~1 KB
+    assert grown / 5000 < 400, grown / 5000
