@@ -20,36 +20,54 @@ two modes:
 ``exact`` chooses between them: ``True`` (default, backward compatible):
 always exact. ``False``: approximate as soon as the approximate index can be
 built. ``None`` ("auto"): exact while the index holds fewer than
-``approx_threshold`` entries, approximate from there on. The switch is a
-rebuild from the stored vectors, so no entry is lost or duplicated.
+``approx_threshold`` entries, approximate from there on.
 
 Which approximate index (``approx``)
 -------------------------------------
-``"ivf_pq"`` (default), ``"ivf_flat"`` and ``"hnsw"`` are available;
-``bench/bench_index.py`` measures them side by side (results in
-``docs/results/index/``). IVF-PQ is the default because, with the float
-vectors already held here for the re-rank, it adds only a few bytes of code
-per keyframe, where IVF-Flat and HNSW keep a second float copy (plus a graph
-for HNSW); its build is k-means on a sample plus a cheap assignment, where
-single-threaded HNSW insertion is slow at a million entries; a filtered IVF
-search scans the probed cells and skips excluded ids, with no graph to
-dead-end in; and IVF supports removal and re-assignment of a re-embedded
-slice, which a faiss HNSW graph does not (a rebuild). The coarse PQ scores
-are never returned: the exact re-rank replaces them. The cost of IVF is
-recall: on descriptors with little large-scale structure the true neighbours
-spread over many cells and ``nprobe`` must grow with the map to hold the
-top-k; HNSW holds recall better per query but costs memory and a slow
-build. See the bench results before raising the map size.
+``"hnsw"`` (default), ``"ivf_pq"`` and ``"ivf_flat"``; ``bench/bench_index.py``
+measures them side by side (results in ``docs/results/index/``). HNSW is the
+default because it is the one that holds recall as the map grows: loop-closure
+descriptors are many small tight clusters (the views of one place) with little
+large-scale structure, so the true neighbours of a query land in many IVF
+cells and ``nprobe`` has to grow with the map, where a neighbour graph walks
+straight to the cluster. Its costs are a slow single-threaded build (hence
+the background build below), a second float copy plus the graph in memory,
+and no deletion in faiss (hence the delta set below). IVF-PQ costs a few bytes
+per keyframe and updates in place; pick it where memory matters more than
+recall.
+
+Background build
+----------------
+Building the approximate structure (the switch from exact, an IVF retrain
+after ``retrain_growth`` times more entries, an HNSW rebuild) runs in a
+daemon thread when ``background=True`` (default), so the ``add`` that crosses
+the size returns at once. The builder copies the vectors in chunks under
+this object's lock and feeds faiss outside it (faiss releases the GIL); it
+then catches up with the entries added meanwhile and, holding the lock for
+the last few, swaps the new structure in. Until then queries use the
+previous structure (or the exact scan): no query ever waits for a build. Edits
+made during the build are logged and applied at the swap: removed entries
+are dropped from the new structure, descriptors updated after their chunk
+was copied are re-assigned (IVF) or enter the delta set (HNSW). ``close()``
+stops a build; ``wait_built()`` waits for one. With ``background=False`` the
+same build runs inside the calling ``add``.
+
+Delta set (HNSW)
+----------------
+A faiss HNSW graph cannot delete or move a vector. An entry whose descriptor
+changed since it entered the graph (re-embedding) is "stale": the graph's
+copy is ignored and the entry is scored exactly, as a small exact scan merged
+with the graph's shortlist. Removed entries stay in the graph and are
+filtered out of its answers. When stale plus removed entries exceed
+``rebuild_fraction`` of the index, a background rebuild starts; until it is
+swapped in, results stay exactly correct (only slower as the delta grows).
 
 Training an IVF quantizer needs enough vectors: ``39 * nlist`` (faiss's own
 minimum for a well-trained k-means), with ``nlist >= 16``, and for PQ
 ``39 * 256`` (one 8-bit codebook per sub-vector). Below that size the index
 stays exact whatever ``exact`` says (``mode`` tells which one is active) and
 switches when enough entries have arrived. The cell count follows the size
-(about ``sqrt(n)``, a power of two, at most 4096); the quantizer is retrained
-(a full rebuild) when the index has grown ``retrain_growth`` times since the
-last build, so cells stay about the same size. A rebuild happens inside the
-``add`` call that crosses the size and takes the build time the bench reports.
+(about ``sqrt(n)``, a power of two, at most 4096).
 
 Approximate search uses the L2 metric internally: for unit vectors
 ``|q - x|^2 = 2 - 2 cos``, so the ranking is the cosine ranking, and L2 is
@@ -58,7 +76,9 @@ what IVF k-means and PQ residual coding are designed for.
 Entries and exclusion
 ---------------------
 Entries are kept in insertion order ("most recent" means most recently
-added); ``ids`` (uint64) and ``stamps`` (float64 s) are parallel arrays.
+added); ``ids`` (uint64) and ``stamps`` (float64 s) are parallel arrays. Each
+entry also has a "slot" (its faiss id), increasing with position and never
+reused, so a structure built earlier still names entries after removals.
 Temporal exclusion (to skip the trivially similar frames just before the
 query) is applied inside the search (a range or bitmap ID selector in
 faiss, a mask in the exact scan), so the search returns the best among the
@@ -71,12 +91,16 @@ Input descriptors are normalised by default (``normalize=True``; the
 reference network's descriptors are not unit length and every comparison is
 a cosine). With ``normalize=False`` vectors whose norm differs from 1 by more
 than ``1e-3`` are refused. Zero, NaN or inf vectors are always refused.
+
+Thread safety: every public method takes this object's re-entrant lock; the
+builder thread takes it only to copy a chunk and to swap.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+import threading
 import time
 from typing import NamedTuple
 
@@ -84,12 +108,22 @@ import faiss
 import numpy as np
 
 _NORM_TOL = 1e-3
-APPROX_KINDS = ("ivf_pq", "ivf_flat", "hnsw")
+APPROX_KINDS = ("hnsw_sq", "hnsw", "ivf_pq", "ivf_flat")
+_GRAPH_KINDS = ("hnsw_sq", "hnsw")  # faiss HNSW: no deletion, the delta set instead
 # faiss warns below 39 training points per centroid: the k-means is poorly fed.
 _POINTS_PER_CENTROID = 39
 _MIN_NLIST = 16
 _MAX_NLIST = 4096
 _PQ_BITS = 8
+# k-means on a sample of this many points per centroid: bounded train time.
+_TRAIN_POINTS_PER_CENTROID = 64
+# HNSW-SQ: the 8-bit scalar quantiser's per-dimension ranges from this many vectors.
+_SQ_TRAIN_POINTS = 65536
+# Rows copied per lock hold while building: short holds, few round trips.
+_BUILD_CHUNK = 8192
+# The builder swaps once at most this many entries arrived since its last
+# chunk (they are added under the lock); more: another catch-up round first.
+_SWAP_TAIL = 64
 
 
 class Match(NamedTuple):
@@ -112,6 +146,83 @@ def _default_pq_m(dim: int) -> int:
     return max(m for m in range(1, top + 1) if dim % m == 0)
 
 
+class _Growing:
+    """An int64 array appended to in O(1) amortised (the HNSW label table)."""
+
+    def __init__(self):
+        self._a = np.empty(0, dtype=np.int64)
+        self.n = 0
+
+    def extend(self, values: np.ndarray) -> None:
+        need = self.n + len(values)
+        if need > len(self._a):
+            grown = np.empty(max(need, len(self._a) * 3 // 2, 16), dtype=np.int64)
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+        self._a[self.n : need] = values
+        self.n = need
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._a[: self.n]
+
+
+class _Structure:
+    """One built approximate index over entries named by slot.
+
+    IVF kinds use the slots as faiss ids and edit in place. HNSW numbers its
+    vectors 0, 1, ... in insertion order; ``labels`` maps them to slots (kept
+    increasing: entries are added in slot order), and edits are the owner's
+    delta set."""
+
+    def __init__(self, kind: str, index, nlist: int):
+        self.kind = kind
+        self.index = index
+        self.nlist = nlist
+        self.labels = _Growing() if kind in _GRAPH_KINDS else None
+        self.dead = 0  # HNSW vectors whose entry was removed
+
+    @property
+    def in_place(self) -> bool:
+        return self.labels is None
+
+    def add(self, vec: np.ndarray, slots: np.ndarray) -> None:
+        if len(slots) == 0:
+            return
+        if self.labels is None:
+            self.index.add_with_ids(vec, np.ascontiguousarray(slots, dtype=np.int64))
+        else:
+            self.index.add(vec)
+            self.labels.extend(slots)
+
+    def remove(self, slots: np.ndarray) -> None:
+        if len(slots) == 0:
+            return
+        if self.labels is None:
+            self.index.remove_ids(np.ascontiguousarray(slots, dtype=np.int64))
+        else:
+            labels = self.labels.values
+            at = np.searchsorted(labels, slots)
+            ok = at < len(labels)
+            ok[ok] = labels[at[ok]] == slots[ok]
+            self.dead += int(ok.sum())
+
+    def update(self, vec: np.ndarray, slots: np.ndarray) -> None:
+        """IVF only: re-assign these entries to the (fixed) cells."""
+        self.remove(slots)
+        self.add(vec, slots)
+
+    def range_selector(self, max_slot: int):
+        """Selector for entries with slot <= max_slot."""
+        if self.labels is None:
+            return faiss.IDSelectorRange(0, max_slot + 1)
+        return faiss.IDSelectorRange(0, int(np.searchsorted(self.labels.values, max_slot, side="right")))
+
+    def found_slots(self, found: np.ndarray) -> np.ndarray:
+        found = found[found >= 0]
+        return found if self.labels is None else self.labels.values[found]
+
+
 class DescriptorIndex:
     """Cosine nearest-neighbour index over (id, stamp, descriptor) entries."""
 
@@ -121,7 +232,7 @@ class DescriptorIndex:
         exact: bool | None = True,
         *,
         normalize: bool = True,
-        approx: str = "ivf_pq",
+        approx: str = "hnsw",
         approx_threshold: int = 16384,
         nprobe: int = 32,
         rerank: int = 100,
@@ -131,6 +242,8 @@ class DescriptorIndex:
         hnsw_m: int = 32,
         ef_construction: int = 40,
         ef_search: int = 64,
+        background: bool = True,
+        rebuild_fraction: float = 0.1,
     ):
         self.dim = _positive_int("dim", dim)
         if exact is not None and not isinstance(exact, (bool, np.bool_, numbers.Integral)):
@@ -154,34 +267,71 @@ class DescriptorIndex:
         self.hnsw_m = _positive_int("hnsw_m", hnsw_m)
         self.ef_construction = _positive_int("ef_construction", ef_construction)
         self.ef_search = _positive_int("ef_search", ef_search)
+        if not isinstance(background, (bool, np.bool_)):
+            raise ValueError(f"background must be True or False, got {background!r}")
+        self.background = bool(background)
+        if (
+            isinstance(rebuild_fraction, bool)
+            or not isinstance(rebuild_fraction, numbers.Real)
+            or not 0 < rebuild_fraction <= 1
+        ):
+            raise ValueError(f"rebuild_fraction must be a number in (0, 1], got {rebuild_fraction!r}")
+        self.rebuild_fraction = float(rebuild_fraction)
         self.normalize = bool(normalize)
+        self._lock = threading.RLock()
+        self._built_cond = threading.Condition(self._lock)
+        self._thread: threading.Thread | None = None
+        self._epoch = 0  # bumped to abandon a build in flight
+        self._building: int | None = None  # epoch of the build in flight
+        self._closed = False
+        # {"n", "nlist", "train_s", "add_s", "wall_s", "background", "stale_at_swap"}
+        # of the last build, or None.
+        self.last_build: dict | None = None
+        self.build_error: str | None = None  # a failed build: stays exact, says why
+        self.builds = 0  # structures swapped in
+        self._reset()
+
+    def _reset(self) -> None:
         # Capacity-growing buffers: one-at-a-time adds stay O(1) amortised.
         self._vecs = np.empty((0, self.dim), dtype=np.float32)
         self._ids = np.empty(0, dtype=np.uint64)
         self._stamps = np.empty(0, dtype=np.float64)
-        # faiss id ("slot") of each entry: increasing with position, equal to
-        # the position right after a build, with gaps after a remove.
-        self._slots = np.empty(0, dtype=np.int64)
+        self._slots = np.empty(0, dtype=np.int64)  # faiss id of each entry, increasing with position
         self._n = 0
         self._next_slot = 0
-        self._slots_are_positions = True
         self._ids_sorted = True  # strictly increasing: id lookups by bisection
         self._stamps_sorted = True  # non-decreasing: time exclusion is a prefix
-        self._approx = None  # faiss index over self._vecs[:n], or None (exact mode)
-        self._built_at = 0  # entries at the last build of self._approx
-        # {"n", "nlist", "train_s", "add_s"} of the last build (rebuilds stall
-        # the add that triggers them: worth logging), or None.
-        self.last_build: dict | None = None
+        self._struct: _Structure | None = None  # None: exact mode
+        self._stale = np.empty(0, dtype=np.int64)  # sorted slots scored exactly (the delta set)
+        self._built_at = 0  # entries when the current structure's build started
+        self._update_seq = 0  # counts descriptor updates (orders them against a build's copies)
+        self._log_updates: list[tuple[np.ndarray, int]] = []  # during a build: (slots, seq)
+        self._log_removes: list[np.ndarray] = []
 
     # ------------------------------------------------------------ properties
     @property
     def mode(self) -> str:
         """The search now in use: ``"exact"`` or the approximate kind."""
-        return "exact" if self._approx is None else self.approx
+        return "exact" if self._struct is None else self.approx
+
+    @property
+    def _approx(self):
+        """The faiss index in use (None in exact mode)."""
+        return None if self._struct is None else self._struct.index
+
+    @property
+    def building(self) -> bool:
+        """True while a build is in flight."""
+        return self._building is not None
+
+    @property
+    def delta_size(self) -> int:
+        """Entries scored exactly beside the approximate structure (HNSW's stale entries)."""
+        return len(self._stale) if self._struct is not None else 0
 
     def min_train_size(self) -> int:
         """Fewest entries the approximate kind can be built from."""
-        if self.approx == "hnsw":
+        if self.approx in _GRAPH_KINDS:
             return 1
         need = _POINTS_PER_CENTROID * (self.nlist or _MIN_NLIST)
         if self.approx == "ivf_pq":
@@ -203,42 +353,183 @@ class DescriptorIndex:
         return int(max(_MIN_NLIST, min(target, fed, _MAX_NLIST)))
 
     # ------------------------------------------------------------------ build
-    def _build_approx(self) -> None:
-        """(Re)build the approximate index from the stored vectors, or drop it
-        when there are too few of them."""
-        n = self._n
-        self._slots[:n] = np.arange(n, dtype=np.int64)
-        self._next_slot = n
-        self._slots_are_positions = True
+    def _build_due(self) -> bool:
         size = self.switch_size()
-        if size is None or n < size:
-            self._approx = None
+        if size is None or self._n < size:
+            return False
+        st = self._struct
+        if st is None:
+            return True
+        if st.in_place:
+            # IVF with an automatic cell count: more entries, more cells.
+            return (
+                self.nlist is None and self.retrain_growth is not None and self._n >= self.retrain_growth * self._built_at
+            )
+        return len(self._stale) + st.dead > self.rebuild_fraction * self._n
+
+    def _maybe_build(self) -> None:
+        """Start a build when one is due (caller holds the lock)."""
+        if self._building is not None or self._closed or self.build_error is not None or not self._build_due():
             return
-        x = self._vecs[:n]
-        t0 = time.perf_counter()
-        if self.approx == "hnsw":
-            nlist = 0
-            index = faiss.IndexHNSWFlat(self.dim, self.hnsw_m, faiss.METRIC_L2)
+        self._epoch += 1
+        self._building = self._epoch
+        self._log_updates, self._log_removes = [], []
+        if self.background:
+            self._thread = threading.Thread(
+                target=self._build, args=(self._epoch,), name="descriptor-index-build", daemon=True
+            )
+            self._thread.start()
+        else:
+            self._build(self._epoch)
+
+    def _abandon_build(self) -> None:
+        """Forget a build in flight (caller holds the lock); its thread stops at its next check."""
+        if self._building is not None:
+            self._epoch += 1
+            self._building = None
+            self._log_updates, self._log_removes = [], []
+            self._built_cond.notify_all()
+
+    def _new_faiss_index(self, n: int):
+        if self.approx in _GRAPH_KINDS:
+            if self.approx == "hnsw":
+                index = faiss.IndexHNSWFlat(self.dim, self.hnsw_m, faiss.METRIC_L2)
+            else:
+                index = faiss.IndexHNSWSQ(self.dim, faiss.ScalarQuantizer.QT_8bit, self.hnsw_m, faiss.METRIC_L2)
             index.hnsw.efConstruction = self.ef_construction
             index.hnsw.efSearch = self.ef_search
-            t1 = t0
-            index.add(x)
+            return index, 0
+        nlist = self._nlist_for(n)
+        quantizer = faiss.IndexFlatL2(self.dim)
+        if self.approx == "ivf_flat":
+            index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_L2)
         else:
-            nlist = self._nlist_for(n)
-            quantizer = faiss.IndexFlatL2(self.dim)
-            if self.approx == "ivf_flat":
-                index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_L2)
-            else:
-                index = faiss.IndexIVFPQ(quantizer, self.dim, nlist, self.pq_m, _PQ_BITS, faiss.METRIC_L2)
-            # k-means on a sample: enough per centroid, bounded build time.
-            index.cp.max_points_per_centroid = 64
-            index.train(x)
-            t1 = time.perf_counter()
-            index.add_with_ids(x, self._slots[:n])
-        self._approx = index
-        self._built_at = n
-        self.last_build = {"n": n, "nlist": nlist, "train_s": t1 - t0, "add_s": time.perf_counter() - t1}
+            index = faiss.IndexIVFPQ(quantizer, self.dim, nlist, self.pq_m, _PQ_BITS, faiss.METRIC_L2)
+        index.cp.max_points_per_centroid = _TRAIN_POINTS_PER_CENTROID
+        return index, nlist
 
+    def _build(self, epoch: int) -> None:
+        """Build a structure from the entries now stored, catch up, swap in.
+
+        Runs in the builder thread (or inline without ``background``); holds
+        the lock only to copy chunks and for the final catch-up and swap."""
+        t0 = time.perf_counter()
+        try:
+            with self._lock:
+                if epoch != self._epoch:
+                    return
+                n0 = self._n
+                todo = self._slots[:n0].copy()
+                index, nlist = self._new_faiss_index(n0)
+                train = None
+                if nlist or self.approx == "hnsw_sq":
+                    # a training sample, copied now (the rows may move later)
+                    m = min(n0, nlist * _TRAIN_POINTS_PER_CENTROID if nlist else _SQ_TRAIN_POINTS)
+                    rows = np.random.default_rng(1234).choice(n0, m, replace=False) if m < n0 else slice(0, n0)
+                    train = self._vecs[rows].copy() if m < n0 else self._vecs[:n0].copy()
+            if train is not None:
+                index.train(train)
+                del train
+            t1 = time.perf_counter()
+            st = _Structure(self.approx, index, nlist)
+            copies: list[tuple[int, int]] = []  # (largest slot of a chunk, update seq when it was copied)
+            built_upto = -1
+            while True:
+                for a in range(0, len(todo), _BUILD_CHUNK):
+                    with self._lock:
+                        if epoch != self._epoch:
+                            return
+                        vec, slots = self._copy_slots(todo[a : a + _BUILD_CHUNK])
+                        copies.append((int(todo[min(a + _BUILD_CHUNK, len(todo)) - 1]), self._update_seq))
+                    st.add(vec, slots)  # outside the lock: faiss releases the GIL
+                if len(todo):
+                    built_upto = int(todo[-1])
+                with self._lock:
+                    if epoch != self._epoch:
+                        return
+                    n = self._n
+                    newer = self._slots[int(np.searchsorted(self._slots[:n], built_upto, side="right")) : n]
+                    if len(newer) > _SWAP_TAIL:
+                        todo = newer.copy()
+                        continue
+                    st.add(self._vecs[n - len(newer) : n], newer)
+                    if len(newer):
+                        copies.append((int(newer[-1]), self._update_seq))
+                    self._swap(st, copies, n0, nlist, t0, t1)
+                    return
+        except Exception as exc:  # a build that cannot finish leaves exact search in place
+            with self._lock:
+                if epoch == self._epoch:
+                    self.build_error = f"{type(exc).__name__}: {exc}"
+                    self._building = None
+                    self._built_cond.notify_all()
+            if not self.background:
+                raise
+
+    def _copy_slots(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(vectors, slots) of those of ``slots`` still present (caller holds the lock)."""
+        n = self._n
+        pos = np.searchsorted(self._slots[:n], slots)
+        ok = pos < n
+        ok[ok] = self._slots[pos[ok]] == slots[ok]
+        return self._vecs[pos[ok]], slots[ok]
+
+    def _swap(self, st: _Structure, copies, n0: int, nlist: int, t0: float, t1: float) -> None:
+        """Install ``st`` after applying the edits logged during its build (caller holds the lock)."""
+        n = self._n
+        if self._log_removes:
+            st.remove(np.unique(np.concatenate(self._log_removes)))
+        stale = np.empty(0, dtype=np.int64)
+        if self._log_updates and copies:
+            slots = np.concatenate([s for s, _ in self._log_updates])
+            seqs = np.concatenate([np.full(len(s), q, dtype=np.int64) for s, q in self._log_updates])
+            chunk_max = np.array([c for c, _ in copies], dtype=np.int64)
+            chunk_seq = np.array([q for _, q in copies], dtype=np.int64)
+            # an update after its slot's chunk was copied: the structure holds the old vector
+            at = np.minimum(np.searchsorted(chunk_max, slots), len(copies) - 1)
+            after = seqs > chunk_seq[at]
+            slots = np.unique(slots[after])
+            pos = np.searchsorted(self._slots[:n], slots)
+            ok = pos < n
+            ok[ok] = self._slots[pos[ok]] == slots[ok]
+            slots, pos = slots[ok], pos[ok]
+            if st.in_place:
+                st.update(self._vecs[pos], slots)
+            else:
+                stale = slots
+        self._struct = st
+        self._stale = stale
+        self._built_at = n0
+        self._building = None
+        self._log_updates, self._log_removes = [], []
+        self.builds += 1
+        self.last_build = {
+            "n": n0,
+            "n_at_swap": n,
+            "nlist": nlist,
+            "train_s": t1 - t0,
+            "add_s": time.perf_counter() - t1,
+            "wall_s": time.perf_counter() - t0,
+            "background": self.background,
+            "stale_at_swap": len(stale),
+        }
+        self._built_cond.notify_all()
+
+    def wait_built(self, timeout: float | None = None) -> bool:
+        """Wait until no build is in flight (True), or ``timeout`` seconds passed (False)."""
+        with self._lock:
+            return self._built_cond.wait_for(lambda: self._building is None, timeout)
+
+    def close(self, timeout: float | None = None) -> None:
+        """Stop any build in flight and join its thread; the index stays usable (no new builds)."""
+        with self._lock:
+            self._closed = True
+            self._abandon_build()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout)
+
+    # ------------------------------------------------------------------ input
     def _prepare(self, descriptors, n_expected: int | None, name: str) -> np.ndarray:
         arr = np.asarray(descriptors)
         if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
@@ -304,8 +595,12 @@ class DescriptorIndex:
         scalars and a (dim,) vector. Nothing is added if any check fails.
 
         The call that brings the index to its switch size (or grows it
-        ``retrain_growth`` times past the last build) also builds the
-        approximate index from all stored vectors."""
+        ``retrain_growth`` times past the last IVF build) starts a build of the
+        approximate index (in the background unless ``background=False``)."""
+        with self._lock:
+            self._add(ids, descriptors, stamps)
+
+    def _add(self, ids, descriptors, stamps) -> None:
         id_arr = self._as_ids(ids)
         n = len(id_arr)
         st = np.atleast_1d(np.asarray(stamps))
@@ -341,25 +636,9 @@ class DescriptorIndex:
         self._n = b
         self._ids_sorted &= increasing
         self._stamps_sorted &= stamps_up
-        size = self.switch_size()
-        if self._approx is None:
-            if size is not None and self._n >= size:
-                self._build_approx()
-        elif self._retrain_due():
-            self._build_approx()
-        elif self.approx == "hnsw":
-            self._approx.add(vec)
-        else:
-            self._approx.add_with_ids(vec, self._slots[a:b])
-
-    def _retrain_due(self) -> bool:
-        # Only IVF with an automatic cell count: more entries, more cells.
-        return (
-            self.approx != "hnsw"
-            and self.nlist is None
-            and self.retrain_growth is not None
-            and self._n >= self.retrain_growth * self._built_at
-        )
+        if self._struct is not None:
+            self._struct.add(vec, self._slots[a:b])
+        self._maybe_build()
 
     # ------------------------------------------------------------------ read
     def __len__(self) -> int:
@@ -367,15 +646,18 @@ class DescriptorIndex:
 
     def ids(self) -> np.ndarray:
         """Copy of the ids in insertion order (uint64)."""
-        return self._ids[: self._n].copy()
+        with self._lock:
+            return self._ids[: self._n].copy()
 
     def stamps(self) -> np.ndarray:
         """Copy of the stamps in insertion order (float64)."""
-        return self._stamps[: self._n].copy()
+        with self._lock:
+            return self._stamps[: self._n].copy()
 
     def descriptors(self) -> np.ndarray:
         """Copy of the stored (normalised) vectors, (n, dim) float32, insertion order."""
-        return self._vecs[: self._n].copy()
+        with self._lock:
+            return self._vecs[: self._n].copy()
 
     def _positions(self, ids, name: str = "ids") -> np.ndarray:
         """Positions of ``ids`` (each must be present)."""
@@ -458,34 +740,49 @@ class DescriptorIndex:
         return s[top], top
 
     def _approx_search(self, q: np.ndarray, k: int, cut: int, mask, n_eligible: int):
+        st = self._struct
         n = self._n
+        slots = self._slots[:n]
         short = min(max(self.rerank, k), n_eligible)
         keep_alive = None
         if mask is None and cut == n:
             sel = None
         elif mask is None:
-            # faiss ids at or above the first excluded entry's slot are excluded
-            sel = faiss.IDSelectorRange(0, int(self._slots[cut - 1]) + 1)
+            sel = st.range_selector(int(slots[cut - 1]))
         else:
-            bits = np.zeros(self._next_slot, dtype=bool)
-            bits[self._slots[:n][mask]] = True
+            if st.labels is None:
+                bits = np.zeros(self._next_slot, dtype=bool)
+                bits[slots[mask]] = True
+            else:
+                labels = st.labels.values
+                at = np.minimum(np.searchsorted(slots, labels), n - 1)
+                bits = (slots[at] == labels) & mask[at]
             keep_alive = np.packbits(bits, bitorder="little")
-            sel = faiss.IDSelectorBitmap(self._next_slot, faiss.swig_ptr(keep_alive))
-        if self.approx == "hnsw":
+            sel = faiss.IDSelectorBitmap(len(bits), faiss.swig_ptr(keep_alive))
+        if st.labels is not None:
             params = faiss.SearchParametersHNSW(efSearch=max(self.ef_search, short))
         else:
-            params = faiss.SearchParametersIVF(nprobe=min(self.nprobe, self._approx.nlist))
+            params = faiss.SearchParametersIVF(nprobe=min(self.nprobe, st.nlist))
         if sel is not None:
             params.sel = sel
-        _, found = self._approx.search(q[None], short, params=params)
+        _, found = st.index.search(q[None], short, params=params)
         del keep_alive  # the bitmap must outlive the search call above
-        found = found[0]
-        found = found[found >= 0]
-        if len(found) < k:
+        found = st.found_slots(found[0])
+        pos = np.searchsorted(slots, found)
+        ok = pos < n
+        ok[ok] = slots[pos[ok]] == found[ok]  # removed entries are gone
+        stale = self._stale
+        if len(stale):
+            ok &= ~np.isin(found, stale, assume_unique=False)  # the structure holds an old vector
+            sp = np.searchsorted(slots, stale)
+            sp = sp[sp < cut] if mask is None else sp[mask[sp]]
+            pos = np.concatenate([pos[ok], sp])
+        else:
+            pos = pos[ok]
+        if len(pos) < k:
             # Too few eligible entries in the probed cells / reachable graph:
             # an exact scan of the eligible entries keeps the promise of k.
             return self._exact_search(q, k, cut, mask)
-        pos = found if self._slots_are_positions else np.searchsorted(self._slots[:n], found)
         # Re-rank the shortlist with the stored float vectors: exact cosines.
         s = self._vecs[pos] @ q
         top = self._top(s, k)
@@ -507,101 +804,114 @@ class DescriptorIndex:
         (this includes entries stamped after ``now_stamp``). ``now_stamp``
         defaults to the stamp of the most recently added entry. The k best
         among the remaining entries are returned (in approximate mode: the k
-        best of the shortlist, with exact similarities); those below
-        ``min_similarity`` (cosine) are dropped.
+        best of the shortlist plus the delta set, with exact similarities);
+        those below ``min_similarity`` (cosine) are dropped.
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be a positive integer, got {k!r}")
         if min_similarity is not None and (not isinstance(min_similarity, numbers.Real) or np.isnan(min_similarity)):
             raise ValueError(f"min_similarity must be a number, got {min_similarity!r}")
         q = self._prepare(descriptor, 1, "descriptor")[0]
-        if self._n == 0:
-            return []
-        cut, mask = self._eligible(exclude_recent_s, exclude_recent_n, now_stamp)
-        n_eligible = cut if mask is None else int(mask.sum())
-        if n_eligible == 0:
-            return []
-        kk = min(int(k), n_eligible)
-        if self._approx is None:
-            sims, pos = self._exact_search(q, kk, cut, mask)
-        else:
-            sims, pos = self._approx_search(q, kk, cut, mask, n_eligible)
-        if min_similarity is not None:
-            keep = sims >= float(min_similarity)
-            sims, pos = sims[keep], pos[keep]
-        return [
-            Match(int(self._ids[p]), float(self._stamps[p]), float(s)) for p, s in zip(pos.tolist(), sims.tolist())
-        ]
+        with self._lock:
+            if self._n == 0:
+                return []
+            cut, mask = self._eligible(exclude_recent_s, exclude_recent_n, now_stamp)
+            n_eligible = cut if mask is None else int(mask.sum())
+            if n_eligible == 0:
+                return []
+            kk = min(int(k), n_eligible)
+            if self._struct is None:
+                sims, pos = self._exact_search(q, kk, cut, mask)
+            else:
+                sims, pos = self._approx_search(q, kk, cut, mask, n_eligible)
+            if min_similarity is not None:
+                keep = sims >= float(min_similarity)
+                sims, pos = sims[keep], pos[keep]
+            return [
+                Match(int(self._ids[p]), float(self._stamps[p]), float(s)) for p, s in zip(pos.tolist(), sims.tolist())
+            ]
 
     # ---------------------------------------------------------- re-embedding
     def replace_descriptors(self, descriptors) -> None:
         """Swap every stored vector (after re-embedding with a new model).
 
         ``descriptors`` is (len(self), dim) in insertion order; ids and stamps
-        are kept. The old vectors stay in place if validation fails. An
-        approximate index is rebuilt (retrained: a new model moves the
-        descriptor distribution).
+        are kept. The old vectors stay in place if validation fails. Any
+        approximate index is dropped (a new model moves the descriptor
+        distribution) and rebuilt; search is exact until the rebuild is in.
         """
-        vec = self._prepare(descriptors, self._n, "descriptors")
-        self._vecs[: self._n] = vec
-        self._build_approx()
+        with self._lock:
+            vec = self._prepare(descriptors, self._n, "descriptors")
+            self._vecs[: self._n] = vec
+            self._abandon_build()
+            self._struct = None
+            self._stale = np.empty(0, dtype=np.int64)
+            self._maybe_build()
 
     def update_descriptors(self, ids, descriptors) -> None:
         """Replace the vectors of some entries (a re-embedded slice).
 
         ``ids`` must all be present; ``descriptors`` is (len(ids), dim). Nothing
         changes if a check fails. IVF kinds re-assign just these entries to
-        the existing cells (quantizer not retrained); HNSW is rebuilt (faiss
-        graphs cannot delete).
+        the existing cells (quantizer not retrained); with HNSW they join the
+        delta set (scored exactly) until the next rebuild.
         """
-        id_arr = self._as_ids(ids)
-        vec = self._prepare(descriptors, len(id_arr), "descriptors")
-        if len(np.unique(id_arr)) != len(id_arr):
-            raise ValueError("ids contain duplicates within this update")
-        pos = self._positions(id_arr)
-        if len(pos) == 0:
-            return
-        self._vecs[pos] = vec
-        if self._approx is None:
-            return
-        if self.approx == "hnsw":
-            self._build_approx()
-            return
-        slots = self._slots[pos]
-        self._approx.remove_ids(np.ascontiguousarray(slots, dtype=np.int64))
-        self._approx.add_with_ids(vec, slots)
+        with self._lock:
+            id_arr = self._as_ids(ids)
+            vec = self._prepare(descriptors, len(id_arr), "descriptors")
+            if len(np.unique(id_arr)) != len(id_arr):
+                raise ValueError("ids contain duplicates within this update")
+            pos = self._positions(id_arr)
+            if len(pos) == 0:
+                return
+            self._vecs[pos] = vec
+            slots = self._slots[pos]
+            self._update_seq += 1
+            if self._building is not None:
+                self._log_updates.append((slots.copy(), self._update_seq))
+            st = self._struct
+            if st is None:
+                return
+            if st.in_place:
+                st.update(vec, slots)
+            else:
+                self._stale = np.union1d(self._stale, slots)
+                self._maybe_build()
 
     def remove(self, ids) -> None:
         """Delete entries by id (all must be present; nothing changes if one is
-        not). The rest keep their order. IVF kinds delete in place; HNSW is
-        rebuilt; an approximate index that falls below its training size is
-        dropped (exact search)."""
-        id_arr = self._as_ids(ids)
-        if len(np.unique(id_arr)) != len(id_arr):
-            raise ValueError("ids contain duplicates within this remove")
-        pos = self._positions(id_arr)
-        if len(pos) == 0:
-            return
-        n = self._n
-        keep = np.ones(n, dtype=bool)
-        keep[pos] = False
-        gone_slots = self._slots[pos].copy()
-        m = int(keep.sum())
-        self._vecs[:m] = self._vecs[:n][keep]
-        self._ids[:m] = self._ids[:n][keep]
-        self._stamps[:m] = self._stamps[:n][keep]
-        self._slots[:m] = self._slots[:n][keep]
-        self._n = m
-        if self._approx is None:
-            self._slots[:m] = np.arange(m, dtype=np.int64)
-            self._next_slot = m
-            return
-        size = self.switch_size()
-        if self.approx == "hnsw" or m < size:
-            self._build_approx()
-            return
-        self._approx.remove_ids(np.ascontiguousarray(gone_slots, dtype=np.int64))
-        self._slots_are_positions = False
+        not). The rest keep their order. IVF kinds delete in place; HNSW
+        filters them out until the next rebuild; an approximate index that
+        falls below its training size is dropped (exact search)."""
+        with self._lock:
+            id_arr = self._as_ids(ids)
+            if len(np.unique(id_arr)) != len(id_arr):
+                raise ValueError("ids contain duplicates within this remove")
+            pos = self._positions(id_arr)
+            if len(pos) == 0:
+                return
+            n = self._n
+            keep = np.ones(n, dtype=bool)
+            keep[pos] = False
+            gone = np.sort(self._slots[pos])
+            m = int(keep.sum())
+            self._vecs[:m] = self._vecs[:n][keep]
+            self._ids[:m] = self._ids[:n][keep]
+            self._stamps[:m] = self._stamps[:n][keep]
+            self._slots[:m] = self._slots[:n][keep]
+            self._n = m
+            if self._building is not None:
+                self._log_removes.append(gone)
+            size = self.switch_size()
+            if size is None or m < size:
+                self._abandon_build()
+                self._struct = None
+                self._stale = np.empty(0, dtype=np.int64)
+                return
+            if self._struct is not None:
+                self._struct.remove(gone)
+                self._stale = np.setdiff1d(self._stale, gone, assume_unique=True)
+                self._maybe_build()
 
     # ----------------------------------------------------------------- state
     def _config(self) -> dict:
@@ -619,39 +929,48 @@ class DescriptorIndex:
             "hnsw_m": self.hnsw_m,
             "ef_construction": self.ef_construction,
             "ef_search": self.ef_search,
+            "background": self.background,
+            "rebuild_fraction": self.rebuild_fraction,
         }
 
     def state_dict(self) -> dict:
-        """Plain dict of numpy arrays and scalars (picklable / np.savez-able)."""
-        return {
-            **self._config(),
-            "ids": self.ids(),
-            "stamps": self.stamps(),
-            "descriptors": self.descriptors(),
-        }
+        """Plain dict of numpy arrays and scalars (picklable / np.savez-able).
+
+        Taken under the lock: a save during a build is the entries as they are
+        (the approximate structure is not saved; loading rebuilds it)."""
+        with self._lock:
+            return {
+                **self._config(),
+                "ids": self.ids(),
+                "stamps": self.stamps(),
+                "descriptors": self.descriptors(),
+            }
 
     def load_state_dict(self, state: dict) -> None:
         """Replace the contents with ``state`` (from :meth:`state_dict`).
 
         Refuses (ValueError) a different ``dim``; the mode and search settings
         of THIS index are kept (any approximate index is rebuilt from the
-        vectors, in one build).
+        vectors, in one build, in the background unless ``background=False``).
+        Nothing changes when the state is refused.
         """
         missing = [key for key in ("dim", "ids", "stamps", "descriptors") if key not in state]
         if missing:
             raise KeyError(f"index state lacks {missing}")
         if int(state["dim"]) != self.dim:
             raise ValueError(f"index state has dim {int(state['dim'])}, this index has dim {self.dim}")
-        config = self._config()
-        config.pop("dim")
-        # normalize=False: stored vectors are already unit length and are
-        # loaded bit for bit (renormalising would perturb the last float bit).
-        config["normalize"] = False
-        fresh = DescriptorIndex(self.dim, **config)
         ids = np.asarray(state["ids"])
         descs = np.asarray(state["descriptors"])
         if descs.shape != (len(ids), self.dim):
             raise ValueError(f"index state descriptors have shape {descs.shape}, expected ({len(ids)}, {self.dim})")
+        # Checked and stored by a scratch exact index, so a bad state changes
+        # nothing; normalize=False: stored vectors are unit length and load
+        # bit for bit (renormalising would perturb the last float bit).
+        fresh = DescriptorIndex(self.dim, normalize=False)
         fresh.add(ids, descs, state["stamps"])
-        fresh.normalize = self.normalize
-        self.__dict__.update(fresh.__dict__)
+        with self._lock:
+            self._abandon_build()
+            self._reset()
+            for name in ("_vecs", "_ids", "_stamps", "_slots", "_n", "_next_slot", "_ids_sorted", "_stamps_sorted"):
+                setattr(self, name, getattr(fresh, name))
+            self._maybe_build()

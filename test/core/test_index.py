@@ -123,7 +123,7 @@ def test_exclusion_with_unordered_stamps_uses_scattered_mask(data):
 @pytest.mark.parametrize("restrictive", [False, True])
 def test_approximate_mode_agrees_and_never_starves(data, restrictive):
     db, ids, stamps, queries = data
-    index = _filled(data, exact=False, approx="hnsw")
+    index = _filled(data, exact=False, approx="hnsw", background=False)
     assert index.mode == "hnsw"
     if not restrictive:
         for q in queries:
@@ -143,7 +143,8 @@ def test_approximate_mode_agrees_and_never_starves(data, restrictive):
         big_ids = np.arange(3000, dtype=np.uint64)
         st = np.full(3000, 100.0)
         st[rng.choice(3000, 20, replace=False)] = 0.0
-        index = DescriptorIndex(DIM, exact=False, approx="hnsw", hnsw_m=4, ef_construction=10, ef_search=8)
+        index = DescriptorIndex(DIM, exact=False, approx="hnsw", hnsw_m=4, ef_construction=10, ef_search=8,
+                                background=False)
         index.add(big_ids, big, st)
         q = queries[0]
         bits = np.packbits(st == 0.0, bitorder="little")
@@ -181,7 +182,7 @@ def test_replace_descriptors_changes_results(data):
 @pytest.mark.parametrize("exact", [True, False])
 def test_state_roundtrip(data, exact, tmp_path):
     db, ids, stamps, queries = data
-    kw = {} if exact else {"approx": "hnsw"}
+    kw = {} if exact else {"approx": "hnsw", "background": False}
     index = _filled(data, exact=exact, **kw)
     state = index.state_dict()
     path = tmp_path / "index.pkl"

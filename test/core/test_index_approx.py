@@ -14,6 +14,7 @@ import pytest
 from airloop_core.index import APPROX_KINDS, DescriptorIndex
 
 DIM = 32
+GRAPH_KINDS = ("hnsw", "hnsw_sq")
 N = 12_000  # above the IVF-PQ training minimum (39 * 256)
 
 
@@ -47,7 +48,8 @@ def places():
 def _approx_index(kind, **kw):
     kw.setdefault("approx_threshold", 1000)
     kw.setdefault("retrain_growth", None)
-    if kind == "hnsw":  # a sparser graph builds faster; still ample for 12k points
+    kw.setdefault("background", False)  # built inside add: tests of the built structure
+    if kind in GRAPH_KINDS:  # a sparser graph builds faster; still ample for 12k points
         kw.setdefault("hnsw_m", 8)
         kw.setdefault("ef_construction", 20)
     return DescriptorIndex(DIM, exact=None, approx=kind, **kw)
@@ -80,7 +82,7 @@ def _check_exact_scores(index, q, got, eligible_ids=None):
 
 def test_auto_mode_is_exact_and_identical_below_threshold(places):
     db, ids, stamps, queries = places
-    auto = DescriptorIndex(DIM, exact=None, approx_threshold=N)
+    auto = DescriptorIndex(DIM, exact=None, approx="ivf_pq", approx_threshold=N, background=False)
     exact = DescriptorIndex(DIM, exact=True)
     for index in (auto, exact):
         index.add(ids[:5000], db[:5000], stamps[:5000])
@@ -122,7 +124,7 @@ def test_switch_over_keeps_every_entry(places, kind):
 
 def test_ivf_retrains_as_it_grows_without_losing_entries(places):
     db, ids, stamps, _ = places
-    index = DescriptorIndex(DIM, exact=False, approx="ivf_flat", retrain_growth=2.0)
+    index = DescriptorIndex(DIM, exact=False, approx="ivf_flat", retrain_growth=2.0, background=False)
     index.add(ids[:1000], db[:1000], stamps[:1000])  # 39 * 16 = 624 needed for 16 cells
     assert index.mode == "ivf_flat" and index._approx.nlist == 16
     index.add(ids[1000:1999], db[1000:1999], stamps[1000:1999])
@@ -138,7 +140,7 @@ def test_below_training_size_stays_exact():
     rng = np.random.default_rng(8)
     db = rng.standard_normal((700, DIM))
     ids = np.arange(700, dtype=np.uint64)
-    index = DescriptorIndex(DIM, exact=False, approx="ivf_flat", nlist=16)
+    index = DescriptorIndex(DIM, exact=False, approx="ivf_flat", nlist=16, background=False)
     reference = DescriptorIndex(DIM)
     assert index.min_train_size() == 39 * 16 and index.switch_size() == 624
     index.add(ids[:623], db[:623], np.zeros(623))
@@ -147,7 +149,7 @@ def test_below_training_size_stays_exact():
     assert index.query(db[5], k=8) == reference.query(db[5], k=8)
     index.add(ids[623:], db[623:], np.zeros(77))
     assert index.mode == "ivf_flat" and index._approx.ntotal == 700
-    assert DescriptorIndex(DIM, exact=False).min_train_size() == 39 * 256  # PQ codebooks
+    assert DescriptorIndex(DIM, exact=False, approx="ivf_pq").min_train_size() == 39 * 256  # PQ codebooks
     # removing back below the training size drops to exact search
     index.remove(ids[:100])
     assert index.mode == "exact" and len(index) == 600
@@ -155,7 +157,7 @@ def test_below_training_size_stays_exact():
     assert [m.id for m in index.query(db[200], k=8)] == got
 
 
-@pytest.mark.parametrize("kind", ["ivf_pq", "hnsw"])
+@pytest.mark.parametrize("kind", ["ivf_pq", "hnsw_sq"])
 def test_reranked_scores_are_exact_cosines(places, kind):
     db, ids, stamps, queries = places
     index = _built(kind, places)
@@ -228,7 +230,9 @@ def test_remove_and_update_in_approximate_mode(places, kind):
     keep = np.setdiff1d(np.arange(N), gone)
     np.testing.assert_array_equal(index.ids(), ids[keep])
     np.testing.assert_array_equal(index.stamps(), stamps[keep])
-    if kind != "hnsw":
+    if kind in GRAPH_KINDS:  # the graph keeps them, filtered out of answers
+        assert index._approx.ntotal == N and index._struct.dead == 400
+    else:
         assert index._approx.ntotal == N - 400
     gone_ids = set(ids[gone].tolist())
     for i in gone[:40]:
@@ -244,7 +248,9 @@ def test_remove_and_update_in_approximate_mode(places, kind):
     new = rng.standard_normal((50, DIM)).astype(np.float32)
     index.update_descriptors(slice_ids, new)
     assert len(index) == N - 400
-    if kind != "hnsw":
+    if kind in GRAPH_KINDS:  # the slice is scored exactly beside the graph (the delta set)
+        assert index.delta_size == 50
+    else:
         assert index._approx.ntotal == N - 400
     for j in range(0, 50, 5):
         top = index.query(new[j], k=1)[0]
