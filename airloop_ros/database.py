@@ -470,7 +470,7 @@ class KeyframeDatabase:
     def _index(self, key: str) -> DescriptorIndex:
         index = self._indexes.get(key)
         if index is None:
-            index = self._indexes[key] = DescriptorIndex(self.dim, exact=True)
+            index = self._indexes[key] = DescriptorIndex(self.dim, exact=None)
         return index
 
     def query(self, descriptor, env: str, stamp: float, k: int, min_similarity: float,
