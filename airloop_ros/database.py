@@ -323,6 +323,11 @@ class KeyframeDatabase:
         ids = self._col("ids")
         return (ids if self._ids_sorted else np.sort(ids)).tolist()
 
+    def bookkeeping_bytes(self) -> int:
+        """RAM of the per-keyframe columns (allocated capacity) and the distinct strings: what the database
+        holds beside its indexes (descriptors, their ids and stamps)."""
+        return sum(c.nbytes for c in self._cols.values()) + sum(len(s) for s in self._strings)
+
     def thumbnail_bytes(self) -> int:
         """Bytes of the thumbnails in the store (not in RAM)."""
         return self._thumb_bytes
@@ -674,6 +679,7 @@ class KeyframeDatabase:
                 raise ValueError(f"keyframe database {path} lacks {sorted(blob_keys - set(a))}")
         elif ("thumb_lengths" in a) != ("thumb_data" in a):
             raise ValueError(f"keyframe database {path} has only one of thumb_lengths / thumb_data")
+        a = dict(a, descriptors=np.asarray(a["descriptors"]))  # a node state holds them as a tensor (write_state)
         ids = np.asarray(a["ids"])
         n = len(ids)
         columns = ("stamps_ns", "envs", "frame_ids", "poses", "model_versions", "descriptors") + \

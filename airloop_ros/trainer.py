@@ -49,6 +49,7 @@ import traceback
 from typing import Callable, NamedTuple
 
 import numpy as np
+import torch
 
 from airloop_core.atomic import remove_stale_temporaries
 from airloop_core.checkpoint import is_checkpoint, load_checkpoint, save_checkpoint
@@ -158,9 +159,18 @@ def _check_overwritable(path: str) -> None:
 
 # ---------------------------------------------------------------- the state file
 def write_state(path: str, learner_state: dict, database_arrays: dict) -> None:
-    """One atomic file holding both parts (see module docstring)."""
+    """One atomic file holding both parts (see module docstring).
+
+    The descriptors (the one large array: 1e5 x dim float32) go in as a tensor
+    over the same memory, which the checkpoint stores as it is, where an array
+    is copied into and out of a byte tensor; the database reads either back.
+    """
+    arrays = dict(database_arrays)
+    d = arrays.get("descriptors")
+    if isinstance(d, np.ndarray) and d.dtype == np.float32:
+        arrays["descriptors"] = torch.from_numpy(np.ascontiguousarray(d))
     save_checkpoint(path, {"kind": STATE_KIND, "format": STATE_FORMAT, "learner": learner_state,
-                           "database": database_arrays})
+                           "database": arrays})
 
 
 def config_differences(file_cfg: dict, p: dict) -> tuple[list[str], dict]:

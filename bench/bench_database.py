@@ -10,12 +10,21 @@ and ``--features`` ORB features (keypoints, descriptors, depth, colours; 0 for
 none; the node's default is up to 500) for every keyframe.
 
 Reported per dim: RSS growth (VmRSS) over the build, divided into what the
-descriptors themselves take (N x dim x 4 bytes) and the rest (records,
-offsets, indexes' id/stamp arrays); the bytes that went to the store instead
-of RAM; the time of a node-state save (``trainer.write_state``: the
-database's arrays + a tiny learner, the store fsynced, no copy), of the same
-save once more, and of loading the database part back in a fresh store handle
-(checkpoint read + every keyframe re-added to its index).
+descriptors themselves take (N x dim x 4 bytes) and the rest (per-keyframe
+columns, indexes' id/stamp arrays, allocator slack), and of that rest what the
+database's own columns hold (``KeyframeDatabase.bookkeeping_bytes``, allocated
+capacity); the bytes that went to the
+store instead of RAM; the time of a node-state save (``trainer.write_state``:
+the database's arrays + a tiny learner, the store fsynced, no copy), of the
+same save once more, and of loading the database part back in a fresh store
+handle (checkpoint read + every keyframe checked and re-added to its index),
+each also split into its parts (``save_parts_s``: arrays taken, store
+fsynced, state file written; ``load_parts_s``: checkpoint read and digest,
+database built from the arrays).
+
+Each dim's state file and store (gigabytes) are deleted as soon as that dim
+is measured, and the folder the bench made at the end (also on Ctrl-C or
+SIGTERM); with ``--dir`` the folder itself is kept.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_database.py [--keyframes 100000] [--dims 64,1024]
         [--features 500] [--dir /tmp/x] [--json out.json]
@@ -28,6 +37,7 @@ import gc
 import json
 import platform
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -43,6 +53,7 @@ from airloop_ros.keyframe_store import KeyframeStore, remove_unreferenced  # noq
 from airloop_ros.params import validate  # noqa: E402
 from airloop_ros.testing import TINY  # noqa: E402
 from airloop_ros.testing.synthetic import place_image  # noqa: E402
+from airloop_core.checkpoint import load_checkpoint  # noqa: E402
 from airloop_ros.trainer import learner_from_params, write_state  # noqa: E402
 
 SIZES = {64: (60, 80), 1024: (120, 160)}
@@ -86,37 +97,51 @@ def one(dim: int, args, folder: Path) -> dict:
     gc.collect()
     grown = rss_mib() - base
     n = args.keyframes
+    columns = db.bookkeeping_bytes()
     desc_mib = n * dim * 4 / 2**20
     p = validate(TINY)
     learner_state = learner_from_params(p).state_dict(include_memory=False)
-    saves = []
-    for _ in range(2):
+    saves, save_parts = [], []
+    for _ in range(2):  # the trainer's save order (Trainer.save)
         t = time.perf_counter()
         arrays = db.state_arrays(extra={"next_keyframe_id": n, "environment": "default"})
+        t1 = time.perf_counter()
         length = int(arrays["store_length"])
         store = db.persist_store(state, length)
         arrays["store_id"] = np.array(store.id)
+        t2 = time.perf_counter()
         write_state(str(state), learner_state, arrays)
         db.continue_in(store, length)
         remove_unreferenced(state, store.id)
         saves.append(time.perf_counter() - t)
+        save_parts.append({"arrays": round(t1 - t, 2), "store_fsync": round(t2 - t1, 2),
+                           "state_file": round(saves[-1] - (t2 - t), 2)})
         del arrays
     store_bytes = db.store.length
     state_bytes = state.stat().st_size
     db.close_store()
     del db
     gc.collect()
-    t = time.perf_counter()
-    back, _ = KeyframeDatabase.load(state)
+    t = time.perf_counter()  # KeyframeDatabase.load of a node state, in its two parts
+    arrays = load_checkpoint(state)["database"]
+    t1 = time.perf_counter()
+    back, _ = KeyframeDatabase.from_arrays(arrays, str(state), state_path=state)
     load_s = time.perf_counter() - t
+    del arrays
     ok = len(back) == n and back.features(n - 1) is not None if args.features else len(back) == n
     back.thumbnails([0, n - 1])
     back.close_store()
+    del back
+    remove_unreferenced(state, None)  # gigabytes: gone before the next dim
+    state.unlink()
     return {"dim": dim, "keyframes": n, "features_per_keyframe": args.features, "build_s": round(build_s, 1),
             "rss_growth_mib": round(grown, 1), "descriptor_mib": round(desc_mib, 1),
             "rest_mib": round(grown - desc_mib, 1), "rss_bytes_per_keyframe": round(grown * 2**20 / n),
+            "database_columns_bytes_per_keyframe": round(columns / n),
             "store_mib_on_disk": round(store_bytes / 2**20, 1), "state_file_mib": round(state_bytes / 2**20, 1),
-            "save_s": [round(s, 2) for s in saves], "load_s": round(load_s, 2), "loaded_ok": bool(ok)}
+            "save_s": [round(s, 2) for s in saves], "save_parts_s": save_parts, "load_s": round(load_s, 2),
+            "load_parts_s": {"checkpoint_read": round(t1 - t, 2), "from_arrays": round(load_s - (t1 - t), 2)},
+            "loaded_ok": bool(ok)}
 
 
 def main() -> None:
@@ -130,6 +155,7 @@ def main() -> None:
     args = ap.parse_args()
     folder = args.dir or Path(tempfile.mkdtemp(prefix="bench_database_"))
     folder.mkdir(parents=True, exist_ok=True)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # SIGTERM unwinds too: the cleanup below runs
     rows = []
     try:
         for dim in (int(d) for d in args.dims.split(",")):
@@ -137,9 +163,15 @@ def main() -> None:
             rows.append(r)
             print(f"dim {dim}, {r['keyframes']} keyframes, {r['features_per_keyframe']} features each: RSS +"
                   f"{r['rss_growth_mib']} MiB (descriptors {r['descriptor_mib']}, rest {r['rest_mib']}; "
-                  f"{r['rss_bytes_per_keyframe']} B/keyframe); store on disk {r['store_mib_on_disk']} MiB, "
-                  f"state file {r['state_file_mib']} MiB; save {r['save_s']} s, load {r['load_s']} s", flush=True)
+                  f"{r['rss_bytes_per_keyframe']} B/keyframe, database columns "
+                  f"{r['database_columns_bytes_per_keyframe']} B/keyframe); store on disk {r['store_mib_on_disk']} MiB, "
+                  f"state file {r['state_file_mib']} MiB; save {r['save_s']} s {r['save_parts_s']}, load {r['load_s']} s "
+                  f"{r['load_parts_s']}", flush=True)
     finally:
+        for dim in (int(d) for d in args.dims.split(",")):  # an interrupted dim's state and store
+            state = folder / f"state_{dim}.ckpt"
+            remove_unreferenced(state, None)
+            state.unlink(missing_ok=True)
         if args.dir is None:
             shutil.rmtree(folder, ignore_errors=True)
     if args.json:

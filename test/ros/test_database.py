@@ -381,3 +381,22 @@ def test_bookkeeping_per_keyframe_is_a_row_of_columns_not_python_objects():
     # database columns (112 B) and the index's id, stamp, slot and 4-float vector (40 B), each grown by
     # half when full; a Python record, pose array and dict entries per keyframe were ~1 KB
     assert grown / 5000 < 400, grown / 5000
+
+
+def test_a_node_state_gives_the_descriptors_back_bit_for_bit(tmp_path):
+    from airloop_core.checkpoint import load_checkpoint
+    from airloop_ros.trainer import write_state
+    db = filled()
+    db.update_descriptors([1], unit([0.3, 0.7, 0.1])[None], 8)
+    arrays = db.state_arrays()
+    length = int(arrays["store_length"])
+    store = db.persist_store(tmp_path / "state", length)
+    arrays["store_id"] = np.array(store.id)
+    write_state(str(tmp_path / "state"), {}, arrays)
+    saved = load_checkpoint(tmp_path / "state")["database"]
+    back, _ = KeyframeDatabase.load(tmp_path / "state")
+    again = back.state_arrays()
+    np.testing.assert_array_equal(np.asarray(saved["descriptors"]), arrays["descriptors"])
+    assert again["descriptors"].dtype == np.float32 and again["descriptors"].tobytes() == arrays["descriptors"].tobytes()
+    assert back.bookkeeping_bytes() >= 3 * 112  # a row of columns per keyframe
+    back.close_store()
