@@ -24,17 +24,21 @@ built. ``None`` ("auto"): exact while the index holds fewer than
 
 Which approximate index (``approx``)
 -------------------------------------
-``"hnsw"`` (default), ``"ivf_pq"`` and ``"ivf_flat"``; ``bench/bench_index.py``
-measures them side by side (results in ``docs/results/index/``). HNSW is the
-default because it is the one that holds recall as the map grows: loop-closure
-descriptors are many small tight clusters (the views of one place) with little
-large-scale structure, so the true neighbours of a query land in many IVF
-cells and ``nprobe`` has to grow with the map, where a neighbour graph walks
-straight to the cluster. Its costs are a slow single-threaded build (hence
-the background build below), a second float copy plus the graph in memory,
-and no deletion in faiss (hence the delta set below). IVF-PQ costs a few bytes
-per keyframe and updates in place; pick it where memory matters more than
-recall.
+``"hnsw_sq"`` (default: an HNSW graph over 8-bit scalar-quantised copies),
+``"hnsw"`` (the graph over float copies), ``"ivf_pq"`` and ``"ivf_flat"``;
+``bench/bench_index.py`` measures them side by side (results in
+``docs/results/index/``). A graph is the default because it is the one that
+holds recall as the map grows: loop-closure descriptors are many small tight
+clusters (the views of one place) with little large-scale structure, so the
+true neighbours of a query land in many IVF cells and ``nprobe`` has to grow
+with the map, where a neighbour graph walks straight to the cluster. The
+8-bit copy is a quarter of a float copy and only has to find the shortlist:
+the re-rank scores with the stored floats. The graph's costs are a slow
+single-threaded build (hence the background build below), its links in
+memory, and no deletion in faiss (hence the delta set below). ``hnsw_m`` 16
+with ``ef_construction`` 80 is the measured trade (a denser build beats more
+links per node at equal build cost). IVF-PQ costs a few bytes per keyframe and
+updates in place; pick it where memory matters more than recall.
 
 Background build
 ----------------
@@ -102,6 +106,7 @@ import math
 import numbers
 import threading
 import time
+import weakref
 from typing import NamedTuple
 
 import faiss
@@ -232,16 +237,16 @@ class DescriptorIndex:
         exact: bool | None = True,
         *,
         normalize: bool = True,
-        approx: str = "hnsw",
+        approx: str = "hnsw_sq",
         approx_threshold: int = 16384,
         nprobe: int = 32,
         rerank: int = 100,
         nlist: int | None = None,
         pq_m: int | None = None,
         retrain_growth: float | None = 4.0,
-        hnsw_m: int = 32,
-        ef_construction: int = 40,
-        ef_search: int = 64,
+        hnsw_m: int = 16,
+        ef_construction: int = 80,
+        ef_search: int = 128,
         background: bool = True,
         rebuild_fraction: float = 0.1,
     ):
@@ -376,11 +381,12 @@ class DescriptorIndex:
         self._log_updates, self._log_removes = [], []
         if self.background:
             self._thread = threading.Thread(
-                target=self._build, args=(self._epoch,), name="descriptor-index-build", daemon=True
+                target=DescriptorIndex._build, args=(weakref.ref(self), self._epoch), name="descriptor-index-build",
+                daemon=True,
             )
             self._thread.start()
         else:
-            self._build(self._epoch)
+            DescriptorIndex._build(weakref.ref(self), self._epoch)
 
     def _abandon_build(self) -> None:
         """Forget a build in flight (caller holds the lock); its thread stops at its next check."""
@@ -408,62 +414,82 @@ class DescriptorIndex:
         index.cp.max_points_per_centroid = _TRAIN_POINTS_PER_CENTROID
         return index, nlist
 
-    def _build(self, epoch: int) -> None:
+    @staticmethod
+    def _build(ref: weakref.ref, epoch: int) -> None:
         """Build a structure from the entries now stored, catch up, swap in.
 
         Runs in the builder thread (or inline without ``background``); holds
-        the lock only to copy chunks and for the final catch-up and swap."""
+        the lock only to copy chunks and for the final catch-up and swap. It
+        holds the index only by weak reference between steps, so an index
+        dropped by its owner stops building at its next chunk."""
         t0 = time.perf_counter()
+        background = True
         try:
-            with self._lock:
-                if epoch != self._epoch:
+            owner = ref()
+            if owner is None:
+                return
+            with owner._lock:
+                background = owner.background
+                if epoch != owner._epoch:
                     return
-                n0 = self._n
-                todo = self._slots[:n0].copy()
-                index, nlist = self._new_faiss_index(n0)
+                n0 = owner._n
+                todo = owner._slots[:n0].copy()
+                kind = owner.approx
+                index, nlist = owner._new_faiss_index(n0)
                 train = None
-                if nlist or self.approx == "hnsw_sq":
+                if nlist or kind == "hnsw_sq":
                     # a training sample, copied now (the rows may move later)
                     m = min(n0, nlist * _TRAIN_POINTS_PER_CENTROID if nlist else _SQ_TRAIN_POINTS)
-                    rows = np.random.default_rng(1234).choice(n0, m, replace=False) if m < n0 else slice(0, n0)
-                    train = self._vecs[rows].copy() if m < n0 else self._vecs[:n0].copy()
+                    rows = np.sort(np.random.default_rng(1234).choice(n0, m, replace=False)) if m < n0 else None
+                    train = owner._vecs[:n0].copy() if rows is None else owner._vecs[rows]
+            del owner
             if train is not None:
                 index.train(train)
                 del train
             t1 = time.perf_counter()
-            st = _Structure(self.approx, index, nlist)
+            st = _Structure(kind, index, nlist)
             copies: list[tuple[int, int]] = []  # (largest slot of a chunk, update seq when it was copied)
             built_upto = -1
             while True:
                 for a in range(0, len(todo), _BUILD_CHUNK):
-                    with self._lock:
-                        if epoch != self._epoch:
+                    owner = ref()
+                    if owner is None:
+                        return
+                    with owner._lock:
+                        if epoch != owner._epoch:
                             return
-                        vec, slots = self._copy_slots(todo[a : a + _BUILD_CHUNK])
-                        copies.append((int(todo[min(a + _BUILD_CHUNK, len(todo)) - 1]), self._update_seq))
+                        vec, slots = owner._copy_slots(todo[a : a + _BUILD_CHUNK])
+                        copies.append((int(todo[min(a + _BUILD_CHUNK, len(todo)) - 1]), owner._update_seq))
+                    del owner
                     st.add(vec, slots)  # outside the lock: faiss releases the GIL
                 if len(todo):
                     built_upto = int(todo[-1])
-                with self._lock:
-                    if epoch != self._epoch:
+                owner = ref()
+                if owner is None:
+                    return
+                with owner._lock:
+                    if epoch != owner._epoch:
                         return
-                    n = self._n
-                    newer = self._slots[int(np.searchsorted(self._slots[:n], built_upto, side="right")) : n]
+                    n = owner._n
+                    newer = owner._slots[int(np.searchsorted(owner._slots[:n], built_upto, side="right")) : n]
                     if len(newer) > _SWAP_TAIL:
                         todo = newer.copy()
+                        del owner
                         continue
-                    st.add(self._vecs[n - len(newer) : n], newer)
+                    st.add(owner._vecs[n - len(newer) : n], newer)
                     if len(newer):
-                        copies.append((int(newer[-1]), self._update_seq))
-                    self._swap(st, copies, n0, nlist, t0, t1)
+                        copies.append((int(newer[-1]), owner._update_seq))
+                    owner._swap(st, copies, n0, nlist, t0, t1)
                     return
         except Exception as exc:  # a build that cannot finish leaves exact search in place
-            with self._lock:
-                if epoch == self._epoch:
-                    self.build_error = f"{type(exc).__name__}: {exc}"
-                    self._building = None
-                    self._built_cond.notify_all()
-            if not self.background:
+            owner = ref()
+            if owner is not None:
+                with owner._lock:
+                    if epoch == owner._epoch:
+                        owner.build_error = f"{type(exc).__name__}: {exc}"
+                        owner._building = None
+                        owner._built_cond.notify_all()
+            if not background:
                 raise
 
     def _copy_slots(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

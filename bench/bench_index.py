@@ -29,12 +29,19 @@ Data sets (both are reported; neither alone is the truth):
   random places (revisits). Loop-closure descriptors behave like this: a
   revisit is much closer to its place than to the rest of the map.
 
+Background build (``--background``, graph kinds and IVF alike): the one
+``add`` of all n entries returns at once and the structure is built by the
+index's builder thread, as in the node. Reported: how long the ``add``
+returned in (``add_return_s``), how long until the approximate path was live
+(``live_s``), and the latency of queries issued at 10 Hz while it was being
+built (they are answered exactly; ``during_p50_ms`` / ``during_p99_ms``).
+
 The 1e7 row is ON PAPER: memory per keyframe measured at the largest n times
 1e7, and the build time extrapolated from the measured train and add rates
 (train cost grows with nlist^2, add cost with n * nlist; nlist at 1e7 as
-DescriptorIndex would choose it). HNSW is built up to ``--hnsw-max`` entries
-only (single-threaded HNSW insertion at 1e6 takes long); its larger-n build
-time is extrapolated from its measured insertion rate (n log n).
+DescriptorIndex would choose it). The graph kinds (``hnsw``, ``hnsw_sq``) are
+built up to ``--hnsw-max`` entries only; their larger-n build time is
+extrapolated from the measured insertion rate (n log n).
 
 Run single-threaded, as the node runs:
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --out docs/results/index
@@ -156,18 +163,45 @@ def _index_bytes(index: DescriptorIndex) -> dict:
             "bytes_per_kf": (own + faiss_bytes) / n}
 
 
-def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tuple[str, int]]) -> list[dict]:
+def _build_in_background(index: DescriptorIndex, x, stamps, queries, qargs) -> dict:
+    """One add of everything with the builder thread on; queries at 10 Hz until the swap."""
+    n = len(x)
+    t0 = time.perf_counter()
+    index.add(np.arange(n, dtype=np.uint64), x, stamps)
+    returned = time.perf_counter() - t0
+    during = []
+    j = 0
+    while index.building:
+        t1 = time.perf_counter()
+        index.query(queries[j % len(queries)], **qargs)
+        during.append(1e3 * (time.perf_counter() - t1))
+        j += 1
+        time.sleep(max(0.0, 1.0 / HZ - (time.perf_counter() - t1)))  # the node's keyframe rate
+    index.wait_built()
+    live = time.perf_counter() - t0
+    ms = np.asarray(during) if during else np.full(1, np.nan)
+    return {"add_return_s": returned, "live_s": live, "queries_during": len(during),
+            "during_p50_ms": float(np.percentile(ms, 50)), "during_p99_ms": float(np.percentile(ms, 99))}
+
+
+def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tuple[str, int]],
+               background: bool = False) -> list[dict]:
     n = len(x)
     gc.collect()
     rss0, _ = _rss_mb()
     index = make_index()
-    t0 = time.perf_counter()
-    index.add(np.arange(n, dtype=np.uint64), x, stamps)
-    build_s = time.perf_counter() - t0
-    rss1, peak = _rss_mb()
-    assert index.mode == (label if label != "exact" else "exact"), (index.mode, label)
     qargs = _query_args(stamps)
-    base = {"label": label, "n": n, "dim": x.shape[1], "build_s": build_s,
+    bg = {}
+    t0 = time.perf_counter()
+    if background and label != "exact":
+        bg = _build_in_background(index, x, stamps, queries, qargs)
+        build_s = bg["live_s"]
+    else:
+        index.add(np.arange(n, dtype=np.uint64), x, stamps)
+        build_s = time.perf_counter() - t0
+    rss1, peak = _rss_mb()
+    assert index.mode == label, (index.mode, label, index.build_error)
+    base = {"label": label, "n": n, "dim": x.shape[1], "build_s": build_s, "background": bool(bg), **bg,
             "train_s": None if index.last_build is None else index.last_build["train_s"],
             "faiss_add_s": None if index.last_build is None else index.last_build["add_s"],
             "nlist": None if index.last_build is None else index.last_build["nlist"],
@@ -184,7 +218,8 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
         rows.append(row)
         if truth is None:
             truth = res
-        print(f"  {label:<9} {row['setting']:<13} build {build_s:8.2f} s  p50 {row['p50_ms']:7.3f}  "
+        print(f"  {label:<9} {row['setting']:<13} build {build_s:8.2f} s{' (bg)' if bg else ''}  "
+              f"p50 {row['p50_ms']:7.3f}  "
               f"p99 {row['p99_ms']:7.3f} ms  recall@10 {row['recall_at_10']:.3f}  "
               f"{row['bytes_per_kf']:7.0f} B/kf  score err {row['max_score_error']:.1e}", flush=True)
     # the node's per-keyframe add after the build: single entries, stamped on
@@ -199,23 +234,31 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
     for row in rows:
         row["add_one_p50_ms"] = float(np.percentile(add, 50))
         row["add_one_p99_ms"] = float(np.percentile(add, 99))
+    index.close()
     del index
     gc.collect()
     return rows, truth
 
 
+GRAPH_KINDS = ("hnsw", "hnsw_sq")
+
+
 def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
-        nprobes: list[int], efs: list[int]) -> list[dict]:
+        nprobes: list[int], efs: list[int], graph: dict, background: bool) -> list[dict]:
     print(f"# data={data} n={n} dim={dim}", flush=True)
     x, queries = make_data(data, n, dim, n_queries, seed)
     stamps = np.arange(n, dtype=np.float64) / HZ
     rows, truth = bench_mode("exact", lambda: DescriptorIndex(dim, exact=True), x, queries, stamps, None, [])
     for kind in kinds:
-        if kind == "hnsw" and n > hnsw_max:
+        if kind in GRAPH_KINDS and n > hnsw_max:
             continue
-        sweep = [("ef_search", v) for v in efs] if kind == "hnsw" else [("nprobe", v) for v in nprobes]
-        r, _ = bench_mode(kind, lambda: DescriptorIndex(dim, exact=False, approx=kind), x, queries, stamps,
-                          truth, sweep)
+        sweep = [("ef_search", v) for v in efs] if kind in GRAPH_KINDS else [("nprobe", v) for v in nprobes]
+        extra = graph if kind in GRAPH_KINDS else {}
+        r, _ = bench_mode(kind, lambda: DescriptorIndex(dim, exact=False, approx=kind, background=background,
+                                                        **extra),
+                          x, queries, stamps, truth, sweep, background)
+        for row in r:
+            row.update(extra)
         rows += r
     for r in rows:
         r["data"] = data
@@ -234,7 +277,7 @@ def on_paper(rows: list[dict], target_n: int) -> list[dict]:
         scale = target_n / r["n"]
         if label == "exact":
             build = r["build_s"] * scale
-        elif label == "hnsw":
+        elif label in GRAPH_KINDS:
             build = r["build_s"] * scale * math.log(target_n) / math.log(r["n"])
         else:
             nl_then = r["nlist"]
@@ -255,7 +298,9 @@ def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) ->
         f"Command: `{meta['command']}`  ",
         f"Machine: {meta['machine']}; faiss {meta['faiss']}, numpy {meta['numpy']}; "
         f"OMP_NUM_THREADS={meta['omp']} (faiss threads {meta['faiss_threads']}), the node's setting; "
-        f"git {meta['git']}. The machine's 2 cores were shared with other jobs: latencies are upper-ish bounds.",
+        f"git {meta['git']}. Graph kinds: hnsw_m {meta['graph']['hnsw_m']}, ef_construction "
+        f"{meta['graph']['ef_construction']}; re-rank shortlist {meta['graph']['rerank']}. "
+        f"Load average at the start: {meta['load']}.",
         "",
         f"Query: one descriptor, top-{K}, `exclude_recent_s={EXCLUDE_S:g}` at {HZ:g} Hz stamps (what the node asks); "
         f"{meta['queries']} queries per row, after 5 warm-up queries. recall@10 = overlap with the exact top-10 "
@@ -275,6 +320,23 @@ def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) ->
             f"{r['add_one_p50_ms']:.2f} / {r['add_one_p99_ms']:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
             f"{r['recall_at_10']:.3f} | {r['max_score_error']:.1e} | {r['bytes_per_kf']:.0f} | "
             f"{r['rss_growth_bytes_per_kf']:.0f} |")
+    bg_rows = {(r["data"], r["n"], r["label"]): r for r in rows if r.get("background")}
+    if bg_rows:
+        lines += [
+            "",
+            "## Background build",
+            "",
+            "One `add` of all n entries with the builder thread on (the node's setting): the `add` returns at "
+            "once; queries issued at 10 Hz meanwhile are answered by the exact scan until the structure is "
+            "swapped in.",
+            "",
+            "| data | n | mode | add returned s | approximate path live s | queries during | during p50 ms | "
+            "during p99 ms |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for (data, n, label), r in bg_rows.items():
+            lines.append(f"| {data} | {n:.0e} | {label} | {r['add_return_s']:.3f} | {r['live_s']:.1f} | "
+                         f"{r['queries_during']} | {r['during_p50_ms']:.1f} | {r['during_p99_ms']:.1f} |")
     lines += [
         "",
         f"## {paper[0]['n']:.0e} keyframes ON PAPER (extrapolated, not measured)" if paper else "",
@@ -299,11 +361,16 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="1e5,1e6", help="comma list of n")
     ap.add_argument("--dim", type=int, default=256)
     ap.add_argument("--data", default="places,gaussian", help="comma list of: places, gaussian")
-    ap.add_argument("--kinds", default="ivf_pq,ivf_flat,hnsw", help="approximate kinds to compare with exact")
+    ap.add_argument("--kinds", default="hnsw_sq,ivf_pq", help="approximate kinds to compare with exact "
+                    "(hnsw_sq, hnsw, ivf_pq, ivf_flat)")
     ap.add_argument("--queries", type=int, default=300, help="single queries per row (p99 needs >= 100)")
-    ap.add_argument("--hnsw-max", type=float, default=1e5, help="build HNSW only up to this n")
+    ap.add_argument("--hnsw-max", type=float, default=1e6, help="build the graph kinds only up to this n")
     ap.add_argument("--nprobe", default="16,32,64", help="IVF nprobe values (32 = the default)")
-    ap.add_argument("--ef", default="64,128", help="HNSW efSearch values (64 = the default)")
+    ap.add_argument("--ef", default="128,256", help="HNSW efSearch values (128 = the default)")
+    ap.add_argument("--hnsw-m", type=int, default=None, help="graph links per node (default: the index's)")
+    ap.add_argument("--ef-construction", type=int, default=None, help="graph build beam (default: the index's)")
+    ap.add_argument("--background", action="store_true",
+                    help="build with the index's background thread and time queries during the build")
     ap.add_argument("--paper-n", type=float, default=1e7)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, help="write README.md + results.json here")
@@ -321,12 +388,19 @@ def main(argv=None) -> int:
                 [".venv/bin/python", "bench/bench_index.py", *(argv if argv is not None else sys.argv[1:])]),
             "machine": f"{platform.machine()} {os.cpu_count()} cores", "faiss": faiss.__version__,
             "numpy": np.__version__, "omp": os.environ.get("OMP_NUM_THREADS"),
-            "faiss_threads": faiss.omp_get_max_threads(), "git": git, "queries": args.queries}
+            "faiss_threads": faiss.omp_get_max_threads(), "git": git, "queries": args.queries,
+            "load": " ".join(f"{v:.2f}" for v in os.getloadavg())}
     print(f"# {meta}", flush=True)
+    graph = {k: v for k, v in (("hnsw_m", args.hnsw_m), ("ef_construction", args.ef_construction)) if v}
+    defaults = DescriptorIndex(args.dim, exact=False)
+    meta["graph"] = {"hnsw_m": graph.get("hnsw_m", defaults.hnsw_m),
+                     "ef_construction": graph.get("ef_construction", defaults.ef_construction),
+                     "rerank": defaults.rerank}
     rows = []
     for data in args.data.split(","):
         for n in sizes:
-            rows += run(data, n, args.dim, kinds, args.queries, int(args.hnsw_max), args.seed, nprobes, efs)
+            rows += run(data, n, args.dim, kinds, args.queries, int(args.hnsw_max), args.seed, nprobes, efs, graph,
+                        args.background)
             if args.out:  # an increment per finished size
                 write_results(args.out, rows, on_paper(rows, int(args.paper_n)), meta)
     paper = on_paper(rows, int(args.paper_n))

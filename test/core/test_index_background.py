@@ -8,6 +8,7 @@ deadlines, never sleeps.
 from __future__ import annotations
 
 import threading
+import weakref
 
 import numpy as np
 import pytest
@@ -274,6 +275,19 @@ def test_close_stops_a_build_and_failures_stay_exact(places, monkeypatch):
     index.add(ids[1200:1300], db[1200:1300], stamps[1200:1300])  # a closed index starts no build
     assert not index.building
     _assert_exact(index, queries[0], 10, exclude_recent_n=50)
+
+    # an index its owner drops mid-build: the builder holds it only weakly and stops
+    dropped = _index("ivf_flat")
+    gate.entered.clear()
+    gate.open.clear()
+    dropped.add(ids[:1200], db[:1200], stamps[:1200])
+    assert gate.entered.wait(DEADLINE)
+    thread, ref = dropped._thread, weakref.ref(dropped)
+    del dropped
+    assert ref() is None
+    gate.open.set()
+    thread.join(DEADLINE)
+    assert not thread.is_alive()
 
     monkeypatch.undo()
 
