@@ -400,3 +400,21 @@ def test_a_node_state_gives_the_descriptors_back_bit_for_bit(tmp_path):
     assert again["descriptors"].dtype == np.float32 and again["descriptors"].tobytes() == arrays["descriptors"].tobytes()
     assert back.bookkeeping_bytes() >= 3 * 112  # a row of columns per keyframe
     back.close_store()
+
+
+def test_a_damaged_record_fails_the_read_that_touches_it_not_the_load(tmp_path):
+    db = filled()
+    db.set_features(2, orb(30, 4))
+    arrays, path = saved_state(tmp_path, db)
+    store = tmp_path / f"kf.npz.{arrays['store_id']}.kfstore"
+    off = int(arrays["feat_offsets"][list(arrays["ids"]).index(2)])
+    with open(store, "r+b") as fh:  # a flipped byte inside keyframe 2's features, after the state was written
+        fh.seek(off + 24 + 100)
+        b = fh.read(1)
+        fh.seek(off + 24 + 100)
+        fh.write(bytes([b[0] ^ 0x55]))
+    back, _ = KeyframeDatabase.load(path)  # opening the store walks no records
+    np.testing.assert_array_equal(back.thumbnails([0, 1, 2]), filled().thumbnails([0, 1, 2]))
+    with pytest.raises(ValueError, match="record of keyframe 2 at .* is torn or corrupt"):
+        back.features(2)
+    back.close_store()
