@@ -418,3 +418,20 @@ def test_a_damaged_record_fails_the_read_that_touches_it_not_the_load(tmp_path):
     with pytest.raises(ValueError, match="record of keyframe 2 at .* is torn or corrupt"):
         back.features(2)
     back.close_store()
+
+
+def test_a_format_1_state_with_fixed_width_string_columns_still_loads():
+    db = filled()
+    old = format2_arrays(db)
+    table = [bytes(old["str_data"][a:b]).decode() for a, b in zip(old["str_offsets"], old["str_offsets"][1:])]
+    for k in ("envs", "frame_ids"):
+        old[k] = np.array([table[i] for i in old[k]])  # np.str_ columns, as format 1 wrote them
+    for k in ("str_offsets", "str_data", "keys"):
+        del old[k]
+    old["format"] = np.array(1)
+    back, _ = KeyframeDatabase.from_arrays(old)
+    assert back.layout() == db.layout() and back.record(2).env == "b" and back.record(0).frame_id == "cam"
+    np.testing.assert_array_equal(back.thumbnails([0, 1, 2]), db.thumbnails([0, 1, 2]))
+    old["envs"] = np.array(["a", "e" * 200, "b"])
+    with pytest.raises(ValueError, match="keyframe 1: environment name is 200 bytes"):
+        KeyframeDatabase.from_arrays(old)
