@@ -248,7 +248,7 @@ class DescriptorIndex:
         ef_construction: int = 80,
         ef_search: int = 128,
         background: bool = True,
-        rebuild_fraction: float = 0.1,
+        rebuild_fraction: float = 0.05,
     ):
         self.dim = _positive_int("dim", dim)
         if exact is not None and not isinstance(exact, (bool, np.bool_, numbers.Integral)):
@@ -308,6 +308,7 @@ class DescriptorIndex:
         self._stamps_sorted = True  # non-decreasing: time exclusion is a prefix
         self._struct: _Structure | None = None  # None: exact mode
         self._stale = np.empty(0, dtype=np.int64)  # sorted slots scored exactly (the delta set)
+        self._delta_vecs = np.empty((0, self.dim), dtype=np.float32)  # their vectors, same order
         self._built_at = 0  # entries when the current structure's build started
         self._update_seq = 0  # counts descriptor updates (orders them against a build's copies)
         self._log_updates: list[tuple[np.ndarray, int]] = []  # during a build: (slots, seq)
@@ -524,7 +525,7 @@ class DescriptorIndex:
             else:
                 stale = slots
         self._struct = st
-        self._stale = stale
+        self._set_stale(stale)
         self._built_at = n0
         self._building = None
         self._log_updates, self._log_removes = [], []
@@ -799,20 +800,34 @@ class DescriptorIndex:
         ok[ok] = slots[pos[ok]] == found[ok]  # removed entries are gone
         stale = self._stale
         if len(stale):
-            ok &= ~np.isin(found, stale, assume_unique=False)  # the structure holds an old vector
+            at = np.minimum(np.searchsorted(stale, found), len(stale) - 1)
+            ok &= stale[at] != found  # the structure holds an old vector: scored below instead
+            pos = pos[ok]
+            # the delta set, scored exactly from its contiguous copy (no gather per query)
             sp = np.searchsorted(slots, stale)
-            sp = sp[sp < cut] if mask is None else sp[mask[sp]]
-            pos = np.concatenate([pos[ok], sp])
+            eligible = sp < cut if mask is None else mask[sp]
+            ds = (self._delta_vecs @ q)[eligible]
+            sp = sp[eligible]
+            if len(pos) + len(sp) < k:
+                return self._exact_search(q, k, cut, mask)
+            s = np.concatenate([self._vecs[pos] @ q, ds])
+            pos = np.concatenate([pos, sp])
         else:
             pos = pos[ok]
-        if len(pos) < k:
-            # Too few eligible entries in the probed cells / reachable graph:
-            # an exact scan of the eligible entries keeps the promise of k.
-            return self._exact_search(q, k, cut, mask)
-        # Re-rank the shortlist with the stored float vectors: exact cosines.
-        s = self._vecs[pos] @ q
+            if len(pos) < k:
+                # Too few eligible entries in the probed cells / reachable graph:
+                # an exact scan of the eligible entries keeps the promise of k.
+                return self._exact_search(q, k, cut, mask)
+            # Re-rank the shortlist with the stored float vectors: exact cosines.
+            s = self._vecs[pos] @ q
         top = self._top(s, k)
         return s[top], pos[top]
+
+    def _set_stale(self, slots: np.ndarray) -> None:
+        """The delta set: sorted present slots and a contiguous copy of their vectors (lock held)."""
+        self._stale = np.asarray(slots, dtype=np.int64)
+        pos = np.searchsorted(self._slots[: self._n], self._stale)
+        self._delta_vecs = self._vecs[pos]
 
     def query(
         self,
@@ -871,7 +886,7 @@ class DescriptorIndex:
             self._vecs[: self._n] = vec
             self._abandon_build()
             self._struct = None
-            self._stale = np.empty(0, dtype=np.int64)
+            self._set_stale(np.empty(0, dtype=np.int64))
             self._maybe_build()
 
     def update_descriptors(self, ids, descriptors) -> None:
@@ -901,7 +916,7 @@ class DescriptorIndex:
             if st.in_place:
                 st.update(vec, slots)
             else:
-                self._stale = np.union1d(self._stale, slots)
+                self._set_stale(np.union1d(self._stale, slots))
                 self._maybe_build()
 
     def remove(self, ids) -> None:
@@ -932,11 +947,11 @@ class DescriptorIndex:
             if size is None or m < size:
                 self._abandon_build()
                 self._struct = None
-                self._stale = np.empty(0, dtype=np.int64)
+                self._set_stale(np.empty(0, dtype=np.int64))
                 return
             if self._struct is not None:
                 self._struct.remove(gone)
-                self._stale = np.setdiff1d(self._stale, gone, assume_unique=True)
+                self._set_stale(np.setdiff1d(self._stale, gone, assume_unique=True))
                 self._maybe_build()
 
     # ----------------------------------------------------------------- state

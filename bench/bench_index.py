@@ -14,6 +14,10 @@ run:
 * recall@10 against the exact top-10 under the same exclusion, and the
   largest difference between a returned similarity and the exact float64
   cosine (the re-rank makes it float32 rounding);
+* graph kinds, delta set (``--delta``): the same queries with that fraction
+  of entries re-embedded since the build (scored exactly beside the graph
+  until the next rebuild; here re-embedded to the same vectors so the exact
+  top-10 is unchanged), rebuilds held off: what re-embedding costs a query;
 * memory per keyframe: the index's own arrays plus the serialised faiss index
   (``faiss.serialize_index``), and the process RSS growth as a cross-check.
 
@@ -185,7 +189,7 @@ def _build_in_background(index: DescriptorIndex, x, stamps, queries, qargs) -> d
 
 
 def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tuple[str, int]],
-               background: bool = False) -> list[dict]:
+               background: bool = False, deltas: tuple[float, ...] = ()) -> list[dict]:
     n = len(x)
     gc.collect()
     rss0, _ = _rss_mb()
@@ -207,9 +211,22 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
             "nlist": None if index.last_build is None else index.last_build["nlist"],
             "rss_growth_bytes_per_kf": (rss1 - rss0) * 2**20 / n, "rss_peak_mb": peak, **_index_bytes(index)}
     rows = []
-    settings = sweep or [("", 0)]
+    settings = list(sweep or [("", 0)])
+    if label in GRAPH_KINDS and deltas:
+        # then the delta set's cost: that fraction of entries re-embedded (to the same vectors, so the
+        # exact top-10 is unchanged), at the index's default efSearch, rebuilds held off
+        settings += [("delta", f) for f in deltas]
+    default_ef = index.ef_search
+    order = np.random.default_rng(7).permutation(n)
     for name, value in settings:
-        if name:
+        if name == "delta":
+            index.ef_search = default_ef
+            index.rebuild_fraction = 1.0
+            have = index.delta_size
+            more = order[have: int(value * n)]
+            index.update_descriptors(more.astype(np.uint64), x[more])
+            assert index.delta_size == int(value * n) and not index.building
+        elif name:
             setattr(index, name, value)
         ms, res = _time_queries(index, queries, qargs)
         row = dict(base, setting=f"{name}={value}" if name else "", **_pct(ms))
@@ -244,7 +261,7 @@ GRAPH_KINDS = ("hnsw", "hnsw_sq")
 
 
 def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
-        nprobes: list[int], efs: list[int], graph: dict, background: bool) -> list[dict]:
+        nprobes: list[int], efs: list[int], graph: dict, background: bool, deltas: list[float]) -> list[dict]:
     print(f"# data={data} n={n} dim={dim}", flush=True)
     x, queries = make_data(data, n, dim, n_queries, seed)
     stamps = np.arange(n, dtype=np.float64) / HZ
@@ -256,7 +273,7 @@ def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max:
         extra = graph if kind in GRAPH_KINDS else {}
         r, _ = bench_mode(kind, lambda: DescriptorIndex(dim, exact=False, approx=kind, background=background,
                                                         **extra),
-                          x, queries, stamps, truth, sweep, background)
+                          x, queries, stamps, truth, sweep, background, deltas)
         for row in r:
             row.update(extra)
         rows += r
@@ -369,6 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ef", default="128,256", help="HNSW efSearch values (128 = the default)")
     ap.add_argument("--hnsw-m", type=int, default=None, help="graph links per node (default: the index's)")
     ap.add_argument("--ef-construction", type=int, default=None, help="graph build beam (default: the index's)")
+    ap.add_argument("--delta", default="0.01,0.05",
+                    help="graph kinds: fractions of entries in the delta set (re-embedded since the build) to time")
     ap.add_argument("--background", action="store_true",
                     help="build with the index's background thread and time queries during the build")
     ap.add_argument("--paper-n", type=float, default=1e7)
@@ -400,7 +419,7 @@ def main(argv=None) -> int:
     for data in args.data.split(","):
         for n in sizes:
             rows += run(data, n, args.dim, kinds, args.queries, int(args.hnsw_max), args.seed, nprobes, efs, graph,
-                        args.background)
+                        args.background, [float(v) for v in args.delta.split(",") if v])
             if args.out:  # an increment per finished size
                 write_results(args.out, rows, on_paper(rows, int(args.paper_n)), meta)
     paper = on_paper(rows, int(args.paper_n))
