@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import io
 import struct
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -477,6 +478,16 @@ class KeyframeDatabase:
         if index is None:
             index = self._indexes[key] = DescriptorIndex(self.dim, exact=None)
         return index
+
+    def wait_built(self, timeout: float | None = None) -> bool:
+        """Wait until no index has an approximate build in flight (True), or ``timeout`` seconds passed
+        (False). Queries never wait for one: they are answered exactly meanwhile."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for index in list(self._indexes.values()):
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not index.wait_built(left):
+                return False
+        return True
 
     def query(self, descriptor, env: str, stamp: float, k: int, min_similarity: float,
               exclude_recent_s: float, exclude_recent_n: int) -> list[Match]:

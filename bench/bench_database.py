@@ -17,7 +17,9 @@ capacity); the bytes that went to the
 store instead of RAM; the time of a node-state save (``trainer.write_state``:
 the database's arrays + a tiny learner, the store fsynced, no copy), of the
 same save once more, and of loading the database part back in a fresh store
-handle (checkpoint read + every keyframe checked and re-added to its index),
+handle (checkpoint read + every keyframe checked and re-added to its index;
+queries are answered from then on, exactly until the index's background build
+of its approximate structure ends: ``approximate_index_ready_s``),
 each also split into its parts (``save_parts_s``: arrays taken, store
 fsynced, state file written; ``load_parts_s``: checkpoint read and digest,
 database built from the arrays).
@@ -93,6 +95,10 @@ def one(dim: int, args, folder: Path) -> dict:
             if feats:
                 db.set_features(i, feats[i % len(feats)])
     build_s = time.perf_counter() - t0
+    t = time.perf_counter()
+    if args.wait_built:
+        db.wait_built()  # the approximate index built in the background: part of the RAM a node holds
+    build_wait_s = time.perf_counter() - t
     del jpegs, feats
     gc.collect()
     grown = rss_mib() - base
@@ -126,7 +132,11 @@ def one(dim: int, args, folder: Path) -> dict:
     arrays = load_checkpoint(state)["database"]
     t1 = time.perf_counter()
     back, _ = KeyframeDatabase.from_arrays(arrays, str(state), state_path=state)
-    load_s = time.perf_counter() - t
+    load_s = time.perf_counter() - t  # from here queries are answered (exactly, until an approximate index is built)
+    ready_s = None
+    if args.wait_built:
+        back.wait_built()
+        ready_s = round(time.perf_counter() - t, 2)
     del arrays
     ok = len(back) == n and back.features(n - 1) is not None if args.features else len(back) == n
     back.thumbnails([0, n - 1])
@@ -135,13 +145,14 @@ def one(dim: int, args, folder: Path) -> dict:
     remove_unreferenced(state, None)  # gigabytes: gone before the next dim
     state.unlink()
     return {"dim": dim, "keyframes": n, "features_per_keyframe": args.features, "build_s": round(build_s, 1),
+            "build_background_wait_s": round(build_wait_s, 2),
             "rss_growth_mib": round(grown, 1), "descriptor_mib": round(desc_mib, 1),
             "rest_mib": round(grown - desc_mib, 1), "rss_bytes_per_keyframe": round(grown * 2**20 / n),
             "database_columns_bytes_per_keyframe": round(columns / n),
             "store_mib_on_disk": round(store_bytes / 2**20, 1), "state_file_mib": round(state_bytes / 2**20, 1),
             "save_s": [round(s, 2) for s in saves], "save_parts_s": save_parts, "load_s": round(load_s, 2),
             "load_parts_s": {"checkpoint_read": round(t1 - t, 2), "from_arrays": round(load_s - (t1 - t), 2)},
-            "loaded_ok": bool(ok)}
+            "approximate_index_ready_s": ready_s, "loaded_ok": bool(ok)}
 
 
 def main() -> None:
@@ -152,6 +163,8 @@ def main() -> None:
     ap.add_argument("--distinct", type=int, default=256)
     ap.add_argument("--dir", type=Path, default=None, help="where the states go (default: a temporary folder)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-wait-built", dest="wait_built", action="store_false",
+                    help="do not wait for the indexes' background builds (RSS then holds what was built so far)")
     args = ap.parse_args()
     folder = args.dir or Path(tempfile.mkdtemp(prefix="bench_database_"))
     folder.mkdir(parents=True, exist_ok=True)
@@ -166,7 +179,7 @@ def main() -> None:
                   f"{r['rss_bytes_per_keyframe']} B/keyframe, database columns "
                   f"{r['database_columns_bytes_per_keyframe']} B/keyframe); store on disk {r['store_mib_on_disk']} MiB, "
                   f"state file {r['state_file_mib']} MiB; save {r['save_s']} s {r['save_parts_s']}, load {r['load_s']} s "
-                  f"{r['load_parts_s']}", flush=True)
+                  f"{r['load_parts_s']}, approximate index ready at {r['approximate_index_ready_s']} s", flush=True)
     finally:
         for dim in (int(d) for d in args.dims.split(",")):  # an interrupted dim's state and store
             state = folder / f"state_{dim}.ckpt"
