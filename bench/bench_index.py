@@ -261,11 +261,16 @@ GRAPH_KINDS = ("hnsw", "hnsw_sq")
 
 
 def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
-        nprobes: list[int], efs: list[int], graph: dict, background: bool, deltas: list[float]) -> list[dict]:
+        nprobes: list[int], efs: list[int], graph: dict, background: bool, deltas: list[float],
+        flush=lambda rows: None) -> list[dict]:
+    """Every mode at one (data, n); ``flush(rows so far at this size)`` after each mode."""
     print(f"# data={data} n={n} dim={dim}", flush=True)
     x, queries = make_data(data, n, dim, n_queries, seed)
     stamps = np.arange(n, dtype=np.float64) / HZ
     rows, truth = bench_mode("exact", lambda: DescriptorIndex(dim, exact=True), x, queries, stamps, None, [])
+    for r in rows:
+        r["data"] = data
+    flush(rows)
     for kind in kinds:
         if kind in GRAPH_KINDS and n > hnsw_max:
             continue
@@ -275,10 +280,9 @@ def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max:
                                                         **extra),
                           x, queries, stamps, truth, sweep, background, deltas)
         for row in r:
-            row.update(extra)
+            row.update(extra, data=data)
         rows += r
-    for r in rows:
-        r["data"] = data
+        flush(rows)
     return rows
 
 
@@ -418,10 +422,12 @@ def main(argv=None) -> int:
     rows = []
     for data in args.data.split(","):
         for n in sizes:
+            def flush(now, done=list(rows)):  # an increment per finished mode
+                if args.out:
+                    write_results(args.out, done + now, on_paper(done + now, int(args.paper_n)), meta)
+
             rows += run(data, n, args.dim, kinds, args.queries, int(args.hnsw_max), args.seed, nprobes, efs, graph,
-                        args.background, [float(v) for v in args.delta.split(",") if v])
-            if args.out:  # an increment per finished size
-                write_results(args.out, rows, on_paper(rows, int(args.paper_n)), meta)
+                        args.background, [float(v) for v in args.delta.split(",") if v], flush)
     paper = on_paper(rows, int(args.paper_n))
     for p in paper:
         print(f"  on paper {p['n']:.0e} {p['data']:<8} {p['label']:<9} {p['ram_gb']:6.1f} GB (from {p['from_n']:.0e}), "
