@@ -37,8 +37,8 @@ Background build (``--background``, graph kinds and IVF alike): the one
 ``add`` of all n entries returns at once and the structure is built by the
 index's builder thread, as in the node. Reported: how long the ``add``
 returned in (``add_return_s``), how long until the approximate path was live
-(``live_s``), and the latency of queries issued at 10 Hz while it was being
-built (they are answered exactly; ``during_p50_ms`` / ``during_p99_ms``).
+(``live_s``), and the latency of queries issued at up to 2 Hz (one per keyframe) while it
+was being built (they are answered exactly; ``during_p50_ms`` / ``during_p99_ms``).
 
 The 1e7 row is ON PAPER: memory per keyframe measured at the largest n times
 1e7, and the build time extrapolated from the measured train and add rates
@@ -74,6 +74,7 @@ from airloop_core.index import DescriptorIndex  # noqa: E402
 K = 10
 EXCLUDE_S = 10.0
 HZ = 10.0
+DURING_HZ = 2.0  # queries while a background build runs: one per keyframe, not per frame
 
 
 def _rss_mb() -> tuple[float, float]:
@@ -168,7 +169,7 @@ def _index_bytes(index: DescriptorIndex) -> dict:
 
 
 def _build_in_background(index: DescriptorIndex, x, stamps, queries, qargs) -> dict:
-    """One add of everything with the builder thread on; queries at 10 Hz until the swap."""
+    """One add of everything with the builder thread on; queries at DURING_HZ until the swap."""
     n = len(x)
     t0 = time.perf_counter()
     index.add(np.arange(n, dtype=np.uint64), x, stamps)
@@ -180,7 +181,7 @@ def _build_in_background(index: DescriptorIndex, x, stamps, queries, qargs) -> d
         index.query(queries[j % len(queries)], **qargs)
         during.append(1e3 * (time.perf_counter() - t1))
         j += 1
-        time.sleep(max(0.0, 1.0 / HZ - (time.perf_counter() - t1)))  # the node's keyframe rate
+        time.sleep(max(0.0, 1.0 / DURING_HZ - (time.perf_counter() - t1)))
     index.wait_built()
     live = time.perf_counter() - t0
     ms = np.asarray(during) if during else np.full(1, np.nan)
@@ -312,6 +313,7 @@ def on_paper(rows: list[dict], target_n: int) -> list[dict]:
 
 def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=lambda r: (r["data"], r["n"]))  # stable: modes keep their order
     atomic_write_text(out / "results.json", json.dumps({"meta": meta, "rows": rows, "on_paper": paper}, indent=1))
     lines = [
         "# DescriptorIndex at scale (`bench/bench_index.py`)",
@@ -348,7 +350,7 @@ def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) ->
             "## Background build",
             "",
             "One `add` of all n entries with the builder thread on (the node's setting): the `add` returns at "
-            "once; queries issued at 10 Hz meanwhile are answered by the exact scan until the structure is "
+            f"once; queries issued at up to {DURING_HZ:g} Hz meanwhile are answered by the exact scan until the structure is "
             "swapped in.",
             "",
             "| data | n | mode | add returned s | approximate path live s | queries during | during p50 ms | "
