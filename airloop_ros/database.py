@@ -159,7 +159,8 @@ class KeyframeRecord:
     version: int  # model version of the keyframe's descriptor (when the record was taken)
 
 
-# Per-keyframe columns (row = arrival order): name -> (dtype, shape of one row, value before it is set).
+# Per-keyframe columns (row = arrival order): name -> (dtype, shape of one row, value until it is set).
+# Rows past the count are allocated, never written (so never resident): a new row sets every column.
 _COLUMNS = {
     "ids": (np.uint64, (), 0),
     "stamps_ns": (np.int64, (), 0),
@@ -224,8 +225,8 @@ class KeyframeDatabase:
         if need <= cap:
             return
         cap = max(need, cap + cap // 2, 64)
-        for name, (dtype, shape, fill) in _COLUMNS.items():
-            col = np.full((cap, *shape), fill, dtype)
+        for name, (dtype, shape, _) in _COLUMNS.items():
+            col = np.empty((cap, *shape), dtype)
             col[:self._n] = self._cols[name][:self._n]
             self._cols[name] = col
 
@@ -452,8 +453,8 @@ class KeyframeDatabase:
             self._stamps_sorted &= stamp_ns >= int(c["stamps_ns"][row - 1])
         c["ids"][row], c["stamps_ns"][row] = kid, stamp_ns
         c["envs"][row], c["frames"][row] = self._intern(str(env)), self._intern(str(frame_id))
-        if p is not None:
-            c["poses"][row] = p
+        c["poses"][row] = np.nan if p is None else p
+        c["thumbs"][row] = c["feats"][row] = -1
         c["versions"][row], c["reached"][row] = version, self._reached
         self._reached += 1
         self._version_counts[version] = self._version_counts.get(version, 0) + 1
@@ -750,6 +751,8 @@ class KeyframeDatabase:
         db._grow(n)
         db._n = n
         c = db._cols
+        for name, (_, _, fill) in _COLUMNS.items():
+            c[name][:n] = fill  # every column written (the blob offsets below only where there are blobs)
         c["ids"][:n] = sorted_ids
         c["stamps_ns"][:n] = np.asarray(a["stamps_ns"])[order]
         c["envs"][:n] = remap[envs] if n else 0
