@@ -4,7 +4,9 @@ Extracted once per keyframe and kept in the keyframe database instead of the
 image. Detection runs on the image resized to ``detect_width`` pixels wide
 (small camera images are upsampled so ORB's 31-pixel patches fit; large ones
 downsampled to bound the cost), but keypoints are stored in the ORIGINAL
-image's pixel frame, so the camera's own intrinsics K apply to them.
+image's pixel frame, so the camera's own intrinsics K apply to them. With a depth
+image, a bounded sample of it (``depth_registration``) is kept too: the geometry a
+place keeps when its appearance changes.
 """
 
 from __future__ import annotations
@@ -14,10 +16,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["FeatureConfig", "LocalFeatures", "FeatureExtractor", "depth_metres", "KINDS"]
+from .depth_registration import SAMPLE_COLUMNS, depth_samples
+
+__all__ = ["FeatureConfig", "LocalFeatures", "FeatureExtractor", "depth_metres", "KINDS", "MAX_CLOUD_POINTS",
+           "OPTIONAL_ARRAYS"]
 
 KINDS = ("orb", "sift")
 _DESC = {"orb": (32, np.uint8), "sift": (128, np.float32)}
+OPTIONAL_ARRAYS = ("depth", "colours", "white", "cloud")  # what to_arrays writes only when present
+MAX_CLOUD_POINTS = 8192  # bound of a keyframe's depth sample (what the keyframe database keeps)
 
 
 @dataclass(frozen=True)
@@ -30,12 +37,16 @@ class FeatureConfig:
     depth_edge_ratio: a keypoint's depth is dropped (NaN) when its 3x3 neighbourhood
       spans more than this fraction of its value (an occlusion edge: the corner's
       depth is ambiguous there).
+    cloud_points: most depth samples kept per keyframe for depth registration (0: none; needs a
+      depth image); cloud_max_depth_m: farther depth (sky planes) is not sampled.
     """
 
     kind: str = "orb"
     n_features: int = 500
     detect_width: int | None = 320
     depth_edge_ratio: float = 0.1
+    cloud_points: int = 1024
+    cloud_max_depth_m: float = 20.0
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -48,6 +59,11 @@ class FeatureConfig:
             raise ValueError(f"detect_width must be None or an integer in 32..4096, got {self.detect_width!r}")
         if not (np.isfinite(self.depth_edge_ratio) and self.depth_edge_ratio > 0):
             raise ValueError(f"depth_edge_ratio must be > 0, got {self.depth_edge_ratio!r}")
+        if isinstance(self.cloud_points, bool) or not isinstance(self.cloud_points, (int, np.integer)) \
+                or not (self.cloud_points == 0 or 16 <= self.cloud_points <= MAX_CLOUD_POINTS):
+            raise ValueError(f"cloud_points must be 0 or an integer in 16..{MAX_CLOUD_POINTS}, got {self.cloud_points!r}")
+        if not (np.isfinite(self.cloud_max_depth_m) and self.cloud_max_depth_m > 0):
+            raise ValueError(f"cloud_max_depth_m must be > 0, got {self.cloud_max_depth_m!r}")
 
 
 @dataclass(frozen=True)
@@ -63,6 +79,8 @@ class LocalFeatures:
     white: float32 (3,) the image's median RGB (its white balance); both None
       for grey images. ORB/SIFT see grey only: colour tells apart look-alike
       structures painted differently.
+    cloud: float32 (M, 5) depth samples [u, v, z, dz/du, dz/dv] (``depth_registration``), M <=
+      ``MAX_CLOUD_POINTS``, pixels of the original image; None without depth or when not built.
     """
 
     kind: str
@@ -72,6 +90,7 @@ class LocalFeatures:
     depth: np.ndarray | None = None
     colours: np.ndarray | None = None
     white: np.ndarray | None = None
+    cloud: np.ndarray | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -97,6 +116,12 @@ class LocalFeatures:
             wb = np.asarray(self.white)
             if wb.shape != (3,) or wb.dtype != np.float32:
                 raise ValueError(f"white must be float32 (3,), got {wb.dtype} {wb.shape}")
+        if self.cloud is not None:
+            cl = np.asarray(self.cloud)
+            if cl.ndim != 2 or cl.shape[1] != SAMPLE_COLUMNS or cl.dtype != np.float32 \
+                    or len(cl) > MAX_CLOUD_POINTS:
+                raise ValueError(f"cloud must be float32 (M <= {MAX_CLOUD_POINTS}, {SAMPLE_COLUMNS}), "
+                                 f"got {cl.dtype} {cl.shape}")
         try:
             h, w = (int(v) for v in self.image_size)
         except (TypeError, ValueError):
@@ -122,14 +147,14 @@ class LocalFeatures:
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays held (what the keyframe database stores)."""
-        return int(sum(a.nbytes for a in (self.keypoints, self.descriptors, self.depth, self.colours, self.white)
-                       if a is not None))
+        return int(sum(a.nbytes for a in (self.keypoints, self.descriptors, self.depth, self.colours, self.white,
+                                          self.cloud) if a is not None))
 
     def to_arrays(self) -> dict:
         """Plain numpy arrays (``np.savez``-able, no pickle) that ``from_arrays`` restores."""
         out = {"kind": np.array(self.kind), "keypoints": self.keypoints, "descriptors": self.descriptors,
                "image_size": np.array(self.image_size, np.int64)}
-        for name in ("depth", "colours", "white"):
+        for name in OPTIONAL_ARRAYS:
             if getattr(self, name) is not None:
                 out[name] = getattr(self, name)
         return out
@@ -139,7 +164,7 @@ class LocalFeatures:
         missing = [k for k in ("kind", "keypoints", "descriptors", "image_size") if k not in arrays]
         if missing:
             raise KeyError(f"feature arrays lack {missing}")
-        opt = {k: np.asarray(arrays[k]) for k in ("depth", "colours", "white") if k in arrays}
+        opt = {k: np.asarray(arrays[k]) for k in OPTIONAL_ARRAYS if k in arrays}
         return cls(kind=str(np.asarray(arrays["kind"])), keypoints=np.asarray(arrays["keypoints"]),
                    descriptors=np.asarray(arrays["descriptors"]), image_size=tuple(np.asarray(arrays["image_size"])),
                    **opt)
@@ -223,8 +248,11 @@ class FeatureExtractor:
             v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
             colours = np.ascontiguousarray(blur[v, u], np.uint8).reshape(-1, 3)
             white = np.median(img[::4, ::4].reshape(-1, 3), axis=0).astype(np.float32)
+        cloud = None
+        if z is not None and c.cloud_points:
+            cloud = depth_samples(z, c.cloud_points, c.cloud_max_depth_m)
         return LocalFeatures(kind=c.kind, keypoints=pts, descriptors=desc, image_size=(h, w), depth=kdepth,
-                             colours=colours, white=white)
+                             colours=colours, white=white, cloud=cloud)
 
     def _sample_depth(self, z: np.ndarray, pts: np.ndarray) -> np.ndarray:
         h, w = z.shape

@@ -8,7 +8,14 @@ features, then estimates the query's pose in the match's frame:
   a metric pose;
 - monocular (no usable depth; fallback reason ``no_depth``): essential matrix:
   rotation and the direction of translation, with a translation variance that
-  says the scale is unknown.
+  says the scale is unknown;
+- depth geometry (``depth_registration``: point-to-plane ICP of the two keyframes'
+  depth samples), when the feature path found no evidence either way (one of
+  ``DEPTH_FALLBACK_REASONS``: too few features, matches or inliers; under another
+  season, light or weather the features do not match while the shape of the place
+  is the same) and both keyframes carry depth samples of one image size. A
+  feature-path rejection that is evidence AGAINST the place (inconsistent colours
+  or depths, bunched inliers, a loose or degenerate fit) is final.
 
 The pose and covariance returned are in BODY frames (``config.body_T_camera``),
 covariance order (x y z rot_x rot_y rot_z) of a right perturbation (see
@@ -24,13 +31,15 @@ import numpy as np
 
 from ..geometry import matrix_to_pose
 from .covariance import transform_covariance
+from .depth_registration import RegistrationConfig, register
 from .features import LocalFeatures
 from .frames import OPTICAL_BODY_T_CAMERA, camera_to_body, check_body_T_camera
 from .matching import match_features
 from .monocular import solve_essential
 from .rgbd import backproject, solve_pnp
 
-__all__ = ["VerifierConfig", "VerificationResult", "Verifier", "REASONS", "FALLBACKS", "check_intrinsics"]
+__all__ = ["VerifierConfig", "VerificationResult", "Verifier", "REASONS", "FALLBACKS", "DEPTH_FALLBACK_REASONS",
+           "check_intrinsics"]
 
 REASONS = (
     "ok",
@@ -48,7 +57,12 @@ REASONS = (
     "depth_inconsistent",      # predicted depths disagree with the other keyframe's depth
     "colour_inconsistent",     # inliers' colours (white-balanced) disagree: a look-alike painted otherwise
     "uncertain_pose",          # the covariance says the pose is too loose (max_translation_std_m / max_rotation_std_deg)
+    "too_few_points",          # depth mode: a keyframe's depth sample is smaller than the registration's min_inliers
+    "low_overlap",             # depth mode: what each camera should see of the other's surfaces is not there
 )
+
+# Feature-path rejections that say "no evidence" (not "evidence against"): the depth registration is tried then.
+DEPTH_FALLBACK_REASONS = ("too_few_features", "too_few_matches", "pnp_failed", "too_few_inliers")
 
 # Why the monocular path was taken instead of RGB-D.
 FALLBACKS = (
@@ -99,6 +113,11 @@ class VerifierConfig:
     colour_tol: float = 0.2              # largest white-balanced log-chromaticity difference per inlier
     min_colour_consistency: float = 0.5  # fraction of inliers whose colours must agree (NaN: no colour, passes)
     max_condition: float = 1e12          # Hessian condition number above which geometry is degenerate
+    depth_fallback: bool = True          # try the depth registration after DEPTH_FALLBACK_REASONS
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    # the same for the depth registration (what the plane-distance model omits: the depth's
+    # pixel sampling, correlated errors along one surface); calibrated with bench/bench_cross_condition.py
+    depth_covariance_scale: float = 12.0
     body_T_camera: np.ndarray = field(default_factory=_default_body_T_camera)
 
     def __post_init__(self):
@@ -115,7 +134,7 @@ class VerifierConfig:
                      "covariance_scale", "mono_covariance_scale", "max_translation_std_m", "max_rotation_std_deg",
                      "mono_max_rotation_std_deg", "depth_consistency_tol",
                      "rotation_only_px",
-                     "colour_tol"):
+                     "colour_tol", "depth_covariance_scale"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -127,6 +146,8 @@ class VerifierConfig:
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if not isinstance(self.registration, RegistrationConfig):
+            raise ValueError(f"registration must be a RegistrationConfig, got {type(self.registration).__name__}")
         if not 0 < self.ransac_confidence < 1:
             raise ValueError(f"ransac_confidence must be in (0, 1), got {self.ransac_confidence!r}")
 
@@ -137,10 +158,13 @@ class VerificationResult:
 
     T_match_query: 4x4 pose of the query BODY in the match body's frame (None when
     no estimate was made); covariance: 6x6 SPD (x y z rot_x rot_y rot_z) or None.
-    mode: 'rgbd' | 'mono' | None (rejected before estimation). fallback: why the
-    monocular path was taken (one of ``FALLBACKS``), else None. For 'mono' the
+    mode: 'rgbd' | 'mono' | 'depth' | None (rejected before estimation). fallback: why
+    the monocular path was taken (one of ``FALLBACKS``), or for 'depth' the feature
+    path's rejection (one of ``DEPTH_FALLBACK_REASONS``), else None. For 'mono' the
     translation is a unit direction, or zero when the views had no parallax, and its
-    variance is ``mono_translation_variance``.
+    variance is ``mono_translation_variance``. For 'depth': inliers are registered
+    points, inlier_ratio and overlap the overlap (fraction of the points expected in
+    the other's view found on its surfaces), rmse_m their plane distance (RMS).
     """
 
     accepted: bool
@@ -157,6 +181,8 @@ class VerificationResult:
     coverage: float = 0.0
     depth_consistency: float = float("nan")
     colour_consistency: float = float("nan")
+    overlap: float = float("nan")
+    rmse_m: float = float("nan")
 
     @property
     def pose7(self) -> np.ndarray | None:
@@ -223,6 +249,32 @@ class Verifier:
         return res
 
     def _verify(self, query, match, K) -> VerificationResult:
+        res = self._features(query, match, K)
+        c = self.config
+        if (not res.accepted and res.reason in DEPTH_FALLBACK_REASONS and c.depth_fallback
+                and query.cloud is not None and match.cloud is not None
+                and tuple(query.image_size) == tuple(match.image_size)):
+            return self._depth(query, match, np.asarray(K, np.float64), res)
+        return res
+
+    def _depth(self, query: LocalFeatures, match: LocalFeatures, K, feature_res) -> VerificationResult:
+        """Depth registration of the query's samples onto the match's (T_match_query, camera frames)."""
+        c = self.config
+        reg = register(query.cloud, match.cloud, K, match.image_size, c.registration)
+        common = dict(inliers=reg.inliers, inlier_ratio=float(reg.overlap), mode="depth", matches=feature_res.matches,
+                      fallback=feature_res.reason, overlap=float(reg.overlap), rmse_m=float(reg.rmse_m))
+        if reg.covariance is None:
+            return VerificationResult(False, reg.reason, **common)
+        T_body, cov_body = camera_to_body(reg.T_t_s, reg.covariance * c.depth_covariance_scale, c.body_T_camera)
+        reason = reg.reason
+        sd = np.sqrt(np.diag(cov_body))
+        if reason == "ok" and not reg.cond <= c.max_condition:
+            reason = "degenerate_geometry"
+        elif reason == "ok" and (np.degrees(sd[3:].max()) > c.max_rotation_std_deg or sd[:3].max() > c.max_translation_std_m):
+            reason = "uncertain_pose"
+        return VerificationResult(reason == "ok", reason, T_body, cov_body, **common)
+
+    def _features(self, query, match, K) -> VerificationResult:
         c = self.config
         if not isinstance(query, LocalFeatures) or not isinstance(match, LocalFeatures):
             raise TypeError(f"verify needs LocalFeatures, got {type(query).__name__} and {type(match).__name__}")

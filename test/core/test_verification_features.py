@@ -51,17 +51,24 @@ def test_depth_is_sampled_at_each_keypoint_and_masked_at_edges_and_invalid_value
 
 def test_record_is_small_and_round_trips_through_npz(tmp_path, frame):
     image, depth, _ = frame
-    f = FeatureExtractor(FeatureConfig(n_features=300)).extract(image, depth)
+    f = FeatureExtractor(FeatureConfig(n_features=300, cloud_points=0)).extract(image, depth)
     # per keypoint: (u, v) float32, 32-byte ORB descriptor, float32 depth, RGB; plus the white balance
+    assert f.cloud is None
     assert f.nbytes == len(f) * (2 * 4 + 32 + 4 + 3) + 3 * 4 < image.nbytes
-    np.savez(tmp_path / "f.npz", **f.to_arrays())
+    # with the depth sample (the default): at most cloud_points x 5 float32 more
+    fc = FeatureExtractor(FeatureConfig(n_features=300, cloud_points=512)).extract(image, depth)
+    assert fc.cloud.dtype == np.float32 and fc.cloud.shape == (512, 5)
+    assert fc.nbytes == f.nbytes + 512 * 5 * 4 < image.nbytes
+    np.savez(tmp_path / "f.npz", **fc.to_arrays())
     with np.load(tmp_path / "f.npz", allow_pickle=False) as z:
         g = LocalFeatures.from_arrays(dict(z))
     assert g.kind == "orb" and g.image_size == f.image_size
-    for name in ("keypoints", "descriptors", "depth", "colours", "white"):
-        np.testing.assert_array_equal(getattr(g, name), getattr(f, name))
-    nodepth = LocalFeatures.from_arrays(dataclasses.replace(f, depth=None).to_arrays())
-    assert nodepth.depth is None and not nodepth.valid_depth.any()
+    for name in ("keypoints", "descriptors", "depth", "colours", "white", "cloud"):
+        np.testing.assert_array_equal(getattr(g, name), getattr(fc, name))
+    nodepth = LocalFeatures.from_arrays(dataclasses.replace(fc, depth=None, cloud=None).to_arrays())
+    assert nodepth.depth is None and not nodepth.valid_depth.any() and nodepth.cloud is None
+    # no depth image, no depth sample
+    assert FeatureExtractor().extract(image).cloud is None
 
 
 def test_colours_are_the_image_colour_at_each_keypoint(frame):
@@ -109,3 +116,12 @@ def test_bad_input_is_refused_with_the_reason(frame):
         LocalFeatures("orb", np.zeros((3, 2), np.float32), np.zeros((3, 16), np.uint8), (10, 10))
     blank = ex.extract(np.full((60, 80, 3), 128, np.uint8), np.ones((60, 80), np.float32))
     assert len(blank) == 0 and blank.descriptors.shape == (0, 32) and blank.depth.shape == (0,)
+    with pytest.raises(ValueError, match="cloud_points"):
+        FeatureConfig(cloud_points=8)
+    with pytest.raises(ValueError, match="cloud_points"):
+        FeatureConfig(cloud_points=10**6)  # bounded: what the keyframe database keeps per keyframe
+    with pytest.raises(ValueError, match="cloud_max_depth_m"):
+        FeatureConfig(cloud_max_depth_m=0.0)
+    with pytest.raises(ValueError, match="cloud must be float32"):
+        LocalFeatures("orb", np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), (10, 10),
+                      cloud=np.zeros((4, 3), np.float32))

@@ -11,8 +11,9 @@ import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg
 from airloop_core.memory.labelers.covisibility import TARTANAIR_K, ned_to_camera_pose
-from airloop_core.verification import (FALLBACKS, REASONS, FeatureConfig, FeatureExtractor, LocalFeatures,
-                                       Verifier, VerifierConfig)
+from airloop_core.groundtruth import pose_differences
+from airloop_core.verification import (DEPTH_FALLBACK_REASONS, FALLBACKS, REASONS, FeatureConfig, FeatureExtractor,
+                                       LocalFeatures, Verifier, VerifierConfig)
 from bags_tools.synth import world
 
 N_FRAMES = 500
@@ -46,9 +47,10 @@ def _gt(env, m, q):
     return pose_to_matrix(relative_pose(env.poses[m], env.poses[q]))
 
 
-def test_revisits_are_accepted_with_the_ground_truth_body_pose(scene):
+@pytest.mark.parametrize("depth_fallback", [False, True], ids=["features", "features_then_depth"])
+def test_revisits_are_accepted_with_the_ground_truth_body_pose(scene, depth_fallback):
     env, f, revisits, _ = scene
-    v = Verifier()
+    v = Verifier(VerifierConfig(depth_fallback=depth_fallback))
     accepted = 0
     for m, q in revisits:
         r = v.verify(f[q], f[m], env.K)
@@ -56,11 +58,15 @@ def test_revisits_are_accepted_with_the_ground_truth_body_pose(scene):
         if not r.accepted:
             continue
         accepted += 1
-        assert r.reason == "ok" and r.mode == "rgbd" and r.fallback is None
         te, re = _errors(r.T_match_query, _gt(env, m, q))
         assert te < 0.5 and re < 5.0, (m, q, te, re)
-        assert r.inliers >= v.config.min_inliers and r.inlier_ratio >= v.config.min_inlier_ratio
-        assert r.reprojection_rmse_px <= v.config.max_reprojection_error_px
+        assert r.reason == "ok" and r.mode in ("rgbd", "depth")
+        if r.mode == "depth":  # only after the features found no evidence either way
+            assert depth_fallback and r.fallback in DEPTH_FALLBACK_REASONS
+        else:
+            assert r.fallback is None
+            assert r.inliers >= v.config.min_inliers and r.inlier_ratio >= v.config.min_inlier_ratio
+            assert r.reprojection_rmse_px <= v.config.max_reprojection_error_px
         np.testing.assert_allclose(pose_to_matrix(r.pose7), r.T_match_query, atol=1e-9)
         c = r.covariance
         assert c.shape == (6, 6) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
@@ -113,7 +119,8 @@ def test_without_depth_it_falls_back_to_monocular(scene):
     v = Verifier()
     fallbacks = 0
     for m, q in revisits:
-        r = v.verify(dataclasses.replace(f[q], depth=None), dataclasses.replace(f[m], depth=None), env.K)
+        r = v.verify(dataclasses.replace(f[q], depth=None, cloud=None), dataclasses.replace(f[m], depth=None, cloud=None),
+                     env.K)
         assert r.fallback == "no_depth" and r.fallback in FALLBACKS
         if r.T_match_query is None:
             continue
@@ -130,7 +137,8 @@ def test_without_depth_it_falls_back_to_monocular(scene):
     assert fallbacks >= 2
     nodepth = Verifier(VerifierConfig(allow_mono=False))
     m, q = revisits[0]
-    r = nodepth.verify(dataclasses.replace(f[q], depth=None), dataclasses.replace(f[m], depth=None), env.K)
+    r = nodepth.verify(dataclasses.replace(f[q], depth=None, cloud=None), dataclasses.replace(f[m], depth=None, cloud=None),
+                       env.K)
     assert not r.accepted and r.reason == "no_depth"
 
 
@@ -173,6 +181,65 @@ def test_bad_features_and_config(scene):
     with pytest.raises(ValueError, match="pnp_threshold_px"):
         VerifierConfig(pnp_threshold_px=float("nan"))
     assert isinstance(LocalFeatures.from_arrays(f[q].to_arrays()), LocalFeatures)
+
+
+@pytest.fixture(scope="module")
+def seasons():
+    """Seed-5 meadow: summer keyframes and the winter frames (every 6th) that revisit one of them
+    (<= 1.5 m, 20 deg), and winter frames paired with a summer keyframe >= 8 m away: features of both."""
+    summer = world.SynthEnvironment(5, "meadow_summer", 240)
+    winter = world.SynthEnvironment(5, "meadow_winter", 240)
+    keys = np.arange(0, 240, 2)
+    revisits, far = [], []
+    for q in range(1, 240, 6):
+        d, dyaw = pose_differences(summer.poses[keys], winter.poses[q])
+        m = int(np.argmin(d + 0.05 * dyaw))
+        if d[m] <= 1.5 and dyaw[m] <= 20:
+            revisits.append((int(keys[m]), q))
+        if q % 4 == 1:  # and a map keyframe >= 8 m away (drawn by the frame number)
+            other = keys[d >= 8]
+            far.append((int(other[(7 * q) % len(other)]), q))
+    revisits, far = revisits[:6], far[:4]
+    ext = FeatureExtractor()
+    fs = {m: ext.extract(*summer.render(m)) for m in sorted({m for m, _ in revisits + far})}
+    fw = {q: ext.extract(*winter.render(q)) for q in sorted({q for _, q in revisits + far})}
+    return summer, winter, fs, fw, revisits, far
+
+
+def test_a_winter_revisit_is_verified_from_depth_when_the_features_find_nothing(seasons):
+    summer, winter, fs, fw, revisits, _ = seasons
+    features_only = Verifier(VerifierConfig(depth_fallback=False))
+    v = Verifier()
+    accepted = 0
+    for m, q in revisits:
+        plain = features_only.verify(fw[q], fs[m], summer.K)
+        r = v.verify(fw[q], fs[m], summer.K)
+        if plain.accepted or plain.reason not in DEPTH_FALLBACK_REASONS:
+            assert r.mode != "depth"  # the feature path's verdict stands
+            continue
+        assert r.mode == "depth" and r.fallback == plain.reason and r.reason in REASONS
+        if not r.accepted:
+            continue
+        accepted += 1
+        # body-frame T_match_query, as the RGB-D path gives it
+        te, re = _errors(r.T_match_query, pose_to_matrix(relative_pose(summer.poses[m], winter.poses[q])))
+        assert te < 0.1 and re < 1.0, (m, q, te, re)
+        c = r.covariance
+        assert c.shape == (6, 6) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
+        assert r.overlap >= v.config.registration.min_overlap and r.rmse_m < 0.05
+    assert accepted >= 3, f"{accepted} of {len(revisits)} winter revisits verified"
+    # without depth samples on either side there is nothing to fall back to
+    m, q = revisits[0]
+    r = v.verify(dataclasses.replace(fw[q], cloud=None), fs[m], summer.K)
+    assert r.mode != "depth" and not r.accepted
+
+
+def test_a_winter_frame_of_another_place_is_refused_by_the_depth_fallback_too(seasons):
+    summer, winter, fs, fw, _, far = seasons
+    v = Verifier()
+    for m, q in far:
+        r = v.verify(fw[q], fs[m], summer.K)
+        assert not r.accepted and r.reason in REASONS and r.reason != "ok", (m, q, r.mode, r.reason)
 
 
 # TartanAir body is NED (x forward, y right, z down); its optical camera: z = body x, x = body y, y = body z.
