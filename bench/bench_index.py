@@ -47,8 +47,9 @@ DescriptorIndex would choose it). The graph kinds (``hnsw``, ``hnsw_sq``) are
 built up to ``--hnsw-max`` entries only; their larger-n build time is
 extrapolated from the measured insertion rate (n log n).
 
-Run single-threaded, as the node runs:
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --out docs/results/index
+Run single-threaded, as the node runs (the command of docs/results/index/):
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --sizes 1e6,1e5 \
+        --data places --kinds hnsw_sq,ivf_pq --queries 300 --ef 128,256,512 --background --out docs/results/index
 """
 
 from __future__ import annotations
