@@ -47,7 +47,7 @@ CONDITIONS = ("meadow_summer", "meadow_fog", "meadow_night", "meadow_winter")
 
 
 # --dump: every statistic the registration judges by, of every pair, with the gates open
-OPEN = RegistrationConfig(min_constraint=1e-12, min_overlap=0.0, min_balanced_overlap=0.0)
+OPEN = RegistrationConfig(min_constraint=1e-12, min_overlap=0.0, min_balanced_overlap=0.0, max_free_space_violation=1.0)
 
 
 class _Depth:
@@ -158,7 +158,7 @@ def _dump(f, cond, kind, res, te, re, dist):
     g = res.reg
     f.write(json.dumps({"condition": cond, "pair": kind, "distance_m": round(float(dist), 2), "reason": g.reason,
                         "inliers": g.inliers, "overlap": g.overlap, "balanced_overlap": g.balanced_overlap,
-                        "constraint": g.constraint, "rmse_m": g.rmse_m, "t_err_m": min(te, 1e9),
+                        "constraint": g.constraint, "violation": g.free_space_violation, "rmse_m": g.rmse_m, "t_err_m": min(te, 1e9),
                         "r_err_deg": min(re, 1e9)}) + "\n")
 
 

@@ -27,6 +27,10 @@ Accepting is strict because a wrong place can also be made of planes:
   ``max_depth_m``), a fraction >= ``min_overlap`` must lie within ``inlier_m`` of a surface there,
   both ways; and the same fraction averaged over surface orientations (normal cells) must reach
   ``min_balanced_overlap``: on level cameras the ground fits at any place, so it counts once;
+- free space: of those points, at most ``max_free_space_violation`` may lie where the other camera
+  saw through them (in front of its surface there, or where it saw nothing within range, as in the
+  sky). A wrong place made of the same kind of planes fits many points, but its other walls stand
+  where this place is open; occlusion (a point behind the other's surface) is no violation;
 - covariance: Gauss-Newton of the plane distances for a right perturbation (``covariance``).
 
 Samples are spread over the depth gradient's direction and steepness (normal-space sampling,
@@ -56,6 +60,7 @@ REGISTRATION_REASONS = (
     "too_few_inliers",       # ICP ended with fewer than min_inliers points on the other's surfaces
     "degenerate_geometry",   # the inliers leave a direction (nearly) unconstrained
     "low_overlap",           # what each camera should see of the other's points is not there
+    "free_space_violation",  # one camera sees through where the other has surfaces
 )
 
 
@@ -158,6 +163,9 @@ class RegistrationConfig:
       cells holding >= min_cell_points of the points expected in view.
     max_depth_m: points farther than this are not expected in the other's view.
     min_sigma_m: floor of the residual standard deviation in the covariance.
+    free_space_m, free_space_ratio: a point lies in front of the other's surface when it is nearer
+      by more than max(free_space_m, free_space_ratio * depth); max_free_space_violation: the
+      largest fraction of the expected points that may (module doc).
     """
 
     yaw_hypotheses_deg: tuple = (0.0, -15.0, 15.0, -30.0, 30.0)
@@ -169,12 +177,15 @@ class RegistrationConfig:
     inlier_m: float = 0.05
     normal_deg: float = 30.0
     min_inliers: int = 100
-    min_constraint: float = 0.0015
-    min_overlap: float = 0.7
-    min_balanced_overlap: float = 0.6
+    min_constraint: float = 0.001
+    min_overlap: float = 0.65
+    min_balanced_overlap: float = 0.55
     min_cell_points: int = 20
     max_depth_m: float = 20.0
     min_sigma_m: float = 0.005
+    free_space_m: float = 0.1
+    free_space_ratio: float = 0.05
+    max_free_space_violation: float = 0.08
 
     def __post_init__(self):
         if not self.yaw_hypotheses_deg or not np.all(np.isfinite(self.yaw_hypotheses_deg)):
@@ -190,13 +201,13 @@ class RegistrationConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("inlier_m", "max_depth_m", "min_sigma_m", "min_constraint"):
+        for name in ("inlier_m", "max_depth_m", "min_sigma_m", "min_constraint", "free_space_m", "free_space_ratio"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v!r}")
         if not 0 < self.normal_deg < 90:
             raise ValueError(f"normal_deg must be in (0, 90), got {self.normal_deg!r}")
-        for name in ("min_overlap", "min_balanced_overlap"):
+        for name in ("min_overlap", "min_balanced_overlap", "max_free_space_violation"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
 
@@ -209,7 +220,8 @@ class Registration:
     rejected); covariance: 6x6 (x y z rot_x rot_y rot_z) of a right perturbation of T_t_s, None
     without a fit; inliers; overlap and balanced_overlap (each the smaller of the two directions);
     rmse_m (plane distance over the inliers); constraint (smallest scaled eigenvalue); cond (condition
-    number of the Hessian); reason: one of ``REGISTRATION_REASONS``.
+    number of the Hessian); free_space_violation (the larger of the two directions); reason: one of
+    ``REGISTRATION_REASONS``.
     """
 
     T_t_s: np.ndarray
@@ -221,6 +233,7 @@ class Registration:
     rmse_m: float = float("nan")
     constraint: float = 0.0
     cond: float = float("inf")
+    free_space_violation: float = 1.0
 
     @property
     def accepted(self) -> bool:
@@ -239,7 +252,9 @@ class _Projective:
         v = np.clip(np.rint(samples[:, 1]).astype(np.int64), 0, h - 1)
         mask = np.ones((h, w), np.uint8)
         mask[v, u] = 0
-        _, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+        gap, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+        self.gap = gap  # pixels from each pixel to its nearest sample
+        self.spacing = float(np.sqrt(h * w / max(len(samples), 1)))  # their typical spacing if spread evenly
         # labels number the zero pixels in row-major order; a pixel holding two samples keeps one
         flat = v * w + u
         order = np.unique(flat, return_index=True)[1]
@@ -247,6 +262,11 @@ class _Projective:
 
     def nearest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(partner index, 3-D distance; inf where p projects outside the image or lies behind)."""
+        j, d, _ = self.lookup(p)
+        return j, d
+
+    def lookup(self, p: np.ndarray):
+        """``nearest`` and the pixel gap from the projection to the partner (inf outside)."""
         K = self.K
         z = p[:, 2]
         front = z > 0.1
@@ -258,7 +278,9 @@ class _Projective:
         j[ok] = self.labels[v[ok].astype(np.int64), u[ok].astype(np.int64)]
         d = np.full(len(p), np.inf)
         d[ok] = np.linalg.norm(p[ok] - self.cloud[j[ok], :3], axis=1)
-        return j, d
+        g = np.full(len(p), np.inf)
+        g[ok] = self.gap[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+        return j, d, g
 
 
 def _associate(T, src, tgt, tree, gate, cos_normal):
@@ -305,8 +327,11 @@ def _normal_cells(n: np.ndarray) -> np.ndarray:
             + np.clip(((el + np.pi / 2) / np.pi * b).astype(np.int64), 0, b - 1))
 
 
-def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_normal) -> tuple[float, float]:
-    """(overlap, balanced overlap) of the source points expected in the target's view (module doc)."""
+def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_normal):
+    """(overlap, balanced overlap, free-space violations) of the source points expected in the
+    target's view (module doc). A violation is a point the target camera should have seen but saw
+    through: it lies in front of the target's surface there, or where the target saw nothing within
+    range (no sample near the pixel, as in the sky)."""
     p = src[:, :3] @ T_t_s[:3, :3].T + T_t_s[:3, 3]
     h, w = image_size
     z = p[:, 2]
@@ -314,15 +339,21 @@ def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_no
     u, v = K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]
     vis = np.nonzero((z > 0.1) & (z <= c.max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))[0]
     if len(vis) < c.min_inliers:
-        return 0.0, 0.0
+        return 0.0, 0.0, 1.0
     i, _, r = _associate(T_t_s, src[vis], tgt, tree, c.fine_gates_m[-1], cos_normal)
     ok = np.zeros(len(vis), bool)
     ok[i[np.abs(r) < c.inlier_m]] = True
+    j, _, g = tree.lookup(p[vis])
+    zt = tgt[j, 2]
+    near = g <= tree.spacing
+    front = near & (p[vis, 2] < zt - np.maximum(c.free_space_m, c.free_space_ratio * zt))
+    hole = (g > 3 * tree.spacing) & (p[vis, 2] < 0.8 * c.max_depth_m)
+    violation = float(np.mean(~ok & (front | hole)))
     cells = _normal_cells(src[vis, 3:] @ T_t_s[:3, :3].T)
     n = np.bincount(cells, minlength=_NORMAL_BINS ** 2)
     k = np.bincount(cells, weights=ok, minlength=_NORMAL_BINS ** 2)
     big = n >= c.min_cell_points
-    return float(ok.mean()), float(np.mean(k[big] / n[big])) if big.any() else 0.0
+    return float(ok.mean()), float(np.mean(k[big] / n[big])) if big.any() else 0.0, violation
 
 
 def register(source, target, K, image_size, config: RegistrationConfig | None = None) -> Registration:
@@ -377,11 +408,13 @@ def register(source, target, K, image_size, config: RegistrationConfig | None = 
     constraint = float(max(np.linalg.eigvalsh(S @ H @ S / len(i))[0], 0.0))
     o1 = _overlap(T, src, tgt, tree, K, (h, w), c, cos_normal)
     o2 = _overlap(np.linalg.inv(T), tgt, src, _Projective(src_s, src, K, (h, w)), K, (h, w), c, cos_normal)
-    overlap, balanced = min(o1[0], o2[0]), min(o1[1], o2[1])
+    overlap, balanced, violation = min(o1[0], o2[0]), min(o1[1], o2[1]), max(o1[2], o2[2])
     if cov is None or not np.isfinite(cond) or constraint < c.min_constraint:
         reason = "degenerate_geometry"
     elif overlap < c.min_overlap or balanced < c.min_balanced_overlap:
         reason = "low_overlap"
+    elif violation > c.max_free_space_violation:
+        reason = "free_space_violation"
     else:
         reason = "ok"
-    return Registration(T, cov, reason, len(i), overlap, balanced, rmse, constraint, cond)
+    return Registration(T, cov, reason, len(i), overlap, balanced, rmse, constraint, cond, violation)

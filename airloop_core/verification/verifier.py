@@ -11,11 +11,12 @@ features, then estimates the query's pose in the match's frame:
   says the scale is unknown;
 - depth geometry (``depth_registration``: point-to-plane ICP of the two keyframes'
   depth samples), when the feature path found no evidence either way (one of
-  ``DEPTH_FALLBACK_REASONS``: too few features, matches or inliers; under another
-  season, light or weather the features do not match while the shape of the place
-  is the same) and both keyframes carry depth samples of one image size. A
+  ``DEPTH_FALLBACK_REASONS``: too few features, matches or inliers, or a fit too
+  loose to use; under another season, light or weather the features do not match
+  while the shape of the place is the same) and both keyframes carry depth
+  samples of one image size. A
   feature-path rejection that is evidence AGAINST the place (inconsistent colours
-  or depths, bunched inliers, a loose or degenerate fit) is final.
+  or depths, bunched inliers, a degenerate fit) is final.
 
 The pose and covariance returned are in BODY frames (``config.body_T_camera``),
 covariance order (x y z rot_x rot_y rot_z) of a right perturbation (see
@@ -59,10 +60,11 @@ REASONS = (
     "uncertain_pose",          # the covariance says the pose is too loose (max_translation_std_m / max_rotation_std_deg)
     "too_few_points",          # depth mode: a keyframe's depth sample is smaller than the registration's min_inliers
     "low_overlap",             # depth mode: what each camera should see of the other's surfaces is not there
+    "free_space_violation",    # depth mode: one camera sees through where the other has surfaces
 )
 
 # Feature-path rejections that say "no evidence" (not "evidence against"): the depth registration is tried then.
-DEPTH_FALLBACK_REASONS = ("too_few_features", "too_few_matches", "pnp_failed", "too_few_inliers")
+DEPTH_FALLBACK_REASONS = ("too_few_features", "too_few_matches", "pnp_failed", "too_few_inliers", "uncertain_pose")
 
 # Why the monocular path was taken instead of RGB-D.
 FALLBACKS = (
@@ -115,9 +117,9 @@ class VerifierConfig:
     max_condition: float = 1e12          # Hessian condition number above which geometry is degenerate
     depth_fallback: bool = True          # try the depth registration after DEPTH_FALLBACK_REASONS
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    # the same for the depth registration (what the plane-distance model omits: the depth's
-    # pixel sampling, correlated errors along one surface); calibrated with bench/bench_cross_condition.py
-    depth_covariance_scale: float = 12.0
+    # the same for the depth registration; none: its residual floor (registration.min_sigma_m) already
+    # makes it conservative on the synthetic world's exact depth (bench/bench_cross_condition.py's NEES)
+    depth_covariance_scale: float = 1.0
     body_T_camera: np.ndarray = field(default_factory=_default_body_T_camera)
 
     def __post_init__(self):

@@ -149,3 +149,17 @@ def test_bad_input_is_named(meadow):
     # no valid depth at all: an empty sample, refused the same way
     empty = depth_samples(np.full((120, 160), np.nan, np.float32))
     assert empty.shape == (0, 5) and register(empty, s, summer.K, summer.size).reason == "too_few_points"
+
+
+def test_surfaces_the_other_camera_sees_through_are_a_free_space_violation(meadow):
+    summer = meadow[0]
+    s = depth_samples(_depth(summer, 80))
+    assert register(s, s, summer.K, summer.size).accepted
+    region = (s[:, 0] > 100) & (s[:, 0] < 130) & (s[:, 1] < 70)
+    assert 0.1 < region.mean() < 0.2
+    farther = s.copy()
+    farther[region, 2] *= 1.3  # the target saw 30 % deeper there: the source's surfaces float in its free space
+    through = register(s, farther, summer.K, summer.size)
+    # the rest fits (overlap is fine), and still refused
+    assert through.overlap >= RegistrationConfig().min_overlap
+    assert through.reason == "free_space_violation" and through.free_space_violation > 0.1
