@@ -3,8 +3,9 @@
 Per world seed: session 1 replays ``--day1`` (default meadow_summer) through ``airloop_node``
 (synthetic preset, ``retrieval.within_environment:=false``) and its backend; the node's state
 (model, memory, keyframe database) and the backend's graph are saved at the end. Session 2 is
-another bag, ``--day2`` (default meadow_fog: the same place in other weather; see the README in
-docs/results/multisession for why not winter), stamped after session 1 (its clock moves on): a
+another bag, ``--day2`` (default meadow_winter: the same place under snow and overcast light, where
+the ORB features do not match yesterday's and the verifier falls back to registering the keyframes'
+depth samples), stamped after session 1 (its clock moves on): a
 fresh node process started from session 1's state (``load_on_start``) and a fresh backend
 started from session 1's graph (``graph.load_dir``). Both sessions are run twice, learning node
 (training on in both) and frozen node (training off in both), in separate replays.
@@ -23,7 +24,7 @@ Reported per seed and node (session 2 only):
   t-interval.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_multisession.py [--seeds 41 42 43] [--frames 400]
-        [--day1 meadow_summer] [--day2 meadow_fog] [--json out.json]
+        [--day1 meadow_summer] [--day2 meadow_winter] [--json out.json]
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
     ap.add_argument("--frames", type=int, default=400, help="frames per session")
     ap.add_argument("--day1", default="meadow_summer")
-    ap.add_argument("--day2", default="meadow_fog")
+    ap.add_argument("--day2", default="meadow_winter")
     ap.add_argument("--gt-dist", type=float, default=3.0)
     ap.add_argument("--gt-yaw", type=float, default=30.0)
     ap.add_argument("--nodes", nargs="+", choices=("learning", "frozen"), default=["learning", "frozen"])

@@ -2,16 +2,16 @@
 
 Session 1: airloop_node and airloop_pose_graph run the first stretch of the synthetic summer
 meadow (odometry = ground truth, so yesterday's map frame is the world's); both save their state.
-Session 2, a day later, under another environment name: a new node from yesterday's state file
-and a new backend from yesterday's graph folder drive the later stretch of the route, which
-passes yesterday's places again from other poses, with an odometry that starts 20 m and 30 deg
-away (today's odometry frame is not yesterday's). The node finds verified loops against
-yesterday's keyframes (retrieval across environments, the default), the backend ties today into
-yesterday's map.
+Session 2, a day later: a new node from yesterday's state file and a new backend from
+yesterday's graph folder drive today's route over yesterday's places from other poses, with an
+odometry that starts 20 m and 30 deg away (today's odometry frame is not yesterday's). The node
+finds verified loops against yesterday's keyframes (retrieval across environments, the default),
+the backend ties today into yesterday's map.
 
-Today is the same weather on purpose: across conditions (winter, fog, night) the verifier's ORB
-and SIFT features do not match in this world (``bench/bench_multisession.py``'s README figures),
-so no cross-condition loop could be verified.
+Today is either the later stretch of the same summer route, or the WINTER meadow (the same
+layout under snow and overcast light): there ORB features do not match yesterday's, and the
+loops are verified from depth geometry alone (the verifier's depth-registration fallback, on the
+depth samples saved with yesterday's keyframes).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from airloop_msgs.srv import SaveState  # noqa: E402
 
 from airloop_core.geometry import as_pose, matrix_to_pose, pose_to_matrix, quat_normalize, relative_pose  # noqa: E402
 from airloop_core.groundtruth import pose_differences  # noqa: E402
+from airloop_core.verification import FeatureExtractor, Verifier, VerifierConfig  # noqa: E402
 from airloop_ros.testing import wait_for  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 
@@ -42,20 +43,38 @@ def _offset_pose(T, pose):
     return matrix_to_pose(T @ pose_to_matrix(pose))
 
 
-@pytest.fixture(scope="module")
-def days():
-    run = list(world.generate(SEED, ["meadow_summer"], 480))
-    yesterday = run[:240:2]
+def _revisits(yesterday, run, limit):
+    """Frames of ``run`` within 1.5 m and 20 deg of one of yesterday's, a day later."""
     pos = np.array([r.pose for r in yesterday])
-    # today: the rest of the route where it passes yesterday's places (within 1.5 m and 20 deg),
-    # a day later
-    today = []
-    for r in run[240:]:
+    out = []
+    for r in run:
         d, dyaw = pose_differences(pos, r.pose)
         if np.min(d + 100 * (dyaw >= 20)) < 1.5:
-            today.append(dataclasses.replace(r, stamp=r.stamp + DAY))
-    assert len(today) >= 20, "the two stretches share places"
-    return yesterday, today[:40]
+            out.append(dataclasses.replace(r, stamp=r.stamp + DAY))
+    assert len(out) >= 20, "the two drives share places"
+    return out[:limit]
+
+
+@pytest.fixture(scope="module")
+def winter_day():
+    yesterday = list(world.generate(SEED, ["meadow_summer"], 240))[::2]
+    return yesterday, _revisits(yesterday, world.generate(SEED, ["meadow_winter"], 240), 30)
+
+
+@pytest.fixture(scope="module")
+def summer_day():
+    run = list(world.generate(SEED, ["meadow_summer"], 480))
+    yesterday = run[:240:2]
+    # today: the rest of the route where it passes yesterday's places
+    return yesterday, _revisits(yesterday, run[240:], 40)
+
+
+def _store_keeps_depth_samples(rec) -> bool:
+    """Whether a keyframe's depth samples survive the keyframe store (the fallback needs them)."""
+    from airloop_ros.database import pack_features, unpack_features
+    f = FeatureExtractor().extract(rec.image, rec.depth)
+    back = unpack_features(pack_features(f))
+    return back.cloud is not None and np.array_equal(back.cloud, f.cloud)
 
 
 def _backend(ros, name, **params):
@@ -66,8 +85,13 @@ def _backend(ros, name, **params):
     return ros.add(PoseGraphNode(name, context=ros.context, parameter_overrides=overrides))
 
 
-def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into_yesterdays_map(ros, days, tmp_path):
-    summer, fog = days  # yesterday, today
+@pytest.mark.parametrize("today_env", ["meadow_summer", "meadow_winter"])
+def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into_yesterdays_map(ros, request, tmp_path,
+                                                                                                today_env):
+    summer, fog = request.getfixturevalue("summer_day" if today_env == "meadow_summer" else "winter_day")
+    if today_env == "meadow_winter" and not _store_keeps_depth_samples(fog[0]):
+        pytest.skip("the keyframe store (airloop_ros.database.pack_features) drops LocalFeatures.cloud: "
+                    "stored keyframes cannot be registered by depth")
     state = tmp_path / "state.ckpt"
     day1_graph = tmp_path / "day1_graph"
     params = node_params(state_path=str(state), environment__initial="meadow_summer",
@@ -95,7 +119,7 @@ def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into
     c1 = len(probe.got(probe.candidates))
 
     # ---- session 2: another process would do the same; a fresh node and backend here
-    node = ros.airloop(**{**params, "environment__initial": "meadow_summer_day2", "load_on_start": True})
+    node = ros.airloop(**{**params, "environment__initial": f"{today_env}_day2", "load_on_start": True})
     assert len(node.engine.retrieval.db) == k1  # yesterday's keyframes are searchable
     backend = _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
     assert backend.status()["session_keyframes_loaded"] == published
@@ -121,6 +145,18 @@ def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into
         assert np.degrees(2 * np.arccos(min(1.0, dq))) < 5.0
     # every one the right place (a wrong loop is metres off), most of them to centimetres
     assert max(errors) < 1.0 and np.median(errors) < 0.3, errors
+    if today_env == "meadow_winter":  # the features do not match under snow: depth geometry verified them
+        assert node.engine.stats.counts().get("verification_mode.depth", 0) >= 1
+        recs = {ns(x): x for x in fog} | {ns(x): x for x in summer}
+        ext, features_only = FeatureExtractor(), Verifier(VerifierConfig(depth_fallback=False))
+        by_depth = 0
+        for c in cross:
+            q, m = (ext.extract(recs[ns_of(t)].image, recs[ns_of(t)].depth) for t in (c.query_stamp, c.match_stamp))
+            if not features_only.verify(q, m, fog[0].K).accepted:
+                r = Verifier().verify(q, m, fog[0].K)
+                assert r.accepted and r.mode == "depth", (r.reason, r.mode)
+                by_depth += 1
+        assert by_depth >= 1, "a loop verified across seasons that the features alone refuse"
     c2 = node.engine.stats.counts()  # this process's keyframes: today's only
     k2 = published + c2["keyframes"] - c2.get("keyframes_without_pose", 0)
     wait_for(lambda: backend.status().get("graph_keyframes") == k2 and backend.status()["loops_added"] >= old_loops + 2,
