@@ -24,7 +24,7 @@ Reported per seed and node (session 2 only):
   t-interval.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_multisession.py [--seeds 41 42 43] [--frames 400]
-        [--day1 meadow_summer] [--day2 meadow_winter] [--json out.json]
+        [--day1 meadow_summer] [--day2 meadow_winter] [--top-k K] [--json out.json]
 """
 
 from __future__ import annotations
@@ -65,14 +65,15 @@ def session_pair(seed: int, learning: bool, args, bags: dict, work: Path) -> dic
     w2.mkdir()
     log = lambda s: print(f"[seed {seed} {name}] {s}", flush=True)  # noqa: E731
     gt1, _ = bags["day1"]
-    run_replay(w1, w1.parent / "bag_day1", {name: learning}, n_images=len(gt1), node_extra=CROSS,
+    extra = {**CROSS, **({"verification.top_k": str(args.top_k)} if args.top_k else {})}
+    run_replay(w1, w1.parent / "bag_day1", {name: learning}, n_images=len(gt1), node_extra=extra,
                include_memory=True, log=log)
     for f in w1.iterdir():  # yesterday's state file and its keyframe store, where today's node looks
         if f.name.startswith(f"{name}.ckpt"):
             shutil.copy2(f, w2 / f.name)
     gt2, _ = bags["day2"]
     res = run_replay(w2, w2.parent / "bag_day2", {name: learning}, n_images=len(gt2),
-                     node_extra={**CROSS, "load_on_start": "true"},
+                     node_extra={**extra, "load_on_start": "true"},
                      backend_extra={"graph.load_dir": str(w1 / bname)}, include_memory=True, log=log)
     gt = {**gt1, **gt2}
     day1 = set(gt1)
@@ -132,6 +133,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gt-dist", type=float, default=3.0)
     ap.add_argument("--gt-yaw", type=float, default=30.0)
     ap.add_argument("--nodes", nargs="+", choices=("learning", "frozen"), default=["learning", "frozen"])
+    ap.add_argument("--top-k", type=int, default=None,
+                    help="verification.top_k of both sessions' nodes (default: the node's)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     print(f"load average at start: {os.getloadavg()}", flush=True)
@@ -144,7 +147,7 @@ def main(argv=None) -> int:
             # the next day: stamps continue a day later
             start2 = 1_700_000_000.0 + 86400.0
             bags["day2"] = render_bag(work / "bag_day2", seed, [args.day2], args.frames, start_stamp=start2)
-            row = {"seed": seed, "day1": args.day1, "day2": args.day2, "frames": args.frames}
+            row = {"seed": seed, "day1": args.day1, "day2": args.day2, "frames": args.frames, "top_k": args.top_k}
             for kind in args.nodes:
                 row[kind] = session_pair(seed, kind == "learning", args, bags, work)
                 print(json.dumps({kind: row[kind]}), flush=True)
