@@ -102,26 +102,66 @@ def _read_string_table(a: dict, source: str) -> list[str]:
         raise ValueError(f"keyframe database {source}: string table is not UTF-8 ({exc})") from None
 
 
-# Verification features as one blob: a fixed header, then the arrays' bytes.
-_FEAT_HEAD = struct.Struct("<BBBxIII3f")  # kind, has_depth, has_colour, n, height, width, white
+# Verification features as one blob: LocalFeatures.to_arrays() as named arrays, so an array the features
+# gain later is kept without a change here. Blob: _FEAT_MAGIC | u16 count | per array: u8 name length,
+# name, u8 dtype length, dtype (numpy's str, e.g. '<f4'), u8 ndim, ndim x u64 shape, the bytes (C order).
+# Stores written before it hold the fixed layout of _FEAT_HEAD (no magic; its first byte is a kind index).
+_FEAT_MAGIC = b"LFA2"
+_FEAT_DTYPE_KINDS = "biufU"  # booleans, integers, floats, text (the kind): never objects
+_FEAT_HEAD = struct.Struct("<BBBxIII3f")  # old blobs: kind, has_depth, has_colour, n, height, width, white
 
 
 def pack_features(f: LocalFeatures) -> bytes:
-    """``f`` as bytes for the store (:func:`unpack_features` restores it bit for bit)."""
-    white = f.white if f.white is not None else np.zeros(3, np.float32)
-    h, w = f.image_size
-    parts = [_FEAT_HEAD.pack(FEATURE_KINDS.index(f.kind), f.depth is not None, f.colours is not None, len(f), h, w,
-                             *(float(v) for v in white)),
-             np.ascontiguousarray(f.keypoints).tobytes(), np.ascontiguousarray(f.descriptors).tobytes()]
-    if f.depth is not None:
-        parts.append(np.ascontiguousarray(f.depth).tobytes())
-    if f.colours is not None:
-        parts.append(np.ascontiguousarray(f.colours).tobytes())
+    """``f`` as bytes for the store (:func:`unpack_features` restores it bit for bit, every array of it)."""
+    arrays = f.to_arrays()
+    parts = [_FEAT_MAGIC, struct.pack("<H", len(arrays))]
+    for name, value in arrays.items():
+        arr = np.asarray(value, order="C")  # (ascontiguousarray would make the 0-d kind 1-d)
+        if arr.dtype.kind not in _FEAT_DTYPE_KINDS:
+            raise TypeError(f"features array {name!r} has dtype {arr.dtype}; the store keeps {_FEAT_DTYPE_KINDS!r}")
+        nm, dt = name.encode(), arr.dtype.str.encode()
+        parts += [struct.pack("<B", len(nm)), nm, struct.pack("<B", len(dt)), dt,
+                  struct.pack(f"<B{arr.ndim}Q", arr.ndim, *arr.shape), arr.tobytes()]
     return b"".join(parts)
 
 
 def unpack_features(data: bytes) -> LocalFeatures:
-    """The :class:`LocalFeatures` of :func:`pack_features` output; ValueError when it does not add up."""
+    """The :class:`LocalFeatures` of :func:`pack_features` output (or of the older fixed layout);
+    ValueError when it does not add up."""
+    if data[:len(_FEAT_MAGIC)] != _FEAT_MAGIC:
+        return _unpack_fixed_features(data)
+    arrays, off = {}, len(_FEAT_MAGIC)
+    try:
+        (count,) = struct.unpack_from("<H", data, off)
+        off += 2
+        for _ in range(count):
+            name = data[off + 1:off + 1 + data[off]].decode()
+            off += 1 + data[off]
+            dt = np.dtype(data[off + 1:off + 1 + data[off]].decode())
+            off += 1 + data[off]
+            ndim = data[off]
+            shape = struct.unpack_from(f"<{ndim}Q", data, off + 1)
+            off += 1 + 8 * ndim
+            if dt.kind not in _FEAT_DTYPE_KINDS:
+                raise ValueError(f"feature blob array {name!r} has dtype {dt}")
+            count_items = int(np.prod(shape, dtype=object)) if ndim else 1
+            nb = count_items * dt.itemsize
+            if off + nb > len(data):
+                raise ValueError(f"feature blob of {len(data)} bytes ends inside its {name}")
+            arrays[name] = np.frombuffer(data, dt, count_items, off).reshape(shape).copy()
+            off += nb
+    except (struct.error, IndexError, UnicodeDecodeError, TypeError) as exc:
+        raise ValueError(f"feature blob of {len(data)} bytes is truncated or garbled ({exc})") from None
+    if off != len(data):
+        raise ValueError(f"feature blob has {len(data) - off} bytes after its arrays")
+    try:
+        return LocalFeatures.from_arrays(arrays)
+    except KeyError as exc:
+        raise ValueError(f"feature blob: {exc.args[0]}") from None
+
+
+def _unpack_fixed_features(data: bytes) -> LocalFeatures:
+    """A blob of the fixed layout stores held before :func:`pack_features` wrote named arrays."""
     if len(data) < _FEAT_HEAD.size:
         raise ValueError(f"feature blob of {len(data)} bytes is shorter than its header")
     kind_i, has_d, has_c, n, h, w, *white = _FEAT_HEAD.unpack_from(data)

@@ -435,3 +435,30 @@ def test_a_format_1_state_with_fixed_width_string_columns_still_loads():
     old["envs"] = np.array(["a", "e" * 200, "b"])
     with pytest.raises(ValueError, match="keyframe 1: environment name is 200 bytes"):
         KeyframeDatabase.from_arrays(old)
+
+
+def test_feature_blobs_keep_every_array_of_the_features_and_older_blobs_still_read():
+    import struct
+
+    from airloop_ros.database import pack_features, unpack_features
+    f = orb(40, 5)
+    rich = LocalFeatures(f.kind, f.keypoints, f.descriptors, f.image_size, depth=f.depth, colours=f.colours,
+                         white=f.white, cloud=np.random.default_rng(1).random((64, 5), np.float32))
+    for feats in (rich, orb(0, 1), LocalFeatures("orb", f.keypoints, f.descriptors, (120, 160))):
+        back = unpack_features(pack_features(feats))
+        assert back.to_arrays().keys() == feats.to_arrays().keys()
+        for name, value in feats.to_arrays().items():
+            np.testing.assert_array_equal(back.to_arrays()[name], value)
+            assert back.to_arrays()[name].dtype == np.asarray(value).dtype
+    # the fixed layout older stores hold: header (kind, has depth, has colours, n, h, w, white), arrays
+    old = struct.pack("<BBBxIII3f", 0, 1, 1, len(f), 120, 160, *f.white) + f.keypoints.tobytes() + \
+        f.descriptors.tobytes() + f.depth.tobytes() + f.colours.tobytes()
+    same_features(unpack_features(old), f)
+    blob = pack_features(rich)
+    for bad, match in ((blob[:-3], "ends inside its cloud"), (blob + b"x", "bytes after its arrays"),
+                       (blob[:9], "truncated or garbled"), (old[:-1], "ends inside its colours")):
+        with pytest.raises(ValueError, match=match):
+            unpack_features(bad)
+    no_kind = pack_features(f).replace(b"kind", b"kinx", 1)
+    with pytest.raises(ValueError, match="lack.*kind"):
+        unpack_features(no_kind)
