@@ -13,8 +13,8 @@ features, then estimates the query's pose in the match's frame:
   depth samples), when the feature path found no evidence either way (one of
   ``DEPTH_FALLBACK_REASONS``: too few features, matches or inliers, or a fit too
   loose to use; under another season, light or weather the features do not match
-  while the shape of the place is the same) and both keyframes carry depth
-  samples of one image size. A
+  while the shape of the place is the same) and both keyframes carry depth and
+  depth samples of one image size. A
   feature-path rejection that is evidence AGAINST the place (inconsistent colours
   or depths, bunched inliers, a degenerate fit) is final.
 
@@ -255,6 +255,7 @@ class Verifier:
         c = self.config
         if (not res.accepted and res.reason in DEPTH_FALLBACK_REASONS and c.depth_fallback
                 and query.cloud is not None and match.cloud is not None
+                and query.has_depth and match.has_depth  # a record stripped of its depth is monocular
                 and tuple(query.image_size) == tuple(match.image_size)):
             return self._depth(query, match, np.asarray(K, np.float64), res)
         return res

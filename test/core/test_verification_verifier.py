@@ -228,9 +228,11 @@ def test_a_winter_revisit_is_verified_from_depth_when_the_features_find_nothing(
         assert c.shape == (6, 6) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
         assert r.overlap >= v.config.registration.min_overlap and r.rmse_m < 0.05
     assert accepted >= 3, f"{accepted} of {len(revisits)} winter revisits verified"
-    # without depth samples on either side there is nothing to fall back to
+    # without depth samples, or without depth, on either side there is nothing to fall back to
     m, q = revisits[0]
     r = v.verify(dataclasses.replace(fw[q], cloud=None), fs[m], summer.K)
+    assert r.mode != "depth" and not r.accepted
+    r = v.verify(fw[q], dataclasses.replace(fs[m], depth=None), summer.K)
     assert r.mode != "depth" and not r.accepted
 
 
