@@ -69,14 +69,6 @@ def summer_day():
     return yesterday, _revisits(yesterday, run[240:], 40)
 
 
-def _store_keeps_depth_samples(rec) -> bool:
-    """Whether a keyframe's depth samples survive the keyframe store (the fallback needs them)."""
-    from airloop_ros.database import pack_features, unpack_features
-    f = FeatureExtractor().extract(rec.image, rec.depth)
-    back = unpack_features(pack_features(f))
-    return back.cloud is not None and np.array_equal(back.cloud, f.cloud)
-
-
 def _backend(ros, name, **params):
     from rclpy.parameter import Parameter
 
@@ -89,9 +81,6 @@ def _backend(ros, name, **params):
 def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into_yesterdays_map(ros, request, tmp_path,
                                                                                                 today_env):
     summer, fog = request.getfixturevalue("summer_day" if today_env == "meadow_summer" else "winter_day")
-    if today_env == "meadow_winter" and not _store_keeps_depth_samples(fog[0]):
-        pytest.skip("the keyframe store (airloop_ros.database.pack_features) drops LocalFeatures.cloud: "
-                    "stored keyframes cannot be registered by depth")
     state = tmp_path / "state.ckpt"
     day1_graph = tmp_path / "day1_graph"
     params = node_params(state_path=str(state), environment__initial="meadow_summer",
