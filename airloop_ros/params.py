@@ -170,6 +170,17 @@ PARAMS: tuple[ParamSpec, ...] = (
               "little depth is rejected: reason mono_with_depth_stream); always; never.",
               choices=("without_depth", "always", "never")),
     ParamSpec("verification.features", "orb", "Local features.", choices=("orb", "sift")),
+    ParamSpec("verification.depth_fallback", "cross_environment", "When the local features find no evidence "
+              "either way (too few matches or inliers), register the two keyframes' depth samples instead "
+              "(airloop_core.verification.depth_registration): cross_environment (only when the match was "
+              "described in another environment: another season, light or weather, where features are "
+              "expected to fail; within one, geometry alone accepts repeated structure such as a street of "
+              "like buildings), always, never.", choices=("cross_environment", "always", "never")),
+    ParamSpec("verification.cloud_points", 1024, "Depth samples kept per keyframe for the depth fallback "
+              "(stored with its features; 0: none, no fallback).", 0, 8192),
+    ParamSpec("verification.depth_max_queue", 2, "The depth fallback runs only while fewer keyframes than this "
+              "wait for verification; under load it is shed (counted verification_depth_shed) before "
+              "keyframes are dropped.", 0, 10000),
     ParamSpec("verification.n_features", 500, "Most keypoints per keyframe.", 8, 100000),
     ParamSpec("verification.detect_width", 320, "Width (pixels) the detector sees the keyframe image at.",
               32, 4096),

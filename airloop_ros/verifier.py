@@ -22,8 +22,11 @@ State: the camera model (K and its image size) and the timing window, under
 this part's ``_lock``; the queue has its own. Counts (``Stats``):
 ``verifications``, ``verifications_accepted``, ``verification_rejected.<reason>``
 (a :data:`airloop_core.verification.REASONS` entry, or ``mono_with_depth_stream``:
-a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mono>``
-(verifications that reached an estimate), ``verification_mono.<fallback>``,
+a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mono|depth>``
+(verifications that reached an estimate; ``depth``: the depth registration after the
+features found no evidence either way), ``verification_accepted_mode.<mode>``,
+``verification_depth_shed`` (that registration skipped because
+``verification.depth_max_queue`` keyframes were waiting), ``verification_mono.<fallback>``,
 ``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
 
 With a fleet (``fleet.enabled``): each keyframe's features, with K at its image
@@ -108,9 +111,11 @@ class VerificationStage:
         self.queue = DropOldestQueue(p["verification.queue_size"])
         self.extractor = FeatureExtractor(FeatureConfig(kind=p["verification.features"],
                                                         n_features=p["verification.n_features"],
-                                                        detect_width=p["verification.detect_width"]))
+                                                        detect_width=p["verification.detect_width"],
+                                                        cloud_points=p["verification.cloud_points"]))
         body = pose_to_matrix(np.asarray(p["verification.body_T_camera"], np.float64))
-        self.verifier = Verifier(VerifierConfig(body_T_camera=body))
+        self.verifier = Verifier(VerifierConfig(body_T_camera=body,
+                                                depth_fallback=p["verification.depth_fallback"] != "never"))
         self._lock = threading.Lock()
         self._camera: tuple[np.ndarray, tuple[int, int]] | None = None  # K, (height, width) it is for
         self._times: deque[float] = deque(maxlen=_TIMES)
@@ -217,17 +222,22 @@ class VerificationStage:
             for i in top:
                 m, rec = result.matches[i]
                 if isinstance(rec, SharedKeyframe):
-                    checks[i] = self._verify_foreign(feats, rec, K)
+                    checks[i] = self._verify_foreign(feats, result.frame.env, rec, K)
                     continue
                 with r.lock:
                     mf = r.db.features(m.id) if m.id in r.db else None
-                checks[i] = self._verify(feats, mf, K)
+                checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env))
         self._publish(result, checks)
+
+    def _depth_policy(self, query_env: str, match_env: str) -> bool:
+        """verification.depth_fallback for this pair: may the depth registration decide it?"""
+        policy = self.p["verification.depth_fallback"]
+        return policy == "always" or (policy == "cross_environment" and query_env != match_env)
 
     def _fleet_top_k(self) -> int:
         return self.fleet.top_k if self.fleet is not None else 0
 
-    def _verify_foreign(self, query: LocalFeatures, rec: SharedKeyframe, K: np.ndarray):
+    def _verify_foreign(self, query: LocalFeatures, query_env: str, rec: SharedKeyframe, K: np.ndarray):
         """Another robot's keyframe against this one: one K must describe both cameras."""
         if rec.features is None or rec.K is None:
             self._skip("match_without_features")
@@ -236,21 +246,26 @@ class VerificationStage:
                                                                                          atol=1e-3):
             self._skip("foreign_camera_differs")
             return None
-        res = self._verify(query, rec.features, K)
+        res = self._verify(query, rec.features, K, self._depth_policy(query_env, rec.environment))
         if res is not None:
             self.stats.count("verifications_inter_robot")
             if res.accepted:
                 self.stats.count("verifications_inter_robot_accepted")
         return res
 
-    def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray):
+    def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray, depth_policy: bool = True):
+        """``depth_policy``: verification.depth_fallback allows the depth registration for this pair."""
         if match is None:
             self._skip("match_without_features")
             return None
         if match.kind != query.kind:
             self._skip("feature_kind_mismatch")
             return None
-        res = self.verifier.verify(query, match, K)
+        # the depth registration costs several feature fits: under load it goes first, before keyframes do
+        loaded = len(self.queue) >= self.p["verification.depth_max_queue"]
+        res = self.verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded)
+        if depth_policy and loaded and self.verifier.depth_applies(res, query, match):
+            self.stats.count("verification_depth_shed")
         if res.accepted and res.mode == "mono" and not self._mono_allowed():
             res = dataclasses.replace(res, accepted=False, reason="mono_with_depth_stream")
         self.stats.count("verifications")
@@ -262,6 +277,7 @@ class VerificationStage:
             self.stats.count(f"verification_mono.{res.fallback}")
         if res.accepted:
             self.stats.count("verifications_accepted")
+            self.stats.count(f"verification_accepted_mode.{res.mode}")
         else:
             self.stats.count(f"verification_rejected.{res.reason}")
         return res

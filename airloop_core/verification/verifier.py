@@ -244,19 +244,23 @@ class Verifier:
     def __init__(self, config: VerifierConfig | None = None):
         self.config = config if config is not None else VerifierConfig()
 
-    def verify(self, query: LocalFeatures, match: LocalFeatures, K) -> VerificationResult:
+    def verify(self, query: LocalFeatures, match: LocalFeatures, K, depth_fallback: bool = True) -> VerificationResult:
+        """``depth_fallback`` False skips the depth registration this once (a caller shedding load)."""
         t0 = time.perf_counter()
-        res = self._verify(query, match, K)
+        res = self._verify(query, match, K, depth_fallback)
         res.time_s = time.perf_counter() - t0
         return res
 
-    def _verify(self, query, match, K) -> VerificationResult:
-        res = self._features(query, match, K)
-        c = self.config
-        if (not res.accepted and res.reason in DEPTH_FALLBACK_REASONS and c.depth_fallback
+    def depth_applies(self, res: VerificationResult, query: LocalFeatures, match: LocalFeatures) -> bool:
+        """Whether the depth registration follows the feature path's ``res`` for this pair."""
+        return (not res.accepted and res.reason in DEPTH_FALLBACK_REASONS and self.config.depth_fallback
                 and query.cloud is not None and match.cloud is not None
                 and query.has_depth and match.has_depth  # a record stripped of its depth is monocular
-                and tuple(query.image_size) == tuple(match.image_size)):
+                and tuple(query.image_size) == tuple(match.image_size))
+
+    def _verify(self, query, match, K, depth_fallback: bool = True) -> VerificationResult:
+        res = self._features(query, match, K)
+        if depth_fallback and self.depth_applies(res, query, match):
             return self._depth(query, match, np.asarray(K, np.float64), res)
         return res
 

@@ -175,6 +175,20 @@
       mono: "without_depth"
       # Local features. One of: orb, sift.
       features: "orb"
+      # When the local features find no evidence either way (too few matches or inliers), register
+      # the two keyframes' depth samples instead (airloop_core.verification.depth_registration):
+      # cross_environment (only when the match was described in another environment: another season,
+      # light or weather, where features are expected to fail; within one, geometry alone accepts
+      # repeated structure such as a street of like buildings), always, never. One of:
+      # cross_environment, always, never.
+      depth_fallback: "cross_environment"
+      # Depth samples kept per keyframe for the depth fallback (stored with its features; 0: none,
+      # no fallback). Range [0, 8192].
+      cloud_points: 1024
+      # The depth fallback runs only while fewer keyframes than this wait for verification; under
+      # load it is shed (counted verification_depth_shed) before keyframes are dropped. Range [0,
+      # 10000].
+      depth_max_queue: 2
       # Most keypoints per keyframe. Range [8, 100000].
       n_features: 500
       # Width (pixels) the detector sees the keyframe image at. Range [32, 4096].

@@ -8,6 +8,7 @@ import pytest
 
 from airloop_core.geometry import quat_normalize, relative_pose
 from airloop_core.images import DepthImage
+from airloop_core.verification import DEPTH_FALLBACK_REASONS
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.engine import Engine
 from airloop_ros.testing import TINY, wait_for, wait_settled
@@ -84,7 +85,8 @@ def test_rgbd_revisits_are_verified_with_the_ground_truth_body_pose(make, city):
     feed(eng, city)
     c = eng.stats.counts()
     assert c["verifications"] >= c["verifications_accepted"] > 0
-    assert got and all(x.verified and x.mode == "rgbd" for x in got)  # verification.required: only verified
+    # verification.required: only verified; within one environment no depth fallback (cross_environment)
+    assert got and all(x.verified and x.mode == "rgbd" for x in got)
     by_stamp = {ns(r): r for r in city}
     for x in got:
         dt, dr = pose_error(x, by_stamp)
@@ -163,3 +165,54 @@ def test_features_are_saved_with_the_state_and_old_states_load(make, city, tmp_p
         KeyframeDatabase.from_arrays(broken)
 
 
+
+
+@pytest.fixture(scope="module")
+def winter_revisits():
+    """(summer frame, winter frame) pairs of the same place (<= 1.5 m, 20 deg), rendered at 120x160."""
+    from airloop_core.groundtruth import pose_differences
+    summer = world.SynthEnvironment(5, "meadow_summer", 240)
+    winter = world.SynthEnvironment(5, "meadow_winter", 240)
+    keys = np.arange(0, 240, 2)
+    pairs = []
+    for q in range(1, 240, 6):
+        d, dyaw = pose_differences(summer.poses[keys], winter.poses[q])
+        m = int(np.argmin(d + 0.05 * dyaw))
+        if d[m] <= 1.5 and dyaw[m] <= 20:
+            pairs.append((summer.render(int(keys[m])), winter.render(q)))
+    return summer.K, pairs[:8]
+
+
+def _verify_pairs(eng, K, pairs, query_env="meadow_winter"):
+    stage, ext = eng.verifier, eng.verifier.extractor
+    return [stage._verify(ext.extract(*q), ext.extract(*m), K, stage._depth_policy(query_env, "meadow_summer"))
+            for m, q in pairs]
+
+
+def test_across_seasons_the_depth_fallback_verifies_and_is_shed_under_load(make, winter_revisits):
+    K, pairs = winter_revisits
+    assert len(pairs) == 8
+    # an idle stage: the features find nothing across the season, the depth registration does
+    idle = make()
+    res = _verify_pairs(idle, K, pairs)
+    depth = [r for r in res if r.accepted and r.mode == "depth"]
+    assert len(depth) >= 4, [r.reason for r in res]
+    c = idle.stats.counts()
+    assert c["verification_accepted_mode.depth"] == len(depth)
+    assert "verification_depth_shed" not in c
+    # a stage with keyframes waiting (depth_max_queue 0: always "loaded") sheds the registration, counted
+    loaded = make(verification__depth_max_queue=0)
+    res = _verify_pairs(loaded, K, pairs)
+    assert not any(r.mode == "depth" for r in res)
+    undecided = sum(not r.accepted and r.reason in DEPTH_FALLBACK_REASONS for r in res)
+    assert loaded.stats.counts()["verification_depth_shed"] == undecided >= len(depth)
+    # with the fallback off, or (cross_environment) within one environment, there is nothing to shed
+    for eng, env in ((make(verification__depth_fallback="never"), "meadow_winter"), (idle, "meadow_summer")):
+        before = eng.stats.counts().get("verification_mode.depth", 0)
+        res = _verify_pairs(eng, K, pairs, query_env=env)
+        assert not any(r.mode == "depth" for r in res)
+        assert eng.stats.counts().get("verification_mode.depth", 0) == before
+        assert "verification_depth_shed" not in eng.stats.counts()
+    # "always" lets geometry decide within one environment too
+    res = _verify_pairs(make(verification__depth_fallback="always"), K, pairs, query_env="meadow_summer")
+    assert sum(r.accepted and r.mode == "depth" for r in res) == len(depth)
