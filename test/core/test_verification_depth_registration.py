@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose
-from airloop_core.groundtruth import pose_differences
 from airloop_core.verification.depth_registration import (REGISTRATION_REASONS, RegistrationConfig, camera_cloud,
                                                           check_samples, depth_samples, register)
 from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA as B
-from bags_tools.synth import world
+from bags_tools.synth.revisits import condition_pairs
 
 SEED, FRAMES = 5, 240
 
@@ -26,18 +25,7 @@ def _depth(env, i):
 def meadow():
     """Summer map keyframes, winter frames that revisit one of them (<= 1.5 m, 20 deg), and
     winter frames paired with a map keyframe >= 8 m away."""
-    summer = world.SynthEnvironment(SEED, "meadow_summer", FRAMES)
-    winter = world.SynthEnvironment(SEED, "meadow_winter", FRAMES)
-    keys = np.arange(0, FRAMES, 2)
-    revisits, far = [], []
-    for q in range(1, FRAMES, 6):
-        d, dyaw = pose_differences(summer.poses[keys], winter.poses[q])
-        m = int(np.argmin(d + 0.05 * dyaw))
-        if d[m] <= 1.5 and dyaw[m] <= 20:
-            revisits.append((int(keys[m]), q))
-        if q % 4 == 1:  # and a map keyframe >= 8 m away (drawn by the frame number)
-            other = keys[d >= 8]
-            far.append((int(other[(7 * q) % len(other)]), q))
+    summer, winter, revisits, far = condition_pairs(SEED, "meadow_summer", "meadow_winter", FRAMES)
     return summer, winter, revisits, far
 
 

@@ -11,10 +11,10 @@ import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg
 from airloop_core.memory.labelers.covisibility import TARTANAIR_K, ned_to_camera_pose
-from airloop_core.groundtruth import pose_differences
 from airloop_core.verification import (DEPTH_FALLBACK_REASONS, FALLBACKS, REASONS, FeatureConfig, FeatureExtractor,
                                        LocalFeatures, Verifier, VerifierConfig)
 from bags_tools.synth import world
+from bags_tools.synth.revisits import condition_pairs
 
 N_FRAMES = 500
 
@@ -187,18 +187,7 @@ def test_bad_features_and_config(scene):
 def seasons():
     """Seed-5 meadow: summer keyframes and the winter frames (every 6th) that revisit one of them
     (<= 1.5 m, 20 deg), and winter frames paired with a summer keyframe >= 8 m away: features of both."""
-    summer = world.SynthEnvironment(5, "meadow_summer", 240)
-    winter = world.SynthEnvironment(5, "meadow_winter", 240)
-    keys = np.arange(0, 240, 2)
-    revisits, far = [], []
-    for q in range(1, 240, 6):
-        d, dyaw = pose_differences(summer.poses[keys], winter.poses[q])
-        m = int(np.argmin(d + 0.05 * dyaw))
-        if d[m] <= 1.5 and dyaw[m] <= 20:
-            revisits.append((int(keys[m]), q))
-        if q % 4 == 1:  # and a map keyframe >= 8 m away (drawn by the frame number)
-            other = keys[d >= 8]
-            far.append((int(other[(7 * q) % len(other)]), q))
+    summer, winter, revisits, far = condition_pairs(5, "meadow_summer", "meadow_winter", 240)
     revisits, far = revisits[:6], far[:4]
     ext = FeatureExtractor()
     fs = {m: ext.extract(*summer.render(m)) for m in sorted({m for m, _ in revisits + far})}

@@ -14,6 +14,7 @@ from airloop_ros.engine import Engine
 from airloop_ros.testing import TINY, wait_for, wait_settled
 from airloop_ros.verifier import scale_intrinsics
 from bags_tools.synth import world
+from bags_tools.synth.revisits import condition_pairs
 
 FRAMES = 110
 
@@ -170,16 +171,8 @@ def test_features_are_saved_with_the_state_and_old_states_load(make, city, tmp_p
 @pytest.fixture(scope="module")
 def winter_revisits():
     """(summer frame, winter frame) pairs of the same place (<= 1.5 m, 20 deg), rendered at 120x160."""
-    from airloop_core.groundtruth import pose_differences
-    summer = world.SynthEnvironment(5, "meadow_summer", 240)
-    winter = world.SynthEnvironment(5, "meadow_winter", 240)
-    keys = np.arange(0, 240, 2)
-    pairs = []
-    for q in range(1, 240, 6):
-        d, dyaw = pose_differences(summer.poses[keys], winter.poses[q])
-        m = int(np.argmin(d + 0.05 * dyaw))
-        if d[m] <= 1.5 and dyaw[m] <= 20:
-            pairs.append((summer.render(int(keys[m])), winter.render(q)))
+    summer, winter, revisits, _ = condition_pairs(5, "meadow_summer", "meadow_winter", 240)
+    pairs = [(summer.render(m), winter.render(q)) for m, q in revisits]
     return summer.K, pairs[:8]
 
 
