@@ -114,8 +114,8 @@ class VerificationStage:
                                                         detect_width=p["verification.detect_width"],
                                                         cloud_points=p["verification.cloud_points"]))
         body = pose_to_matrix(np.asarray(p["verification.body_T_camera"], np.float64))
-        self.verifier = Verifier(VerifierConfig(body_T_camera=body,
-                                                depth_fallback=p["verification.depth_fallback"] != "never"))
+        # verification.depth_fallback is decided per pair (_depth_policy), so the verifier keeps its default
+        self.verifier = Verifier(VerifierConfig(body_T_camera=body))
         self._lock = threading.Lock()
         self._camera: tuple[np.ndarray, tuple[int, int]] | None = None  # K, (height, width) it is for
         self._times: deque[float] = deque(maxlen=_TIMES)
