@@ -161,6 +161,9 @@ def test_two_robot_processes_find_verified_inter_robot_loops_and_count_bad_keyfr
     # accuracy at these short baselines has a tail (in-process, the same pairs reach 1.1 m at worst)
     assert np.median(errors) < 0.25 and max(errors) < 1.5, errors
     assert {c.match_keyframe_id for c in got} <= {m.keyframe_id for m in probe.shared if m.robot_id == "robot2"}
+    # each node hears its own last shares back after the probe did: wait for its diagnostics to say so
+    wait_for(lambda: all(int(probe.status(r, "fleet").get("own_ignored", 0)) >= STEPS - 1 for r in robots), 30,
+             "each robot's diagnostics counting its own shares heard back")
     for r, o in (("robot1", "robot2"), ("robot2", "robot1")):
         st = probe.status(r, "fleet")
         assert st["robot_id"] == r and st["robots"] == "1" and int(st[f"keyframes.{o}"]) > STEPS // 2, st
