@@ -65,6 +65,7 @@ from airloop_core.images import DepthImage
 from airloop_core.learner import LifelongLearner
 
 from .admission import Admission
+from .allocator import limit_arenas
 from .candidates import CandidateOutput
 from .database import KeyframeDatabase
 from .depth_pairing import DepthPairing
@@ -103,6 +104,7 @@ class Engine:
         self.stats = Stats()
         if p["torch_threads"] > 0:
             torch.set_num_threads(p["torch_threads"])
+        limit_arenas(p["memory.malloc_arenas"])  # before this engine starts its threads
         self.input_size = (p["model.input_height"], p["model.input_width"])
         self.history = PoseHistory(p["odom.history_size"], p["odom.tolerance_s"], p["odom.max_gap_s"],
                                    p["odom.quat_tolerance"], p["odom.reset_backward_jump_s"])

@@ -246,6 +246,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("load_on_start", True, "Load state_path on start when the file exists."),
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
+    # ---- process
+    ParamSpec("memory.malloc_arenas", 2, "Cap on glibc malloc arenas for this process (airloop_ros/allocator.py "
+              "says why: many arenas let RSS climb in steps over hours). 0: glibc's default.", 0, 64),
     # ---- diagnostics
     ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the "
               "node clock, sim time with use_sim_time).", 0.05, 3600.0),

@@ -56,6 +56,7 @@ from airloop_core.checkpoint import is_checkpoint, load_checkpoint, save_checkpo
 from airloop_core.learner import LifelongLearner
 from airloop_core.memory import PoseLabeler
 
+from .allocator import trim
 from .database import KeyframeDatabase
 from .keyframe_store import KeyframeStore, remove_unreferenced
 from .keyframes import KeyframeSelector
@@ -406,6 +407,7 @@ class Trainer:
         try:
             self.save(path, self.p["autosave_include_memory"])
             self.log.info(f"autosaved state to {path} (model version {self._saved_marker[0]})")
+            trim()  # a save's temporaries are freed now: hand their pages back
         except Exception as exc:
             self.drop("autosave_error", f"{type(exc).__name__}: {exc}")
 
