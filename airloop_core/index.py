@@ -113,13 +113,24 @@ import faiss
 import numpy as np
 
 _NORM_TOL = 1e-3
-APPROX_KINDS = ("hnsw_sq", "hnsw", "ivf_pq", "ivf_flat")
-_GRAPH_KINDS = ("hnsw_sq", "hnsw")  # faiss HNSW: no deletion, the delta set instead
+APPROX_KINDS = ("ivf_fastscan", "hnsw_sq", "hnsw", "ivf_pq", "ivf_flat")
+GRAPH_KINDS = ("hnsw_sq", "hnsw")  # faiss HNSW: no deletion, the delta set instead
+# Kinds never edited in place: the delta set and filtered removals instead. faiss's HNSW
+# cannot delete; its IVF fast-scan deletes, but entries added to a list after a deletion
+# are then often not found again (faiss 1.16.1; test_index_approx pins it), so it is only
+# ever appended to.
+APPEND_ONLY_KINDS = GRAPH_KINDS + ("ivf_fastscan",)
 # faiss warns below 39 training points per centroid: the k-means is poorly fed.
 _POINTS_PER_CENTROID = 39
 _MIN_NLIST = 16
 _MAX_NLIST = 4096
 _PQ_BITS = 8
+# IVF fast-scan: 4-bit PQ codes (16 centroids per sub-vector), scanned with SIMD lookup tables.
+_FASTSCAN_BITS = 4
+# IVF fast-scan probes this fraction of its cells by default: its scan is cheap enough that
+# recall, not time, decides, and the fraction (not a count) keeps recall as the map grows.
+_FASTSCAN_PROBE_FRACTION = 4
+_DEFAULT_NPROBE = 32
 # k-means on a sample of this many points per centroid: bounded train time.
 _TRAIN_POINTS_PER_CENTROID = 64
 # HNSW-SQ: the 8-bit scalar quantiser's per-dimension ranges from this many vectors.
@@ -151,6 +162,12 @@ def _default_pq_m(dim: int) -> int:
     return max(m for m in range(1, top + 1) if dim % m == 0)
 
 
+def _fastscan_m(dim: int) -> int:
+    """Sub-vectors of about 4 dimensions (4-bit codes: as many bytes as an 8-bit PQ of dim / 8)."""
+    top = max(1, dim // 4)
+    return max(m for m in range(1, top + 1) if dim % m == 0)
+
+
 class _Growing:
     """An int64 array appended to in O(1) amortised (the HNSW label table)."""
 
@@ -175,21 +192,20 @@ class _Growing:
 class _Structure:
     """One built approximate index over entries named by slot.
 
-    IVF kinds use the slots as faiss ids and edit in place. HNSW numbers its
-    vectors 0, 1, ... in insertion order; ``labels`` maps them to slots (kept
-    increasing: entries are added in slot order), and edits are the owner's
-    delta set."""
+    IVF kinds use the slots as faiss ids; ``ivf_flat`` and ``ivf_pq`` edit in
+    place. HNSW numbers its vectors 0, 1, ... in insertion order; ``labels``
+    maps them to slots (kept increasing: entries are added in slot order). The
+    append-only kinds' edits are the owner's delta set, and their removed
+    entries stay in the structure, filtered out of its answers (``dead``
+    counts them)."""
 
     def __init__(self, kind: str, index, nlist: int):
         self.kind = kind
         self.index = index
         self.nlist = nlist
-        self.labels = _Growing() if kind in _GRAPH_KINDS else None
-        self.dead = 0  # HNSW vectors whose entry was removed
-
-    @property
-    def in_place(self) -> bool:
-        return self.labels is None
+        self.labels = _Growing() if kind in GRAPH_KINDS else None
+        self.in_place = kind not in APPEND_ONLY_KINDS
+        self.dead = 0  # vectors of an append-only structure whose entry was removed
 
     def add(self, vec: np.ndarray, slots: np.ndarray) -> None:
         if len(slots) == 0:
@@ -203,8 +219,10 @@ class _Structure:
     def remove(self, slots: np.ndarray) -> None:
         if len(slots) == 0:
             return
-        if self.labels is None:
+        if self.in_place:
             self.index.remove_ids(np.ascontiguousarray(slots, dtype=np.int64))
+        elif self.labels is None:
+            self.dead += len(slots)  # present entries are all in the structure after the swap
         else:
             labels = self.labels.values
             at = np.searchsorted(labels, slots)
@@ -213,7 +231,7 @@ class _Structure:
             self.dead += int(ok.sum())
 
     def update(self, vec: np.ndarray, slots: np.ndarray) -> None:
-        """IVF only: re-assign these entries to the (fixed) cells."""
+        """In-place kinds only: re-assign these entries to the (fixed) cells."""
         self.remove(slots)
         self.add(vec, slots)
 
@@ -237,9 +255,9 @@ class DescriptorIndex:
         exact: bool | None = True,
         *,
         normalize: bool = True,
-        approx: str = "hnsw_sq",
+        approx: str = "ivf_fastscan",
         approx_threshold: int = 16384,
-        nprobe: int = 32,
+        nprobe: int | None = None,
         rerank: int = 100,
         nlist: int | None = None,
         pq_m: int | None = None,
@@ -258,7 +276,7 @@ class DescriptorIndex:
             raise ValueError(f"approx must be one of {APPROX_KINDS}, got {approx!r}")
         self.approx = approx
         self.approx_threshold = _positive_int("approx_threshold", approx_threshold)
-        self.nprobe = _positive_int("nprobe", nprobe)
+        self.nprobe = None if nprobe is None else _positive_int("nprobe", nprobe)
         self.rerank = _positive_int("rerank", rerank)
         self.nlist = None if nlist is None else _positive_int("nlist", nlist)
         self.pq_m = _default_pq_m(self.dim) if pq_m is None else _positive_int("pq_m", pq_m)
@@ -337,12 +355,25 @@ class DescriptorIndex:
 
     def min_train_size(self) -> int:
         """Fewest entries the approximate kind can be built from."""
-        if self.approx in _GRAPH_KINDS:
+        if self.approx in GRAPH_KINDS:
             return 1
         need = _POINTS_PER_CENTROID * (self.nlist or _MIN_NLIST)
         if self.approx == "ivf_pq":
             need = max(need, _POINTS_PER_CENTROID * (1 << _PQ_BITS))
+        elif self.approx == "ivf_fastscan":
+            need = max(need, _POINTS_PER_CENTROID * (1 << _FASTSCAN_BITS))
         return need
+
+    def nprobe_for(self, nlist: int) -> int:
+        """IVF cells probed per query with ``nlist`` cells: ``nprobe`` when set, else the
+        kind's default (a quarter of the cells for fast-scan, 32 for the others)."""
+        if self.nprobe is not None:
+            want = self.nprobe
+        elif self.approx == "ivf_fastscan":
+            want = -(-nlist // _FASTSCAN_PROBE_FRACTION)
+        else:
+            want = _DEFAULT_NPROBE
+        return max(1, min(want, nlist))
 
     def switch_size(self) -> int | None:
         """Entries from which the approximate index is used (None: never)."""
@@ -366,12 +397,14 @@ class DescriptorIndex:
         st = self._struct
         if st is None:
             return True
-        if st.in_place:
-            # IVF with an automatic cell count: more entries, more cells.
-            return (
-                self.nlist is None and self.retrain_growth is not None and self._n >= self.retrain_growth * self._built_at
-            )
-        return len(self._stale) + st.dead > self.rebuild_fraction * self._n
+        if (
+            st.labels is None
+            and self.nlist is None
+            and self.retrain_growth is not None
+            and self._n >= self.retrain_growth * self._built_at
+        ):
+            return True  # IVF with an automatic cell count: more entries, more cells
+        return not st.in_place and len(self._stale) + st.dead > self.rebuild_fraction * self._n
 
     def _maybe_build(self) -> None:
         """Start a build when one is due (caller holds the lock)."""
@@ -398,7 +431,7 @@ class DescriptorIndex:
             self._built_cond.notify_all()
 
     def _new_faiss_index(self, n: int):
-        if self.approx in _GRAPH_KINDS:
+        if self.approx in GRAPH_KINDS:
             if self.approx == "hnsw":
                 index = faiss.IndexHNSWFlat(self.dim, self.hnsw_m, faiss.METRIC_L2)
             else:
@@ -410,6 +443,9 @@ class DescriptorIndex:
         quantizer = faiss.IndexFlatL2(self.dim)
         if self.approx == "ivf_flat":
             index = faiss.IndexIVFFlat(quantizer, self.dim, nlist, faiss.METRIC_L2)
+        elif self.approx == "ivf_fastscan":
+            index = faiss.IndexIVFPQFastScan(quantizer, self.dim, nlist, _fastscan_m(self.dim), _FASTSCAN_BITS,
+                                             faiss.METRIC_L2)
         else:
             index = faiss.IndexIVFPQ(quantizer, self.dim, nlist, self.pq_m, _PQ_BITS, faiss.METRIC_L2)
         index.cp.max_points_per_centroid = _TRAIN_POINTS_PER_CENTROID
@@ -506,6 +542,8 @@ class DescriptorIndex:
         n = self._n
         if self._log_removes:
             st.remove(np.unique(np.concatenate(self._log_removes)))
+        if not st.in_place:
+            st.dead = st.index.ntotal - n  # exact: every present entry was added once
         stale = np.empty(0, dtype=np.int64)
         if self._log_updates and copies:
             slots = np.concatenate([s for s, _ in self._log_updates])
@@ -789,7 +827,7 @@ class DescriptorIndex:
         if st.labels is not None:
             params = faiss.SearchParametersHNSW(efSearch=max(self.ef_search, short))
         else:
-            params = faiss.SearchParametersIVF(nprobe=min(self.nprobe, st.nlist))
+            params = faiss.SearchParametersIVF(nprobe=self.nprobe_for(st.nlist))
         if sel is not None:
             params.sel = sel
         _, found = st.index.search(q[None], short, params=params)

@@ -70,12 +70,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from airloop_core.atomic import atomic_write_text  # noqa: E402
-from airloop_core.index import DescriptorIndex  # noqa: E402
+from airloop_core.index import APPEND_ONLY_KINDS, GRAPH_KINDS, DescriptorIndex  # noqa: E402
 
 K = 10
 EXCLUDE_S = 10.0
 HZ = 10.0
-DURING_HZ = 2.0  # queries while a background build runs: one per keyframe, not per frame
+DURING_HZ = 2.0
+UPDATE_SLICE, UPDATE_REPS = 64, 30  # queries while a background build runs: one per keyframe, not per frame
 
 
 def _rss_mb() -> tuple[float, float]:
@@ -214,15 +215,15 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
             "rss_growth_bytes_per_kf": (rss1 - rss0) * 2**20 / n, "rss_peak_mb": peak, **_index_bytes(index)}
     rows = []
     settings = list(sweep or [("", 0)])
-    if label in GRAPH_KINDS and deltas:
+    if label in APPEND_ONLY_KINDS and deltas:
         # then the delta set's cost: that fraction of entries re-embedded (to the same vectors, so the
-        # exact top-10 is unchanged), at the index's default efSearch, rebuilds held off
+        # exact top-10 is unchanged), at the index's default search setting, rebuilds held off
         settings += [("delta", f) for f in deltas]
-    default_ef = index.ef_search
+    default_ef, default_nprobe = index.ef_search, index.nprobe
     order = np.random.default_rng(7).permutation(n)
     for name, value in settings:
         if name == "delta":
-            index.ef_search = default_ef
+            index.ef_search, index.nprobe = default_ef, default_nprobe
             index.rebuild_fraction = 1.0
             have = index.delta_size
             more = order[have: int(value * n)]
@@ -230,8 +231,11 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
             assert index.delta_size == int(value * n) and not index.building
         elif name:
             setattr(index, name, value)
+        setting = f"{name}={value}" if name else ""
+        if name == "nprobe" and value is None:
+            setting = f"nprobe=default ({index.nprobe_for(base['nlist'])})"
         ms, res = _time_queries(index, queries, qargs)
-        row = dict(base, setting=f"{name}={value}" if name else "", **_pct(ms))
+        row = dict(base, setting=setting, **_pct(ms))
         row["recall_at_10"] = 1.0 if truth is None else _recall(res, truth)
         row["max_score_error"] = _score_error(res, x, queries)
         rows.append(row)
@@ -250,16 +254,25 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
         index.add([n + j], v, [last + (j + 1) / HZ])
         add_ms.append(1e3 * (time.perf_counter() - t0))
     add = np.asarray(add_ms)
+    # a re-embedded slice (the re-embedder's unit of work) written back, to the same vectors
+    upd_ms = []
+    pick = np.random.default_rng(11)
+    for _ in range(UPDATE_REPS):
+        ids = pick.choice(n, UPDATE_SLICE, replace=False)
+        t0 = time.perf_counter()
+        index.update_descriptors(ids.astype(np.uint64), x[ids])
+        upd_ms.append(1e3 * (time.perf_counter() - t0))
+    upd = np.asarray(upd_ms)
     for row in rows:
         row["add_one_p50_ms"] = float(np.percentile(add, 50))
         row["add_one_p99_ms"] = float(np.percentile(add, 99))
+        row["update_slice_p50_ms"] = float(np.percentile(upd, 50))
+        row["update_slice_p99_ms"] = float(np.percentile(upd, 99))
     index.close()
     del index
     gc.collect()
     return rows, truth
 
-
-GRAPH_KINDS = ("hnsw", "hnsw_sq")
 
 
 def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
@@ -332,16 +345,22 @@ def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) ->
         "B/kf = the index's arrays (float32 vectors, ids, stamps, slots) + the serialised faiss index, per "
         "keyframe; RSS B/kf = process RSS growth during the build per keyframe (allocator effects included). "
         "build = one `add` of all n entries (for IVF: train + add = the switch-over / rebuild cost); "
-        "add1 = a single-entry `add` afterwards (p50 / p99).",
+        "add1 = a single-entry `add` afterwards (p50 / p99); "
+        f"upd{UPDATE_SLICE} = `update_descriptors` of {UPDATE_SLICE} random entries (a re-embedded slice; "
+        "in place for IVF, the delta set for graphs), p50 / p99 of "
+        f"{UPDATE_REPS}.",
         "",
-        "| data | n | mode | setting | build s (train) | add1 p50/p99 ms | p50 ms | p99 ms | recall@10 | score err | B/kf | RSS B/kf |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| data | n | mode | setting | build s (train) | add1 p50/p99 ms | upd{UPDATE_SLICE} p50/p99 ms | p50 ms | "
+        "p99 ms | recall@10 | score err | B/kf | RSS B/kf |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         train = "" if r["train_s"] is None else f" ({r['train_s']:.1f})"
+        upd = (f"{r['update_slice_p50_ms']:.2f} / {r['update_slice_p99_ms']:.2f}" if "update_slice_p50_ms" in r
+               else "")
         lines.append(
             f"| {r['data']} | {r['n']:.0e} | {r['label']} | {r['setting']} | {r['build_s']:.1f}{train} | "
-            f"{r['add_one_p50_ms']:.2f} / {r['add_one_p99_ms']:.2f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
+            f"{r['add_one_p50_ms']:.2f} / {r['add_one_p99_ms']:.2f} | {upd} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
             f"{r['recall_at_10']:.3f} | {r['max_score_error']:.1e} | {r['bytes_per_kf']:.0f} | "
             f"{r['rss_growth_bytes_per_kf']:.0f} |")
     bg_rows = {(r["data"], r["n"], r["label"]): r for r in rows if r.get("background")}
@@ -385,11 +404,12 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="1e5,1e6", help="comma list of n")
     ap.add_argument("--dim", type=int, default=256)
     ap.add_argument("--data", default="places,gaussian", help="comma list of: places, gaussian")
-    ap.add_argument("--kinds", default="hnsw_sq,ivf_pq", help="approximate kinds to compare with exact "
+    ap.add_argument("--kinds", default="ivf_fastscan,hnsw_sq", help="approximate kinds to compare with exact "
                     "(hnsw_sq, hnsw, ivf_pq, ivf_flat)")
     ap.add_argument("--queries", type=int, default=300, help="single queries per row (p99 needs >= 100)")
     ap.add_argument("--hnsw-max", type=float, default=1e6, help="build the graph kinds only up to this n")
-    ap.add_argument("--nprobe", default="16,32,64", help="IVF nprobe values (32 = the default)")
+    ap.add_argument("--nprobe", default="default,64,128",
+                    help="IVF nprobe values; 'default' = the index's own choice for the kind")
     ap.add_argument("--ef", default="128,256", help="HNSW efSearch values (128 = the default)")
     ap.add_argument("--hnsw-m", type=int, default=None, help="graph links per node (default: the index's)")
     ap.add_argument("--ef-construction", type=int, default=None, help="graph build beam (default: the index's)")
@@ -403,7 +423,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     kinds = [k for k in args.kinds.split(",") if k]
-    nprobes = [int(v) for v in args.nprobe.split(",")]
+    nprobes = [None if v == "default" else int(v) for v in args.nprobe.split(",")]
     efs = [int(v) for v in args.ef.split(",")]
     try:
         git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,

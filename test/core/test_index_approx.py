@@ -11,10 +11,10 @@ import pickle
 import numpy as np
 import pytest
 
-from airloop_core.index import APPROX_KINDS, DescriptorIndex
+from airloop_core.index import APPEND_ONLY_KINDS as APPEND_ONLY
+from airloop_core.index import APPROX_KINDS, GRAPH_KINDS, DescriptorIndex
 
 DIM = 32
-GRAPH_KINDS = ("hnsw", "hnsw_sq")
 N = 12_000  # above the IVF-PQ training minimum (39 * 256)
 
 
@@ -230,7 +230,7 @@ def test_remove_and_update_in_approximate_mode(places, kind):
     keep = np.setdiff1d(np.arange(N), gone)
     np.testing.assert_array_equal(index.ids(), ids[keep])
     np.testing.assert_array_equal(index.stamps(), stamps[keep])
-    if kind in GRAPH_KINDS:  # the graph keeps them, filtered out of answers
+    if kind in APPEND_ONLY:  # the structure keeps them, filtered out of answers
         assert index._approx.ntotal == N and index._struct.dead == 400
     else:
         assert index._approx.ntotal == N - 400
@@ -248,7 +248,7 @@ def test_remove_and_update_in_approximate_mode(places, kind):
     new = rng.standard_normal((50, DIM)).astype(np.float32)
     index.update_descriptors(slice_ids, new)
     assert len(index) == N - 400
-    if kind in GRAPH_KINDS:  # the slice is scored exactly beside the graph (the delta set)
+    if kind in APPEND_ONLY:  # the slice is scored exactly beside the structure (the delta set)
         assert index.delta_size == 50
     else:
         assert index._approx.ntotal == N - 400
@@ -334,3 +334,35 @@ def test_bad_inputs_approximate(places):
         index.query(db[0], k=0)
     with pytest.raises(ValueError, match="exclude_recent_s"):
         index.query(db[0], exclude_recent_s=-1.0)
+
+
+def test_faiss_fast_scan_still_loses_entries_added_after_a_removal():
+    """Why ``ivf_fastscan`` is append-only in DescriptorIndex: in faiss 1.16.1 vectors added to an
+    IVF fast-scan index after a ``remove_ids`` are often not found again, though a fresh index
+    holding the same vectors finds every one. When this fails, faiss fixed it: the kind can
+    then edit in place like ``ivf_flat``."""
+    import faiss
+
+    rng = np.random.default_rng(0)
+    centres = rng.standard_normal((1200, DIM))
+    x = _unit(centres[rng.integers(0, 1200, N)] + 0.1 * rng.standard_normal((N, DIM))).astype(np.float32)
+    new = _unit(rng.standard_normal((50, DIM))).astype(np.float32)
+
+    def found(index, vecs, ids):
+        _, got = index.search(vecs, 100)
+        return int(sum(i in row for i, row in zip(ids, got)))
+
+    def fresh(vecs):
+        index = faiss.IndexIVFPQFastScan(faiss.IndexFlatL2(DIM), DIM, 64, DIM // 4, 4)
+        index.train(x)
+        index.add_with_ids(vecs, np.arange(len(vecs), dtype=np.int64))
+        index.nprobe = 64  # every cell: only the codes decide
+        return index
+
+    both = x.copy()
+    both[:50] = new
+    assert found(fresh(both), new, range(50)) == 50
+    edited = fresh(x)
+    edited.remove_ids(np.arange(50, dtype=np.int64))
+    edited.add_with_ids(new, np.arange(50, dtype=np.int64))
+    assert found(edited, new, range(50)) < 50

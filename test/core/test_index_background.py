@@ -19,7 +19,7 @@ from airloop_core.index import DescriptorIndex
 DIM = 32
 N = 2400
 DEADLINE = 60.0
-KINDS = ("hnsw_sq", "ivf_flat")  # a graph (delta set) and an in-place IVF
+KINDS = ("ivf_fastscan", "hnsw_sq", "ivf_flat")  # the default, a graph (both: delta set), an in-place IVF
 
 
 def _unit(x):
@@ -167,7 +167,7 @@ def test_build_in_background_loses_nothing(places, kind, monkeypatch):
     if kind == "ivf_flat":
         assert index._approx.ntotal == 1517 and index.delta_size == 0
     else:
-        # the graph keeps what it copied: one entry removed after its copy
+        # an append-only structure keeps what it copied: one entry removed after its copy
         # (filtered out of answers), the three vectors changed after their copy
         # scored exactly
         assert index._approx.ntotal == 1518 and index._struct.dead == 1
@@ -199,11 +199,12 @@ def test_build_in_background_loses_nothing(places, kind, monkeypatch):
     index.close()
 
 
-def test_graph_delta_set_and_rebuild(places):
+@pytest.mark.parametrize("kind", ["hnsw_sq", "ivf_fastscan"])
+def test_append_only_delta_set_and_rebuild(places, kind):
     db, ids, stamps, queries = places
-    index = _index("hnsw_sq", rebuild_fraction=0.1)
+    index = _index(kind, rebuild_fraction=0.1)
     index.add(ids, db, stamps)
-    assert index.wait_built(DEADLINE) and index.mode == "hnsw_sq" and index.builds == 1
+    assert index.wait_built(DEADLINE) and index.mode == kind and index.builds == 1
     rng = np.random.default_rng(2)
     # a re-embedded slice below the rebuild fraction: scored exactly beside the graph
     part = rng.choice(N, 200, replace=False)
