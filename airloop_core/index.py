@@ -24,21 +24,23 @@ built. ``None`` ("auto"): exact while the index holds fewer than
 
 Which approximate index (``approx``)
 -------------------------------------
-``"hnsw_sq"`` (default: an HNSW graph over 8-bit scalar-quantised copies),
-``"hnsw"`` (the graph over float copies), ``"ivf_pq"`` and ``"ivf_flat"``;
-``bench/bench_index.py`` measures them side by side (results in
-``docs/results/index/``). A graph is the default because it is the one that
-holds recall as the map grows: loop-closure descriptors are many small tight
-clusters (the views of one place) with little large-scale structure, so the
-true neighbours of a query land in many IVF cells and ``nprobe`` has to grow
-with the map, where a neighbour graph walks straight to the cluster. The
-8-bit copy is a quarter of a float copy and only has to find the shortlist:
-the re-rank scores with the stored floats. The graph's costs are a slow
-single-threaded build (hence the background build below), its links in
-memory, and no deletion in faiss (hence the delta set below). ``hnsw_m`` 16
-with ``ef_construction`` 80 is the measured trade (a denser build beats more
-links per node at equal build cost). IVF-PQ costs a few bytes per keyframe and
-updates in place; pick it where memory matters more than recall.
+``"ivf_fastscan"`` (default: IVF cells over 4-bit product-quantiser codes,
+scanned with faiss's SIMD fast-scan), ``"hnsw_sq"`` (an HNSW graph over 8-bit
+scalar-quantised copies), ``"hnsw"`` (the graph over float copies),
+``"ivf_pq"`` and ``"ivf_flat"``; ``bench/bench_index.py`` measures them side
+by side (results in ``docs/results/index/``). Loop-closure descriptors are
+many small tight clusters (the views of one place) with little large-scale
+structure, so a query's true neighbours land in many IVF cells and the cells
+probed must be a fixed FRACTION of the map, not a fixed count, for recall to
+hold as it grows. Fast-scan makes that affordable: its codes are a few bytes
+and scanned from lookup tables held in SIMD registers, so a quarter of the
+cells (the kind's default ``nprobe``) is scanned in about the time an HNSW
+walk takes, and, unlike a graph over such clusters, recall does not fall as
+the map grows. It also builds in seconds where a graph takes minutes, so its
+rebuilds are cheap. The codes only have to find the shortlist: the re-rank
+scores with the stored floats. The graphs remain for those who prefer them;
+``hnsw_m`` 16 with ``ef_construction`` 80 is their measured trade. IVF-PQ
+(8-bit codes) and IVF-flat edit in place and probe 32 cells by default.
 
 Background build
 ----------------
@@ -56,14 +58,17 @@ was copied are re-assigned (IVF) or enter the delta set (HNSW). ``close()``
 stops a build; ``wait_built()`` waits for one. With ``background=False`` the
 same build runs inside the calling ``add``.
 
-Delta set (HNSW)
-----------------
-A faiss HNSW graph cannot delete or move a vector. An entry whose descriptor
-changed since it entered the graph (re-embedding) is "stale": the graph's
-copy is ignored and the entry is scored exactly, as a small exact scan merged
-with the graph's shortlist. Removed entries stay in the graph and are
-filtered out of its answers. When stale plus removed entries exceed
-``rebuild_fraction`` of the index, a background rebuild starts; until it is
+Delta set (append-only kinds: the graphs and fast-scan)
+-------------------------------------------------------
+A faiss HNSW graph cannot delete or move a vector, and a fast-scan index
+loses entries added after a deletion (faiss 1.16.1; a test pins it), so
+neither is edited. An entry whose descriptor changed since it entered the
+structure (re-embedding) is "stale": the structure's copy is ignored and the
+entry is scored exactly, as a small exact scan merged with the structure's
+shortlist. Removed entries stay in the structure and are filtered out of its
+answers. When stale plus removed entries exceed
+``rebuild_fraction`` of the index (default 1 % for fast-scan, whose rebuild
+takes seconds, 5 % for a graph), a background rebuild starts; until it is
 swapped in, results stay exactly correct (only slower as the delta grows).
 
 Training an IVF quantizer needs enough vectors: ``39 * nlist`` (faiss's own
@@ -131,6 +136,9 @@ _FASTSCAN_BITS = 4
 # recall, not time, decides, and the fraction (not a count) keeps recall as the map grows.
 _FASTSCAN_PROBE_FRACTION = 4
 _DEFAULT_NPROBE = 32
+# Stale + removed share that starts a rebuild of an append-only kind: fast-scan rebuilds in
+# seconds, so its delta set is kept small; a graph rebuild costs minutes.
+_DEFAULT_REBUILD_FRACTION = {"ivf_fastscan": 0.01, "hnsw_sq": 0.05, "hnsw": 0.05}
 # k-means on a sample of this many points per centroid: bounded train time.
 _TRAIN_POINTS_PER_CENTROID = 64
 # HNSW-SQ: the 8-bit scalar quantiser's per-dimension ranges from this many vectors.
@@ -266,7 +274,7 @@ class DescriptorIndex:
         ef_construction: int = 80,
         ef_search: int = 128,
         background: bool = True,
-        rebuild_fraction: float = 0.05,
+        rebuild_fraction: float | None = None,
     ):
         self.dim = _positive_int("dim", dim)
         if exact is not None and not isinstance(exact, (bool, np.bool_, numbers.Integral)):
@@ -293,6 +301,8 @@ class DescriptorIndex:
         if not isinstance(background, (bool, np.bool_)):
             raise ValueError(f"background must be True or False, got {background!r}")
         self.background = bool(background)
+        if rebuild_fraction is None:
+            rebuild_fraction = _DEFAULT_REBUILD_FRACTION.get(approx, 0.05)
         if (
             isinstance(rebuild_fraction, bool)
             or not isinstance(rebuild_fraction, numbers.Real)
@@ -327,6 +337,7 @@ class DescriptorIndex:
         self._struct: _Structure | None = None  # None: exact mode
         self._stale = np.empty(0, dtype=np.int64)  # sorted slots scored exactly (the delta set)
         self._delta_vecs = np.empty((0, self.dim), dtype=np.float32)  # their vectors, same order
+        self._delta_pos = np.empty(0, dtype=np.int64)  # their positions, same order
         self._built_at = 0  # entries when the current structure's build started
         self._update_seq = 0  # counts descriptor updates (orders them against a build's copies)
         self._log_updates: list[tuple[np.ndarray, int]] = []  # during a build: (slots, seq)
@@ -841,11 +852,15 @@ class DescriptorIndex:
             at = np.minimum(np.searchsorted(stale, found), len(stale) - 1)
             ok &= stale[at] != found  # the structure holds an old vector: scored below instead
             pos = pos[ok]
-            # the delta set, scored exactly from its contiguous copy (no gather per query)
-            sp = np.searchsorted(slots, stale)
-            eligible = sp < cut if mask is None else mask[sp]
-            ds = (self._delta_vecs @ q)[eligible]
-            sp = sp[eligible]
+            # the delta set, scored exactly from its contiguous copy (no gather per query);
+            # its positions increase with its slots, so the time cut is a prefix of it
+            sp = self._delta_pos
+            if mask is None:
+                m = int(np.searchsorted(sp, cut))
+                ds, sp = self._delta_vecs[:m] @ q, sp[:m]
+            else:
+                eligible = mask[sp]
+                ds, sp = (self._delta_vecs @ q)[eligible], sp[eligible]
             if len(pos) + len(sp) < k:
                 return self._exact_search(q, k, cut, mask)
             s = np.concatenate([self._vecs[pos] @ q, ds])
@@ -862,10 +877,11 @@ class DescriptorIndex:
         return s[top], pos[top]
 
     def _set_stale(self, slots: np.ndarray) -> None:
-        """The delta set: sorted present slots and a contiguous copy of their vectors (lock held)."""
+        """The delta set: sorted present slots, their positions and a contiguous copy of their
+        vectors (lock held; called again by every edit that moves positions)."""
         self._stale = np.asarray(slots, dtype=np.int64)
-        pos = np.searchsorted(self._slots[: self._n], self._stale)
-        self._delta_vecs = self._vecs[pos]
+        self._delta_pos = np.searchsorted(self._slots[: self._n], self._stale)
+        self._delta_vecs = self._vecs[self._delta_pos]
 
     def query(
         self,

@@ -221,7 +221,7 @@ def test_scattered_exclusion_never_starves(places, kind):
 @pytest.mark.parametrize("kind", APPROX_KINDS)
 def test_remove_and_update_in_approximate_mode(places, kind):
     db, ids, stamps, _ = places
-    index = _approx_index(kind)
+    index = _approx_index(kind, rebuild_fraction=0.5)  # no rebuild: the edited structure is under test
     index.add(ids, db, stamps)
     rng = np.random.default_rng(6)
     gone = rng.choice(N, 400, replace=False)
@@ -366,3 +366,16 @@ def test_faiss_fast_scan_still_loses_entries_added_after_a_removal():
     edited.remove_ids(np.arange(50, dtype=np.int64))
     edited.add_with_ids(new, np.arange(50, dtype=np.int64))
     assert found(edited, new, range(50)) < 50
+
+
+def test_per_kind_defaults_follow_their_costs():
+    """Fast-scan probes a quarter of its cells and rebuilds at 1 % stale (seconds to rebuild);
+    graphs rebuild at 5 %; IVF-PQ / IVF-flat probe 32 cells; an explicit setting wins."""
+    fast = DescriptorIndex(DIM, exact=False)
+    assert fast.approx == "ivf_fastscan" and fast.rebuild_fraction == 0.01
+    assert fast.nprobe_for(1024) == 256 and fast.nprobe_for(16) == 4 and fast.nprobe_for(1) == 1
+    assert DescriptorIndex(DIM, approx="hnsw_sq").rebuild_fraction == 0.05
+    assert DescriptorIndex(DIM, approx="ivf_pq").nprobe_for(1024) == 32
+    assert DescriptorIndex(DIM, approx="ivf_pq").nprobe_for(8) == 8
+    assert DescriptorIndex(DIM, nprobe=7, rebuild_fraction=0.2).nprobe_for(1024) == 7
+    assert DescriptorIndex(DIM, nprobe=7, rebuild_fraction=0.2).rebuild_fraction == 0.2
