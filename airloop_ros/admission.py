@@ -27,7 +27,7 @@ import numpy as np
 from airloop_core.rejection import ReasonError
 
 from .conversions import resize_rgb
-from .database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, text_too_long
+from .database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, check_name, text_too_long
 from .pose_history import PoseHistory, PoseRejected
 from .queues import DropOldestQueue
 from .records import Frame
@@ -49,13 +49,8 @@ class InputRejected(ReasonError):
 
 def check_environment_name(name) -> str:
     """``name`` when it is a usable environment name; InputRejected naming the limit otherwise."""
-    if not isinstance(name, str) or not name.strip():
-        raise InputRejected("environment_empty", "environment name must be a non-empty string")
-    n = text_too_long(name, MAX_ENVIRONMENT_BYTES)
-    if n is not None:
-        raise InputRejected("environment_name_too_long", f"environment name is {n} bytes (UTF-8) or more; "
-                            f"the limit is {MAX_ENVIRONMENT_BYTES} bytes")
-    return name
+    return check_name(name, "environment name", MAX_ENVIRONMENT_BYTES, InputRejected, "environment_empty",
+                      "environment_name_too_long")
 
 
 class Admission:

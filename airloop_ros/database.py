@@ -61,7 +61,8 @@ from airloop_core.verification.features import KINDS as FEATURE_KINDS
 from .conversions import decode_thumbnail, encode_thumbnail
 from .keyframe_store import FEATURES, HEADER_BYTES, THUMBNAIL, KeyframeStore, remove_unreferenced, store_name
 
-__all__ = ["KeyframeRecord", "KeyframeDatabase", "MAX_ENVIRONMENT_BYTES", "MAX_FRAME_ID_BYTES", "text_too_long"]
+__all__ = ["KeyframeRecord", "KeyframeDatabase", "MAX_ENVIRONMENT_BYTES", "MAX_FRAME_ID_BYTES", "check_name",
+           "text_too_long"]
 
 _FORMAT = 3  # 1: fixed-width np.str_ columns; 2: blobs inside the arrays (both still read)
 _READABLE = (1, 2, 3)
@@ -80,6 +81,17 @@ def text_too_long(value: str, limit: int) -> int | None:
         return len(value.encode("utf-8", "surrogatepass")) if len(value) <= 4 * limit else len(value)
     n = len(value.encode("utf-8", "surrogatepass"))
     return n if n > limit else None
+
+
+def check_name(value, what: str, limit: int, reject, empty_reason: str, long_reason: str) -> str:
+    """``value`` when a non-blank str of at most ``limit`` UTF-8 bytes; otherwise raises
+    ``reject(reason, message)`` (a ReasonError class: the reason is its drop counter's key)."""
+    if not isinstance(value, str) or not value.strip():
+        raise reject(empty_reason, f"{what} must be a non-empty string")
+    n = text_too_long(value, limit)
+    if n is not None:
+        raise reject(long_reason, f"{what} is {n} bytes (UTF-8) or more; the limit is {limit} bytes")
+    return value
 
 
 def _check_text(what: str, value: str, limit: int) -> str:

@@ -62,7 +62,7 @@ from airloop_core.index import Match
 from airloop_core.rejection import ReasonError
 from airloop_core.verification import LocalFeatures, check_intrinsics
 
-from .database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, text_too_long
+from .database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, check_name, text_too_long
 from .stats import Stats
 
 __all__ = ["FleetRejected", "FleetStore", "SharedKeyframe", "MAX_ROBOT_ID_BYTES", "decode", "encode",
@@ -110,13 +110,8 @@ def robot_id_from_namespace(namespace: str) -> str:
 
 def check_robot_id(robot_id) -> str:
     """``robot_id`` when usable as a fleet id; FleetRejected naming the limit otherwise."""
-    if not isinstance(robot_id, str) or not robot_id.strip():
-        raise FleetRejected("fleet_robot_id_empty", "robot_id must be a non-empty string")
-    n = text_too_long(robot_id, MAX_ROBOT_ID_BYTES)
-    if n is not None:
-        raise FleetRejected("fleet_robot_id_too_long", f"robot_id is {n} bytes or more; the limit is "
-                            f"{MAX_ROBOT_ID_BYTES}")
-    return robot_id
+    return check_name(robot_id, "robot_id", MAX_ROBOT_ID_BYTES, FleetRejected, "fleet_robot_id_empty",
+                      "fleet_robot_id_too_long")
 
 
 def model_family(model, backbone: str, dim: int, input_hw: tuple[int, int]) -> str:
