@@ -107,6 +107,7 @@ builder thread takes it only to copy a chunk and to swap.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import threading
@@ -252,6 +253,18 @@ class _Structure:
     def found_slots(self, found: np.ndarray) -> np.ndarray:
         found = found[found >= 0]
         return found if self.labels is None else self.labels.values[found]
+
+
+@contextlib.contextmanager
+def _current(ref: weakref.ref, epoch: int):
+    """The builder's view of its index: the owner, locked, while ``epoch`` is still its build;
+    None when the owner is gone or has abandoned that build."""
+    owner = ref()
+    if owner is None:
+        yield None
+        return
+    with owner._lock:
+        yield owner if epoch == owner._epoch else None
 
 
 class DescriptorIndex:
@@ -473,13 +486,10 @@ class DescriptorIndex:
         t0 = time.perf_counter()
         background = True
         try:
-            owner = ref()
-            if owner is None:
-                return
-            with owner._lock:
-                background = owner.background
-                if epoch != owner._epoch:
+            with _current(ref, epoch) as owner:
+                if owner is None:
                     return
+                background = owner.background
                 n0 = owner._n
                 todo = owner._slots[:n0].copy()
                 kind = owner.approx
@@ -500,11 +510,8 @@ class DescriptorIndex:
             built_upto = -1
             while True:
                 for a in range(0, len(todo), _BUILD_CHUNK):
-                    owner = ref()
-                    if owner is None:
-                        return
-                    with owner._lock:
-                        if epoch != owner._epoch:
+                    with _current(ref, epoch) as owner:
+                        if owner is None:
                             return
                         vec, slots = owner._copy_slots(todo[a : a + _BUILD_CHUNK])
                         copies.append((int(todo[min(a + _BUILD_CHUNK, len(todo)) - 1]), owner._update_seq))
@@ -512,11 +519,8 @@ class DescriptorIndex:
                     st.add(vec, slots)  # outside the lock: faiss releases the GIL
                 if len(todo):
                     built_upto = int(todo[-1])
-                owner = ref()
-                if owner is None:
-                    return
-                with owner._lock:
-                    if epoch != owner._epoch:
+                with _current(ref, epoch) as owner:
+                    if owner is None:
                         return
                     n = owner._n
                     newer = owner._slots[int(np.searchsorted(owner._slots[:n], built_upto, side="right")) : n]
@@ -530,13 +534,11 @@ class DescriptorIndex:
                     owner._swap(st, copies, n0, nlist, t0, t1)
                     return
         except Exception as exc:  # a build that cannot finish leaves exact search in place
-            owner = ref()
-            if owner is not None:
-                with owner._lock:
-                    if epoch == owner._epoch:
-                        owner.build_error = f"{type(exc).__name__}: {exc}"
-                        owner._building = None
-                        owner._built_cond.notify_all()
+            with _current(ref, epoch) as owner:
+                if owner is not None:
+                    owner.build_error = f"{type(exc).__name__}: {exc}"
+                    owner._building = None
+                    owner._built_cond.notify_all()
             if not background:
                 raise
 
