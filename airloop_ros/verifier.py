@@ -219,14 +219,24 @@ class VerificationStage:
             if top:
                 self._skip("no_camera_info", len(top))
         elif feats is not None:
+            # Own matches best first, until as many as can be published are decided: the rest
+            # could not change what _publish sends, and each costs a feature fit.
+            wanted = self.p["retrieval.max_candidates"]
+            required = self.p["verification.required"]
+            settled = 0
             for i in top:
                 m, rec = result.matches[i]
                 if isinstance(rec, SharedKeyframe):
                     checks[i] = self._verify_foreign(feats, result.frame.env, rec, K)
                     continue
+                if settled >= wanted:
+                    self.stats.count("verifications_not_needed")
+                    continue
                 with r.lock:
                     mf = r.db.features(m.id) if m.id in r.db else None
                 checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env))
+                if not required or (checks[i] is not None and checks[i].accepted):
+                    settled += 1
         self._publish(result, checks)
 
     def _depth_policy(self, query_env: str, match_env: str) -> bool:

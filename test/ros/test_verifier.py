@@ -102,6 +102,42 @@ def test_rgbd_revisits_are_verified_with_the_ground_truth_body_pose(make, city):
         assert all(eng.db.features(k) is not None and eng.db.features(k).has_depth for k in eng.db.ids())
 
 
+def test_verification_stops_once_the_published_matches_are_decided(make, city):
+    """top_k 3, max_candidates 1: after the best match that verifies, the others are not fitted
+    (counted verifications_not_needed); what is published is that first verified match."""
+    eng = make(verification__top_k=3, retrieval__max_candidates=1)
+    got = []
+    eng.on_candidate = got.append
+    assert eng.set_camera_info(city[0].K, 160, 120)
+    stage = eng.verifier
+    per_keyframe: dict[int, list] = {}
+    current = {}
+    process, verify = stage.process, stage._verify
+
+    def process_logged(result, depth=None):
+        current["kf"] = result.keyframe_id
+        current["ids"] = [int(m.id) for m, _ in result.matches]
+        per_keyframe[result.keyframe_id] = []
+        return process(result, depth)
+
+    def verify_logged(query, match, K, depth_policy=True):
+        res = verify(query, match, K, depth_policy)
+        per_keyframe[current["kf"]].append(res)
+        return res
+
+    stage.process, stage._verify = process_logged, verify_logged
+    eng.start()
+    feed(eng, city)
+    c = eng.stats.counts()
+    assert c.get("verifications_not_needed", 0) > 0
+    assert c["verifications"] == sum(len(v) for v in per_keyframe.values())
+    for kf, results in per_keyframe.items():
+        accepted = [i for i, r in enumerate(results) if r is not None and r.accepted]
+        assert not accepted or accepted == [len(results) - 1], (kf, [r.accepted for r in results])
+    published = {x.query_id for x in got}
+    assert published == {kf for kf, rs in per_keyframe.items() if rs and rs[-1] is not None and rs[-1].accepted}
+
+
 def test_bad_input_is_counted_and_verification_goes_on(make, city):
     eng = make(verification__required=False)
     got = []
