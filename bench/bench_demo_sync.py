@@ -1,0 +1,160 @@
+"""``make demo``'s world through the engine in-process, one frame at a time: learning vs frozen without CPU contention.
+
+Why: in ``bench/bench_demo.py`` (real time, real ROS processes) the learning node scores below
+the frozen one. Its suspects are CPU contention (the learning node drops verification jobs),
+queries and stored keyframes described by different model versions while re-embedding catches
+up, and the training itself. This bench takes the first two away: the same world, the same
+synthetic preset and engine, but before the next frame is submitted the worker has processed the
+frame, verification has finished, the trainer has spent the steps the keyframe earned
+(``training.steps_per_keyframe``) and, with ``--sync-reembed`` (default), the database has been
+re-embedded with the query model. Nothing can be dropped for lack of CPU, and every query meets a
+database of its own model version. If learning still scores below frozen here, the training
+itself is what costs; if not, the real-time node's deficit is its scheduling.
+
+Scored like ``bench/bench_demo.py`` (``airloop_ros.demo.evaluate`` / ``evaluate_verified``, the
+preset's exclusion), paired over world seeds with a Student-t 95 % interval. Also reported: the
+share of candidates whose match descriptor's model version differs from the query's.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo_sync.py [--seeds 51 52 53]
+        [--no-sync-reembed] [--node-param KEY:=VALUE ...] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+from bench_demo import FROZEN, LEARNING, METRICS, env_mean, env_scores, paired, tables  # noqa: E402
+
+from airloop_core.atomic import atomic_write_text  # noqa: E402
+from airloop_core.images import DepthImage  # noqa: E402
+from airloop_ros.demo import EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params  # noqa: E402
+from airloop_ros.engine import Engine  # noqa: E402
+from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
+from bags_tools.synth import world  # noqa: E402
+
+ENVS = ["meadow_summer", "meadow_winter", "city"]
+FRAMES = 240
+TIMEOUT_S = 600.0
+
+
+def _trainer_settled(eng: Engine) -> bool:
+    """The keyframes pushed so far are in the memory and their steps spent (none in flight)."""
+    tr = eng.trainer
+    for _ in range(100):
+        if len(eng._pushes) or (eng.p["training.enabled"] and tr.training_error is None and tr.step_credit >= 1):
+            return False
+        # a barrier through the trainer's command queue: any step begun before it has ended
+        tr.submit(lambda: None).result(timeout=TIMEOUT_S)
+        if not len(eng._pushes) and not (eng.p["training.enabled"] and tr.training_error is None
+                                          and tr.step_credit >= 1):
+            return True
+    return False
+
+
+def _reembed_settled(eng: Engine) -> bool:
+    r = eng.retrieval
+    with r.lock:
+        newest = r.query.version
+        behind = r.db.lag(newest)
+    return not eng.reembedder.due() and not behind.get("behind", 0)
+
+
+def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dict:
+    p = dict(params)
+    p["training.enabled"] = learning
+    eng = Engine(p)
+    cands = []
+    eng.on_candidate = cands.append
+    t0, cpu0 = time.monotonic(), time.process_time()
+    eng.start()
+    gt: dict[int, tuple[str, np.ndarray]] = {}
+    env = None
+    try:
+        for r in world.generate(seed, ENVS, FRAMES):
+            ns = int(round(r.stamp * 1e9))
+            gt[ns] = (r.env, np.asarray(r.pose, dtype=np.float64))
+            if r.env != env:
+                env = r.env
+                eng.begin_environment(env)
+                h, w = r.image.shape[:2]
+                assert eng.set_camera_info(r.K, w, h)
+            eng.submit_pose(ns, r.extra["odom_pose"], r.extra["odom_pose_covariance"])
+            eng.submit_depth(ns, DepthImage(r.depth, np.isfinite(r.depth) & (r.depth > 0)))
+            eng.submit_image(ns, "camera", r.image)
+            wait_settled(eng, TIMEOUT_S, "worker processed the frame")
+            if eng.verifier is not None:
+                wait_for(lambda: eng.verifier.pending() == 0, TIMEOUT_S, "verification finished")
+            wait_for(lambda: _trainer_settled(eng), TIMEOUT_S, "trainer spent the keyframe's steps")
+            if learning and sync_reembed:
+                wait_for(lambda: _reembed_settled(eng), TIMEOUT_S, "database re-embedded")
+        with eng.retrieval.lock:
+            db = eng.db
+            kfs = [(rec.stamp_ns, rec.env) for rec in (db.record(k) for k in db.ids())]
+        counts = eng.stats.counts()
+        version = eng.learner_version()
+    finally:
+        eng.stop(final_save=False)
+    kf_gt = [(ns, e, gt[ns][1]) for ns, e in kfs if ns in gt]
+    matches = [Match(c.query_stamp_ns, c.match_stamp_ns, c.similarity, c.verified,
+                     None if c.relative_pose is None else tuple(c.relative_pose)) for c in cands]
+    cand = evaluate(kf_gt, matches, -1.0, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+    ver = evaluate_verified(matches, gt, 3.0, 30.0)
+    per_env = env_scores(cand, ver, ENVS)
+    mixed = sum(c.match_model_version != c.model_version for c in cands)
+    return {"images": counts.get("images", 0), "frames": len(gt), "frames_missing": 0,
+            "dropped": {k[len("dropped."):]: v for k, v in counts.items() if k.startswith("dropped.") and v},
+            "keyframes": len(kf_gt), "model_version": version, "train_steps": counts.get("train_steps", 0),
+            "candidates_mixed_versions": mixed, "candidates": len(cands),
+            "cpu_s": round(time.process_time() - cpu0, 1), "wall_s": round(time.monotonic() - t0, 1),
+            "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53])
+    ap.add_argument("--no-sync-reembed", dest="sync_reembed", action="store_false",
+                    help="let re-embedding lag as it does in the node (queries may meet older descriptors)")
+    ap.add_argument("--node-param", action="append", default=[], metavar="KEY:=VALUE",
+                    help="a node parameter for both nodes (as ros2 run's -p)")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    params = preset_params()
+    params.pop("use_sim_time", None)
+    for kv in args.node_param:
+        key, sep, value = kv.partition(":=")
+        if not sep or not key:
+            ap.error(f"--node-param needs KEY:=VALUE, got {kv!r}")
+        params[key] = yaml.safe_load(value)  # typed as a ROS parameter file would type it
+    results = []
+    for i, seed in enumerate(args.seeds):
+        out = {"seed": seed, "order": [[LEARNING], [FROZEN]], "nodes": {}}
+        for name in ((LEARNING, FROZEN) if i % 2 == 0 else (FROZEN, LEARNING)):
+            row = out["nodes"][name] = run_node(seed, name == LEARNING, params, args.sync_reembed)
+            print(f"[seed {seed}] {name}: {row['wall_s']} s, keyframes {row['keyframes']}, model v"
+                  f"{row['model_version']} ({row['train_steps']} steps), candidates {row['candidates']} "
+                  f"({row['candidates_mixed_versions']} mixed versions), dropped {row['dropped'] or 'none'}, "
+                  f"mean R@100P {row['mean']['r_at_100p']:.3f}", flush=True)
+        out["frames"] = out["nodes"][LEARNING]["frames"]
+        results.append(out)
+    pairs = paired(results, ENVS)
+    print(tables(results, pairs, ENVS))
+    if args.json:
+        atomic_write_text(args.json, json.dumps({"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
+                                                            "node_params": args.node_param},
+                                                 "seeds": results, "paired_learning_minus_frozen": pairs},
+                                                indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
