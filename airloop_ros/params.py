@@ -181,6 +181,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("verification.depth_max_queue", 2, "The depth fallback runs only while fewer keyframes than this "
               "wait for verification; under load it is shed (counted verification_depth_shed) before "
               "keyframes are dropped.", 0, 10000),
+    ParamSpec("verification.shed_queue", 8, "With this many keyframes waiting for verification, each keyframe "
+              "verifies only its best own match (the others counted verifications_shed), before keyframes are "
+              "dropped; 0: never.", 0, 10000),
     ParamSpec("verification.n_features", 500, "Most keypoints per keyframe.", 8, 100000),
     ParamSpec("verification.detect_width", 320, "Width (pixels) the detector sees the keyframe image at.",
               32, 4096),

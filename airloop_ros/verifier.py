@@ -26,7 +26,10 @@ a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mon
 (verifications that reached an estimate; ``depth``: the depth registration after the
 features found no evidence either way), ``verification_accepted_mode.<mode>``,
 ``verification_depth_shed`` (that registration skipped because
-``verification.depth_max_queue`` keyframes were waiting), ``verification_mono.<fallback>``,
+``verification.depth_max_queue`` keyframes were waiting), ``verifications_not_needed``
+(matches after the publishable ones were decided), ``verifications_shed`` (matches after the
+best one, skipped while ``verification.shed_queue`` keyframes were waiting: the second step of
+shedding load, before keyframes are dropped), ``verification_mono.<fallback>``,
 ``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
 
 With a fleet (``fleet.enabled``): each keyframe's features, with K at its image
@@ -140,6 +143,10 @@ class VerificationStage:
         if self.queue.put((result, depth)) is not None:
             self.drop("verification_queue_full", "verification falls behind the keyframe rate")
 
+    def _waiting(self) -> int:
+        """Keyframes queued behind the one being verified: the load the shedding steps read."""
+        return len(self.queue)
+
     def pending(self) -> int:
         """Keyframes queued or being verified (the trainer yields while > 0)."""
         return len(self.queue) + int(self._busy)
@@ -223,7 +230,9 @@ class VerificationStage:
             # could not change what _publish sends, and each costs a feature fit.
             wanted = self.p["retrieval.max_candidates"]
             required = self.p["verification.required"]
-            settled = 0
+            shed_at = self.p["verification.shed_queue"]
+            tries = 1 if shed_at and self._waiting() >= shed_at else len(top)  # under load: the best one only
+            settled = tried = 0
             for i in top:
                 m, rec = result.matches[i]
                 if isinstance(rec, SharedKeyframe):
@@ -232,9 +241,13 @@ class VerificationStage:
                 if settled >= wanted:
                     self.stats.count("verifications_not_needed")
                     continue
+                if tried >= tries:
+                    self.stats.count("verifications_shed")
+                    continue
                 with r.lock:
                     mf = r.db.features(m.id) if m.id in r.db else None
                 checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env))
+                tried += 1
                 if not required or (checks[i] is not None and checks[i].accepted):
                     settled += 1
         self._publish(result, checks)
@@ -272,7 +285,7 @@ class VerificationStage:
             self._skip("feature_kind_mismatch")
             return None
         # the depth registration costs several feature fits: under load it goes first, before keyframes do
-        loaded = len(self.queue) >= self.p["verification.depth_max_queue"]
+        loaded = self._waiting() >= self.p["verification.depth_max_queue"]
         res = self.verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded)
         if depth_policy and loaded and self.verifier.depth_applies(res, query, match):
             self.stats.count("verification_depth_shed")

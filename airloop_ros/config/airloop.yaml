@@ -189,6 +189,10 @@
       # load it is shed (counted verification_depth_shed) before keyframes are dropped. Range [0,
       # 10000].
       depth_max_queue: 2
+      # With this many keyframes waiting for verification, each keyframe verifies only its best own
+      # match (the others counted verifications_shed), before keyframes are dropped; 0: never. Range
+      # [0, 10000].
+      shed_queue: 8
       # Most keypoints per keyframe. Range [8, 100000].
       n_features: 500
       # Width (pixels) the detector sees the keyframe image at. Range [32, 4096].

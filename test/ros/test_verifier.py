@@ -138,6 +138,30 @@ def test_verification_stops_once_the_published_matches_are_decided(make, city):
     assert published == {kf for kf, rs in per_keyframe.items() if rs and rs[-1] is not None and rs[-1].accepted}
 
 
+def test_under_load_only_the_best_match_is_verified(make, city):
+    """verification.shed_queue: with that many keyframes waiting, one fit per keyframe (the best
+    match), the rest counted verifications_shed; keyframes are not dropped."""
+    eng = make(verification__top_k=3, verification__shed_queue=4)
+    stage = eng.verifier
+    stage._waiting = lambda: 4  # as if four keyframes queued behind each one
+    fits = []
+    verify = stage._verify
+    stage._verify = lambda *a, **kw: fits.append(1) or verify(*a, **kw)
+    processed = []
+    process = stage.process
+    stage.process = lambda result, depth=None: processed.append(len(result.matches)) or process(result, depth)
+    assert eng.set_camera_info(city[0].K, 160, 120)
+    eng.start()
+    feed(eng, city)
+    c = eng.stats.counts()
+    with_matches = [n for n in processed if n]
+    assert len(fits) == c["verifications"] == len(with_matches)  # one fit per keyframe with matches
+    # after the one fit: shed, or not needed when that fit was accepted (the candidate is decided)
+    assert c["verifications_shed"] > 0
+    assert c["verifications_shed"] + c.get("verifications_not_needed", 0) == sum(min(n, 3) - 1 for n in with_matches)
+    assert "verification_queue_full" not in {k.split(".", 1)[-1] for k in c}
+
+
 def test_bad_input_is_counted_and_verification_goes_on(make, city):
     eng = make(verification__required=False)
     got = []
