@@ -48,8 +48,9 @@ built up to ``--hnsw-max`` entries only; their larger-n build time is
 extrapolated from the measured insertion rate (n log n).
 
 Run single-threaded, as the node runs (the command of docs/results/index/):
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --sizes 1e6,1e5 \
-        --data places --kinds hnsw_sq,ivf_pq --queries 300 --ef 128,256,512 --background --out docs/results/index
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --sizes 1e5,1e6 \
+        --data places --kinds ivf_fastscan,hnsw_sq --hnsw-max 1e5 --nprobe default,128,512 --ef 128,512 \
+        --delta 0.01,0.05 --background --queries 300 --out docs/results/index
 """
 
 from __future__ import annotations
