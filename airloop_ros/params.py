@@ -163,8 +163,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               "with verified = false)."),
     ParamSpec("verification.top_k", 3, "Retrieval matches verified per keyframe (best first); at most "
               "retrieval.max_candidates verified ones are published.", 1, 100),
-    ParamSpec("verification.queue_size", 32, "Keyframes waiting for verification; when full the oldest is "
-              "dropped (reason verification_queue_full).", 1, 10000),
+    ParamSpec("verification.queue_size", 128, "Keyframes waiting for verification (each holds its image and "
+              "depth image); when full the oldest is dropped (reason verification_queue_full).", 1, 10000),
     ParamSpec("verification.mono", "without_depth", "Monocular (essential-matrix) fits are accepted: "
               "without_depth = only while no depth image has arrived (with a depth camera, a pair with too "
               "little depth is rejected: reason mono_with_depth_stream); always; never.",

@@ -166,9 +166,9 @@
       # Retrieval matches verified per keyframe (best first); at most retrieval.max_candidates
       # verified ones are published. Range [1, 100].
       top_k: 3
-      # Keyframes waiting for verification; when full the oldest is dropped (reason
-      # verification_queue_full). Range [1, 10000].
-      queue_size: 32
+      # Keyframes waiting for verification (each holds its image and depth image); when full the
+      # oldest is dropped (reason verification_queue_full). Range [1, 10000].
+      queue_size: 128
       # Monocular (essential-matrix) fits are accepted: without_depth = only while no depth image
       # has arrived (with a depth camera, a pair with too little depth is rejected: reason
       # mono_with_depth_stream); always; never. One of: without_depth, always, never.
