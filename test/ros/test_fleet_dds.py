@@ -70,7 +70,7 @@ class FleetProbe:
         for r in robots:
             n.create_subscription(LoopCandidate, f"/{r}/airloop_node/loop_candidates", self.candidates[r].append,
                                   CANDIDATE_QOS)
-        n.create_subscription(SharedMsg, TOPIC, self.shared.append, FLEET_QOS)
+        self.shared_sub = n.create_subscription(SharedMsg, TOPIC, self.shared.append, FLEET_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 50)
 
     def status(self, robot, part) -> dict:
@@ -121,9 +121,13 @@ def test_two_robot_processes_find_verified_inter_robot_loops_and_count_bad_keyfr
 
     def discovered():
         assert all(p.poll() is None for p in procs.values()), logs()
+        # matched, not only discovered: a share sent before its reader matched is lost (volatile)
         return (n.count_publishers(TOPIC) == 3 and n.count_subscribers(TOPIC) == 3
+                and probe.shared_sub.get_publisher_count() == 3 and probe.fleet_pub.get_subscription_count() == 3
                 and all(probe.pubs[r]["image"].get_subscription_count() == 1
                         and probe.pubs[r]["depth"].get_subscription_count() == 1
+                        # a camera_info lost at step 0 leaves that keyframe without K: never shared
+                        and probe.pubs[r]["info"].get_subscription_count() == 1
                         and probe.pubs[r]["odom"].get_subscription_count() == 1 for r in robots)
                 and all(n.count_publishers(f"/{r}/airloop_node/loop_candidates") == 1 for r in robots))
     wait_for(discovered, 60, "both node processes discovered")
