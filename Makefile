@@ -10,8 +10,12 @@ setup:
 	@tools/setup_env.sh
 
 # The lint runs first: a tree with unused imports or undefined names is not green.
+# test_fleet_dds.py runs in a pytest process of its own: after the rest of the suite in one
+# process it timed out at its first step in two fresh-clone runs (it passes alone and after
+# test/ros's other files; the interaction is not yet found).
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --ignore=test/ros/test_fleet_dds.py
+	$(PY) -m pytest -q test/ros/test_fleet_dds.py
 
 # Mechanical checks (ruff.toml): unused imports/variables, undefined names, syntax.
 lint: setup
