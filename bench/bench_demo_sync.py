@@ -50,15 +50,15 @@ TIMEOUT_S = 600.0
 def _trainer_settled(eng: Engine) -> bool:
     """The keyframes pushed so far are in the memory and their steps spent (none in flight)."""
     tr = eng.trainer
-    for _ in range(100):
-        if len(eng._pushes) or (eng.p["training.enabled"] and tr.training_error is None and tr.step_credit >= 1):
-            return False
-        # a barrier through the trainer's command queue: any step begun before it has ended
-        tr.submit(lambda: None).result(timeout=TIMEOUT_S)
-        if not len(eng._pushes) and not (eng.p["training.enabled"] and tr.training_error is None
-                                          and tr.step_credit >= 1):
-            return True
-    return False
+
+    def owed() -> bool:
+        return bool(len(eng._pushes)) or (eng.p["training.enabled"] and tr.training_error is None
+                                          and tr.step_credit >= 1)
+    if owed():
+        return False
+    # a barrier through the trainer's command queue: any step begun before it has ended
+    tr.submit(lambda: None).result(timeout=TIMEOUT_S)
+    return not owed()
 
 
 def _reembed_settled(eng: Engine) -> bool:
