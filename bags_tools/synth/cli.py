@@ -58,7 +58,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", dest="out_opt", default=None, metavar="OUT", help="output rosbag2 folder")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--envs", type=parse_envs, default=None,
-                   help=f"comma-separated environments (default all: {','.join(world.ENVIRONMENTS)})")
+                   help=f"comma-separated environments (default: {','.join(world.DEFAULT_ENVIRONMENTS)}; "
+                        f"also {','.join(n for n in world.ENVIRONMENTS if n not in world.DEFAULT_ENVIRONMENTS)})")
     p.add_argument("--frames-per-env", type=int, default=world.DEFAULT_FRAMES_PER_ENV,
                    help=f"frames per environment (default {world.DEFAULT_FRAMES_PER_ENV})")
     p.add_argument("--size", type=parse_size, default=world.DEFAULT_SIZE, metavar="HxW",

@@ -73,8 +73,23 @@ _ENVS = [
         Leg("trail", 1, 0.0, 1.0, 0.0), Leg("eight", 1, 0.0, 1.0, 0.0), Leg("trail", 1, 0.0, 1.0, 0.3),
         Leg("spur", 1), Leg("spur", -1))),
 ]
-ENVIRONMENTS: dict[str, EnvironmentSpec] = {e.name: e for e in _ENVS}
-DEFAULT_ENVIRONMENTS = tuple(ENVIRONMENTS)
+
+# Adverse conditions of the city and the forest (the lifelong benchmark with forgetting to prevent).
+# Each drives the route of its place's day environment exactly, so it adds no road and every
+# layout (cleared around the routes of its place) stays what it was.
+_ROUTE = {e.name: e.route for e in _ENVS}
+_ADVERSE = [
+    EnvironmentSpec("meadow_dense_fog", "meadow", Condition("summer", "overcast", fog_m=3.0, noise_sigma=3.0),
+                    _ROUTE["meadow_summer"]),
+    EnvironmentSpec("city_night", "city", Condition("summer", "night", noise_sigma=6.0), _ROUTE["city"]),
+    EnvironmentSpec("city_fog", "city", Condition("summer", "overcast", fog_m=3.0, noise_sigma=3.0), _ROUTE["city"]),
+    EnvironmentSpec("forest_night", "forest", Condition("autumn", "night", noise_sigma=6.0), _ROUTE["forest"]),
+    EnvironmentSpec("forest_fog", "forest", Condition("autumn", "overcast", fog_m=3.0, noise_sigma=3.0,
+                                                      tint=(1.0, 0.95, 0.86)), _ROUTE["forest"]),
+]
+# The six of the demo and the first benchmarks; the adverse ones are generated when named.
+DEFAULT_ENVIRONMENTS = tuple(e.name for e in _ENVS)
+ENVIRONMENTS: dict[str, EnvironmentSpec] = {e.name: e for e in _ENVS + _ADVERSE}
 
 
 def _crc(name: str) -> int:

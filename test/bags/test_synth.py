@@ -59,6 +59,40 @@ def test_records_carry_consistent_ground_truth(all_envs):
     np.testing.assert_allclose(intrinsics((120, 160)), [[80, 0, 79.5], [0, 80, 59.5], [0, 0, 1]])
 
 
+ADVERSE = [n for n in world.ENVIRONMENTS if n not in world.DEFAULT_ENVIRONMENTS]
+
+
+def test_adverse_environments_are_named_only_and_drive_an_existing_route():
+    assert world.DEFAULT_ENVIRONMENTS == ("meadow_summer", "meadow_winter", "meadow_night", "meadow_fog",
+                                          "city", "forest")
+    assert world.resolve_environments(None) == list(world.DEFAULT_ENVIRONMENTS)
+    assert set(ADVERSE) == {"meadow_dense_fog", "city_night", "city_fog", "forest_night", "forest_fog"}
+    for name in ADVERSE:
+        spec = world.ENVIRONMENTS[name]
+        day = [e for e in world.DEFAULT_ENVIRONMENTS
+               if world.ENVIRONMENTS[e].place == spec.place and world.ENVIRONMENTS[e].route == spec.route]
+        assert day, f"{name} drives a route no default environment of {spec.place} drives (its layout would change)"
+        xyz, _, _ = world.route_poses(3, name, 200)
+        ref, _, _ = world.route_poses(3, day[0], 200)
+        np.testing.assert_allclose(xyz[:, :2], ref[:, :2], atol=0.5)  # the same path; only the sway differs
+
+
+@pytest.mark.parametrize("name", ADVERSE)
+def test_adverse_environments_are_dark_or_foggy(name):
+    spec = world.ENVIRONMENTS[name]
+    day_name = "meadow_summer" if spec.place == "meadow" else spec.place
+    env, day = world.SynthEnvironment(1, name, 8, SMALL), world.SynthEnvironment(1, day_name, 8, SMALL)
+    img, depth = zip(*(env.render(i) for i in range(8)))
+    img, depth = np.stack(img), np.stack(depth)
+    day_img = np.stack([day.render(i)[0] for i in range(8)])
+    if spec.condition.light == "night":
+        # lit windows keep a night city brighter than a night meadow
+        assert _grey(img).mean() < 0.7 * _grey(day_img).mean()
+    else:
+        fog_rgb = np.array(spec.condition.fog_rgb) * 255
+        assert np.abs(img[depth > 10] - fog_rgb).mean() < 10 < np.abs(day_img[depth > 10] - fog_rgb).mean()
+
+
 @pytest.mark.parametrize("name", world.DEFAULT_ENVIRONMENTS)
 def test_every_environment_revisits_places(name):
     n = 400
