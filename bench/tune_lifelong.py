@@ -20,8 +20,9 @@ the best configuration so far and varies one group of settings):
 5. steps per frame: 0.5 against 1 (2 was left out for CPU time).
 
 When the best lr is the smallest of the grid, lr / 3 is tried too (down to
-``MIN_LR``). A reference row, the untrained start (lr 1e-9, BatchNorm
-frozen: nothing moves), shows whether training helps at all.
+``MIN_LR``); when it is the largest, lr x 3 (up to ``MAX_LR``). A reference
+row, the untrained start (lr 1e-9, BatchNorm frozen: nothing moves), shows
+whether training helps at all.
 
 Criterion: mean over the tuning seeds of ACC, the final-row mean of the
 per-query recall@100%precision R matrix (what a user has at the end of the
@@ -55,6 +56,7 @@ VARIANTS = ("paper", "reference")
 LAMBDA_SCALES = (0.1, 1, 10)
 STEPS_PER_FRAME = (0.5,)
 MIN_LR = 1e-4
+MAX_LR = 0.1
 UNTRAINED_LR = 1e-9   # the reference row: nothing moves (BatchNorm frozen), the pretrained start
 
 
@@ -122,8 +124,14 @@ def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[
     base = {"bn_mode": "frozen", "spf": 1, "variant": "paper", "ls": 1, "momentum": 0}
     grid = [{**base, "lr": lr, "margin": mg} for lr in LRS for mg in MARGINS]
     c = best(grid, "lr, margin")
-    while c["lr"] == min(g["lr"] for g in grid) and c["lr"] / 3 >= MIN_LR:   # best at the edge: extend it
-        grid += [{**base, "lr": float(f"{c['lr'] / 3:.2g}"), "margin": mg} for mg in MARGINS]
+    while True:   # best at an edge of the grid: extend it that way
+        if c["lr"] == min(g["lr"] for g in grid) and c["lr"] / 3 >= MIN_LR:
+            lr = float(f"{c['lr'] / 3:.2g}")
+        elif c["lr"] == max(g["lr"] for g in grid) and c["lr"] * 3 <= MAX_LR:
+            lr = float(f"{c['lr'] * 3:.2g}")
+        else:
+            break
+        grid += [{**base, "lr": lr, "margin": mg} for mg in MARGINS]
         c = best(grid, "lr, margin")
     c = best([c, {**c, "momentum": 0.9}], "momentum")
     c = best([c, {**c, "bn_mode": "train"}], "batchnorm")

@@ -34,6 +34,23 @@ def test_forgetting_preset_then_quick_then_command_line():
     assert _cfg("--preset", "forgetting", "--quick", "--epochs", "2")[0].epochs == 2   # the command line wins
 
 
+def test_adverse_preset_runs_at_the_nodes_input_size_on_named_environments():
+    from airloop_ros.params import PARAMS
+    from bags_tools.synth import world
+
+    cfg, synth_args = _cfg("--preset", "adverse")
+    default = {p.name: p.default for p in PARAMS}
+    assert tuple(cfg.input_size) == (default["model.input_height"], default["model.input_width"])
+    envs = synth_args["environments"]
+    assert world.resolve_environments(envs) == envs
+    conds = [world.ENVIRONMENTS[e].condition for e in envs]
+    assert [c.light == "night" for c in conds] == [True, False] * 3     # night and dense fog alternate
+    assert all(c.fog_m <= 3.0 for c in conds[1::2])
+    places = [world.ENVIRONMENTS[e].place for e in envs]
+    assert all(a != b for a, b in zip(places, places[1:])) and sorted(set(places)) == ["city", "forest", "meadow"]
+    assert cfg.epochs == 3 and cfg.validation and cfg.evaluate == "test" and cfg.store == "features"
+
+
 def test_bad_schedule_options_exit_2(tmp_path, capsys):
     assert main(["run", "--out", str(tmp_path), "--synth", "0", "--evaluate", "val"]) == 2
     assert "validation" in capsys.readouterr().err
