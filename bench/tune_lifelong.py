@@ -19,6 +19,9 @@ the best configuration so far and varies one group of settings):
    scale of the method's default lambdas;
 5. steps per frame: 0.5 against 1 (2 was left out for CPU time).
 
+``--skip`` leaves stage 2 or 3 out (for CPU time, where an earlier search
+settled it; say so in the results), ``--lambda-scales`` narrows stage 4.
+
 When the best lr is the smallest of the grid, lr / 3 is tried too (down to
 ``MIN_LR``); when it is the largest, lr x 3 (up to ``MAX_LR``). A reference
 row, the untrained start (lr 1e-9, BatchNorm frozen: nothing moves), shows
@@ -56,6 +59,7 @@ VARIANTS = ("paper", "reference")
 LAMBDA_SCALES = (0.1, 1, 10)
 STEPS_PER_FRAME = (0.5,)
 MIN_LR = 1e-4
+SKIPPABLE = ("momentum", "batchnorm") + tuple(f"{m}:{st}" for m in METHODS for st in ("momentum", "batchnorm"))
 MAX_LR = 0.1
 UNTRAINED_LR = 1e-9   # the reference row: nothing moves (BatchNorm frozen), the pretrained start
 
@@ -107,7 +111,8 @@ def evaluate(out: Path, preset: str, method: str, c: dict, seeds, jobs: int) -> 
             "acc_per_seed": [res["cells"][f"main__{method}__s{s}"]["summary"]["per_query"]["acc"] for s in seeds]}
 
 
-def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[dict, list[dict]]:
+def search(out: Path, preset: str, method: str, seeds, jobs: int, log, skip=(),
+           lambda_scales=LAMBDA_SCALES) -> tuple[dict, list[dict]]:
     rows: dict[str, dict] = {}
 
     def score(c: dict, stage: str) -> dict:
@@ -133,10 +138,12 @@ def search(out: Path, preset: str, method: str, seeds, jobs: int, log) -> tuple[
             break
         grid += [{**base, "lr": lr, "margin": mg} for mg in MARGINS]
         c = best(grid, "lr, margin")
-    c = best([c, {**c, "momentum": 0.9}], "momentum")
-    c = best([c, {**c, "bn_mode": "train"}], "batchnorm")
+    if "momentum" not in skip:
+        c = best([c, {**c, "momentum": 0.9}], "momentum")
+    if "batchnorm" not in skip:
+        c = best([c, {**c, "bn_mode": "train"}], "batchnorm")
     if build_regularizers(method):
-        c = best([{**c, "variant": v, "ls": s} for v in VARIANTS for s in LAMBDA_SCALES], "loss form")
+        c = best([{**c, "variant": v, "ls": s} for v in VARIANTS for s in lambda_scales], "loss form")
     c = best([c] + [{**c, "spf": s} for s in STEPS_PER_FRAME], "steps/frame")
     return c, list(rows.values())
 
@@ -163,6 +170,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
     ap.add_argument("--methods", nargs="+", default=list(METHODS))
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--skip", nargs="+", default=[], choices=SKIPPABLE, metavar="STAGE",
+                    help=f"stages left out for CPU time ({', '.join(SKIPPABLE)}), for every method or "
+                         "METHOD:STAGE for one")
+    ap.add_argument("--lambda-scales", type=float, nargs="+", default=list(LAMBDA_SCALES))
     args = ap.parse_args(argv)
     from airloop_core.atomic import atomic_write_text
 
@@ -175,7 +186,9 @@ def main(argv=None) -> int:
     rows.append({**evaluate(args.out, args.preset, "finetune", untrained, args.seeds, args.jobs),
                  "stage": "reference", "method": "untrained"})
     for method in args.methods:
-        c, r = search(args.out, args.preset, method, args.seeds, args.jobs, log)
+        skip = {k.rpartition(":")[2] for k in args.skip if k.rpartition(":")[0] in ("", method)}
+        c, r = search(args.out, args.preset, method, args.seeds, args.jobs, log, skip,
+                      [s if s != int(s) else int(s) for s in args.lambda_scales])
         chosen[method], rows = c, rows + r
     atomic_write_text(args.out / "tuning.json", json.dumps({"preset": args.preset, "seeds": args.seeds,
                                                             "chosen": chosen, "rows": rows}, indent=1))
