@@ -10,9 +10,10 @@ setup:
 	@tools/setup_env.sh
 
 # The lint runs first: a tree with unused imports or undefined names is not green.
-# test_fleet_dds.py runs in a pytest process of its own: after the rest of the suite in one
-# process it timed out at its first step in two fresh-clone runs (it passes alone and after
-# test/ros's other files; the interaction is not yet found).
+# test_fleet_dds.py runs in a pytest process of its own. It timed out at its first step after the
+# rest of the suite in one process, and once in its own process too: the likely cause is a lost
+# best-effort image (the node's camera QoS), so the test now resends a step's frames when the
+# node's diagnostics say that image never arrived.
 test: lint
 	$(PY) -m pytest -q --ignore=test/ros/test_fleet_dds.py
 	$(PY) -m pytest -q test/ros/test_fleet_dds.py

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -136,9 +137,21 @@ def test_two_robot_processes_find_verified_inter_robot_loops_and_count_bad_keyfr
     for step in range(STEPS):
         for r in robots:
             probe.frame(r, routes[r][step])
+        sent = {r: time.monotonic() for r in robots}
+
+        def shared_or_resent():
+            # the node takes images best effort (a camera's QoS): under load one can be lost on the
+            # way. A robot whose diagnostics say its image of this step never arrived gets it again,
+            # as a camera would send the next one; an image that arrived is never sent twice.
+            missing = [r for r in robots if ns(routes[r][step]) not in probe.shared_stamps(r)]
+            for r in missing:
+                images = probe.status(r, "inputs").get("images")
+                if images is not None and int(images) <= step and time.monotonic() - sent[r] > 3.0:
+                    probe.frame(r, routes[r][step])
+                    sent[r] = time.monotonic()
+            return not missing
         # each robot's keyframe goes out on the fleet topic once its features exist: the pace of the run
-        wait_for(lambda: all(ns(routes[r][step]) in probe.shared_stamps(r) for r in robots), 30,
-                 f"both robots' keyframes of step {step} shared\n{logs()}")
+        wait_for(shared_or_resent, 30, f"both robots' keyframes of step {step} shared\n{logs()}")
 
     wait_for(lambda: probe.status("robot1", "fleet").get("candidates_inter_robot") == str(len(probe.candidates[
         "robot1"])), 30, "robot1's inter-robot candidates delivered")
