@@ -15,6 +15,7 @@ define (Joint's BWT) are N/A.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -25,12 +26,17 @@ from airloop_core.metrics.paired import paired_difference
 MEASURES = ("per_query", "global", "recall_at_1")
 
 
-def per_seed(run: Path, method: str, measure: str, metric: str) -> dict[int, float]:
-    """{seed: value} of one method's main-ablation cells (N/A values left out)."""
+@functools.lru_cache(maxsize=None)
+def _cells(run: Path) -> dict:
     path = run / "results.json"
     if not path.is_file():
         raise SystemExit(f"paired_runs: no results.json in {run}")
-    cells = json.loads(path.read_text())["cells"]
+    return json.loads(path.read_text())["cells"]
+
+
+def per_seed(run: Path, method: str, measure: str, metric: str) -> dict[int, float]:
+    """{seed: value} of one method's main-ablation cells (N/A values left out)."""
+    cells = _cells(run)
     out = {}
     for cell in cells.values():
         if cell["ablation"] == "main" and cell["method"] == method:

@@ -74,7 +74,7 @@ _ENVS = [
         Leg("spur", 1), Leg("spur", -1))),
 ]
 
-# Adverse conditions of the city and the forest (the lifelong benchmark with forgetting to prevent).
+# Night and dense fog in each of the three places (the adverse lifelong benchmark).
 # Each drives the route of its place's day environment exactly, so it adds no road and every
 # layout (cleared around the routes of its place) stays what it was.
 _ROUTE = {e.name: e.route for e in _ENVS}
