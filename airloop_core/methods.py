@@ -34,6 +34,7 @@ smooth-L1 RKD); explicit ``options`` override the variant's.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 from .losses import EWC, IFGIR, KD, MAS, RKD, RMAS, SI, Regularizer
@@ -100,6 +101,18 @@ def build_regularizers(method: str, lambdas: dict | None = None, options: dict |
     if method not in METHODS:
         raise KeyError(f"unknown lifelong method {method!r}; valid methods: {sorted(METHODS)}")
     return METHODS[method](lambdas, options, variant)
+
+
+def scaled_lambdas(method: str, scale: float, variant: str = "paper") -> dict[str, float]:
+    """Every term's default weight times ``scale``, by term name (``{}`` for a method without terms).
+
+    The one home of "lambdas x scale": the validation search (``bench/tune_lifelong.py``) and the
+    node's ``training.lambda_scale`` both use it.
+    """
+    scale = float(scale)
+    if not math.isfinite(scale) or scale < 0:
+        raise ValueError(f"lambda scale must be finite and >= 0, got {scale!r}")
+    return {reg.name: reg.weight * scale for reg in build_regularizers(method, variant=variant)}
 
 
 def method_terms(method: str) -> list[str]:

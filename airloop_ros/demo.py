@@ -92,6 +92,22 @@ def preset_params(path=PRESET) -> dict:
 
 
 # ------------------------------------------------------------------------------------ scoring
+def _revisits(keyframes: list[tuple[int, str, np.ndarray]], gt_dist: float, gt_yaw_deg: float,
+              exclude_s: float, exclude_n: int):
+    """Yield ``(env, i, older, true)`` per keyframe ``i``: the earlier keyframes of its environment it may
+    match (older than ``exclude_s``, not among its ``exclude_n`` predecessors) and which of those are
+    true loops with it (same environment, :func:`airloop_core.groundtruth.same_place`)."""
+    per_env: dict[str, list[int]] = {}
+    for i, (_, env, _) in enumerate(keyframes):
+        per_env.setdefault(env, []).append(i)
+    for env, idx in per_env.items():
+        for pos, i in enumerate(idx):
+            t, _, pose = keyframes[i]
+            older = [j for j in idx[:max(0, pos - exclude_n)] if (t - keyframes[j][0]) * 1e-9 > exclude_s]
+            true = [j for j in older if bool(same_place(pose, keyframes[j][2], gt_dist, gt_yaw_deg))]
+            yield env, i, older, true
+
+
 def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match], threshold: float,
              gt_dist: float, gt_yaw_deg: float, exclude_s: float, exclude_n: int) -> dict[str, dict]:
     """Per-environment precision/recall of top-1 matches.
@@ -106,35 +122,62 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
     :func:`airloop_core.metrics.candidate_metrics` of the matches.
     """
     by_stamp = {ns: (i, env, pose) for i, (ns, env, pose) in enumerate(keyframes)}
-    per_env_kfs: dict[str, list[int]] = {}
-    for i, (_, env, _) in enumerate(keyframes):
-        per_env_kfs.setdefault(env, []).append(i)
+    revisits: dict[str, int] = {}
+    for env, _, _, true in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
+        revisits[env] = revisits.get(env, 0) + bool(true)
 
     def true_loop(a, b):
         (_, ea, pa), (_, eb, pb) = keyframes[a], keyframes[b]
         return ea == eb and bool(same_place(pa, pb, gt_dist, gt_yaw_deg))
 
-    revisits: dict[str, int] = {}
-    for env, idx in per_env_kfs.items():
-        n = 0
-        for pos, i in enumerate(idx):
-            t = keyframes[i][0]
-            older = idx[:max(0, pos - exclude_n)]
-            if any((t - keyframes[j][0]) * 1e-9 > exclude_s and true_loop(i, j) for j in older):
-                n += 1
-        revisits[env] = n
-    scored: dict[str, list[tuple[float, bool]]] = {env: [] for env in per_env_kfs}
+    scored: dict[str, list[tuple[float, bool]]] = {env: [] for env in revisits}
     for m in matches:
         q, r = by_stamp.get(m.query_stamp_ns), by_stamp.get(m.match_stamp_ns)
         if q is None or r is None:
             continue  # not a keyframe of this node's saved database (should not happen)
         scored[q[1]].append((m.similarity, true_loop(q[0], r[0])))
     out = {}
-    for env in per_env_kfs:
+    for env in revisits:
         sims = [sim for sim, _ in scored[env]]
         oks = np.array([ok for _, ok in scored[env]], dtype=bool)
-        out[env] = {"keyframes": len(per_env_kfs[env]), "revisits": revisits[env],
+        out[env] = {"keyframes": sum(1 for _, e, _ in keyframes if e == env), "revisits": revisits[env],
                     **candidate_metrics(sims, oks, revisits[env], threshold)}
+    return out
+
+
+def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: np.ndarray, k: int,
+                     min_similarity: float, gt_dist: float, gt_yaw_deg: float, exclude_s: float,
+                     exclude_n: int) -> dict[str, dict]:
+    """Per environment, what retrieval with these descriptors offers verification, before any fit.
+
+    ``descriptors[i]`` describes ``keyframes[i]`` (one model for all). Over the revisits of
+    :func:`evaluate` (same rule, same exclusion), each matched causally against the keyframes it may
+    match: ``recall_at_1`` (its most similar one is a true loop), ``recall_at_k`` (a true loop among the
+    ``k`` most similar) and ``retrievable`` (one among the ``k`` most similar at ``min_similarity`` or
+    more: what the node's retrieval hands verification). Cosine similarity; ties rank the true loop last.
+    """
+    d = np.asarray(descriptors, dtype=np.float64)
+    if d.shape[0] != len(keyframes):
+        raise ValueError(f"retrieval_recall: {d.shape[0]} descriptors for {len(keyframes)} keyframes")
+    if k < 1:
+        raise ValueError(f"retrieval_recall: k must be >= 1, got {k}")
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    hits: dict[str, list[tuple[bool, bool, bool]]] = {}
+    for env, i, older, true in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
+        row = hits.setdefault(env, [])
+        if not true:
+            continue
+        sim = d[older] @ d[i]
+        is_true = np.isin(older, true)
+        best = sim[is_true].max()
+        rank = 1 + int(np.sum(~is_true & (sim >= best)))
+        row.append((rank == 1, rank <= k, rank <= k and best >= min_similarity))
+    out = {}
+    for env, row in hits.items():
+        a = np.array(row, dtype=bool).reshape(-1, 3)
+        n = len(a)
+        out[env] = {"revisits": n, **{key: float(a[:, c].mean()) if n else float("nan")
+                                      for c, key in enumerate(("recall_at_1", "recall_at_k", "retrievable"))}}
     return out
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from airloop_core.learner import STORES, LearnerConfig
-from airloop_core.methods import METHODS, VARIANTS
+from airloop_core.methods import METHODS, VARIANTS, scaled_lambdas
 from airloop_core.model import BACKBONES
 from airloop_core.model.descriptor import BN_MODES
 
@@ -39,10 +39,12 @@ class ParamSpec:
 _LEARNER = LearnerConfig()
 
 
-# The node's training defaults come from the lifelong benchmark: AirLoop's settings chosen on the
-# validation split by bench/tune_lifelong.py (docs/results/forgetting_tuning/chosen.yaml; a test
-# checks the two agree). The learner's own defaults stay the authors' code's.
-TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 0.5}
+# The node's training defaults come from the lifelong benchmark at the node's input size: AirLoop's
+# settings chosen on the adverse preset's validation split by bench/tune_lifelong.py
+# (docs/results/adverse_tuning/chosen.yaml; a test checks the two agree). The learner's own
+# defaults stay the authors' code's.
+TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 1.0,
+         "lambda_scale": 0.1}
 
 
 def _learner(name: str, field: str, description: str, min=None, max=None, choices=None, default=None) -> ParamSpec:
@@ -127,6 +129,9 @@ PARAMS: tuple[ParamSpec, ...] = (
              "(needs model.freeze_stages > 0; much faster steps on a CPU).", choices=STORES),
     _learner("training.variant", "variant", "Method terms as in the paper or as in the authors' code.",
              choices=VARIANTS, default=TUNED["variant"]),
+    ParamSpec("training.lambda_scale", TUNED["lambda_scale"], "Weight of the method's terms (RMAS, RKD, "
+              "EWC, ...) as a multiple of their default lambdas (airloop_core.methods; 1 = the authors' code's).",
+              0.0, 1e6),
     _learner("training.seed", "seed", "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
     ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
               1, 1000000),
@@ -302,8 +307,12 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
 
 
 def learner_config(p: dict[str, Any]) -> LearnerConfig:
-    """The learner's arguments from validated parameters (every spec with a ``learner_field``)."""
-    return LearnerConfig(**{s.learner_field: p[s.name] for s in PARAMS if s.learner_field})
+    """The learner's arguments from validated parameters (every spec with a ``learner_field``, and the
+    lambdas ``training.lambda_scale`` gives; none at scale 1, so the method's defaults apply)."""
+    kw = {s.learner_field: p[s.name] for s in PARAMS if s.learner_field}
+    if p["training.lambda_scale"] != 1.0:
+        kw["lambdas"] = scaled_lambdas(kw["method"], p["training.lambda_scale"], kw["variant"])
+    return LearnerConfig(**kw)
 
 
 _HEADER = """\

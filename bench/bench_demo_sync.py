@@ -33,11 +33,14 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-from bench_demo import FROZEN, LEARNING, METRICS, env_mean, env_scores, paired, tables  # noqa: E402
+from bench_demo import FROZEN, LEARNING, METRICS, env_mean, env_scores, paired, tables, verdict  # noqa: E402
 
 from airloop_core.atomic import atomic_write_text  # noqa: E402
+from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_core.images import DepthImage  # noqa: E402
-from airloop_ros.demo import EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params  # noqa: E402
+from airloop_ros.demo import (  # noqa: E402
+    EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params, retrieval_recall,
+)
 from airloop_ros.engine import Engine  # noqa: E402
 from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
@@ -45,6 +48,9 @@ from bags_tools.synth import world  # noqa: E402
 ENVS = ["meadow_summer", "meadow_winter", "city"]
 FRAMES = 240
 TIMEOUT_S = 600.0
+# (key, label): the final database's retrieval before verification (airloop_ros.demo.retrieval_recall)
+RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "retr. R@top_k"),
+             ("retrieval_retrievable", "retr. top_k >= min sim"))
 
 
 def _trainer_settled(eng: Engine) -> bool:
@@ -100,6 +106,9 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dic
         with eng.retrieval.lock:
             db = eng.db
             kfs = [(rec.stamp_ns, rec.env) for rec in (db.record(k) for k in db.ids())]
+            arrays = db.state_arrays()
+            desc_at = dict(zip(arrays["stamps_ns"].tolist(), arrays["descriptors"]))
+            versions = set(arrays["model_versions"].tolist())
         counts = eng.stats.counts()
         version = eng.learner_version()
     finally:
@@ -110,13 +119,45 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dic
     cand = evaluate(kf_gt, matches, -1.0, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
     ver = evaluate_verified(matches, gt, 3.0, 30.0)
     per_env = env_scores(cand, ver, ENVS)
+    # what the final model's retrieval offers verification over the same keyframes (one model
+    # version for all with --sync-reembed; the learning node's is the model it ended with)
+    retr = retrieval_recall(kf_gt, np.stack([desc_at[ns] for ns, _, _ in kf_gt]), p["verification.top_k"],
+                            p["retrieval.min_similarity"], 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+    for env in ENVS:
+        per_env[env].update({f"retrieval_{k}": v for k, v in retr.get(env, {}).items() if k != "revisits"})
     mixed = sum(c.match_model_version != c.model_version for c in cands)
     return {"images": counts.get("images", 0), "frames": len(gt), "frames_missing": 0,
             "dropped": {k[len("dropped."):]: v for k, v in counts.items() if k.startswith("dropped.") and v},
             "keyframes": len(kf_gt), "model_version": version, "train_steps": counts.get("train_steps", 0),
             "candidates_mixed_versions": mixed, "candidates": len(cands),
             "cpu_s": round(time.process_time() - cpu0, 1), "wall_s": round(time.monotonic() - t0, 1),
-            "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS}}
+            "database_versions": sorted(versions),
+            "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS + RETRIEVAL}}
+
+
+def retrieval_pairs(results: list[dict]) -> dict:
+    """Learning minus frozen over seeds of the mean-over-environments :data:`RETRIEVAL` values."""
+    out = {}
+    for key, _ in RETRIEVAL:
+        a = [r["nodes"][LEARNING]["mean"][key] for r in results]
+        b = [r["nodes"][FROZEN]["mean"][key] for r in results]
+        d = paired_difference(a, b)
+        out[f"mean.{key}"] = {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped,
+                              "excludes_zero": d.excludes_zero, "learning": a, "frozen": b}
+    return out
+
+
+def retrieval_table(results: list[dict], pairs: dict) -> str:
+    lines = ["", "Retrieval before verification with the final database (mean over environments; "
+             "learning / frozen per seed, then learning minus frozen, Student-t 95 % interval)", "",
+             "| quantity | " + " | ".join(f"seed {r['seed']}" for r in results) + " | mean diff | 95 % interval "
+             "| verdict |", "|---|" + "---|" * (len(results) + 3)]
+    for key, label in RETRIEVAL:
+        p = pairs[f"mean.{key}"]
+        cells = [f"{a:.3f} / {b:.3f}" for a, b in zip(p["learning"], p["frozen"])]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {p['mean']:+.3f} | [{p['low']:+.3f}, "
+                     f"{p['high']:+.3f}] | {verdict(p)} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -148,6 +189,8 @@ def main(argv=None) -> int:
         results.append(out)
     pairs = paired(results, ENVS)
     print(tables(results, pairs, ENVS))
+    pairs.update(retrieval_pairs(results))
+    print(retrieval_table(results, pairs))
     if args.json:
         atomic_write_text(args.json, json.dumps({"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
                                                             "node_params": args.node_param},

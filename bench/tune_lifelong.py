@@ -47,7 +47,7 @@ from pathlib import Path
 import yaml
 
 from airloop_bench.cli import main as bench_main
-from airloop_core.methods import build_regularizers
+from airloop_core.methods import build_regularizers, scaled_lambdas
 
 METHODS = ("finetune", "airloop")
 # Table I rows -> the tuned method whose settings they run with (the baselines without terms take
@@ -84,8 +84,8 @@ def bench_args(method: str, c: dict) -> list[str]:
     if c["variant"] != "paper":
         args += ["--variant", c["variant"]]
     if c["ls"] != 1:
-        for reg in build_regularizers(method, variant=c["variant"]):
-            args += ["--lambda", f"{method}.{reg.name}={reg.weight * c['ls']:g}"]
+        for term, weight in scaled_lambdas(method, c["ls"], c["variant"]).items():
+            args += ["--lambda", f"{method}.{term}={weight:g}"]
     return args
 
 
@@ -94,7 +94,7 @@ def settings(method: str, c: dict) -> dict:
     out = {"lr": c["lr"], "momentum": c["momentum"], "margin": c["margin"], "bn_mode": c["bn_mode"],
            "steps_per_frame": c["spf"], "variant": c["variant"]}
     if c["ls"] != 1:
-        out["lambdas"] = {reg.name: reg.weight * c["ls"] for reg in build_regularizers(method, variant=c["variant"])}
+        out["lambdas"] = scaled_lambdas(method, c["ls"], c["variant"])
     return out
 
 

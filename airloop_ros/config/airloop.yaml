@@ -116,6 +116,9 @@
       store: "frames"
       # Method terms as in the paper or as in the authors' code. One of: paper, reference.
       variant: "reference"
+      # Weight of the method's terms (RMAS, RKD, EWC, ...) as a multiple of their default lambdas
+      # (airloop_core.methods; 1 = the authors' code's). Range [0, 1e+06].
+      lambda_scale: 0.1
       # Seed of the triplet sampler and the model initialisation. Range [0, 2147483647].
       seed: 0
       # Copy the training weights for inference every N steps. Range [1, 1000000].
@@ -123,7 +126,7 @@
       # Training steps owed per keyframe stored in the memory, as the lifelong benchmark schedules
       # them (a step the memory cannot yet serve still uses its credit); 0 = train as fast as the
       # CPU allows. Range [0, 1000].
-      steps_per_keyframe: 0.5
+      steps_per_keyframe: 1.0
       # Throttle training to leave CPU for inference (0 = no limit). Range [0, 1000].
       max_steps_per_s: 0.0
       # Keyframes waiting to be pushed into the memory; when full the oldest is dropped (reason

@@ -71,3 +71,19 @@ def test_unknown_method_and_misplaced_lambda():
         build_regularizers("rmas", lambdas={"rmas": -1.0})
     with pytest.raises(KeyError):
         method_terms("nope")
+
+
+def test_scaled_lambdas_scale_every_term_of_the_method():
+    from airloop_core.methods import scaled_lambdas
+    full = {r.name: r.weight for r in build_regularizers("airloop", variant="reference")}
+    assert scaled_lambdas("airloop", 0.1, "reference") == pytest.approx({k: 0.1 * v for k, v in full.items()})
+    assert set(scaled_lambdas("ifgir", 2.0)) == {"ifgir"}
+    assert scaled_lambdas("finetune", 0.1) == {}
+    # the scaled weights are what the method's terms are built with
+    regs = build_regularizers("airloop", scaled_lambdas("airloop", 0.1), variant="paper")
+    assert {r.name: r.weight for r in regs} == pytest.approx({k: 0.1 * v for k, v in full.items()})
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lambda scale"):
+            scaled_lambdas("airloop", bad)
+    with pytest.raises(KeyError, match="unknown lifelong method"):
+        scaled_lambdas("bogus", 1.0)

@@ -11,7 +11,7 @@ from airloop_core.geometry import matrix_to_pose, pose_to_matrix, relative_pose
 from airloop_core.metrics.ate import ate
 from airloop_ros.demo import (
     NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, node_cmd, odometry_mismatch, pose_error,
-    preset_params,
+    preset_params, retrieval_recall,
     trajectory_ate, write_plot,
 )
 
@@ -48,6 +48,40 @@ def test_evaluate_hand_worked():
 def test_evaluate_without_revisits_or_matches():
     res = evaluate(KFS[:2], [], threshold=0.5, gt_dist=1.0, gt_yaw_deg=30, exclude_s=10, exclude_n=0)
     assert res["A"]["revisits"] == 0 and math.isnan(res["A"]["recall"]) and math.isnan(res["A"]["precision"])
+
+
+def unit(deg):
+    return [math.cos(math.radians(deg)), math.sin(math.radians(deg))]
+
+
+def test_retrieval_recall_hand_worked():
+    # k2's only older match (k1 is its excluded neighbour) is k0, true but at cos 50 deg < 0.8; k4
+    # (true: k1) is closest to k2 (wrong), k1 second; k7's only older match (k6 excluded) is k5, true.
+    angles = [0, 30, 50, 180, 45, 0, 90, 10]
+    desc = np.array([unit(a) for a in angles]) * 3.0   # not unit length: normalised inside
+
+    def rr(d, k=2, min_similarity=0.8):
+        return retrieval_recall(KFS, d, k=k, min_similarity=min_similarity, gt_dist=1.0, gt_yaw_deg=30,
+                                exclude_s=10, exclude_n=1)
+    res = rr(desc)
+    assert res["A"] == {"revisits": 2, "recall_at_1": 0.5, "recall_at_k": 1.0, "retrievable": 0.5}
+    assert res["B"] == {"revisits": 1, "recall_at_1": 1.0, "recall_at_k": 1.0, "retrievable": 1.0}
+    # the revisits are evaluate()'s
+    ev = evaluate(KFS, [], threshold=0.5, gt_dist=1.0, gt_yaw_deg=30, exclude_s=10, exclude_n=1)
+    assert {e: r["revisits"] for e, r in ev.items()} == {e: r["revisits"] for e, r in res.items()}
+    k1 = rr(desc, k=1, min_similarity=-1.0)["A"]
+    assert k1["recall_at_k"] == k1["recall_at_1"] == 0.5 and k1["retrievable"] == 0.5
+    # a wrong keyframe tied with the true one ranks first; one just behind it does not
+    for k2_angle, want in ((30, 0.5), (29, 1.0)):
+        d = np.array([unit(a) for a in [0, 30, k2_angle, 180, 45, 0, 90, 10]])
+        assert rr(d)["A"]["recall_at_1"] == want, k2_angle
+
+
+def test_retrieval_recall_refuses_mismatched_input():
+    with pytest.raises(ValueError, match="7 descriptors for 8 keyframes"):
+        retrieval_recall(KFS, np.ones((7, 2)), 1, 0.0, 1.0, 30, 10, 1)
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        retrieval_recall(KFS, np.ones((8, 2)), 0, 0.0, 1.0, 30, 10, 1)
 
 
 # ------------------------------------------------------------------ verified candidates, ATE, plot

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from airloop_core.learner import STORES, LearnerConfig
-from airloop_core.methods import METHODS, VARIANTS
+from airloop_core.methods import METHODS, VARIANTS, scaled_lambdas
 from airloop_core.model import BACKBONES
 from airloop_ros.params import PARAMS, TUNED, defaults, learner_config, validate
 
@@ -168,13 +168,30 @@ def test_yaml_file_is_the_generated_text():
 
 
 def test_training_defaults_are_the_benchmarks_choice():
-    """The node's training defaults are AirLoop's settings chosen on the validation split."""
-    chosen_file = ROOT / "docs" / "results" / "forgetting_tuning" / "chosen.yaml"
+    """The node's training defaults are AirLoop's settings chosen on the adverse validation split."""
+    chosen_file = ROOT / "docs" / "results" / "adverse_tuning" / "chosen.yaml"
     chosen = yaml.safe_load(chosen_file.read_text())["method_settings"]["airloop"]
     by = {p.learner_field: p for p in PARAMS if p.learner_field}
     by["steps_per_frame"] = next(p for p in PARAMS if p.name == "training.steps_per_keyframe")
-    assert set(TUNED) <= set(chosen)
-    for field in TUNED:
+    by["lambda_scale"] = next(p for p in PARAMS if p.name == "training.lambda_scale")
+    assert set(TUNED) - {"lambda_scale"} <= set(chosen)
+    for field in set(TUNED) - {"lambda_scale"}:
         assert by[field].default == chosen[field], field
     assert by["bn_mode"].default == chosen["bn_mode"]
-    assert "lambdas" not in chosen   # the node has no lambda parameters: the default lambdas must be the chosen
+    assert by["method"].default == "airloop"
+    # the chosen lambdas are the defaults times the node's scale
+    assert scaled_lambdas("airloop", by["lambda_scale"].default, chosen["variant"]) == pytest.approx(
+        chosen.get("lambdas", scaled_lambdas("airloop", 1.0, chosen["variant"])))
+
+
+def test_lambda_scale_sets_the_learners_lambdas():
+    p = defaults()
+    p["training.method"], p["training.variant"] = "airloop", "paper"
+    p["training.lambda_scale"] = 1.0
+    assert learner_config(p).lambdas == {}          # the method's own defaults
+    p["training.lambda_scale"] = 0.5
+    assert learner_config(p).lambdas == {"rmas": 50.0, "rkd": 1.0}
+    p["training.method"] = "finetune"
+    assert learner_config(p).lambdas == {}          # no terms to weigh
+    with pytest.raises(ValueError, match="training.lambda_scale"):
+        validate({"training.lambda_scale": -1.0})
