@@ -17,7 +17,8 @@ the best configuration so far and varies one group of settings):
 3. BatchNorm mode: ``train`` (batch statistics) against ``frozen``;
 4. loss form (methods with terms only): variant paper | reference x a common
    scale of the method's default lambdas;
-5. steps per frame: 0.5 against 1 (2 was left out for CPU time).
+5. the triplet margin again, with the settings of stages 2-4;
+6. steps per frame: 0.5 against 1 (2 was left out for CPU time).
 
 ``--skip`` leaves stage 2 or 3 out (for CPU time, where an earlier search
 settled it; say so in the results), ``--lambda-scales`` narrows stage 4.
@@ -144,6 +145,9 @@ def search(out: Path, preset: str, method: str, seeds, jobs: int, log, skip=(),
         c = best([c, {**c, "bn_mode": "train"}], "batchnorm")
     if build_regularizers(method):
         c = best([{**c, "variant": v, "ls": s} for v in VARIANTS for s in lambda_scales], "loss form")
+    # stage 1 chose the margin with the paper's forms and no momentum change; what suits it may
+    # differ once the others are chosen (a configuration already scored is not run again)
+    c = best([{**c, "margin": mg} for mg in MARGINS], "margin")
     c = best([c] + [{**c, "spf": s} for s in STEPS_PER_FRAME], "steps/frame")
     return c, list(rows.values())
 
