@@ -43,7 +43,7 @@ _LEARNER = LearnerConfig()
 # settings chosen on the adverse preset's validation split by bench/tune_lifelong.py
 # (docs/results/adverse_tuning/chosen.yaml; a test checks the two agree). The learner's own
 # defaults stay the authors' code's.
-TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 1.0,
+TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.3, "variant": "reference", "steps_per_frame": 1.0,
          "lambda_scale": 0.1}
 
 

@@ -126,14 +126,19 @@ def run_seed(index: int, seed: int, args, envs: list[str], extra: dict, excl_s: 
     return out
 
 
+def learning_minus_frozen(results: list[dict], get) -> dict:
+    """``get(node row)`` of the learning node minus the frozen one, paired over the seeds' results."""
+    a = [get(r["nodes"][LEARNING]) for r in results]
+    b = [get(r["nodes"][FROZEN]) for r in results]
+    d = paired_difference(a, b)
+    return {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped,
+            "excludes_zero": d.excludes_zero, "learning": a, "frozen": b}
+
+
 def paired(results: list[dict], envs: list[str]) -> dict:
     """Learning minus frozen over seeds: the means of :data:`METRICS` and each environment's R@100P."""
     def diff(get):
-        a = [get(r["nodes"][LEARNING]) for r in results]
-        b = [get(r["nodes"][FROZEN]) for r in results]
-        d = paired_difference(a, b)
-        return {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped,
-                "excludes_zero": d.excludes_zero, "learning": a, "frozen": b}
+        return learning_minus_frozen(results, get)
     out = {f"mean.{k}": diff(lambda row, k=k: row["mean"][k]) for k, _ in METRICS}
     for env in envs:
         out[f"{env}.r_at_100p"] = diff(lambda row, env=env: row["envs"][env]["r_at_100p"])

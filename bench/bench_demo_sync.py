@@ -16,7 +16,7 @@ preset's exclusion), paired over world seeds with a Student-t 95 % interval. Als
 share of candidates whose match descriptor's model version differs from the query's.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo_sync.py [--seeds 51 52 53]
-        [--no-sync-reembed] [--node-param KEY:=VALUE ...] [--json out.json]
+        [--no-sync-reembed] [--odom-noise 1.0] [--node-param KEY:=VALUE ...] [--json out.json]
 """
 
 from __future__ import annotations
@@ -33,10 +33,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-from bench_demo import FROZEN, LEARNING, METRICS, env_mean, env_scores, paired, tables, verdict  # noqa: E402
+from bench_demo import (  # noqa: E402
+    FROZEN, LEARNING, METRICS, env_mean, env_scores, learning_minus_frozen, paired, tables, verdict,
+)
 
 from airloop_core.atomic import atomic_write_text  # noqa: E402
-from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_core.images import DepthImage  # noqa: E402
 from airloop_ros.demo import (  # noqa: E402
     EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params, retrieval_recall,
@@ -75,7 +76,7 @@ def _reembed_settled(eng: Engine) -> bool:
     return not eng.reembedder.due() and not behind.get("behind", 0)
 
 
-def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dict:
+def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_noise: float = 1.0) -> dict:
     p = dict(params)
     p["training.enabled"] = learning
     eng = Engine(p)
@@ -86,7 +87,7 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dic
     gt: dict[int, tuple[str, np.ndarray]] = {}
     env = None
     try:
-        for r in world.generate(seed, ENVS, FRAMES):
+        for r in world.generate(seed, ENVS, FRAMES, odom_noise=odom_noise):
             ns = int(round(r.stamp * 1e9))
             gt[ns] = (r.env, np.asarray(r.pose, dtype=np.float64))
             if r.env != env:
@@ -137,14 +138,7 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool) -> dic
 
 def retrieval_pairs(results: list[dict]) -> dict:
     """Learning minus frozen over seeds of the mean-over-environments :data:`RETRIEVAL` values."""
-    out = {}
-    for key, _ in RETRIEVAL:
-        a = [r["nodes"][LEARNING]["mean"][key] for r in results]
-        b = [r["nodes"][FROZEN]["mean"][key] for r in results]
-        d = paired_difference(a, b)
-        out[f"mean.{key}"] = {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped,
-                              "excludes_zero": d.excludes_zero, "learning": a, "frozen": b}
-    return out
+    return {f"mean.{key}": learning_minus_frozen(results, lambda row, k=key: row["mean"][k]) for key, _ in RETRIEVAL}
 
 
 def retrieval_table(results: list[dict], pairs: dict) -> str:
@@ -165,6 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53])
     ap.add_argument("--no-sync-reembed", dest="sync_reembed", action="store_false",
                     help="let re-embedding lag as it does in the node (queries may meet older descriptors)")
+    ap.add_argument("--odom-noise", type=float, default=1.0,
+                    help="odometry drift scale of the world (0: perfect odometry, so pose labels are right)")
     ap.add_argument("--node-param", action="append", default=[], metavar="KEY:=VALUE",
                     help="a node parameter for both nodes (as ros2 run's -p)")
     ap.add_argument("--json", type=Path)
@@ -180,7 +176,7 @@ def main(argv=None) -> int:
     for i, seed in enumerate(args.seeds):
         out = {"seed": seed, "order": [[LEARNING], [FROZEN]], "nodes": {}}
         for name in ((LEARNING, FROZEN) if i % 2 == 0 else (FROZEN, LEARNING)):
-            row = out["nodes"][name] = run_node(seed, name == LEARNING, params, args.sync_reembed)
+            row = out["nodes"][name] = run_node(seed, name == LEARNING, params, args.sync_reembed, args.odom_noise)
             print(f"[seed {seed}] {name}: {row['wall_s']} s, keyframes {row['keyframes']}, model v"
                   f"{row['model_version']} ({row['train_steps']} steps), candidates {row['candidates']} "
                   f"({row['candidates_mixed_versions']} mixed versions), dropped {row['dropped'] or 'none'}, "
@@ -193,6 +189,7 @@ def main(argv=None) -> int:
     print(retrieval_table(results, pairs))
     if args.json:
         atomic_write_text(args.json, json.dumps({"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
+                                                            "odom_noise": args.odom_noise,
                                                             "node_params": args.node_param},
                                                  "seeds": results, "paired_learning_minus_frozen": pairs},
                                                 indent=1, default=float))

@@ -102,7 +102,7 @@
       # SGD momentum (reference code 0, paper 0.9). Range [0, 1].
       momentum: 0.0
       # Triplet margin on cosine similarity (reference code 1.0). Range [0, 2].
-      margin: 0.1
+      margin: 0.3
       # Anchors per step (each with one positive, one negative). Range [1, 1024].
       triplets_per_step: 4
       # No training until the memory holds this many keyframes. Range [1, 1000000].

@@ -5,7 +5,7 @@ method_settings:
       rkd: 0.2
       rmas: 10.0
     lr: 0.003
-    margin: 0.1
+    margin: 0.3
     momentum: 0
     steps_per_frame: 1
     variant: reference

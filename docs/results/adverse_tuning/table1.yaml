@@ -5,7 +5,7 @@ method_settings:
       rkd: 0.2
       rmas: 10.0
     lr: 0.003
-    margin: 0.1
+    margin: 0.3
     momentum: 0
     steps_per_frame: 1
     variant: reference
@@ -28,7 +28,7 @@ method_settings:
     lambdas:
       ifgir: 0.2
     lr: 0.003
-    margin: 0.1
+    margin: 0.3
     momentum: 0
     steps_per_frame: 1
     variant: reference
@@ -44,7 +44,7 @@ method_settings:
     lambdas:
       rkd: 0.2
     lr: 0.003
-    margin: 0.1
+    margin: 0.3
     momentum: 0
     steps_per_frame: 1
     variant: reference
@@ -53,7 +53,7 @@ method_settings:
     lambdas:
       rmas: 10.0
     lr: 0.003
-    margin: 0.1
+    margin: 0.3
     momentum: 0
     steps_per_frame: 1
     variant: reference
