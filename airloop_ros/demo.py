@@ -147,7 +147,7 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
 
 def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: np.ndarray, k: int,
                      min_similarity: float, gt_dist: float, gt_yaw_deg: float, exclude_s: float,
-                     exclude_n: int) -> dict[str, dict]:
+                     exclude_n: int, thresholds=()) -> dict[str, dict]:
     """Per environment, what retrieval with these descriptors offers verification, before any fit.
 
     ``descriptors[i]`` describes ``keyframes[i]`` (one model for all). Over the revisits of
@@ -155,6 +155,7 @@ def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: 
     match: ``recall_at_1`` (its most similar one is a true loop), ``recall_at_k`` (a true loop among the
     ``k`` most similar) and ``retrievable`` (one among the ``k`` most similar at ``min_similarity`` or
     more: what the node's retrieval hands verification). Cosine similarity; ties rank the true loop last.
+    ``thresholds``: also ``retrievable_at`` = ``{t: retrievable with min_similarity t}``.
     """
     d = np.asarray(descriptors, dtype=np.float64)
     if d.shape[0] != len(keyframes):
@@ -162,22 +163,26 @@ def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: 
     if k < 1:
         raise ValueError(f"retrieval_recall: k must be >= 1, got {k}")
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    hits: dict[str, list[tuple[bool, bool, bool]]] = {}
+    ranked: dict[str, list[tuple[int, float]]] = {}   # per revisit: rank and similarity of its best true loop
     for env, i, older, true in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
-        row = hits.setdefault(env, [])
+        row = ranked.setdefault(env, [])
         if not true:
             continue
         sim = d[older] @ d[i]
         is_true = np.isin(older, true)
-        best = sim[is_true].max()
-        rank = 1 + int(np.sum(~is_true & (sim >= best)))
-        row.append((rank == 1, rank <= k, rank <= k and best >= min_similarity))
+        best = float(sim[is_true].max())
+        row.append((1 + int(np.sum(~is_true & (sim >= best))), best))
     out = {}
-    for env, row in hits.items():
-        a = np.array(row, dtype=bool).reshape(-1, 3)
-        n = len(a)
-        out[env] = {"revisits": n, **{key: float(a[:, c].mean()) if n else float("nan")
-                                      for c, key in enumerate(("recall_at_1", "recall_at_k", "retrievable"))}}
+    for env, row in ranked.items():
+        rank = np.array([r for r, _ in row], dtype=np.int64)
+        best = np.array([b for _, b in row], dtype=np.float64)
+
+        def share(hit):
+            return float(hit.mean()) if len(row) else float("nan")
+        out[env] = {"revisits": len(row), "recall_at_1": share(rank == 1), "recall_at_k": share(rank <= k),
+                    "retrievable": share((rank <= k) & (best >= min_similarity))}
+        if len(thresholds):
+            out[env]["retrievable_at"] = {float(t): share((rank <= k) & (best >= t)) for t in thresholds}
     return out
 
 

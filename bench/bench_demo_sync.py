@@ -52,6 +52,8 @@ TIMEOUT_S = 600.0
 # (key, label): the final database's retrieval before verification (airloop_ros.demo.retrieval_recall)
 RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "retr. R@top_k"),
              ("retrieval_retrievable", "retr. top_k >= min sim"))
+# retrieval.min_similarity values the final database is also scored at (retrievable share)
+THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
 
 
 def _trainer_settled(eng: Engine) -> bool:
@@ -123,7 +125,7 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
     # what the final model's retrieval offers verification over the same keyframes (one model
     # version for all with --sync-reembed; the learning node's is the model it ended with)
     retr = retrieval_recall(kf_gt, np.stack([desc_at[ns] for ns, _, _ in kf_gt]), p["verification.top_k"],
-                            p["retrieval.min_similarity"], 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+                            p["retrieval.min_similarity"], 3.0, 30.0, EXCLUDE_S, EXCLUDE_N, THRESHOLDS)
     for env in ENVS:
         per_env[env].update({f"retrieval_{k}": v for k, v in retr.get(env, {}).items() if k != "revisits"})
     mixed = sum(c.match_model_version != c.model_version for c in cands)
@@ -151,6 +153,14 @@ def retrieval_table(results: list[dict], pairs: dict) -> str:
         cells = [f"{a:.3f} / {b:.3f}" for a, b in zip(p["learning"], p["frozen"])]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {p['mean']:+.3f} | [{p['low']:+.3f}, "
                      f"{p['high']:+.3f}] | {verdict(p)} |")
+    lines += ["", "Share of revisits retrievable (a true loop among the top_k, at the threshold or more) "
+              "per retrieval.min_similarity, mean over environments and seeds", "",
+              "| min_similarity | learning | frozen |", "|---|---|---|"]
+    for t in THRESHOLDS:
+        cells = [np.nanmean([np.nanmean([e["retrieval_retrievable_at"][t] for e in r["nodes"][n]["envs"].values()
+                                         if "retrieval_retrievable_at" in e]) for r in results])
+                 for n in (LEARNING, FROZEN)]
+        lines.append(f"| {t:.2f} | {cells[0]:.3f} | {cells[1]:.3f} |")
     return "\n".join(lines)
 
 

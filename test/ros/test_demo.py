@@ -60,9 +60,9 @@ def test_retrieval_recall_hand_worked():
     angles = [0, 30, 50, 180, 45, 0, 90, 10]
     desc = np.array([unit(a) for a in angles]) * 3.0   # not unit length: normalised inside
 
-    def rr(d, k=2, min_similarity=0.8):
+    def rr(d, k=2, min_similarity=0.8, thresholds=()):
         return retrieval_recall(KFS, d, k=k, min_similarity=min_similarity, gt_dist=1.0, gt_yaw_deg=30,
-                                exclude_s=10, exclude_n=1)
+                                exclude_s=10, exclude_n=1, thresholds=thresholds)
     res = rr(desc)
     assert res["A"] == {"revisits": 2, "recall_at_1": 0.5, "recall_at_k": 1.0, "retrievable": 0.5}
     assert res["B"] == {"revisits": 1, "recall_at_1": 1.0, "recall_at_k": 1.0, "retrievable": 1.0}
@@ -71,6 +71,9 @@ def test_retrieval_recall_hand_worked():
     assert {e: r["revisits"] for e, r in ev.items()} == {e: r["revisits"] for e, r in res.items()}
     k1 = rr(desc, k=1, min_similarity=-1.0)["A"]
     assert k1["recall_at_k"] == k1["recall_at_1"] == 0.5 and k1["retrievable"] == 0.5
+    # retrievable at other thresholds: k2's true loop is at cos 50 deg, k4's at cos 15 deg (rank 2)
+    at = rr(desc, thresholds=(0.5, 0.8, 0.99))["A"]["retrievable_at"]
+    assert at == {0.5: 1.0, 0.8: 0.5, 0.99: 0.0}
     # a wrong keyframe tied with the true one ranks first; one just behind it does not
     for k2_angle, want in ((30, 0.5), (29, 1.0)):
         d = np.array([unit(a) for a in [0, 30, k2_angle, 180, 45, 0, 90, 10]])
