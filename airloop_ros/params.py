@@ -153,7 +153,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("labels.backend_path_topic", "airloop_pose_graph/path", "nav_msgs/Path of optimised keyframe "
               "poses (stamped with the keyframe image stamps) read with labels.pose_source backend; relative."),
     # ---- retrieval
-    ParamSpec("retrieval.min_similarity", 0.8, "Cosine similarity a match needs to be published.", -1.0, 1.0),
+    ParamSpec("retrieval.min_similarity", 0.5, "Cosine similarity a match needs to be verified (or, with "
+              "verification.required false, published). Training lowers the similarities of true loops: 0.8 suited "
+              "the pretrained descriptor, not the trained one (docs/results/demo_sync, run 4).", -1.0, 1.0),
     ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
               "the query.", 0.0, 1e9),
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),

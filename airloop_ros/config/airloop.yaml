@@ -148,8 +148,10 @@
       # labels.pose_source backend; relative.
       backend_path_topic: "airloop_pose_graph/path"
     retrieval:
-      # Cosine similarity a match needs to be published. Range [-1, 1].
-      min_similarity: 0.8
+      # Cosine similarity a match needs to be verified (or, with verification.required false,
+      # published). Training lowers the similarities of true loops: 0.8 suited the pretrained
+      # descriptor, not the trained one (docs/results/demo_sync, run 4). Range [-1, 1].
+      min_similarity: 0.5
       # Ignore keyframes stamped within this many seconds before the query. Range [0, 1e+09].
       exclude_recent_s: 20.0
       # Ignore this many most recent keyframes. Range [0, 1000000].
