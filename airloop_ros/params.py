@@ -40,10 +40,13 @@ _LEARNER = LearnerConfig()
 
 
 # The node's training defaults come from the lifelong benchmark at the node's input size: AirLoop's
-# settings chosen on the adverse preset's validation split by bench/tune_lifelong.py
-# (docs/results/adverse_tuning/chosen.yaml; a test checks the two agree). The learner's own
-# defaults stay the authors' code's.
-TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.3, "variant": "reference", "steps_per_frame": 1.0,
+# settings chosen on the adverse preset's validation split by bench/tune_lifelong.py, as its test
+# run used them (docs/results/adverse/table1.yaml; a test checks the two agree). The search's later
+# margin stage chose 0.3 (docs/results/adverse_retuned); the node keeps 0.1, because at 0.3 the
+# trained similarities fall below retrieval.min_similarity, and the lower gate that would let them
+# through overloaded the real-time node (docs/results/demo, docs/results/demo_sync run 4).
+# The learner's own defaults stay the authors' code's.
+TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 1.0,
          "lambda_scale": 0.1}
 
 
@@ -153,9 +156,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("labels.backend_path_topic", "airloop_pose_graph/path", "nav_msgs/Path of optimised keyframe "
               "poses (stamped with the keyframe image stamps) read with labels.pose_source backend; relative."),
     # ---- retrieval
-    ParamSpec("retrieval.min_similarity", 0.5, "Cosine similarity a match needs to be verified (or, with "
-              "verification.required false, published). Training lowers the similarities of true loops: 0.8 suited "
-              "the pretrained descriptor, not the trained one (docs/results/demo_sync, run 4).", -1.0, 1.0),
+    ParamSpec("retrieval.min_similarity", 0.8, "Cosine similarity a match needs to be verified (or, with "
+              "verification.required false, published). Training lowers the similarities of true loops, the more "
+              "the larger training.margin (docs/results/demo_sync, runs 3 and 4).", -1.0, 1.0),
     ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
               "the query.", 0.0, 1e9),
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),

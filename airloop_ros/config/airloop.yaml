@@ -102,7 +102,7 @@
       # SGD momentum (reference code 0, paper 0.9). Range [0, 1].
       momentum: 0.0
       # Triplet margin on cosine similarity (reference code 1.0). Range [0, 2].
-      margin: 0.3
+      margin: 0.1
       # Anchors per step (each with one positive, one negative). Range [1, 1024].
       triplets_per_step: 4
       # No training until the memory holds this many keyframes. Range [1, 1000000].
@@ -149,9 +149,9 @@
       backend_path_topic: "airloop_pose_graph/path"
     retrieval:
       # Cosine similarity a match needs to be verified (or, with verification.required false,
-      # published). Training lowers the similarities of true loops: 0.8 suited the pretrained
-      # descriptor, not the trained one (docs/results/demo_sync, run 4). Range [-1, 1].
-      min_similarity: 0.5
+      # published). Training lowers the similarities of true loops, the more the larger
+      # training.margin (docs/results/demo_sync, runs 3 and 4). Range [-1, 1].
+      min_similarity: 0.8
       # Ignore keyframes stamped within this many seconds before the query. Range [0, 1e+09].
       exclude_recent_s: 20.0
       # Ignore this many most recent keyframes. Range [0, 1000000].

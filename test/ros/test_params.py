@@ -168,8 +168,9 @@ def test_yaml_file_is_the_generated_text():
 
 
 def test_training_defaults_are_the_benchmarks_choice():
-    """The node's training defaults are AirLoop's settings chosen on the adverse validation split."""
-    chosen_file = ROOT / "docs" / "results" / "adverse_tuning" / "chosen.yaml"
+    """The node's training defaults are AirLoop's settings chosen on the adverse validation split, as
+    the adverse test run used them (params.py says why not the later margin stage's)."""
+    chosen_file = ROOT / "docs" / "results" / "adverse" / "table1.yaml"
     chosen = yaml.safe_load(chosen_file.read_text())["method_settings"]["airloop"]
     by = {p.learner_field: p for p in PARAMS if p.learner_field}
     by["steps_per_frame"] = next(p for p in PARAMS if p.name == "training.steps_per_keyframe")
