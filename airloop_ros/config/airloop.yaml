@@ -126,7 +126,7 @@
       # Training steps owed per keyframe stored in the memory, as the lifelong benchmark schedules
       # them (a step the memory cannot yet serve still uses its credit); 0 = train as fast as the
       # CPU allows. Range [0, 1000].
-      steps_per_keyframe: 1.0
+      steps_per_keyframe: 0.5
       # Throttle training to leave CPU for inference (0 = no limit). Range [0, 1000].
       max_steps_per_s: 0.0
       # Keyframes waiting to be pushed into the memory; when full the oldest is dropped (reason
