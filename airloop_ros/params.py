@@ -39,17 +39,14 @@ class ParamSpec:
 _LEARNER = LearnerConfig()
 
 
-# The node's training defaults come from the lifelong benchmark at the node's input size: AirLoop's
-# settings chosen on the adverse preset's validation split by bench/tune_lifelong.py, as its test
-# run used them (docs/results/adverse/table1.yaml; a test checks the two agree). The search's later
-# margin stage chose 0.3 (docs/results/adverse_retuned); the node keeps 0.1, because at 0.3 the
-# trained similarities fall below retrieval.min_similarity, and the lower gate that would let them
-# through overloaded the real-time node (docs/results/demo, docs/results/demo_sync run 4). Steps per
-# keyframe: 0.5, which the search scored within 0.002 of its choice (1) on validation; at 1 the
-# learning node dropped images at 10 Hz on 2 cores (docs/results/demo). The learner's own defaults
-# stay the authors' code's.
+# The node's training defaults come from the lifelong benchmark: AirLoop's settings chosen on the
+# validation split by bench/tune_lifelong.py (docs/results/forgetting_tuning/chosen.yaml; a test
+# checks the two agree). The adverse benchmark's choice (docs/results/adverse/table1.yaml: lambdas
+# x0.1, 1 step per keyframe; its later margin stage: 0.3) was tried in the real-time node and
+# did worse there (docs/results/demo), so the node keeps these, measured in real time before.
+# The learner's own defaults stay the authors' code's.
 TUNED = {"lr": 0.003, "momentum": 0.0, "margin": 0.1, "variant": "reference", "steps_per_frame": 0.5,
-         "lambda_scale": 0.1}
+         "lambda_scale": 1.0}
 
 
 def _learner(name: str, field: str, description: str, min=None, max=None, choices=None, default=None) -> ParamSpec:

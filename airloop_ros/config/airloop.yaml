@@ -118,7 +118,7 @@
       variant: "reference"
       # Weight of the method's terms (RMAS, RKD, EWC, ...) as a multiple of their default lambdas
       # (airloop_core.methods; 1 = the authors' code's). Range [0, 1e+06].
-      lambda_scale: 0.1
+      lambda_scale: 1.0
       # Seed of the triplet sampler and the model initialisation. Range [0, 2147483647].
       seed: 0
       # Copy the training weights for inference every N steps. Range [1, 1000000].

@@ -6,7 +6,7 @@
     use_sim_time: true            # the bag is replayed with /clock
     model:
       freeze_stages: 8            # train the last backbone stage + head, as the lifelong benchmark that
-                                  # chose the training defaults (docs/results/adverse); fast CPU steps
+                                  # chose the training defaults (docs/results/forgetting); fast CPU steps
     training:
       store: "features"           # cache the frozen trunk's output (needs freeze_stages > 0)
       min_frames: 24

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -169,31 +168,18 @@ def test_yaml_file_is_the_generated_text():
 
 
 def test_training_defaults_are_the_benchmarks_choice():
-    """The node's training defaults are AirLoop's settings chosen on the adverse validation split, as
-    the adverse test run used them (params.py says why not the later margin stage's)."""
-    chosen_file = ROOT / "docs" / "results" / "adverse" / "table1.yaml"
+    """The node's training defaults are AirLoop's settings chosen on the validation split."""
+    chosen_file = ROOT / "docs" / "results" / "forgetting_tuning" / "chosen.yaml"
     chosen = yaml.safe_load(chosen_file.read_text())["method_settings"]["airloop"]
     by = {p.learner_field: p for p in PARAMS if p.learner_field}
     by["steps_per_frame"] = next(p for p in PARAMS if p.name == "training.steps_per_keyframe")
     by["lambda_scale"] = next(p for p in PARAMS if p.name == "training.lambda_scale")
     assert set(TUNED) - {"lambda_scale"} <= set(chosen)
-    for field in set(TUNED) - {"lambda_scale", "steps_per_frame"}:
+    for field in set(TUNED) - {"lambda_scale"}:
         assert by[field].default == chosen[field], field
-    # steps per keyframe: the real-time budget's, one the validation search scored as good as its choice
-    folder = ROOT / "docs" / "results" / "adverse_tuning" / "airloop"
-
-    def val_acc(spf):
-        name = (f"lr{chosen['lr']}_m{chosen['momentum']}_bn{chosen['bn_mode']}_spf{spf:g}_v{chosen['variant']}"
-                f"_ls{by['lambda_scale'].default:g}_mg{chosen['margin']}")
-        cells = sorted((folder / name / "cells").glob("main__airloop__s*.json"))
-        assert len(cells) == 2, name
-        # ACC: the mean of the final row of each tuning seed's R matrix
-        finals = [json.loads(c.read_text())["R"]["per_query"][-1] for c in cells]
-        return sum(sum(f) / len(f) for f in finals) / len(finals)
-    assert abs(val_acc(by["steps_per_frame"].default) - val_acc(chosen["steps_per_frame"])) <= 0.002
     assert by["bn_mode"].default == chosen["bn_mode"]
     assert by["method"].default == "airloop"
-    # the chosen lambdas are the defaults times the node's scale
+    # the chosen lambdas (absent: the method's defaults) are the defaults times the node's scale
     assert scaled_lambdas("airloop", by["lambda_scale"].default, chosen["variant"]) == pytest.approx(
         chosen.get("lambdas", scaled_lambdas("airloop", 1.0, chosen["variant"])))
 
