@@ -44,6 +44,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -100,12 +101,13 @@ def _revisits(keyframes: list[tuple[int, str, np.ndarray]], gt_dist: float, gt_y
     per_env: dict[str, list[int]] = {}
     for i, (_, env, _) in enumerate(keyframes):
         per_env.setdefault(env, []).append(i)
+    poses = np.array([pose for _, _, pose in keyframes], dtype=np.float64).reshape(-1, 7)
     for env, idx in per_env.items():
         for pos, i in enumerate(idx):
-            t, _, pose = keyframes[i]
+            t = keyframes[i][0]
             older = [j for j in idx[:max(0, pos - exclude_n)] if (t - keyframes[j][0]) * 1e-9 > exclude_s]
-            true = [j for j in older if bool(same_place(pose, keyframes[j][2], gt_dist, gt_yaw_deg))]
-            yield env, i, older, true
+            ok = same_place(poses[i], poses[older], gt_dist, gt_yaw_deg) if older else []
+            yield env, i, older, [j for j, o in zip(older, ok) if o]
 
 
 def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match], threshold: float,
@@ -122,6 +124,7 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
     :func:`airloop_core.metrics.candidate_metrics` of the matches.
     """
     by_stamp = {ns: (i, env, pose) for i, (ns, env, pose) in enumerate(keyframes)}
+    counts = Counter(env for _, env, _ in keyframes)
     revisits: dict[str, int] = {}
     for env, _, _, true in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
         revisits[env] = revisits.get(env, 0) + bool(true)
@@ -140,7 +143,7 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
     for env in revisits:
         sims = [sim for sim, _ in scored[env]]
         oks = np.array([ok for _, ok in scored[env]], dtype=bool)
-        out[env] = {"keyframes": sum(1 for _, e, _ in keyframes if e == env), "revisits": revisits[env],
+        out[env] = {"keyframes": counts[env], "revisits": revisits[env],
                     **candidate_metrics(sims, oks, revisits[env], threshold)}
     return out
 

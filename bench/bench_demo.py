@@ -137,11 +137,9 @@ def learning_minus_frozen(results: list[dict], get) -> dict:
 
 def paired(results: list[dict], envs: list[str]) -> dict:
     """Learning minus frozen over seeds: the means of :data:`METRICS` and each environment's R@100P."""
-    def diff(get):
-        return learning_minus_frozen(results, get)
-    out = {f"mean.{k}": diff(lambda row, k=k: row["mean"][k]) for k, _ in METRICS}
+    out = {f"mean.{k}": learning_minus_frozen(results, lambda row, k=k: row["mean"][k]) for k, _ in METRICS}
     for env in envs:
-        out[f"{env}.r_at_100p"] = diff(lambda row, env=env: row["envs"][env]["r_at_100p"])
+        out[f"{env}.r_at_100p"] = learning_minus_frozen(results, lambda row, env=env: row["envs"][env]["r_at_100p"])
     return out
 
 
