@@ -72,7 +72,7 @@ from .memory.frame_meta import FrameMeta
 from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
 from .methods import METHODS, VARIANTS, build_regularizers
 from .model import build_model, frames_to_tensor
-from .model.embed import embed_frames
+from .model.embed import embed_frames, trunk_features
 from .model.descriptor import check_bn_mode
 
 STORES = ("frames", "features")
@@ -237,12 +237,11 @@ class LifelongLearner:
 
     def _items(self, frames: np.ndarray) -> np.ndarray:
         """What the memory stores for a batch of uint8 frames (B, H, W, 3)."""
-        t = frames_to_tensor(frames, self.model.input_size)
         if self.store == "frames":
             # Exact inverse of /255 for uint8 values: the stored frame gives the same tensor again.
+            t = frames_to_tensor(frames, self.model.input_size)
             return t.mul(255.0).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy()
-        with torch.inference_mode():
-            return self.model.trunk(t.to(self.device)).to(torch.float16).cpu().numpy()
+        return trunk_features(self.model, frames)
 
     def _items_to_input(self, items: np.ndarray) -> torch.Tensor:
         if self.store == "frames":
@@ -272,11 +271,28 @@ class LifelongLearner:
                              f"got shape {frames.shape}")
         return self._store(frames, metas) if metas else []
 
-    def _store(self, frames: np.ndarray, metas: list[FrameMeta]) -> list[int]:
+    def push_features(self, features: np.ndarray, meta: FrameMeta) -> int:
+        """Store one frame's trunk features (C, h, w), computed by the caller with this model's trunk
+        (:func:`~airloop_core.model.embed.trunk_features`), with its ground truth; returns the slot.
+
+        For a caller that ran the trunk already (the node's worker, to describe the keyframe): the
+        same item ``push`` would store for that frame, without a second forward pass. Only with
+        store='features' (ValueError otherwise, or for features of another shape).
+        """
+        if self.store != "features":
+            raise ValueError(f"push_features needs store='features', this learner stores {self.store!r}")
+        f = np.asarray(features)
+        want = tuple(self.model.trunk_output_shape())
+        if f.shape != want or not np.issubdtype(f.dtype, np.floating):
+            raise ValueError(f"trunk features must be a float array of shape {want}, got {f.dtype} {f.shape}")
+        return self._store(None, [meta], f[None].astype(np.float16))[0]
+
+    def _store(self, frames: np.ndarray | None, metas: list[FrameMeta], items: np.ndarray | None = None) -> list[int]:
         for m in metas:
             if not isinstance(m, FrameMeta):
                 raise TypeError(f"meta must be a FrameMeta, got {type(m).__name__}")
-        items = self._items(frames)
+        if items is None:
+            items = self._items(frames)
         if items.shape[0] != len(metas):
             raise ValueError(f"{items.shape[0]} frames for {len(metas)} metas")
         if not self.env_active:

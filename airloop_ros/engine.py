@@ -27,7 +27,9 @@ and imports nothing from here:
   pushes, steps, inference snapshots, save / load commands, autosave.
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.reembedder`:
   moves the query model to a newer snapshot and recomputes the database's
-  descriptors with it in bounded slices (the stalest first), between queries.
+  descriptors with it in bounded slices (the stalest first), between queries;
+  with frozen stages from the keyframes' trunk outputs the worker cached
+  (:mod:`~airloop_ros.trunk_cache`), so only the trained stages run again.
 * fleet (``fleet.enabled``) -- :mod:`~airloop_ros.fleet`: the other robots'
   shared keyframes (added by the node's subscription callback), queried by the
   worker, verified by the verification thread; this robot's keyframes out.
@@ -76,6 +78,7 @@ from .pose_history import PoseHistory
 from .queues import DropOldestQueue
 from .records import Candidate, Snapshot, embed_snapshot, sidecar_path
 from .reembedder import Reembedder
+from .trunk_cache import TrunkCache
 from .retrieval import RetrievalState
 from .stats import Stats
 from .status import StatusView
@@ -135,14 +138,19 @@ class Engine:
                                wake_reembedder=lambda: self.reembedder.notify(),
                                drop=self.admission.drop, stop=self._stop, busy=self._busy)
         self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
+        # Frozen stages: the worker describes through their output once per keyframe (the trainer's
+        # memory item too), and the re-embedder runs only the trained stages on what it cached.
+        trunk = (TrunkCache(p["reembed.trunk_cache_mb"] * 2**20 if p["reembed.enabled"] else 0, self.stats)
+                 if learner.model.freeze_stages > 0 else None)
         self.reembedder = Reembedder(p, self.retrieval, self.stats, log, embed_snapshot,
-                                     latest=lambda: self.trainer.latest, stop=self._stop, busy=self._busy)
+                                     latest=lambda: self.trainer.latest, stop=self._stop, busy=self._busy,
+                                     trunk=trunk if trunk is not None and trunk.max_bytes else None)
         self.worker = Worker(p, self._frames, self._pushes, self.history, self.selector, self.retrieval,
                              self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
                              on_matches=self.verifier or self.output,
                              begin_environment=self.admission.begin_environment,
                              wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop,
-                             fleet=self.fleet)
+                             fleet=self.fleet, trunk=trunk)
         self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
                                   self._pushes, self.selector, self.alive)
         self._log = log
@@ -188,8 +196,10 @@ class Engine:
 
     @_embed.setter
     def _embed(self, fn: Callable[[Snapshot, np.ndarray], np.ndarray]) -> None:
+        """Describe with ``fn`` everywhere (a test's stand-in): the split trunk/head form is left off."""
         self.worker.embed = fn
         self.reembedder.embed = fn
+        self.worker.trunk = self.reembedder.trunk = None
 
     @property
     def learner(self) -> LifelongLearner:

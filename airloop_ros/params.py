@@ -209,6 +209,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("reembed.min_version_delta", 50, "Move the query model to a newer snapshot (and start re-embedding "
               "towards it) once that is this many steps ahead of the query model.", 1, 100000000),
     ParamSpec("reembed.thumbnail_quality", 90, "JPEG quality of the stored keyframe thumbnails.", 1, 100),
+    ParamSpec("reembed.trunk_cache_mb", 256, "With model.freeze_stages > 0: RAM kept for the frozen trunk's output "
+              "of stored keyframes, so re-embedding runs only the trained stages (past it, keyframes are re-embedded "
+              "from their thumbnails; counted as trunk_cache_full); 0 = no cache.", 0, 1000000),
     ParamSpec("reembed.batch_size", 16, "Keyframes per re-embedding slice (one forward pass; the most one slice "
               "touches, whatever the database's size).", 1, 4096),
     # ---- environments

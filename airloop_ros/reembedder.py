@@ -35,6 +35,7 @@ import numpy as np
 from .records import Snapshot
 from .retrieval import RetrievalState
 from .stats import Stats
+from .trunk_cache import TrunkCache
 
 __all__ = ["Reembedder"]
 
@@ -47,8 +48,10 @@ class Reembedder:
 
     def __init__(self, params: dict, retrieval: RetrievalState, stats: Stats, log,
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
-                 stop: threading.Event, busy: Callable[[], bool] | None = None):
+                 stop: threading.Event, busy: Callable[[], bool] | None = None, trunk: TrunkCache | None = None):
         self.p = params
+        # With frozen stages: cached trunk outputs need only the head (None: ``embed`` on thumbnails).
+        self.trunk = trunk
         # Re-embedding is training's cost: it yields the CPU to retrieval and verification.
         self.busy = busy or (lambda: False)
         self.retrieval = retrieval
@@ -127,8 +130,12 @@ class Reembedder:
             self._since = time.monotonic()
         # reading and embedding outside the lock: the store is append-only, the rows are only ever
         # written by this thread
+        computed: dict[int, np.ndarray] = {}
         try:
-            descs = self.embed(query, db.read_thumbnails(refs))
+            if self.trunk is None:
+                descs = self.embed(query, db.read_thumbnails(refs))
+            else:
+                descs, computed = self._embed_cached(query, db, ids, refs)
         except (OSError, ValueError):
             with r.lock:
                 if r.db is not db:
@@ -137,6 +144,8 @@ class Reembedder:
         with r.lock:
             if r.db is not db:
                 return 0  # a load replaced the database meanwhile: this work is stale
+            for kid, f in computed.items():
+                self.trunk.put(db, kid, f)
             n = db.update_descriptors(ids, descs, query.version)
             lag = db.lag(query.version)
         self.stats.count("reembed_slices")
@@ -150,6 +159,19 @@ class Reembedder:
             self.stats.set("last_reembed_s", dt)
             self.log.debug(f"database caught up with model version {query.version} in {dt:.2f} s")
         return n
+
+    def _embed_cached(self, query: Snapshot, db, ids: list[int], refs) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Descriptors of ``ids`` from their cached trunk outputs, the trunk run on the thumbnails of
+        those without one; also those new outputs, for the caller to cache (under the lock)."""
+        cached = self.trunk.get(db, ids)
+        missing = [i for i, kid in enumerate(ids) if kid not in cached]
+        computed: dict[int, np.ndarray] = {}
+        if missing:
+            feats = self.trunk.compute(query, db.read_thumbnails([refs[i] for i in missing]))
+            computed = {ids[i]: f for i, f in zip(missing, feats)}
+            self.stats.count("trunk_cache_misses", len(missing))
+        feats = np.stack([cached[k] if k in cached else computed[k] for k in ids])
+        return self.trunk.describe_features(query, feats), computed
 
     def reembed_now(self, snap: Snapshot | None = None) -> bool:
         """Move the query model to ``snap`` (default the newest) and re-embed, slice by slice, until every

@@ -423,11 +423,14 @@ class Trainer:
             self.log.info(f"environment {prev!r} consolidated; now learning {name!r}")
 
     def _drain_pushes(self) -> None:
-        for frame, meta in self.pushes.drain():
+        for frame, meta, feats in self.pushes.drain():
             try:
                 if self.learner_env != meta.env:
                     self._begin_env(meta.env)
-                self.learner.push(frame, meta)
+                if feats is not None and self.learner.store == "features":
+                    self.learner.push_features(feats, meta)  # the worker's trunk output: no second pass
+                else:
+                    self.learner.push(frame, meta)
                 self.stats.count("memory_pushes")
                 self.step_credit += self.p["training.steps_per_keyframe"]
             except Exception as exc:

@@ -47,6 +47,7 @@ from .queues import DropOldestQueue
 from .records import Frame, Matches, Snapshot
 from .retrieval import RetrievalState
 from .stats import Stats
+from .trunk_cache import TrunkCache
 
 __all__ = ["Worker"]
 
@@ -54,7 +55,8 @@ __all__ = ["Worker"]
 class Worker:
     """``run()`` is the thread body (until ``stop`` is set); ``process(frame)`` one frame (see module docstring).
 
-    Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``
+    Callables: ``embed(snapshot, frames) -> (B, D)`` (unused with a ``trunk`` cache, which describes
+    through the frozen stages' output); ``latest() -> Snapshot``
     (the trainer's newest); ``on_matches(Matches)``; ``begin_environment(name)``
     (automatic environments); ``wake_trainer()`` after a keyframe is queued for
     it; ``drop(reason, detail)``; ``on_keyframe(Matches)`` for every keyframe
@@ -68,7 +70,8 @@ class Worker:
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
-                 stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None):
+                 stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None,
+                 trunk: TrunkCache | None = None):
         self.p = params
         self.frames = frames
         self.pushes = pushes
@@ -86,6 +89,9 @@ class Worker:
         self.stop = stop
         self.on_keyframe = on_keyframe or (lambda m: None)
         self.fleet = fleet
+        # With frozen stages: describe through their output, computed once and also handed to the
+        # trainer and the re-embedder's cache (None: ``embed`` as it is).
+        self.trunk = trunk
         # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
@@ -149,13 +155,20 @@ class Worker:
         jpeg, seen = None, f.rgb
         if r.db.keep_thumbnails:
             jpeg, seen = r.db.make_thumbnail(f.rgb)
+        trunk, feats = self.trunk, None
         with r.lock:
             snap = r.query
-            desc = self.embed(snap, seen[None])[0]
+            if trunk is not None:
+                feats, d = trunk.describe(snap, seen[None])
+                desc, feats = d[0], feats[0]
+            else:
+                desc = self.embed(snap, seen[None])[0]
             found = r.db.query(desc, f.env, stamp, self._k, p["retrieval.min_similarity"],
                                p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
             pairs = tuple((m, r.db.record(m.id)) for m in found)
             r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
+            if feats is not None and jpeg is not None:
+                trunk.put(r.db, kid, feats)
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
@@ -178,7 +191,7 @@ class Worker:
             correction = self.label_correction
             label_pose = pose if correction is None else matrix_to_pose(correction @ pose_to_matrix(pose))
             meta = FrameMeta(id=kid, stamp=stamp, env=f.env, pose=label_pose)
-            if self.pushes.put((f.rgb, meta)) is not None:
+            if self.pushes.put((f.rgb, meta, feats)) is not None:
                 self.drop("memory_queue_full", "training falls behind the keyframe rate")
             self.wake_trainer()
         self._env_keyframes += 1

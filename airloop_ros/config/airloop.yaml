@@ -219,6 +219,10 @@
       min_version_delta: 50
       # JPEG quality of the stored keyframe thumbnails. Range [1, 100].
       thumbnail_quality: 90
+      # With model.freeze_stages > 0: RAM kept for the frozen trunk's output of stored keyframes, so
+      # re-embedding runs only the trained stages (past it, keyframes are re-embedded from their
+      # thumbnails; counted as trunk_cache_full); 0 = no cache. Range [0, 1000000].
+      trunk_cache_mb: 256
       # Keyframes per re-embedding slice (one forward pass; the most one slice touches, whatever the
       # database's size). Range [1, 4096].
       batch_size: 16

@@ -306,6 +306,35 @@ def test_feature_store_matches_frame_store_up_to_float16():
         assert all(not p.requires_grad for p in lrn.model.stages[:2].parameters())
 
 
+def test_push_features_stores_what_push_would_store():
+    from airloop_core.model.embed import trunk_features
+    cfg = dict(TINY, freeze_stages=2)
+    a = _learner(model_cfg=cfg, store="features", seed=4)
+    b = _learner(model_cfg=cfg, store="features", seed=4)
+    frames, metas = _push_env(a, "a", seed=1)
+    b.begin_environment("a")
+    slots = [b.push_features(trunk_features(b.model, f)[0], FrameMeta(id=i, stamp=float(i), env="a", index=100 * p + k))
+             for i, (f, (p, k)) in enumerate(zip(frames, metas))]
+    np.testing.assert_array_equal(b.memory.items(slots), a.memory.items(slots))
+    assert b.step()["triplet"] == pytest.approx(a.step()["triplet"], abs=1e-6)  # same seed, same items
+
+
+def test_push_features_bad_input_is_named():
+    meta = FrameMeta(id=1, stamp=1.0, env="a")
+    frames_store = _learner()
+    with pytest.raises(ValueError, match="store='features'"):
+        frames_store.push_features(np.zeros((4, 2, 2), np.float16), meta)
+    lrn = _learner(model_cfg=dict(TINY, freeze_stages=2), store="features")
+    shape = lrn.model.trunk_output_shape()
+    with pytest.raises(ValueError, match=r"shape"):
+        lrn.push_features(np.zeros((shape[0], shape[1] + 1, shape[2]), np.float16), meta)
+    with pytest.raises(ValueError, match="float"):
+        lrn.push_features(np.zeros(shape, np.int64), meta)
+    with pytest.raises(TypeError, match="FrameMeta"):
+        lrn.push_features(np.zeros(shape, np.float16), {"id": 1})
+    assert len(lrn.memory) == 0  # nothing half-stored
+
+
 # --------------------------------------------------------------------------- checkpoints
 def _run_two_envs(lrn, steps_a=3, steps_b=2):
     _push_env(lrn, "a", seed=1)

@@ -44,10 +44,14 @@ def engine_factory():
         e.stop(final_save=False)
 
 
-def test_reembedding_makes_database_match_the_query_model(engine_factory):
+@pytest.mark.parametrize("split", [False, True], ids=["whole_model", "frozen_trunk_cached"])
+def test_reembedding_makes_database_match_the_query_model(engine_factory, split):
+    # split: frozen stages, so the worker describes through the trunk cache and the re-embedder
+    # runs only the trained stages on what it cached
+    extra = {"model__freeze_stages": 2, "training__store": "features"} if split else {}
     eng = engine_factory(training__enabled=True, reembed__min_version_delta=3, training__snapshot_every_steps=3,
                          labels__pos_dist_m=1.5, labels__neg_dist_m=4.0, retrieval__min_similarity=-1.0,
-                         retrieval__within_environment=True)  # one index per environment: "default" below
+                         retrieval__within_environment=True, **extra)  # one index per environment: "default" below
     cands = []
     eng.on_candidate = cands.append
     eng.start()
@@ -75,9 +79,14 @@ def test_reembedding_makes_database_match_the_query_model(engine_factory):
     from airloop_core.model import frames_to_tensor
     at_query = versions == snap.version
     assert at_query.sum() >= 3
-    with torch.no_grad():
-        expect = snap.model(frames_to_tensor(thumbs[at_query], (60, 80))).numpy()
-    np.testing.assert_allclose(stored[at_query], expect, atol=1e-5)
+    if split:  # the head of the float16 trunk output, whether cached by the worker or not
+        from airloop_core.model.embed import embed_trunk_features, trunk_features
+        expect = embed_trunk_features(snap.model, trunk_features(snap.model, thumbs[at_query]))
+        assert eng.stats.get("trunk_cache_bytes") > 0 and not eng.stats.counts().get("trunk_cache_misses")
+    else:
+        with torch.no_grad():
+            expect = snap.model(frames_to_tensor(thumbs[at_query], (60, 80))).numpy()
+    np.testing.assert_allclose(stored[at_query], expect, atol=1e-4 if split else 1e-5)
     # a later keyframe's candidate is described by the query model of its time
     n = len(cands)
     feed(eng, circle_route(16, 0.25, t0_s=100.0), visit_offset=5)

@@ -51,7 +51,7 @@ class Rig:
 
     def push_lap(self, env="a", t0=10.0):
         for stamp, pose, k, v in circle_route(16, 1.0, t0_s=t0):
-            self.pushes.put((place_image(k, v, (60, 80)), FrameMeta(id=int(stamp), stamp=stamp, env=env, pose=pose)))
+            self.pushes.put((place_image(k, v, (60, 80)), FrameMeta(id=int(stamp), stamp=stamp, env=env, pose=pose), None))
         self.trainer.notify()
 
 
@@ -271,3 +271,19 @@ def test_steps_per_keyframe_zero_trains_freely(rig):
     r.start()
     r.push_lap()
     wait_for(lambda: r.trainer.stats.counts().get("train_steps", 0) > 16, 120, "more steps than keyframes")
+
+
+def test_a_push_with_the_workers_trunk_output_is_stored_as_it_is(rig):
+    from airloop_core.model.embed import trunk_features
+    r = rig(**{"model.freeze_stages": 2, "training.store": "features", "training.min_frames": 100})
+    learner = r.trainer.learner
+    frame = place_image(1, 0, (60, 80))
+    feats = trunk_features(learner.model, frame)[0] + np.float16(1.0)  # not what push would compute
+    r.pushes.put((frame, FrameMeta(id=1, stamp=1.0, env="a", pose=None), feats))
+    r.pushes.put((frame, FrameMeta(id=2, stamp=2.0, env="a", pose=None), None))  # no trunk output: push
+    r.start()
+    r.trainer.notify()
+    wait_for(lambda: r.trainer.stats.counts().get("memory_pushes") == 2, 30, "two pushes")
+    items = r.trainer.call(lambda: learner.memory.items([0, 1]), 20)
+    np.testing.assert_array_equal(items[0], feats)
+    np.testing.assert_array_equal(items[1], trunk_features(learner.model, frame)[0])

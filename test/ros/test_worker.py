@@ -61,7 +61,7 @@ def test_revisits_hand_their_matches_on_and_keyframes_go_to_the_trainer():
         assert r.model_version == rig.snap.version and r.pose is not None
         assert r.image.shape == (60, 80, 3)
     queued = rig.pushes.drain()
-    assert [m.id for _, m in queued] == list(range(16)) and len(rig.wakes) == 16
+    assert [m.id for _, m, _ in queued] == list(range(16)) and len(rig.wakes) == 16
     assert rig.stats.counts()["keyframes"] == 16 and "candidates" not in rig.stats.counts()
 
 
@@ -138,7 +138,7 @@ def test_backend_correction_moves_the_poses_pushed_for_training():
     for stamp, pose, k, v in route:
         rig.frame(stamp, pose, k, v)
     pushed = rig.pushes.drain()
-    for (_, meta), (_, pose, _, _) in zip(pushed, route):
+    for (_, meta, _), (_, pose, _, _) in zip(pushed, route):
         np.testing.assert_allclose(meta.pose[:3], np.asarray(pose[:3]) + [3.0, 0, 0], atol=1e-9)
     # the database keeps the odometry pose (what the Keyframe message and the backend see)
     np.testing.assert_allclose(rig.retrieval.db.record(0).pose[:3], route[0][1][:3], atol=1e-9)
