@@ -1,7 +1,7 @@
 """``make demo``: a drifting synthetic run replayed through two airloop nodes, each feeding its own backend.
 
     .venv/bin/python -m airloop_ros.demo [--envs meadow_summer,meadow_winter,city]
-        [--frames-per-env 240] [--play-rate 1.0] [--odom-noise 1.0] [--out DIR] [--keep]
+        [--frames-per-env 240] [--play-rate 1.0] [--odom-noise 1.0] [--out DIR] [--keep] [--together]
 
 1. Renders the procedural world of ``bags_tools.synth`` into a bag (images,
    depth, camera info, drifting odometry with its covariance, ground truth,
@@ -12,8 +12,9 @@
    (``training.enabled`` false), and one pose-graph backend per node
    (``python -m airloop_ros.pose_graph_node`` as ``/<node>_graph``, reading
    that node's ``keyframes`` and ``loop_candidates``).
-3. Replays the bag with ``bags_tools.play`` (/clock included, 10 Hz stamps),
-   prints the candidates as they arrive, saves each node's state (to learn
+3. Replays the bag with ``bags_tools.play`` (/clock included, 10 Hz stamps)
+   once per node and its backend (``--together``: both in one replay, which
+   overloads 2 cores), prints the candidates as they arrive, saves each node's state (to learn
    its keyframes) and asks each backend to write its graph and trajectories.
 4. Prints, per environment and node: candidate precision / recall / R@100P
    (top-1 matches against ground truth from the poses), verified precision and
@@ -45,7 +46,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -622,6 +623,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for the plot (default: a new temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder (bag, states, logs, graphs)")
+    ap.add_argument("--together", action="store_true",
+                    help="replay both nodes at once (default: one replay per node, so neither is short of CPU)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID for the demo (default: a random one in 1..200, away from real robots)")
     args = ap.parse_args(argv)
@@ -657,8 +660,17 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
         print(f"[{name}] {e}: keyframe {msg.query_keyframe_id} -> {msg.match_keyframe_id} "
               f"sim {msg.similarity:.3f}{' verified' if msg.verified else ''} model v{msg.model_version} "
               f"(poses {d:.1f} m apart)", flush=True)
-    res = run_replay(work, bag, {n: n == NODES[0] for n in NODES}, play_rate=args.play_rate, n_images=len(gt),
-                     on_candidate=show, log=lambda s: print(s, flush=True))
+    # One replay per node by default: two nodes and two backends together overload 2 cores (each drops
+    # images), and a demo should show what one robot's node does. --together: both at once (faster).
+    groups = [NODES] if args.together else [(n,) for n in NODES]
+    res = ReplayResult()
+    for group in groups:
+        sub = work / "_".join(group)
+        sub.mkdir()
+        one = run_replay(sub, bag, {n: n == NODES[0] for n in group}, play_rate=args.play_rate, n_images=len(gt),
+                         on_candidate=show, log=lambda s: print(s, flush=True))
+        for f in fields(ReplayResult):
+            getattr(res, f.name).update(getattr(one, f.name))
     p = preset_params()
     excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
     summaries, trajs = {}, {}

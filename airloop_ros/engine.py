@@ -150,7 +150,10 @@ class Engine:
                              on_matches=self.verifier or self.output,
                              begin_environment=self.admission.begin_environment,
                              wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop,
-                             fleet=self.fleet, trunk=trunk)
+                             fleet=self.fleet, trunk=trunk, pairing=self.pairing)
+        if self.pairing is not None and p["depth.buffer_size"] < p["image.queue_size"]:
+            log.warning(f"depth.buffer_size {p['depth.buffer_size']} < image.queue_size {p['image.queue_size']}: "
+                        "when the worker lags, keyframes lose their depth before verification (depth_evicted)")
         self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
                                   self._pushes, self.selector, self.alive)
         self._log = log

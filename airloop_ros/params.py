@@ -82,8 +82,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "empty: monocular verification only."),
     ParamSpec("depth.tolerance_s", 0.02, "A depth image pairs with the colour image whose stamp is this close.",
               0.0, 10.0),
-    ParamSpec("depth.buffer_size", 30, "Depth images kept waiting for their colour keyframe (oldest leave "
-              "first; one that never met a colour image is counted: depth_unmatched).", 1, 10000),
+    ParamSpec("depth.buffer_size", 96, "Depth images kept waiting for their colour keyframe: those of frames "
+              "still queued for the worker, so at least image.queue_size (when it is full the oldest leave; a "
+              "keyframe that lost its depth so is counted: depth_evicted; a depth image that never met a colour "
+              "image: depth_unmatched).", 1, 10000),
     ParamSpec("depth.wait_s", 0.3, "How long verification waits for a keyframe's depth image to arrive.",
               0.0, 10.0),
     ParamSpec("camera_info.topic", "camera/camera_info", "sensor_msgs/CameraInfo of the colour camera (K); "

@@ -188,6 +188,10 @@ class VerificationStage:
             depth = self.pairing.take(result.frame.stamp_ns, self.p["depth.wait_s"])
         if depth is None:
             self.stats.count("verification_without_depth")
+            if self.pairing.evicted_near(result.frame.stamp_ns):
+                self.drop("depth_evicted", "a keyframe's depth image left the depth buffer before the keyframe was "
+                                           "described (the worker lagged): depth.buffer_size should cover "
+                                           "image.queue_size")
             return None
         if camera_hw is not None and depth.shape != tuple(camera_hw):
             self.drop("depth_size_mismatch", f"depth image {depth.shape[1]}x{depth.shape[0]} is not the colour "

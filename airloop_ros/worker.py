@@ -41,6 +41,7 @@ import numpy as np
 from airloop_core.geometry import matrix_to_pose, pose_to_matrix
 from airloop_core.memory import FrameMeta
 
+from .depth_pairing import DepthPairing
 from .keyframes import KeyframeSelector
 from .pose_history import PoseHistory, PoseLookup
 from .queues import DropOldestQueue
@@ -71,7 +72,7 @@ class Worker:
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
                  stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None,
-                 trunk: TrunkCache | None = None):
+                 trunk: TrunkCache | None = None, pairing: DepthPairing | None = None):
         self.p = params
         self.frames = frames
         self.pushes = pushes
@@ -92,6 +93,8 @@ class Worker:
         # With frozen stages: describe through their output, computed once and also handed to the
         # trainer and the re-embedder's cache (None: ``embed`` as it is).
         self.trunk = trunk
+        # depth images wait for the frames still queued here; a processed frame releases the older ones
+        self.pairing = pairing
         # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
@@ -132,6 +135,13 @@ class Worker:
         return self.history.lookup(stamp)
 
     def process(self, f: Frame) -> None:
+        try:
+            self._process(f)
+        finally:
+            if self.pairing is not None:
+                self.pairing.release_before(f.stamp_ns, f.t_enqueue)
+
+    def _process(self, f: Frame) -> None:
         if f.env != self._env:
             self._env, self._env_keyframes = f.env, 0
         found_pose = self.pose_for(f)

@@ -50,9 +50,11 @@
       topic: "camera/depth/image_raw"
       # A depth image pairs with the colour image whose stamp is this close. Range [0, 10].
       tolerance_s: 0.02
-      # Depth images kept waiting for their colour keyframe (oldest leave first; one that never met
-      # a colour image is counted: depth_unmatched). Range [1, 10000].
-      buffer_size: 30
+      # Depth images kept waiting for their colour keyframe: those of frames still queued for the
+      # worker, so at least image.queue_size (when it is full the oldest leave; a keyframe that lost
+      # its depth so is counted: depth_evicted; a depth image that never met a colour image:
+      # depth_unmatched). Range [1, 10000].
+      buffer_size: 96
       # How long verification waits for a keyframe's depth image to arrive. Range [0, 10].
       wait_s: 0.3
     camera_info:

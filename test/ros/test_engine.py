@@ -258,3 +258,56 @@ def test_verified_loops_become_positive_pairs_in_the_training_memory(engine_fact
     for c in got:
         assert mem.relations[mem.slot_of(c.query_id), mem.slot_of(c.match_id)] == 1
     assert int((mem.relations == 1).sum()) == 2 * len({(c.query_id, c.match_id) for c in got})
+
+
+@pytest.mark.parametrize("buffer", [160, 8], ids=["buffer_covers_queue", "buffer_below_queue"])
+def test_keyframes_queued_behind_a_lagging_worker_keep_their_depth(buffer):
+    # The worker is held until every frame (and its depth) has arrived, so all wait in its queue at
+    # once. With depth.buffer_size >= image.queue_size each keyframe still finds its depth when it
+    # is described (verified with depth); below it, the oldest depth left for room: counted and warned.
+    import logging
+    import threading
+
+    from airloop_core.images import DepthImage
+    from airloop_ros.records import embed_snapshot
+    from airloop_ros.testing.sensors import verifying_params
+    from bags_tools.synth import world
+    recs = list(world.generate(7, ["city"], 90))  # a lap: revisits to verify
+
+    class Log(logging.Logger):
+        def __init__(self):
+            super().__init__("test")
+            self.warnings = []
+
+        def warning(self, msg, *a, **k):
+            self.warnings.append(msg)
+    log = Log()
+    p = params(**verifying_params(image__queue_size=128, depth__buffer_size=buffer, depth__wait_s=0.0))
+    eng = Engine(p, logger=log)
+    gate = threading.Event()
+    eng._embed = lambda snap, frames: (gate.wait(60), embed_snapshot(snap, frames))[1]
+    try:
+        eng.start()
+        h, w = recs[0].image.shape[:2]
+        assert eng.set_camera_info(recs[0].K, w, h)
+        for r in recs:
+            stamp = int(round(r.stamp * 1e9))
+            eng.submit_pose(stamp, r.pose)
+            eng.submit_depth(stamp, DepthImage(r.depth, np.isfinite(r.depth) & (r.depth > 0)))
+            eng.submit_image(stamp, "camera", r.image)
+        assert len(eng._frames) >= len(recs) - 1  # all queued behind the held worker (none dropped)
+        gate.set()
+        wait_settled(eng, what="worker processed every frame")
+        wait_for(lambda: eng.verifier.pending() == 0, 60, "verification done")
+        counts, drops = eng.stats.counts(), eng.stats.drops()
+        assert counts["keyframes"] >= 20 and counts.get("verifications", 0) > 0
+        if buffer >= 128:
+            assert "verification_without_depth" not in counts and "depth_evicted" not in drops
+            assert counts.get("verifications_accepted", 0) > 0 and not log.warnings
+            assert len(eng.pairing) <= 1  # processed frames released their depth
+        else:
+            assert drops["depth_evicted"] > 0 and counts["verification_without_depth"] >= drops["depth_evicted"]
+            assert any("depth.buffer_size 8 < image.queue_size 128" in m for m in log.warnings)
+    finally:
+        gate.set()
+        eng.stop(final_save=False)
