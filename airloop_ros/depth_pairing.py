@@ -8,16 +8,15 @@ separate streams, either may lead). A depth image is paired when a colour
 stamp lies within ``tolerance_ns`` of it. No message_filters: this is the
 whole synchroniser, sized for the few frames verification lags behind.
 
-The worker ``release_before``s each colour frame it has processed: depth
-images older than it (that arrived before it did) are no longer wanted, as
-most frames are not keyframes. So the buffer holds about the depth of the
-frames still queued for the worker, and ``capacity`` is what bounds it when
-the worker lags: it must cover the image queue (``depth.buffer_size`` >=
-``image.queue_size``), or a keyframe's depth leaves before its keyframe is
-described.
+The worker ``discard``s the depth of each frame it did not make a keyframe
+(most frames), so the buffer holds about the depth of the frames still
+queued for the worker and of keyframes waiting for verification, and
+``capacity`` is what bounds it when the worker lags: it must cover the image
+queue (``depth.buffer_size`` >= ``image.queue_size``), or a keyframe's depth
+leaves before its keyframe is described.
 
 Drops (through ``drop(reason, detail)``): ``depth_unmatched`` when a depth
-image leaves (evicted or released) and no colour image was ever seen within
+image is evicted and no colour image was ever seen within
 tolerance of its stamp (a depth stream without its camera, or clocks apart).
 Depth images leaving after their colour image came are not counted: that is
 the normal case (most colour frames are not keyframes). Whether a stamp's
@@ -51,7 +50,6 @@ class DepthPairing:
         self.drop = drop
         self._cond = threading.Condition()
         self._depth: OrderedDict[int, np.ndarray] = OrderedDict()  # stamp -> metres, arrival order
-        self._arrived: dict[int, float] = {}  # stamp -> time.monotonic() of its arrival
         self._images: deque[int] = deque(maxlen=4 * self.capacity + 64)  # recent colour stamps
         self._evicted: deque[int] = deque(maxlen=4 * self.capacity + 64)  # stamps evicted for room
         self._newest_depth: int | None = None
@@ -71,10 +69,8 @@ class DepthPairing:
             self.received += 1
             self._depth[int(stamp_ns)] = depth
             self._depth.move_to_end(int(stamp_ns))
-            self._arrived[int(stamp_ns)] = time.monotonic()
             while len(self._depth) > self.capacity:
                 s = self._depth.popitem(last=False)[0]
-                self._arrived.pop(s, None)
                 self._evicted.append(s)
                 evicted.append(s)
             if self._newest_depth is None or stamp_ns > self._newest_depth:
@@ -88,18 +84,13 @@ class DepthPairing:
             self.drop("depth_unmatched", f"depth image at {s * 1e-9:.3f} s has no colour image within "
                                          f"{self.tolerance_ns * 1e-9:.3f} s")
 
-    def release_before(self, stamp_ns: int, arrived_by: float) -> int:
-        """Let go the depth images stamped more than the tolerance before ``stamp_ns`` that arrived by
-        ``arrived_by`` (``time.monotonic()``; the processed colour frame's arrival, so that after a jump
-        back in time the new, smaller stamps are kept); returns how many left."""
+    def discard(self, stamp_ns: int) -> int:
+        """Let go the depth images within tolerance of ``stamp_ns`` (a frame that is not a keyframe: its depth
+        is not wanted); returns how many left. A depth image arriving after this waits until evicted."""
         with self._cond:
-            gone = [s for s in self._depth
-                    if s < stamp_ns - self.tolerance_ns and self._arrived.get(s, 0.0) <= arrived_by]
+            gone = [s for s in self._depth if abs(s - stamp_ns) <= self.tolerance_ns]
             for s in gone:
                 del self._depth[s]
-                self._arrived.pop(s, None)
-            unmatched = [s for s in gone if not self._image_near(s)]
-        self._report_unmatched(unmatched)
         return len(gone)
 
     def evicted_near(self, stamp_ns: int) -> bool:
@@ -123,7 +114,6 @@ class DepthPairing:
             while True:
                 hit = self._nearest(stamp_ns)
                 if hit is not None:
-                    self._arrived.pop(hit, None)
                     return self._depth.pop(hit)
                 newest = self._newest_depth
                 remaining = deadline - time.monotonic()

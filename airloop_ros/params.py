@@ -83,7 +83,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("depth.tolerance_s", 0.02, "A depth image pairs with the colour image whose stamp is this close.",
               0.0, 10.0),
     ParamSpec("depth.buffer_size", 96, "Depth images kept waiting for their colour keyframe: those of frames "
-              "still queued for the worker, so at least image.queue_size (when it is full the oldest leave; a "
+              "still queued for the worker (a frame that is no keyframe lets its depth go), so at least "
+              "image.queue_size (when it is full the oldest leave; a "
               "keyframe that lost its depth so is counted: depth_evicted; a depth image that never met a colour "
               "image: depth_unmatched).", 1, 10000),
     ParamSpec("depth.wait_s", 0.3, "How long verification waits for a keyframe's depth image to arrive.",

@@ -93,7 +93,7 @@ class Worker:
         # With frozen stages: describe through their output, computed once and also handed to the
         # trainer and the re-embedder's cache (None: ``embed`` as it is).
         self.trunk = trunk
-        # depth images wait for the frames still queued here; a processed frame releases the older ones
+        # depth images wait for the frames still queued here; a frame that is no keyframe lets its depth go
         self.pairing = pairing
         # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
@@ -135,13 +135,15 @@ class Worker:
         return self.history.lookup(stamp)
 
     def process(self, f: Frame) -> None:
+        kept = False
         try:
-            self._process(f)
+            kept = self._process(f)
         finally:
-            if self.pairing is not None:
-                self.pairing.release_before(f.stamp_ns, f.t_enqueue)
+            if self.pairing is not None and not (kept and self.p["verification.enabled"]):
+                self.pairing.discard(f.stamp_ns)  # only a keyframe's depth is verified
 
-    def _process(self, f: Frame) -> None:
+    def _process(self, f: Frame) -> bool:
+        """True when ``f`` became a keyframe."""
         if f.env != self._env:
             self._env, self._env_keyframes = f.env, 0
         found_pose = self.pose_for(f)
@@ -154,7 +156,7 @@ class Worker:
             self.selector.reset()  # time jumped back (accepted as a restart by admission)
         kid = self.selector.consider(stamp, pose)
         if kid is None:
-            return
+            return False
         p = self.p
         r = self.retrieval
         if not r.reembed:
@@ -209,3 +211,4 @@ class Worker:
         if n > 0 and self._env_keyframes >= n:
             self._auto_env_count += 1
             self.begin_environment(f"{p['environment.initial']}_{self._auto_env_count}")
+        return True

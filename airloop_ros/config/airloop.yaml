@@ -51,9 +51,9 @@
       # A depth image pairs with the colour image whose stamp is this close. Range [0, 10].
       tolerance_s: 0.02
       # Depth images kept waiting for their colour keyframe: those of frames still queued for the
-      # worker, so at least image.queue_size (when it is full the oldest leave; a keyframe that lost
-      # its depth so is counted: depth_evicted; a depth image that never met a colour image:
-      # depth_unmatched). Range [1, 10000].
+      # worker (a frame that is no keyframe lets its depth go), so at least image.queue_size (when
+      # it is full the oldest leave; a keyframe that lost its depth so is counted: depth_evicted; a
+      # depth image that never met a colour image: depth_unmatched). Range [1, 10000].
       buffer_size: 96
       # How long verification waits for a keyframe's depth image to arrive. Range [0, 10].
       wait_s: 0.3

@@ -76,21 +76,15 @@ def test_bad_construction_is_refused(drops):
         DepthPairing(3, -1, lambda r, d: None)
 
 
-def test_a_processed_frame_releases_older_depth_that_arrived_before_it(drops):
-    import time
+def test_a_frame_that_is_no_keyframe_lets_its_depth_go(drops):
     p = make(drops, capacity=8)
     for i, v in enumerate((1, 2, 3)):
         p.note_image(100 * (i + 1) * MS)
         p.add(100 * (i + 1) * MS, depth(v))
-    t = time.monotonic()
-    p.add(5 * MS, depth(9))  # a jump back in time (a bag looped): arrived after the frame below
-    assert p.release_before(205 * MS, t) == 1  # 100 ms only: 200 ms is within tolerance, 300 ms newer
-    assert p.take(100 * MS) is None and p.take(200 * MS)[0, 0] == 2 and p.take(300 * MS)[0, 0] == 3
-    assert p.take(5 * MS)[0, 0] == 9  # the newer arrival with an older stamp stays
-    assert p.release_before(10**12, 0.0) == 0 and drops == []  # nothing arrived by t=0
-    p.add(400 * MS, depth(4))  # never met a colour image: its release is counted
-    assert p.release_before(500 * MS, time.monotonic()) == 1 and [r for r, _ in drops] == ["depth_unmatched"]
-    assert not p.evicted_near(100 * MS)  # released, not evicted for room
+    assert p.discard(205 * MS) == 1 and len(p) == 2  # the one within tolerance, no other
+    assert p.take(200 * MS) is None and p.take(100 * MS)[0, 0] == 1 and p.take(300 * MS)[0, 0] == 3
+    assert p.discard(500 * MS) == 0 and drops == []  # nothing there: nothing counted
+    assert not p.evicted_near(200 * MS)  # discarded, not evicted for room
 
 
 def test_evicted_stamps_are_remembered(drops):
