@@ -6,7 +6,7 @@ verification thread ``take``s the depth of a keyframe's stamp, waiting a
 bounded time for a depth that has not arrived yet (the two topics are
 separate streams, either may lead). A depth image is paired when a colour
 stamp lies within ``tolerance_ns`` of it. No message_filters: this is the
-whole synchroniser, sized for the few frames verification lags behind.
+whole synchroniser, sized for the frames the worker and verification lag behind.
 
 The worker ``discard``s the depth of each frame it did not make a keyframe
 (most frames), so the buffer holds about the depth of the frames still
@@ -77,10 +77,7 @@ class DepthPairing:
                 self._newest_depth = int(stamp_ns)
             unmatched = [s for s in evicted if not self._image_near(s)]
             self._cond.notify_all()
-        self._report_unmatched(unmatched)
-
-    def _report_unmatched(self, stamps: list[int]) -> None:
-        for s in stamps:
+        for s in unmatched:
             self.drop("depth_unmatched", f"depth image at {s * 1e-9:.3f} s has no colour image within "
                                          f"{self.tolerance_ns * 1e-9:.3f} s")
 

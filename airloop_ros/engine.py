@@ -78,11 +78,11 @@ from .pose_history import PoseHistory
 from .queues import DropOldestQueue
 from .records import Candidate, Snapshot, embed_snapshot, sidecar_path
 from .reembedder import Reembedder
-from .trunk_cache import TrunkCache
 from .retrieval import RetrievalState
 from .stats import Stats
 from .status import StatusView
 from .trainer import Trainer, learner_from_params, make_snapshot
+from .trunk_cache import TrunkCache
 from .verifier import VerificationStage
 from .worker import Worker
 
