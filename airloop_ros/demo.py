@@ -53,7 +53,7 @@ import numpy as np
 import yaml
 
 from airloop_core.geometry import relative_pose
-from airloop_core.groundtruth import same_place
+from airloop_core.groundtruth import pose_differences, same_place
 from airloop_core.metrics import candidate_metrics
 from airloop_core.metrics.ate import associate, ate
 
@@ -201,22 +201,30 @@ def evaluate_verified(matches: list[Match], gt: dict[int, tuple[str, np.ndarray]
     """Per environment (of the query): verified candidates, the share that are true loops
     (``precision``, the rule of :func:`evaluate`) and their pose error against the ground-truth
     body ``T_match_query`` (``t_median``/``t_p95`` metres, ``r_median``/``r_p95`` degrees).
-    Candidates whose stamps have no ground truth are counted in ``unknown``."""
+    Candidates whose stamps have no ground truth are counted in ``unknown``. ``wrong`` lists each
+    verified candidate outside the rule: its ground-truth ``distance_m`` and ``yaw_deg`` and its
+    pose error ``t_err`` / ``r_err``, so a geometrically right loop just outside the rule can be told
+    from a wrong place."""
     per: dict[str, dict] = {}
     for m in matches:
         if not m.verified:
             continue
         q, r = gt.get(m.query_stamp_ns), gt.get(m.match_stamp_ns)
         env = q[0] if q is not None else "?"
-        d = per.setdefault(env, {"verified": 0, "correct": 0, "unknown": 0, "t": [], "r": []})
+        d = per.setdefault(env, {"verified": 0, "correct": 0, "unknown": 0, "t": [], "r": [], "wrong": []})
         d["verified"] += 1
         if q is None or r is None or m.pose is None:
             d["unknown"] += 1
             continue
-        d["correct"] += int(q[0] == r[0] and bool(same_place(q[1], r[1], gt_dist, gt_yaw_deg)))
+        right = q[0] == r[0] and bool(same_place(q[1], r[1], gt_dist, gt_yaw_deg))
+        d["correct"] += int(right)
         t_err, r_err = pose_error(np.asarray(m.pose, dtype=np.float64), relative_pose(r[1], q[1]))
         d["t"].append(t_err)
         d["r"].append(r_err)
+        if not right:
+            dist, dyaw = pose_differences(q[1], r[1])
+            d["wrong"].append({"same_environment": q[0] == r[0], "distance_m": float(dist), "yaw_deg": float(dyaw),
+                               "t_err": t_err, "r_err": r_err})
     out = {}
     for env, d in per.items():
         t, rr = np.asarray(d["t"]), np.asarray(d["r"])
@@ -227,7 +235,7 @@ def evaluate_verified(matches: list[Match], gt: dict[int, tuple[str, np.ndarray]
                     "t_median": float(np.median(t)) if t.size else nan,
                     "t_p95": float(np.percentile(t, 95)) if t.size else nan,
                     "r_median": float(np.median(rr)) if rr.size else nan,
-                    "r_p95": float(np.percentile(rr, 95)) if rr.size else nan}
+                    "r_p95": float(np.percentile(rr, 95)) if rr.size else nan, "wrong": d["wrong"]}
     return out
 
 

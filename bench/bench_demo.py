@@ -67,7 +67,9 @@ def env_scores(cand: dict, ver: dict, envs: list[str]) -> dict[str, dict]:
                     "candidates": c["predicted"] if c else 0,
                     "r_at_100p": c["r_at_100p"] if c else nan, "precision": c["precision"] if c else nan,
                     "recall": c["recall"] if c else nan, "verified": int(v.get("verified", 0)),
-                    "verified_precision": v.get("precision", nan)}
+                    "verified_precision": v.get("precision", nan),
+                    # each verified loop outside the ground-truth rule: how far off, and its pose error
+                    "wrong_verified": v.get("wrong", [])}
     return out
 
 

@@ -15,8 +15,13 @@ Scored like ``bench/bench_demo.py`` (``airloop_ros.demo.evaluate`` / ``evaluate_
 preset's exclusion), paired over world seeds with a Student-t 95 % interval. Also reported: the
 share of candidates whose match descriptor's model version differs from the query's.
 
+``--oracle`` adds a third node per seed whose descriptors come from the ground-truth pose
+(:class:`GroundTruthDescriptor`), everything else as the frozen node: retrieval that cannot miss a
+loop, so its score is what verification and publication allow, the ceiling a better learned
+descriptor could approach in this world (oracle minus frozen, paired, is reported).
+
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo_sync.py [--seeds 51 52 53]
-        [--no-sync-reembed] [--odom-noise 1.0] [--node-param KEY:=VALUE ...] [--json out.json]
+        [--no-sync-reembed] [--oracle] [--odom-noise 1.0] [--node-param KEY:=VALUE ...] [--json out.json]
 """
 
 from __future__ import annotations
@@ -38,7 +43,9 @@ from bench_demo import (  # noqa: E402
 )
 
 from airloop_core.atomic import atomic_write_text  # noqa: E402
+from airloop_core.geometry import yaw_from_quat  # noqa: E402
 from airloop_core.images import DepthImage  # noqa: E402
+from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_ros.demo import (  # noqa: E402
     EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params, retrieval_recall,
 )
@@ -54,6 +61,50 @@ RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "
              ("retrieval_retrievable", "retr. top_k >= min sim"))
 # retrieval.min_similarity values the final database is also scored at (retrievable share)
 THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
+ORACLE = "oracle"
+
+
+class GroundTruthDescriptor:
+    """Unit descriptors of ground-truth poses whose cosine similarity falls with pose distance.
+
+    Random Fourier features (Rahimi & Recht 2007) of z = (x / s, y / s, rho cos(yaw), rho sin(yaw)):
+    d = normalise(cos(W z + b)), W ~ N(0, 1), b ~ U(0, 2 pi), so d_a . d_b ~ exp(-|z_a - z_b|^2 / 2).
+    s and rho put a pose ``boundary_m`` metres or ``boundary_deg`` degrees away (the demo's
+    ground-truth rule) at similarity ``at_boundary`` (the node's retrieval.min_similarity), so the
+    gate passes the true loops and the nearest poses rank first.
+    """
+
+    def __init__(self, dim: int, seed: int, boundary_m: float = 3.0, boundary_deg: float = 30.0,
+                 at_boundary: float = 0.8):
+        rng = np.random.default_rng([seed, 7])
+        self.w = rng.standard_normal((dim, 4))
+        self.b = rng.uniform(0.0, 2 * np.pi, dim)
+        u = np.sqrt(-2.0 * np.log(at_boundary))
+        self.s = boundary_m / u
+        self.rho = u / (2.0 * np.sin(np.radians(boundary_deg) / 2.0))
+
+    def __call__(self, pose7) -> np.ndarray:
+        pose7 = np.asarray(pose7, dtype=np.float64)
+        yaw = float(yaw_from_quat(pose7[3:7]))
+        z = np.array([pose7[0] / self.s, pose7[1] / self.s, self.rho * np.cos(yaw), self.rho * np.sin(yaw)])
+        d = np.cos(self.w @ z + self.b)
+        return (d / np.linalg.norm(d)).astype(np.float32)
+
+
+def _use_ground_truth(eng: Engine, gt: dict, seed: int) -> None:
+    """Make the engine's worker describe each keyframe by its ground-truth pose (the oracle node)."""
+    w = eng.worker
+    describe = GroundTruthDescriptor(eng.db.dim, seed)
+    current = {}
+    process = w._process
+
+    def _process(f):
+        current["ns"] = f.stamp_ns
+        return process(f)
+
+    w._process = _process
+    w.trunk = None   # describe through embed, below
+    w.embed = lambda snap, images: describe(gt[current["ns"]][1])[None]
 
 
 def _trainer_settled(eng: Engine) -> bool:
@@ -78,15 +129,18 @@ def _reembed_settled(eng: Engine) -> bool:
     return not eng.reembedder.due() and not behind.get("behind", 0)
 
 
-def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_noise: float = 1.0) -> dict:
+def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_noise: float = 1.0,
+             oracle: bool = False) -> dict:
     p = dict(params)
-    p["training.enabled"] = learning
+    p["training.enabled"] = learning and not oracle
     eng = Engine(p)
+    gt: dict[int, tuple[str, np.ndarray]] = {}
+    if oracle:
+        _use_ground_truth(eng, gt, seed)
     cands = []
     eng.on_candidate = cands.append
     t0, cpu0 = time.monotonic(), time.process_time()
     eng.start()
-    gt: dict[int, tuple[str, np.ndarray]] = {}
     env = None
     try:
         for r in world.generate(seed, ENVS, FRAMES, odom_noise=odom_noise):
@@ -138,6 +192,32 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
             "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS + RETRIEVAL}}
 
 
+def oracle_table(results: list[dict], envs: list[str]) -> str:
+    """Oracle (ground-truth retrieval) against the frozen and learning nodes: the ceiling."""
+    lines = ["", "Ceiling: the oracle node (descriptors from the ground-truth pose) per seed, and its paired "
+             "difference to each node (Student-t 95 %)", "",
+             "| quantity | " + " | ".join(f"seed {r['seed']}" for r in results) + " | oracle minus frozen "
+             "| oracle minus learning |", "|---|" + "---|" * (len(results) + 2)]
+    for key, label in METRICS + RETRIEVAL:
+        rows = [r["nodes"][ORACLE]["mean"][key] for r in results]
+        diffs = []
+        for other in (FROZEN, LEARNING):
+            d = paired_difference([r["nodes"][ORACLE]["mean"][key] for r in results],
+                                  [r["nodes"][other]["mean"][key] for r in results])
+            diffs.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+        lines.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in rows) + " | " + " | ".join(diffs) + " |")
+    return "\n".join(lines)
+
+
+def print_wrong(seed: int, name: str, row: dict) -> None:
+    """One line per verified loop outside the ground-truth rule: how far off, and its pose error."""
+    for env, e in row["envs"].items():
+        for w in e["wrong_verified"]:
+            print(f"[seed {seed}] {name}: wrong verified loop in {env}: ground truth "
+                  f"{'' if w['same_environment'] else 'another environment, '}{w['distance_m']:.2f} m / "
+                  f"{w['yaw_deg']:.1f} deg apart, pose error {w['t_err']:.2f} m / {w['r_err']:.1f} deg", flush=True)
+
+
 def retrieval_pairs(results: list[dict]) -> dict:
     """Learning minus frozen over seeds of the mean-over-environments :data:`RETRIEVAL` values."""
     return {f"mean.{key}": learning_minus_frozen(results, lambda row, k=key: row["mean"][k]) for key, _ in RETRIEVAL}
@@ -169,6 +249,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53])
     ap.add_argument("--no-sync-reembed", dest="sync_reembed", action="store_false",
                     help="let re-embedding lag as it does in the node (queries may meet older descriptors)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also run a node that retrieves by ground truth (the ceiling of retrieval)")
     ap.add_argument("--odom-noise", type=float, default=1.0,
                     help="odometry drift scale of the world (0: perfect odometry, so pose labels are right)")
     ap.add_argument("--node-param", action="append", default=[], metavar="KEY:=VALUE",
@@ -191,15 +273,24 @@ def main(argv=None) -> int:
                   f"{row['model_version']} ({row['train_steps']} steps), candidates {row['candidates']} "
                   f"({row['candidates_mixed_versions']} mixed versions), dropped {row['dropped'] or 'none'}, "
                   f"mean R@100P {row['mean']['r_at_100p']:.3f}", flush=True)
+            print_wrong(seed, name, row)
+        if args.oracle:
+            row = out["nodes"][ORACLE] = run_node(seed, False, params, args.sync_reembed, args.odom_noise, oracle=True)
+            print(f"[seed {seed}] {ORACLE}: {row['wall_s']} s, keyframes {row['keyframes']}, candidates "
+                  f"{row['candidates']}, dropped {row['dropped'] or 'none'}, mean R@100P "
+                  f"{row['mean']['r_at_100p']:.3f}", flush=True)
+            print_wrong(seed, ORACLE, row)
         out["frames"] = out["nodes"][LEARNING]["frames"]
         results.append(out)
     pairs = paired(results, ENVS)
     print(tables(results, pairs, ENVS))
     pairs.update(retrieval_pairs(results))
     print(retrieval_table(results, pairs))
+    if args.oracle:
+        print(oracle_table(results, ENVS))
     if args.json:
         atomic_write_text(args.json, json.dumps({"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
-                                                            "odom_noise": args.odom_noise,
+                                                            "odom_noise": args.odom_noise, "oracle": args.oracle,
                                                             "node_params": args.node_param},
                                                  "seeds": results, "paired_learning_minus_frozen": pairs},
                                                 indent=1, default=float))

@@ -51,6 +51,15 @@ def test_adverse_preset_runs_at_the_nodes_input_size_on_named_environments():
     assert cfg.epochs == 3 and cfg.validation and cfg.evaluate == "test" and cfg.store == "features"
 
 
+def test_adverse_long_preset_is_adverse_with_three_times_the_frames():
+    import dataclasses
+
+    short, short_args = _cfg("--preset", "adverse")
+    long_, long_args = _cfg("--preset", "adverse_long")
+    assert long_args == {**short_args, "frames_per_env": 3 * short_args["frames_per_env"]}
+    assert dataclasses.asdict(long_) == dataclasses.asdict(short)   # nothing else differs
+
+
 def test_bad_schedule_options_exit_2(tmp_path, capsys):
     assert main(["run", "--out", str(tmp_path), "--synth", "0", "--evaluate", "val"]) == 2
     assert "validation" in capsys.readouterr().err

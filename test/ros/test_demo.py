@@ -119,6 +119,10 @@ def test_evaluate_verified_precision_and_pose_error():
     assert a["t_p95"] == pytest.approx(np.percentile([0, 0, 0.2], 95))
     assert a["r_p95"] == pytest.approx(np.percentile([0, 0, 4.0], 95))
     assert (b["verified"], b["unknown"]) == (1, 1) and math.isnan(b["precision"]) and math.isnan(b["t_median"])
+    # the false loop is listed with its ground-truth offset and its (exact) pose
+    (w,) = a["wrong"]
+    assert w["same_environment"] and w["distance_m"] == pytest.approx(10.0) and w["yaw_deg"] == pytest.approx(90.0)
+    assert w["t_err"] == pytest.approx(0.0, abs=1e-9) and b["wrong"] == []
 
 
 def _drifting_square(n=40, drift_deg_per_step=0.6):
