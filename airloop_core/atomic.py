@@ -88,6 +88,30 @@ def unlink_if_unlocked(path: str | os.PathLike) -> bool:
         os.close(fd)
 
 
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask sets it, for every thread)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0o022
+
+
+def _final_mode(target: Path) -> int:
+    """The permissions the written file gets: the replaced file's, else what open() would give.
+
+    mkstemp makes its file 0600; renamed over the target as is, a results file or saved state
+    would be unreadable to the user's group (another account replaying it, a CI collector).
+    """
+    try:
+        return stat.S_IMODE(os.stat(target).st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 def _locked_temporary(target: Path, folder: Path) -> tuple[int, str]:
     """Create and lock a temporary; retry if a cleaner removed it before the lock was taken."""
     for _ in range(100):
@@ -114,8 +138,10 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if not folder.is_dir():
         raise FileNotFoundError(f"folder for {target} does not exist: {folder}")
     remove_stale_temporaries(target)
+    perm = _final_mode(target)
     fd, tmp = _locked_temporary(target, folder)
     try:
+        os.fchmod(fd, perm)
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()

@@ -52,6 +52,21 @@ def test_write_replaces_whole_file_and_leaves_nothing(tmp_path):
     assert temporaries(tmp_path) == []
 
 
+def test_new_file_gets_the_umask_mode_and_a_replaced_file_keeps_its_own(tmp_path):
+    new, old = tmp_path / "new.json", tmp_path / "old.json"
+    previous = os.umask(0o027)
+    try:
+        atomic_write_text(new, "{}")
+        old.write_text("x")
+        os.chmod(old, 0o604)
+        atomic_write_text(old, "y")
+    finally:
+        os.umask(previous)
+    assert oct(new.stat().st_mode & 0o777) == oct(0o640)   # not mkstemp's 0600
+    assert oct(old.stat().st_mode & 0o777) == oct(0o604)
+    assert old.read_text() == "y"
+
+
 def test_failed_block_keeps_old_file(tmp_path):
     target = tmp_path / "a.bin"
     atomic_write_bytes(target, b"old")
