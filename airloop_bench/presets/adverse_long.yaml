@@ -32,5 +32,8 @@ store: features
 epochs: 3
 steps_per_frame: 1
 bn_mode: frozen
+# The three methods issue 11's targets compare: the full eight take about 2.2 h on 2 cores, these
+# three under an hour (README.md there); --methods adds the others.
+methods: [finetune, airloop, joint]
 seeds: [0, 1, 2, 3, 4]
 jobs: 2

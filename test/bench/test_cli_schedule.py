@@ -57,7 +57,9 @@ def test_adverse_long_preset_is_adverse_with_three_times_the_frames():
     short, short_args = _cfg("--preset", "adverse")
     long_, long_args = _cfg("--preset", "adverse_long")
     assert long_args == {**short_args, "frames_per_env": 3 * short_args["frames_per_env"]}
-    assert dataclasses.asdict(long_) == dataclasses.asdict(short)   # nothing else differs
+    assert long_.methods == ("finetune", "airloop", "joint")       # what the targets compare, in an hour
+    assert set(long_.methods) < set(short.methods)
+    assert dataclasses.asdict(long_) == {**dataclasses.asdict(short), "methods": long_.methods}   # nothing else
 
 
 def test_bad_schedule_options_exit_2(tmp_path, capsys):
