@@ -1,6 +1,7 @@
 # The adverse benchmark (adverse.yaml) with environments three times as long (issue 11;
 # docs/results/adverse_long/README.md).
 #   python -m airloop_bench run --preset adverse_long --out DIR [--evaluate val]
+#       [--config docs/results/adverse_tuning/table1.yaml: each method's schedule from the adverse search]
 # Each route is driven at a third of the speed: 600 frames per environment instead of 200, the
 # same places, three times the training steps (300 frames to train on, 150 to validate, 150 to test).
 # At 200 frames Finetune's tuned schedule does not forget (validation BWT +0.023); at 600 the same
