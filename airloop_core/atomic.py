@@ -141,7 +141,8 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     perm = _final_mode(target)
     fd, tmp = _locked_temporary(target, folder)
     try:
-        os.fchmod(fd, perm)
+        with contextlib.suppress(OSError):  # a file system without modes (vfat, some mounts) keeps its own
+            os.fchmod(fd, perm)
         with os.fdopen(fd, mode) as fh:
             yield fh
             fh.flush()

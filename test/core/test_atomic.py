@@ -67,6 +67,16 @@ def test_new_file_gets_the_umask_mode_and_a_replaced_file_keeps_its_own(tmp_path
     assert old.read_text() == "y"
 
 
+def test_a_file_system_without_modes_still_gets_the_write(tmp_path, monkeypatch):
+    def refuse(fd, mode):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "fchmod", refuse)   # what vfat answers
+    atomic_write_text(tmp_path / "state.json", "{}")
+    assert (tmp_path / "state.json").read_text() == "{}"
+    assert temporaries(tmp_path) == []
+
+
 def test_failed_block_keeps_old_file(tmp_path):
     target = tmp_path / "a.bin"
     atomic_write_bytes(target, b"old")
