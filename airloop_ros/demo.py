@@ -56,6 +56,7 @@ from airloop_core.geometry import relative_pose
 from airloop_core.groundtruth import pose_differences, same_place
 from airloop_core.metrics import candidate_metrics
 from airloop_core.metrics.ate import associate, ate
+from airloop_core.similarity_gate import matched_threshold
 
 NODES = ("airloop_learning", "airloop_frozen")
 PRESET = Path(__file__).resolve().parent / "config" / "synthetic.yaml"
@@ -188,6 +189,44 @@ def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: 
         if len(thresholds):
             out[env]["retrievable_at"] = {float(t): share((rank <= k) & (best >= t)) for t in thresholds}
     return out
+
+
+def matched_gate(keyframes: list[tuple[int, str, np.ndarray]], reference: np.ndarray, descriptors: np.ndarray,
+                 k: int, reference_threshold: float, gt_dist: float, gt_yaw_deg: float, exclude_s: float,
+                 exclude_n: int) -> dict:
+    """The gate for ``descriptors`` matched by share to ``reference_threshold`` on ``reference``.
+
+    Both describe the same ``keyframes`` (two models). Over every pair retrieval may return (a
+    keyframe and an older one of its environment, :func:`evaluate`'s exclusion), the threshold
+    passing the same share of pairs (:func:`airloop_core.similarity_gate.matched_threshold`), and
+    the work each gate hands verification: ``load`` = mean over keyframes of how many of their ``k``
+    most similar eligible keyframes are at the gate or above, for the reference at its threshold,
+    ``descriptors`` at the matched one and ``descriptors`` at ``reference_threshold`` unchanged.
+    """
+    if k < 1:
+        raise ValueError(f"matched_gate: k must be >= 1, got {k}")
+
+    def unit(d, name):
+        d = np.asarray(d, dtype=np.float64)
+        if d.ndim != 2 or d.shape[0] != len(keyframes):
+            raise ValueError(f"matched_gate: {name} must be ({len(keyframes)}, dim), got {d.shape}")
+        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    ref, new = unit(reference, "reference"), unit(descriptors, "descriptors")
+    pair_ref, pair_new, top_ref, top_new = [], [], [], []
+    for _, i, older, _ in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
+        a, b = ref[older] @ ref[i] if older else np.empty(0), new[older] @ new[i] if older else np.empty(0)
+        pair_ref.append(a)
+        pair_new.append(b)
+        top_ref.append(np.sort(a)[::-1][:k])
+        top_new.append(np.sort(b)[::-1][:k])
+    t = matched_threshold(np.concatenate(pair_ref), np.concatenate(pair_new), reference_threshold)
+
+    def load(tops, gate):
+        return float(np.mean([np.count_nonzero(x >= gate) for x in tops]))
+    return {"share": float(np.mean(np.concatenate(pair_ref) >= reference_threshold)), "threshold": t,
+            "pairs": int(sum(len(a) for a in pair_ref)),
+            "load": {"reference": load(top_ref, reference_threshold), "matched": load(top_new, t),
+                     "unmatched": load(top_new, reference_threshold)}}
 
 
 def pose_error(estimate, truth) -> tuple[float, float]:

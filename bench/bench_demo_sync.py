@@ -20,6 +20,12 @@ share of candidates whose match descriptor's model version differs from the quer
 loop, so its score is what verification and publication allow, the ceiling a better learned
 descriptor could approach in this world (oracle minus frozen, paired, is reported).
 
+Every run also probes a gate matched by share (:func:`gate_probe`): the learning node's final
+descriptors gated at the threshold that passes the same share of candidate pairs as the frozen
+node's ``retrieval.min_similarity`` does on its own descriptors
+(:mod:`airloop_core.similarity_gate`), with the revisits it keeps and the verification work it hands
+on, beside the fixed gate's.
+
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo_sync.py [--seeds 51 52 53]
         [--no-sync-reembed] [--oracle] [--odom-noise 1.0] [--node-param KEY:=VALUE ...] [--json out.json]
 """
@@ -47,7 +53,7 @@ from airloop_core.geometry import yaw_from_quat  # noqa: E402
 from airloop_core.images import DepthImage  # noqa: E402
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_ros.demo import (  # noqa: E402
-    EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, preset_params, retrieval_recall,
+    EXCLUDE_N, EXCLUDE_S, Match, evaluate, evaluate_verified, matched_gate, preset_params, retrieval_recall,
 )
 from airloop_ros.engine import Engine  # noqa: E402
 from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
@@ -189,7 +195,53 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
             "candidates_mixed_versions": mixed, "candidates": len(cands),
             "cpu_s": round(time.process_time() - cpu0, 1), "wall_s": round(time.monotonic() - t0, 1),
             "database_versions": sorted(versions),
-            "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS + RETRIEVAL}}
+            "envs": per_env, "mean": {k: env_mean(per_env, k) for k, _ in METRICS + RETRIEVAL},
+            # for gate_probe (not written to the JSON)
+            "_keyframes": kf_gt, "_descriptors": np.stack([desc_at[ns] for ns, _, _ in kf_gt])}
+
+
+def gate_probe(out: dict, params: dict) -> dict:
+    """The learning node's final descriptors gated at the threshold matched by share to the frozen
+    node's retrieval.min_similarity (:func:`airloop_ros.demo.matched_gate`): retrievable revisits and
+    verification load, beside the fixed gate's. Both nodes select the same keyframes (by pose)."""
+    learn, frozen = out["nodes"][LEARNING], out["nodes"][FROZEN]
+    if [ns for ns, _, _ in learn["_keyframes"]] != [ns for ns, _, _ in frozen["_keyframes"]]:
+        raise RuntimeError(f"seed {out['seed']}: the two nodes made different keyframes")
+    kfs, k, gate = learn["_keyframes"], params["verification.top_k"], params["retrieval.min_similarity"]
+    g = matched_gate(kfs, frozen["_descriptors"], learn["_descriptors"], k, gate, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+
+    def retrievable(desc, t):
+        r = retrieval_recall(kfs, desc, k, t, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+        return float(np.nanmean([e["retrievable"] for e in r.values()]))
+    g["retrievable"] = {"frozen": retrievable(frozen["_descriptors"], gate),
+                        "learning_matched": retrievable(learn["_descriptors"], g["threshold"]),
+                        "learning_fixed": retrievable(learn["_descriptors"], gate)}
+    return g
+
+
+def gate_table(results: list[dict]) -> str:
+    lines = ["", "Gate matched by share (the learning node's final descriptors, the threshold passing the share "
+             "of candidate pairs the frozen node's gate passes): retrievable revisits (mean over environments) "
+             "and top_k matches per keyframe at the gate", "",
+             "| seed | pairs | share at the gate | matched threshold | retrievable frozen / learning matched / "
+             "learning fixed | load frozen / learning matched / learning fixed |", "|---|---|---|---|---|---|"]
+    for r in results:
+        g = r["gate_probe"]
+        ret, load = g["retrievable"], g["load"]
+        lines.append(f"| {r['seed']} | {g['pairs']} | {g['share']:.4f} | {g['threshold']:.3f} | "
+                     f"{ret['frozen']:.3f} / {ret['learning_matched']:.3f} / {ret['learning_fixed']:.3f} | "
+                     f"{load['reference']:.3f} / {load['matched']:.3f} / {load['unmatched']:.3f} |")
+    if len(results) >= 2:
+        for label, a, b in (("retrievable, learning matched minus frozen", "learning_matched", "frozen"),
+                            ("retrievable, learning matched minus learning fixed", "learning_matched",
+                             "learning_fixed")):
+            d = paired_difference([r["gate_probe"]["retrievable"][a] for r in results],
+                                  [r["gate_probe"]["retrievable"][b] for r in results])
+            lines.append(f"\n{label}: {d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+        d = paired_difference([r["gate_probe"]["load"]["matched"] for r in results],
+                              [r["gate_probe"]["load"]["reference"] for r in results])
+        lines.append(f"\nload, learning matched minus frozen: {d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+    return "\n".join(lines)
 
 
 def oracle_table(results: list[dict], envs: list[str]) -> str:
@@ -281,11 +333,16 @@ def main(argv=None) -> int:
                   f"{row['mean']['r_at_100p']:.3f}", flush=True)
             print_wrong(seed, ORACLE, row)
         out["frames"] = out["nodes"][LEARNING]["frames"]
+        out["gate_probe"] = gate_probe(out, params)
+        for row in out["nodes"].values():
+            row.pop("_keyframes")
+            row.pop("_descriptors")
         results.append(out)
     pairs = paired(results, ENVS)
     print(tables(results, pairs, ENVS))
     pairs.update(retrieval_pairs(results))
     print(retrieval_table(results, pairs))
+    print(gate_table(results))
     if args.oracle:
         print(oracle_table(results, ENVS))
     if args.json:

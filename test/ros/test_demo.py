@@ -10,8 +10,8 @@ import pytest
 from airloop_core.geometry import matrix_to_pose, pose_to_matrix, relative_pose
 from airloop_core.metrics.ate import ate
 from airloop_ros.demo import (
-    NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, node_cmd, odometry_mismatch, pose_error,
-    preset_params, retrieval_recall,
+    NODES, PRESET, Match, backend_cmd, evaluate, evaluate_verified, matched_gate, node_cmd, odometry_mismatch,
+    pose_error, preset_params, retrieval_recall,
     trajectory_ate, write_plot,
 )
 
@@ -85,6 +85,26 @@ def test_retrieval_recall_refuses_mismatched_input():
         retrieval_recall(KFS, np.ones((7, 2)), 1, 0.0, 1.0, 30, 10, 1)
     with pytest.raises(ValueError, match="k must be >= 1"):
         retrieval_recall(KFS, np.ones((8, 2)), 0, 0.0, 1.0, 30, 10, 1)
+
+
+def test_matched_gate_hand_worked():
+    # The reference model's cosines are (cos + 1) / 2 of the plain ones (an extra constant axis):
+    # a higher scale. Eligible pairs (as retrieval_recall's): k2-k0 cos 50, k3-k0 cos 180, k3-k1
+    # cos 150, k4-k0 cos 45, k4-k1 cos 15, k4-k2 cos 5, k7-k5 cos 10. At 0.8 the reference passes
+    # 5 of 7 ((cos 50 + 1) / 2 = 0.82); on the plain scale the 5th largest is cos 50.
+    angles = [0, 30, 50, 180, 45, 0, 90, 10]
+    plain = np.array([unit(a) for a in angles])
+    reference = np.hstack([plain, np.ones((8, 1))])
+    g = matched_gate(KFS, reference, plain, k=2, reference_threshold=0.8, gt_dist=1.0, gt_yaw_deg=30,
+                     exclude_s=10, exclude_n=1)
+    assert g["pairs"] == 7 and g["share"] == pytest.approx(5 / 7)
+    assert g["threshold"] == pytest.approx(math.cos(math.radians(50)))
+    # top-2 at the gate, over all 8 keyframes: k2 1, k4 2, k7 1; plain at 0.8 loses k2's (cos 50)
+    assert g["load"] == pytest.approx({"reference": 0.5, "matched": 0.5, "unmatched": 0.375})
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        matched_gate(KFS, reference, plain, 0, 0.8, 1.0, 30, 10, 1)
+    with pytest.raises(ValueError, match="descriptors must be"):
+        matched_gate(KFS, reference, plain[:7], 2, 0.8, 1.0, 30, 10, 1)
 
 
 # ------------------------------------------------------------------ verified candidates, ATE, plot
