@@ -214,7 +214,8 @@ def matched_gate(keyframes: list[tuple[int, str, np.ndarray]], reference: np.nda
     ref, new = unit(reference, "reference"), unit(descriptors, "descriptors")
     pair_ref, pair_new, top_ref, top_new = [], [], [], []
     for _, i, older, _ in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
-        a, b = ref[older] @ ref[i] if older else np.empty(0), new[older] @ new[i] if older else np.empty(0)
+        idx = np.asarray(older, dtype=np.int64)
+        a, b = ref[idx] @ ref[i], new[idx] @ new[i]
         pair_ref.append(a)
         pair_new.append(b)
         top_ref.append(np.sort(a)[::-1][:k])
