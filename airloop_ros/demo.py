@@ -150,6 +150,11 @@ def evaluate(keyframes: list[tuple[int, str, np.ndarray]], matches: list[Match],
     return out
 
 
+def _unit_rows(d: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length (cosine similarity by dot product); a zero row stays zero."""
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
 def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: np.ndarray, k: int,
                      min_similarity: float, gt_dist: float, gt_yaw_deg: float, exclude_s: float,
                      exclude_n: int, thresholds=()) -> dict[str, dict]:
@@ -167,7 +172,7 @@ def retrieval_recall(keyframes: list[tuple[int, str, np.ndarray]], descriptors: 
         raise ValueError(f"retrieval_recall: {d.shape[0]} descriptors for {len(keyframes)} keyframes")
     if k < 1:
         raise ValueError(f"retrieval_recall: k must be >= 1, got {k}")
-    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    d = _unit_rows(d)
     ranked: dict[str, list[tuple[int, float]]] = {}   # per revisit: rank and similarity of its best true loop
     for env, i, older, true in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
         row = ranked.setdefault(env, [])
@@ -210,7 +215,7 @@ def matched_gate(keyframes: list[tuple[int, str, np.ndarray]], reference: np.nda
         d = np.asarray(d, dtype=np.float64)
         if d.ndim != 2 or d.shape[0] != len(keyframes):
             raise ValueError(f"matched_gate: {name} must be ({len(keyframes)}, dim), got {d.shape}")
-        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        return _unit_rows(d)
     ref, new = unit(reference, "reference"), unit(descriptors, "descriptors")
     pair_ref, pair_new, top_ref, top_new = [], [], [], []
     for _, i, older, _ in _revisits(keyframes, gt_dist, gt_yaw_deg, exclude_s, exclude_n):
@@ -220,12 +225,12 @@ def matched_gate(keyframes: list[tuple[int, str, np.ndarray]], reference: np.nda
         pair_new.append(b)
         top_ref.append(np.sort(a)[::-1][:k])
         top_new.append(np.sort(b)[::-1][:k])
-    t = matched_threshold(np.concatenate(pair_ref), np.concatenate(pair_new), reference_threshold)
+    all_ref = np.concatenate(pair_ref)
+    t = matched_threshold(all_ref, np.concatenate(pair_new), reference_threshold)
 
     def load(tops, gate):
         return float(np.mean([np.count_nonzero(x >= gate) for x in tops]))
-    return {"share": float(np.mean(np.concatenate(pair_ref) >= reference_threshold)), "threshold": t,
-            "pairs": int(sum(len(a) for a in pair_ref)),
+    return {"share": float(np.mean(all_ref >= reference_threshold)), "threshold": t, "pairs": int(all_ref.size),
             "load": {"reference": load(top_ref, reference_threshold), "matched": load(top_new, t),
                      "unmatched": load(top_new, reference_threshold)}}
 

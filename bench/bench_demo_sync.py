@@ -68,6 +68,8 @@ RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "
 # retrieval.min_similarity values the final database is also scored at (retrievable share)
 THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
 ORACLE = "oracle"
+# the demo's ground-truth rule (airloop_ros.demo): a true loop is within this distance and heading
+GT_DIST_M, GT_YAW_DEG = 3.0, 30.0
 
 
 class GroundTruthDescriptor:
@@ -179,13 +181,13 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
     kf_gt = [(ns, e, gt[ns][1]) for ns, e in kfs if ns in gt]
     matches = [Match(c.query_stamp_ns, c.match_stamp_ns, c.similarity, c.verified,
                      None if c.relative_pose is None else tuple(c.relative_pose)) for c in cands]
-    cand = evaluate(kf_gt, matches, -1.0, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
-    ver = evaluate_verified(matches, gt, 3.0, 30.0)
+    cand = evaluate(kf_gt, matches, -1.0, GT_DIST_M, GT_YAW_DEG, EXCLUDE_S, EXCLUDE_N)
+    ver = evaluate_verified(matches, gt, GT_DIST_M, GT_YAW_DEG)
     per_env = env_scores(cand, ver, ENVS)
     # what the final model's retrieval offers verification over the same keyframes (one model
     # version for all with --sync-reembed; the learning node's is the model it ended with)
     retr = retrieval_recall(kf_gt, np.stack([desc_at[ns] for ns, _, _ in kf_gt]), p["verification.top_k"],
-                            p["retrieval.min_similarity"], 3.0, 30.0, EXCLUDE_S, EXCLUDE_N, THRESHOLDS)
+                            p["retrieval.min_similarity"], GT_DIST_M, GT_YAW_DEG, EXCLUDE_S, EXCLUDE_N, THRESHOLDS)
     for env in ENVS:
         per_env[env].update({f"retrieval_{k}": v for k, v in retr.get(env, {}).items() if k != "revisits"})
     mixed = sum(c.match_model_version != c.model_version for c in cands)
@@ -208,10 +210,10 @@ def gate_probe(out: dict, params: dict) -> dict:
     if [ns for ns, _, _ in learn["_keyframes"]] != [ns for ns, _, _ in frozen["_keyframes"]]:
         raise RuntimeError(f"seed {out['seed']}: the two nodes made different keyframes")
     kfs, k, gate = learn["_keyframes"], params["verification.top_k"], params["retrieval.min_similarity"]
-    g = matched_gate(kfs, frozen["_descriptors"], learn["_descriptors"], k, gate, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+    g = matched_gate(kfs, frozen["_descriptors"], learn["_descriptors"], k, gate, GT_DIST_M, GT_YAW_DEG, EXCLUDE_S, EXCLUDE_N)
 
     def retrievable(desc, t):
-        r = retrieval_recall(kfs, desc, k, t, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+        r = retrieval_recall(kfs, desc, k, t, GT_DIST_M, GT_YAW_DEG, EXCLUDE_S, EXCLUDE_N)
         return float(np.nanmean([e["retrievable"] for e in r.values()]))
     g["retrievable"] = {"frozen": retrievable(frozen["_descriptors"], gate),
                         "learning_matched": retrievable(learn["_descriptors"], g["threshold"]),
@@ -237,10 +239,10 @@ def gate_table(results: list[dict]) -> str:
                              "learning_fixed")):
             d = paired_difference([r["gate_probe"]["retrievable"][a] for r in results],
                                   [r["gate_probe"]["retrievable"][b] for r in results])
-            lines.append(f"\n{label}: {d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+            lines.append(f"\n{label}: {d.interval}")
         d = paired_difference([r["gate_probe"]["load"]["matched"] for r in results],
                               [r["gate_probe"]["load"]["reference"] for r in results])
-        lines.append(f"\nload, learning matched minus frozen: {d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+        lines.append(f"\nload, learning matched minus frozen: {d.interval}")
     return "\n".join(lines)
 
 
@@ -256,7 +258,7 @@ def oracle_table(results: list[dict], envs: list[str]) -> str:
         for other in (FROZEN, LEARNING):
             d = paired_difference([r["nodes"][ORACLE]["mean"][key] for r in results],
                                   [r["nodes"][other]["mean"][key] for r in results])
-            diffs.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]")
+            diffs.append(d.interval)
         lines.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in rows) + " | " + " | ".join(diffs) + " |")
     return "\n".join(lines)
 

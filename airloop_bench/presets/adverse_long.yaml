@@ -33,8 +33,8 @@ store: features
 epochs: 3
 steps_per_frame: 1
 bn_mode: frozen
-# The three methods issue 11's targets compare: the full eight take about 2.2 h on 2 cores, these
-# three under an hour (README.md there); --methods adds the others.
+# The three methods issue 11's targets compare, so a full run stays within the hour (its time is in
+# docs/results/adverse_long/README.md); all eight are 40 cells instead of 15. --methods adds the others.
 methods: [finetune, airloop, joint]
 seeds: [0, 1, 2, 3, 4]
 jobs: 2

@@ -43,8 +43,13 @@ class PairedDifference(NamedTuple):
     def excludes_zero(self) -> bool:
         return bool(self.low > 0 or self.high < 0)
 
+    @property
+    def interval(self) -> str:
+        """``mean [low, high]``, signed, 3 decimals: how tables and notes print it."""
+        return f"{self.mean:+.3f} [{self.low:+.3f}, {self.high:+.3f}]"
+
     def __str__(self) -> str:
-        return f"{self.mean:+.3f} [{self.low:+.3f}, {self.high:+.3f}] (n={self.n})"
+        return f"{self.interval} (n={self.n})"
 
 
 def paired_difference(a, b) -> PairedDifference:

@@ -21,6 +21,12 @@ def test_interval_matches_the_textbook_formula():
     assert r.excludes_zero  # every seed favours a
 
 
+def test_printed_form():
+    d = paired_difference([0.3, 0.5], [0.1, 0.2])   # differences 0.2, 0.3: mean 0.25, half-width 12.706 * 0.05
+    assert d.interval == "+0.250 [-0.385, +0.885]"
+    assert str(d) == "+0.250 [-0.385, +0.885] (n=2)"
+
+
 def test_a_mixed_sign_difference_is_within_noise():
     r = paired_difference([0.5, 0.4, 0.6], [0.45, 0.5, 0.52])
     assert r.low < 0 < r.high and not r.excludes_zero
