@@ -156,7 +156,11 @@ def test_two_robot_processes_find_verified_inter_robot_loops_and_count_bad_keyfr
     wait_for(lambda: probe.status("robot1", "fleet").get("candidates_inter_robot") == str(len(probe.candidates[
         "robot1"])), 30, "robot1's inter-robot candidates delivered")
     got = list(probe.candidates["robot1"])
-    assert len(got) >= 3, (len(got), probe.status("robot1", "verification"), probe.status("robot1", "fleet"))
+    # a str, not a tuple: pytest cuts a tuple's repr short, and the fleet counters (received, refused.*) are
+    # what tells a lost DDS match from a refusal
+    assert len(got) >= 3, (f"{len(got)} candidates\nrobot1 verification {probe.status('robot1', 'verification')}"
+                           f"\nrobot1 fleet {probe.status('robot1', 'fleet')}\nrobot2 fleet "
+                           f"{probe.status('robot2', 'fleet')}\n{logs()}")
     by_stamp = {ns(rec): rec for rec in meadow}
     own = {ns(rec) for rec in routes["robot1"]}
     other = {ns(rec) for rec in routes["robot2"]}
