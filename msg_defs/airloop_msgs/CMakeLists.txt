@@ -11,6 +11,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LoopCandidate.msg"
   "msg/Keyframe.msg"
   "msg/SharedKeyframe.msg"
+  "msg/KeyframePoses.msg"
   "srv/SaveState.srv"
   "srv/LoadState.srv"
   "srv/BeginEnvironment.srv"

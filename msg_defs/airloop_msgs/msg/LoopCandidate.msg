@@ -60,6 +60,12 @@ uint64 match_model_version
 string query_robot
 string match_robot
 
+# How the match was proposed: "appearance" (descriptor retrieval, the top matches by similarity)
+# or "proximity" (the backend's map poses put the query near the match once today's session is
+# tied into an older map: proposed whatever the descriptor similarity, then verified as any
+# other). A backend treats both alike; the field tells a user which way a loop was found.
+string source
+
 # Relative pose T_match_query: the query keyframe's BODY pose expressed in the
 # match keyframe's body frame, the frame the odometry describes, so that
 #   T_world_query = T_world_match * T_match_query
