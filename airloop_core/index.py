@@ -737,6 +737,15 @@ class DescriptorIndex:
         with self._lock:
             return self._vecs[: self._n].copy()
 
+    def similarities(self, descriptor, ids) -> np.ndarray:
+        """Cosine of ``descriptor`` with the stored vectors of ``ids`` (each must be present), (n,) float32."""
+        q = np.asarray(descriptor, np.float32).reshape(-1)
+        if q.size != self.dim:
+            raise ValueError(f"descriptor has {q.size} values, the index {self.dim}")
+        q = q / max(float(np.linalg.norm(q)), 1e-12)
+        with self._lock:
+            return (self._vecs[self._positions(ids)] @ q).astype(np.float32)
+
     def _positions(self, ids, name: str = "ids") -> np.ndarray:
         """Positions of ``ids`` (each must be present)."""
         arr = self._as_ids(ids)

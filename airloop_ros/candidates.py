@@ -48,11 +48,11 @@ class CandidateOutput:
     def __call__(self, result: Matches) -> None:
         f = result.frame
         checks = result.checks or (None,) * len(result.matches)
-        for (m, rec), check in zip(result.matches, checks):
+        for i, ((m, rec), check) in enumerate(zip(result.matches, checks)):
             verified = check is not None and check.accepted
             fields = dict(verified=verified, relative_pose=check.pose7 if verified else None,
                           covariance=np.asarray(check.covariance, np.float64) if verified else None,
-                          mode=(check.mode or "") if verified else "",
+                          mode=(check.mode or "") if verified else "", source=result.source(i),
                           match_model_version=int(rec.model_version if isinstance(rec, SharedKeyframe) else rec.version))
             if isinstance(rec, SharedKeyframe):
                 fields.update(query_robot=self.robot_id, match_robot=rec.robot_id)
@@ -63,4 +63,5 @@ class CandidateOutput:
             self.stats.count("candidates")
             if verified:
                 self.stats.count("candidates_verified")
+            self.stats.count(f"candidates_source.{c.source}")
             self.on_candidate(c)

@@ -552,6 +552,17 @@ class KeyframeDatabase:
                            exclude_recent_s=exclude_recent_s, exclude_recent_n=exclude_recent_n,
                            now_stamp=float(stamp))
 
+    def similarities(self, descriptor, ids) -> np.ndarray:
+        """Cosine of ``descriptor`` with the stored descriptors of ``ids`` (each in its own environment's index)."""
+        ids = [int(i) for i in ids]
+        out = np.zeros(len(ids), np.float32)
+        by_key: dict[str, list[int]] = {}
+        for j, kid in enumerate(ids):
+            by_key.setdefault(self._key(self.record(kid).env), []).append(j)
+        for key, rows in by_key.items():
+            out[rows] = self._indexes[key].similarities(descriptor, [ids[j] for j in rows])
+        return out
+
     # ------------------------------------------------------------------ re-embedding
     def layout(self) -> dict[str, list[int]]:
         """Index key -> ids in insertion order (a copy)."""

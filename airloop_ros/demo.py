@@ -68,13 +68,15 @@ PLAY_TOPICS = ("/camera/image_raw", "/odom", "/airloop/environment", "/camera/de
 
 @dataclass(frozen=True)
 class Match:
-    """One published candidate: stamps, similarity and, when verified, ``pose`` = T_match_query (7,)."""
+    """One published candidate: stamps, similarity and, when verified, ``pose`` = T_match_query (7,);
+    ``source``: how it was proposed (LoopCandidate.source: "appearance" or "proximity"; "" when unset)."""
 
     query_stamp_ns: int
     match_stamp_ns: int
     similarity: float
     verified: bool = False
     pose: tuple | None = None
+    source: str = ""
 
 
 def preset_params(path=PRESET) -> dict:
@@ -452,13 +454,14 @@ def diag_status(probe, hardware_id: str, part: str) -> dict | None:
 @dataclass
 class ReplayResult:
     """What one replay gave, per node: candidates, keyframes (stamp_ns, env), model version, inputs
-    diagnostics; per backend name: its trajectories (stamps s, optimised, odometry; None when it
-    had no keyframes) and its counters."""
+    and proximity diagnostics ({} when the node has no such status); per backend name: its
+    trajectories (stamps s, optimised, odometry; None when it had no keyframes) and its counters."""
 
     matches: dict[str, list[Match]] = field(default_factory=dict)
     keyframes: dict[str, list[tuple[int, str]]] = field(default_factory=dict)
     model_version: dict[str, int] = field(default_factory=dict)
     inputs: dict[str, dict] = field(default_factory=dict)
+    proximity: dict[str, dict] = field(default_factory=dict)
     backend: dict[str, tuple | None] = field(default_factory=dict)
     backend_status: dict[str, dict] = field(default_factory=dict)
     cpu_s: dict[str, float] = field(default_factory=dict)  # node process CPU (user + system) at the end
@@ -516,7 +519,7 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
                           msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, float(msg.similarity),
                           bool(msg.verified),
                           (pose[0].x, pose[0].y, pose[0].z, pose[1].x, pose[1].y, pose[1].z, pose[1].w)
-                          if msg.verified else None)
+                          if msg.verified else None, str(msg.source))
                 with lock:
                     res.matches[name].append(m)
                 if on_candidate:
@@ -576,6 +579,8 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
             res.keyframes[name] = [(db.record(i).stamp_ns, db.record(i).env) for i in db.ids()]
             res.model_version[name] = int(r.model_version)
             res.inputs[name] = diag_status(probe, f"/{name}", "inputs") or {}
+            # {} while the node publishes no '<node>: proximity' status (nodes before it)
+            res.proximity[name] = diag_status(probe, f"/{name}", "proximity") or {}
         for bname in backends:
             res.backend_status[bname] = diag_status(probe, f"/{bname}", "pose_graph") or {}
             probe.target = f"/{bname}"

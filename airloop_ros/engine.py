@@ -65,6 +65,8 @@ import torch
 from airloop_core.geometry import pose_to_matrix
 from airloop_core.images import DepthImage
 from airloop_core.learner import LifelongLearner
+from airloop_core.memory import FrameMeta
+from airloop_core.proximity import ProximityConfig
 
 from .admission import Admission
 from .allocator import limit_arenas
@@ -75,6 +77,7 @@ from .fleet import FleetStore
 from .keyframes import KeyframeSelector
 from .params import validate
 from .pose_history import PoseHistory
+from .proximity import ProximityMap
 from .queues import DropOldestQueue
 from .records import Candidate, Snapshot, embed_snapshot, sidecar_path
 from .reembedder import Reembedder
@@ -145,12 +148,17 @@ class Engine:
         self.reembedder = Reembedder(p, self.retrieval, self.stats, log, embed_snapshot,
                                      latest=lambda: self.trainer.latest, stop=self._stop, busy=self._busy,
                                      trunk=trunk if trunk is not None and trunk.max_bytes else None)
+        self.proximity = (ProximityMap(ProximityConfig(p["proximity.base_radius_m"], p["proximity.n_sigma"],
+                                                       p["proximity.max_radius_m"], p["proximity.drift_per_m"],
+                                                       p["proximity.max_yaw_deg"], p["proximity.max_per_keyframe"]),
+                                       self.stats, log, self.admission.drop)
+                          if p["proximity.enabled"] and self.verifier is not None else None)
         self.worker = Worker(p, self._frames, self._pushes, self.history, self.selector, self.retrieval,
                              self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
                              on_matches=self.verifier or self.output,
                              begin_environment=self.admission.begin_environment,
                              wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop,
-                             fleet=self.fleet, trunk=trunk, pairing=self.pairing)
+                             fleet=self.fleet, trunk=trunk, pairing=self.pairing, proximity=self.proximity)
         if self.pairing is not None and p["depth.buffer_size"] < p["image.queue_size"]:
             log.warning(f"depth.buffer_size {p['depth.buffer_size']} < image.queue_size {p['image.queue_size']}: "
                         "when the worker lags, keyframes lose their depth before verification (depth_evicted)")
@@ -163,6 +171,12 @@ class Engine:
             # autosave over it.
             self.trainer.install(state)
             log.info(f"loaded state {state} (model version {self.learner_version()})")
+        self._session_started()
+
+    def _session_started(self) -> None:
+        """Keyframes numbered from here on are today's; the ones held now are older sessions'."""
+        if self.proximity is not None:
+            self.proximity.reset(self.selector.next_id)
 
     # ================================================================ what tests and benches reach
     @property
@@ -276,14 +290,58 @@ class Engine:
         return len(self._frames) > 0 or (self.verifier is not None and self.verifier.pending() > 0)
 
     def _on_verified(self, query_id: int, match_id: int) -> None:
-        """A verified loop is a positive pair whatever the poses say (verification.positive_labels)."""
-        if not (self.p["verification.positive_labels"] and self.p["training.enabled"]):
+        """A verified loop is a positive pair whatever the poses say (verification.positive_labels); one to an
+        older session's keyframe brings that keyframe into the memory first (training.cross_session_positives)."""
+        if not self.p["training.enabled"]:
+            return
+        first = self.proximity.session_first_id if self.proximity is not None else self.selector.next_id
+        if self.p["training.cross_session_positives"] and match_id < first <= query_id:
+            self.trainer.submit(lambda: self._cross_session_positive(query_id, match_id))
+            return
+        if not self.p["verification.positive_labels"]:
             return
 
         def mark():
             ok = self.trainer.learner.memory.mark_positive(query_id, match_id)
             self.stats.count("positive_labels" if ok else "positive_labels_not_stored")
         self.trainer.submit(mark)
+
+    def _cross_session_positive(self, query_id: int, match_id: int) -> None:
+        """Trainer thread: the older keyframe's thumbnail into the memory, then the pair marked positive."""
+        memory = self.trainer.learner.memory
+        if memory.slot_of(match_id) is None:
+            with self.retrieval.lock:
+                db = self.retrieval.db
+                if match_id not in db:
+                    self.stats.count("cross_session_positive_unknown")
+                    return
+                rec = db.record(match_id)
+                try:
+                    rgb = db.thumbnails([match_id])[0]
+                except (KeyError, ValueError, OSError):  # a store without it (reembed off, or a torn older store)
+                    rgb = None
+            if rgb is None:
+                self.drop("cross_session_positive_no_image", f"older keyframe {match_id} has no stored thumbnail "
+                                                             "to train on (reembed.enabled keeps them)")
+                return
+            self.trainer.learner.push(rgb, FrameMeta(id=match_id, stamp=rec.stamp, env=rec.env, pose=rec.pose))
+        ok = memory.mark_positive(query_id, match_id)
+        self.stats.count("cross_session_positives" if ok else "cross_session_positives_not_stored")
+
+    def update_map_poses(self, ids, poses, groups, newest_id: int, newest_covariance) -> int:
+        """The backend's KeyframePoses (:class:`airloop_ros.proximity.ProximityMap`); how many poses were taken."""
+        if self.proximity is None:
+            return 0
+        self.stats.count("map_pose_messages")
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        with self.retrieval.lock:
+            held = np.isin(ids, np.asarray(self.retrieval.db.ids(), np.int64))
+
+        def odom_of(kid: int):
+            with self.retrieval.lock:
+                db = self.retrieval.db
+                return db.record(kid).pose if kid in db else None
+        return self.proximity.update(ids, poses, groups, newest_id, newest_covariance, held, odom_of)
 
     def update_keyframe_poses(self, stamps_ns, poses) -> int:
         """Relabel the training memory with optimised keyframe poses (labels.pose_source backend).
@@ -359,7 +417,9 @@ class Engine:
         path = path or self.p["state_path"]
         if not path:
             raise ValueError("no path given and the state_path parameter is empty")
-        return self.trainer.call(lambda: self.trainer.load(path), wait_s)
+        out = self.trainer.call(lambda: self.trainer.load(path), wait_s)
+        self._session_started()
+        return out
 
     def reembed_now(self, snap: Snapshot | None = None) -> bool:
         """Re-embed the database with ``snap`` (default the newest): :meth:`Reembedder.reembed_now`."""
@@ -423,4 +483,6 @@ class Engine:
             out.update(self.verifier.view())
         if self.fleet is not None:
             out.update(self.fleet.view())
+        if self.proximity is not None:
+            out.update({f"proximity.{k}": v for k, v in self.proximity.view().items()})
         return out

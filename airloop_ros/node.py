@@ -13,6 +13,8 @@ topic                                     type                                  
 ``camera_info.topic`` (camera/camera_info) sensor_msgs/CameraInfo                sub, reliable keep-last 5
 ``labels.backend_path_topic``             nav_msgs/Path                          sub when labels.pose_source is
 (airloop_pose_graph/path)                                                        backend, reliable keep-last 5
+``proximity.poses_topic``                 airloop_msgs/KeyframePoses             sub when proximity.enabled,
+(airloop_pose_graph/keyframe_poses)                                              reliable keep-last 5
 ``~/loop_candidates``                     airloop_msgs/LoopCandidate             pub, reliable keep-last 100
 ``~/keyframes``                           airloop_msgs/Keyframe                  pub, reliable keep-last 1000
 ``output.lio_sam.topic``                  std_msgs/Float64MultiArray             pub when output.lio_sam.enabled
@@ -71,7 +73,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from airloop_core.images import decode_depth
 
-from airloop_msgs.msg import Keyframe, LoopCandidate
+from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
 from airloop_msgs.msg import SharedKeyframe as SharedKeyframeMsg
 from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
 
@@ -188,6 +190,9 @@ class AirLoopNode(Node):
         if p["labels.pose_source"] == "backend":
             self.create_subscription(Path, p["labels.backend_path_topic"], self._on_backend_path, _INFO_QOS,
                                      callback_group=MutuallyExclusiveCallbackGroup())
+        if self.engine.proximity is not None:
+            self.create_subscription(KeyframePoses, p["proximity.poses_topic"], self._on_map_poses, _INFO_QOS,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
         if p["environment.topic"]:
             # with the images: a switch and the frames around it keep their order
             self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
@@ -262,6 +267,13 @@ class AirLoopNode(Node):
             self.engine.update_keyframe_poses(stamps, np.array(poses).reshape(-1, 7))
         except ValueError as exc:  # a bad pose in the path: counted, labels stay
             self.engine.drop("backend_path_invalid", str(exc))
+
+    def _on_map_poses(self, msg: KeyframePoses) -> None:
+        """The backend's map poses: where today's keyframes lie in the older map, once tied in."""
+        poses = np.array([pose_msg_to_array(p) for p in msg.poses], np.float64).reshape(-1, 7)
+        self.engine.update_map_poses(np.asarray(msg.keyframe_ids, np.int64), poses,
+                                     np.asarray(msg.groups, np.int64), int(msg.newest_keyframe_id),
+                                     np.asarray(msg.newest_covariance, np.float64))
 
     def _on_odometry(self, msg: Odometry) -> None:
         self._submit_pose(msg.header, msg.pose.pose, np.asarray(msg.pose.covariance, np.float64))
@@ -368,6 +380,7 @@ class AirLoopNode(Node):
         m.match_model_version = int(c.match_model_version)
         m.query_robot = getattr(c, "query_robot", "")  # empty: this robot (LoopCandidate.msg)
         m.match_robot = getattr(c, "match_robot", "")
+        m.source = c.source
         m.verified = bool(c.verified)
         if c.verified:
             p = c.relative_pose
@@ -429,6 +442,34 @@ class AirLoopNode(Node):
             st.level, st.message = DiagnosticStatus.WARN, "no valid CameraInfo: nothing verified"
         else:
             st.level, st.message = DiagnosticStatus.OK, "ok"
+        return st
+
+    def _proximity_status(self, name: str, s: dict) -> DiagnosticStatus:
+        """Tie-in to the older map and the proximity loops it brought (airloop_ros/proximity.py)."""
+        c = s["counts"]
+        refused = {k: n for k, n in s["drops"].items() if k.startswith(("map_pose", "cross_session"))}
+        st = DiagnosticStatus(name=f"{name}: proximity", hardware_id=name)
+        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
+            ("tied_in", s["proximity.tied_in"]),
+            ("keyframes_until_tie_in", s["proximity.keyframes_until_tie_in"]),
+            ("session_keyframes", s["proximity.session_keyframes"]),
+            ("older_keyframes_placed", s["proximity.older_keyframes_placed"]),
+            ("tie_ins", s["proximity.tie_ins"]),
+            ("tie_retractions", s["proximity.tie_retractions"]),
+            ("proposals", s["proximity.proposals"]),
+            ("verified_proximity", c.get("verifications_proximity", 0)),
+            ("accepted_proximity", c.get("verifications_proximity_accepted", 0)),
+            ("candidates_proximity", c.get("candidates_source.proximity", 0)),
+            ("candidates_appearance", c.get("candidates_source.appearance", 0)),
+            ("cross_session_positives", c.get("cross_session_positives", 0)),
+        ] + [(f"refused.{k}", n) for k, n in sorted(refused.items())]]
+        if refused:
+            st.level, st.message = DiagnosticStatus.WARN, "; ".join(f"{k} {n}" for k, n in sorted(refused.items()))
+        elif s["proximity.tie_retractions"] and not s["proximity.tied_in"]:
+            st.level, st.message = DiagnosticStatus.WARN, "the backend retracted the tie to the older map"
+        else:
+            st.level = DiagnosticStatus.OK
+            st.message = "tied into the older map" if s["proximity.tied_in"] else "not tied into an older map"
         return st
 
     def _fleet_status(self, name: str, s: dict) -> DiagnosticStatus:
@@ -555,6 +596,8 @@ class AirLoopNode(Node):
             statuses.append(self._verification_status(name, s))
         if self.engine.fleet is not None:
             statuses.append(self._fleet_status(name, s))
+        if self.engine.proximity is not None:
+            statuses.append(self._proximity_status(name, s))
         arr = DiagnosticArray(status=statuses)
         arr.header.stamp = self.get_clock().now().to_msg()
         return arr

@@ -205,6 +205,28 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("verification.positive_labels", False, "A verified loop is a positive pair in the training "
               "memory whatever the odometry says. Off by default: its effect on recall was within noise "
               "(bench/bench_slam.py, docs/results/slam)."),
+    # ---- proximity loops: once today's session is tied into an older map (airloop_core/proximity.py)
+    ParamSpec("proximity.enabled", True, "Once the backend ties today's session into the map of an older one "
+              "(a state loaded at start), propose the older keyframes near today's map pose as verification "
+              "jobs, whatever their descriptor similarity (LoopCandidate.source proximity)."),
+    ParamSpec("proximity.poses_topic", "airloop_pose_graph/keyframe_poses", "airloop_msgs/KeyframePoses of the "
+              "backend (map poses, tied groups, the newest keyframe's covariance); relative."),
+    ParamSpec("proximity.max_per_keyframe", 2, "Older keyframes proposed per new keyframe (nearest first); "
+              "bounds the verification work.", 0, 100),
+    ParamSpec("proximity.base_radius_m", 3.0, "Search radius around the predicted map position when the pose "
+              "is certain: how far apart two views of one place may be.", 0.0, 1e6),
+    ParamSpec("proximity.n_sigma", 3.0, "The radius grows by this many standard deviations of the newest "
+              "optimised keyframe's horizontal position (and of its yaw for the heading test).", 0.0, 100.0),
+    ParamSpec("proximity.drift_per_m", 0.05, "... and by this share of the odometry distance travelled since "
+              "that keyframe (odometry drift).", 0.0, 10.0),
+    ParamSpec("proximity.max_radius_m", 10.0, "The radius never exceeds this (also used when the covariance "
+              "is unusable).", 0.0, 1e6),
+    ParamSpec("proximity.max_yaw_deg", 30.0, "Older keyframes heading more than this away from today's "
+              "look elsewhere and are not proposed.", 0.0, 180.0),
+    ParamSpec("training.cross_session_positives", True, "A verified loop to an older session's keyframe "
+              "(another condition of the same place) brings that keyframe into the training memory as a "
+              "positive of today's: the descriptor learns the change. Needs the older keyframe's thumbnail "
+              "(reembed.enabled keeps them); one without is counted cross_session_positive_no_image."),
     # ---- database consistency
     ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances: the query model moves "
               "to the newer snapshot and the stored descriptors follow, a slice at a time, the stalest first "

@@ -10,6 +10,7 @@ in  airloop_node/loop_candidates        airloop_msgs/LoopCandidate          reli
 in  odom                                nav_msgs/Odometry                   best effort (matches any), 100
 out ~/path                              nav_msgs/Path (frame map_frame)     reliable, after each change
 out ~/map_to_odom                       geometry_msgs/TransformStamped      reliable, after each change
+out ~/keyframe_poses                    airloop_msgs/KeyframePoses          reliable, after each change
 out /diagnostics                        diagnostic_msgs/DiagnosticArray     every diagnostics.period_s (steady clock)
 srv ~/write                             airloop_msgs/SaveState              graph + trajectories to a folder
 
@@ -124,7 +125,7 @@ def _fill_pose(msg_pose, p: np.ndarray):
 class PoseGraphNode(rclpy.node.Node):
     def __init__(self, node_name: str = "airloop_pose_graph", **kwargs):
         super().__init__(node_name, **kwargs)
-        from airloop_msgs.msg import Keyframe, LoopCandidate
+        from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
         from airloop_msgs.srv import SaveState
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import TransformStamped
@@ -155,6 +156,7 @@ class PoseGraphNode(rclpy.node.Node):
 
         self.pub_path = self.create_publisher(PathMsg, "~/path", OUT_QOS)
         self.pub_tf = self.create_publisher(TransformStamped, "~/map_to_odom", OUT_QOS)
+        self.pub_poses = self.create_publisher(KeyframePoses, "~/keyframe_poses", OUT_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUT_QOS)
         self.create_subscription(Keyframe, p["keyframes.topic"], self._on_keyframe, KEYFRAME_QOS)
         self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
@@ -256,6 +258,29 @@ class PoseGraphNode(rclpy.node.Node):
         r = tf.transform.rotation
         r.x, r.y, r.z, r.w = (float(v) for v in c[3:])
         self.pub_tf.publish(tf)
+        self._publish_keyframe_poses(stamps[-1], poses)
+
+    def _publish_keyframe_poses(self, newest_stamp: float, poses: np.ndarray) -> None:
+        """Map poses, tied groups and the newest keyframe's marginal covariance, for airloop_node's proximity."""
+        from airloop_msgs.msg import KeyframePoses
+        from geometry_msgs.msg import Pose
+
+        ids = self.graph.keyframe_ids
+        msg = KeyframePoses()
+        msg.header.frame_id = self.p["map_frame"]
+        _to_time(msg.header.stamp, newest_stamp)
+        msg.keyframe_ids = [int(i) for i in ids]
+        for pose in poses:
+            p = Pose()
+            _fill_pose(p, pose)
+            msg.poses.append(p)
+        msg.groups = [int(g) for g in self.graph.groups()]
+        msg.newest_keyframe_id = int(ids[-1])
+        try:
+            msg.newest_covariance = [float(v) for v in self.graph.marginal_covariance(ids[-1]).reshape(36)]
+        except (RuntimeError, KeyError, ValueError):  # no marginal yet (GTSAM raises): all zero = unknown
+            self.counts["marginal_unavailable"] += 1
+        self.pub_poses.publish(msg)
 
     def status(self) -> dict[str, int]:
         """Every counter: the node's and the graph's (reasons of airloop_core.posegraph.REASONS)."""

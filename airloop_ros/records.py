@@ -51,6 +51,7 @@ class Candidate:
     covariance: np.ndarray | None = None  # 6x6 of xi in T_match_query = T_hat Exp(xi), (x y z rot_x rot_y rot_z)
     mode: str = ""  # 'rgbd' | 'mono' when verified
     match_model_version: int = 0  # of the match's stored descriptor (older while re-embedding catches up)
+    source: str = "appearance"  # how the match was proposed: 'appearance' | 'proximity' (LoopCandidate.source)
 
 
 @dataclass
@@ -106,3 +107,8 @@ class Matches:
     pose_covariance: np.ndarray | None = None
     # one verification result per match (same order) once a verifier checked them; () = unchecked
     checks: tuple = ()
+    # how each match was proposed (same order): "appearance" | "proximity"; () = all appearance
+    sources: tuple = ()
+
+    def source(self, i: int) -> str:
+        return self.sources[i] if self.sources else "appearance"

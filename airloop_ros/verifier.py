@@ -222,9 +222,8 @@ class VerificationStage:
         K = None if camera is None else scale_intrinsics(camera[0], camera[1], rgb.shape[:2])
         if self.fleet is not None:
             self.fleet.own_features(result.keyframe_id, feats, K)
-        own = [i for i, (_m, rec) in enumerate(result.matches) if not isinstance(rec, SharedKeyframe)]
-        foreign = [i for i, (_m, rec) in enumerate(result.matches) if isinstance(rec, SharedKeyframe)]
-        top = own[:self.p["verification.top_k"]] + foreign[:self._fleet_top_k()]
+        own, near, foreign = _split(result)
+        top = own[:self.p["verification.top_k"]] + near + foreign[:self._fleet_top_k()]
         checks: list = [None] * len(result.matches)
         if camera is None:
             if top:
@@ -242,7 +241,8 @@ class VerificationStage:
                 if isinstance(rec, SharedKeyframe):
                     checks[i] = self._verify_foreign(feats, result.frame.env, rec, K)
                     continue
-                if settled >= wanted:
+                proximity = result.source(i) == "proximity"
+                if not proximity and settled >= wanted:  # proximity matches are published besides these
                     self.stats.count("verifications_not_needed")
                     continue
                 if tried >= tries:
@@ -252,7 +252,12 @@ class VerificationStage:
                     mf = r.db.features(m.id) if m.id in r.db else None
                 checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env))
                 tried += 1
-                if not required or (checks[i] is not None and checks[i].accepted):
+                accepted = checks[i] is not None and checks[i].accepted
+                if proximity:
+                    self.stats.count("verifications_proximity")
+                    if accepted:
+                        self.stats.count("verifications_proximity_accepted")
+                elif not required or accepted:
                     settled += 1
         self._publish(result, checks)
 
@@ -317,15 +322,31 @@ class VerificationStage:
         return policy == "always"
 
     def _publish(self, result: Matches, checks: list) -> None:
-        pairs = list(zip(result.matches, checks))
-        if self.p["verification.required"]:
-            pairs = [(m, c) for m, c in pairs if c is not None and c.accepted]
-        own = [(m, c) for m, c in pairs if not isinstance(m[1], SharedKeyframe)]
-        pairs = own[:self.p["retrieval.max_candidates"]] + \
-            [(m, c) for m, c in pairs if isinstance(m[1], SharedKeyframe)][:self._fleet_top_k()]
-        for (m, rec), c in pairs:
+        """Own appearance matches up to retrieval.max_candidates, accepted proximity ones, other robots'."""
+        keep = [i for i, c in enumerate(checks)
+                if not self.p["verification.required"] or (c is not None and c.accepted)]
+        own, near, foreign = _split(result, keep)
+        near = [i for i in near if checks[i] is not None and checks[i].accepted]  # a proximity guess needs its check
+        chosen = own[:self.p["retrieval.max_candidates"]] + near + foreign[:self._fleet_top_k()]
+        for i in chosen:
+            m, rec = result.matches[i]
+            c = checks[i]
             if c is not None and c.accepted and self.on_verified is not None and not isinstance(rec, SharedKeyframe):
                 self.on_verified(result.keyframe_id, int(m.id))
-        if pairs or not self.p["verification.required"]:
-            self.output(dataclasses.replace(result, matches=tuple(m for m, _ in pairs),
-                                            checks=tuple(c for _, c in pairs)))
+        if chosen or not self.p["verification.required"]:
+            self.output(dataclasses.replace(result, matches=tuple(result.matches[i] for i in chosen),
+                                            checks=tuple(checks[i] for i in chosen),
+                                            sources=tuple(result.source(i) for i in chosen)))
+
+
+def _split(result: Matches, rows=None) -> tuple[list[int], list[int], list[int]]:
+    """Indices (of ``rows``, default all) of own appearance matches, own proximity ones, other robots'."""
+    own, near, foreign = [], [], []
+    for i in range(len(result.matches)) if rows is None else rows:
+        if isinstance(result.matches[i][1], SharedKeyframe):
+            foreign.append(i)
+        elif result.source(i) == "proximity":
+            near.append(i)
+        else:
+            own.append(i)
+    return own, near, foreign

@@ -39,11 +39,13 @@ from typing import Callable
 import numpy as np
 
 from airloop_core.geometry import matrix_to_pose, pose_to_matrix
+from airloop_core.index import Match
 from airloop_core.memory import FrameMeta
 
 from .depth_pairing import DepthPairing
 from .keyframes import KeyframeSelector
 from .pose_history import PoseHistory, PoseLookup
+from .proximity import ProximityMap
 from .queues import DropOldestQueue
 from .records import Frame, Matches, Snapshot
 from .retrieval import RetrievalState
@@ -72,7 +74,8 @@ class Worker:
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
                  stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None,
-                 trunk: TrunkCache | None = None, pairing: DepthPairing | None = None):
+                 trunk: TrunkCache | None = None, pairing: DepthPairing | None = None,
+                 proximity: ProximityMap | None = None):
         self.p = params
         self.frames = frames
         self.pushes = pushes
@@ -95,6 +98,8 @@ class Worker:
         self.trunk = trunk
         # depth images wait for the frames still queued here; a frame that is no keyframe lets its depth go
         self.pairing = pairing
+        # once today's session is tied into an older map: older keyframes near today's map pose
+        self.proximity = proximity
         # map <- odom of the pose graph's latest optimised keyframe (labels.pose_source backend): keyframes
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
@@ -133,6 +138,23 @@ class Worker:
             if remaining > 0:
                 self.history.wait_until(stamp, remaining)
         return self.history.lookup(stamp)
+
+    def _near(self, desc: np.ndarray, pose, found) -> tuple:
+        """Proximity matches of a new keyframe (under the retrieval lock): (Match, record) pairs, nearest first."""
+        if self.proximity is None:
+            return ()
+        ids = self.proximity.propose(pose, exclude=[m.id for m in found])
+        db = self.retrieval.db
+        ids = [i for i in ids if i in db]  # a load may have replaced the database meanwhile
+        if not ids:
+            return ()
+        sims = db.similarities(desc, ids)
+        self.stats.count("proximity_proposals", len(ids))
+        out = []
+        for i, s in zip(ids, sims):
+            rec = db.record(i)
+            out.append((Match(int(i), rec.stamp, float(s)), rec))
+        return tuple(out)
 
     def process(self, f: Frame) -> None:
         kept = False
@@ -178,16 +200,22 @@ class Worker:
             found = r.db.query(desc, f.env, stamp, self._k, p["retrieval.min_similarity"],
                                p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
             pairs = tuple((m, r.db.record(m.id)) for m in found)
+            near = self._near(desc, pose, found)
             r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
             if feats is not None and jpeg is not None:
                 trunk.put(r.db, kid, feats)
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
+        sources = ("appearance",) * len(pairs) + ("proximity",) * len(near)
+        pairs += near
         if self.fleet is not None:
             self.fleet.own_keyframe(kid, f.stamp_ns, f.frame_id, f.env, desc, snap.version)
-            pairs += tuple(self.fleet.query(desc, f.env))
-        result = Matches(kid, f, seen, pose, snap.version, pairs, pose_covariance=found_pose.covariance)
+            shared = tuple(self.fleet.query(desc, f.env))
+            pairs += shared
+            sources += ("appearance",) * len(shared)
+        result = Matches(kid, f, seen, pose, snap.version, pairs, pose_covariance=found_pose.covariance,
+                         sources=sources)
         if pose is not None:
             self.on_keyframe(result)
         else:

@@ -557,6 +557,12 @@ class PoseGraph:
                 root[max(a, b)] = min(a, b)
         return [find(a) for a in range(len(root))]
 
+    def groups(self) -> np.ndarray:
+        """(n,) per keyframe (keyframe order) the group of segments accepted loops tie it into: the
+        smallest segment index of the group. Keyframes of one group lie in one consistent frame."""
+        comp = self._components()
+        return np.array([comp[s] for s in self._segment], dtype=np.int64)
+
     def _checkable(self, i: int, j: int, comp: list[int] | None = None):
         """(predicted T_ij, its covariance from the graph in GTSAM order) or None where no loop ties
         the two keyframes' segments (the graph knows nothing of their relative pose)."""

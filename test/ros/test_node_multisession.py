@@ -163,3 +163,66 @@ def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into
 
 def ns_of(t) -> int:
     return t.sec * 10**9 + t.nanosec
+
+
+def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pose(ros, tmp_path, winter_day):
+    """Proximity loops: after the backend ties today's winter drive into yesterday's summer map (from the
+    first verified loops), the node proposes yesterday's keyframes near today's map pose whatever their
+    descriptor similarity; they are verified (depth geometry across seasons), published with source
+    'proximity', and they are the right places."""
+    summer, winter = winter_day
+    state, day1_graph = tmp_path / "state.ckpt", tmp_path / "day1_graph"
+    # the shipped top_k: appearance finds a few loops across seasons, enough to tie today in
+    params = node_params(state_path=str(state), environment__initial="meadow_summer",
+                         retrieval__exclude_recent_s=5.0, verification__top_k=3)
+    node = ros.airloop(**params)
+    backend = _backend(ros, "airloop_pose_graph", output__dir=str(day1_graph))
+    probe = ros.probe()
+    s = Sensors(probe, node)
+    s.camera_info(summer[0].K)
+    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    drive(s, node.engine, summer)
+    published = node.engine.stats.counts()["keyframes"] - node.engine.stats.counts().get("keyframes_without_pose", 0)
+    wait_for(lambda: backend.status().get("graph_keyframes") == published, 20, "yesterday's keyframes in the graph")
+    assert probe.call(SaveState, "save_state", path="", include_memory=True).success
+    backend.write_outputs(day1_graph)
+    ros.remove(node)
+    ros.remove(backend)
+    day1 = {ns(x) for x in summer}
+    c1 = len(probe.got(probe.candidates))
+
+    node = ros.airloop(**{**params, "environment__initial": "meadow_winter_day2", "load_on_start": True})
+    first = node.engine.proximity.session_first_id
+    assert first == published and node.engine.status()["proximity.tied_in"] is False
+    backend = _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
+    s = Sensors(probe, node)
+    s.camera_info(winter[0].K)
+    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    T = pose_to_matrix(as_pose([20.0, -5.0, 0.0, 0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)]))
+    eng = node.engine
+    for r in [dataclasses.replace(x, pose=_offset_pose(T, x.pose)) for x in winter]:
+        msgs = eng.stats.counts().get("map_pose_messages", 0)
+        before = eng.stats.counts().get("keyframes", 0)
+        drive(s, eng, [r])
+        if eng.stats.counts().get("keyframes", 0) > before:
+            # as on a robot, the backend's answer to a keyframe arrives before the next one (10 Hz)
+            wait_for(lambda: eng.stats.counts().get("map_pose_messages", 0) > msgs, 20, "map poses back at the node")
+    n = eng.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "today's candidates delivered")
+    st = eng.status()
+    assert st["proximity.tied_in"] is True and st["proximity.tie_ins"] == 1
+    assert 0 <= st["proximity.keyframes_until_tie_in"] < st["proximity.session_keyframes"]
+    assert st["proximity.older_keyframes_placed"] == published
+    near = [c for c in probe.got(probe.candidates)[c1:] if c.source == "proximity"]
+    assert all(c.source in ("appearance", "proximity") for c in probe.got(probe.candidates))
+    assert len(near) >= 3, f"proximity candidates ({st['proximity.proposals']} proposed)"
+    truth = {ns(x): x.pose for x in winter} | {ns(x): x.pose for x in summer}
+    for c in near:
+        assert c.verified and ns_of(c.match_stamp) in day1 and c.match_keyframe_id < first
+        gt = relative_pose(truth[ns_of(c.match_stamp)], truth[ns_of(c.query_stamp)])
+        p = c.relative_pose_match_query.position
+        assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.5
+    assert st["counts"].get("verifications_proximity_accepted", 0) == len(near)
+    # bounded: never more proposals than keyframes after the tie-in allow
+    after = st["proximity.session_keyframes"] - st["proximity.keyframes_until_tie_in"]
+    assert st["proximity.proposals"] <= after * eng.p["proximity.max_per_keyframe"]

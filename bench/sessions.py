@@ -1,0 +1,585 @@
+"""Many sessions of one site: does the node find yesterday's (and the day before's) map, session after session?
+
+    .venv/bin/python -m bench.sessions --seeds S [S ...] [--sessions ENV ...] [--frames N] --json OUT
+        [--gt-dist 3.0] [--gt-yaw 30.0] [--keep]
+
+Per world seed, one site (default: the meadow) is visited in ``--sessions`` (default meadow_summer,
+meadow_winter, meadow_fog, meadow_night, meadow_dense_fog: one layout and one world frame under five
+conditions), one bag each, the stamps of session k starting a day after those of session k-1 (a
+real clock moves on). Every session is a FRESH ``airloop_node`` process started from the state the
+previous session saved (``load_on_start``; state file and keyframe store copied, training memory
+included) and a fresh ``airloop_pose_graph`` started from the previous session's graph
+(``graph.load_dir``). Two chains of sessions, in separate replays: the learning node (the synthetic
+preset the demo uses, plus only ``retrieval.within_environment:=false``, which a multi-session user
+sets since the environments are conditions of one site) and the frozen node (the same, training off).
+
+Reported per session after the first, per node kind (ground truth: two keyframes within ``--gt-dist``
+m and ``--gt-yaw`` deg, :func:`airloop_core.groundtruth.same_place`; a *revisit* is one of today's
+keyframes with such a keyframe in an older session):
+
+- appearance-only cross-session retrieval: today's keyframes ranked against ALL older sessions'
+  keyframes by the cosine of their descriptors, computed here offline from the keyframe store's
+  thumbnails with the model the node STARTED the session with (the state saved at the end of the
+  previous session): ``appearance_r1`` / ``appearance_rk`` over the revisits, K = the node's
+  ``verification.top_k``;
+- tie-in: the node's ``<node>: proximity`` diagnostics (``tied_in``, ``keyframes_until_tie_in``) when
+  the node publishes them; otherwise the bench's own figure, the index in today's keyframe order of
+  the first keyframe with a verified candidate to an older session (the first loop the backend can
+  tie today's segment in with; it needs a consistent second one, so this is a lower bound).
+  ``tie_in_from`` says which;
+- verified cross-session loops (query today, match any older session): their recall of today's
+  revisits, precision and the share with a pose error within 0.5 m and 5 deg, also split by
+  ``LoopCandidate.source`` (appearance / proximity; "unlabelled" when a node leaves it empty);
+- anchored ATE: today's optimised keyframes in the first session's frame under ONE rigid alignment
+  fitted on the first session's keyframes (a session never tied in lies anywhere), next to today's
+  raw odometry under the same alignment; within-session verified precision; images dropped (the
+  node's ``dropped.*`` input counters, summed);
+- at the end, forgetting: the first session's keyframes queried against the first session's
+  keyframes outside the node's temporal exclusion (``retrieval.exclude_recent_s`` and
+  ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.demo.retrieval_recall`), R@1 with the
+  final model and with the model at the end of the first session.
+
+Between sessions the robot is parked. Training while parked (an ``--idle-steps`` variant) waits for
+the node to learn while idle, which it does not yet; this bench has no such option.
+
+The JSON (written atomically; NaN, nothing to score, as null): ``args``; ``summary`` with, per node
+kind, a list over the sessions after the first of means over seeds (``appearance_r1``,
+``appearance_rk``, ``tied_in`` {``all``, ``share``}, ``keyframes_until_tie_in`` (seeds that tied),
+``keyframes_until_tie_in_censored`` (a seed that never tied counts today's keyframe count),
+``verified_recall``, ``verified_precision``, ``anchored_ate_opt``, ``anchored_ate_odom``,
+``images_dropped``, ...), ``paired_r1_last`` and ``paired_until_tie_in_last`` (learning - frozen at the
+last session, censored form, :func:`airloop_core.metrics.paired.paired_difference`) and
+``forgetting``; ``seeds``: the per-seed raw rows with their ``wall_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from airloop_core.atomic import atomic_write_text
+from airloop_core.geometry import relative_pose
+from airloop_core.groundtruth import same_place
+from airloop_core.metrics.ate import umeyama_alignment
+from airloop_core.metrics.paired import paired_difference
+
+KINDS = ("learning", "frozen")
+DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog")
+# One seed (5 sessions x 2 node kinds, 10 Hz real time) took ... on this 2-core machine (see main).
+DEFAULT_FRAMES = 400
+CROSS = {"retrieval.within_environment": "false"}
+DAY_S = 86400.0
+POSE_OK_M, POSE_OK_DEG = 0.5, 5.0
+SOURCES = ("appearance", "proximity")
+NAN = float("nan")
+
+
+# ------------------------------------------------------------------------------------ pure scoring
+def _unit(d) -> np.ndarray:
+    d = np.asarray(d, dtype=np.float64)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def cross_session_recall(query_desc, query_poses, ref_desc, ref_poses, k: int, gt_dist: float,
+                         gt_yaw: float) -> dict:
+    """Appearance-only retrieval of ``query`` keyframes among ``ref`` ones (cosine of descriptors).
+
+    Over the queries with a true revisit among the refs (``same_place``): ``recall_at_1`` (the most
+    similar ref is a true one) and ``recall_at_k`` (a true one among the ``k`` most similar). A tie
+    ranks the true ref last, so a constant descriptor scores nothing. NaN without revisits."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    q, r = _unit(np.reshape(query_desc, (len(query_poses), -1))), _unit(np.reshape(ref_desc, (len(ref_poses), -1)))
+    qp = np.asarray(query_poses, dtype=np.float64).reshape(-1, 7)
+    rp = np.asarray(ref_poses, dtype=np.float64).reshape(-1, 7)
+    ranks = []
+    for i in range(len(qp)):
+        true = same_place(qp[i], rp, gt_dist, gt_yaw) if len(rp) else np.zeros(0, bool)
+        if not true.any():
+            continue
+        sim = r @ q[i]
+        best = sim[true].max()
+        ranks.append(1 + int(np.count_nonzero(~true & (sim >= best))))
+    ranks = np.asarray(ranks)
+    share = (lambda hit: float(hit.mean())) if len(ranks) else (lambda hit: NAN)
+    return {"revisits": int(len(ranks)), "recall_at_1": share(ranks == 1), "recall_at_k": share(ranks <= k)}
+
+
+def revisit_stamps(today: dict[int, np.ndarray], older: dict[int, np.ndarray], gt_dist: float,
+                   gt_yaw: float) -> set[int]:
+    """Today's keyframe stamps (``today``: stamp -> ground-truth pose) with a true revisit among ``older``."""
+    if not older:
+        return set()
+    ref = np.array(list(older.values()), dtype=np.float64).reshape(-1, 7)
+    return {ns for ns, p in today.items() if same_place(p, ref, gt_dist, gt_yaw).any()}
+
+
+def tie_in_index(today_stamps, matches, older: set[int]) -> int | None:
+    """The bench's tie-in: the index, in today's keyframe order (by stamp), of the first of today's
+    keyframes that is the query of a verified candidate to an older session's keyframe; None: none."""
+    pos = {ns: i for i, ns in enumerate(sorted(today_stamps))}
+    idx = [pos[m.query_stamp_ns] for m in matches
+           if m.verified and m.query_stamp_ns in pos and m.match_stamp_ns in older]
+    return min(idx) if idx else None
+
+
+def node_tie_in(status: dict | None) -> tuple[bool, int | None] | None:
+    """(tied, keyframes until the tie-in or None) from the node's ``proximity`` status; None when the
+    node publishes no such status (or one without ``tied_in``)."""
+    if not status or "tied_in" not in status:
+        return None
+    tied = str(status["tied_in"]).strip().lower() == "true"
+    try:
+        n = int(status.get("keyframes_until_tie_in", -1))
+    except (TypeError, ValueError):
+        n = -1
+    return tied, (n if tied and n >= 0 else None)
+
+
+def tie_in(status: dict | None, bench_index: int | None) -> dict:
+    """The tie-in figure of a session: the node's when it reports one, else the bench's."""
+    node = node_tie_in(status)
+    if node is not None:
+        return {"tied_in": node[0], "keyframes_until_tie_in": node[1], "tie_in_from": "node"}
+    return {"tied_in": bench_index is not None, "keyframes_until_tie_in": bench_index, "tie_in_from": "bench"}
+
+
+def verified_loops(matches, gt: dict, today: set[int], older: set[int], revisits: set[int], gt_dist: float,
+                   gt_yaw: float) -> dict[str, dict]:
+    """Verified cross-session candidates (query in ``today``, match in ``older``), all together
+    (``all``) and per ``source``: how many, how many of one place (``correct``), ``precision``,
+    ``recall`` (revisits with a correct one over ``revisits``) and ``pose_ok`` (share whose
+    T_match_query is within 0.5 m and 5 deg of the ground truth's). ``gt``: stamp -> (env, pose7)."""
+    from airloop_ros.demo import pose_error
+
+    cross = [m for m in matches if m.verified and m.query_stamp_ns in today and m.match_stamp_ns in older]
+    groups = {"all": cross, **{s: [] for s in SOURCES}}
+    for m in cross:
+        groups.setdefault(m.source or "unlabelled", []).append(m)
+    out = {}
+    for g, ms in groups.items():
+        hit, correct, ok = set(), 0, []
+        for m in ms:
+            q, r = gt[m.query_stamp_ns][1], gt[m.match_stamp_ns][1]
+            if same_place(q, r, gt_dist, gt_yaw):
+                correct += 1
+                hit.add(m.query_stamp_ns)
+            if m.pose is not None:
+                te, re = pose_error(np.asarray(m.pose, dtype=np.float64), relative_pose(r, q))
+                ok.append(te <= POSE_OK_M and re <= POSE_OK_DEG)
+        out[g] = {"verified": len(ms), "correct": correct, "precision": correct / len(ms) if ms else NAN,
+                  "recall": len(hit & revisits) / len(revisits) if revisits else NAN,
+                  "pose_ok": float(np.mean(ok)) if ok else NAN}
+    return out
+
+
+def within_session_precision(matches, gt: dict, today: set[int], gt_dist: float, gt_yaw: float) -> dict:
+    """Verified candidates with both keyframes in today's session and the share of one place."""
+    ms = [m for m in matches if m.verified and m.query_stamp_ns in today and m.match_stamp_ns in today]
+    good = sum(bool(same_place(gt[m.query_stamp_ns][1], gt[m.match_stamp_ns][1], gt_dist, gt_yaw)) for m in ms)
+    return {"verified": len(ms), "precision": good / len(ms) if ms else NAN}
+
+
+def anchored_ate(stamps_s, optimised, odometry, gt: dict, first: set[int], today: set[int],
+                 tol_s: float = 5e-3) -> tuple[float, float]:
+    """(ATE of today's optimised keyframes, of today's odometry) under ONE rigid alignment of the
+    optimised keyframes of the ``first`` session onto the ground truth (RMSE, metres). Backend
+    keyframes are matched to ground-truth stamps (``gt``: stamp_ns -> (env, pose7)) within ``tol_s``.
+    NaN when either side has fewer than 3 keyframes or the alignment is degenerate."""
+    keys = np.array(sorted(gt), dtype=np.int64)
+    st = np.rint(np.asarray(stamps_s, dtype=np.float64) * 1e9).astype(np.int64)
+    if not len(keys) or not len(st):
+        return NAN, NAN
+    hi = np.clip(np.searchsorted(keys, st), 0, len(keys) - 1)
+    lo = np.maximum(hi - 1, 0)
+    near = np.where(np.abs(keys[hi] - st) < np.abs(keys[lo] - st), keys[hi], keys[lo])
+    close = np.abs(near - st) <= tol_s * 1e9
+    old = close & np.isin(near, list(first))
+    new = close & np.isin(near, list(today))
+    if old.sum() < 3 or new.sum() < 3:
+        return NAN, NAN
+    g = np.array([gt[int(n)][1][:3] for n in near])
+    opt = np.asarray(optimised, dtype=np.float64)[:, :3]
+    odo = np.asarray(odometry, dtype=np.float64)[:, :3]
+    try:
+        R, t, _ = umeyama_alignment(opt[old], g[old])
+    except ValueError:
+        return NAN, NAN
+
+    def rmse(est):
+        return float(np.sqrt(np.mean(np.sum((est[new] @ R.T + t - g[new]) ** 2, axis=1))))
+    return rmse(opt), rmse(odo)
+
+
+def images_dropped(inputs: dict) -> int:
+    """Sum of the node's ``dropped.*`` input counters (its inputs diagnostics)."""
+    total = 0
+    for k, v in (inputs or {}).items():
+        if k.startswith("dropped."):
+            try:
+                total += int(float(v))
+            except ValueError:
+                pass
+    return total
+
+
+# ------------------------------------------------------------------------------------ aggregation
+def _mean(values) -> float:
+    v = np.array([x for x in values if x is not None], dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else NAN
+
+
+def _interval(d) -> dict:
+    return {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped}
+
+
+def censored_until(row: dict) -> float:
+    """Keyframes until the tie-in; a session that never tied counts all its keyframes (a lower bound)."""
+    if row["tied_in"] and row["keyframes_until_tie_in"] is not None:
+        return float(row["keyframes_until_tie_in"])
+    return float(row["keyframes"])
+
+
+def summarise(rows: list[dict]) -> dict:
+    """The ``summary`` of per-seed ``rows`` (each ``{kind: {"sessions": [...], "forgetting": {...}}}``)."""
+    if not rows:
+        raise ValueError("no seeds to summarise")
+    n_sessions = {len(r[k]["sessions"]) for r in rows for k in KINDS}
+    if len(n_sessions) != 1:
+        raise ValueError(f"seeds disagree on the number of sessions: {sorted(n_sessions)}")
+    out: dict = {}
+    for kind in KINDS:
+        per = []
+        for j in range(len(rows[0][kind]["sessions"])):
+            ss = [r[kind]["sessions"][j] for r in rows]
+            tied = [bool(s["tied_in"]) for s in ss]
+            per.append({
+                "session": ss[0]["session"], "environment": ss[0]["environment"],
+                "appearance_r1": _mean(s["appearance_r1"] for s in ss),
+                "appearance_rk": _mean(s["appearance_rk"] for s in ss),
+                "tied_in": {"all": all(tied), "share": float(np.mean(tied))},
+                "keyframes_until_tie_in": _mean(s["keyframes_until_tie_in"] for s in ss if s["tied_in"]),
+                "keyframes_until_tie_in_censored": _mean(censored_until(s) for s in ss),
+                "verified_recall": _mean(s["verified_recall"] for s in ss),
+                "verified_precision": _mean(s["verified_precision"] for s in ss),
+                "verified_pose_ok": _mean(s["verified_pose_ok"] for s in ss),
+                "within_session_precision": _mean(s["within_session_precision"] for s in ss),
+                "anchored_ate_opt": _mean(s["anchored_ate_opt"] for s in ss),
+                "anchored_ate_odom": _mean(s["anchored_ate_odom"] for s in ss),
+                "images_dropped": _mean(s["images_dropped"] for s in ss),
+                "keyframes": _mean(s["keyframes"] for s in ss),
+                "revisits": _mean(s["revisits"] for s in ss),
+            })
+        out[kind] = per
+
+    def last(kind, f):
+        return [f(r[kind]["sessions"][-1]) for r in rows]
+    out["paired_r1_last"] = _interval(paired_difference(last("learning", lambda s: s["appearance_r1"]),
+                                                        last("frozen", lambda s: s["appearance_r1"])))
+    out["paired_until_tie_in_last"] = _interval(paired_difference(last("learning", censored_until),
+                                                                  last("frozen", censored_until)))
+    fl = [r["learning"]["forgetting"] for r in rows]
+    ff = [r["frozen"]["forgetting"] for r in rows]
+    out["forgetting"] = {
+        "learning_r1_first_model": _mean(f["r1_first_model"] for f in fl),
+        "learning_r1_final_model": _mean(f["r1_final_model"] for f in fl),
+        "frozen_r1_final_model": _mean(f["r1_final_model"] for f in ff),
+        # what the learning node keeps of the first session, against the never-changing frozen model
+        "paired_learning_minus_frozen": _interval(paired_difference([f["r1_final_model"] for f in fl],
+                                                                    [f["r1_final_model"] for f in ff])),
+        # the learning node's own loss since the end of the first session
+        "paired_learning_final_minus_first": _interval(paired_difference([f["r1_final_model"] for f in fl],
+                                                                         [f["r1_first_model"] for f in fl])),
+    }
+    return out
+
+
+def jsonable(x):
+    """``x`` with NaN/inf floats as None and numpy scalars as Python ones (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def format_table(summary: dict, top_k: int) -> str:
+    """The markdown table of the summary (means over seeds) and the paired lines."""
+    def f(x):
+        return "-" if x is None or x != x else f"{x:.2f}"
+    lines = [f"| node | session | environment | kf | revisits | R@1 | R@{top_k} | tied (share) | kf until tie-in "
+             "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt | anchored ATE odom | dropped |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for kind in KINDS:
+        for s in summary[kind]:
+            lines.append(f"| {kind} | {s['session']} | {s['environment']} | {f(s['keyframes'])} | {f(s['revisits'])} "
+                         f"| {f(s['appearance_r1'])} | {f(s['appearance_rk'])} | {f(s['tied_in']['share'])} "
+                         f"| {f(s['keyframes_until_tie_in'])} | {f(s['verified_recall'])} "
+                         f"| {f(s['verified_precision'])} | {f(s['verified_pose_ok'])} "
+                         f"| {f(s['within_session_precision'])} | {f(s['anchored_ate_opt'])} "
+                         f"| {f(s['anchored_ate_odom'])} | {f(s['images_dropped'])} |")
+
+    def iv(d):
+        return f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] (n={d['n']})"
+    fg = summary["forgetting"]
+    lines += ["", f"appearance R@1 at the last session, learning - frozen (95 % t): {iv(summary['paired_r1_last'])}",
+              "keyframes until tie-in at the last session (untied = all of today's), learning - frozen: "
+              f"{iv(summary['paired_until_tie_in_last'])}",
+              f"forgetting, first session's R@1: learning {f(fg['learning_r1_first_model'])} at the end of it -> "
+              f"{f(fg['learning_r1_final_model'])} with the final model; frozen {f(fg['frozen_r1_final_model'])}; "
+              f"learning - frozen {iv(fg['paired_learning_minus_frozen'])}; learning final - first "
+              f"{iv(fg['paired_learning_final_minus_first'])}"]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------ arguments
+def parse_args(argv=None) -> argparse.Namespace:
+    from bags_tools.synth.world import ENVIRONMENTS
+
+    ap = argparse.ArgumentParser(prog="python -m bench.sessions", description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", required=True, help="world seeds (one chain of sessions each)")
+    ap.add_argument("--sessions", nargs="+", default=list(DEFAULT_SESSIONS),
+                    help="the environment of each session, in order (conditions of one place)")
+    ap.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="frames per session (10 Hz)")
+    ap.add_argument("--gt-dist", type=float, default=3.0)
+    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    ap.add_argument("--json", required=True, help="where the results go (written atomically)")
+    ap.add_argument("--keep", action="store_true", help="keep each seed's work folder (bags, states, logs)")
+    args = ap.parse_args(argv)
+    unknown = [e for e in args.sessions if e not in ENVIRONMENTS]
+    if unknown:
+        ap.error(f"unknown environment {unknown[0]!r} in --sessions; available: {', '.join(ENVIRONMENTS)}")
+    if len(args.sessions) < 2:
+        ap.error(f"--sessions needs at least 2 sessions (a first one and one that finds it), got {args.sessions}")
+    places = {ENVIRONMENTS[e].place for e in args.sessions}
+    if len(places) > 1:  # ground-truth poses of two places do not compare
+        ap.error(f"--sessions must be conditions of one place, got places {sorted(places)}")
+    if args.frames < 20:
+        ap.error(f"--frames must be >= 20, got {args.frames}")
+    if any(s < 0 for s in args.seeds):
+        ap.error(f"seeds must be >= 0, got {args.seeds}")
+    if len(set(args.seeds)) != len(args.seeds):
+        ap.error(f"seeds listed twice: {args.seeds}")
+    Path(args.json).resolve().parent.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+# ------------------------------------------------------------------------------------ the runs
+def node_params() -> dict:
+    """The node's parameters as the replays set them (preset + CROSS), typed, to read its states."""
+    from airloop_ros.demo import preset_params
+
+    p = preset_params()
+    p["retrieval.within_environment"] = False
+    p["state.adopt_config"] = True  # only the model is wanted here, whatever the learner settings
+    return p
+
+
+def load_state(path: Path, p: dict):
+    """(model snapshot in eval mode, its version, keyframe database) of a saved node state."""
+    from airloop_ros.trainer import read_state
+
+    st = read_state(str(path), p)
+    model, version = st.learner.snapshot_model()
+    return model, int(version), st.db
+
+
+def embed(model, thumbs: np.ndarray, batch: int = 32) -> np.ndarray:
+    """Descriptors of thumbnails as the node computes them: through the frozen trunk's float16 output
+    when the model has frozen stages (the node's trunk cache), else the whole network."""
+    from airloop_core.model.embed import embed_frames, embed_trunk_features, trunk_features
+
+    out = []
+    for i in range(0, len(thumbs), batch):
+        x = thumbs[i:i + batch]
+        out.append(embed_trunk_features(model, trunk_features(model, x)) if getattr(model, "freeze_stages", 0)
+                   else embed_frames(model, x))
+    return np.concatenate(out) if out else np.zeros((0, 1), np.float32)
+
+
+def db_keyframes(db, gt: dict) -> list[tuple[int, int]]:
+    """(keyframe id, stamp_ns) of the database's keyframes with ground truth, by stamp."""
+    rows = [(kid, db.record(kid).stamp_ns) for kid in db.ids()]
+    return sorted(((k, ns) for k, ns in rows if ns in gt), key=lambda r: r[1])
+
+
+def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[Path]]:
+    """Replay every session for one node kind, each from the previous one's state and graph."""
+    from airloop_ros.demo import backend_name, run_replay
+
+    name = f"airloop_{kind}"
+    bname = backend_name(name)
+    results, dirs = [], []
+    for k, (bag, (gt, _)) in enumerate(bags):
+        w = work / f"{name}_s{k + 1}"
+        w.mkdir()
+        extra, backend_extra = dict(CROSS), None
+        if k:
+            prev = dirs[-1]
+            for f in prev.iterdir():  # the state file and its keyframe store, where today's node looks
+                if f.name.startswith(f"{name}.ckpt"):
+                    shutil.copy2(f, w / f.name)
+            extra["load_on_start"] = "true"
+            backend_extra = {"graph.load_dir": str(prev / bname)}
+        t0 = time.monotonic()
+        res = run_replay(w, bag, {name: kind == "learning"}, n_images=len(gt), node_extra=extra,
+                         backend_extra=backend_extra, include_memory=True,
+                         log=lambda s: log(f"[{name} s{k + 1}] {s}"))
+        log(f"[{name} s{k + 1}] {args.sessions[k]}: {len(res.keyframes[name])} keyframes in the database, "
+            f"{len(res.matches[name])} candidates, {time.monotonic() - t0:.0f} s")
+        results.append(res)
+        dirs.append(w)
+    return results, dirs
+
+
+def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) -> dict:
+    """The per-session figures (sessions after the first) and the forgetting probe of one node kind."""
+    from airloop_ros.demo import backend_name, preset_params, retrieval_recall
+
+    name = f"airloop_{kind}"
+    bname = backend_name(name)
+    pre = preset_params()
+    top_k = int(pre["verification.top_k"])
+    p = node_params()
+    gt = {ns: v for _, (g, _) in bags for ns, v in g.items()}
+    session_stamps = [set(g) for _, (g, _) in bags]
+    sessions, prev_model, prev_version, first = [], None, None, None
+    for k, res in enumerate(results):
+        model, version, db = load_state(dirs[k] / f"{name}.ckpt", p)
+        try:
+            kfs = db_keyframes(db, gt)
+            today_ids = [kid for kid, ns in kfs if ns in session_stamps[k]]
+            today = {ns for _, ns in kfs if ns in session_stamps[k]}
+            older_kf = [(kid, ns) for kid, ns in kfs if any(ns in session_stamps[j] for j in range(k))]
+            if k == 0:  # kept for the forgetting probe at the end
+                first = {"stamps": [ns for _, ns in kfs], "thumbs": db.thumbnails([kid for kid, _ in kfs]),
+                         "model": model}
+            else:
+                older = {ns for _, ns in older_kf}
+                revisits = revisit_stamps({ns: gt[ns][1] for ns in today}, {ns: gt[ns][1] for ns in older},
+                                          args.gt_dist, args.gt_yaw)
+                q_ns = [db.record(kid).stamp_ns for kid in today_ids]
+                r_ns = [ns for _, ns in older_kf]
+                q_desc = embed(prev_model, db.thumbnails(today_ids)) if today_ids else np.zeros((0, 1))
+                r_desc = embed(prev_model, db.thumbnails([kid for kid, _ in older_kf])) if older_kf else np.zeros((0, 1))
+                app = cross_session_recall(q_desc, [gt[n][1] for n in q_ns], r_desc, [gt[n][1] for n in r_ns],
+                                           top_k, args.gt_dist, args.gt_yaw)
+                matches = res.matches[name]
+                ver = verified_loops(matches, gt, today, older, revisits, args.gt_dist, args.gt_yaw)
+                prox = res.proximity.get(name) or None
+                tie = tie_in(prox, tie_in_index(today, matches, older))
+                traj = res.backend.get(bname)
+                ate_opt, ate_odom = (anchored_ate(traj[0], traj[1], traj[2], gt, session_stamps[0], today)
+                                     if traj is not None else (NAN, NAN))
+                within = within_session_precision(matches, gt, today, args.gt_dist, args.gt_yaw)
+                inputs = res.inputs.get(name, {})
+                sessions.append({
+                    "session": k + 1, "environment": args.sessions[k], "keyframes": len(today),
+                    "older_keyframes": len(older), "revisits": len(revisits),
+                    "model_version_start": prev_version, "model_version_end": version, "top_k": top_k,
+                    "appearance_r1": app["recall_at_1"], "appearance_rk": app["recall_at_k"],
+                    "appearance_revisits": app["revisits"],
+                    **tie, "tie_in_bench": tie_in_index(today, matches, older), "proximity_status": prox,
+                    "verified_recall": ver["all"]["recall"], "verified_precision": ver["all"]["precision"],
+                    "verified_pose_ok": ver["all"]["pose_ok"], "verified": ver,
+                    "within_session_precision": within["precision"], "within_session_verified": within["verified"],
+                    "anchored_ate_opt": ate_opt, "anchored_ate_odom": ate_odom,
+                    "images": inputs.get("images"), "images_dropped": images_dropped(inputs),
+                    "dropped": {k2: v for k2, v in inputs.items() if k2.startswith("dropped.")},
+                    "backend": {k2: res.backend_status.get(bname, {}).get(k2)
+                                for k2 in ("session_keyframes_loaded", "graph_keyframes", "loops_added",
+                                           "loops_held", "segments")},
+                    "cpu_s": res.cpu_s.get(name),
+                })
+        finally:
+            db.close_store()
+        prev_model, prev_version = model, version
+    # forgetting: the first session's keyframes among themselves, the node's temporal exclusion
+    excl_s, excl_n = float(pre["retrieval.exclude_recent_s"]), int(pre["retrieval.exclude_recent_keyframes"])
+    env = args.sessions[0]
+    kf1 = [(ns, env, gt[ns][1]) for ns in first["stamps"]]
+
+    def r1(model):
+        got = retrieval_recall(kf1, embed(model, first["thumbs"]), top_k, float(pre["retrieval.min_similarity"]),
+                               args.gt_dist, args.gt_yaw, excl_s, excl_n).get(env, {})
+        return got.get("recall_at_1", NAN), got.get("revisits", 0)
+    r_first, n_rev = r1(first["model"])
+    r_final, _ = r1(prev_model)
+    return {"sessions": sessions, "forgetting": {"r1_first_model": r_first, "r1_final_model": r_final,
+                                                 "revisits": n_rev, "keyframes": len(kf1),
+                                                 "exclude_recent_s": excl_s, "exclude_recent_keyframes": excl_n}}
+
+
+def run_seed(seed: int, args, log) -> dict:
+    from airloop_ros.demo import render_bag
+    from bags_tools.synth.world import DEFAULT_START_STAMP
+
+    work = Path(tempfile.mkdtemp(prefix=f"bench_sessions_{seed}_"))
+    t0 = time.monotonic()
+    try:
+        bags = []
+        for k, env in enumerate(args.sessions):
+            bag = work / f"bag_s{k + 1}"
+            # each session starts a day after the previous one (a real clock moves on)
+            bags.append((bag, render_bag(bag, seed, [env], args.frames, start_stamp=DEFAULT_START_STAMP + k * DAY_S)))
+        log(f"[seed {seed}] {len(bags)} bags rendered in {time.monotonic() - t0:.0f} s")
+        row = {"seed": seed}
+        for kind in KINDS:
+            results, dirs = run_chain(kind, args, bags, work, lambda s: log(f"[seed {seed}] {s}"))
+            row[kind] = score_chain(kind, args, bags, results, dirs)
+        row["wall_s"] = round(time.monotonic() - t0, 1)
+        return row
+    finally:
+        if args.keep:
+            log(f"[seed {seed}] work folder kept: {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    # a DDS domain of its own, away from real robots and other runs on the machine
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 200)))
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from airloop_ros.demo import preset_params
+
+    top_k = int(preset_params()["verification.top_k"])
+
+    def log(s):
+        print(s, flush=True)
+    load = os.getloadavg()
+    log(f"load average at start: {load}; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}")
+    t0 = time.monotonic()
+    rows = []
+    out = {"args": {k: v for k, v in vars(args).items()}, "load_average_start": list(load)}
+    for seed in args.seeds:
+        rows.append(run_seed(seed, args, log))
+        log(f"[seed {seed}] done in {rows[-1]['wall_s']} s")
+        # after every seed: a long run killed later keeps what it measured
+        out.update(summary=summarise(rows), seeds=rows, wall_s={str(r["seed"]): r["wall_s"] for r in rows},
+                   total_wall_s=round(time.monotonic() - t0, 1))
+        atomic_write_text(args.json, json.dumps(jsonable(out), indent=1, allow_nan=False))
+    print("\n" + format_table(out["summary"], top_k))
+    print(f"\nwall time per seed: {out['wall_s']} s; results in {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,260 @@
+"""bench/sessions.py's pure parts on hand-made inputs: cross-session R@1 / R@K, tie-in, verified loops by
+source, anchored ATE, the summary and its paired intervals, the JSON, and argument checks (no DDS)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from airloop_core.geometry import relative_pose
+from airloop_ros.demo import Match
+from bench import sessions as S
+
+
+def pose(x, y=0.0, yaw_deg=0.0):
+    h = math.radians(yaw_deg) / 2
+    return np.array([x, y, 0.0, 0.0, 0.0, math.sin(h), math.cos(h)])
+
+
+def unit(deg):
+    return [math.cos(math.radians(deg)), math.sin(math.radians(deg))]
+
+
+# --------------------------------------------------------------------------- appearance retrieval
+def test_cross_session_recall_ranks_against_older_sessions_only():
+    refs = [pose(0.5), pose(10.0), pose(30.0)]
+    ref_desc = [unit(30), unit(10), unit(0)]
+    # q0: true ref r0 (cos 30) but r2 (cos 0) and r1 (cos 10) are closer -> rank 3
+    # q1: true ref r1, identical descriptor -> rank 1
+    # q2: nothing within 3 m -> not a revisit; q3 at r0's place turned round -> not a revisit
+    queries = [pose(0.0), pose(10.2), pose(50.0), pose(0.0, yaw_deg=180)]
+    q_desc = [unit(0), unit(10), unit(0), unit(30)]
+    r = S.cross_session_recall(q_desc, queries, ref_desc, refs, k=3, gt_dist=3.0, gt_yaw=30.0)
+    assert r == {"revisits": 2, "recall_at_1": 0.5, "recall_at_k": 1.0}
+    r2 = S.cross_session_recall(q_desc, queries, ref_desc, refs, k=2, gt_dist=3.0, gt_yaw=30.0)
+    assert r2["recall_at_k"] == 0.5
+    # descriptors are compared by cosine: scaling one changes nothing
+    scaled = np.array(ref_desc) * [[5.0], [0.1], [2.0]]
+    assert S.cross_session_recall(q_desc, queries, scaled, refs, 3, 3.0, 30.0) == r
+
+
+def test_cross_session_recall_ties_rank_the_true_ref_last_and_no_revisit_is_nan():
+    refs = [pose(0.0), pose(20.0)]
+    same = [[1.0, 0.0]] * 2
+    r = S.cross_session_recall([[1.0, 0.0]], [pose(0.1)], same, refs, k=1, gt_dist=3.0, gt_yaw=30.0)
+    assert r["recall_at_1"] == 0.0 and r["revisits"] == 1
+    none = S.cross_session_recall([[1.0, 0.0]], [pose(100.0)], same, refs, k=1, gt_dist=3.0, gt_yaw=30.0)
+    assert none["revisits"] == 0 and math.isnan(none["recall_at_1"]) and math.isnan(none["recall_at_k"])
+    with pytest.raises(ValueError):
+        S.cross_session_recall([[1.0, 0.0]], [pose(0.1)], same, refs, k=0, gt_dist=3.0, gt_yaw=30.0)
+
+
+def test_revisit_stamps():
+    today = {1: pose(0.0), 2: pose(40.0), 3: pose(10.0, yaw_deg=90)}
+    older = {10: pose(1.0), 11: pose(10.0)}
+    assert S.revisit_stamps(today, older, 3.0, 30.0) == {1}
+    assert S.revisit_stamps(today, {}, 3.0, 30.0) == set()
+
+
+# --------------------------------------------------------------------------- tie-in
+def test_tie_in_index_is_the_first_of_todays_keyframes_with_a_verified_loop_to_an_older_session():
+    today = [300, 100, 200, 400]   # order by stamp: 100, 200, 300, 400
+    older = {5, 6}
+    matches = [Match(400, 5, 0.9, True), Match(100, 6, 0.9, False),   # unverified: not a tie
+               Match(200, 100, 0.9, True),                            # within today: not a tie
+               Match(300, 6, 0.9, True)]
+    assert S.tie_in_index(today, matches, older) == 2
+    assert S.tie_in_index(today, matches[1:3], older) is None
+    assert S.tie_in_index([], matches, older) is None
+
+
+def test_tie_in_prefers_the_nodes_status_and_falls_back_to_the_bench():
+    node = {"tied_in": "True", "keyframes_until_tie_in": "7", "tie_ins": "1"}
+    assert S.tie_in(node, 3) == {"tied_in": True, "keyframes_until_tie_in": 7, "tie_in_from": "node"}
+    untied = {"tied_in": "False", "keyframes_until_tie_in": "-1"}
+    assert S.tie_in(untied, 3) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "node"}
+    for absent in (None, {}, {"proposals": "4"}):
+        assert S.tie_in(absent, 3) == {"tied_in": True, "keyframes_until_tie_in": 3, "tie_in_from": "bench"}
+        assert S.tie_in(absent, None) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "bench"}
+
+
+# --------------------------------------------------------------------------- verified loops
+def gt_of(poses: dict) -> dict:
+    return {ns: ("meadow", p) for ns, p in poses.items()}
+
+
+def test_verified_loops_by_source_precision_recall_and_pose_share():
+    g = gt_of({1: pose(0.0), 2: pose(10.0), 3: pose(20.0), 4: pose(30.0),       # older sessions
+               11: pose(0.5), 12: pose(10.5), 13: pose(20.2), 14: pose(80.0)})   # today
+    exact = lambda q, r: tuple(relative_pose(g[r][1], g[q][1]))  # noqa: E731
+    off = tuple(relative_pose(g[2][1], g[12][1]) + np.array([1.0, 0, 0, 0, 0, 0, 0]))  # 1 m off
+    matches = [Match(11, 1, 0.9, True, exact(11, 1), "appearance"),       # right place, right pose
+               Match(12, 2, 0.9, True, off, "proximity"),                 # right place, pose 1 m off
+               Match(13, 1, 0.9, True, exact(13, 1), "appearance"),       # wrong place
+               Match(14, 4, 0.9, False, None, "appearance"),              # unverified: left out
+               Match(13, 12, 0.9, True, exact(13, 12), "appearance"),     # within today: left out
+               Match(13, 3, 0.9, True, exact(13, 3), "")]                 # an older node: no source
+    revisits = {11, 12, 13}
+    v = S.verified_loops(matches, g, {11, 12, 13, 14}, {1, 2, 3, 4}, revisits, 3.0, 30.0)
+    assert set(v) == {"all", "appearance", "proximity", "unlabelled"}
+    a = v["all"]
+    assert (a["verified"], a["correct"]) == (4, 3)
+    assert a["precision"] == 0.75 and a["recall"] == 1.0 and a["pose_ok"] == 0.75
+    ap = v["appearance"]
+    assert (ap["verified"], ap["correct"], ap["precision"]) == (2, 1, 0.5)
+    assert ap["recall"] == pytest.approx(1 / 3) and ap["pose_ok"] == 1.0
+    px = v["proximity"]
+    assert (px["verified"], px["precision"], px["pose_ok"]) == (1, 1.0, 0.0)
+    assert v["unlabelled"]["recall"] == pytest.approx(1 / 3)
+    empty = S.verified_loops([], g, {11}, {1}, set(), 3.0, 30.0)
+    assert empty["proximity"]["verified"] == 0 and math.isnan(empty["all"]["precision"])
+    assert math.isnan(empty["all"]["recall"])
+
+
+def test_within_session_precision():
+    g = gt_of({1: pose(0.0), 11: pose(0.5), 12: pose(20.0), 13: pose(0.7)})
+    ms = [Match(13, 11, 0.9, True), Match(12, 11, 0.9, True), Match(13, 1, 0.9, True), Match(12, 13, 0.9, False)]
+    assert S.within_session_precision(ms, g, {11, 12, 13}, 3.0, 30.0) == {"verified": 2, "precision": 0.5}
+
+
+# --------------------------------------------------------------------------- anchored ATE
+def test_anchored_ate_uses_one_alignment_fitted_on_the_first_session():
+    first = {int(1e9) * i for i in range(1, 6)}
+    today = {int(1e9) * (100 + i) for i in range(5)}
+    pts = {ns: pose(float(i % 5) * 2.0, float(i // 5) + (i % 2)) for i, ns in enumerate(sorted(first | today))}
+    g = gt_of(pts)
+    yaw = math.radians(30)
+    R = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    stamps = np.array(sorted(pts), dtype=np.float64) * 1e-9
+    truth = np.array([pts[ns][:3] for ns in sorted(pts)])
+    # the backend's map frame is the world turned and shifted: the alignment undoes it exactly
+    est = (truth - [5.0, 1.0, 0.0]) @ R
+    opt = np.hstack([est, np.zeros((len(est), 4))])
+    odo = opt.copy()
+    is_today = np.isin(np.array(sorted(pts)), list(today))
+    odo[is_today, 0] += 4.0  # today's raw odometry is 4 m off in the map frame
+    a_opt, a_odo = S.anchored_ate(stamps, opt, odo, g, first, today)
+    assert a_opt == pytest.approx(0.0, abs=1e-9) and a_odo == pytest.approx(4.0)
+    # a today that was never tied in lies wherever its own frame put it: the error stays
+    untied = opt.copy()
+    untied[is_today, 1] += 3.0
+    assert S.anchored_ate(stamps, untied, odo, g, first, today)[0] == pytest.approx(3.0)
+    assert all(math.isnan(x) for x in S.anchored_ate(stamps[:7], opt[:7], odo[:7], g, first, today))
+
+
+def test_images_dropped_sums_the_dropped_counters():
+    assert S.images_dropped({"images": "120", "dropped.queue_full": "3", "dropped.no_odom": "2"}) == 5
+    assert S.images_dropped({}) == 0 and S.images_dropped(None) == 0
+
+
+# --------------------------------------------------------------------------- summary and JSON
+def session_row(k, r1, tied, until, keyframes=20, dropped=0):
+    return {"session": k, "environment": f"env{k}", "keyframes": keyframes, "revisits": 10,
+            "appearance_r1": r1, "appearance_rk": r1 + 0.1, "tied_in": tied,
+            "keyframes_until_tie_in": until, "verified_recall": 0.2, "verified_precision": 1.0,
+            "verified_pose_ok": 0.5, "within_session_precision": 1.0, "anchored_ate_opt": 1.0,
+            "anchored_ate_odom": 3.0, "images_dropped": dropped}
+
+
+def seed_row(seed, kind_sessions, forgetting):
+    return {"seed": seed, "wall_s": 1.0,
+            **{kind: {"sessions": kind_sessions[kind], "forgetting": forgetting[kind]} for kind in S.KINDS}}
+
+
+def rows():
+    return [
+        seed_row(1, {"learning": [session_row(2, 0.5, True, 4), session_row(3, 0.6, True, 2)],
+                     "frozen": [session_row(2, 0.4, True, 6), session_row(3, 0.4, False, None, keyframes=30)]},
+                 {"learning": {"r1_first_model": 0.8, "r1_final_model": 0.7},
+                  "frozen": {"r1_first_model": 0.6, "r1_final_model": 0.6}}),
+        seed_row(2, {"learning": [session_row(2, float("nan"), False, None, dropped=4),
+                                  session_row(3, 0.8, True, 10)],
+                     "frozen": [session_row(2, 0.2, True, 2), session_row(3, 0.4, True, 12)]},
+                 {"learning": {"r1_first_model": 0.9, "r1_final_model": 0.9},
+                  "frozen": {"r1_first_model": 0.5, "r1_final_model": 0.5}}),
+    ]
+
+
+def test_summarise_means_tie_in_share_and_paired_intervals():
+    s = S.summarise(rows())
+    assert [x["session"] for x in s["learning"]] == [2, 3] and [x["environment"] for x in s["frozen"]] == ["env2", "env3"]
+    l2, l3 = s["learning"]
+    assert l2["appearance_r1"] == 0.5            # the NaN seed is left out of the mean
+    assert l2["tied_in"] == {"all": False, "share": 0.5} and l3["tied_in"] == {"all": True, "share": 1.0}
+    assert l2["keyframes_until_tie_in"] == 4.0   # over the seeds that tied
+    assert l2["keyframes_until_tie_in_censored"] == 12.0   # (4 + 20) / 2: the untied seed counts all of its
+    assert l2["images_dropped"] == 2.0 and l3["appearance_r1"] == pytest.approx(0.7)
+    f3 = s["frozen"][1]
+    assert f3["tied_in"]["all"] is False and f3["keyframes_until_tie_in"] == 12.0
+    # learning - frozen at the last session: R@1 0.6-0.4, 0.8-0.4 -> 0.2, 0.4; t(1) = 12.7062
+    p = s["paired_r1_last"]
+    h = 12.7062 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2)
+    assert p["mean"] == pytest.approx(0.3) and p["low"] == pytest.approx(0.3 - h) and p["high"] == pytest.approx(0.3 + h)
+    assert p["n"] == 2
+    # keyframes until tie-in, censored: (2 - 30), (10 - 12) -> mean -15
+    assert s["paired_until_tie_in_last"]["mean"] == pytest.approx(-15.0)
+    fg = s["forgetting"]
+    assert fg["learning_r1_first_model"] == pytest.approx(0.85) and fg["learning_r1_final_model"] == pytest.approx(0.8)
+    assert fg["frozen_r1_final_model"] == pytest.approx(0.55)
+    assert fg["paired_learning_minus_frozen"]["mean"] == pytest.approx(0.25)     # 0.1, 0.4
+    assert fg["paired_learning_final_minus_first"]["mean"] == pytest.approx(-0.05)  # -0.1, 0.0
+
+
+def test_summarise_refuses_seeds_with_different_session_counts_and_no_seeds():
+    bad = rows()
+    bad[1]["frozen"]["sessions"] = bad[1]["frozen"]["sessions"][:1]
+    with pytest.raises(ValueError, match="number of sessions"):
+        S.summarise(bad)
+    with pytest.raises(ValueError):
+        S.summarise([])
+
+
+REQUIRED = {"appearance_r1", "appearance_rk", "tied_in", "keyframes_until_tie_in", "verified_recall",
+            "verified_precision", "anchored_ate_opt", "anchored_ate_odom", "images_dropped"}
+
+
+def test_the_summary_json_has_the_issue_keys_and_is_strict_json():
+    s = S.summarise(rows())
+    text = json.dumps(S.jsonable({"summary": s}), allow_nan=False)
+    back = json.loads(text)["summary"]
+    for kind in S.KINDS:
+        assert isinstance(back[kind], list) and len(back[kind]) == 2
+        for x in back[kind]:
+            assert REQUIRED <= set(x)
+            assert set(x["tied_in"]) == {"all", "share"}
+    assert {"mean", "low", "high"} <= set(back["paired_r1_last"])
+    assert {"mean", "low", "high"} <= set(back["paired_until_tie_in_last"])
+    assert "paired_learning_minus_frozen" in back["forgetting"]
+    assert back["learning"][0]["appearance_rk"] == pytest.approx(0.6)
+    # NaN (nothing to score) becomes null; numpy scalars plain numbers
+    assert S.jsonable({"a": float("nan"), "b": np.float32(0.5), "c": np.int64(3), "d": np.bool_(True)}) == \
+        {"a": None, "b": 0.5, "c": 3, "d": True}
+
+
+def test_format_table_lists_every_session_of_both_nodes():
+    t = S.format_table(S.summarise(rows()), top_k=3)
+    assert "R@3" in t and t.count("| learning |") == 2 and t.count("| frozen |") == 2
+    assert "+0.300" in t  # the paired R@1 at the last session
+
+
+# --------------------------------------------------------------------------- arguments
+def test_arguments_unknown_environment_is_named(capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        S.parse_args(["--seeds", "1", "--sessions", "meadow_summer", "meadow_wintr", "--json", str(tmp_path / "o.json")])
+    err = capsys.readouterr().err
+    assert "meadow_wintr" in err and "unknown environment" in err
+
+
+def test_arguments_need_two_sessions_of_one_place(capsys, tmp_path):
+    out = str(tmp_path / "o.json")
+    with pytest.raises(SystemExit):
+        S.parse_args(["--seeds", "1", "--sessions", "meadow_summer", "--json", out])
+    assert "at least 2 sessions" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        S.parse_args(["--seeds", "1", "--sessions", "meadow_summer", "city", "--json", out])
+    assert "one place" in capsys.readouterr().err
+    a = S.parse_args(["--seeds", "3", "4", "--json", out])
+    assert a.sessions == list(S.DEFAULT_SESSIONS) and a.frames == S.DEFAULT_FRAMES and len(a.sessions) >= 5
