@@ -175,8 +175,9 @@ class Engine:
 
     def _session_started(self) -> None:
         """Keyframes numbered from here on are today's; the ones held now are older sessions'."""
+        self.session_first_id = self.selector.next_id
         if self.proximity is not None:
-            self.proximity.reset(self.selector.next_id)
+            self.proximity.reset(self.session_first_id)
 
     # ================================================================ what tests and benches reach
     @property
@@ -294,8 +295,7 @@ class Engine:
         older session's keyframe brings that keyframe into the memory first (training.cross_session_positives)."""
         if not self.p["training.enabled"]:
             return
-        first = self.proximity.session_first_id if self.proximity is not None else self.selector.next_id
-        if self.p["training.cross_session_positives"] and match_id < first <= query_id:
+        if self.p["training.cross_session_positives"] and match_id < self.session_first_id <= query_id:
             self.trainer.submit(lambda: self._cross_session_positive(query_id, match_id))
             return
         if not self.p["verification.positive_labels"]:

@@ -269,6 +269,7 @@ def summarise(rows: list[dict]) -> dict:
                 "appearance_r1": _mean(s["appearance_r1"] for s in ss),
                 "appearance_rk": _mean(s["appearance_rk"] for s in ss),
                 "tied_in": {"all": all(tied), "share": float(np.mean(tied))},
+                "tie_in_from_node": float(np.mean([s["tie_in_from"] == "node" for s in ss])),
                 "keyframes_until_tie_in": _mean(s["keyframes_until_tie_in"] for s in ss if s["tied_in"]),
                 "keyframes_until_tie_in_censored": _mean(censored_until(s) for s in ss),
                 "verified_recall": _mean(s["verified_recall"] for s in ss),
@@ -357,7 +358,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seeds", type=int, nargs="+", required=True, help="world seeds (one chain of sessions each)")
     ap.add_argument("--sessions", nargs="+", default=list(DEFAULT_SESSIONS),
                     help="the environment of each session, in order (conditions of one place)")
-    ap.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="frames per session (10 Hz)")
+    ap.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
+                    help="frames per session (10 Hz). A session drives its whole route (about 400 m) in them: "
+                         "below about 200 the robot moves faster than the backend's graph.max_speed_mps "
+                         "(30 m/s) and every keyframe starts a segment of its own (odometry_jump)")
     ap.add_argument("--gt-dist", type=float, default=3.0)
     ap.add_argument("--gt-yaw", type=float, default=30.0)
     ap.add_argument("--json", required=True, help="where the results go (written atomically)")
@@ -484,7 +488,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                 matches = res.matches[name]
                 ver = verified_loops(matches, gt, today, older, revisits, args.gt_dist, args.gt_yaw)
                 prox = res.proximity.get(name) or None
-                tie = tie_in(prox, tie_in_index(today, matches, older))
+                bench_tie = tie_in_index(today, matches, older)
+                tie = tie_in(prox, bench_tie)
                 traj = res.backend.get(bname)
                 ate_opt, ate_odom = (anchored_ate(traj[0], traj[1], traj[2], gt, session_stamps[0], today)
                                      if traj is not None else (NAN, NAN))
@@ -496,7 +501,7 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                     "model_version_start": prev_version, "model_version_end": version, "top_k": top_k,
                     "appearance_r1": app["recall_at_1"], "appearance_rk": app["recall_at_k"],
                     "appearance_revisits": app["revisits"],
-                    **tie, "tie_in_bench": tie_in_index(today, matches, older), "proximity_status": prox,
+                    **tie, "tie_in_bench": bench_tie, "proximity_status": prox,
                     "verified_recall": ver["all"]["recall"], "verified_precision": ver["all"]["precision"],
                     "verified_pose_ok": ver["all"]["pose_ok"], "verified": ver,
                     "within_session_precision": within["precision"], "within_session_verified": within["verified"],

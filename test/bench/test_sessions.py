@@ -151,9 +151,9 @@ def test_images_dropped_sums_the_dropped_counters():
 
 
 # --------------------------------------------------------------------------- summary and JSON
-def session_row(k, r1, tied, until, keyframes=20, dropped=0):
+def session_row(k, r1, tied, until, keyframes=20, dropped=0, source="bench"):
     return {"session": k, "environment": f"env{k}", "keyframes": keyframes, "revisits": 10,
-            "appearance_r1": r1, "appearance_rk": r1 + 0.1, "tied_in": tied,
+            "appearance_r1": r1, "appearance_rk": r1 + 0.1, "tied_in": tied, "tie_in_from": source,
             "keyframes_until_tie_in": until, "verified_recall": 0.2, "verified_precision": 1.0,
             "verified_pose_ok": 0.5, "within_session_precision": 1.0, "anchored_ate_opt": 1.0,
             "anchored_ate_odom": 3.0, "images_dropped": dropped}
@@ -166,7 +166,7 @@ def seed_row(seed, kind_sessions, forgetting):
 
 def rows():
     return [
-        seed_row(1, {"learning": [session_row(2, 0.5, True, 4), session_row(3, 0.6, True, 2)],
+        seed_row(1, {"learning": [session_row(2, 0.5, True, 4, source="node"), session_row(3, 0.6, True, 2)],
                      "frozen": [session_row(2, 0.4, True, 6), session_row(3, 0.4, False, None, keyframes=30)]},
                  {"learning": {"r1_first_model": 0.8, "r1_final_model": 0.7},
                   "frozen": {"r1_first_model": 0.6, "r1_final_model": 0.6}}),
@@ -187,6 +187,7 @@ def test_summarise_means_tie_in_share_and_paired_intervals():
     assert l2["keyframes_until_tie_in"] == 4.0   # over the seeds that tied
     assert l2["keyframes_until_tie_in_censored"] == 12.0   # (4 + 20) / 2: the untied seed counts all of its
     assert l2["images_dropped"] == 2.0 and l3["appearance_r1"] == pytest.approx(0.7)
+    assert l2["tie_in_from_node"] == 0.5 and l3["tie_in_from_node"] == 0.0
     f3 = s["frozen"][1]
     assert f3["tied_in"]["all"] is False and f3["keyframes_until_tie_in"] == 12.0
     # learning - frozen at the last session: R@1 0.6-0.4, 0.8-0.4 -> 0.2, 0.4; t(1) = 12.7062

@@ -311,3 +311,45 @@ def test_keyframes_queued_behind_a_lagging_worker_keep_their_depth(buffer):
     finally:
         gate.set()
         eng.stop(final_save=False)
+
+
+@pytest.mark.parametrize("thumbnails", [True, False], ids=["older_keyframes_kept_thumbnails", "store_without_images"])
+def test_verified_loops_to_an_older_session_bring_its_keyframe_into_the_memory_as_a_positive(engine_factory,
+                                                                                              tmp_path, thumbnails):
+    """training.cross_session_positives: yesterday's keyframe, verified as today's revisit (the verifier's
+    on_verified), is trained on beside today's; a store without yesterday's images is counted, and nothing
+    else changes. (Verification itself across sessions: test_node_multisession.py over DDS.)"""
+    kw = dict(training__enabled=True, training__min_frames=100000, labels__pos_dist_m=0.01,
+              labels__neg_dist_m=0.02, state_path=str(tmp_path / "state.ckpt"), reembed__enabled=thumbnails)
+    day1 = engine_factory(**kw)
+    day1.start()
+    feed(day1, circle_route(12, 2.0, t0_s=10.0))
+    day1.save_state()
+    yesterday = day1.db.ids()
+    day1.stop(final_save=False)
+    day2 = engine_factory(**kw, load_on_start=True, environment__initial="night")
+    assert day2.session_first_id == max(yesterday) + 1
+    day2.start()
+    feed(day2, circle_route(12, 2.0, t0_s=100.0))
+    today = [i for i in day2.db.ids() if i not in yesterday]
+    mem = day2.trainer.learner.memory
+    wait_for(lambda: all(mem.slot_of(i) is not None for i in today), 30, "today's keyframes in the memory")
+    pairs = [(today[3], yesterday[3]), (today[5], yesterday[5])]
+    for q, m in pairs:
+        day2._on_verified(q, m)
+    day2._on_verified(today[6], today[2])  # within today: no cross-session pair (positive_labels is off)
+    if thumbnails:
+        wait_for(lambda: day2.stats.counts().get("cross_session_positives", 0) == 2, 30, "positives")
+        for q, m in pairs:
+            assert mem.relations[mem.slot_of(q), mem.slot_of(m)] == 1
+            assert mem.meta(mem.slot_of(m)).env == "default"  # yesterday's keyframe keeps its environment
+        # what training sees of it is what the node described yesterday (its stored thumbnail)
+        want = day2.trainer.learner._items(day2.db.thumbnails([pairs[0][1]]))[0]
+        assert np.array_equal(mem.items([mem.slot_of(pairs[0][1])])[0], want)
+        assert "cross_session_positive_no_image" not in day2.stats.drops()
+    else:
+        wait_for(lambda: day2.stats.drops().get("cross_session_positive_no_image", 0) == 2, 30, "counted")
+        assert not day2.stats.counts().get("cross_session_positives")
+        assert all(mem.slot_of(m) is None for _, m in pairs)
+    assert all(mem.slot_of(i) is None for i in yesterday if i not in {m for _, m in pairs})
+    assert mem.relations[mem.slot_of(today[6]), mem.slot_of(today[2])] != 1
