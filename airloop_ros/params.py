@@ -138,6 +138,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "EWC, ...) as a multiple of their default lambdas (airloop_core.methods; 1 = the authors' code's).",
               0.0, 1e6),
     _learner("training.seed", "seed", "Seed of the triplet sampler and the model initialisation.", 0, 2**31 - 1),
+    ParamSpec("training.cross_session_positives", True, "A verified loop to an older session's keyframe "
+              "(another condition of the same place) brings that keyframe into the training memory as a "
+              "positive of today's: the descriptor learns the change. Needs the older keyframe's thumbnail "
+              "(reembed.enabled keeps them); one without is counted cross_session_positive_no_image."),
     ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
               1, 1000000),
     ParamSpec("training.steps_per_keyframe", TUNED["steps_per_frame"], "Training steps owed per keyframe "
@@ -223,10 +227,6 @@ PARAMS: tuple[ParamSpec, ...] = (
               "is unusable).", 0.0, 1e6),
     ParamSpec("proximity.max_yaw_deg", 30.0, "Older keyframes heading more than this away from today's "
               "look elsewhere and are not proposed.", 0.0, 180.0),
-    ParamSpec("training.cross_session_positives", True, "A verified loop to an older session's keyframe "
-              "(another condition of the same place) brings that keyframe into the training memory as a "
-              "positive of today's: the descriptor learns the change. Needs the older keyframe's thumbnail "
-              "(reembed.enabled keeps them); one without is counted cross_session_positive_no_image."),
     # ---- database consistency
     ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances: the query model moves "
               "to the newer snapshot and the stored descriptors follow, a slice at a time, the stalest first "

@@ -123,6 +123,11 @@
       lambda_scale: 1.0
       # Seed of the triplet sampler and the model initialisation. Range [0, 2147483647].
       seed: 0
+      # A verified loop to an older session's keyframe (another condition of the same place) brings
+      # that keyframe into the training memory as a positive of today's: the descriptor learns the
+      # change. Needs the older keyframe's thumbnail (reembed.enabled keeps them); one without is
+      # counted cross_session_positive_no_image.
+      cross_session_positives: true
       # Copy the training weights for inference every N steps. Range [1, 1000000].
       snapshot_every_steps: 10
       # Training steps owed per keyframe stored in the memory, as the lifelong benchmark schedules
@@ -236,12 +241,6 @@
       # Older keyframes heading more than this away from today's look elsewhere and are not
       # proposed. Range [0, 180].
       max_yaw_deg: 30.0
-    training:
-      # A verified loop to an older session's keyframe (another condition of the same place) brings
-      # that keyframe into the training memory as a positive of today's: the descriptor learns the
-      # change. Needs the older keyframe's thumbnail (reembed.enabled keeps them); one without is
-      # counted cross_session_positive_no_image.
-      cross_session_positives: true
     reembed:
       # Re-embed stored keyframes when the model advances: the query model moves to the newer
       # snapshot and the stored descriptors follow, a slice at a time, the stalest first (candidates
