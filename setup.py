@@ -30,6 +30,7 @@ setup(
             "airloop_pose_graph = airloop_ros.pose_graph_node:main",
             "airloop-bags = bags_tools.cli:main",
             "airloop-bench = airloop_bench.cli:main",
+            "airloop-train = airloop_ros.train_cli:main",
         ],
     },
 )

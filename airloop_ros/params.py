@@ -22,7 +22,7 @@ from airloop_core.methods import METHODS, VARIANTS, scaled_lambdas
 from airloop_core.model import BACKBONES
 from airloop_core.model.descriptor import BN_MODES
 
-__all__ = ["ParamSpec", "PARAMS", "defaults", "validate", "learner_config", "yaml_text"]
+__all__ = ["ParamSpec", "PARAMS", "defaults", "validate", "learner_config", "read_params_file", "yaml_text"]
 
 
 @dataclass(frozen=True)
@@ -335,6 +335,29 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
         if spec.choices is not None and v not in spec.choices:
             raise ValueError(f"parameter {name}={v!r} not one of {list(spec.choices)}")
         out[name] = v
+    return out
+
+
+def read_params_file(path) -> dict[str, Any]:
+    """The node's parameters with a ROS parameter file's ``/**`` values over the defaults (flat dotted
+    names; a preset such as ``config/synthetic.yaml``). Keys rclpy declares itself (``use_sim_time``)
+    are left out; the rest is not validated here (:func:`validate` does)."""
+    from pathlib import Path
+
+    import yaml
+
+    doc = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a ROS parameter file (a mapping at the top)")
+    out = dict(defaults())
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                flat(v, f"{prefix}{k}.")
+            elif f"{prefix}{k}" != "use_sim_time":
+                out[f"{prefix}{k}"] = v
+    flat(((doc.get("/**") or {}).get("ros__parameters")) or {})
     return out
 
 
