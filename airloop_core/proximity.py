@@ -65,8 +65,10 @@ class ProximityConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.max_radius_m < self.base_radius_m:
             raise ValueError(f"max_radius_m {self.max_radius_m} < base_radius_m {self.base_radius_m}")
-        if int(self.max_per_keyframe) != self.max_per_keyframe or self.max_per_keyframe < 0:
-            raise ValueError(f"max_per_keyframe must be an integer >= 0, got {self.max_per_keyframe}")
+        k = self.max_per_keyframe
+        if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) or int(k) != k or k < 0:
+            raise ValueError(f"max_per_keyframe must be an integer >= 0, got {k!r}")
+        object.__setattr__(self, "max_per_keyframe", int(k))  # a whole float is the integer it stands for
 
 
 def _checked(cov) -> np.ndarray | None:

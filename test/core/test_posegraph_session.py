@@ -147,3 +147,64 @@ def test_a_torn_or_mismatched_session_folder_is_refused_naming_the_file(yesterda
     (torn / "trajectory.tum").unlink()
     with pytest.raises(ValueError, match="trajectory.tum is missing"):
         read_session(torn)
+
+
+def test_groups_a_loaded_session_is_one_group_and_today_joins_it_once_loops_tie_it_in(yesterday):
+    _, gt1, folder = yesterday
+    assert PoseGraph().groups().tolist() == []
+    h = _load(folder)
+    n1 = len(h)
+    g = h.groups()
+    assert g.dtype == np.int64 and g.tolist() == [0] * n1
+    gt2, odom2, cov2, st2 = _route("meadow_fog", t0=1000.0 + 86400.0)
+    rng = np.random.default_rng(1)
+    seen_untied = outcomes = 0
+    tied = False
+    for i in range(len(gt2)):
+        h.add_keyframe(n1 + i, st2[i], odom2[i], cov2[i])
+        d = np.linalg.norm(gt1[:, :3] - gt2[i, :3], axis=1)
+        m = int(np.argmin(d))
+        if d[m] < 3.0 and i % 3 == 0:
+            rel = relative_pose(gt1[m], gt2[i])
+            rel[:3] += rng.normal(0, 0.03, 3)
+            out = h.add_loop(n1 + i, m, rel, np.diag([0.05 ** 2] * 3 + [np.deg2rad(1.0) ** 2] * 3))
+            outcomes += 1
+            tied = tied or out == "added"  # a held loop ties nothing
+        g = h.groups()
+        assert len(g) == len(h) and g[:n1].tolist() == [0] * n1
+        # today's segment is segment 1: its own group until a loop is accepted, then yesterday's
+        assert g[n1:].tolist() == [0 if tied else 1] * (i + 1), (i, outcomes)
+        seen_untied += not tied
+    assert tied and seen_untied > 0 and outcomes > 1
+    # a later odometry reset starts segment 2: a group of its own, the rest stays tied
+    h.add_keyframe(n1 + len(gt2), st2[-1] + 1.0, odom2[-1], reset=True)
+    assert h.n_segments == 3 and h.groups().tolist() == [0] * (len(h) - 1) + [2]
+
+
+def _chain_session(loops):
+    """A loaded session of 9 keyframes along x in 3 segments (no odometry 2 -> 3 nor 5 -> 6), plus ``loops``."""
+    ids = np.arange(9)
+    poses = np.array([[float(i), 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] for i in ids])
+    cov = np.diag([0.01 ** 2] * 3 + [np.deg2rad(0.5) ** 2] * 3)
+    edges = [(a, a + 1, relative_pose(poses[a], poses[a + 1]), cov) for a in (0, 1, 3, 4, 6, 7)]
+    edges += [(a, b, relative_pose(poses[a], poses[b]), cov) for a, b in loops]
+    g = PoseGraph()
+    g.load_session(ids, ids.astype(float), poses, edges)
+    assert g.n_segments == 3
+    return g
+
+
+@pytest.mark.parametrize("loops, want", [
+    ([], [0, 0, 0, 1, 1, 1, 2, 2, 2]),
+    ([(0, 7)], [0, 0, 0, 1, 1, 1, 0, 0, 0]),  # segment 2 joins 0; 1 stays alone
+    ([(7, 0)], [0, 0, 0, 1, 1, 1, 0, 0, 0]),  # either direction
+    ([(4, 8)], [0, 0, 0, 1, 1, 1, 1, 1, 1]),  # the smallest index of the union, not 0
+    ([(4, 8), (7, 0)], [0] * 9),  # 1-2 then 2-0: 1 reaches 0 through 2
+    ([(8, 4), (2, 6)], [0] * 9),
+])
+def test_groups_are_the_smallest_segment_index_of_each_union_of_loops(loops, want):
+    g = _chain_session(loops)
+    assert g.groups().tolist() == want
+    # today's keyframe opens segment 3, untied
+    g.add_keyframe(100, 100.0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    assert g.groups().tolist() == want + [3]
