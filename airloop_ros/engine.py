@@ -327,6 +327,8 @@ class Engine:
             self.trainer.learner.push(rgb, FrameMeta(id=match_id, stamp=rec.stamp, env=rec.env, pose=rec.pose))
         ok = memory.mark_positive(query_id, match_id)
         self.stats.count("cross_session_positives" if ok else "cross_session_positives_not_stored")
+        if ok:  # the older view an anchor too: today's places far from the query are far from it
+            self.stats.count("cross_session_negatives", memory.share_negatives(query_id, match_id))
 
     def update_map_poses(self, ids, poses, groups, newest_id: int, newest_covariance) -> int:
         """The backend's KeyframePoses (:class:`airloop_ros.proximity.ProximityMap`); how many poses were taken."""

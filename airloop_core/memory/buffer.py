@@ -317,6 +317,24 @@ class SimilarityMemory:
         self._set_relations(a, np.array([b], np.int64), np.array([POSITIVE], np.int8))
         return True
 
+    def share_negatives(self, source_id: int, target_id: int) -> int:
+        """Give ``target_id`` the NEGATIVE relations of ``source_id`` where its own are UNKNOWN.
+
+        For a frame of another session verified to be the same place as ``source_id`` (its poses
+        live in another odometry frame, so the labeler cannot relate it to today's frames): what is
+        clearly elsewhere from one view of a place is elsewhere from the other. That makes the older
+        frame an anchor of its own, pulled towards today's view of the place and pushed from today's
+        other places. Returns how many relations were set (0 when either id is not stored).
+        """
+        a, b = self.slot_of(source_id), self.slot_of(target_id)
+        if a is None or b is None or a == b:
+            return 0
+        others = np.flatnonzero((self._S[a, : self._size] == NEGATIVE) & (self._S[b, : self._size] == UNKNOWN))
+        others = others[others != b]
+        if others.size:
+            self._set_relations(b, others, np.full(others.size, NEGATIVE, np.int8))
+        return int(others.size)
+
     def update_poses(self, ids, poses) -> int:
         """Replace the poses of stored frames (e.g. a pose graph's optimised ones) and relabel them.
 

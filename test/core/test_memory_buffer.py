@@ -301,3 +301,26 @@ def test_update_poses_refuses_bad_input_unchanged():
         m.update_poses([0, 1], [[0, 0, 0, 0, 0, 0, 1], [np.nan, 0, 0, 0, 0, 0, 1]])
     np.testing.assert_array_equal(m.relations, before)
     np.testing.assert_allclose(m.meta(0).pose, metas[0].pose)
+
+
+def test_share_negatives_makes_a_verified_older_view_an_anchor_of_its_own():
+    """A frame of another environment (UNKNOWN to today's by the labeler) inherits the query's negatives."""
+    from airloop_core.memory import FrameMeta, PoseLabeler, SimilarityMemory
+    from airloop_core.memory.relations import NEGATIVE, POSITIVE, UNKNOWN
+    from airloop_core.memory.sampler import TripletSampler
+    mem = SimilarityMemory(8, (2,), np.uint8, PoseLabeler(pos_dist_m=1.0, neg_dist_m=5.0))
+    for i, x in enumerate([0.0, 0.5, 10.0, 20.0]):
+        mem.push(np.zeros(2, np.uint8), FrameMeta(id=i, stamp=float(i), env="today", pose=[x, 0, 0, 0, 0, 0, 1]))
+    mem.push(np.zeros(2, np.uint8), FrameMeta(id=100, stamp=0.5, env="yesterday", pose=[50, 0, 0, 0, 0, 0, 1]))
+    old = mem.slot_of(100)
+    assert (mem.relations[old, :4] == UNKNOWN).all()
+    assert old not in TripletSampler().valid_anchors(mem)
+    assert mem.mark_positive(0, 100)
+    before = mem.negative_counts[mem.slot_of(2)]
+    assert mem.share_negatives(0, 100) == 2  # frames 2 and 3 are far from 0, frame 1 is its neighbour
+    r = mem.relations
+    assert r[old, mem.slot_of(2)] == r[old, mem.slot_of(3)] == NEGATIVE and r[old, mem.slot_of(1)] == UNKNOWN
+    assert r[old, mem.slot_of(0)] == POSITIVE and (r == r.T).all()
+    assert mem.negative_counts[old] == 2 and mem.negative_counts[mem.slot_of(2)] == before + 1
+    assert old in TripletSampler().valid_anchors(mem)
+    assert mem.share_negatives(0, 100) == 0 and mem.share_negatives(0, 999) == 0  # idempotent; unknown id
