@@ -372,8 +372,10 @@ def write_plot(path, trajectories: dict[str, dict[str, dict]]) -> Path:
 # ------------------------------------------------------------------------------------ processes
 def node_cmd(name: str, state: Path, learning: bool, params_file=PRESET, extra: dict | None = None) -> list[str]:
     """The node under ``name`` with the preset and only what a replay must set."""
+    # its backend's map poses (proximity loops): the backend of a replay is /<name>_graph
     p = {"state_path": str(state), "load_on_start": "false", "autosave_period_s": "0.0",
-         "training.enabled": "true" if learning else "false", "diagnostics.period_s": "0.5"}
+         "training.enabled": "true" if learning else "false", "diagnostics.period_s": "0.5",
+         "proximity.poses_topic": f"/{backend_name(name)}/keyframe_poses"}
     p.update({k: str(v) for k, v in (extra or {}).items()})
     # The params file first: a later one would override the -p flags.
     cmd = [sys.executable, "-m", "airloop_ros.main", "--ros-args", "-r", f"__node:={name}",

@@ -12,6 +12,8 @@ included) and a fresh ``airloop_pose_graph`` started from the previous session's
 (``graph.load_dir``). Two chains of sessions, in separate replays: the learning node (the synthetic
 preset the demo uses, plus only ``retrieval.within_environment:=false``, which a multi-session user
 sets since the environments are conditions of one site) and the frozen node (the same, training off).
+Both read their backend's map poses (:func:`airloop_ros.demo.node_cmd` points ``proximity.poses_topic`` at
+``/<node>_graph/keyframe_poses``, the backend's name in these replays).
 
 Reported per session after the first, per node kind (ground truth: two keyframes within ``--gt-dist``
 m and ``--gt-yaw`` deg, :func:`airloop_core.groundtruth.same_place`; a *revisit* is one of today's
@@ -43,13 +45,16 @@ Between sessions the robot is parked. Training while parked (an ``--idle-steps``
 the node to learn while idle, which it does not yet; this bench has no such option.
 
 The JSON (written atomically; NaN, nothing to score, as null): ``args``; ``summary`` with, per node
-kind, a list over the sessions after the first of means over seeds (``appearance_r1``,
-``appearance_rk``, ``tied_in`` {``all``, ``share``}, ``keyframes_until_tie_in`` (seeds that tied),
-``keyframes_until_tie_in_censored`` (a seed that never tied counts today's keyframe count),
-``verified_recall``, ``verified_precision``, ``anchored_ate_opt``, ``anchored_ate_odom``,
-``images_dropped``, ...), ``paired_r1_last`` and ``paired_until_tie_in_last`` (learning - frozen at the
-last session, censored form, :func:`airloop_core.metrics.paired.paired_difference`) and
-``forgetting``; ``seeds``: the per-seed raw rows with their ``wall_s``.
+kind, a list over the sessions after the first (``session``: 1-based, so 2, 3, ...) of means over
+seeds (``appearance_r1``, ``appearance_rk``, ``tied_in`` {``all``: tied on every seed, ``share``},
+``keyframes_until_tie_in`` (over the seeds that tied), ``keyframes_until_tie_in_censored`` (a seed
+that never tied counts today's keyframe count), ``verified_recall``, ``verified_precision``,
+``anchored_ate_opt`` (and its median over seeds), ``anchored_ate_odom``, ``images_dropped``,
+``images_missing`` (frames that never reached the node), ...), ``paired_r1_last`` and
+``paired_until_tie_in_last`` (learning - frozen at the last session, censored form, ``mean``, ``low``,
+``high``, ``n``: :func:`airloop_core.metrics.paired.paired_difference`) and ``forgetting``; ``seeds``:
+the per-seed raw rows (per node kind ``sessions`` and ``forgetting``) with their ``wall_s``;
+``wall_s``: seed -> seconds.
 """
 
 from __future__ import annotations
@@ -75,8 +80,10 @@ from airloop_core.metrics.paired import paired_difference
 
 KINDS = ("learning", "frozen")
 DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog")
-# One seed (5 sessions x 2 node kinds, 10 Hz real time) took ... on this 2-core machine (see main).
-DEFAULT_FRAMES = 400
+# One seed (5 sessions x 2 node kinds, 10 Hz real time, ~90 s a replay) took 1042 s at 800 frames on the
+# 2-core development machine with other work on it (load ~4): well within 40 min. 800 frames drive the
+# ~400 m route at ~5 m/s, a keyframe every ~1.5 m (~270 a session).
+DEFAULT_FRAMES = 800
 CROSS = {"retrieval.within_environment": "false"}
 DAY_S = 86400.0
 POSE_OK_M, POSE_OK_DEG = 0.5, 5.0
@@ -240,6 +247,12 @@ def _mean(values) -> float:
     return float(v.mean()) if v.size else NAN
 
 
+def _median(values) -> float:
+    v = np.array([x for x in values if x is not None], dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else NAN
+
+
 def _interval(d) -> dict:
     return {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped}
 
@@ -278,7 +291,10 @@ def summarise(rows: list[dict]) -> dict:
                 "within_session_precision": _mean(s["within_session_precision"] for s in ss),
                 "anchored_ate_opt": _mean(s["anchored_ate_opt"] for s in ss),
                 "anchored_ate_odom": _mean(s["anchored_ate_odom"] for s in ss),
+                # an untied session lies anywhere (hundreds of metres off): one seed can swamp the mean
+                "anchored_ate_opt_median": _median(s["anchored_ate_opt"] for s in ss),
                 "images_dropped": _mean(s["images_dropped"] for s in ss),
+                "images_missing": _mean(s.get("images_missing") for s in ss),
                 "keyframes": _mean(s["keyframes"] for s in ss),
                 "revisits": _mean(s["revisits"] for s in ss),
             })
@@ -326,7 +342,8 @@ def format_table(summary: dict, top_k: int) -> str:
     def f(x):
         return "-" if x is None or x != x else f"{x:.2f}"
     lines = [f"| node | session | environment | kf | revisits | R@1 | R@{top_k} | tied (share) | kf until tie-in "
-             "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt | anchored ATE odom | dropped |",
+             "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt (median) | anchored ATE odom "
+             "| dropped / missing |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind in KINDS:
         for s in summary[kind]:
@@ -335,7 +352,8 @@ def format_table(summary: dict, top_k: int) -> str:
                          f"| {f(s['keyframes_until_tie_in'])} | {f(s['verified_recall'])} "
                          f"| {f(s['verified_precision'])} | {f(s['verified_pose_ok'])} "
                          f"| {f(s['within_session_precision'])} | {f(s['anchored_ate_opt'])} "
-                         f"| {f(s['anchored_ate_odom'])} | {f(s['images_dropped'])} |")
+                         f"({f(s['anchored_ate_opt_median'])}) | {f(s['anchored_ate_odom'])} "
+                         f"| {f(s['images_dropped'])} / {f(s['images_missing'])} |")
 
     def iv(d):
         return f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] (n={d['n']})"
@@ -507,6 +525,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                     "within_session_precision": within["precision"], "within_session_verified": within["verified"],
                     "anchored_ate_opt": ate_opt, "anchored_ate_odom": ate_odom,
                     "images": inputs.get("images"), "images_dropped": images_dropped(inputs),
+                    # lost before the node (DDS, a starved player): what the dropped counters cannot see
+                    "images_missing": len(bags[k][1][0]) - int(inputs.get("images", 0) or 0),
                     "dropped": {k2: v for k2, v in inputs.items() if k2.startswith("dropped.")},
                     "backend": {k2: res.backend_status.get(bname, {}).get(k2)
                                 for k2 in ("session_keyframes_loaded", "graph_keyframes", "loops_added",

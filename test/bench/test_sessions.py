@@ -156,7 +156,7 @@ def session_row(k, r1, tied, until, keyframes=20, dropped=0, source="bench"):
             "appearance_r1": r1, "appearance_rk": r1 + 0.1, "tied_in": tied, "tie_in_from": source,
             "keyframes_until_tie_in": until, "verified_recall": 0.2, "verified_precision": 1.0,
             "verified_pose_ok": 0.5, "within_session_precision": 1.0, "anchored_ate_opt": 1.0,
-            "anchored_ate_odom": 3.0, "images_dropped": dropped}
+            "anchored_ate_odom": 3.0, "images_dropped": dropped, "images_missing": 0}
 
 
 def seed_row(seed, kind_sessions, forgetting):
@@ -188,6 +188,8 @@ def test_summarise_means_tie_in_share_and_paired_intervals():
     assert l2["keyframes_until_tie_in_censored"] == 12.0   # (4 + 20) / 2: the untied seed counts all of its
     assert l2["images_dropped"] == 2.0 and l3["appearance_r1"] == pytest.approx(0.7)
     assert l2["tie_in_from_node"] == 0.5 and l3["tie_in_from_node"] == 0.0
+    assert l2["anchored_ate_opt"] == 1.0 and l2["anchored_ate_opt_median"] == 1.0
+    assert S._median([1.0, 600.0, None, float("nan"), 2.0]) == 2.0 and math.isnan(S._median([None]))
     f3 = s["frozen"][1]
     assert f3["tied_in"]["all"] is False and f3["keyframes_until_tie_in"] == 12.0
     # learning - frozen at the last session: R@1 0.6-0.4, 0.8-0.4 -> 0.2, 0.4; t(1) = 12.7062
