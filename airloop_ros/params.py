@@ -165,6 +165,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("retrieval.min_similarity", 0.8, "Cosine similarity a match needs to be verified (or, with "
               "verification.required false, published). Training lowers the similarities of true loops, the more "
               "the larger training.margin (docs/results/demo_sync, runs 3 and 4).", -1.0, 1.0),
+    ParamSpec("retrieval.min_similarity_other_environment", 0.7, "The gate for a match from another environment "
+              "(another condition: season, light, weather), while today's session is not tied into the older map "
+              "(after that, proximity proposals find those places and this gate is retrieval.min_similarity): "
+              "across conditions the similarities of true revisits are lower (bench/probe_cross_gate.py, "
+              "docs/results/cross_gate).", -1.0, 1.0),
     ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
               "the query.", 0.0, 1e9),
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),

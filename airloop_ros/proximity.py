@@ -73,6 +73,10 @@ class ProximityMap:
     def session_first_id(self) -> int:
         return self._first
 
+    @property
+    def tied_in(self) -> bool:
+        return self._tied_group is not None  # one reference read: no lock needed
+
     # ---------------------------------------------------------------- callback thread
     def update(self, ids, poses, groups, newest_id: int, newest_cov, held, odom_of) -> int:
         """One KeyframePoses message; returns how many poses were taken.

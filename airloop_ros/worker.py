@@ -139,6 +139,14 @@ class Worker:
                 self.history.wait_until(stamp, remaining)
         return self.history.lookup(stamp)
 
+    def _other_environment_gate(self) -> float:
+        """The similarity a match from another environment needs: lower until today is tied into the older
+        map (retrieval.min_similarity_other_environment), then the usual gate (proximity finds those places)."""
+        p = self.p
+        if self.proximity is not None and self.proximity.tied_in:
+            return p["retrieval.min_similarity"]
+        return p["retrieval.min_similarity_other_environment"]
+
     def _near(self, desc: np.ndarray, pose, found) -> tuple:
         """Proximity matches of a new keyframe (under the retrieval lock): (Match, record) pairs, nearest first."""
         if self.proximity is None:
@@ -197,9 +205,12 @@ class Worker:
                 desc, feats = d[0], feats[0]
             else:
                 desc = self.embed(snap, seen[None])[0]
-            found = r.db.query(desc, f.env, stamp, self._k, p["retrieval.min_similarity"],
+            gate, other = p["retrieval.min_similarity"], self._other_environment_gate()
+            found = r.db.query(desc, f.env, stamp, self._k, min(gate, other),
                                p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
-            pairs = tuple((m, r.db.record(m.id)) for m in found)
+            pairs = tuple((m, rec) for m, rec in ((m, r.db.record(m.id)) for m in found)
+                          if m.similarity >= gate or rec.env != f.env)
+            found = [m for m, _ in pairs]
             near = self._near(desc, pose, found)
             r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
             if feats is not None and jpeg is not None:

@@ -159,6 +159,12 @@
       # published). Training lowers the similarities of true loops, the more the larger
       # training.margin (docs/results/demo_sync, runs 3 and 4). Range [-1, 1].
       min_similarity: 0.8
+      # The gate for a match from another environment (another condition: season, light, weather),
+      # while today's session is not tied into the older map (after that, proximity proposals find
+      # those places and this gate is retrieval.min_similarity): across conditions the similarities
+      # of true revisits are lower (bench/probe_cross_gate.py, docs/results/cross_gate). Range [-1,
+      # 1].
+      min_similarity_other_environment: 0.7
       # Ignore keyframes stamped within this many seconds before the query. Range [0, 1e+09].
       exclude_recent_s: 20.0
       # Ignore this many most recent keyframes. Range [0, 1000000].
