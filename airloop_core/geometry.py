@@ -32,6 +32,7 @@ __all__ = [
     "relative_pose",
     "pose_to_matrix",
     "matrix_to_pose",
+    "pose_error",
 ]
 
 # Below this norm a quaternion carries no rotation information.
@@ -289,3 +290,9 @@ def relative_pose(pose_a, pose_b) -> np.ndarray:
     q = quat_normalize(quat_multiply(quat_conjugate(a[3:]), b[3:]))
     out[3:] = -q if q[3] < 0 else q
     return out
+
+
+def pose_error(estimate, truth) -> tuple[float, float]:
+    """(metres, degrees) between two poses (7,): translation and rotation angle of ``truth^-1 estimate``."""
+    e = relative_pose(truth, estimate)
+    return float(np.linalg.norm(e[:3])), float(np.degrees(2.0 * np.arctan2(np.linalg.norm(e[3:6]), abs(e[6]))))

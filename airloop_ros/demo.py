@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import math
 import os
 import random
 import shutil
@@ -52,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from airloop_core.geometry import relative_pose
+from airloop_core.geometry import pose_error, relative_pose  # noqa: F401 (pose_error: the benches' import)
 from airloop_core.groundtruth import pose_differences, same_place
 from airloop_core.metrics import candidate_metrics
 from airloop_core.metrics.ate import associate, ate
@@ -235,12 +234,6 @@ def matched_gate(keyframes: list[tuple[int, str, np.ndarray]], reference: np.nda
     return {"share": float(np.mean(all_ref >= reference_threshold)), "threshold": t, "pairs": int(all_ref.size),
             "load": {"reference": load(top_ref, reference_threshold), "matched": load(top_new, t),
                      "unmatched": load(top_new, reference_threshold)}}
-
-
-def pose_error(estimate, truth) -> tuple[float, float]:
-    """(metres, degrees) between two relative poses (7,): translation and rotation angle of truth^-1 estimate."""
-    e = relative_pose(truth, estimate)
-    return float(np.linalg.norm(e[:3])), float(np.degrees(2.0 * math.atan2(np.linalg.norm(e[3:6]), abs(e[6]))))
 
 
 def evaluate_verified(matches: list[Match], gt: dict[int, tuple[str, np.ndarray]], gt_dist: float,
