@@ -680,6 +680,11 @@ def main(argv=None) -> int:
                     help="replay both nodes at once (default: one replay per node, so neither is short of CPU)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID for the demo (default: a random one in 1..200, away from real robots)")
+    ap.add_argument("--next-day", default="meadow_winter",
+                    help="the second session: this condition of the first environment's place, a day later, from "
+                         "the first day's states and graphs ('' for none)")
+    # the first day: the meadow the next day revisits, and the city (another place)
+    ap.set_defaults(envs="meadow_summer,city")
     args = ap.parse_args(argv)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain_id if args.domain_id is not None
                                       else random.SystemRandom().randint(1, 200))
@@ -704,22 +709,27 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
           f"(odometry drift x{args.odom_noise}) ...", flush=True)
     gt, odom = render_bag(bag, args.seed, envs, args.frames_per_env, args.odom_noise)
 
+    seen = dict(gt)  # what show() can look stamps up in: the next day's bag joins it
+
     def show(name, msg):
         if msg.similarity < args.threshold:
             return
-        e, pq = gt.get(msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec, ("?", None))
-        _, pm = gt.get(msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, ("?", None))
+        e, pq = seen.get(msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec, ("?", None))
+        em, pm = seen.get(msg.match_stamp.sec * 10**9 + msg.match_stamp.nanosec, ("?", None))
         d = float(np.linalg.norm(pq[:3] - pm[:3])) if pq is not None and pm is not None else float("nan")
-        print(f"[{name}] {e}: keyframe {msg.query_keyframe_id} -> {msg.match_keyframe_id} "
-              f"sim {msg.similarity:.3f}{' verified' if msg.verified else ''} model v{msg.model_version} "
-              f"(poses {d:.1f} m apart)", flush=True)
+        other = f" to {em}" if em != e else ""
+        print(f"[{name}] {e}: keyframe {msg.query_keyframe_id} -> {msg.match_keyframe_id}{other} "
+              f"sim {msg.similarity:.3f}{' verified' if msg.verified else ''} ({msg.source or 'appearance'}) "
+              f"model v{msg.model_version} (poses {d:.1f} m apart)", flush=True)
     # One replay per node by default: two nodes and two backends together overload 2 cores (each drops
     # images), and a demo should show what one robot's node does. --together: both at once (faster).
     groups = [NODES] if args.together else [(n,) for n in NODES]
     res = ReplayResult()
+    day1_dirs = {}
     for group in groups:
         sub = work / "_".join(group)
         sub.mkdir()
+        day1_dirs.update({n: sub for n in group})
         one = run_replay(sub, bag, {n: n == NODES[0] for n in group}, play_rate=args.play_rate, n_images=len(gt),
                          on_candidate=show, log=lambda s: print(s, flush=True))
         for f in fields(ReplayResult):
@@ -737,8 +747,27 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
     if any(trajs[n] for n in NODES):
         plot = write_plot(out / "trajectories.png", trajs)
         print(f"[demo] trajectory plot: {plot}")
+    if args.next_day:
+        _next_day(args, work, out, gt, day1_dirs, envs, show, seen)
     print(f"[demo] done in {time.monotonic() - t0:.0f} s")
     return 0
+
+
+def _next_day(args, work: Path, out: Path, gt1: dict, day1_dirs: dict, envs: list[str], show, seen: dict) -> None:
+    """The second session (:mod:`airloop_ros.demo_next_day`): run, print, plot."""
+    from bags_tools.synth.world import DEFAULT_START_STAMP, ENVIRONMENTS
+
+    from . import demo_next_day as nd
+    place = ENVIRONMENTS[args.next_day].place
+    same = [e for e in envs if ENVIRONMENTS[e].place == place]
+    if not same:
+        raise SystemExit(f"--next-day {args.next_day} is the {place}, which the first day ({','.join(envs)}) never "
+                         "visited: nothing to find again")
+    res, gt2 = nd.run_next_day(args, work, day1_dirs, DEFAULT_START_STAMP + nd.DAY_S, show, seen)
+    scores = {n: nd.score_next_day(n, res, gt1, gt2, same[0], args.gt_dist, args.gt_yaw) for n in NODES}
+    print(nd.format_next_day(scores, args.next_day))
+    plot = nd.write_map_plot(out / "next_day_map.png", res, gt1, gt2, same[0], args.gt_dist, args.gt_yaw)
+    print(f"[demo] next-day map (both days in one frame, the verified loops between them): {plot}")
 
 
 def format_summary(summaries, trajs, res: ReplayResult, envs, args, excl_s, excl_n, n_images, odom=None) -> str:

@@ -15,7 +15,7 @@ from ..geometry import pose_error, relative_pose
 from ..groundtruth import same_place
 from .ate import umeyama_alignment
 
-__all__ = ["POSE_OK_M", "POSE_OK_DEG", "SOURCES", "anchored_ate", "cross_session_recall", "revisit_stamps",
+__all__ = ["POSE_OK_M", "POSE_OK_DEG", "SOURCES", "anchored_alignment", "anchored_ate", "cross_session_recall", "revisit_stamps",
            "verified_loops", "within_session_precision"]
 
 # A verified loop's relative pose is right when within these of the ground truth's (inclusive).
@@ -97,34 +97,46 @@ def within_session_precision(matches, gt: dict, today: set[int], gt_dist: float,
     return {"verified": len(ms), "precision": good / len(ms) if ms else NAN}
 
 
-def anchored_ate(stamps_s, optimised, odometry, gt: dict, first: set[int], today: set[int],
-                 tol_s: float = 5e-3) -> tuple[float, float]:
-    """(ATE of today's optimised keyframes, of today's odometry) under ONE rigid alignment of the
-    optimised keyframes of the ``first`` session onto the ground truth (RMSE, metres). Backend
-    keyframes are matched to ground-truth stamps (``gt``: stamp_ns -> (env, pose7)) within ``tol_s``.
-    NaN when either side has fewer than 3 keyframes or the alignment is degenerate."""
+def anchored_alignment(stamps_s, optimised, gt: dict, first: set[int], tol_s: float = 5e-3):
+    """The first session's rigid alignment onto the ground truth, for the backend's keyframes.
+
+    Backend keyframes (``stamps_s``, ``optimised`` (n, 7) in its map frame) are matched to ground-truth
+    stamps (``gt``: stamp_ns -> (env, pose7)) within ``tol_s``. Returns ``(near, close, R, t)``: each
+    keyframe's ground-truth stamp, whether it matched, and ``R`` (3, 3), ``t`` (3,) with
+    ``R p + t`` ~ ground truth, fitted on the matched keyframes of ``first`` (stamps); R is None when
+    fewer than 3 of them matched or the fit is degenerate."""
     keys = np.array(sorted(gt), dtype=np.int64)
     st = np.rint(np.asarray(stamps_s, dtype=np.float64) * 1e9).astype(np.int64)
     if not len(keys) or not len(st):
-        return NAN, NAN
+        return np.zeros(len(st), np.int64), np.zeros(len(st), bool), None, None
     hi = np.clip(np.searchsorted(keys, st), 0, len(keys) - 1)
     lo = np.maximum(hi - 1, 0)
     near = np.where(np.abs(keys[hi] - st) < np.abs(keys[lo] - st), keys[hi], keys[lo])
     close = np.abs(near - st) <= tol_s * 1e9
     old = close & np.isin(near, list(first))
-    new = close & np.isin(near, list(today))
-    if old.sum() < 3 or new.sum() < 3:
-        return NAN, NAN
-    g = np.array([gt[int(n)][1][:3] for n in near])
-    opt = np.asarray(optimised, dtype=np.float64)[:, :3]
-    odo = np.asarray(odometry, dtype=np.float64)[:, :3]
+    if old.sum() < 3:
+        return near, close, None, None
+    g = np.array([gt[int(n)][1][:3] for n in near[old]])
     try:
-        R, t, _ = umeyama_alignment(opt[old], g[old])
+        R, t, _ = umeyama_alignment(np.asarray(optimised, dtype=np.float64)[old, :3], g)
     except ValueError:
+        return near, close, None, None
+    return near, close, R, t
+
+
+def anchored_ate(stamps_s, optimised, odometry, gt: dict, first: set[int], today: set[int],
+                 tol_s: float = 5e-3) -> tuple[float, float]:
+    """(ATE of today's optimised keyframes, of today's odometry) under ONE rigid alignment of the
+    optimised keyframes of the ``first`` session onto the ground truth (RMSE, metres;
+    :func:`anchored_alignment`). NaN when either side has fewer than 3 keyframes or the alignment
+    is degenerate."""
+    near, close, R, t = anchored_alignment(stamps_s, optimised, gt, first, tol_s)
+    new = close & np.isin(near, list(today))
+    if R is None or new.sum() < 3:
         return NAN, NAN
+    g = np.array([gt[int(n)][1][:3] for n in near[new]])
 
     def rmse(est):
-        return float(np.sqrt(np.mean(np.sum((est[new] @ R.T + t - g[new]) ** 2, axis=1))))
-    return rmse(opt), rmse(odo)
-
-
+        est = np.asarray(est, dtype=np.float64)[new, :3]
+        return float(np.sqrt(np.mean(np.sum((est @ R.T + t - g) ** 2, axis=1))))
+    return rmse(optimised), rmse(odometry)
