@@ -41,8 +41,11 @@ keyframes with such a keyframe in an older session):
   ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.demo.retrieval_recall`), R@1 with the
   final model and with the model at the end of the first session.
 
-Between sessions the robot is parked. Training while parked (an ``--idle-steps`` variant) waits for
-the node to learn while idle, which it does not yet; this bench has no such option.
+Between sessions the robot is parked. With ``--idle-steps N`` a third chain, ``learning_idle``, is the
+learning node given that time: after each session (but the last) ``airloop-train STATE --steps N``
+consolidates its saved state (N steps on its memory, the database re-embedded) before the next
+session's node starts from it; the summary then adds it beside the other two, and its paired
+differences to the frozen node and to the learning node without the parked time.
 
 The JSON (written atomically; NaN, nothing to score, as null): ``args``; ``summary`` with, per node
 kind, a list over the sessions after the first (``session``: 1-based, so 2, 3, ...) of means over
@@ -78,6 +81,8 @@ from airloop_core.metrics.sessions import (SOURCES, anchored_ate, cross_session_
 from airloop_core.metrics.paired import paired_difference
 
 KINDS = ("learning", "frozen")
+# with --idle-steps: the learning node consolidated while parked between sessions (airloop-train)
+IDLE = "learning_idle"
 DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog")
 # One seed (5 sessions x 2 node kinds, 10 Hz real time, ~90 s a replay) took 1042 s at 800 frames on the
 # 2-core development machine with other work on it (load ~4): well within 40 min. 800 frames drive the
@@ -159,11 +164,12 @@ def summarise(rows: list[dict]) -> dict:
     """The ``summary`` of per-seed ``rows`` (each ``{kind: {"sessions": [...], "forgetting": {...}}}``)."""
     if not rows:
         raise ValueError("no seeds to summarise")
-    n_sessions = {len(r[k]["sessions"]) for r in rows for k in KINDS}
+    kinds = [k for k in (*KINDS, IDLE) if all(k in r for r in rows)]
+    n_sessions = {len(r[k]["sessions"]) for r in rows for k in kinds}
     if len(n_sessions) != 1:
         raise ValueError(f"seeds disagree on the number of sessions: {sorted(n_sessions)}")
     out: dict = {}
-    for kind in KINDS:
+    for kind in kinds:
         per = []
         for j in range(len(rows[0][kind]["sessions"])):
             ss = [r[kind]["sessions"][j] for r in rows]
@@ -197,6 +203,13 @@ def summarise(rows: list[dict]) -> dict:
                                                         last("frozen", lambda s: s["appearance_r1"])))
     out["paired_until_tie_in_last"] = _interval(paired_difference(last("learning", censored_until),
                                                                   last("frozen", censored_until)))
+    if IDLE in kinds:  # what the parked time adds: against the frozen node and against learning online only
+        out["paired_r1_last_idle"] = _interval(paired_difference(last(IDLE, lambda s: s["appearance_r1"]),
+                                                                 last("frozen", lambda s: s["appearance_r1"])))
+        out["paired_r1_last_idle_minus_learning"] = _interval(paired_difference(
+            last(IDLE, lambda s: s["appearance_r1"]), last("learning", lambda s: s["appearance_r1"])))
+        out["paired_until_tie_in_last_idle"] = _interval(paired_difference(last(IDLE, censored_until),
+                                                                           last("frozen", censored_until)))
     fl = [r["learning"]["forgetting"] for r in rows]
     ff = [r["frozen"]["forgetting"] for r in rows]
     out["forgetting"] = {
@@ -236,8 +249,8 @@ def format_table(summary: dict, top_k: int) -> str:
              "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt (median) | anchored ATE odom "
              "| dropped / missing |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for kind in KINDS:
-        for s in summary[kind]:
+    for kind in (*KINDS, IDLE):
+        for s in summary.get(kind, []):
             lines.append(f"| {kind} | {s['session']} | {s['environment']} | {f(s['keyframes'])} | {f(s['revisits'])} "
                          f"| {f(s['appearance_r1'])} | {f(s['appearance_rk'])} | {f(s['tied_in']['share'])} "
                          f"| {f(s['keyframes_until_tie_in'])} | {f(s['verified_recall'])} "
@@ -267,6 +280,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seeds", type=int, nargs="+", required=True, help="world seeds (one chain of sessions each)")
     ap.add_argument("--sessions", nargs="+", default=list(DEFAULT_SESSIONS),
                     help="the environment of each session, in order (conditions of one place)")
+    ap.add_argument("--idle-steps", type=int, default=0,
+                    help="training steps while parked between sessions (airloop-train): adds the learning_idle chain")
     ap.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
                     help="frames per session (10 Hz). A session drives its whole route (about 400 m) in them: "
                          "below about 200 the robot moves faster than the backend's graph.max_speed_mps "
@@ -284,6 +299,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     places = {ENVIRONMENTS[e].place for e in args.sessions}
     if len(places) > 1:  # ground-truth poses of two places do not compare
         ap.error(f"--sessions must be conditions of one place, got places {sorted(places)}")
+    if args.idle_steps < 0:
+        ap.error(f"--idle-steps must be >= 0, got {args.idle_steps}")
     if args.frames < 20:
         ap.error(f"--frames must be >= 20, got {args.frames}")
     if any(s < 0 for s in args.seeds):
@@ -352,14 +369,33 @@ def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[
             extra["load_on_start"] = "true"
             backend_extra = {"graph.load_dir": str(prev / bname)}
         t0 = time.monotonic()
-        res = run_replay(w, bag, {name: kind == "learning"}, n_images=len(gt), node_extra=extra,
+        res = run_replay(w, bag, {name: kind != "frozen"}, n_images=len(gt), node_extra=extra,
                          backend_extra=backend_extra, include_memory=True,
                          log=lambda s: log(f"[{name} s{k + 1}] {s}"))
+        if kind == IDLE and k + 1 < len(bags):
+            consolidate_parked(w / f"{name}.ckpt", args.idle_steps, log=lambda s: log(f"[{name} s{k + 1}] {s}"))
         log(f"[{name} s{k + 1}] {args.sessions[k]}: {len(res.keyframes[name])} keyframes in the database, "
             f"{len(res.matches[name])} candidates, {time.monotonic() - t0:.0f} s")
         results.append(res)
         dirs.append(w)
     return results, dirs
+
+
+def consolidate_parked(state: Path, steps: int, log) -> dict:
+    """The robot parked between sessions: ``airloop-train STATE --steps N`` (its own process, as on a robot)."""
+    import subprocess
+
+    from airloop_ros.demo import PRESET
+
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "airloop_ros.train_cli", str(state), "--steps", str(steps),
+                          "--params-file", str(PRESET)], capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"airloop-train failed on {state}: {out.stderr.strip()[-2000:]}")
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    log(f"parked: {report['steps']} steps on {report['memory']} memory items, database re-embedded "
+        f"({time.monotonic() - t0:.0f} s)")
+    return report
 
 
 def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) -> dict:
@@ -457,7 +493,7 @@ def run_seed(seed: int, args, log) -> dict:
             bags.append((bag, render_bag(bag, seed, [env], args.frames, start_stamp=DEFAULT_START_STAMP + k * DAY_S)))
         log(f"[seed {seed}] {len(bags)} bags rendered in {time.monotonic() - t0:.0f} s")
         row = {"seed": seed}
-        for kind in KINDS:
+        for kind in KINDS + ((IDLE,) if args.idle_steps else ()):
             results, dirs = run_chain(kind, args, bags, work, lambda s: log(f"[seed {seed}] {s}"))
             row[kind] = score_chain(kind, args, bags, results, dirs)
         row["wall_s"] = round(time.monotonic() - t0, 1)

@@ -261,3 +261,23 @@ def test_arguments_need_two_sessions_of_one_place(capsys, tmp_path):
     assert "one place" in capsys.readouterr().err
     a = S.parse_args(["--seeds", "3", "4", "--json", out])
     assert a.sessions == list(S.DEFAULT_SESSIONS) and a.frames == S.DEFAULT_FRAMES and len(a.sessions) >= 5
+
+
+def test_summarise_adds_the_parked_chain_when_every_seed_has_it():
+    rs = rows()
+    assert "learning_idle" not in S.summarise(rs) and "paired_r1_last_idle" not in S.summarise(rs)
+    for r, (a, b) in zip(rs, [(0.7, 0.9), (0.6, 0.9)]):
+        r[S.IDLE] = {"sessions": [session_row(2, a, True, 3), session_row(3, b, True, 1)],
+                     "forgetting": {"r1_first_model": 0.8, "r1_final_model": 0.8}}
+    s = S.summarise(rs)
+    assert [x["appearance_r1"] for x in s[S.IDLE]] == [pytest.approx(0.65), pytest.approx(0.9)]
+    assert s["paired_r1_last_idle"]["mean"] == pytest.approx(0.5)                   # 0.9-0.4, 0.9-0.4
+    assert s["paired_r1_last_idle_minus_learning"]["mean"] == pytest.approx(0.2)    # 0.9-0.6, 0.9-0.8
+    assert s["paired_until_tie_in_last_idle"]["mean"] == pytest.approx(-20.0)       # 1-30, 1-12
+    assert "learning_idle" in S.format_table(s, 3)
+
+
+def test_arguments_refuse_negative_idle_steps(capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        S.parse_args(["--seeds", "1", "--idle-steps", "-5", "--json", str(tmp_path / "o.json")])
+    assert "--idle-steps must be >= 0" in capsys.readouterr().err
