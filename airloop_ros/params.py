@@ -199,9 +199,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "like buildings), always, never.", choices=("cross_environment", "always", "never")),
     ParamSpec("verification.cloud_points", 1024, "Depth samples kept per keyframe for the depth fallback "
               "(stored with its features; 0: none, no fallback).", 0, 8192),
-    ParamSpec("verification.depth_max_queue", 2, "The depth fallback runs only while fewer keyframes than this "
-              "wait for verification; under load it is shed (counted verification_depth_shed) before "
-              "keyframes are dropped.", 0, 10000),
+    ParamSpec("verification.depth_max_queue", 2, "With this many keyframes waiting for verification, the depth "
+              "fallback runs for each keyframe's first match only (the others' is shed, counted "
+              "verification_depth_shed) before keyframes are dropped.", 0, 10000),
     ParamSpec("verification.shed_queue", 8, "With this many keyframes waiting for verification, each keyframe "
               "verifies only its best own match (the others counted verifications_shed), before keyframes are "
               "dropped; 0: never.", 0, 10000),

@@ -250,7 +250,10 @@ class VerificationStage:
                     continue
                 with r.lock:
                     mf = r.db.features(m.id) if m.id in r.db else None
-                checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env))
+                # under load the depth registration is kept for this keyframe's first match only (the best
+                # appearance match, or a proximity one): across conditions it is what can verify anything
+                checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env),
+                                         first=tried == 0)
                 tried += 1
                 accepted = checks[i] is not None and checks[i].accepted
                 if proximity:
@@ -285,8 +288,10 @@ class VerificationStage:
                 self.stats.count("verifications_inter_robot_accepted")
         return res
 
-    def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray, depth_policy: bool = True):
-        """``depth_policy``: verification.depth_fallback allows the depth registration for this pair."""
+    def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray, depth_policy: bool = True,
+                first: bool = False):
+        """``depth_policy``: verification.depth_fallback allows the depth registration for this pair; ``first``:
+        the keyframe's first match, which keeps it under load (verification.depth_max_queue)."""
         if match is None:
             self._skip("match_without_features")
             return None
@@ -294,7 +299,7 @@ class VerificationStage:
             self._skip("feature_kind_mismatch")
             return None
         # the depth registration costs several feature fits: under load it goes first, before keyframes do
-        loaded = self._waiting() >= self.p["verification.depth_max_queue"]
+        loaded = self._waiting() >= self.p["verification.depth_max_queue"] and not first
         res = self.verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded)
         if depth_policy and loaded and self.verifier.depth_applies(res, query, match):
             self.stats.count("verification_depth_shed")

@@ -120,8 +120,8 @@ def test_verification_stops_once_the_published_matches_are_decided(make, city):
         per_keyframe[result.keyframe_id] = []
         return process(result, depth)
 
-    def verify_logged(query, match, K, depth_policy=True):
-        res = verify(query, match, K, depth_policy)
+    def verify_logged(query, match, K, depth_policy=True, **kw):
+        res = verify(query, match, K, depth_policy, **kw)
         per_keyframe[current["kf"]].append(res)
         return res
 
@@ -259,6 +259,12 @@ def test_across_seasons_the_depth_fallback_verifies_and_is_shed_under_load(make,
     assert not any(r.mode == "depth" for r in res)
     undecided = sum(not r.accepted and r.reason in DEPTH_FALLBACK_REASONS for r in res)
     assert loaded.stats.counts()["verification_depth_shed"] == undecided >= len(depth)
+    # ... except for a keyframe's first match, which keeps it under load: the one most likely to pay
+    stage, ext = loaded.verifier, loaded.verifier.extractor
+    firsts = [stage._verify(ext.extract(*q), ext.extract(*m), K, stage._depth_policy("meadow_winter", "meadow_summer"),
+                            first=True) for m, q in pairs]
+    assert sum(r.accepted and r.mode == "depth" for r in firsts) == len(depth)
+    assert loaded.stats.counts()["verification_depth_shed"] == undecided  # none more shed
     # with the fallback off, or (cross_environment) within one environment, there is nothing to shed
     for eng, env in ((make(verification__depth_fallback="never"), "meadow_winter"), (idle, "meadow_summer")):
         before = eng.stats.counts().get("verification_mode.depth", 0)
