@@ -4,22 +4,13 @@ source, within-session precision, the anchored ATE."""
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 from airloop_core.geometry import relative_pose
 from airloop_core.metrics import sessions as S
-
-
-class Match(NamedTuple):  # what a replay records of a candidate (airloop_ros.demo.Match has these fields)
-    query_stamp_ns: int
-    match_stamp_ns: int
-    similarity: float
-    verified: bool = False
-    pose: tuple | None = None
-    source: str = ""
+from airloop_ros.demo import Match  # what a replay records of a candidate
 
 
 def pose(x, y=0.0, yaw_deg=0.0):

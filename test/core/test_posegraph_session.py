@@ -42,6 +42,18 @@ def _load(folder) -> PoseGraph:
     return g
 
 
+def _loop_to_yesterday(h, n1, i, gt1, gt2, rng):
+    """A verified-like loop from today's keyframe i to yesterday's nearest one when within 3 m (every third
+    keyframe), 3 cm of noise; the graph's answer, or None when there is no loop for it."""
+    d = np.linalg.norm(gt1[:, :3] - gt2[i, :3], axis=1)
+    m = int(np.argmin(d))
+    if d[m] >= 3.0 or i % 3:
+        return None
+    rel = relative_pose(gt1[m], gt2[i])
+    rel[:3] += rng.normal(0, 0.03, 3)
+    return h.add_loop(n1 + i, m, rel, np.diag([0.05 ** 2] * 3 + [np.deg2rad(1.0) ** 2] * 3))
+
+
 def test_read_g2o_gives_back_what_was_written(yesterday):
     g, _, folder = yesterday
     ids, poses, edges = read_g2o(folder / "pose_graph.g2o")
@@ -78,12 +90,8 @@ def test_today_starts_its_own_segment_and_loops_to_yesterday_anchor_it_in_the_ol
     added = held = 0
     for i in range(len(gt2)):
         h.add_keyframe(n1 + i, st2[i], odom2[i], cov2[i])
-        d = np.linalg.norm(gt1[:, :3] - gt2[i, :3], axis=1)
-        m = int(np.argmin(d))
-        if d[m] < 3.0 and i % 3 == 0:
-            rel = relative_pose(gt1[m], gt2[i])
-            rel[:3] += rng.normal(0, 0.03, 3)
-            out = h.add_loop(n1 + i, m, rel, np.diag([0.05 ** 2] * 3 + [np.deg2rad(1.0) ** 2] * 3))
+        out = _loop_to_yesterday(h, n1, i, gt1, gt2, rng)
+        if out is not None:
             added += out == "added"
             held += out == "held"
     assert h.counts["session_start"] == 1 and h.n_segments == 2
@@ -162,12 +170,8 @@ def test_groups_a_loaded_session_is_one_group_and_today_joins_it_once_loops_tie_
     tied = False
     for i in range(len(gt2)):
         h.add_keyframe(n1 + i, st2[i], odom2[i], cov2[i])
-        d = np.linalg.norm(gt1[:, :3] - gt2[i, :3], axis=1)
-        m = int(np.argmin(d))
-        if d[m] < 3.0 and i % 3 == 0:
-            rel = relative_pose(gt1[m], gt2[i])
-            rel[:3] += rng.normal(0, 0.03, 3)
-            out = h.add_loop(n1 + i, m, rel, np.diag([0.05 ** 2] * 3 + [np.deg2rad(1.0) ** 2] * 3))
+        out = _loop_to_yesterday(h, n1, i, gt1, gt2, rng)
+        if out is not None:
             outcomes += 1
             tied = tied or out == "added"  # a held loop ties nothing
         g = h.groups()

@@ -77,6 +77,30 @@ def _backend(ros, name, **params):
     return ros.add(PoseGraphNode(name, context=ros.context, parameter_overrides=overrides))
 
 
+def _yesterday(ros, summer, params, day1_graph):
+    """Session 1 over DDS: the node and its backend drive ``summer``; the state and the graph are saved.
+
+    Returns (probe, keyframes, keyframes published, candidates received)."""
+    node = ros.airloop(**params)
+    backend = _backend(ros, "airloop_pose_graph", output__dir=str(day1_graph))
+    probe = ros.probe()
+    s = Sensors(probe, node)
+    s.camera_info(summer[0].K)
+    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    drive(s, node.engine, summer)
+    n1 = node.engine.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == n1, 20, "yesterday's candidates delivered")
+    published = node.engine.stats.counts()["keyframes"] - node.engine.stats.counts().get("keyframes_without_pose", 0)
+    wait_for(lambda: len(s.keyframes) == published and backend.status().get("graph_keyframes") == published, 20,
+             "yesterday's keyframes in the graph")
+    r = probe.call(SaveState, "save_state", path="", include_memory=True)
+    assert r.success, r.message
+    backend.write_outputs(day1_graph)
+    ros.remove(node)
+    ros.remove(backend)
+    return probe, node.engine.stats.counts()["keyframes"], published, len(probe.got(probe.candidates))
+
+
 @pytest.mark.parametrize("today_env", ["meadow_summer", "meadow_winter"])
 def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into_yesterdays_map(ros, request, tmp_path,
                                                                                                 today_env):
@@ -86,26 +110,8 @@ def test_today_finds_verified_loops_to_yesterday_and_the_backend_ties_today_into
     params = node_params(state_path=str(state), environment__initial="meadow_summer",
                          retrieval__exclude_recent_s=5.0, verification__top_k=5)
     # ---- session 1
-    node = ros.airloop(**params)
-    backend = _backend(ros, "airloop_pose_graph", output__dir=str(day1_graph))
-    probe = ros.probe()
-    s = Sensors(probe, node)
-    s.camera_info(summer[0].K)
-    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
-    drive(s, node.engine, summer)
-    k1 = node.engine.stats.counts()["keyframes"]
-    n1 = node.engine.stats.counts().get("candidates", 0)
-    wait_for(lambda: len(probe.got(probe.candidates)) == n1, 20, "yesterday's candidates delivered")
-    published = k1 - node.engine.stats.counts().get("keyframes_without_pose", 0)
-    wait_for(lambda: len(s.keyframes) == published and backend.status().get("graph_keyframes") == published, 20,
-             "yesterday's keyframes in the graph")
-    r = probe.call(SaveState, "save_state", path="", include_memory=True)
-    assert r.success, r.message
-    backend.write_outputs(day1_graph)
-    ros.remove(node)
-    ros.remove(backend)
+    probe, k1, published, c1 = _yesterday(ros, summer, params, day1_graph)
     day1 = {ns(x) for x in summer}
-    c1 = len(probe.got(probe.candidates))
 
     # ---- session 2: another process would do the same; a fresh node and backend here
     node = ros.airloop(**{**params, "environment__initial": f"{today_env}_day2", "load_on_start": True})
@@ -175,26 +181,13 @@ def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pos
     # the shipped top_k: appearance finds a few loops across seasons, enough to tie today in
     params = node_params(state_path=str(state), environment__initial="meadow_summer",
                          retrieval__exclude_recent_s=5.0, verification__top_k=3)
-    node = ros.airloop(**params)
-    backend = _backend(ros, "airloop_pose_graph", output__dir=str(day1_graph))
-    probe = ros.probe()
-    s = Sensors(probe, node)
-    s.camera_info(summer[0].K)
-    wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
-    drive(s, node.engine, summer)
-    published = node.engine.stats.counts()["keyframes"] - node.engine.stats.counts().get("keyframes_without_pose", 0)
-    wait_for(lambda: backend.status().get("graph_keyframes") == published, 20, "yesterday's keyframes in the graph")
-    assert probe.call(SaveState, "save_state", path="", include_memory=True).success
-    backend.write_outputs(day1_graph)
-    ros.remove(node)
-    ros.remove(backend)
+    probe, _, published, c1 = _yesterday(ros, summer, params, day1_graph)
     day1 = {ns(x) for x in summer}
-    c1 = len(probe.got(probe.candidates))
 
     node = ros.airloop(**{**params, "environment__initial": "meadow_winter_day2", "load_on_start": True})
     first = node.engine.proximity.session_first_id
     assert first == published and node.engine.status()["proximity.tied_in"] is False
-    backend = _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
+    _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))  # it answers each keyframe with map poses
     s = Sensors(probe, node)
     s.camera_info(winter[0].K)
     wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
