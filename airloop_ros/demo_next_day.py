@@ -115,6 +115,17 @@ def loop_segments(matches, where: dict, gt1: dict, gt2: dict, gt_dist: float, gt
     return out
 
 
+def _path(ax, xyz: np.ndarray, *style, gap_m: float = 5.0, **kw) -> None:
+    """A path as a line, broken where consecutive keyframes are more than ``gap_m`` apart (a route's
+    jump, another segment), so no straight line crosses the map."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    if not len(xyz):
+        return
+    jump = np.flatnonzero(np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1) > gap_m) + 1
+    xy = np.insert(xyz[:, :2], jump, np.nan, axis=0)
+    ax.plot(xy[:, 0], xy[:, 1], *style, **kw)
+
+
 def write_map_plot(path, res: ReplayResult, gt1: dict, gt2: dict, place_env: str, gt_dist: float,
                    gt_yaw: float) -> Path:
     """PNG, one panel per node: both days in yesterday's map frame (one alignment fitted on yesterday's
@@ -135,9 +146,8 @@ def write_map_plot(path, res: ReplayResult, gt1: dict, gt2: dict, place_env: str
         ax.set_title(name)
         ax.set_aspect("equal")
         for d, style, label in ((gt1, "0.75", "ground truth, yesterday"), (gt2, "k:", "ground truth, today")):
-            pts = np.array([p[:3] for e, p in d.values() if d is gt2 or e == place_env])
-            if len(pts):
-                ax.plot(pts[:, 0], pts[:, 1], style, lw=1, label=label)
+            pts = np.array([d[ns][1][:3] for ns in sorted(d) if d is gt2 or d[ns][0] == place_env]).reshape(-1, 3)
+            _path(ax, pts, style, lw=1, label=label)
         if traj is None:
             continue
         st, opt, odo = traj
@@ -148,11 +158,11 @@ def write_map_plot(path, res: ReplayResult, gt1: dict, gt2: dict, place_env: str
             continue
         o = opt[:, :3] @ R.T + t
         w = odo[:, :3] @ R.T + t
-        old = close & np.isin(near, list(gt1))
+        old = close & np.isin(near, list(first))  # yesterday's keyframes of this place (not the city)
         new = close & np.isin(near, list(gt2))
-        ax.plot(o[old, 0], o[old, 1], "b-", lw=1, label="optimised, yesterday")
-        ax.plot(w[new, 0], w[new, 1], "-", color="orange", lw=1, label="today's odometry")
-        ax.plot(o[new, 0], o[new, 1], "g-", lw=1.5, label="optimised, today")
+        _path(ax, o[old], "b-", lw=1, label="optimised, yesterday")
+        _path(ax, w[new], "-", color="orange", lw=1, label="today's odometry")
+        _path(ax, o[new], "g-", lw=1.5, label="optimised, today")
         segments = loop_segments(res.matches.get(name, []), {int(n): o[i] for i, n in enumerate(near) if close[i]},
                                  gt1, gt2, gt_dist, gt_yaw)
         n_ok = sum(ok for _, _, ok in segments)
