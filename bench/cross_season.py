@@ -57,6 +57,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -80,8 +81,10 @@ MIN_EVAL_PLACES = 2 * TOLERANCE + 2      # so that a query can be wrong at all
 BATCH = 64                               # frames per trunk / head forward pass
 
 # The settings chosen on the validation split (README); the command's defaults.
-CHOSEN = {"steps": 1500, "lr": 0.003, "margin": 0.1, "triplets": 4, "method": "finetune",
-          "freeze_stages": 7}
+# chosen on the validation split, seeds 100-101 (docs/results/cross_season/validation.json): the
+# setting whose paired interval excluded zero there with the fewest steps (deeper stages trained)
+CHOSEN = {"steps": 800, "lr": 0.01, "margin": 0.1, "triplets": 4, "method": "finetune",
+          "freeze_stages": 4}
 
 
 class DataError(ValueError):
@@ -261,8 +264,24 @@ def _num(x: float) -> float | None:
     return None if not math.isfinite(x) else float(x)   # JSON has no NaN (one seed: no interval)
 
 
-def run(args) -> dict:
-    t0 = time.perf_counter()
+class Route(NamedTuple):
+    """A route read and run through the frozen trunk once (what every seed and setting shares)."""
+
+    names: list[str]
+    train: range
+    ev: range
+    feats: dict[str, np.ndarray]       # season -> trunk features of places 0 .. ev.stop - 1
+    trunk_state: list[torch.Tensor]    # the frozen stages' tensors the features come from
+    key: tuple                         # (data, split, freeze_stages): what the features depend on
+    trunk_s: float
+
+
+def _route_key(args) -> tuple:
+    return (str(args.data), args.split, args.freeze_stages)
+
+
+def prepare(args, log=lambda msg: None) -> Route:
+    """Check and read DIR's frames of the split, and compute their trunk features."""
     names = list_route(args.data)
     need = min_frames(args.split)
     if len(names) < need:
@@ -271,19 +290,28 @@ def run(args) -> dict:
                         f"training.min_frames keyframes of both seasons; evaluation part >= {MIN_EVAL_PLACES})")
     train, ev = split_parts(len(names), args.split)
     used = names[: ev.stop]   # validation never reads the test half
-    p0 = node_params(args, args.seeds[0], len(train))
-    frames = load_frames(args.data, used, (p0["model.input_height"], p0["model.input_width"]))
-    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.quiet else (lambda msg: None)
+    p = node_params(args, args.seeds[0], len(train))
+    frames = load_frames(args.data, used, (p["model.input_height"], p["model.input_width"]))
     log(f"{len(names)} places per season; train {train.start}-{train.stop - 1}, evaluate {ev.start}-{ev.stop - 1}")
-
-    # The frozen trunk is the pretrained backbone's first stages: the same for every seed (checked).
-    ref = learner_from_params(p0)
+    # The frozen trunk is the pretrained backbone's first stages: the same for every seed (checked in run).
+    model = learner_from_params(p).model
     t = time.perf_counter()
-    feats = {s: np.concatenate([trunk_features(ref.model, frames[s][i:i + BATCH])
-                                for i in range(0, len(used), BATCH)]) for s in SEASONS}
-    trunk_s = time.perf_counter() - t
-    ref_trunk = _trunk_state(ref.model)
-    del frames
+    feats = {s: np.concatenate([trunk_features(model, frames[s][i:i + BATCH]) for i in range(0, len(used), BATCH)])
+             for s in SEASONS}
+    return Route(names, train, ev, feats, _trunk_state(model), _route_key(args), time.perf_counter() - t)
+
+
+def run(args, route: Route | None = None) -> dict:
+    """Every seed of ``args`` on ``route`` (default: ``prepare(args)``); the results dict."""
+    t0 = time.perf_counter()
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if not args.quiet else (lambda msg: None)
+    if route is None:
+        route = prepare(args, log)
+    elif route.key != _route_key(args):
+        raise ValueError(f"route prepared for {route.key}, not for {_route_key(args)}")
+    names, train, ev, feats, ref_trunk, trunk_s = (route.names, route.train, route.ev, route.feats,
+                                                   route.trunk_state, route.trunk_s)
+    p0 = node_params(args, args.seeds[0], len(train))
     tr = {s: feats[s][train.start:train.stop] for s in SEASONS}
     te = {s: feats[s][ev.start:ev.stop] for s in SEASONS}
 
@@ -355,12 +383,15 @@ def main(argv=None) -> dict:
         raise SystemExit(f"cross_season: error: --steps must be >= 0, got {args.steps}")
     if args.freeze_stages < 1:
         raise SystemExit("cross_season: error: --freeze-stages must be >= 1 (the trunk cache needs a frozen trunk)")
+    threads = torch.get_num_threads()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     try:
         result = run(args)
     except DataError as exc:
         raise SystemExit(f"cross_season: error: {exc}") from None
+    finally:
+        torch.set_num_threads(threads)   # a caller's process (a test run) keeps its own setting
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
