@@ -94,13 +94,29 @@ def is_checkpoint(path: str | os.PathLike) -> bool:
         os.close(fd)
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
-    """Write ``state`` (see module docstring for what it may hold) to ``path`` atomically."""
+def state_to_bytes(state: dict) -> bytes:
+    """The payload of a checkpoint of ``state``: also how a state travels between processes."""
     if not isinstance(state, dict):
         raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
     buf = io.BytesIO()
     torch.save(_pack(state), buf)
-    payload = buf.getvalue()
+    return buf.getvalue()
+
+
+def state_from_bytes(payload: bytes, source: str = "state") -> dict:
+    """:func:`state_to_bytes`'s input back (weights only: no code runs); ValueError naming ``source``."""
+    try:
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except Exception as e:  # a valid digest over an unreadable payload: written by something else
+        raise ValueError(f"{source} payload is unreadable: {e}") from e
+    if not isinstance(state, dict):
+        raise ValueError(f"{source} holds a {type(state).__name__}, not a dict")
+    return _unpack(state)
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Write ``state`` (see module docstring for what it may hold) to ``path`` atomically."""
+    payload = state_to_bytes(state)
     atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).digest() + payload)
 
 
@@ -124,10 +140,4 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     digest, payload = blob[len(MAGIC):head], blob[head:]
     if hashlib.sha256(payload).digest() != digest:
         raise ValueError(f"checkpoint {p} is truncated or corrupt (checksum mismatch, {len(blob)} bytes)")
-    try:
-        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
-    except Exception as e:  # a valid digest over an unreadable payload: written by something else
-        raise ValueError(f"checkpoint {p} payload is unreadable: {e}") from e
-    if not isinstance(state, dict):
-        raise ValueError(f"checkpoint {p} holds a {type(state).__name__}, not a dict")
-    return _unpack(state)
+    return state_from_bytes(payload, f"checkpoint {p}")

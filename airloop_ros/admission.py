@@ -68,6 +68,7 @@ class Admission:
         self.stats = stats
         self.log = log
         self.input_size = input_size
+        self.last_image_mono: float | None = None   # monotonic arrival of the newest image (idle detection)
         self.reset_backward_jump_s = reset_backward_jump_s
         self._lock = threading.Lock()
         self._env = check_environment_name(initial_env)  # environment new frames are tagged with
@@ -105,6 +106,7 @@ class Admission:
     def submit_image(self, stamp_ns: int, frame_id: str, rgb: np.ndarray) -> bool:
         """Decoded RGB frame; resized here so queues hold model-size frames only."""
         self.stats.count("images")
+        self.last_image_mono = time.monotonic()   # even a refused image says the camera is running
         if stamp_ns <= 0:
             self.drop("stamp_not_positive", f"image stamp {stamp_ns} ns")
             return False

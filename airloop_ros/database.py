@@ -33,7 +33,7 @@ long value costs its own length once, not once per row.
 
 Saved form: :meth:`KeyframeDatabase.state_arrays` is a flat dict of named numpy
 arrays, the section of a node state file the database owns (see
-:mod:`airloop_ros.trainer`); format 3 holds, per keyframe, the offsets of its
+:mod:`airloop_ros.node_state`); format 3 holds, per keyframe, the offsets of its
 thumbnail and features in the store (-1: none) and the store's id and
 committed length (``store_id``, ``store_length``): the state is that file and
 its store together. Formats 1 and 2 held the blobs in the arrays

@@ -56,6 +56,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 import traceback
 from typing import Callable
 
@@ -75,6 +76,7 @@ from .database import KeyframeDatabase
 from .depth_pairing import DepthPairing
 from .fleet import FleetStore
 from .keyframes import KeyframeSelector
+from .learner_setup import learner_from_params, make_snapshot
 from .params import validate
 from .pose_history import PoseHistory
 from .proximity import ProximityMap
@@ -84,7 +86,7 @@ from .reembedder import Reembedder
 from .retrieval import RetrievalState
 from .stats import Stats
 from .status import StatusView
-from .trainer import Trainer, learner_from_params, make_snapshot
+from .trainer import Trainer
 from .trunk_cache import TrunkCache
 from .verifier import VerificationStage
 from .worker import Worker
@@ -139,7 +141,8 @@ class Engine:
         self.trainer = Trainer(p, learner, self._pushes, self.retrieval, self.selector, self.stats, log,
                                set_environment=self.admission.set_environment,
                                wake_reembedder=lambda: self.reembedder.notify(),
-                               drop=self.admission.drop, stop=self._stop, busy=self._busy)
+                               drop=self.admission.drop, stop=self._stop, busy=self._busy,
+                               last_image=lambda: self.admission.last_image_mono, reembed_to=self._reembed_to)
         self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
         # Frozen stages: the worker describes through their output once per keyframe (the trainer's
         # memory item too), and the re-embedder runs only the trained stages on what it cached.
@@ -298,37 +301,24 @@ class Engine:
         if self.p["training.cross_session_positives"] and match_id < self.session_first_id <= query_id:
             self.trainer.submit(lambda: self._cross_session_positive(query_id, match_id))
             return
-        if not self.p["verification.positive_labels"]:
-            return
-
-        def mark():
-            ok = self.trainer.learner.memory.mark_positive(query_id, match_id)
-            self.stats.count("positive_labels" if ok else "positive_labels_not_stored")
-        self.trainer.submit(mark)
+        if self.p["verification.positive_labels"]:
+            self.trainer.apply("mark_positive", query_id, match_id)
 
     def _cross_session_positive(self, query_id: int, match_id: int) -> None:
-        """Trainer thread: the older keyframe's thumbnail into the memory, then the pair marked positive."""
-        memory = self.trainer.learner.memory
-        if memory.slot_of(match_id) is None:
-            with self.retrieval.lock:
-                db = self.retrieval.db
-                if match_id not in db:
-                    self.stats.count("cross_session_positive_unknown")
-                    return
-                rec = db.record(match_id)
-                try:
-                    rgb = db.thumbnails([match_id])[0]
-                except (KeyError, ValueError, OSError):  # a store without it (reembed off, or a torn older store)
-                    rgb = None
-            if rgb is None:
-                self.drop("cross_session_positive_no_image", f"older keyframe {match_id} has no stored thumbnail "
-                                                             "to train on (reembed.enabled keeps them)")
+        """Trainer thread: the older keyframe's stored thumbnail (what the memory trains on when it
+        does not hold that keyframe) to :func:`airloop_ros.learner_ops.cross_session_positive`."""
+        with self.retrieval.lock:
+            db = self.retrieval.db
+            if match_id not in db:
+                self.stats.count("cross_session_positive_unknown")
                 return
-            self.trainer.learner.push(rgb, FrameMeta(id=match_id, stamp=rec.stamp, env=rec.env, pose=rec.pose))
-        ok = memory.mark_positive(query_id, match_id)
-        self.stats.count("cross_session_positives" if ok else "cross_session_positives_not_stored")
-        if ok:  # the older view an anchor too: today's places far from the query are far from it
-            self.stats.count("cross_session_negatives", memory.share_negatives(query_id, match_id))
+            rec = db.record(match_id)
+            try:
+                rgb = db.thumbnails([match_id])[0]
+            except (KeyError, ValueError, OSError):  # a store without it (reembed off, or a torn older store)
+                rgb = None
+        meta = FrameMeta(id=match_id, stamp=rec.stamp, env=rec.env, pose=rec.pose)
+        self.trainer.apply_now("cross_session_positive", query_id, match_id, rgb, meta)
 
     def update_map_poses(self, ids, poses, groups, newest_id: int, newest_covariance) -> int:
         """The backend's KeyframePoses (:class:`airloop_ros.proximity.ProximityMap`); how many poses were taken."""
@@ -382,10 +372,7 @@ class Engine:
             self._backend_poses[kid] = pose.copy()
         ids_a, poses_a = np.array(ids, np.uint64), np.array(send)
 
-        def relabel():
-            n = self.trainer.learner.memory.update_poses(ids_a, poses_a)
-            self.stats.count("backend_pose_updates", n)
-        self.trainer.submit(relabel)
+        self.trainer.apply("update_poses", ids_a, poses_a)
         return len(ids)
 
     def begin_environment(self, name: str) -> dict:
@@ -422,6 +409,33 @@ class Engine:
         out = self.trainer.call(lambda: self.trainer.load(path), wait_s)
         self._session_started()
         return out
+
+    def consolidate(self, steps: int = 0, wait_s: float = 3600.0) -> dict:
+        """:meth:`Trainer.consolidate` of ``steps`` (0: ``training.idle_steps``): on the trainer thread
+        when the engine runs (a new image ends it early), else here."""
+        steps = int(steps) or self.p["training.idle_steps"]
+        if not self.alive().get("airloop-trainer"):
+            return self.trainer.consolidate(steps)
+        last = self.admission.last_image_mono
+        return self.trainer.call(lambda: self.trainer.consolidate(
+            steps, interrupt=lambda: self.admission.last_image_mono != last), wait_s)
+
+    def _reembed_to(self, snap: Snapshot) -> bool:
+        """The database moved to ``snap`` (a consolidation's model): here when the threads are not
+        running, else by the re-embedder thread, waited for (bounded) so that the save that follows
+        holds the new descriptors."""
+        if not self.alive().get("airloop-reembed"):
+            return self.reembed_now(snap)
+        self.reembedder.step(snap)   # the query model moves to it now; the thread does the rest
+        self.reembedder.notify()
+        deadline = time.monotonic() + self.p["training.idle_reembed_wait_s"]
+        while time.monotonic() < deadline and not self._stop.is_set():
+            with self.retrieval.lock:
+                r = self.retrieval
+                if r.query.version >= snap.version and not r.db.lag(r.query.version)["behind"]:
+                    return True
+            time.sleep(0.05)
+        return False
 
     def reembed_now(self, snap: Snapshot | None = None) -> bool:
         """Re-embed the database with ``snap`` (default the newest): :meth:`Reembedder.reembed_now`."""
@@ -461,6 +475,7 @@ class Engine:
                 self.log.info(f"saved state to {path} on shutdown")
             except Exception as exc:
                 self.log.error(f"saving state on shutdown failed: {exc}")
+        self.trainer.close()   # the learner process (process mode), after the final save that asks it
         self.retrieval.db.release_store()  # a node started after this one may write to the state's store
         self._threads = []
 

@@ -75,7 +75,7 @@ from airloop_core.images import decode_depth
 
 from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
 from airloop_msgs.msg import SharedKeyframe as SharedKeyframeMsg
-from airloop_msgs.srv import BeginEnvironment, LoadState, SaveState
+from airloop_msgs.srv import BeginEnvironment, Consolidate, LoadState, SaveState
 
 from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
@@ -212,6 +212,7 @@ class AirLoopNode(Node):
                             callback_group=services)
         self.create_service(SaveState, "~/save_state", self._srv_save_state, callback_group=services)
         self.create_service(LoadState, "~/load_state", self._srv_load_state, callback_group=services)
+        self.create_service(Consolidate, "~/consolidate", self._srv_consolidate, callback_group=services)
         # Steady clock: diagnostics keep coming while a replayed /clock pauses or ends; their
         # header stamp is the node clock (sim time under use_sim_time).
         self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
@@ -343,6 +344,22 @@ class AirLoopNode(Node):
             resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
             resp.model_version = self.engine.learner_version()
             self.get_logger().error(f"load_state failed (state unchanged): {resp.message}")
+        return resp
+
+    async def _srv_consolidate(self, req, resp):
+        try:
+            out = await self._service_worker.run(lambda: self.engine.consolidate(int(req.steps)))
+            resp.success = True
+            resp.steps_done, resp.model_version = int(out["steps"]), int(out["model_version"])
+            resp.reembedded, resp.saved = bool(out["reembedded"]), bool(out["saved"])
+            resp.message = (f"{out['steps']} steps in {out['seconds']:.1f} s, model version {out['model_version']}"
+                            f"{', database re-embedded' if out['reembedded'] else ''}"
+                            f"{', state saved' if out['saved'] else ''}")
+            self.get_logger().info(f"consolidate: {resp.message}")
+        except Exception as exc:
+            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
+            resp.model_version = self.engine.learner_version()
+            self.get_logger().error(f"consolidate failed: {resp.message}")
         return resp
 
     # ---------------------------------------------------------------- outputs
@@ -553,7 +570,17 @@ class AirLoopNode(Node):
             ("enabled", s["training_enabled"]),
             ("method", self.engine.p["training.method"]),
             ("model_version", s["model_version"]),
+            ("mode", self.engine.p["training.mode"]),
+            ("learner_pid", s["learner_pid"] or ""),
+            ("learner_restarts", c.get("learner_restarts", 0)),
+            ("learner_keyframes_lost", c.get("learner_keyframes_lost", 0)),
             ("steps", c.get("train_steps", 0)),
+            ("steps_owed", c.get("train_steps_owed", 0)),
+            ("steps_owed_done", c.get("train_steps_owed_done", 0)),
+            ("steps_unservable", c.get("train_steps_unservable", 0)),
+            ("steps_extra", c.get("train_steps_extra", 0)),
+            ("steps_idle", c.get("train_steps_idle", 0)),
+            ("consolidations", c.get("consolidations", 0)),
             ("steps_per_s", f"{r.get('train_steps', 0.0):.3f}"),
             ("memory_fill", s["memory_fill"]),
             ("memory_capacity", s["memory_capacity"]),
@@ -568,6 +595,11 @@ class AirLoopNode(Node):
         if s["training_error"] or not threads.get("airloop-trainer", True):
             train.level = DiagnosticStatus.ERROR
             train.message = f"training stopped: {s['training_error'] or 'trainer thread died'}"
+        elif s["learner_down"]:
+            # the node serves with the last snapshot meanwhile: degraded, not broken
+            train.level = DiagnosticStatus.WARN
+            train.message = f"learner process down ({s['learner_down']}), restarting; serving model version " \
+                            f"{s['query_model_version']}"
         elif not s["training_enabled"]:
             train.level, train.message = DiagnosticStatus.OK, "disabled"
         elif s["memory_fill"] < self.engine.p["training.min_frames"]:

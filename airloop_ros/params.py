@@ -147,8 +147,25 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("training.steps_per_keyframe", TUNED["steps_per_frame"], "Training steps owed per keyframe "
               "stored in the memory, as the lifelong benchmark schedules them (a step the memory cannot yet "
               "serve still uses its credit); 0 = train as fast as the CPU allows.", 0.0, 1000.0),
-    ParamSpec("training.max_steps_per_s", 0.0, "Throttle training to leave CPU for inference (0 = no limit).",
-              0.0, 1000.0),
+    ParamSpec("training.max_steps_per_s", 0.0, "Extra training steps per second beyond the owed ones, taken "
+              "when the CPU is free (thread mode: no retrieval or verification queued; process mode: the "
+              "learner's lower priority); 0 = the owed steps only.", 0.0, 1000.0),
+    ParamSpec("training.mode", "thread", "Where the learner runs: 'thread' (a thread of the node, yielding to "
+              "retrieval and verification) or 'process' (a process of its own at a lower priority: "
+              "airloop_ros.learner_process).", choices=("thread", "process")),
+    ParamSpec("training.process_threads", 1, "Process mode: torch threads of the learner process.", 1, 256),
+    ParamSpec("training.process_nice", 10, "Process mode: how much lower the learner process's CPU priority is "
+              "(nice increment): the node's callbacks, retrieval and verification come first.", 0, 19),
+    ParamSpec("training.process_restart_s", 1.0, "Process mode: first wait before restarting a learner process "
+              "that died (doubles on each failure, at most 30 s; back to this after a minute up).", 0.0, 3600.0),
+    ParamSpec("training.idle_after_s", 30.0, "Idle consolidation: this long without an image (the robot is "
+              "parked or charging), train training.idle_steps steps on the memory, re-embed the database "
+              "and save the state; once per idle period (0 = never; the ~/consolidate service does it on "
+              "request).", 0.0, 1e6),
+    ParamSpec("training.idle_steps", 300, "Steps of one idle consolidation (or ~/consolidate with steps 0); an "
+              "image arriving ends it early.", 1, 10000000),
+    ParamSpec("training.idle_reembed_wait_s", 300.0, "How long a consolidation waits for the re-embedding of the "
+              "database before it saves the state anyway (the rest follows after the save).", 0.0, 1e6),
     ParamSpec("training.queue_size", 256, "Keyframes waiting to be pushed into the memory; when full the oldest "
               "is dropped (reason memory_queue_full).", 1, 100000),
     # ---- pose labels for training

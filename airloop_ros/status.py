@@ -58,6 +58,8 @@ class StatusView:
             "memory_capacity": self.p["training.memory_capacity"],
             "training_enabled": self.p["training.enabled"],
             "training_error": t.training_error,
+            "learner_down": t.learner_down,
+            "learner_pid": t.learner_pid(),
             "last_losses": dict(t.last_losses),
             "image_queue": len(self.frames),
             "memory_queue": len(self.pushes),

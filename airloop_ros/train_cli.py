@@ -8,7 +8,8 @@ Loads the state the node saved (with its memory: ``~/save_state`` with ``include
 database with the new model and writes the state back atomically (to ``--out``, default over
 STATE): the next ``airloop_node`` started from it searches with the consolidated descriptor.
 ``--params-file`` is the parameter file the node ran with (its learner settings must agree with
-the state's, as at a node start). :func:`airloop_ros.consolidation.consolidate` does the work.
+the state's, as at a node start). :meth:`airloop_ros.trainer.Trainer.consolidate` does the work, the
+same code path as the node's idle consolidation and its ``~/consolidate`` service.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--steps must be >= 0, got {args.steps}")
     if not os.path.isfile(args.state):
         ap.error(f"no state file {args.state}")
-    from .consolidation import consolidate
     from .engine import Engine
     from .params import defaults, read_params_file
 
@@ -40,15 +40,16 @@ def main(argv: list[str] | None = None) -> int:
     out = os.path.abspath(args.out or args.state)
     # the user names both files: no state directory to keep them in
     params.update({"state_path": os.path.abspath(args.state), "load_on_start": True, "autosave_period_s": 0.0,
-                   "state.allow_any_path": True})
+                   "state.allow_any_path": True, "training.mode": "thread"})   # no threads: it runs here
     engine = Engine(params)
     try:
         if engine.trainer.learner.memory is None or len(engine.trainer.learner.memory) == 0:
             print(f"airloop-train: {args.state} holds no training memory (save it with include_memory): "
                   "nothing to train on", file=sys.stderr)
             return 2
-        result = consolidate(engine, args.steps)
+        result = engine.trainer.consolidate(args.steps, save=False)
         engine.trainer.save(out, include_memory=True)
+        result["saved"] = True
     finally:
         engine.stop(final_save=False)
     print(json.dumps({"state": out, **result}))

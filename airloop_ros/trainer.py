@@ -1,42 +1,33 @@
-"""The trainer thread: owns the :class:`LifelongLearner`; memory, steps, snapshots, commands, autosave.
+"""The trainer thread: owns the learner (or the learner process); memory, steps, snapshots, commands, autosave.
 
-Each round: run the queued commands (save / load, called from service
-threads through :meth:`Trainer.call`), move the worker's keyframes into the
-learner's memory (starting the keyframe's environment there first when it is
-a new one, which consolidates the previous environment), autosave when due,
-and run ``step()`` whenever the memory yields triplets. Every
-``training.snapshot_every_steps`` steps the weights are copied into a new
-inference :class:`~airloop_ros.records.Snapshot` (:attr:`Trainer.latest`) and
-the re-embedder is woken. An exception in ``step()`` stops training
-(``training_error``, traceback logged once); retrieval goes on with the last
-snapshot; a successful load restarts it.
+Each round: run the queued commands (save / load and memory operations, called from other threads
+through :meth:`Trainer.call` / :meth:`Trainer.apply`), move the worker's keyframes into the
+learner's memory (starting the keyframe's environment there first when it is a new one, which
+consolidates the previous environment), autosave when due, consolidate when the robot has been
+idle, and train.
 
-State, under the one condition ``wake`` (its lock guards the command list;
-waiting on it is how the thread idles): the learner, the newest snapshot, the
-error and last losses, the autosave bookkeeping. Only this thread changes them
-once started (a load runs here too), so other threads read them without the
-lock, as single reference reads.
+Two modes (``training.mode``):
 
-A node state is a file (:func:`write_state`): a checkpoint
-(:mod:`airloop_core.checkpoint`: header, sha256, pickle-free payload) holding
-``{'kind': 'airloop_node_state', 'format', 'learner': <learner state>,
-'database': <the database's named arrays>}``, written atomically, plus the
-keyframe store beside it that the arrays commit a prefix of
-(:mod:`airloop_ros.keyframe_store`: thumbnails and features). A save makes the
-store durable first and writes the file last, so it leaves the previous state
-or the new one, never half of one; the state's other stores (and
-temporaries a killed save left) are removed after a save or load, or at start
-when no state exists yet. Older states (blobs inside the file, or a learner
-checkpoint with a ``.keyframes.npz`` sidecar beside it) still load.
+- thread: the :class:`~airloop_core.learner.LifelongLearner` lives here and ``step()`` runs on
+  this thread, ``training.steps_per_keyframe`` per keyframe stored, but never while retrieval or
+  verification has work queued (they share the interpreter). An exception in ``step()`` stops
+  training (``training_error``); a successful load restarts it.
+- process: the learner runs in a child process (:mod:`airloop_ros.learner_process`), which
+  schedules its own steps; this thread sends it keyframes and memory operations, takes its
+  progress and snapshots, and restarts it with back-off when it dies (``learner_down`` says why
+  meanwhile; retrieval goes on with the last snapshot).
 
-Where states may go (:func:`resolve_state_path`): inside ``state.directory``
-(default: the folder of ``state_path``, else ``~/.ros/airloop``) unless
-``state.allow_any_path``; an existing file that is not an AirLoop checkpoint is
-never overwritten. What a state may change (:func:`config_differences`): a
-file whose learner settings (method, memory capacity, store, ...) differ from
-the node's parameters is refused unless ``state.adopt_config``, which takes
-the file's, logs them and writes them into the parameters the status reports;
-another model configuration is always refused (the node was built for its own).
+Every ``training.snapshot_every_steps`` steps the weights become a new inference
+:class:`~airloop_ros.records.Snapshot` (:attr:`Trainer.latest`) and the re-embedder is woken.
+Consolidation (:meth:`Trainer.consolidate`: ``training.idle_after_s`` without an image, the
+``~/consolidate`` service, or ``airloop-train`` offline) runs up to N steps on the memory, moves
+the database to the new model and saves the state.
+
+State, under the one condition ``wake`` (its lock guards the command list; waiting on it is how
+the thread idles): the learner, the newest snapshot, the error and last losses, the autosave
+bookkeeping. Only this thread changes them once started (a load runs here too), so other threads
+read them without the lock, as single reference reads. The state file's format and paths are
+:mod:`airloop_ros.node_state`'s.
 """
 
 from __future__ import annotations
@@ -46,203 +37,50 @@ import os
 import threading
 import time
 import traceback
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import numpy as np
-import torch
 
 from airloop_core.atomic import remove_stale_temporaries
-from airloop_core.checkpoint import is_checkpoint, load_checkpoint, save_checkpoint
+from airloop_core.checkpoint import state_from_bytes, state_to_bytes
 from airloop_core.learner import LifelongLearner
-from airloop_core.memory import PoseLabeler
 
+from . import learner_ops
 from .allocator import trim
-from .database import KeyframeDatabase
 from .keyframe_store import KeyframeStore, remove_unreferenced
 from .keyframes import KeyframeSelector
-from .params import PARAMS, learner_config
+from .learner_ops import STEP_COUNTERS
+from .learner_process import LearnerProcess
+from .learner_setup import make_snapshot
+from .node_state import (check_overwritable, read_state, resolve_state_path, state_directory, state_file,
+                         write_state)
 from .queues import DropOldestQueue
-from .records import Command, Snapshot, sidecar_path
+from .records import Command, Snapshot
 from .retrieval import RetrievalState
 from .stats import Stats
 
-__all__ = ["LoadedState", "STATE_KIND", "Trainer", "config_differences", "labeler_from_params",
-           "learner_from_params", "make_snapshot", "model_cfg_from_params", "read_state", "resolve_state_path",
-           "state_directory", "state_file", "write_state"]
+__all__ = ["Trainer"]
 
-STATE_KIND = "airloop_node_state"
-STATE_FORMAT = 1
-DEFAULT_STATE_DIRECTORY = "~/.ros/airloop"
-# Learner parameters a state must agree on (or adopt); the seed only shapes a fresh start.
-_COMPARED = tuple(s for s in PARAMS if s.learner_field and s.learner_field != "seed")
-
-
-# ---------------------------------------------------------------- learner from the node's parameters
-def model_cfg_from_params(p: dict) -> dict:
-    return dict(backbone=p["model.backbone"], dim=p["model.dim"],
-                input_size=(p["model.input_height"], p["model.input_width"]),
-                imagenet_norm=p["model.imagenet_norm"], freeze_stages=p["model.freeze_stages"])
-
-
-def labeler_from_params(p: dict) -> PoseLabeler:
-    return PoseLabeler(p["labels.pos_dist_m"], p["labels.pos_yaw_deg"], p["labels.neg_dist_m"],
-                       p["labels.neg_yaw_deg"])
-
-
-def learner_from_params(p: dict) -> LifelongLearner:
-    model_cfg = model_cfg_from_params(p)
-    if p["model.weights"]:
-        model_cfg["weights"] = p["model.weights"]
-    model_cfg["device"] = p["model.device"]
-    # every learner setting through params.learner_config: one mapping from parameters to the learner
-    return LifelongLearner(model_cfg, learner_config(p), labeler=labeler_from_params(p))
-
-
-def make_snapshot(learner: LifelongLearner) -> Snapshot:
-    model, version = learner.snapshot_model()  # eval mode, no gradients, consistent with version
-    return Snapshot(int(version), model)
-
-
-class LoadedState(NamedTuple):
-    learner: LifelongLearner
-    db: KeyframeDatabase | None  # None: an old learner file without a keyframe database beside it
-    next_keyframe_id: int
-    adopted: dict  # parameter -> (node's value, file's value) taken from the file (state.adopt_config)
-
-
-# ---------------------------------------------------------------- where states live
-def state_file(p: dict) -> str:
-    """``state_path`` made absolute (relative: inside ``state.directory`` when set, else the working folder)."""
-    sp = os.path.expanduser(p["state_path"])
-    if not sp:
-        return ""
-    base = os.path.expanduser(p["state.directory"]) if p["state.directory"] else os.getcwd()
-    return os.path.abspath(os.path.join(base, sp))
-
-
-def state_directory(p: dict) -> str:
-    """The folder saves and loads are confined to (absolute)."""
-    if p["state.directory"]:
-        return os.path.abspath(os.path.expanduser(p["state.directory"]))
-    if p["state_path"]:
-        return os.path.dirname(state_file(p))
-    return os.path.abspath(os.path.expanduser(DEFAULT_STATE_DIRECTORY))
-
-
-def resolve_state_path(p: dict, path: str) -> str:
-    """Absolute path of a save / load target (empty: ``state_path``); ValueError when it leaves the
-    state directory.
-
-    Relative paths resolve inside the state directory; symlinks are resolved
-    before the check, so a link inside pointing outside is refused too.
-    """
-    if not path or path == p["state_path"]:
-        full = state_file(p)
-        if not full:
-            raise ValueError("no state path given and the state_path parameter is empty")
-    else:
-        full = os.path.abspath(os.path.join(state_directory(p), os.path.expanduser(path)))
-    base = state_directory(p)
-    if p["state.allow_any_path"]:
-        return full
-    real_base, real = os.path.realpath(base), os.path.realpath(full)
-    if os.path.commonpath([real_base, real]) != real_base or real == real_base:
-        raise ValueError(f"state path {path!r} resolves to {real}, outside the state directory {real_base} "
-                         f"(parameter state.directory; state.allow_any_path=true permits any path)")
-    return full
-
-
-def _check_overwritable(path: str) -> None:
-    if os.path.lexists(path) and not is_checkpoint(path):
-        raise ValueError(f"refusing to overwrite {path}: it exists and is not an AirLoop state or checkpoint "
-                         f"(no AirLoop header)")
-
-
-# ---------------------------------------------------------------- the state file
-def write_state(path: str, learner_state: dict, database_arrays: dict) -> None:
-    """One atomic file holding both parts (see module docstring).
-
-    The descriptors (the one large array: 1e5 x dim float32) go in as a tensor
-    over the same memory, which the checkpoint stores as it is, where an array
-    is copied into and out of a byte tensor; the database reads either back.
-    """
-    arrays = dict(database_arrays)
-    d = arrays.get("descriptors")
-    if isinstance(d, np.ndarray) and d.dtype == np.float32:
-        arrays["descriptors"] = torch.from_numpy(np.ascontiguousarray(d))
-    save_checkpoint(path, {"kind": STATE_KIND, "format": STATE_FORMAT, "learner": learner_state,
-                           "database": arrays})
-
-
-def config_differences(file_cfg: dict, p: dict) -> tuple[list[str], dict]:
-    """(model config differences, learner parameter -> (node's value, file's value)) of a state's config."""
-    want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in model_cfg_from_params(p).items()}
-    got = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (file_cfg.get("model") or {}).items()}
-    model = [f"model {k}: file {got.get(k)!r}, node {want[k]!r}" for k in sorted(want) if got.get(k) != want[k]]
-    learner = {}
-    for spec in _COMPARED:
-        mine = p[spec.name]
-        theirs = file_cfg.get(spec.learner_field, "train" if spec.learner_field == "bn_mode" else None)
-        same = (theirs == mine if not isinstance(mine, float) or not isinstance(theirs, (int, float))
-                else float(theirs) == float(mine))
-        if not same:
-            learner[spec.name] = (mine, theirs)
-    return model, learner
-
-
-def read_state(path: str, p: dict) -> LoadedState:
-    """A node state file (or an older learner file + sidecar), checked against the node's parameters ``p``.
-
-    ValueError naming the keys when the file's model configuration differs from
-    the node's, or its learner settings do and ``state.adopt_config`` is off.
-    """
-    source = f"state {path}"
-    state = load_checkpoint(path)
-    if state.get("kind") == STATE_KIND:
-        if state.get("format") != STATE_FORMAT:
-            raise ValueError(f"{source} has state format {state.get('format')!r}, expected {STATE_FORMAT}")
-        learner_state, arrays, side = state.get("learner"), state.get("database"), None
-        if not isinstance(learner_state, dict) or not isinstance(arrays, dict):
-            raise ValueError(f"{source} lacks its learner or database part")
-    else:  # before one-file states: a learner checkpoint, its database in a sidecar (if any)
-        learner_state, arrays, side = state, None, sidecar_path(path)
-    cfg = learner_state.get("config")
-    if not isinstance(cfg, dict):
-        raise ValueError(f"{source} has no learner config")
-    model_diffs, learner_diffs = config_differences(cfg, p)
-    if model_diffs:
-        raise ValueError(f"{source} was made with another model configuration than this node's: "
-                         + "; ".join(model_diffs) + " (restart the node with the file's model parameters)")
-    if learner_diffs and not p["state.adopt_config"]:
-        raise ValueError(f"{source} differs from this node's parameters: "
-                         + "; ".join(f"{k}: file {f!r}, node {n!r}" for k, (n, f) in learner_diffs.items())
-                         + " (set state.adopt_config=true to take the file's)")
-    # The node's labeler parameters win over the file's (they may have been retuned).
-    learner = LifelongLearner.from_state(learner_state, source, labeler=labeler_from_params(p),
-                                         expect_model_cfg=model_cfg_from_params(p), device=p["model.device"])
-    db, extra = None, {}
-    db_args = (p["retrieval.within_environment"], p["reembed.thumbnail_quality"], p["reembed.enabled"])
-    if arrays is not None:
-        db, extra = KeyframeDatabase.from_arrays(arrays, source, *db_args, state_path=path)
-    elif os.path.exists(side):
-        db, extra = KeyframeDatabase.load(side, *db_args)
-    if db is not None and db.dim != p["model.dim"]:
-        raise ValueError(f"keyframe database of {source} has dim {db.dim}, model.dim is {p['model.dim']}")
-    return LoadedState(learner, db, int(extra.get("next_keyframe_id", 0)), learner_diffs)
+RESTART_MAX_S = 30.0     # back-off ceiling between learner process restarts
+STABLE_S = 60.0          # a learner up this long is healthy again: the back-off starts over
 
 
 class Trainer:
     """``run()`` is the thread body, until ``stop`` is set (see module docstring).
 
-    Callables: ``set_environment(name)`` (admission takes a loaded state's
-    environment), ``wake_reembedder()`` (a new snapshot or a load),
-    ``drop(reason, detail)``.
+    Callables: ``set_environment(name)`` (admission takes a loaded state's environment),
+    ``wake_reembedder()`` (a new snapshot or a load), ``drop(reason, detail)``, ``busy()`` (retrieval
+    or verification has work queued), ``last_image()`` (monotonic time of the newest image; None
+    before the first), ``reembed_to(snapshot)`` (move the database to a consolidated model; returns
+    when done or given up).
     """
 
     def __init__(self, params: dict, learner: LifelongLearner, pushes: DropOldestQueue, retrieval: RetrievalState,
                  selector: KeyframeSelector, stats: Stats, log, set_environment: Callable[[str], None],
                  wake_reembedder: Callable[[], None], drop: Callable[[str, str], None],
-                 stop: threading.Event, busy: Callable[[], bool] | None = None):
+                 stop: threading.Event, busy: Callable[[], bool] | None = None,
+                 last_image: Callable[[], float | None] | None = None,
+                 reembed_to: Callable[[Snapshot], bool] | None = None):
         self.p = params
         self.learner = learner
         self.pushes = pushes
@@ -254,18 +92,28 @@ class Trainer:
         self.wake_reembedder = wake_reembedder
         self.drop = drop
         self.stop = stop
-        # True while retrieval or verification has work queued: no step starts then (they come first
-        # on a small CPU; training takes the idle time)
+        # True while retrieval or verification has work queued: no thread-mode step starts then (they
+        # come first on a small CPU; training takes the idle time)
         self.busy = busy or (lambda: False)
+        self.last_image = last_image or (lambda: None)
+        self.reembed_to = reembed_to
         self.wake = threading.Condition()  # pushes, commands, stop
+        # process mode: the child's handle (None until the thread starts it), why it is down, restarts
+        self.remote: LearnerProcess | None = None
         self._commands: list[Command] = []
         self.latest: Snapshot = retrieval.query  # newest snapshot
         self.training_error: str | None = None
         self.last_losses: dict[str, float] = {}
         # steps owed by stored keyframes (training.steps_per_keyframe); trainer thread only
         self.step_credit = 0.0
+        self._owed_total = 0.0
         self._last_save_mono = time.monotonic()
         self._saved_marker = (self.version, len(retrieval.db))
+        self.learner_down: str | None = None
+        self._restart_at = 0.0
+        self._backoff = float(params["training.process_restart_s"])
+        self._up_since = 0.0
+        self._consolidated_at: float | None = None   # last_image() when idle time was last used
         own = state_file(params)
         if own and not os.path.exists(own):
             # no state yet: what a killed earlier run left of one (stores, temporaries) is nobody's
@@ -275,17 +123,26 @@ class Trainer:
             if not len(db) and not db.has_store() and os.path.isdir(os.path.dirname(own)):
                 db.use_store(KeyframeStore.create(own))  # beside the state from the start: no copy at the first save
 
+    @property
+    def mode(self) -> str:
+        return self.p["training.mode"]
+
     # ---------------------------------------------------------------- views
     @property
     def version(self) -> int:
-        return int(self.learner.version)
+        return int(self.remote.version) if self.remote is not None else int(self.learner.version)
 
     @property
     def learner_env(self) -> str | None:
+        if self.remote is not None:
+            return self.remote.env
         return self.learner.env_name if self.learner.env_active else None
 
     def memory_fill(self) -> int:
-        return int(len(self.learner.memory))
+        return int(self.remote.memory_fill) if self.remote is not None else int(len(self.learner.memory))
+
+    def learner_pid(self) -> int | None:
+        return self.remote.pid if self.remote is not None else None
 
     def unsaved(self) -> bool:
         return (self.version, len(self.retrieval.db)) != self._saved_marker
@@ -307,6 +164,28 @@ class Trainer:
             self.wake.notify_all()
         return cmd.future
 
+    def apply(self, name: str, *args) -> cf.Future:
+        """A memory operation (:mod:`airloop_ros.learner_ops`) on the trainer thread, in order with the pushes."""
+        return self.submit(lambda: self.apply_now(name, *args))
+
+    def apply_now(self, name: str, *args) -> None:
+        """:meth:`apply` from the trainer thread itself."""
+        if self.remote is not None:
+            self.remote.send("op", name, args)
+        else:
+            self._events(learner_ops.apply(self.learner, name, args))
+
+    def _events(self, events) -> None:
+        for ev in events:
+            if ev[0] == "count":
+                self.stats.count(ev[1], ev[2])
+            elif ev[0] == "drop":
+                self.drop(ev[1], ev[2])
+            elif ev[0] == "env":
+                prev, name = ev[1], ev[2]
+                self.log.info(f"learning environment {name!r}" if prev is None
+                              else f"environment {prev!r} consolidated; now learning {name!r}")
+
     def fail_pending(self, exc: Exception) -> None:
         with self.wake:
             cmds, self._commands = self._commands, []
@@ -323,6 +202,15 @@ class Trainer:
                 cmd.future.set_exception(exc)
 
     # ---------------------------------------------------------------- save / load
+    def learner_state(self, include_memory: bool) -> dict:
+        """The learner's state now (process mode: asked of the child, in order with what was sent)."""
+        if self.remote is None:
+            return self.learner.state_dict(include_memory=include_memory)
+        if self.learner_down:
+            raise RuntimeError(f"learner process down ({self.learner_down}): its state cannot be saved now")
+        blob = self.remote.request("state", include_memory, timeout=120.0)
+        return state_from_bytes(blob, "learner process state")
+
     def save(self, path: str, include_memory: bool) -> dict:
         """Learner + keyframe database to one state file (inside the state directory); all or nothing."""
         target = resolve_state_path(self.p, path)
@@ -331,9 +219,9 @@ class Trainer:
             os.makedirs(folder, mode=0o700, exist_ok=True)  # the state directory itself may be new
         if not os.path.isdir(folder):
             raise FileNotFoundError(f"folder for state file {path} does not exist: {folder}")
-        _check_overwritable(target)
-        version = self.version
-        learner_state = self.learner.state_dict(include_memory=include_memory)
+        check_overwritable(target)
+        learner_state = self.learner_state(include_memory)
+        version = int(learner_state["version"])
         r = self.retrieval
         with r.lock:
             db = r.db
@@ -369,14 +257,17 @@ class Trainer:
             if state.db is not None:
                 db = state.db
                 self.selector.load_state_dict({"next_id": state.next_keyframe_id})
-            if self.learner_env:
-                self.set_environment(self.learner_env)
+            env = self.learner.env_name if self.learner.env_active else None
+            if env:
+                self.set_environment(env)
             snap = make_snapshot(self.learner)
             self.latest = snap
             old = r.db
             r.install(db, snap)
             if old is not db and old.has_store() and (not db.has_store() or old.store is not db.store):
                 old.close_store()  # no part reads the replaced database any more (all go through r.db)
+        if self.remote is not None:
+            self._spawn()   # the loaded learner replaces the running one (nothing replayed)
         if state.db is not None and state.db.has_store() and state.db.store.path is not None:
             remove_unreferenced(path, state.db.store.id)
         if state.adopted:
@@ -411,32 +302,88 @@ class Trainer:
         except Exception as exc:
             self.drop("autosave_error", f"{type(exc).__name__}: {exc}")
 
-    # ---------------------------------------------------------------- training
-    def _begin_env(self, name: str) -> None:
-        """Consolidate the learner's active environment (if any) and start ``name``."""
-        prev = self.learner_env
-        self.learner.begin_environment(name)
-        self.stats.count("environments")
-        if prev is None:
-            self.log.info(f"learning environment {name!r}")
+    # ---------------------------------------------------------------- consolidation
+    def consolidate(self, steps: int, save: bool = True, interrupt: Callable[[], bool] | None = None) -> dict:
+        """Up to ``steps`` steps on the memory, the database moved to the new model, the state saved.
+
+        Runs on the trainer thread (a command, or the idle check) or, with the threads not started,
+        on the caller's (``airloop-train``). ``interrupt()`` True (an image arrived: the robot moves
+        again) ends the steps early. Returns ``{'steps', 'model_version', 'reembedded', 'saved',
+        'memory', 'seconds'}``; ``steps`` counts steps that ran: a memory that yields no triplet
+        (too few keyframes, no positives) stops early.
+        """
+        if int(steps) != steps or steps < 0:
+            raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
+        interrupt = interrupt or (lambda: False)
+        t0 = time.monotonic()
+        if self.remote is not None:
+            if self.learner_down:
+                raise RuntimeError(f"learner process down ({self.learner_down}): nothing to consolidate")
+            out = self.remote.request("consolidate", int(steps), timeout=60.0 + 10.0 * steps, interrupt=interrupt)
+            self._poll_remote()          # the snapshot it published before replying
+            done = int(out["steps"])
         else:
-            self.log.info(f"environment {prev!r} consolidated; now learning {name!r}")
+            done = 0
+            for _ in range(int(steps)):
+                if self.stop.is_set() or interrupt() or not self._step(kind="idle"):
+                    break
+                done += 1
+            if done:
+                self.latest = make_snapshot(self.learner)
+                self.stats.count("snapshots")
+        snap = self.latest
+        reembedded = False
+        if done and self.p["reembed.enabled"] and self.reembed_to is not None:
+            reembedded = bool(self.reembed_to(snap))
+        saved = False
+        if save and self.p["state_path"] and (done or self.unsaved()):
+            self.save(self.p["state_path"], self.p["autosave_include_memory"])
+            saved = True
+        self.stats.count("consolidations")
+        self.stats.count("consolidation_steps", done)
+        return {"steps": done, "model_version": snap.version, "reembedded": reembedded, "saved": saved,
+                "memory": self.memory_fill(), "seconds": round(time.monotonic() - t0, 2)}
+
+    def _idle_check(self) -> None:
+        """``training.idle_after_s`` without an image: consolidate once, until images come again."""
+        after = self.p["training.idle_after_s"]
+        last = self.last_image()
+        if after <= 0 or last is None or not self.p["training.enabled"] or self.training_error or self.learner_down:
+            return
+        if last == self._consolidated_at or time.monotonic() - last < after:
+            return
+        self._consolidated_at = last
+        try:
+            out = self.consolidate(self.p["training.idle_steps"],
+                                   interrupt=lambda: self.stop.is_set() or self.last_image() != last)
+            self.log.info(f"idle for {after:.0f} s: consolidated {out['steps']} steps (model version "
+                          f"{out['model_version']}, re-embedded {out['reembedded']}, saved {out['saved']}) "
+                          f"in {out['seconds']:.1f} s")
+        except Exception as exc:
+            self.drop("consolidation_error", f"{type(exc).__name__}: {exc}")
+
+    # ---------------------------------------------------------------- training (thread mode)
+    def _owe(self) -> None:
+        per_keyframe = self.p["training.steps_per_keyframe"]
+        before = self._owed_total
+        self._owed_total += per_keyframe
+        self.step_credit += per_keyframe
+        self.stats.count("train_steps_owed", int(self._owed_total + 1e-9) - int(before + 1e-9))
 
     def _drain_pushes(self) -> None:
+        store_features = self.learner.store == "features"
         for frame, meta, feats in self.pushes.drain():
-            try:
-                if self.learner_env != meta.env:
-                    self._begin_env(meta.env)
-                if feats is not None and self.learner.store == "features":
-                    self.learner.push_features(feats, meta)  # the worker's trunk output: no second pass
-                else:
-                    self.learner.push(frame, meta)
-                self.stats.count("memory_pushes")
-                self.step_credit += self.p["training.steps_per_keyframe"]
-            except Exception as exc:
-                self.drop("memory_push_error", f"{type(exc).__name__}: {exc}")
+            if self.remote is not None:
+                # what the memory stores travels, not both (a feature map or a frame)
+                args = (None, np.asarray(feats), meta) if feats is not None and store_features else (frame, None, meta)
+                self.remote.send("push", args)
+                continue
+            events = learner_ops.apply(self.learner, "push", (frame, feats, meta))
+            self._events(events)
+            if any(ev[0] == "count" and ev[1] == "memory_pushes" for ev in events):
+                self._owe()
 
-    def _step(self) -> bool:
+    def _step(self, kind: str = "owed") -> bool:
         """One training step; True when it ran (the memory yielded triplets)."""
         try:
             out = self.learner.step()
@@ -446,8 +393,11 @@ class Trainer:
                            f"version {self.retrieval.query.version}:\n{traceback.format_exc()}")
             return False
         if out is None:
+            if kind == "owed":
+                self.stats.count("train_steps_unservable")
             return False
         self.stats.count("train_steps")
+        self.stats.count(STEP_COUNTERS[kind])
         self.last_losses = {k: float(v) for k, v in out.items()}
         # relative to the newest snapshot (a load replaces it with the loaded model's)
         if self.version - self.latest.version >= self.p["training.snapshot_every_steps"]:
@@ -457,24 +407,112 @@ class Trainer:
         return True
 
     def run(self) -> None:
+        if self.mode == "process":
+            self._run_process()
+            return
         p = self.p
-        min_period = 1.0 / p["training.max_steps_per_s"] if p["training.max_steps_per_s"] > 0 else 0.0
-        last_step = 0.0
+        extra_period = 1.0 / p["training.max_steps_per_s"] if p["training.max_steps_per_s"] > 0 else 0.0
+        last_extra = 0.0
         while not self.stop.is_set():
             self._drain_pushes()  # first: a command about a keyframe (a verified loop) finds it stored
             self._run_commands()
             self._autosave()
+            self._idle_check()
             idle = True
             per_keyframe = p["training.steps_per_keyframe"]
-            if (p["training.enabled"] and self.training_error is None and not self.busy()
-                    and (per_keyframe == 0 or self.step_credit >= 1)):
-                if last_step + min_period - time.monotonic() <= 0:
-                    last_step = time.monotonic()
+            if p["training.enabled"] and self.training_error is None and not self.busy():
+                if per_keyframe == 0 or self.step_credit >= 1:
                     if per_keyframe:
                         self.step_credit -= 1   # spent even when the memory cannot serve it yet, as in the benchmark
-                        self.stats.count("train_steps_owed")
-                    idle = not self._step()
+                    idle = not self._step("owed" if per_keyframe else "free")
+                elif extra_period and time.monotonic() - last_extra >= extra_period:
+                    last_extra = time.monotonic()
+                    idle = not self._step("extra")
             if idle:
                 with self.wake:
                     self.wake.wait(timeout=0.02 if self.busy() else
-                                   0.2 if min_period == 0 else max(0.01, min(0.2, min_period)))
+                                   0.2 if not extra_period else max(0.01, min(0.2, extra_period)))
+
+    # ---------------------------------------------------------------- process mode
+    def _spawn(self, replay: bool = False) -> None:
+        """(Re)start the learner process: from the current learner (fresh), or from the last restore
+        point with the newest snapshot's weights and the log replayed (a restart)."""
+        r = self.remote
+        if r is None:
+            r = self.remote = LearnerProcess(self.p, self.latest.model,
+                                             log_size=2 * self.p["training.memory_capacity"] + 256,
+                                             on_events=self._on_remote_events, on_snapshot=self._on_snapshot)
+        if replay and r.restore is not None:
+            state, _ = r.restore
+            weights = None
+            if self.latest.version > r.restore_version:
+                weights = state_to_bytes({"model": self.latest.model.state_dict(), "version": self.latest.version})
+            r.start(state, weights, replay=True, version=max(self.latest.version, r.restore_version), env=r.env)
+        else:
+            env = self.learner.env_name if self.learner.env_active else None
+            r.start(state_to_bytes(self.learner.state_dict(include_memory=True)), None,
+                    version=self.learner.version, env=env)
+            r.memory_fill = len(self.learner.memory)
+            r.restore_version = int(self.learner.version)
+            self.learner.memory.clear()   # the child holds it now; this copy would only cost RAM
+        self.learner_down = None
+        self._up_since = time.monotonic()
+
+    def _on_remote_events(self, counts: dict, events: list) -> None:
+        for name, n in counts.items():
+            self.stats.count(name, n)
+        self._events(events)
+        if self.remote is not None and self.remote.last_losses:
+            self.last_losses = dict(self.remote.last_losses)
+
+    def _on_snapshot(self, snap: Snapshot) -> None:
+        if snap.version > self.latest.version:
+            self.latest = snap
+            self.stats.count("snapshots")
+            self.wake_reembedder()
+
+    def _poll_remote(self) -> None:
+        r = self.remote
+        r.poll()
+        now = time.monotonic()
+        if r.error is not None and self.learner_down is None:
+            self.learner_down = r.error
+            self.stats.count("learner_failures")
+            self.stats.set("learner_last_failure", r.error)
+            self._restart_at = now + self._backoff
+            self.log.warning(f"learner process down ({r.error}); serving with model version {self.latest.version}, "
+                             f"restarting in {self._backoff:.0f} s")
+            if getattr(r, "traceback", None):
+                self.log.error(f"learner process failed:\n{r.traceback}")
+            self._backoff = min(RESTART_MAX_S, 2 * self._backoff)
+        elif self.learner_down is not None and now >= self._restart_at:
+            lost_before = r.lost
+            self._spawn(replay=True)
+            self.stats.count("learner_restarts")
+            if r.lost > lost_before:
+                self.stats.count("learner_keyframes_lost", r.lost - lost_before)
+            self.log.info(f"learner process restarted (pid {r.pid}) from model version {self.latest.version}, "
+                          f"{len(r.log)} keyframes and operations replayed")
+        elif self.learner_down is None and now - self._up_since > STABLE_S:
+            self._backoff = float(self.p["training.process_restart_s"])
+        lost = r.lost
+        if lost:
+            self.stats.set("learner_keyframes_lost_total", lost)
+
+    def _run_process(self) -> None:
+        """Process mode's round; the child stays up after ``stop`` for a final save (:meth:`close`)."""
+        self._spawn()
+        while not self.stop.is_set():
+            self._drain_pushes()
+            self._run_commands()
+            self._poll_remote()
+            self._autosave()
+            self._idle_check()
+            with self.wake:
+                self.wake.wait(timeout=0.05)
+
+    def close(self) -> None:
+        """End the learner process (after the thread stopped and any final save)."""
+        if self.remote is not None:
+            self.remote.release()
+            self.remote = None

@@ -56,7 +56,8 @@ from airloop_ros.params import validate  # noqa: E402
 from airloop_ros.testing import TINY  # noqa: E402
 from airloop_ros.testing.synthetic import place_image  # noqa: E402
 from airloop_core.checkpoint import load_checkpoint  # noqa: E402
-from airloop_ros.trainer import learner_from_params, write_state  # noqa: E402
+from airloop_ros.learner_setup import learner_from_params  # noqa: E402
+from airloop_ros.node_state import write_state  # noqa: E402
 
 SIZES = {64: (60, 80), 1024: (120, 160)}
 

@@ -54,7 +54,7 @@ from airloop_ros.retrieval import RetrievalState  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
 from airloop_ros.testing import TINY  # noqa: E402
 from airloop_ros.testing.synthetic import place_image  # noqa: E402
-from airloop_ros.trainer import learner_from_params, make_snapshot  # noqa: E402
+from airloop_ros.learner_setup import learner_from_params, make_snapshot  # noqa: E402
 
 BACKBONE_PARAMS = {
     "tiny": {k: TINY[k] for k in ("model.backbone", "model.dim", "model.input_height", "model.input_width")}

@@ -40,7 +40,7 @@ from airloop_ros.database import KeyframeDatabase  # noqa: E402
 from airloop_ros.demo import preset_params  # noqa: E402
 from airloop_ros.params import validate  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
-from airloop_ros.trainer import learner_from_params, make_snapshot  # noqa: E402
+from airloop_ros.learner_setup import learner_from_params, make_snapshot  # noqa: E402
 from airloop_ros.trunk_cache import TrunkCache  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 

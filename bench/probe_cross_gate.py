@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gates", type=float, nargs="+", default=[0.8, 0.7, 0.6, 0.5, 0.4])
     args = ap.parse_args(argv)
     from airloop_ros.conversions import decode_thumbnail, encode_thumbnail
-    from airloop_ros.trainer import learner_from_params
+    from airloop_ros.learner_setup import learner_from_params
     import cv2
 
     p = node_params()

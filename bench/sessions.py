@@ -324,7 +324,7 @@ def node_params() -> dict:
 
 def load_state(path: Path, p: dict):
     """(model snapshot in eval mode, its version, keyframe database) of a saved node state."""
-    from airloop_ros.trainer import read_state
+    from airloop_ros.node_state import read_state
 
     st = read_state(str(path), p)
     model, version = st.learner.snapshot_model()

@@ -50,7 +50,7 @@ WANT="$(hash_inputs)"
 
 venv_ok() { [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import sys' >/dev/null 2>&1; }
 verify() {
-  "$VENV/bin/python" -c 'from airloop_msgs.msg import LoopCandidate; from airloop_msgs.srv import SaveState, LoadState, BeginEnvironment; import rclpy, torch, airloop_core' >/dev/null 2>&1
+  "$VENV/bin/python" -c 'from airloop_msgs.msg import LoopCandidate; from airloop_msgs.srv import SaveState, LoadState, BeginEnvironment, Consolidate; import rclpy, torch, airloop_core' >/dev/null 2>&1
 }
 
 if venv_ok && [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && verify; then

@@ -134,8 +134,32 @@
       # them (a step the memory cannot yet serve still uses its credit); 0 = train as fast as the
       # CPU allows. Range [0, 1000].
       steps_per_keyframe: 0.5
-      # Throttle training to leave CPU for inference (0 = no limit). Range [0, 1000].
+      # Extra training steps per second beyond the owed ones, taken when the CPU is free (thread
+      # mode: no retrieval or verification queued; process mode: the learner's lower priority); 0 =
+      # the owed steps only. Range [0, 1000].
       max_steps_per_s: 0.0
+      # Where the learner runs: 'thread' (a thread of the node, yielding to retrieval and
+      # verification) or 'process' (a process of its own at a lower priority:
+      # airloop_ros.learner_process). One of: thread, process.
+      mode: "thread"
+      # Process mode: torch threads of the learner process. Range [1, 256].
+      process_threads: 1
+      # Process mode: how much lower the learner process's CPU priority is (nice increment): the
+      # node's callbacks, retrieval and verification come first. Range [0, 19].
+      process_nice: 10
+      # Process mode: first wait before restarting a learner process that died (doubles on each
+      # failure, at most 30 s; back to this after a minute up). Range [0, 3600].
+      process_restart_s: 1.0
+      # Idle consolidation: this long without an image (the robot is parked or charging), train
+      # training.idle_steps steps on the memory, re-embed the database and save the state; once per
+      # idle period (0 = never; the ~/consolidate service does it on request). Range [0, 1e+06].
+      idle_after_s: 30.0
+      # Steps of one idle consolidation (or ~/consolidate with steps 0); an image arriving ends it
+      # early. Range [1, 10000000].
+      idle_steps: 300
+      # How long a consolidation waits for the re-embedding of the database before it saves the
+      # state anyway (the rest follows after the save). Range [0, 1e+06].
+      idle_reembed_wait_s: 300.0
       # Keyframes waiting to be pushed into the memory; when full the oldest is dropped (reason
       # memory_queue_full). Range [1, 100000].
       queue_size: 256

@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/SaveState.srv"
   "srv/LoadState.srv"
   "srv/BeginEnvironment.srv"
+  "srv/Consolidate.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 

@@ -17,7 +17,8 @@ from airloop_ros.database import MAX_ENVIRONMENT_BYTES, KeyframeDatabase  # noqa
 from airloop_ros.node import ENVIRONMENT_QOS  # noqa: E402
 from airloop_ros.params import validate  # noqa: E402
 from airloop_ros.testing import TINY, latest_status, place_image, wait_for  # noqa: E402
-from airloop_ros.trainer import learner_from_params, write_state  # noqa: E402
+from airloop_ros.learner_setup import learner_from_params  # noqa: E402
+from airloop_ros.node_state import write_state  # noqa: E402
 
 IMG = place_image(0, 0, (60, 80))
 

@@ -23,7 +23,11 @@ from airloop_ros.queues import DropOldestQueue
 from airloop_ros.retrieval import RetrievalState
 from airloop_ros.stats import Stats
 from airloop_ros.testing import TINY, wait_for
-from airloop_ros.trainer import Trainer, learner_from_params, make_snapshot, read_state
+from airloop_ros.trainer import Trainer
+
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
+
+from airloop_ros.node_state import read_state
 
 ROUNDS = 12
 

@@ -20,7 +20,10 @@ from airloop_ros.retrieval import RetrievalState
 from airloop_ros.stats import Stats
 from airloop_ros.testing.synthetic import circle_route, place_image
 from airloop_ros.testing import TINY, wait_for
-from airloop_ros.trainer import Trainer, learner_from_params, make_snapshot
+from airloop_ros.trainer import Trainer
+
+
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
 
 
 class Rig:
@@ -169,7 +172,7 @@ def test_save_refuses_an_unrelated_file_and_paths_outside_the_state_directory(ri
 
 
 def test_default_state_directory_follows_state_path(tmp_path):
-    from airloop_ros.trainer import resolve_state_path, state_directory
+    from airloop_ros.node_state import resolve_state_path, state_directory
     p = validate(TINY | {"state_path": str(tmp_path / "run" / "s.ckpt")})
     assert state_directory(p) == str(tmp_path / "run")
     assert resolve_state_path(p, "") == str(tmp_path / "run" / "s.ckpt")

@@ -28,7 +28,7 @@ from airloop_ros.retrieval import RetrievalState
 from airloop_ros.stats import Stats
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import circle_route, place_image
-from airloop_ros.trainer import learner_from_params, make_snapshot
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
 from airloop_ros.trunk_cache import TrunkCache
 from airloop_ros.worker import Worker
 
