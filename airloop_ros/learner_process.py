@@ -265,6 +265,7 @@ def serve(conn, init_state: bytes, weights: bytes | None, params: dict, shared: 
                     if learner.version != last_snap:
                         while not publish_snapshot() and not inbox.closed:
                             time.sleep(0.01)  # the node hands a slot back within one copy
+                    progress(force=True)   # its counters reach the node before the reply
                     send(("reply", msg[2], {"steps": done, "model_version": learner.version,
                                             "seconds": time.monotonic() - t0}, seq))
                 elif kind == "settings":
@@ -356,7 +357,8 @@ class LearnerProcess:
             # a fresh interpreter: nothing of the node (ROS, DDS threads) is inherited or re-imported
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "airloop_ros.learner_process", str(child.fileno()), str(self.shared.fd),
-                 str(self.n_floats)], pass_fds=(child.fileno(), self.shared.fd), stdin=subprocess.DEVNULL)
+                 str(self.n_floats)], pass_fds=(child.fileno(), self.shared.fd), stdin=subprocess.DEVNULL,
+                env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)})  # imports as here
         finally:
             child.close()
         self.conn = Connection(parent.detach())

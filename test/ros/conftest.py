@@ -6,7 +6,22 @@ environment (before any rclpy.init). Helpers live in ``airloop_ros.testing``.
 
 from __future__ import annotations
 
+import logging
+import threading
+
 import pytest
+
+from airloop_core.memory import FrameMeta
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.keyframes import KeyframeSelector
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.params import validate
+from airloop_ros.queues import DropOldestQueue
+from airloop_ros.retrieval import RetrievalState
+from airloop_ros.stats import Stats
+from airloop_ros.testing import TINY
+from airloop_ros.testing.synthetic import circle_route, place_image
+from airloop_ros.trainer import Trainer
 
 
 @pytest.fixture
@@ -20,3 +35,51 @@ def ros():
         yield h
     finally:
         h.close()
+
+
+class Rig:
+    """A :class:`Trainer` on its own thread with the parts it talks to (no engine, no ROS)."""
+
+    def __init__(self, **over):
+        self.p = validate(TINY | {"training.enabled": True, "labels.pos_dist_m": 1.5, "labels.neg_dist_m": 4.0}
+                          | over)
+        learner = learner_from_params(self.p)
+        db = KeyframeDatabase(self.p["model.dim"], True, 90, keep_thumbnails=self.p["reembed.enabled"])
+        self.retrieval = RetrievalState(db, make_snapshot(learner), self.p["reembed.enabled"])
+        self.selector = KeyframeSelector(0.5, 15.0, 0.0)
+        self.pushes = DropOldestQueue(64)
+        self.envs, self.wakes = [], []
+        self.stop = threading.Event()
+        self.trainer = Trainer(self.p, learner, self.pushes, self.retrieval, self.selector, Stats(),
+                               logging.getLogger("test"), self.envs.append, lambda: self.wakes.append(1),
+                               lambda reason, detail: None, self.stop)
+        self.thread = None
+
+    def start(self):
+        self.thread = threading.Thread(target=self.trainer.run, name="trainer-under-test", daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.stop.set()
+        self.trainer.notify()
+        if self.thread:
+            self.thread.join(30)
+        self.trainer.close()   # the learner process of process mode
+
+    def push_lap(self, env="a", t0=10.0):
+        for stamp, pose, k, v in circle_route(16, 1.0, t0_s=t0):
+            self.pushes.put((place_image(k, v, (60, 80)), FrameMeta(id=int(stamp), stamp=stamp, env=env, pose=pose), None))
+        self.trainer.notify()
+
+
+@pytest.fixture
+def rig():
+    made = []
+
+    def make(**over):
+        r = Rig(**over)
+        made.append(r)
+        return r
+    yield make
+    for r in made:
+        r.close()
