@@ -426,13 +426,13 @@ class Engine:
         holds the new descriptors."""
         if not self.alive().get("airloop-reembed"):
             return self.reembed_now(snap)
-        self.reembedder.step(snap)   # the query model moves to it now; the thread does the rest
-        self.reembedder.notify()
+        self.reembedder.move_to(snap)   # that thread moves the query model now and re-embeds
         deadline = time.monotonic() + self.p["training.idle_reembed_wait_s"]
         while time.monotonic() < deadline and not self._stop.is_set():
             with self.retrieval.lock:
                 r = self.retrieval
-                if r.query.version >= snap.version and not r.db.lag(r.query.version)["behind"]:
+                # every keyframe at the consolidated model or newer (the query may move on past it)
+                if r.query.version >= snap.version and not r.db.lag(snap.version)["behind"]:
                     return True
             time.sleep(0.05)
         return False

@@ -363,12 +363,23 @@ class LearnerProcess:
             child.close()
         self.conn = Connection(parent.detach())
         replay_until = self.log[-1][1] if replay and self.log else 0
-        self.conn.send(("init", state, weights, child_params, replay_until))
+        try:
+            self.conn.send(("init", state, weights, child_params, replay_until))
+        except OSError:
+            try:
+                code = self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                code = None
+            self.error = f"learner process failed to start (exit code {code})"
+            return
         self.error = None
         self._checkpoints.clear()
         if replay:
-            for msg in list(self.log):
-                self._raw_send(msg)
+            try:
+                for msg in list(self.log):
+                    self._raw_send(msg)
+            except OSError:
+                pass   # died again while replaying: poll() notes it, the trainer restarts it later
         else:
             self.log.clear()
 

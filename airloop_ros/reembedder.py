@@ -19,9 +19,11 @@ newer model would describe queries differently from the stored keyframes --
 training goes on, and a WARN plus the ``reembeds_blocked`` count (once per
 database) say so, until a load installs another database.
 
-State: the wake condition ``_cond``, the database found unable to re-embed
-(``_blocked``) and the start of the current catch-up (``_since``), all this
-thread's except ``_blocked`` (read and written under the retrieval lock).
+State: the wake condition ``_cond`` (it guards ``_target``, a model another
+thread asked this one to move to: :meth:`Reembedder.move_to`), the database
+found unable to re-embed (``_blocked``) and the start of the current catch-up
+(``_since``), all this thread's except ``_blocked`` (read and written under the
+retrieval lock).
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ class Reembedder:
         self._cond = threading.Condition()
         self._blocked = None
         self._since: float | None = None
+        self._target: Snapshot | None = None   # a model to move to at once (move_to), taken by this thread
 
     def _yield(self) -> bool:
         """Wait while retrieval or verification has work queued; False once stopping."""
@@ -74,7 +77,16 @@ class Reembedder:
         with self._cond:
             self._cond.notify_all()
 
+    def move_to(self, snap: Snapshot) -> None:
+        """Have this thread move the query model to ``snap`` now, whatever ``reembed.min_version_delta``
+        says (a consolidated model), and re-embed towards it; returns at once."""
+        with self._cond:
+            self._target = snap
+            self._cond.notify_all()
+
     def due(self) -> bool:
+        if self._target is not None:
+            return True
         latest = self.latest()
         r = self.retrieval
         with r.lock:
@@ -89,7 +101,9 @@ class Reembedder:
             with self._cond:
                 self._cond.wait_for(lambda: self.stop.is_set() or self.due(), timeout=1.0)
             while self._yield() and self.due():
-                if not self.step():
+                with self._cond:
+                    target, self._target = self._target, None
+                if not self.step(target):
                     break
 
     def _can_follow(self, db) -> bool:

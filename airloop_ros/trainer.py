@@ -322,6 +322,7 @@ class Trainer:
             out = self.remote.request("consolidate", int(steps), timeout=60.0 + 10.0 * steps, interrupt=interrupt)
             self._poll_remote()          # the snapshot it published before replying
             done = int(out["steps"])
+            self.remote.version = max(self.remote.version, int(out["model_version"]))
         else:
             done = 0
             for _ in range(int(steps)):
@@ -361,6 +362,7 @@ class Trainer:
                           f"in {out['seconds']:.1f} s")
         except Exception as exc:
             self.drop("consolidation_error", f"{type(exc).__name__}: {exc}")
+            self.log.debug(f"idle consolidation failed:\n{traceback.format_exc()}")
 
     # ---------------------------------------------------------------- training (thread mode)
     def _owe(self) -> None:
