@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import math
 import threading
 import time
@@ -66,6 +67,7 @@ import torch
 from .checkpoint import load_checkpoint, save_checkpoint
 from .losses import StepBatch, triplet_loss
 from .losses.base import capture_raw
+from .losses.distill import Distillation
 from .losses.triplet import DEFAULT_MARGIN
 from .memory import CROSS_ENV_POLICIES, SimilarityMemory, TripletSampler
 from .memory.frame_meta import FrameMeta
@@ -200,8 +202,9 @@ class LifelongLearner:
         if self.store == "features" and self.model.freeze_stages == 0:
             raise ValueError("store='features' needs freeze_stages > 0 (nothing to cache otherwise)")
         self.device = self.model.device
-        self.optimizer = torch.optim.SGD([p for _, p in self.model.trainable_named_parameters()],
-                                         lr=self.lr, momentum=self.momentum)
+        # One list for the learner's life: the optimiser's parameters, handed to the terms every step.
+        self._trainable = self.model.trainable_named_parameters()
+        self.optimizer = torch.optim.SGD([p for _, p in self._trainable], lr=self.lr, momentum=self.momentum)
 
         if self.store == "frames":
             item_shape, item_dtype = (*self.model.input_size, 3), np.uint8
@@ -210,6 +213,9 @@ class LifelongLearner:
         self.labeler = labeler
         self.memory = SimilarityMemory(self.memory_capacity, item_shape, item_dtype, labeler, self.cross_env)
         self.sampler = TripletSampler(self.seed, self.triplets_per_step)
+        for r in self.regularizers:
+            if isinstance(r, Distillation):
+                r.memo_items = self.memory_capacity   # teacher outputs of up to one memory's items
 
         self.version = 0              # training steps done
         self.env_name: str | None = None
@@ -247,6 +253,14 @@ class LifelongLearner:
         if self.store == "frames":
             return frames_to_tensor(items, self.model.input_size).to(self.device)
         return torch.from_numpy(items).to(device=self.device, dtype=torch.float32)
+
+    def _item_keys(self, items: np.ndarray) -> tuple | None:
+        """Content digests of the step's items, for the terms that memoise a frozen teacher's output
+        per item; None unless an item always gives the same input (store='features': no resize,
+        nothing random) and a term would use them."""
+        if self.store != "features" or not any(r.wants_keys(self.model) for r in self.regularizers):
+            return None
+        return tuple(hashlib.blake2b(np.ascontiguousarray(it), digest_size=16).digest() for it in items)
 
     # ------------------------------------------------------------------ data
     def push(self, frame_uint8: np.ndarray, meta: FrameMeta) -> int:
@@ -309,8 +323,10 @@ class LifelongLearner:
         penalty by name (e.g. ``rmas``, ``rkd``), and ``total``.
         ``last_timings`` gets the seconds spent in: sample (memory sampling and
         input tensors), forward (model + triplet loss), penalty (method terms,
-        teachers' forward included), backward, importance (hooks before the
-        update, e.g. RMAS's extra backward), update (SGD + hooks after it), step.
+        teachers' forward or memo included), backward (with the terms that add
+        their gradient themselves: the quadratic penalties' value and gradient),
+        importance (hooks before the update, e.g. RMAS's extra backward), update
+        (SGD + hooks after it), step.
         """
         t0 = time.perf_counter()
         if not self.env_active:
@@ -326,7 +342,10 @@ class LifelongLearner:
         with self._model_lock:
             x = self._items_to_input(items)
             t1 = time.perf_counter()
-            self.model.train()
+            if not self.model.training:
+                # train() walks every module (longer than the head's forward with f8); the model's
+                # modes change only through train()/eval()/set_bn_mode, which set the flag read here.
+                self.model.train()
             # The frozen trunk runs once (no graph); teachers then only run the head on its output.
             feats = x if self.store == "features" else self.model.trunk(x)
             with contextlib.ExitStack() as stack:
@@ -335,16 +354,23 @@ class LifelongLearner:
             trip_loss = triplet_loss(d[:n], d[n:2 * n], d[2 * n:], self.margin)
             t2 = time.perf_counter()
             batch = StepBatch(inputs=feats, descriptors=d, n_triplets=n, is_features=True,
-                              triplet=trip_loss, raw=cap.get("raw"))
-            terms = {r.name: r.penalty(self.model, batch) for r in self.regularizers}
+                              triplet=trip_loss, raw=cap.get("raw"), keys=self._item_keys(items),
+                              params=self._trainable)
+            terms = {r.name: r.step_penalty(self.model, batch) for r in self.regularizers}
             total = trip_loss
             for v in terms.values():
                 total = total + v
             t3 = time.perf_counter()
             self.optimizer.zero_grad(set_to_none=True)
-            total.backward(retain_graph=any(r.needs_graph for r in self.regularizers))
-            t4 = time.perf_counter()
+            # The graph is kept only for the hooks that differentiate it again this step (not every
+            # step with every=k); the last of them may free it.
+            graph = [r.graph_needed() for r in self.regularizers]
+            total.backward(retain_graph=any(graph))
             for r in self.regularizers:
+                r.add_grad(self.model, batch)
+            t4 = time.perf_counter()
+            for i, r in enumerate(self.regularizers):
+                batch.keep_graph = any(graph[i + 1:])
                 r.before_step(self.model, batch)
             t5 = time.perf_counter()
             self.optimizer.step()
@@ -355,7 +381,11 @@ class LifelongLearner:
             t6 = time.perf_counter()
         out = {"triplet": float(trip_loss.detach())}
         out.update({k: float(v.detach()) for k, v in terms.items()})
-        out["total"] = float(total.detach())
+        # Summed again now: a term may complete its value in add_grad (after the backward of total).
+        total = trip_loss.detach()
+        for v in terms.values():
+            total = total + v.detach()
+        out["total"] = float(total)
         self.last_timings = {"sample": t1 - t0, "forward": t2 - t1, "penalty": t3 - t2,
                              "backward": t4 - t3, "importance": t5 - t4, "update": t6 - t5,
                              "step": t6 - t0}

@@ -23,7 +23,10 @@ Step columns are MEANS over ``--steps`` timed steps (with ``every=k`` only
 one step in k pays the importance backward, a median would hide it; keep
 ``--steps`` a multiple of 4). The methods of a configuration run
 round-robin for ``--rounds`` rounds and each keeps its fastest round, which
-damps the noise of a shared machine. The store column is a median.
+damps the noise of a shared machine. The store column is a median. Where a
+term memoises its teacher's outputs, the share of rows served from the memo
+(whole run, warm-up included) follows the row: it grows with the steps taken
+in the environment (``--warmup``).
 
 Paper Table II (GPU, VGG-19 at 240x320): store 66.5, sample 23.4, triplet
 17.8, back-propagation 185.5 ms; AirLoop 292.3, AirLoop w/o RKD 193.1, w/o
@@ -63,9 +66,22 @@ CONFIGS = {
     "tiny/f0/frames": {"backbone": "tiny", "freeze_stages": 0, "store": "frames"},
     "effnet/f0/frames": {"backbone": "efficientnet_lite0", "freeze_stages": 0, "store": "frames"},
     "effnet/f5/features": {"backbone": "efficientnet_lite0", "freeze_stages": 5, "store": "features"},
+    "effnet/f8/features": {"backbone": "efficientnet_lite0", "freeze_stages": 8, "store": "features"},
+    # What the node ships for the synthetic world (airloop_ros/config/synthetic.yaml): f8 features with the
+    # node's training defaults (BatchNorm frozen, the reference variant, tuned lr/margin).
+    "node/f8/features": {"backbone": "efficientnet_lite0", "freeze_stages": 8, "store": "features",
+                         "learner": "node"},
 }
 COLUMNS = ["store", "sample", "forward", "penalty", "backward", "importance", "update", "step"]
 HEADERS = ["store", "sample", "fwd+triplet", "penalty", "backward", "importance", "update", "step"]
+
+
+def node_learner_fields() -> dict:
+    """The node's defaults for the learner fields that change how a step computes (airloop_ros.params)."""
+    from airloop_ros.params import defaults, learner_config
+
+    c = learner_config(defaults())
+    return {k: getattr(c, k) for k in ("lr", "momentum", "margin", "variant", "bn_mode")}
 
 
 def make_frames(n: int, seed: int) -> list[np.ndarray]:
@@ -98,7 +114,8 @@ def prepare(cfg: dict, method: str, options: dict, args, frames) -> tuple[Lifelo
     """A learner in its (prev_envs + 1)-th environment, memory filled, warmed up; store ms/frame."""
     model_cfg = {"backbone": cfg["backbone"], "freeze_stages": cfg["freeze_stages"], "input_size": INPUT}
     lrn = LifelongLearner(model_cfg, method=method, labeler=FrameOffsetLabeler(4, 5),
-                          memory_capacity=1000, store=cfg["store"], method_options=options, seed=0)
+                          memory_capacity=1000, store=cfg["store"], method_options=options, seed=0,
+                          **(node_learner_fields() if cfg.get("learner") == "node" else {}))
     for e in range(args.prev_envs):
         lrn.begin_environment(f"prev{e}")
         push_env(lrn, f"prev{e}", frames[: lrn.min_frames + 8], id0=10_000 * (e + 1))
@@ -137,6 +154,11 @@ def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
                 best[name] = r
     for name in names:
         best[name]["store"] = store[name]
+        # Teacher memo (airloop_core.losses.distill), where the code has one: rows served / computed.
+        hits = sum(getattr(r, "memo_hits", 0) for r in learners[name].regularizers)
+        misses = sum(getattr(r, "memo_misses", 0) for r in learners[name].regularizers)
+        if hits or misses:
+            best[name]["memo_hit_rate"] = hits / (hits + misses)
     return best
 
 
@@ -163,8 +185,9 @@ def main(argv=None) -> int:
     results = {}
     for cname in args.configs:
         cfg = CONFIGS[cname]
+        extra = f" {node_learner_fields()}" if cfg.get("learner") == "node" else ""
         print(f"\n== {cname}: backbone={cfg['backbone']} freeze_stages={cfg['freeze_stages']} "
-              f"store={cfg['store']}")
+              f"store={cfg['store']}{extra}")
         print(f"{'method':<20}" + "".join(f"{h:>12}" for h in HEADERS) + f"{'x finetune':>12}")
         res = bench_config(cfg, args.methods, args, frames)
         base = res.get("finetune", {}).get("step")
@@ -172,7 +195,8 @@ def main(argv=None) -> int:
             r = res[name]
             r["ratio"] = r["step"] / base if base else float("nan")
             results[f"{cname}:{name}"] = r
-            print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}",
+            memo = f"   teacher memo: {r['memo_hit_rate']:.0%} of rows" if "memo_hit_rate" in r else ""
+            print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}{memo}",
                   flush=True)
     if args.json:
         args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},

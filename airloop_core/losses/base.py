@@ -3,8 +3,9 @@
 A training step of :class:`airloop_core.learner.LifelongLearner` runs, in order::
 
     descriptors = model(inputs)                       # 3n images, graph kept
-    total = triplet + sum(r.penalty(model, batch))    # weighted penalties
-    total.backward(retain_graph=any(r.needs_graph))
+    total = triplet + sum(r.step_penalty(model, batch))   # weighted penalties
+    total.backward(retain_graph=any(r.graph_needed()))
+    r.add_grad(model, batch)      # gradients a term computed analytically (not through the graph)
     r.before_step(model, batch)   # p.grad holds d total / d theta; theta not updated yet
     optimizer.step()
     r.after_step(model, batch)    # theta updated (path integrals)
@@ -13,6 +14,14 @@ and at environment boundaries ``r.consolidate(model)`` (end of an environment:
 importances, anchors, teachers) then ``r.begin_environment(model)`` (start of
 the next one). ``before_step`` and ``begin_environment`` extend the interface
 in CONTRACTS.md; both default to doing nothing.
+
+``step_penalty`` / ``add_grad`` / ``graph_needed`` are the step's cheaper form of
+``penalty`` / ``needs_graph`` and give the same loss and the same ``p.grad``: by
+default ``step_penalty`` is ``penalty``, ``add_grad`` does nothing and
+``graph_needed`` is ``needs_graph``; the quadratic penalties return a tensor
+without graph that ``add_grad`` fills with their value while it adds their
+analytic gradient (the learner reads the values after the step), and the
+sampled importances ask for the graph only on the steps that measure.
 """
 
 from __future__ import annotations
@@ -37,6 +46,14 @@ class StepBatch:
     ``triplet`` is the step's (unweighted) triplet loss, graph attached.
     ``raw`` optionally holds the descriptors before L2 normalisation (MAS needs
     them: the norm of a normalised descriptor is constant).
+
+    Set by the learner, optional for other callers: ``keys`` (one hashable per
+    input row, equal only for equal inputs: a digest of the stored item; None when
+    the inputs are not fixed per item) lets a term memoise per-item outputs of a
+    frozen model; ``params`` is the trainable ``(name, parameter)`` list (the
+    optimiser's, fixed for the learner's life; None: ``trainable_parameters(model)``);
+    ``keep_graph`` false tells ``before_step`` that no later hook of this step
+    differentiates the graph again, so its backward may free it.
     """
 
     inputs: torch.Tensor
@@ -45,6 +62,9 @@ class StepBatch:
     is_features: bool = False
     triplet: torch.Tensor | None = None
     raw: torch.Tensor | None = None
+    keys: tuple | None = None
+    params: list | None = None
+    keep_graph: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_triplets, int) or self.n_triplets < 1:
@@ -57,6 +77,9 @@ class StepBatch:
             raise ValueError(
                 f"StepBatch.inputs must have 3*n_triplets = {3 * self.n_triplets} rows, "
                 f"got {tuple(self.inputs.shape)}")
+        if self.keys is not None and len(self.keys) != 3 * self.n_triplets:
+            raise ValueError(f"StepBatch.keys must have one key per input row ({3 * self.n_triplets}), "
+                             f"got {len(self.keys)}")
 
     @property
     def anchors(self) -> torch.Tensor:
@@ -73,6 +96,10 @@ class StepBatch:
     def run(self, model: nn.Module) -> torch.Tensor:
         """Descriptors of ``model`` (e.g. a teacher) on this step's inputs."""
         return model.head(self.inputs) if self.is_features else model(self.inputs)
+
+    def trainable(self, model: nn.Module) -> list[tuple[str, nn.Parameter]]:
+        """``params`` when the learner gave them, else ``trainable_parameters(model)``."""
+        return self.params if self.params is not None else trainable_parameters(model)
 
 
 def trainable_parameters(model: nn.Module) -> list[tuple[str, nn.Parameter]]:
@@ -109,6 +136,23 @@ class Regularizer:
 
     def penalty(self, model: nn.Module, batch: StepBatch) -> torch.Tensor:
         raise NotImplementedError
+
+    def step_penalty(self, model: nn.Module, batch: StepBatch) -> torch.Tensor:
+        """The penalty as a training step adds it to its loss: ``penalty``, unless the term computes
+        its gradient analytically: then a tensor without graph that ``add_grad`` fills with the value."""
+        return self.penalty(model, batch)
+
+    def add_grad(self, model: nn.Module, batch: StepBatch) -> None:
+        """Called right after ``backward``: add to ``p.grad`` what ``step_penalty`` left out of the graph
+        (and complete the value it returned)."""
+
+    def wants_keys(self, model: nn.Module) -> bool:
+        """Whether this step's penalty would use ``StepBatch.keys`` (the learner computes them only then)."""
+        return False
+
+    def graph_needed(self) -> bool:
+        """Whether the coming ``before_step`` differentiates the step's graph (``needs_graph`` by default)."""
+        return self.needs_graph
 
     def before_step(self, model: nn.Module, batch: StepBatch) -> None:
         """Called after ``backward`` and before the optimiser update."""

@@ -32,4 +32,10 @@ class EWC(QuadraticPenalty):
         return {n: g.square() for n, g in iter_grads(batch.triplet, trainable_parameters(model))}
 
     def before_step(self, model: nn.Module, batch: StepBatch) -> None:
-        self._accumulate(self.importance(model, batch))
+        # importance() summed into the running sum in place: same values, no per-step temporaries.
+        if batch.triplet is None:
+            raise ValueError("ewc needs StepBatch.triplet (the step's triplet loss with its graph)")
+        named = batch.trainable(model)
+        grads = torch.autograd.grad(batch.triplet, [p for _, p in named], retain_graph=batch.keep_graph,
+                                    allow_unused=True)
+        self._accumulate_grads(named, grads, 2)

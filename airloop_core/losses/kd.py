@@ -49,11 +49,11 @@ class KD(Distillation):
             raise ValueError("kd (space='raw') needs StepBatch.raw (descriptors before L2 normalisation)")
         return batch.raw
 
-    def teacher_output(self, teacher: nn.Module, batch: StepBatch) -> torch.Tensor:
+    def teacher_forward(self, teacher: nn.Module, inputs: torch.Tensor, is_features: bool) -> torch.Tensor:
         if self.space == "normalized":
-            return batch.run(teacher)
+            return super().teacher_forward(teacher, inputs, is_features)
         with capture_raw(teacher) as cap:
-            batch.run(teacher)
+            super().teacher_forward(teacher, inputs, is_features)
         return cap["raw"]
 
     def distance(self, student: torch.Tensor, teacher: torch.Tensor, batch: StepBatch) -> torch.Tensor:

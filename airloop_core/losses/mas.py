@@ -37,10 +37,12 @@ class MAS(SampledImportancePenalty):
     def extra_repr(self) -> str:
         return f"power={self.power}, every={self.every}"
 
-    def importance(self, model: nn.Module, batch: StepBatch) -> dict[str, torch.Tensor]:
+    def importance_scalar(self, model: nn.Module, batch: StepBatch) -> torch.Tensor:
         if batch.raw is None:
             raise ValueError("mas needs StepBatch.raw (descriptors before L2 normalisation); "
                              "the normalised descriptors have constant norm 1")
-        scalar = torch.linalg.vector_norm(batch.raw, dim=1).mean()
+        return torch.linalg.vector_norm(batch.raw, dim=1).mean()
+
+    def importance(self, model: nn.Module, batch: StepBatch) -> dict[str, torch.Tensor]:
         return {n: g.abs().pow(self.power)
-                for n, g in iter_grads(scalar, trainable_parameters(model))}
+                for n, g in iter_grads(self.importance_scalar(model, batch), trainable_parameters(model))}

@@ -44,6 +44,10 @@ class RKD(Distillation):
     def extra_repr(self) -> str:
         return f"gram={self.gram!r}, distance={self.distance_kind!r}"
 
+    def memo_exact(self) -> bool:
+        # ||S - T||_F has no gradient at S = T and a unit one next to it: rounding in T would matter.
+        return self.distance_kind != "frobenius"
+
     def distance(self, student: torch.Tensor, teacher: torch.Tensor, batch: StepBatch) -> torch.Tensor:
         gs = grams(student, batch.n_triplets, self.gram)
         gt = grams(teacher, batch.n_triplets, self.gram)

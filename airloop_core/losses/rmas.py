@@ -71,10 +71,18 @@ class RMAS(SampledImportancePenalty):
     def extra_repr(self) -> str:
         return f"gram={self.gram!r}, power={self.power}, estimator={self.estimator!r}, every={self.every}"
 
+    def _norms(self, batch: StepBatch) -> torch.Tensor:
+        return torch.linalg.matrix_norm(grams(batch.descriptors, batch.n_triplets, self.gram))
+
+    def importance_scalar(self, model: nn.Module, batch: StepBatch) -> torch.Tensor | None:
+        if self.gram == "batch" or self.estimator == "mean":
+            return self._norms(batch).mean()
+        return None
+
     def importance(self, model: nn.Module, batch: StepBatch) -> dict[str, torch.Tensor]:
         """This step's ``|d ||S||_F / d theta|^power`` per trainable parameter (graph kept)."""
         params = trainable_parameters(model)
-        norms = torch.linalg.matrix_norm(grams(batch.descriptors, batch.n_triplets, self.gram))
+        norms = self._norms(batch)
         if self.gram == "batch" or self.estimator == "mean":
             return {n: g.abs().pow(self.power) for n, g in iter_grads(norms.mean(), params)}
         out: dict[str, torch.Tensor] = {}
