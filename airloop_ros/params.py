@@ -157,7 +157,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("training.process_nice", 10, "Process mode: how much lower the learner process's CPU priority is "
               "(nice increment): the node's callbacks, retrieval and verification come first.", 0, 19),
     ParamSpec("training.process_restart_s", 1.0, "Process mode: first wait before restarting a learner process "
-              "that died (doubles on each failure, at most 30 s; back to this after a minute up).", 0.0, 3600.0),
+              "that died (doubles on each failure, at most 30 s; back to this after 10 s up).", 0.0, 3600.0),
     ParamSpec("training.idle_after_s", 30.0, "Idle consolidation: this long without an image (the robot is "
               "parked or charging), train training.idle_steps steps on the memory, re-embed the database "
               "and save the state; once per idle period (0 = never; the ~/consolidate service does it on "

@@ -62,7 +62,7 @@ from .stats import Stats
 __all__ = ["Trainer"]
 
 RESTART_MAX_S = 30.0     # back-off ceiling between learner process restarts
-STABLE_S = 60.0          # a learner up this long is healthy again: the back-off starts over
+STABLE_S = 10.0          # a learner up this long is healthy again: the back-off starts over
 
 
 class Trainer:
@@ -409,7 +409,7 @@ class Trainer:
         return True
 
     def run(self) -> None:
-        if self.mode == "process":
+        if self.mode == "process" and self.p["training.enabled"]:   # a frozen node needs no learner process
             self._run_process()
             return
         p = self.p

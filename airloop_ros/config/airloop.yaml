@@ -148,7 +148,7 @@
       # node's callbacks, retrieval and verification come first. Range [0, 19].
       process_nice: 10
       # Process mode: first wait before restarting a learner process that died (doubles on each
-      # failure, at most 30 s; back to this after a minute up). Range [0, 3600].
+      # failure, at most 30 s; back to this after 10 s up). Range [0, 3600].
       process_restart_s: 1.0
       # Idle consolidation: this long without an image (the robot is parked or charging), train
       # training.idle_steps steps on the memory, re-embed the database and save the state; once per
