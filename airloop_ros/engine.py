@@ -23,8 +23,10 @@ and imports nothing from here:
 * candidate output -- :mod:`~airloop_ros.candidates` (verification thread, or
   the worker's without verification): one :class:`Candidate` per match to
   ``on_candidate``.
-* trainer thread -- :mod:`~airloop_ros.trainer`: owns the learner; memory
-  pushes, steps, inference snapshots, save / load commands, autosave.
+* trainer thread -- :mod:`~airloop_ros.trainer`: owns the learner (or, with
+  ``training.mode`` process, the learner process: :mod:`~airloop_ros.learner_process`);
+  memory pushes and operations (:mod:`~airloop_ros.learner_ops`), steps, inference
+  snapshots, save / load commands, autosave, consolidation when the robot is idle.
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.reembedder`:
   moves the query model to a newer snapshot and recomputes the database's
   descriptors with it in bounded slices (the stalest first), between queries;

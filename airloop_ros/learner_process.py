@@ -1,32 +1,39 @@
 """The learner in a process of its own (``training.mode`` process): training that does not wait for the node.
 
-Why a process: a training step is hundreds of milliseconds of Python driving torch, and in the
-node's process it competes for the interpreter lock with the callbacks, retrieval, verification and
-re-embedding; the trainer thread therefore yields while any of those has work queued
-(``training.mode`` thread), and at the keyframe rate of a moving robot that is most of the time. In
+Why a process: a training step is Python driving torch, and in the node's process it competes for
+the interpreter lock with the callbacks, retrieval, verification and re-embedding; the trainer
+thread therefore yields while any of those has work queued (``training.mode`` thread), which
+starves it when steps are long (trained backbone stages, frames stored) at a moving robot's
+keyframe rate. In
 a process of its own, at a lower CPU priority (``training.process_nice``) and with its own torch
 thread count (``training.process_threads``), the learner takes the CPU the node leaves free and the
 operating system, not a busy flag, keeps the node's work first.
+
+The child is a fresh interpreter (``python -m airloop_ros.learner_process``, :func:`main`), not a
+``multiprocessing`` spawn, which would re-import the node's main module (rclpy with it) in the
+child and require every script that builds an engine to guard its main.
 
 Split: the child (:func:`serve`) owns the :class:`~airloop_core.learner.LifelongLearner` --
 optimiser, memory, regularisers -- and schedules its own steps: ``training.steps_per_keyframe`` per
 keyframe pushed (the floor) and, beyond it, up to ``training.max_steps_per_s``. The node's process
 keeps everything else and talks to it through :class:`LearnerProcess`:
 
-- node -> learner, one pipe, in order: keyframes (trunk features or frames, as the memory stores
+- node -> learner, one socket pair (``multiprocessing.connection`` framing), in order: keyframes (trunk features or frames, as the memory stores
   them), memory operations (:mod:`airloop_ros.learner_ops`), requests (the learner's state for a
   save, a consolidation of N steps) and settings. A reader thread in the child empties the pipe
   at once, so a send never waits for a step.
 - learner -> node: progress (version, losses, counters), replies, and snapshots: every
   ``training.snapshot_every_steps`` steps the model's floating-point tensors are copied into one
-  of two shared-memory slots that the node hands back once it has copied them, so weights never
+  of two slots of an anonymous shared buffer (:class:`SharedSlots`, a memfd that the node hands to
+  each child it starts) that the node hands back once it has copied them, so weights never
   travel through the pipe and a slot is never overwritten while it is read.
 
 Faults: a child that dies (killed, or an exception it reports before exiting) leaves the node
 serving with the last snapshot; :class:`LearnerProcess` says why (``error``), and the trainer
-restarts it with back-off from the restore point -- the state it was last started from, with the
-newest snapshot's weights -- and replays the keyframes and operations sent since (a bounded log,
-so what it loses is only what fell off the log, counted as ``learner_keyframes_lost``).
+restarts it with back-off from the restore point -- the state it was last started from, or a
+fresh copy taken when the log is half full -- with the newest snapshot's weights, and replays the
+keyframes and operations sent since (a bounded log, so what it loses is only what fell off the
+log, counted as ``learner_keyframes_lost``); replayed keyframes are neither owed nor counted again.
 """
 
 from __future__ import annotations
