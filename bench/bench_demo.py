@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import random
 import shutil
@@ -47,6 +46,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
+from bench.results import jsonable  # noqa: E402
 from airloop_ros.demo import (  # noqa: E402
     NODES, add_world_arguments, evaluate, evaluate_verified, preset_params, render_bag, run_replay,
 )
@@ -207,16 +207,6 @@ def tables(results: list[dict], pairs: dict, envs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53, 54, 55],
@@ -273,7 +263,7 @@ def main(argv=None) -> int:
                           "node_params": extra, "exclude_recent_s": excl_s, "exclude_recent_keyframes": excl_n,
                           "preset": "airloop_ros/config/synthetic.yaml"},
                "seeds": results, "paired_learning_minus_frozen": pairs}
-        atomic_write_text(args.json, json.dumps(_jsonable(doc), indent=1))
+        atomic_write_text(args.json, json.dumps(jsonable(doc), indent=1))
         print(f"wrote {args.json}")
     return 0
 

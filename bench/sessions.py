@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import random
 import shutil
@@ -79,6 +78,7 @@ from airloop_core.atomic import atomic_write_text
 from airloop_core.metrics.sessions import (SOURCES, anchored_ate, cross_session_recall,  # noqa: F401
                                            revisit_stamps, verified_loops, within_session_precision)
 from airloop_core.metrics.paired import paired_difference
+from bench.results import jsonable
 
 KINDS = ("learning", "frozen")
 # with --idle-steps: the learning node consolidated while parked between sessions (airloop-train)
@@ -224,21 +224,6 @@ def summarise(rows: list[dict]) -> dict:
                                                                          [f["r1_first_model"] for f in fl])),
     }
     return out
-
-
-def jsonable(x):
-    """``x`` with NaN/inf floats as None and numpy scalars as Python ones (strict JSON)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
 
 
 def format_table(summary: dict, top_k: int) -> str:

@@ -69,6 +69,7 @@ import numpy as np
 import yaml
 
 from airloop_core.atomic import atomic_write_text
+from bench.results import jsonable
 from airloop_ros.demo import NODES, PRESET, preset_params, render_bag, run_replay
 
 NODE = NODES[0]          # /airloop_learning: training on
@@ -525,16 +526,6 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
 def build_doc(seeds: list[dict], config: dict) -> dict:
     mode, source = default_mode()
     return {"bench": "training_rate", "config": config, "default_mode": mode, "default_mode_source": source,
@@ -599,7 +590,7 @@ def main(argv=None) -> int:
     print(table(doc))
     print(f"\ntotal {time.monotonic() - t0:.0f} s")
     if args.json:
-        atomic_write_text(args.json, json.dumps(_jsonable(doc), indent=1))
+        atomic_write_text(args.json, json.dumps(jsonable(doc), indent=1))
         print(f"wrote {args.json}")
     return 0
 

@@ -275,7 +275,7 @@ def test_the_document_carries_the_fixed_keys():
         modes = {m: _replay_row(seed, m, [(s, 0.0, 0.010)], [(1.0, dict(WITH_SCHEDULE, mode=m))], {"images": "6"})
                  for m in T.MODES}
         seeds.append({"seed": seed, "order": list(T.MODES), "frames": 6, "modes": modes, "wall_s": 84.0})
-    doc = json.loads(json.dumps(T._jsonable(T.build_doc(seeds, {"seeds": [1, 2, 3]}))))
+    doc = json.loads(json.dumps(T.jsonable(T.build_doc(seeds, {"seeds": [1, 2, 3]}))))
     assert doc["default_mode"] in T.MODES
     for m in T.MODES:
         for key in ("owed_steps", "done_steps", "images_dropped", "latency_p99_ms"):
