@@ -207,7 +207,11 @@ class Trainer:
         if self.remote is None:
             return self.learner.state_dict(include_memory=include_memory)
         if self.learner_down:
-            raise RuntimeError(f"learner process down ({self.learner_down}): its state cannot be saved now")
+            # a save does not wait out the back-off: restart now (the log replayed), then ask
+            self._restart_at = 0.0
+            self._poll_remote()
+            if self.learner_down:
+                raise RuntimeError(f"learner process down ({self.learner_down}): its state cannot be saved now")
         blob = self.remote.request("state", include_memory, timeout=120.0)
         return state_from_bytes(blob, "learner process state")
 

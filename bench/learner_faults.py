@@ -78,6 +78,7 @@ def main(argv=None) -> int:
     try:
         envs = args.envs.split(",")
         gt, _ = render_bag(work / "bag", args.seed, envs, args.frames)
+        (work / "run").mkdir()
         col = Collector()
         killer = Killer(col, args.kills, args.every)
         col.start()

@@ -148,3 +148,18 @@ def test_consolidation_runs_the_steps_in_either_mode_and_an_interrupt_ends_it(ri
         with pytest.raises(ValueError, match="steps must be an integer >= 0"):
             r.trainer.call(lambda: r.trainer.consolidate(-1), 10)
         r.close()
+
+
+def test_a_save_while_the_learner_is_down_restarts_it_at_once_and_holds_everything(rig, tmp_path):
+    r = rig(**{**PROCESS, "state.directory": str(tmp_path), "training.process_restart_s": 3600.0})
+    r.start()
+    r.push_lap()
+    wait_for(lambda: _counts(r).get("train_steps_owed_done", 0) == 8 and r.trainer.latest.version == 8, 60,
+             "the 8 owed steps and their snapshot")
+    os.kill(r.trainer.learner_pid(), signal.SIGKILL)
+    wait_for(lambda: r.trainer.learner_down is not None, 30, "the failure noticed")
+    # the back-off (an hour here) is not waited out: the save restarts the learner and asks it
+    out = r.trainer.call(lambda: r.trainer.save("s.ckpt", include_memory=True), 120)
+    loaded = read_state(str(tmp_path / "s.ckpt"), r.p)
+    assert out["model_version"] == 8 and loaded.learner.version == 8 and len(loaded.learner.memory) == 16
+    assert _counts(r)["learner_restarts"] == 1 and r.trainer.learner_down is None
