@@ -369,7 +369,9 @@ class LearnerProcess:
         finally:
             child.close()
         self.conn = Connection(parent.detach())
-        replay_until = self.log[-1][1] if replay and self.log else 0
+        # what the dead child had taken (its last progress) is replayed, not counted again; what it
+        # never took (sent after, or while it was down) is new to the learner and counted as such
+        replay_until = min(self._acked, self.log[-1][1]) if replay and self.log else 0
         try:
             self.conn.send(("init", state, weights, child_params, replay_until))
         except OSError:
@@ -501,7 +503,8 @@ class LearnerProcess:
                 if kind == "progress":
                     info, events = msg[1], msg[2]
                     self.version, self.env = int(info["version"]), info["env"]
-                    self.memory_fill, self._acked = int(info["memory_fill"]), int(info["seq"])
+                    # the newest message any child took: a restarted child reports its replay's too
+                    self.memory_fill, self._acked = int(info["memory_fill"]), max(self._acked, int(info["seq"]))
                     if info["losses"]:
                         self.last_losses = info["losses"]
                     if on_events is not None:

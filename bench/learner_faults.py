@@ -2,9 +2,9 @@
 
 One world seed of the synthetic world (``airloop_ros.demo.render_bag``) is replayed over DDS at its
 real rate through the learning node with the shipped defaults for this world (the synthetic preset,
-as ``make demo``) and ``training.mode:=process``; every ``--every`` seconds after its learner
-appears, the bench reads the learner's pid from the node's training diagnostics and sends it
-SIGKILL, ``--kills`` times. What it reports (``bench.training_rate``'s row for the replay, plus):
+as ``make demo``) and ``training.mode:=process``; ``--every`` seconds after each learner
+appears (each new learner gets that long to work), the bench reads the learner's pid from the
+node's training diagnostics and sends it SIGKILL, ``--kills`` times. What it reports (``bench.training_rate``'s row for the replay, plus):
 kills sent, the node's ``learner_restarts``, ``learner_keyframes_lost``, the distinct learner pids
 seen, and whether the node served throughout: images dropped, verification jobs dropped,
 candidates, latency, the training status's level at the end.
@@ -47,11 +47,15 @@ class Killer:
         self._thread.join(10)
 
     def _run(self) -> None:
-        last_pid = None
-        while not self._stop.wait(self.every) and len(self.sent) < self.kills:
+        last_pid, seen, since = None, None, 0.0
+        while not self._stop.wait(0.1) and len(self.sent) < self.kills:
             pid = training_counts(self.col.latest_training())["learner_pid"]
             if not pid or pid == last_pid:
-                continue   # not (re)started yet: the next period
+                continue   # not (re)started yet
+            if pid != seen:
+                seen, since = pid, time.monotonic()   # a new learner: it gets ``every`` seconds of work first
+            if time.monotonic() - since < self.every:
+                continue
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
@@ -65,7 +69,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=94)
     ap.add_argument("--envs", default="meadow_summer,city")
-    ap.add_argument("--frames", type=int, default=700, help="frames per environment")
+    ap.add_argument("--frames", type=int, default=1000, help="frames per environment")
     ap.add_argument("--kills", type=int, default=10)
     ap.add_argument("--every", type=float, default=12.0, help="seconds between kills")
     ap.add_argument("--json", required=True)

@@ -158,8 +158,14 @@ def test_a_save_while_the_learner_is_down_restarts_it_at_once_and_holds_everythi
              "the 8 owed steps and their snapshot")
     os.kill(r.trainer.learner_pid(), signal.SIGKILL)
     wait_for(lambda: r.trainer.learner_down is not None, 30, "the failure noticed")
+    r.push_lap(t0=100.0)   # keyframes that arrive while the learner is down wait in the log
+    wait_for(lambda: len(r.trainer.remote.log) == 32, 30, "16 more keyframes logged")
     # the back-off (an hour here) is not waited out: the save restarts the learner and asks it
     out = r.trainer.call(lambda: r.trainer.save("s.ckpt", include_memory=True), 120)
     loaded = read_state(str(tmp_path / "s.ckpt"), r.p)
-    assert out["model_version"] == 8 and loaded.learner.version == 8 and len(loaded.learner.memory) == 16
+    assert out["model_version"] >= 8 and len(loaded.learner.memory) == 32
     assert _counts(r)["learner_restarts"] == 1 and r.trainer.learner_down is None
+    # the 16 the dead learner had taken were replayed, not counted again; the 16 it never saw are new
+    wait_for(lambda: _counts(r)["memory_pushes"] == 32 and _counts(r)["train_steps_owed"] == 16, 30,
+             "the new keyframes counted and owed once")
+    assert _counts(r)["learner_replayed"] == 16
