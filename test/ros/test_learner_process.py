@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from airloop_ros.learner_process import SharedSlots, _read_weights, _write_weights, weight_layout
+from airloop_ros.weight_slots import SharedSlots, read_weights, weight_layout, write_weights
 from airloop_ros.node_state import read_state
 from airloop_ros.testing import wait_for
 
@@ -41,10 +41,10 @@ def test_shared_slots_carry_every_floating_tensor_of_a_model_exactly(rig):
     with torch.no_grad():
         for t in model.parameters():
             t.add_(torch.randn_like(t))
-    _write_weights(model, layout, slots.slots[1])
+    write_weights(model, layout, slots.slots[1])
     other = r.trainer.latest.model          # the untouched start: every tensor differs before the copy
     assert any(not torch.equal(a, _weights(other)[k]) for k, a in _weights(model).items())
-    _read_weights(other, layout, slots.slots[1])
+    read_weights(other, layout, slots.slots[1])
     for k, a in _weights(model).items():
         assert torch.equal(a, _weights(other)[k]), k
     os.close(slots.fd)
