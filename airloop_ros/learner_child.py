@@ -54,11 +54,12 @@ class _Inbox:
         self.event.clear()
 
 
-def serve(conn, init_state: bytes, weights: bytes | None, params: dict, shared: SharedSlots,
+def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: SharedSlots,
           replay_until: int = 0) -> None:
     """The learner process's body (see module docstring); returns when the node closes the pipe or says stop.
 
-    ``init_state`` and ``weights`` are :func:`~airloop_core.checkpoint.state_to_bytes` payloads (a
+    ``init_state`` (a one-item list, emptied here so that the payload is freed once the learner is
+    built) and ``weights`` are :func:`~airloop_core.checkpoint.state_to_bytes` payloads (a
     learner state with its memory; ``{'model', 'version'}``): bytes, not pickled objects. Messages
     numbered up to ``replay_until`` are a restart's replay: applied, but neither owed nor counted again.
     """
@@ -82,12 +83,11 @@ def serve(conn, init_state: bytes, weights: bytes | None, params: dict, shared: 
             conn.send(msg)
 
     try:
-        learner = LifelongLearner.from_state(state_from_bytes(init_state, "learner start state"),
+        learner = LifelongLearner.from_state(state_from_bytes(init_state.pop(), "learner start state"),
                                              "learner process start",
                                              labeler=labeler_from_params(params),
                                              expect_model_cfg=model_cfg_from_params(params),
                                              device=params["model.device"])
-        del init_state
         if weights is not None:
             w = state_from_bytes(weights, "learner start weights")
             learner.model.load_state_dict(w["model"], strict=True)
@@ -224,7 +224,9 @@ def main(argv: list[str]) -> int:
         return 1
     if msg[0] != "init":
         return 2
-    serve(conn, msg[1], msg[2], msg[3], shared, replay_until=msg[4])
+    holder, weights, params, replay_until = [msg[1]], msg[2], msg[3], msg[4]
+    del msg   # the start state lives in ``holder`` only, which serve() empties
+    serve(conn, holder, weights, params, shared, replay_until=replay_until)
     return 0
 
 
