@@ -188,9 +188,6 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                     progress(force=True)   # its counters reach the node before the reply
                     send(("reply", msg[2], {"steps": done, "model_version": learner.version,
                                             "seconds": time.monotonic() - t0}, seq))
-                elif kind == "settings":
-                    enabled = bool(msg[2].get("training.enabled", enabled))
-                    extra_rate = float(msg[2].get("training.max_steps_per_s", extra_rate))
                 else:
                     raise ValueError(f"unknown message {kind!r} from the node")
             if inbox.closed:

@@ -20,7 +20,7 @@ keeps everything else and talks to it through :class:`LearnerProcess`:
 
 - node -> learner, one socket pair (``multiprocessing.connection`` framing), in order: keyframes (trunk features or frames, as the memory stores
   them), memory operations (:mod:`airloop_ros.learner_ops`), requests (the learner's state for a
-  save, a consolidation of N steps) and settings. A reader thread in the child empties the pipe
+  save, a consolidation of N steps). A reader thread in the child empties the pipe
   at once, so a send never waits for a step.
 - learner -> node: progress (version, losses, counters), replies, and snapshots: every
   ``training.snapshot_every_steps`` steps the model's floating-point tensors are copied into one
@@ -89,16 +89,14 @@ class LearnerProcess:
         self.last_losses: dict = {}
         self.error: str | None = None
         self.lost = 0
-        self.restore: tuple[bytes, bytes | None] | None = None
+        self.restore: bytes | None = None   # the learner state a restart starts from (weights: the node's newest)
+        self.traceback: str | None = None
         self.restore_version = 0
         self._send_lock = threading.Lock()
 
     @property
     def pid(self) -> int | None:
         return self.proc.pid if self.proc is not None else None
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None and self.error is None
 
     # ---------------------------------------------------------------- life cycle
     def start(self, state: bytes, weights: bytes | None = None, replay: bool = False, version: int = 0,
@@ -109,7 +107,7 @@ class LearnerProcess:
         self.close()
         self.version, self.env = int(version), env
         self.traceback = None
-        self.restore = (state, weights)
+        self.restore = state
         self.shared.busy.zero_()
         child_params = {k: v for k, v in self.p.items() if isinstance(v, (bool, int, float, str))}
         parent, child = socket.socketpair()
@@ -271,7 +269,7 @@ class LearnerProcess:
                 elif kind == "reply" and int(msg[1]) in self._checkpoints:
                     self._checkpoints.discard(int(msg[1]))
                     upto = int(msg[3])
-                    self.restore = (msg[2], None)
+                    self.restore = msg[2]
                     self.restore_version = int(msg[4])
                     while self.log and self.log[0][1] <= upto:
                         self.log.popleft()

@@ -449,7 +449,7 @@ class Trainer:
                                              log_size=2 * self.p["training.memory_capacity"] + 256,
                                              on_events=self._on_remote_events, on_snapshot=self._on_snapshot)
         if replay and r.restore is not None:
-            state, _ = r.restore
+            state = r.restore
             weights = None
             if self.latest.version > r.restore_version:
                 weights = state_to_bytes({"model": self.latest.model.state_dict(), "version": self.latest.version})
@@ -488,7 +488,7 @@ class Trainer:
             self._restart_at = now + self._backoff
             self.log.warning(f"learner process down ({r.error}); serving with model version {self.latest.version}, "
                              f"restarting in {self._backoff:.0f} s")
-            if getattr(r, "traceback", None):
+            if r.traceback:
                 self.log.error(f"learner process failed:\n{r.traceback}")
             self._backoff = min(RESTART_MAX_S, 2 * self._backoff)
         elif self.learner_down is not None and now >= self._restart_at:
@@ -501,9 +501,6 @@ class Trainer:
                           f"{len(r.log)} keyframes and operations replayed")
         elif self.learner_down is None and now - self._up_since > STABLE_S:
             self._backoff = float(self.p["training.process_restart_s"])
-        lost = r.lost
-        if lost:
-            self.stats.set("learner_keyframes_lost_total", lost)
 
     def _run_process(self) -> None:
         """Process mode's round; the child stays up after ``stop`` for a final save (:meth:`close`)."""
