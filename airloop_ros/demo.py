@@ -471,12 +471,13 @@ def process_cpu_s(pid: int) -> float:
 def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: float = 1.0,
                n_images: int, node_extra: dict | None = None, backend_extra: dict | None = None,
                extra_backends: dict[str, tuple[str, str]] | None = None, relay=None, on_candidate=None,
-               include_memory: bool = False, node_argv=None, log=print) -> ReplayResult:
+               include_memory: bool = False, node_argv=None, params_file=PRESET, log=print) -> ReplayResult:
     """Start ``nodes`` (name -> learning on) and one backend each (:func:`backend_name`), replay
     ``bag``, settle, collect.
 
     ``node_extra``: more -p values for every node, or a function node name -> such a dict;
-    ``include_memory``: the saved states (``work/<node>.ckpt``) keep the training memory.
+    ``include_memory``: the saved states (``work/<node>.ckpt``) keep the training memory;
+    ``params_file``: the nodes' parameter file (default the synthetic preset).
     ``extra_backends``: more backends, name -> (node, candidates topic); ``relay(probe)`` is called
     before the replay (e.g. to republish a node's candidates on such a topic);
     ``on_candidate(node, msg)`` sees every candidate of a node; ``node_argv(cmd)`` rewrites each
@@ -498,7 +499,7 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
         backends.update(extra_backends or {})
         for name, learning in nodes.items():
             extra = node_extra(name) if callable(node_extra) else node_extra
-            cmd = node_cmd(name, states[name], learning, extra=extra)
+            cmd = node_cmd(name, states[name], learning, params_file=params_file, extra=extra)
             rp.start(name, node_argv(cmd) if node_argv else cmd)
         for bname, (node, topic) in backends.items():
             rp.start(bname, backend_cmd(node, work / bname, topic, backend_extra, name=bname))

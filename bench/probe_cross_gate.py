@@ -34,7 +34,9 @@ def main(argv=None) -> int:
     from airloop_ros.learner_setup import learner_from_params
     import cv2
 
-    p = node_params()
+    from airloop_ros.demo import PRESET
+
+    p = node_params(PRESET)
     model, _ = learner_from_params(p).snapshot_model()
     hw = (p["model.input_height"], p["model.input_width"])
 

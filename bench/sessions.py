@@ -1,7 +1,7 @@
 """Many sessions of one site: does the node find yesterday's (and the day before's) map, session after session?
 
     .venv/bin/python -m bench.sessions --seeds S [S ...] [--sessions ENV ...] [--frames N] --json OUT
-        [--gt-dist 3.0] [--gt-yaw 30.0] [--keep]
+        [--idle-steps N] [--params-file YAML] [--gt-dist 3.0] [--gt-yaw 30.0] [--keep]
 
 Per world seed, one site (default: the meadow) is visited in ``--sessions`` (default meadow_summer,
 meadow_winter, meadow_fog, meadow_night, meadow_dense_fog: one layout and one world frame under five
@@ -275,7 +275,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--gt-yaw", type=float, default=30.0)
     ap.add_argument("--json", required=True, help="where the results go (written atomically)")
     ap.add_argument("--keep", action="store_true", help="keep each seed's work folder (bags, states, logs)")
+    ap.add_argument("--params-file", default=None,
+                    help="the nodes' parameter file (default: the synthetic preset, what `make demo` runs); "
+                         "also what the states are read and consolidated with")
     args = ap.parse_args(argv)
+    from airloop_ros.demo import PRESET
+
+    args.params_file = str(Path(args.params_file or PRESET).resolve())
+    if not os.path.isfile(args.params_file):
+        ap.error(f"--params-file {args.params_file}: no such file")
     unknown = [e for e in args.sessions if e not in ENVIRONMENTS]
     if unknown:
         ap.error(f"unknown environment {unknown[0]!r} in --sessions; available: {', '.join(ENVIRONMENTS)}")
@@ -297,11 +305,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 # ------------------------------------------------------------------------------------ the runs
-def node_params() -> dict:
-    """The node's parameters as the replays set them (preset + CROSS), typed, to read its states."""
+def node_params(params_file) -> dict:
+    """The node's parameters as the replays set them (``params_file`` + CROSS), typed, to read its states."""
     from airloop_ros.demo import preset_params
 
-    p = preset_params()
+    p = preset_params(params_file)
     p["retrieval.within_environment"] = False
     p["state.adopt_config"] = True  # only the model is wanted here, whatever the learner settings
     return p
@@ -355,10 +363,12 @@ def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[
             backend_extra = {"graph.load_dir": str(prev / bname)}
         t0 = time.monotonic()
         res = run_replay(w, bag, {name: kind != "frozen"}, n_images=len(gt), node_extra=extra,
+                         params_file=args.params_file,
                          backend_extra=backend_extra, include_memory=True,
                          log=lambda s: log(f"[{name} s{k + 1}] {s}"))
         if kind == IDLE and k + 1 < len(bags):
-            consolidate_parked(w / f"{name}.ckpt", args.idle_steps, log=lambda s: log(f"[{name} s{k + 1}] {s}"))
+            consolidate_parked(w / f"{name}.ckpt", args.idle_steps, args.params_file,
+                               log=lambda s: log(f"[{name} s{k + 1}] {s}"))
         log(f"[{name} s{k + 1}] {args.sessions[k]}: {len(res.keyframes[name])} keyframes in the database, "
             f"{len(res.matches[name])} candidates, {time.monotonic() - t0:.0f} s")
         results.append(res)
@@ -366,15 +376,13 @@ def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[
     return results, dirs
 
 
-def consolidate_parked(state: Path, steps: int, log) -> dict:
+def consolidate_parked(state: Path, steps: int, params_file, log) -> dict:
     """The robot parked between sessions: ``airloop-train STATE --steps N`` (its own process, as on a robot)."""
     import subprocess
 
-    from airloop_ros.demo import PRESET
-
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "airloop_ros.train_cli", str(state), "--steps", str(steps),
-                          "--params-file", str(PRESET)], capture_output=True, text=True, check=False)
+                          "--params-file", str(params_file)], capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"airloop-train failed on {state}: {out.stderr.strip()[-2000:]}")
     report = json.loads(out.stdout.strip().splitlines()[-1])
@@ -389,9 +397,9 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
 
     name = f"airloop_{kind}"
     bname = backend_name(name)
-    pre = preset_params()
+    pre = preset_params(args.params_file)
     top_k = int(pre["verification.top_k"])
-    p = node_params()
+    p = node_params(args.params_file)
     gt = {ns: v for _, (g, _) in bags for ns, v in g.items()}
     session_stamps = [set(g) for _, (g, _) in bags]
     sessions, prev_model, prev_version, first = [], None, None, None
@@ -497,7 +505,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from airloop_ros.demo import preset_params
 
-    top_k = int(preset_params()["verification.top_k"])
+    top_k = int(preset_params(args.params_file)["verification.top_k"])
 
     def log(s):
         print(s, flush=True)

@@ -187,3 +187,19 @@ def test_arguments_refuse_negative_idle_steps(capsys, tmp_path):
     with pytest.raises(SystemExit):
         S.parse_args(["--seeds", "1", "--idle-steps", "-5", "--json", str(tmp_path / "o.json")])
     assert "--idle-steps must be >= 0" in capsys.readouterr().err
+
+
+def test_arguments_params_file_defaults_to_the_preset_and_must_exist(capsys, tmp_path):
+    from airloop_ros.demo import PRESET
+
+    out = str(tmp_path / "o.json")
+    assert S.parse_args(["--seeds", "1", "--json", out]).params_file == str(PRESET.resolve())
+    with pytest.raises(SystemExit):
+        S.parse_args(["--seeds", "1", "--json", out, "--params-file", str(tmp_path / "nope.yaml")])
+    assert "nope.yaml" in capsys.readouterr().err
+    deeper = tmp_path / "deeper.yaml"
+    deeper.write_text("/**:\n  ros__parameters:\n    model:\n      freeze_stages: 5\n")
+    a = S.parse_args(["--seeds", "1", "--json", out, "--params-file", str(deeper)])
+    # what the states are read with follows the file, with the cross-session setting on top
+    p = S.node_params(a.params_file)
+    assert p["model.freeze_stages"] == 5 and p["retrieval.within_environment"] is False

@@ -1,0 +1,23 @@
+# Preset: the procedural world of `airloop-bags synth` (what `make demo` replays).
+#   airloop_node --ros-args --params-file airloop_ros/config/synthetic.yaml
+# Only what differs from the defaults (airloop.yaml lists every parameter).
+/**:
+  ros__parameters:
+    use_sim_time: true            # the bag is replayed with /clock
+    model:
+      freeze_stages: 5            # sessions_tuning: train the last four backbone stages + head (bench.cross_season: deeper pays)
+                                  # chose the training defaults (docs/results/forgetting); fast CPU steps
+    training:
+      store: "features"           # cache the frozen trunk's output (needs freeze_stages > 0)
+      min_frames: 24
+      snapshot_every_steps: 5
+    reembed:
+      min_version_delta: 20
+    keyframes:                    # no keyframe while standing still (the default's 5 s timer)
+      max_interval_s: 0.0
+    labels:
+      neg_dist_m: 8.0             # a negative is clearly elsewhere in this world
+    retrieval:                    # a lap of the world is short: exclude less than the default
+      exclude_recent_s: 10.0
+      within_environment: true    # the demo's worlds (meadow, city) are different places, scored apart;
+                                  # bench/bench_multisession.py turns it off for the sessions of one meadow
