@@ -17,6 +17,7 @@ import numpy as np
 from .rejection import ReasonError
 
 __all__ = [
+    "QUAT_TOLERANCE",
     "InvalidPose",
     "as_pose",
     "quat_normalize",
@@ -35,6 +36,9 @@ __all__ = [
     "pose_error",
 ]
 
+# A sender whose quaternions are more than 1 % off unit norm is broken: refused, not renormalised
+# (the node's odometry default, the backend's poses and loops, the proximity map poses).
+QUAT_TOLERANCE = 0.01
 # Below this norm a quaternion carries no rotation information.
 _MIN_QUAT_NORM = 1e-12
 # as_pose keeps a quaternion this close to unit norm bit for bit, so validating a

@@ -79,6 +79,7 @@ from .depth_pairing import DepthPairing
 from .fleet import FleetStore
 from .keyframes import KeyframeSelector
 from .learner_setup import learner_from_params, make_snapshot
+from .node_state import StateLock, state_directory, state_file
 from .params import validate
 from .pose_history import PoseHistory
 from .proximity import ProximityMap
@@ -111,6 +112,15 @@ class Engine:
                  logger=None, learner: LifelongLearner | None = None):
         self.p = p = validate(params or {})
         log = logger or logging.getLogger("airloop")
+        # one node per state directory, before anything reads or cleans it
+        self._lock = StateLock.acquire(state_directory(p)) if p["state_path"] else None
+        try:
+            self._build(p, on_candidate, log, learner)
+        except BaseException:
+            self._release_lock()
+            raise
+
+    def _build(self, p: dict, on_candidate, log, learner) -> None:
         self.stats = Stats()
         if p["torch_threads"] > 0:
             torch.set_num_threads(p["torch_threads"])
@@ -170,12 +180,18 @@ class Engine:
         self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
                                   self._pushes, self.selector, self.alive)
         self._log = log
-        state = p["state_path"]
-        if state and p["load_on_start"] and os.path.exists(state):
-            # A bad file is an error the operator must see: refuse to start rather than
-            # autosave over it.
-            self.trainer.install(state)
-            log.info(f"loaded state {state} (model version {self.learner_version()})")
+        state = state_file(p)   # a relative state_path lies in state.directory, whatever the working folder
+        if state and p["load_on_start"]:
+            if os.path.exists(state):
+                # A bad file is an error the operator must see: refuse to start rather than
+                # autosave over it.
+                self.trainer.install(state)
+                log.info(f"loaded state {state} (model version {self.learner_version()})")
+            else:
+                log.warning(f"no state at {state} (state_path {p['state_path']!r}"
+                            f"{', state.directory ' + repr(p['state.directory']) if p['state.directory'] else ''}): "
+                            "starting empty; the first save creates it")
+                self.stats.set("state_missing_at_start", state)
         self._session_started()
 
     def _session_started(self) -> None:
@@ -480,6 +496,12 @@ class Engine:
         self.trainer.close()   # the learner process (process mode), after the final save that asks it
         self.retrieval.db.release_store()  # a node started after this one may write to the state's store
         self._threads = []
+        self._release_lock()
+
+    def _release_lock(self) -> None:
+        if getattr(self, "_lock", None) is not None:
+            self._lock.release()
+            self._lock = None
 
     def _guard(self, fn):
         def run():

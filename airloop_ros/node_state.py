@@ -23,6 +23,8 @@ for its own).
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import os
 from typing import NamedTuple
 
@@ -37,11 +39,15 @@ from .learner_setup import labeler_from_params, model_cfg_from_params
 from .params import PARAMS
 from .records import sidecar_path
 
-__all__ = ["DEFAULT_STATE_DIRECTORY", "LoadedState", "STATE_FORMAT", "STATE_KIND", "check_overwritable",
+__all__ = ["DEFAULT_STATE_DIRECTORY", "LOCK_NAME", "LoadedState", "STATE_FORMAT", "STATE_KIND", "StateInUse",
+           "StateLock", "check_overwritable",
            "config_differences", "read_state", "resolve_state_path", "state_directory", "state_file",
            "write_state"]
 
 STATE_KIND = "airloop_node_state"
+# One node per state directory: this file in it is locked (flock) for the node's lifetime and names
+# its pid. The kernel drops the lock when the process dies, so a crash leaves nothing to clean up.
+LOCK_NAME = ".airloop.lock"
 STATE_FORMAT = 1
 DEFAULT_STATE_DIRECTORY = "~/.ros/airloop"
 # Learner parameters a state must agree on (or adopt); the seed only shapes a fresh start.
@@ -95,6 +101,56 @@ def resolve_state_path(p: dict, path: str) -> str:
         raise ValueError(f"state path {path!r} resolves to {real}, outside the state directory {real_base} "
                          f"(parameter state.directory; state.allow_any_path=true permits any path)")
     return full
+
+
+class StateInUse(RuntimeError):
+    """Another process holds the state directory's lock."""
+
+
+class StateLock:
+    """The lock of one state directory, held from :meth:`acquire` until :meth:`release` (or the
+    process ends): two nodes saving into one folder would each overwrite the other's keyframes."""
+
+    def __init__(self, directory: str):
+        self.path = os.path.join(directory, LOCK_NAME)
+        self._fd: int | None = None
+
+    @classmethod
+    def acquire(cls, directory: str) -> "StateLock":
+        """The directory's lock; :class:`StateInUse` naming the holder's pid when another process has it."""
+        lock = cls(directory)
+        os.makedirs(directory, exist_ok=True)
+        fd = os.open(lock.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(fd)
+            if e.errno not in (errno.EAGAIN, errno.EACCES):
+                raise
+            holder = lock.holder()
+            raise StateInUse(f"state directory {directory} is in use by another AirLoop process "
+                             f"(pid {holder if holder is not None else 'unknown'}, lock {lock.path}): one node per "
+                             "state directory; give this one another state.directory or state_path") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        lock._fd = fd
+        return lock
+
+    def holder(self) -> int | None:
+        """The pid written in the lock file (the holder's, while it is held)."""
+        try:
+            with open(self.path) as f:
+                return int(f.read(32).strip() or "x")
+        except (OSError, ValueError):
+            return None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    __del__ = release   # an engine dropped without stop() (tests, errors) still frees its folder
 
 
 def check_overwritable(path: str) -> None:

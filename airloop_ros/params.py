@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from airloop_core.geometry import QUAT_TOLERANCE
 from airloop_core.learner import STORES, LearnerConfig
 from airloop_core.methods import METHODS, VARIANTS, scaled_lambdas
 from airloop_core.model import BACKBONES
@@ -72,7 +73,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               0.0, 600.0),
     ParamSpec("odom.wait_s", 0.2, "How long the worker waits for odometry to catch up with a newer image.",
               0.0, 10.0),
-    ParamSpec("odom.quat_tolerance", 0.01, "Quaternion norm deviation normalised away; larger is rejected "
+    ParamSpec("odom.quat_tolerance", QUAT_TOLERANCE, "Quaternion norm deviation normalised away; larger is rejected "
               "(reason pose_bad_quaternion).", 0.0, 1.0),
     ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "
               "are a restart (bag looped): history and keyframe timing reset. Smaller backward steps are "

@@ -27,7 +27,10 @@ candidates (``match_robot`` / ``query_robot`` set: counted ``loop_other_robot``;
 graph would need one key space per robot). The odometry topic is only watched: a gap
 longer than ``odom.gap_s`` before a keyframe inflates that keyframe's edge,
 and odometry going back in time or changing frame starts a new segment.
-Every refusal is counted by reason on ``/diagnostics``. Files (``~/write``,
+Every refusal is counted by reason on ``/diagnostics``. A keyframe far ahead of
+the newest one (``graph.max_stamp_jump_s``, ``graph.max_id_jump``) waits for the
+next one to confirm it, so one bad stamp or id cannot lock the graph. Files (``~/write``,
+only inside ``output.dir`` unless ``output.allow_any_path``,
 and at shutdown when ``output.dir`` is set): ``pose_graph.g2o``,
 ``trajectory.tum`` (optimised keyframes), ``odometry.tum`` (raw keyframe
 odometry), written atomically, then ``manifest.json`` (their sizes and SHA-256) last.
@@ -49,6 +52,7 @@ while the bag is paused or not yet playing. Message stamps stay the data's
 
 from __future__ import annotations
 
+import os
 import sys
 from collections import Counter, deque
 from pathlib import Path
@@ -93,9 +97,12 @@ PARAMS = {
     "graph.stamp_tolerance_s": 1e-3,
     "graph.hold_sigma_m": 2.0,
     "graph.hold_keyframes": 20,
+    "graph.max_stamp_jump_s": 3600.0,
+    "graph.max_id_jump": 1_000_000,
     "graph.load_dir": "",
     "map_frame": "map",
     "output.dir": "",
+    "output.allow_any_path": False,
     "diagnostics.period_s": 1.0,
 }
 
@@ -143,7 +150,8 @@ class PoseGraphNode(rclpy.node.Node):
                                max_speed_mps=p["graph.max_speed_mps"],
                                consistency_gate=p["graph.consistency_gate"] or None,
                                stamp_tolerance_s=p["graph.stamp_tolerance_s"],
-                               hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"])
+                               hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"],
+                               max_stamp_jump_s=p["graph.max_stamp_jump_s"], max_id_jump=p["graph.max_id_jump"])
         if p["graph.load_dir"]:
             self.graph.load_session(*read_session(p["graph.load_dir"]))
         self.counts: Counter = Counter()
@@ -202,10 +210,14 @@ class PoseGraphNode(rclpy.node.Node):
         if len(self.graph) and not reset:
             gap = self._odometry_gap(self.graph.trajectory()[1][-1], t)
         try:
-            self.graph.add_keyframe(kid, t, _pose7(msg.pose.pose), np.asarray(msg.pose.covariance),
-                                    reset=reset and len(self.graph) > 0, gap=gap)
+            idx = self.graph.add_keyframe(kid, t, _pose7(msg.pose.pose), np.asarray(msg.pose.covariance),
+                                          reset=reset and len(self.graph) > 0, gap=gap)
         except Rejected as e:
             self.get_logger().warning(f"keyframe {kid} refused: {e}", throttle_duration_sec=5.0)
+            return
+        if idx is None:   # far ahead of the newest: waits for the next keyframe to confirm it (counted)
+            self.get_logger().warning(f"keyframe {kid} at {t:.3f} s jumps far ahead of the graph; held until the "
+                                      "next keyframe confirms it", throttle_duration_sec=5.0)
             return
         self._kf_frame = msg.header.frame_id
         self._reset_pending = False
@@ -311,10 +323,32 @@ class PoseGraphNode(rclpy.node.Node):
         """pose_graph.g2o, trajectory.tum, odometry.tum and manifest.json into ``folder`` (created if missing)."""
         return self.graph.write_session(folder)
 
+    def write_folder(self, path: str) -> str:
+        """Where ``~/write`` with ``path`` writes (empty: ``output.dir``); ValueError when it leaves
+        ``output.dir`` (relative paths lie inside it; symlinks resolved first), unless
+        ``output.allow_any_path``: a service call must not replace files elsewhere."""
+        base = self.p["output.dir"]
+        if not path:
+            if not base:
+                raise ValueError("no folder: give path or set output.dir")
+            return os.path.abspath(os.path.expanduser(base))
+        if self.p["output.allow_any_path"]:
+            return os.path.abspath(os.path.join(os.path.expanduser(base) or os.getcwd(), os.path.expanduser(path)))
+        if not base:
+            raise ValueError(f"refusing to write {path!r}: output.dir is not set, and ~/write only writes inside it "
+                             "(output.allow_any_path=true permits any folder)")
+        full = os.path.abspath(os.path.join(os.path.expanduser(base), os.path.expanduser(path)))
+        real_base, real = os.path.realpath(os.path.expanduser(base)), os.path.realpath(full)
+        if os.path.commonpath([real_base, real]) != real_base:
+            raise ValueError(f"refusing to write {path!r}: it resolves to {real}, outside output.dir {real_base} "
+                             "(output.allow_any_path=true permits any folder)")
+        return full
+
     def _on_write(self, request, response):
-        folder = request.path or self.p["output.dir"]
-        if not folder:
-            response.success, response.message = False, "no folder: give path or set output.dir"
+        try:
+            folder = self.write_folder(request.path)
+        except ValueError as e:
+            response.success, response.message = False, str(e)
             return response
         try:
             response.path = str(self.write_outputs(folder))

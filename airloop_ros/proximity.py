@@ -27,7 +27,7 @@ import threading
 
 import numpy as np
 
-from airloop_core.geometry import as_pose, pose_to_matrix, yaw_from_quat
+from airloop_core.geometry import QUAT_TOLERANCE, as_pose, pose_to_matrix, yaw_from_quat
 from airloop_core.proximity import BadUncertainty, ProximityConfig, horizontal_sigma, search_radius, select_nearby
 from airloop_core.spatial_grid import SpatialGrid
 
@@ -108,10 +108,10 @@ class ProximityMap:
         for i in today[np.argsort(-ids[today], kind="stable")][:8]:  # newest first; a few without odometry at most
             odom = odom_of(int(ids[i]))
             if odom is not None:
-                newest_today = (int(ids[i]), as_pose(poses[i], quat_tolerance=0.01), odom, int(groups[i]))
+                newest_today = (int(ids[i]), as_pose(poses[i], quat_tolerance=QUAT_TOLERANCE), odom, int(groups[i]))
                 break
         taken = int(ok.sum())
-        older_rows = [(int(ids[i]), as_pose(poses[i], quat_tolerance=0.01), int(groups[i]))
+        older_rows = [(int(ids[i]), as_pose(poses[i], quat_tolerance=QUAT_TOLERANCE), int(groups[i]))
                       for i in np.flatnonzero(older)]
         sigma = None
         if newest_today is not None and newest_today[0] == int(newest_id):

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from airloop_core.geometry import InvalidPose, as_pose, quat_to_matrix
+from airloop_core.geometry import QUAT_TOLERANCE, InvalidPose, as_pose, quat_to_matrix
 from airloop_core.rejection import ReasonError
 
 from .covariance import InvalidCovariance, check_covariance, gtsam_to_ros, ros_to_gtsam
@@ -41,10 +41,14 @@ __all__ = ["REASONS", "OdometryNoise", "PoseGraph", "Rejected"]
 
 REASONS = {
     # keyframes
-    "keyframe_bad_pose": "keyframe pose has NaN/inf, a zero quaternion or a wrong shape",
+    "keyframe_bad_pose": "keyframe pose has NaN/inf, a quaternion more than 1 % off unit norm or a wrong shape",
     "keyframe_bad_stamp": "keyframe stamp is NaN/inf",
     "keyframe_duplicate": "a keyframe with this id is already in the graph",
     "keyframe_out_of_order": "keyframe id or stamp not newer than the newest keyframe",
+    "keyframe_jump_held": "keyframe id or stamp jumps implausibly far ahead (max_id_jump, max_stamp_jump_s); held "
+                          "until the next keyframe confirms it, so one bad keyframe cannot lock the graph",
+    "keyframe_jump_confirmed": "a held far-ahead keyframe was confirmed by the next one (a parked robot) and added",
+    "keyframe_jump_refused": "a held far-ahead keyframe was not confirmed by the next keyframe; dropped",
     "keyframe_bad_covariance": "keyframe odometry covariance invalid; the noise model was used",
     "odometry_covariance_inconsistent": "odometry covariance shrank between keyframes; the noise model was used",
     "odometry_jump": "implausible motion between keyframes (odometry reset); a new segment was started",
@@ -62,7 +66,10 @@ REASONS = {
                  "or too loosely tied); it waits for a second loop consistent with it",
     "loop_held_expired": "a held loop saw no consistent second loop within hold_keyframes keyframes; dropped",
     "loop_held_overflow": "too many held loops; the oldest was dropped",
-    "loop_bad_pose": "loop relative pose has NaN/inf or a zero quaternion",
+    "loop_held_voucher_rejected": "a held loop was inserted because a second loop vouched for it, then that second "
+                                  "loop failed the gate: the held loop was taken out again and waits on",
+    "loop_bad_pose": "loop relative pose has NaN/inf, a quaternion more than 1 % off unit norm, or a translation "
+                     "beyond max_loop_translation_m",
     "loop_bad_covariance": "loop covariance is missing, non-finite, asymmetric or not positive definite",
     "loop_pending_overflow": "too many loops waiting for their keyframes; the oldest was dropped",
     "loop_pending_expired": "loop waited for a keyframe that never came (a newer one arrived)",
@@ -171,6 +178,17 @@ class PoseGraph:
         ``hold_sigma_m``; PCM-like); then both go in (the second through the
         gate). Held loops are bounded (``max_held``) and expire
         ``hold_keyframes`` keyframes after their newer keyframe. Off with the gate.
+        A held loop that a second loop vouched for is taken out again when that
+        second loop then fails the gate: the graph is as if neither came.
+    max_stamp_jump_s / max_id_jump: a keyframe this far ahead of the newest one
+        (stamp or id) is held until the next keyframe confirms it (it follows the
+        held one within the same limits: a parked robot, a new session) and dropped
+        otherwise (``keyframe_jump_*``): one bad keyframe cannot make every later
+        one "out of order". The first keyframe of a graph, and the first after
+        :meth:`load_session`, have nothing of their own session to be judged by.
+    max_loop_translation_m: a loop translation beyond this is refused
+        (``loop_bad_pose``): no graph is that large, and the gate's arithmetic on
+        such values overflows.
     relinearize_threshold / extra_iterations: iSAM2 settings (extra update
         calls after a loop closure relinearise, so the robust weights follow
         the graph as it moves).
@@ -182,13 +200,15 @@ class PoseGraph:
                  gap_inflation: float = 10.0, stamp_tolerance_s: float = 1e-3, max_pending: int = 100,
                  relinearize_threshold: float = 0.01, extra_iterations: int = 20,
                  consistency_gate: float | None = 50.0, hold_sigma_m: float = 2.0, hold_keyframes: int = 20,
-                 max_held: int = 20):
+                 max_held: int = 20, max_stamp_jump_s: float = 3600.0, max_id_jump: int = 1_000_000,
+                 max_loop_translation_m: float = 1e5):
         if robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}, got {robust_kernel!r}")
         if not (np.isfinite(robust_param) and robust_param > 0):
             raise ValueError(f"robust_param must be > 0, got {robust_param!r}")
         for name, val in (("max_speed_mps", max_speed_mps), ("max_turn_rate_rps", max_turn_rate_rps),
-                          ("gap_inflation", gap_inflation)):
+                          ("gap_inflation", gap_inflation), ("max_stamp_jump_s", max_stamp_jump_s),
+                          ("max_id_jump", max_id_jump)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be > 0, got {val!r}")
         if not stamp_tolerance_s >= 0:
@@ -214,6 +234,12 @@ class PoseGraph:
         self.max_turn_rate_rps = float(max_turn_rate_rps)
         self.gap_inflation = float(gap_inflation)
         self.stamp_tolerance_s = float(stamp_tolerance_s)
+        self.max_stamp_jump_s = float(max_stamp_jump_s)
+        self.max_id_jump = int(max_id_jump)
+        if not max_loop_translation_m > 0:  # inf: no bound
+            raise ValueError(f"max_loop_translation_m must be > 0, got {max_loop_translation_m!r}")
+        self.max_loop_translation_m = float(max_loop_translation_m)
+        self._suspect: tuple | None = None  # a far-ahead keyframe waiting for the next one to confirm it
         self.extra_iterations = int(extra_iterations)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(float(relinearize_threshold))
@@ -297,7 +323,7 @@ class PoseGraph:
         if not np.isfinite(t):
             self._reject("keyframe_bad_stamp", f"keyframe {kid} stamp {stamp!r}")
         try:
-            pose = as_pose(odom_pose, f"keyframe {kid} pose")
+            pose = as_pose(odom_pose, f"keyframe {kid} pose", quat_tolerance=QUAT_TOLERANCE)
         except InvalidPose as e:
             self._reject("keyframe_bad_pose", str(e))
         if kid in self._index:
@@ -305,6 +331,27 @@ class PoseGraph:
         if self._ids and (kid < self._ids[-1] or t <= self._stamps[-1]):
             self._reject("keyframe_out_of_order",
                          f"keyframe {kid} at {t:.6f} s after keyframe {self._ids[-1]} at {self._stamps[-1]:.6f} s")
+        args = (kid, t, pose, odom_covariance, reset, gap)
+        held, self._suspect = self._suspect, None
+        if held is not None:
+            if not self._jumps(held[0], held[1], kid, t):
+                self.counts["keyframe_jump_confirmed"] += 1
+                self._add_keyframe(*held)
+                return self._add_keyframe(*args)
+            self.counts["keyframe_jump_refused"] += 1
+        # (the first keyframe after a loaded session is a day or a week on, and has nothing of its own
+        # session to be judged against)
+        if self._ids and not self._session_start and self._jumps(self._ids[-1], self._stamps[-1], kid, t):
+            self.counts["keyframe_jump_held"] += 1
+            self._suspect = args
+            return None
+        return self._add_keyframe(*args)
+
+    def _jumps(self, id0: int, t0: float, id1: int, t1: float) -> bool:
+        """Whether keyframe (id1, t1) lies implausibly far after (id0, t0), or not after it at all."""
+        return not (id0 < id1 <= id0 + self.max_id_jump and t0 < t1 <= t0 + self.max_stamp_jump_s)
+
+    def _add_keyframe(self, kid: int, t: float, pose: np.ndarray, odom_covariance, reset: bool, gap: bool) -> int:
         cov = None
         if odom_covariance is not None:
             raw = np.asarray(odom_covariance, dtype=np.float64)
@@ -479,9 +526,12 @@ class PoseGraph:
         """
         q, m = int(query_id), int(match_id)
         try:
-            rel = as_pose(relative_pose_match_query, f"loop {m} -> {q} relative pose")
+            rel = as_pose(relative_pose_match_query, f"loop {m} -> {q} relative pose", quat_tolerance=QUAT_TOLERANCE)
         except InvalidPose as e:
             self._reject("loop_bad_pose", str(e))
+        if not np.abs(rel[:3]).max() <= self.max_loop_translation_m:  # per axis: no overflow on the way
+            self._reject("loop_bad_pose", f"loop {m} -> {q} translation {rel[:3].tolist()} m is beyond "
+                                          f"max_loop_translation_m {self.max_loop_translation_m:g}")
         try:
             cov = check_covariance(covariance, f"loop {m} -> {q} covariance")
         except InvalidCovariance as e:
@@ -520,7 +570,7 @@ class PoseGraph:
         checkable = self._checkable(im, iq)
         if checkable is not None:
             d2 = self._chi2(checkable, rel, cov)
-            if d2 > self.consistency_gate:
+            if not d2 <= self.consistency_gate:  # NaN (an overflowing residual) fails too
                 self._reject("loop_inconsistent", f"loop {m} -> {q}: chi2 {d2:.1f} > gate {self.consistency_gate:g}")
             if self._max_sigma_m(checkable[1]) <= self.hold_sigma_m:
                 self._insert_loop(iq, im, rel, cov)
@@ -529,8 +579,16 @@ class PoseGraph:
         for k, (hq, hm, hrel, hcov) in enumerate(self._held):
             if self._pair_consistent((im, iq, rel, cov), (hm, hq, hrel, hcov)):
                 del self._held[k]
+                before = self._estimate
                 self._insert_loop(hq, hm, hrel, hcov)
-                return self._add_loop_now(q, m, rel, cov, None, None)  # now checkable: through the gate
+                try:
+                    return self._add_loop_now(q, m, rel, cov, None, None)  # now checkable: through the gate
+                except Rejected:
+                    # the voucher failed the gate: it vouched for nothing, so the held loop goes back to waiting
+                    self._remove_loop(hq, hm, before)
+                    self._held.insert(k, (hq, hm, hrel, hcov))
+                    self.counts["loop_held_voucher_rejected"] += 1
+                    raise
         if len(self._held) == self._held.maxlen:
             self.counts["loop_held_overflow"] += 1
         self.counts["loop_held"] += 1
@@ -541,6 +599,16 @@ class PoseGraph:
         self._loop_pairs.add((min(iq, im), max(iq, im)))
         self._commit([("loop", im, iq, rel, cov)], gtsam.Values(), iterations=self.extra_iterations)
         self.n_loops += 1
+
+    def _remove_loop(self, iq: int, im: int, estimate: gtsam.Values | None) -> None:
+        """Take the loop edge between indices ``iq`` and ``im`` out again: iSAM2 rebuilt without it,
+        starting from ``estimate`` (the graph's estimate before the loop went in)."""
+        pair = (min(iq, im), max(iq, im))
+        self._factors = [f for f in self._factors if not (f[0] == "loop" and (min(f[1], f[2]), max(f[1], f[2])) == pair)]
+        self._loop_pairs.discard(pair)
+        self.n_loops -= 1
+        self._estimate = estimate
+        self._rebuild(extra_values=gtsam.Values(), dropped=[])
 
     def _components(self) -> list[int]:
         """Per segment, the smallest segment it is tied to by accepted loops (union-find)."""
@@ -593,7 +661,8 @@ class PoseGraph:
         pred, P = predicted
         err = gtsam.Pose3.Logmap(_to_pose3(rel).between(pred))
         S = P + ros_to_gtsam(cov_ros)
-        return float(err @ np.linalg.solve(S, err))
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is a NaN the caller refuses
+            return float(err @ np.linalg.solve(S, err))
 
     def _pair_consistent(self, a: tuple, b: tuple) -> bool:
         """Whether loops a and b (each (from, to, T_from_to, ROS cov), graph indices) close a

@@ -59,6 +59,13 @@ def _unchanged(g, snap):
     (lambda g: g.add_loop(4, 1, I7, np.full(36, np.nan)), "loop_bad_covariance"),
     (lambda g: g.add_loop(4, 1, I7, _cov(), query_stamp=4.5), "loop_stamp_mismatch"),
     (lambda g: g.add_loop(4, 1, I7, _cov(), match_stamp=float("nan")), "loop_stamp_mismatch"),
+    # quaternions far from unit norm: a broken sender, refused as the node refuses them
+    (lambda g: g.add_keyframe(9, 9.0, [9, 0, 0, 0, 0, 0, 100.0]), "keyframe_bad_pose"),
+    (lambda g: g.add_keyframe(9, 9.0, [9, 0, 0, 0, 0, 0, 1e-6]), "keyframe_bad_pose"),
+    (lambda g: g.add_loop(4, 1, [3, 0, 0, 0, 0, 0, 100.0], _cov()), "loop_bad_pose"),
+    (lambda g: g.add_loop(4, 1, [3, 0, 0, 0, 0, 0, 1e-6], _cov()), "loop_bad_pose"),
+    # a translation no map has: the gate's arithmetic would overflow to NaN, which never exceeds a gate
+    (lambda g: g.add_loop(4, 1, [1e300, 0, 0, 0, 0, 0, 1], _cov()), "loop_bad_pose"),
 ])
 def test_each_bad_input_is_refused_with_its_reason_and_leaves_the_graph_intact(call, reason):
     g = _graph()
@@ -161,3 +168,81 @@ def test_bad_parameters_are_named():
         PoseGraph(hold_sigma_m=float("nan"))
     with pytest.raises(ValueError, match="hold_keyframes"):
         PoseGraph(hold_keyframes=0)
+
+
+def test_a_loop_whose_residual_is_not_finite_fails_the_gate():
+    g = PoseGraph(robust_kernel="none", max_loop_translation_m=float("inf"))
+    for i in range(5):
+        g.add_keyframe(i, float(i), _pose(i), _odom_cov(i))
+    snap = _snapshot(g)
+    with pytest.raises(Rejected) as e:
+        g.add_loop(4, 1, [1e300, 0, 0, 0, 0, 0, 1], _cov())
+    assert e.value.reason == "loop_inconsistent"
+    _unchanged(g, snap)
+
+
+@pytest.mark.parametrize("bad", [dict(stamp=2.0**31 - 1), dict(kid=2**63), dict(kid=2**63, stamp=2.0**31 - 1)])
+def test_one_keyframe_far_ahead_does_not_lock_out_the_ones_after_it(bad):
+    g = _graph()
+    kid, stamp = bad.get("kid", 5), bad.get("stamp", 5.0)
+    assert g.add_keyframe(kid, stamp, _pose(5), _odom_cov(5)) is None   # held, not in the graph
+    assert len(g) == 5 and g.counts["keyframe_jump_held"] == 1
+    for i in range(5, 25):   # the next 20 legitimate keyframes all go in
+        assert g.add_keyframe(i + 1 if kid == 5 else i, float(i) + 0.5, _pose(i), _odom_cov(i)) is not None
+    assert len(g) == 25
+    assert g.counts["keyframe_jump_refused"] == 1 and "keyframe_out_of_order" not in g.counts
+    assert kid not in set(g.trajectory()[0].tolist())
+
+
+def test_a_real_jump_ahead_is_confirmed_by_the_next_keyframe():
+    """A robot parked overnight inside one run: the first keyframe after the pause is held, the
+    next one (following it closely) confirms it, and both go in, in order."""
+    g = _graph()
+    day = 86400.0
+    assert g.add_keyframe(5, 4.0 + day, _pose(5), _odom_cov(5)) is None
+    assert g.add_keyframe(6, 5.0 + day, _pose(6), _odom_cov(6)) is not None
+    ids, stamps, _ = g.trajectory()
+    assert ids.tolist() == [0, 1, 2, 3, 4, 5, 6] and stamps[-2] == 4.0 + day
+    assert g.counts["keyframe_jump_confirmed"] == 1 and "keyframe_jump_refused" not in g.counts
+
+
+def test_a_loop_to_a_held_keyframe_waits_and_joins_once_it_is_confirmed():
+    g = _graph()
+    assert g.add_keyframe(5, 5000.0, _pose(5), _odom_cov(5)) is None
+    assert g.add_loop(5, 0, _pose(5), _cov(1e-4)) == "pending"
+    g.add_keyframe(6, 5001.0, _pose(6), _odom_cov(6))
+    assert g.n_loops == 1 and g.n_pending == 0
+
+
+class _FooledPairCheck(PoseGraph):
+    """A pose graph whose pairwise check vouches for any two loops: the case where a voucher that
+    looked consistent with a held loop fails the gate once the held loop is in."""
+
+    def _pair_consistent(self, a, b):
+        return True
+
+
+def _two_segments(g):
+    for i in range(10):
+        g.add_keyframe(i, float(i), _pose(i))
+    for i in range(10, 20):   # odometry reset: a second segment, 100 m off, that only loops can tie
+        g.add_keyframe(i, float(i), _pose(i + 100.0), reset=(i == 10))
+
+
+def test_a_held_loop_vouched_for_by_a_loop_the_gate_then_rejects_is_taken_out_again():
+    clean, g = PoseGraph(), _FooledPairCheck()
+    _two_segments(clean)
+    _two_segments(g)
+    assert g.n_segments == 2
+    # wrong: keyframe 12 is really 2 m from keyframe 2 (segment 2 placed as if it were 8 m off)
+    assert g.add_loop(12, 2, _pose(8.0), _cov(1e-4)) == "held"
+    # the "voucher" disagrees with it by 30 m: once the wrong loop is in, the gate refuses it
+    with pytest.raises(Rejected) as e:
+        g.add_loop(15, 5, _pose(40.0), _cov(1e-4))
+    assert e.value.reason == "loop_inconsistent"
+    assert g.counts["loop_held_voucher_rejected"] == 1
+    assert g.n_loops == 0 and g.n_held == 1 and g.n_segments == 2
+    assert not [k for k, *_ in g.edges() if k == "loop"]
+    # the map is the graph that never saw either loop
+    diff = np.abs(g.trajectory()[2][:, :3] - clean.trajectory()[2][:, :3]).max()
+    assert diff < 0.01, diff

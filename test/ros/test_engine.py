@@ -353,3 +353,47 @@ def test_verified_loops_to_an_older_session_bring_its_keyframe_into_the_memory_a
         assert all(mem.slot_of(m) is None for _, m in pairs)
     assert all(mem.slot_of(i) is None for i in yesterday if i not in {m for _, m in pairs})
     assert mem.relations[mem.slot_of(today[6]), mem.slot_of(today[2])] != 1
+
+
+def test_a_relative_state_path_lies_in_state_directory_whatever_the_working_folder(tmp_path, monkeypatch):
+    states, elsewhere = tmp_path / "states", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    kw = dict(training__enabled=False, state_path="robot.ckpt", state__directory=str(states))
+    eng = Engine(params(**kw))
+    eng.start()
+    feed(eng, circle_route(4, 1.0, t0_s=10.0))
+    assert eng.save_state()["path"] == str(states / "robot.ckpt")
+    eng.stop(final_save=False)
+    monkeypatch.chdir(elsewhere)   # a node started from another folder finds it, and saves over it
+    back = Engine(params(**kw))
+    try:
+        assert len(back.db) == 4 and back.selector.next_id == 4
+        assert not (elsewhere / "robot.ckpt").exists()
+    finally:
+        back.stop(final_save=False)
+
+
+def test_no_state_where_one_is_configured_is_said_at_start(tmp_path, caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="airloop"):
+        eng = Engine(params(training__enabled=False, state_path=str(tmp_path / "never.ckpt")))
+    try:
+        assert any("no state at" in r.message and "never.ckpt" in r.message for r in caplog.records)
+        assert eng.stats.get("state_missing_at_start") == str(tmp_path / "never.ckpt")
+    finally:
+        eng.stop(final_save=False)
+
+
+def test_one_engine_per_state_directory_the_second_names_the_first(tmp_path):
+    from airloop_ros.node_state import StateInUse
+
+    first = Engine(params(training__enabled=False, state_path=str(tmp_path / "a.ckpt")))
+    try:
+        # another file in the same folder: its keyframe store and temporaries would collide too
+        with pytest.raises(StateInUse, match=f"pid {os.getpid()}"):
+            Engine(params(training__enabled=False, state_path=str(tmp_path / "b.ckpt")))
+    finally:
+        first.stop(final_save=False)
+    second = Engine(params(training__enabled=False, state_path=str(tmp_path / "b.ckpt")))   # free once stopped
+    second.stop(final_save=False)

@@ -82,3 +82,32 @@ def test_bad_parameter_or_unreadable_state_exit_nonzero_naming_it(tmp_path):
     out = (tmp_path / "state.log").read_text()
     assert procs[1].returncode == 1 and "state.ckpt" in out and "cannot start" in out
     assert bad_state.read_bytes() == b"\0" * 100  # never overwritten by an autosave
+
+
+def test_a_second_node_on_a_state_directory_exits_at_start_naming_the_first(ros, tmp_path):
+    """Two nodes saving into one folder would each overwrite the other's keyframes: the second
+    refuses to start and names the pid that holds the folder; the first serves on."""
+    states = tmp_path / "states"
+    logs = [open(tmp_path / "first.log", "w+"), open(tmp_path / "second.log", "w+")]
+    # relative state_path: inside state.directory, whatever the working folder (REPO here)
+    args = ("-p", "state_path:=robot.ckpt", "-p", f"state.directory:={states}", "-p", "autosave_period_s:=3600.0")
+    first = start(*args, log=logs[0])
+    second = None
+    try:
+        probe = ros.probe()
+        wait_for(lambda: latest_status(probe, "training") is not None or first.poll() is not None, 60,
+                 "diagnostics from the first node")
+        assert first.poll() is None, (tmp_path / "first.log").read_text()
+        second = start(*args, log=logs[1])
+        second.wait(60)
+        out = (tmp_path / "second.log").read_text()
+        assert second.returncode == 1 and f"pid {first.pid}" in out and str(states) in out, out
+        r = probe.call(SaveState, "save_state", path="", include_memory=False)
+        assert r.success and r.path == str(states / "robot.ckpt"), r.message
+    finally:
+        for p in (first, second):
+            if p is not None:
+                stop(p)
+        for fh in logs:
+            fh.close()
+    assert first.returncode == 0, (tmp_path / "first.log").read_text()

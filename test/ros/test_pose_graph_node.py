@@ -227,15 +227,16 @@ def test_verified_loops_bring_the_path_closer_to_the_truth_and_bad_input_is_coun
     from airloop_msgs.srv import SaveState
     cli = driver.create_client(SaveState, "/airloop_pose_graph/write")
     assert cli.wait_for_service(timeout_sec=30)
-    fut = cli.call_async(SaveState.Request(path=str(tmp_path / "asked")))
+    fut = cli.call_async(SaveState.Request(path="asked"))   # relative: inside output.dir
     wait_for(fut.done, 30, "~/write")
     assert fut.result().success, fut.result().message
-    st, poses = read_tum(tmp_path / "asked" / "trajectory.tum")
+    assert fut.result().path == str(tmp_path / "out" / "asked")
+    st, poses = read_tum(tmp_path / "out" / "asked" / "trajectory.tum")
     np.testing.assert_allclose(st, stamps_all[idx], atol=1e-6)
     np.testing.assert_allclose(poses[:, :3], est[:, :3], atol=1e-6)
-    st_odom, odom = read_tum(tmp_path / "asked" / "odometry.tum")
+    st_odom, odom = read_tum(tmp_path / "out" / "asked" / "odometry.tum")
     np.testing.assert_allclose(odom, raw, atol=1e-6)
-    g2o = (tmp_path / "asked" / "pose_graph.g2o").read_text().splitlines()
+    g2o = (tmp_path / "out" / "asked" / "pose_graph.g2o").read_text().splitlines()
     assert sum(x.startswith("VERTEX_SE3:QUAT") for x in g2o) == n_kf
     assert sum(x.startswith("EDGE_SE3:QUAT") for x in g2o) == n_kf - 1 + len(loops)
     os.killpg(proc.pid, signal.SIGINT)
@@ -281,3 +282,44 @@ def test_diagnostics_run_on_the_steady_clock_under_sim_time_without_clock(driver
     # stamps stay the data's, not the (unset) sim time
     assert [p.header.stamp.sec for p in path.poses] == [int(T0), int(T0) + 1]
     assert path.header.stamp.sec == int(T0) + 1
+
+
+def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsewhere(driver, spawn, tmp_path):
+    """Over DDS: a keyframe stamped 2^31-1 s and one with id 2^63 (each once), a quaternion of norm
+    100, a loop with a 1e300 m translation, then ~/write at a folder outside output.dir that holds a
+    user's pose_graph.g2o."""
+    from airloop_msgs.srv import SaveState
+
+    proc = _start(spawn, tmp_path / "out")
+    _wait_backend(driver, proc)
+    cov = np.diag([1e-3] * 3 + [1e-7] * 3).ravel()
+    pose = lambda x: np.array([x, 0, 0, 0, 0, 0, 1.0])  # noqa: E731
+    for k in range(3):
+        driver.keyframe(k, T0 + k * 0.1, pose(k * 0.1), cov * (k + 1))
+    wait_for(lambda: driver.status().get("graph_keyframes") == "3", 30, "3 keyframes")
+    driver.keyframe(3, 2.0**31 - 1, pose(0.3), cov * 4)            # far in the future
+    wait_for(lambda: driver.status().get("keyframe_jump_held") == "1", 30, "the far keyframe held")
+    driver.keyframe(3, T0 + 0.3, pose(0.3), cov * 4)
+    driver.keyframe(2**63, T0 + 0.4, pose(0.4), cov * 5)           # an id no node issues
+    for k in range(4, 24):                                          # 20 legitimate keyframes
+        driver.keyframe(k, T0 + k * 0.1 + 0.05, pose(k * 0.1), cov * (k + 1))
+    wait_for(lambda: driver.status().get("graph_keyframes") == "24", 30, "all 21 legitimate keyframes")
+    bent = np.array([2.5, 0, 0, 0, 0, 0, 100.0])
+    driver.keyframe(24, T0 + 2.5, bent, cov * 25)
+    driver.candidate(23, 2, T0 + 2.35, T0 + 0.2, np.array([1e300, 0, 0, 0, 0, 0, 1.0]), np.eye(6).ravel() * 1e-4)
+    wait_for(lambda: driver.status().get("keyframe_bad_pose") == "1" and driver.status().get("loop_bad_pose") == "1",
+             30, "the bent quaternion and the huge loop refused")
+    s = driver.status()
+    assert s["keyframe_jump_refused"] == "2" and s.get("keyframe_out_of_order", "0") == "0"
+    assert s["graph_keyframes"] == "24" and s["loops_added"] == "0" and proc.poll() is None
+
+    elsewhere = tmp_path / "users_folder"
+    elsewhere.mkdir()
+    (elsewhere / "pose_graph.g2o").write_text("the user's own graph\n")
+    cli = driver.create_client(SaveState, "/airloop_pose_graph/write")
+    assert cli.wait_for_service(timeout_sec=30)
+    for path in (str(elsewhere), "../users_folder"):
+        fut = cli.call_async(SaveState.Request(path=path))
+        wait_for(fut.done, 30, "~/write")
+        assert not fut.result().success and "outside output.dir" in fut.result().message
+    assert (elsewhere / "pose_graph.g2o").read_text() == "the user's own graph\n"
