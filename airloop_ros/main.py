@@ -1,7 +1,8 @@
 """Console entry point ``airloop_node``: ``airloop_node --ros-args --params-file airloop.yaml``.
 
 :func:`run` is the process life cycle every executable of this package shares: rclpy
-start-up, a node that cannot start exits 1 naming why, spin until Ctrl-C or shutdown,
+start-up, a node that cannot start exits 1 naming why, a WARN for each parameter it was
+given but does not have (:mod:`airloop_ros.param_check`), spin until Ctrl-C or shutdown,
 then a clean shutdown.
 """
 
@@ -13,6 +14,8 @@ from typing import Callable
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+from .param_check import warn_parameter_problems
 
 
 def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], Executor],
@@ -32,6 +35,7 @@ def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], 
         except Exception as exc:  # bad parameters / unreadable state file: say what and exit non-zero
             rclpy.logging.get_logger(name).fatal(f"cannot start: {type(exc).__name__}: {exc}")
             return 1
+        warn_parameter_problems(node, sys.argv if argv is None else argv)
         executor = make_executor()
         executor.add_node(node)
         executor.spin()

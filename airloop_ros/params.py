@@ -129,6 +129,8 @@ PARAMS: tuple[ParamSpec, ...] = (
              1, 1000000),
     _learner("training.memory_capacity", "memory_capacity", "Replay memory size (FIFO, per environment).",
              2, 1000000),
+    ParamSpec("training.memory_max_ram_share", 0.5, "Refuse to start when the memory's relation matrix "
+              "(training.memory_capacity^2 bytes) would take more than this share of the machine's RAM.", 0.001, 1.0),
     _learner("training.reset_memory_per_env", "reset_memory_per_env", "Clear the memory at each new "
              "environment (as the paper)."),
     _learner("training.store", "store", "What the memory keeps: frames, or the frozen trunk's features "
@@ -358,7 +360,24 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
         if spec.choices is not None and v not in spec.choices:
             raise ValueError(f"parameter {name}={v!r} not one of {list(spec.choices)}")
         out[name] = v
+    check_memory_fits(out)
     return out
+
+
+def check_memory_fits(p: dict[str, Any], ram_bytes: int | None = None) -> None:
+    """ValueError naming the size when the training memory's relation matrix (int8, capacity x
+    capacity: :class:`airloop_core.memory.MemoryBuffer`) would exceed ``training.memory_max_ram_share``
+    of the RAM (``ram_bytes``, default this machine's): refused at start rather than killed later."""
+    if not p["training.enabled"]:
+        return
+    import os
+
+    ram = ram_bytes if ram_bytes is not None else os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    need = int(p["training.memory_capacity"]) ** 2
+    if need > p["training.memory_max_ram_share"] * ram:
+        raise ValueError(f"parameter training.memory_capacity={p['training.memory_capacity']} needs a "
+                         f"{need / 2**30:.1f} GiB relation matrix, more than training.memory_max_ram_share="
+                         f"{p['training.memory_max_ram_share']} of this machine's {ram / 2**30:.1f} GiB RAM")
 
 
 def read_params_file(path) -> dict[str, Any]:

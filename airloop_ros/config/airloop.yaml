@@ -111,6 +111,9 @@
       min_frames: 32
       # Replay memory size (FIFO, per environment). Range [2, 1000000].
       memory_capacity: 1000
+      # Refuse to start when the memory's relation matrix (training.memory_capacity^2 bytes) would
+      # take more than this share of the machine's RAM. Range [0.001, 1].
+      memory_max_ram_share: 0.5
       # Clear the memory at each new environment (as the paper).
       reset_memory_per_env: true
       # What the memory keeps: frames, or the frozen trunk's features (needs model.freeze_stages >

@@ -111,3 +111,24 @@ def test_a_second_node_on_a_state_directory_exits_at_start_naming_the_first(ros,
         for fh in logs:
             fh.close()
     assert first.returncode == 0, (tmp_path / "first.log").read_text()
+
+
+def test_unknown_parameters_and_a_params_file_for_another_node_are_warned_at_start(ros, tmp_path):
+    other = tmp_path / "backend.yaml"
+    other.write_text("airloop_pose_graph:\n  ros__parameters:\n    graph:\n      consistency_gate: 7.0\n")
+    log = open(tmp_path / "node.log", "w+")
+    proc = start("-p", "retrieval.min_similarty:=0.7", "--params-file", str(other), log=log)
+    try:
+        probe = ros.probe()
+        wait_for(lambda: latest_status(probe, "training") is not None or proc.poll() is not None, 60,
+                 "diagnostics from the node process")
+        assert proc.poll() is None, (tmp_path / "node.log").read_text()
+    finally:
+        stop(proc)
+        log.close()
+    out = (tmp_path / "node.log").read_text()
+    assert "'retrieval.min_similarty' is not a parameter of this node" in out, out
+    assert "did you mean 'retrieval.min_similarity'" in out
+    assert f"params file {other} has no section for this node (/airloop_node)" in out
+    # the node's own file is keyed /** and raises nothing
+    assert f"params file {YAML}" not in out

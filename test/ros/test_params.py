@@ -99,6 +99,19 @@ def test_validate_refuses_bad_values():
     assert defaults()["state_path"] == ""
 
 
+def test_a_memory_that_cannot_fit_the_machine_is_refused_with_its_size():
+    from airloop_ros.params import check_memory_fits
+
+    # the case: inside the parameter's range, a 931 GiB relation matrix
+    with pytest.raises(ValueError, match=r"training.memory_capacity=1000000 needs a 931.3 GiB relation matrix"):
+        validate({"training.memory_capacity": 1000000})
+    p = validate({"training.memory_capacity": 20000})   # 0.37 GiB: fits any machine this runs on
+    with pytest.raises(ValueError, match="training.memory_max_ram_share=0.5 of this machine's 0.5 GiB"):
+        check_memory_fits(p, ram_bytes=2**29)
+    check_memory_fits(dict(p, **{"training.memory_max_ram_share": 1.0}), ram_bytes=2**29)
+    check_memory_fits(dict(p, **{"training.enabled": False}), ram_bytes=2**20)   # a frozen node has no memory
+
+
 def test_names_and_learner_defaults_come_from_airloop_core():
     by = {p.name: p for p in PARAMS}
     assert set(by["model.backbone"].choices) == set(BACKBONES)
