@@ -51,6 +51,7 @@ from __future__ import annotations
 import array
 import dataclasses
 import hashlib
+import os
 import secrets
 import threading
 from collections import OrderedDict, deque
@@ -78,6 +79,8 @@ _MAX_HALF_DEPTH_M = 60000.0
 _WIRE = {"orb": (32, np.dtype(np.uint8)), "sift": (128, _HALF)}
 _RETIRED_SESSIONS = 8  # sessions remembered per robot, to tell a replay from a restart
 _PENDING_MARGIN = 8  # outgoing keyframes waiting for features: the verification queue plus this
+# Python objects around a stored keyframe's arrays (dataclass, LocalFeatures, numpy headers, the row)
+_KEYFRAME_OVERHEAD = 2048
 
 
 class FleetRejected(ReasonError):
@@ -100,6 +103,11 @@ class FleetRejected(ReasonError):
         "fleet_replayed": "older than the robot's newest keyframe, or from a session it already left",
         "fleet_features_malformed": "feature arrays of inconsistent lengths, unknown kind or bad values",
         "fleet_camera_invalid": "intrinsics k unusable for the image size",
+        "fleet_signature_invalid": "the signature does not verify with the fleet key (fleet.key_file): refused "
+                                   "before anything else of the message is read",
+        "fleet_robot_not_allowed": "robot_id is not in fleet.allowed_robots",
+        "fleet_stamp_ahead": "stamp further ahead of this node's clock than fleet.max_stamp_ahead_s",
+        "fleet_too_large": "one keyframe is larger than fleet.max_bytes_per_robot",
     }
 
 
@@ -143,10 +151,20 @@ class SharedKeyframe:
     descriptor: np.ndarray  # float32 (dim,), unit length
     features: LocalFeatures | None = None
     K: np.ndarray | None = None  # 3x3 at features.image_size
+    sequence: int = 0  # the sender's message count in its session (set when shared)
 
     @property
     def id(self) -> int:
         return self.keyframe_id
+
+    @property
+    def nbytes(self) -> int:
+        """What storing it costs: its arrays plus a fixed allowance for the objects around them."""
+        n = _KEYFRAME_OVERHEAD + self.descriptor.nbytes + len(self.frame_id) + len(self.environment)
+        f = self.features
+        if f is not None:
+            n += sum(a.nbytes for a in (f.keypoints, f.descriptors, f.depth, f.colours, f.white) if a is not None)
+        return n
 
     @property
     def pose(self):
@@ -164,6 +182,7 @@ def encode(kf: SharedKeyframe, msg):
     msg.header.frame_id = kf.frame_id
     msg.robot_id = kf.robot_id
     msg.session = int(kf.session)
+    msg.sequence = int(kf.sequence)
     msg.keyframe_id = int(kf.keyframe_id)
     msg.environment = kf.environment
     msg.model_family = kf.model_family
@@ -288,51 +307,75 @@ def decode(msg) -> SharedKeyframe:
         raise FleetRejected("fleet_descriptor_zero", f"descriptor of keyframe {int(msg.keyframe_id)}")
     features, K = _decode_features(msg)
     return SharedKeyframe(robot, int(msg.session), int(msg.keyframe_id), stamp_ns, msg.header.frame_id, env,
-                          family, int(msg.model_version), (d / norm).astype(np.float32), features, K)
+                          family, int(msg.model_version), (d / norm).astype(np.float32), features, K,
+                          int(msg.sequence))
 
 
 # ---------------------------------------------------------------- the store
 class _Robot:
-    """One other robot's keyframes: a ring of ``capacity`` rows, oldest overwritten first."""
+    """One other robot's keyframes: rows of a descriptor matrix (freed rows reused), oldest out first,
+    with the bytes they hold and the newest keyframe id and message sequence of its session."""
 
     def __init__(self, session: int, dim: int, capacity: int):
         self.session = session
         self.retired: deque[int] = deque(maxlen=_RETIRED_SESSIONS)
         self.capacity = capacity
         self.desc = np.zeros((min(capacity, 64), dim), np.float32)
+        self._clear()
+
+    def _clear(self) -> None:
         self.rows: list[SharedKeyframe | None] = []
+        self.free: list[int] = []
+        self.order: deque[tuple[int, int]] = deque()  # (arrival, row), oldest first
         self.slot: dict[int, int] = {}  # keyframe id -> row
-        self.next_row = 0  # where the next keyframe goes once the ring is full
         self.newest = -1
+        self.sequence = -1
+        self.bytes = 0
 
     def restart(self, session: int) -> int:
         self.retired.append(self.session)
         self.session = session
         n = len(self.slot)
-        self.rows, self.slot, self.next_row, self.newest = [], {}, 0, -1
+        self._clear()
         return n
 
     def __len__(self) -> int:
         return len(self.slot)
 
-    def add(self, kf: SharedKeyframe) -> bool:
-        """Store ``kf``; True when the oldest keyframe left to make room."""
-        n = len(self.rows)
-        if n < self.capacity:
-            if n == len(self.desc):
-                grown = np.zeros((min(self.capacity, 2 * n), self.desc.shape[1]), np.float32)
-                grown[:n] = self.desc
-                self.desc = grown
-            row, evicted = n, False
-            self.rows.append(kf)
-        else:
-            row, evicted = self.next_row, True
-            self.next_row = (row + 1) % self.capacity
-            del self.slot[self.rows[row].keyframe_id]
+    def oldest_arrival(self) -> int | None:
+        return self.order[0][0] if self.order else None
+
+    def evict_oldest(self) -> None:
+        _, row = self.order.popleft()
+        kf = self.rows[row]
+        del self.slot[kf.keyframe_id]
+        self.rows[row] = None
+        self.desc[row] = 0.0
+        self.free.append(row)
+        self.bytes -= kf.nbytes
+
+    def add(self, kf: SharedKeyframe, arrival: int) -> int:
+        """Store ``kf``; how many keyframes left to make room (``capacity``)."""
+        evicted = 0
+        while len(self.slot) >= self.capacity:
+            self.evict_oldest()
+            evicted += 1
+        if self.free:
+            row = self.free.pop()
             self.rows[row] = kf
+        else:
+            row = len(self.rows)
+            if row == len(self.desc):
+                grown = np.zeros((min(self.capacity, 2 * row), self.desc.shape[1]), np.float32)
+                grown[:row] = self.desc
+                self.desc = grown
+            self.rows.append(kf)
         self.desc[row] = kf.descriptor
         self.slot[kf.keyframe_id] = row
+        self.order.append((arrival, row))
         self.newest = kf.keyframe_id
+        self.sequence = max(self.sequence, kf.sequence)
+        self.bytes += kf.nbytes
         return evicted
 
 
@@ -343,7 +386,9 @@ class FleetStore:
                  min_similarity: float = -1.0, max_per_robot: int = 2000, max_robots: int = 16,
                  share_features: bool = True, await_features: bool = True, pending_size: int = 32,
                  stats: Stats | None = None, drop: Callable[[str, str], None] | None = None,
-                 session: int | None = None):
+                 session: int | None = None, key: bytes | None = None, allowed_robots: tuple[str, ...] = (),
+                 max_bytes_per_robot: int = 64 << 20, max_bytes: int = 256 << 20,
+                 max_stamp_ahead_s: float = 60.0):
         try:
             self.robot_id = check_robot_id(robot_id)
         except FleetRejected as exc:
@@ -369,26 +414,65 @@ class FleetStore:
         self._robots: dict[str, _Robot] = {}
         self._pending: OrderedDict[int, SharedKeyframe] = OrderedDict()
         self._pending_size = int(pending_size) + _PENDING_MARGIN
+        self.key = key or None
+        self.allowed = frozenset(allowed_robots)
+        if self.allowed and self.robot_id in self.allowed and len(self.allowed) == 1:
+            raise ValueError("fleet.allowed_robots names only this robot: no other robot could be heard")
+        if not 0 < max_bytes_per_robot <= max_bytes:
+            raise ValueError(f"fleet.max_bytes_per_robot ({max_bytes_per_robot}) must be > 0 and <= fleet.max_bytes "
+                             f"({max_bytes})")
+        self.max_bytes_per_robot = int(max_bytes_per_robot)
+        self.max_bytes = int(max_bytes)
+        self.max_stamp_ahead_ns = int(max_stamp_ahead_s * 1e9)
+        self._arrivals = 0
+        self._sequence = 0  # of this node's own shared messages (this session)
 
     @classmethod
     def from_params(cls, p: dict, model, stats: Stats, drop) -> "FleetStore":
         family = p["fleet.model_family"] or model_family(model, p["model.backbone"], p["model.dim"],
                                                          (p["model.input_height"], p["model.input_width"]))
+        from .fleet_auth import read_key
+
+        key = read_key(os.path.expanduser(p["fleet.key_file"])) if p["fleet.key_file"] else None
+        allowed = tuple(r.strip() for r in p["fleet.allowed_robots"].split(",") if r.strip())
+        for r in allowed:
+            try:
+                check_robot_id(r)
+            except FleetRejected as exc:
+                raise ValueError(f"fleet.allowed_robots: {exc.detail}") from None
         return cls(p["fleet.robot_id"], p["model.dim"], family, within_environment=p["retrieval.within_environment"],
                    top_k=p["fleet.top_k"], min_similarity=p["retrieval.min_similarity"],
                    max_per_robot=p["fleet.max_keyframes_per_robot"], max_robots=p["fleet.max_robots"],
                    share_features=p["fleet.share_features"], await_features=p["verification.enabled"],
-                   pending_size=p["verification.queue_size"], stats=stats, drop=drop)
+                   pending_size=p["verification.queue_size"], stats=stats, drop=drop, key=key,
+                   allowed_robots=allowed, max_bytes_per_robot=int(p["fleet.max_mib_per_robot"] * 2**20),
+                   max_bytes=int(p["fleet.max_mib"] * 2**20), max_stamp_ahead_s=p["fleet.max_stamp_ahead_s"])
+
+    @property
+    def authenticated(self) -> bool:
+        return self.key is not None
 
     # ---------------------------------------------------------------- incoming (subscription callback)
-    def receive(self, msg) -> bool:
-        """Decode and store one received message; False when refused (counted) or our own."""
+    def receive(self, msg, now_ns: int = 0) -> bool:
+        """Check, decode and store one received message; False when refused (counted) or our own.
+        ``now_ns``: this node's clock (0: unknown, e.g. sim time before /clock), for the stamp check."""
         self.stats.count("fleet_received")
         if msg.robot_id == self.robot_id and int(msg.session) == self.session:  # our own, echoed: not decoded
             self.stats.count("fleet_own_ignored")
             return False
         try:
-            return self.add(decode(msg))
+            if self.key is not None:
+                from .fleet_auth import verify
+
+                if not verify(self.key, msg):  # before anything of it is read, let alone stored
+                    raise FleetRejected("fleet_signature_invalid", f"claimed robot_id {str(msg.robot_id)[:64]!r}")
+            kf = decode(msg)
+            if self.allowed and kf.robot_id not in self.allowed:
+                raise FleetRejected("fleet_robot_not_allowed", f"{kf.robot_id!r}")
+            if now_ns > 0 and kf.stamp_ns > now_ns + self.max_stamp_ahead_ns:
+                raise FleetRejected("fleet_stamp_ahead", f"{kf.robot_id}: keyframe {kf.keyframe_id} stamped "
+                                    f"{(kf.stamp_ns - now_ns) * 1e-9:.1f} s ahead of this node's clock")
+            return self.add(kf)
         except FleetRejected as exc:
             self.drop(exc.reason, exc.detail)
             return False
@@ -423,8 +507,23 @@ class FleetStore:
             if kf.keyframe_id <= r.newest:
                 raise FleetRejected("fleet_replayed", f"{kf.robot_id}: keyframe {kf.keyframe_id}, newest "
                                     f"{r.newest}")
-            if r.add(kf):
-                self.stats.count("fleet_evicted")
+            # sequence 0: a keyframe not sent through a store (unsequenced); with a key every message is
+            if (kf.sequence or self.key is not None) and kf.sequence <= r.sequence:
+                raise FleetRejected("fleet_replayed", f"{kf.robot_id}: message {kf.sequence}, last {r.sequence}")
+            if kf.nbytes > self.max_bytes_per_robot:
+                raise FleetRejected("fleet_too_large", f"{kf.robot_id}: keyframe {kf.keyframe_id} of {kf.nbytes} "
+                                    f"bytes")
+            self._arrivals += 1
+            evicted = r.add(kf, self._arrivals)
+            while r.bytes > self.max_bytes_per_robot:   # this robot's bound first, then the fleet's
+                r.evict_oldest()
+                evicted += 1
+            while sum(x.bytes for x in self._robots.values()) > self.max_bytes:
+                oldest = min((x for x in self._robots.values() if len(x)), key=lambda x: x.oldest_arrival())
+                oldest.evict_oldest()
+                evicted += 1
+        if evicted:
+            self.stats.count("fleet_evicted", evicted)
         self.stats.count("fleet_keyframes")
         return True
 
@@ -440,11 +539,13 @@ class FleetStore:
                 if n == 0:
                     continue
                 sims = r.desc[:n] @ q
-                if self.within_environment:
-                    sims = np.where([kf.environment == env for kf in r.rows], sims, -np.inf)
+                if self.within_environment or r.free:  # freed rows (evicted) never match
+                    sims = np.where([kf is not None and (not self.within_environment or kf.environment == env)
+                                     for kf in r.rows], sims, -np.inf)
                 k = min(self.top_k, n)
                 best = np.argpartition(-sims, k - 1)[:k]
-                found += [(float(sims[i]), r.rows[i]) for i in best if sims[i] >= self.min_similarity]
+                found += [(float(sims[i]), r.rows[i]) for i in best if sims[i] >= self.min_similarity
+                          and r.rows[i] is not None]
         found.sort(key=lambda x: -x[0])
         return [(Match(kf.keyframe_id, kf.stamp_ns * 1e-9, s), kf) for s, kf in found[:self.top_k]]
 
@@ -479,12 +580,25 @@ class FleetStore:
         self._share(kf)
 
     def _share(self, kf: SharedKeyframe) -> None:
+        with self._lock:
+            self._sequence += 1
+            kf = dataclasses.replace(kf, sequence=self._sequence)
         self.on_share(kf)
         self.stats.count("fleet_shared")
+
+    def to_message(self, kf: SharedKeyframe, msg):
+        """``msg`` (an airloop_msgs/SharedKeyframe) filled from ``kf`` and signed with the fleet key if any."""
+        encode(kf, msg)
+        if self.key is not None:
+            from .fleet_auth import sign
+
+            sign(self.key, msg)
+        return msg
 
     # ---------------------------------------------------------------- status
     def view(self) -> dict:
         with self._lock:
             robots = {name: len(r) for name, r in sorted(self._robots.items())}
+            stored = sum(r.bytes for r in self._robots.values())
         return {"fleet_robot_id": self.robot_id, "fleet_session": self.session, "fleet_model_family": self.family,
-                "fleet_robots": robots}
+                "fleet_robots": robots, "fleet_authenticated": self.key is not None, "fleet_bytes": stored}

@@ -80,7 +80,6 @@ from airloop_msgs.srv import BeginEnvironment, Consolidate, LoadState, SaveState
 from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
-from .fleet import encode as encode_shared
 from .fleet import robot_id_from_namespace
 from .params import PARAMS
 from .service_worker import ServiceWorker
@@ -302,7 +301,7 @@ class AirLoopNode(Node):
 
     def _on_shared(self, msg) -> None:
         try:
-            self.engine.fleet.receive(msg)
+            self.engine.fleet.receive(msg, self.get_clock().now().nanoseconds)
         except Exception as exc:  # a bug in decoding must not stop the subscription
             self.engine.drop("fleet_decode_error", f"{type(exc).__name__}: {exc}")
 
@@ -381,7 +380,7 @@ class AirLoopNode(Node):
 
     def _publish_shared(self, kf) -> None:
         """This robot's keyframe on the fleet topic (verification thread; the worker's without verification)."""
-        self.pub_fleet.publish(encode_shared(kf, SharedKeyframeMsg()))
+        self.pub_fleet.publish(self.engine.fleet.to_message(kf, SharedKeyframeMsg()))
 
     def _publish_candidate(self, c: Candidate) -> None:
         m = LoopCandidate()
@@ -496,6 +495,8 @@ class AirLoopNode(Node):
         st = DiagnosticStatus(name=f"{name}: fleet", hardware_id=name)
         st.values = [KeyValue(key=k, value=str(x)) for k, x in [
             ("robot_id", s["fleet_robot_id"]),
+            ("authenticated", s["fleet_authenticated"]),
+            ("stored_mib", round(s["fleet_bytes"] / 2**20, 3)),
             ("session", s["fleet_session"]),
             ("model_family", s["fleet_model_family"]),
             ("robots", len(robots)),
@@ -512,7 +513,10 @@ class AirLoopNode(Node):
             ("candidates_inter_robot", c.get("candidates_inter_robot", 0)),
         ] + [(f"keyframes.{r}", n) for r, n in robots.items()]
             + [(f"refused.{k}", n) for k, n in sorted(refused.items())]]
-        if refused:
+        if not s["fleet_authenticated"]:
+            # anyone on the DDS domain can claim any robot id: say so until a key is configured
+            st.level, st.message = DiagnosticStatus.WARN, "fleet unauthenticated (no fleet.key_file)"
+        elif refused:
             st.level, st.message = DiagnosticStatus.WARN, f"{sum(refused.values())} shared keyframes refused"
         elif not robots:
             st.level, st.message = DiagnosticStatus.OK, "no other robot heard yet"

@@ -38,7 +38,9 @@ robots' matches in the keyframe's :class:`Matches` (records
 :class:`~airloop_ros.fleet.SharedKeyframe`, carrying their own features) are
 verified too, against the features they came with, when their camera is this
 one (K and image size; else ``verification_skipped.foreign_camera_differs``);
-counted as well under ``verifications_inter_robot`` (``_accepted``). They are
+counted as well under ``verifications_inter_robot`` (``_accepted``), after the
+keyframe's own matches, and skipped while ``verification.shed_queue`` keyframes wait
+(``verifications_inter_robot_shed``): the robot's own loops come first. They are
 published besides the own ones (at most ``fleet.top_k``) and never become
 training labels (their ids are another robot's).
 """
@@ -234,12 +236,14 @@ class VerificationStage:
             wanted = self.p["retrieval.max_candidates"]
             required = self.p["verification.required"]
             shed_at = self.p["verification.shed_queue"]
-            tries = 1 if shed_at and self._waiting() >= shed_at else len(top)  # under load: the best one only
+            loaded = bool(shed_at) and self._waiting() >= shed_at
+            tries = 1 if loaded else len(top)  # under load: the best one only
             settled = tried = 0
+            foreign_top = []
             for i in top:
                 m, rec = result.matches[i]
                 if isinstance(rec, SharedKeyframe):
-                    checks[i] = self._verify_foreign(feats, result.frame.env, rec, K)
+                    foreign_top.append(i)  # after the own ones: other robots' work takes what is left
                     continue
                 proximity = result.source(i) == "proximity"
                 if not proximity and settled >= wanted:  # proximity matches are published besides these
@@ -262,6 +266,12 @@ class VerificationStage:
                         self.stats.count("verifications_proximity_accepted")
                 elif not required or accepted:
                     settled += 1
+            for i in foreign_top:
+                if loaded or (shed_at and self._waiting() >= shed_at):
+                    # own keyframes wait: the fleet's verification is what goes when the queue builds up
+                    self.stats.count("verifications_inter_robot_shed")
+                    continue
+                checks[i] = self._verify_foreign(feats, result.frame.env, result.matches[i][1], K)
         self._publish(result, checks)
 
     def _depth_policy(self, query_env: str, match_env: str) -> bool:

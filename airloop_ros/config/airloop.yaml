@@ -340,6 +340,22 @@
       # Other robots kept; keyframes of more are refused (reason fleet_too_many_robots). Range [1,
       # 10000].
       max_robots: 16
+      # File holding the fleet key (>= 16 bytes, readable by its owner only: chmod 600); every
+      # shared keyframe is signed with it (HMAC-SHA256) and a received one whose signature does not
+      # verify is refused (fleet_signature_invalid). Empty: unauthenticated (diagnostics WARN).
+      key_file: ""
+      # Comma-separated robot ids whose keyframes are accepted (reason fleet_robot_not_allowed
+      # otherwise); empty: any robot (holding the key, with fleet.key_file).
+      allowed_robots: ""
+      # Bytes kept per other robot (MiB); the oldest keyframes leave first (fleet_evicted). Range
+      # [0.01, 1e+06].
+      max_mib_per_robot: 64.0
+      # Bytes kept for all other robots together (MiB); the oldest keyframe of the fleet leaves
+      # first. Range [0.01, 1e+06].
+      max_mib: 256.0
+      # A received keyframe stamped further ahead of this node's clock is refused
+      # (fleet_stamp_ahead). Range [0, 1e+09].
+      max_stamp_ahead_s: 60.0
     # Node state file: learner and keyframe database in one file (~/save_state, ~/load_state
     # default; loaded on start when it exists). Relative: inside state.directory.
     state_path: ""

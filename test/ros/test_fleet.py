@@ -4,6 +4,7 @@ with its counted reason, replays / restarts told apart, per-robot bounds, and th
 from __future__ import annotations
 
 import array
+import dataclasses
 
 import numpy as np
 import pytest
@@ -201,3 +202,147 @@ def test_own_keyframes_are_shared_once_their_features_exist(feats):
     descriptor_only.on_share = out.append
     descriptor_only.own_keyframe(0, 10**18, "camera", "meadow", unit(0), 4)
     assert len(out) == 4 and out[-1].features is None and out[-1].descriptor.shape == (DIM,)
+
+
+# --------------------------------------------------------------------------- trust (fleet key, bytes, clock)
+KEY = b"k" * 16 + b"fleet-test-key"
+
+
+def signed(s: FleetStore, kf: SharedKeyframe) -> Msg:
+    """``kf`` as the sending store publishes it: sequenced, encoded, signed, through CDR."""
+    got = []
+    s.on_share = got.append
+    s._share(kf)
+    return deserialize_message(serialize_message(s.to_message(got[-1], Msg())), Msg)
+
+
+def test_the_key_file_must_be_the_owners_alone_and_long_enough(tmp_path):
+    from airloop_ros.fleet_auth import read_key
+
+    key = tmp_path / "fleet.key"
+    key.write_bytes(KEY + b"\n")
+    key.chmod(0o644)
+    with pytest.raises(ValueError, match="readable by others.*chmod 600"):
+        read_key(str(key))
+    key.chmod(0o600)
+    assert read_key(str(key)) == KEY
+    short = tmp_path / "short.key"
+    short.write_bytes(b"abc")
+    short.chmod(0o600)
+    with pytest.raises(ValueError, match="holds 3 bytes"):
+        read_key(str(short))
+    with pytest.raises(ValueError, match="No such file"):
+        read_key(str(tmp_path / "none.key"))
+    with pytest.raises(ValueError, match="not a regular file"):
+        read_key(str(tmp_path))
+
+
+def test_with_a_key_forged_messages_touch_nothing_and_the_honest_peer_is_heard(feats):
+    """A peer without the key: unsigned, wrongly signed, tampered after signing, a spoofed new session of
+    an honest robot, a keyframe id of 2^64-1: all refused before the store changes; the honest robot's
+    keyframes before, between and after them all stored."""
+    f, K = feats
+    rx = store(key=KEY)
+    honest = store(key=KEY, session=7)
+    honest.robot_id = "robot2"
+    attacker = store(key=b"x" * 32, session=666)
+    attacker.robot_id = "robot2"
+    assert _reason(rx, signed(honest, shared(kid=0, session=7, features=f, K=K))) is None
+    forged = [wire(shared(kid=1, session=7)),                        # unsigned
+              signed(attacker, shared(kid=1, session=666)),         # another key: a new "session" of robot2
+              signed(attacker, shared(kid=2**64 - 1, session=7))]   # would lock robot2 out as replays
+    tampered = signed(honest, shared(kid=1, session=7))
+    tampered.keyframe_id = 2**64 - 1
+    forged.append(tampered)
+    for m in forged:
+        assert _reason(rx, m) == "fleet_signature_invalid"
+    assert rx.view()["fleet_robots"] == {"robot2": 1} and "fleet_robot_restarts" not in rx.stats.counts()
+    for k in range(2, 12):
+        assert _reason(rx, signed(honest, shared(kid=k, session=7))) is None
+    assert rx.view()["fleet_robots"] == {"robot2": 11}
+    # a genuine message sent again is a replay by its sequence (and its id), one from the future is refused
+    old = signed(honest, shared(kid=12, session=7))
+    assert _reason(rx, old) is None and _reason(rx, old) == "fleet_duplicate"
+    again = signed(honest, shared(kid=13, session=7))
+    again_seq = again.sequence
+    assert _reason(rx, again) is None
+    replay = signed(honest, shared(kid=14, session=7))
+    replay.sequence = again_seq   # reordered: re-signed would need the key; here the signature breaks
+    assert _reason(rx, replay) == "fleet_signature_invalid"
+
+
+def test_a_sequence_not_above_the_last_is_a_replay_even_with_a_newer_keyframe_id():
+    rx = store(key=KEY)
+    a = store(key=KEY, session=7)
+    a.robot_id = "robot2"
+    first, second = signed(a, shared(kid=0, session=7)), signed(a, shared(kid=1, session=7))
+    assert _reason(rx, second) is None
+    first_newer_id = signed(a, shared(kid=5, session=7))
+    first_newer_id.sequence = first.sequence
+    from airloop_ros.fleet_auth import sign
+    sign(KEY, first_newer_id)   # a key holder re-sending an old sequence with a new id
+    assert _reason(rx, first_newer_id) == "fleet_replayed"
+
+
+def test_allow_list_and_stamps_ahead_of_the_clock():
+    rx = store(allowed_robots=("robot2",), max_stamp_ahead_s=60.0)
+    now = shared(kid=0).stamp_ns
+    assert rx.receive(wire(shared(robot="robot3", kid=0)), now) is False
+    assert rx.stats.drops() == {"fleet_robot_not_allowed": 1}
+    year_2038 = dataclasses.replace(shared(kid=1), stamp_ns=2**31 * 10**9)
+    assert rx.receive(wire(year_2038), now) is False and rx.stats.drops()["fleet_stamp_ahead"] == 1
+    assert rx.receive(wire(shared(kid=2)), now) is True   # 0.2 s ahead: within the margin
+    assert rx.receive(wire(shared(kid=3)), 0) is True      # clock unknown (sim time before /clock): no check
+
+
+def test_storage_is_bounded_in_bytes_per_robot_and_in_total(feats):
+    f, K = feats
+    one = shared(kid=0, features=f, K=K).nbytes
+    s = store(max_per_robot=10**6, max_robots=100, max_bytes_per_robot=5 * one, max_bytes=12 * one)
+    for k in range(20):
+        assert s.add(shared(robot="robot2", kid=k, features=f, K=K))
+    assert s.view()["fleet_robots"] == {"robot2": 5} and s.view()["fleet_bytes"] <= 5 * one
+    for robot in ("robot3", "robot4"):
+        for k in range(5):
+            s.add(shared(robot=robot, kid=k, features=f, K=K))
+    # 15 keyframes' worth against a total of 12: the fleet's oldest (robot2's) left first
+    v = s.view()
+    assert v["fleet_bytes"] <= 12 * one and v["fleet_robots"] == {"robot2": 2, "robot3": 5, "robot4": 5}
+    assert s.query(shared(robot="robot2", kid=19).descriptor, "meadow")[0][1].keyframe_id == 19
+    huge = store(max_bytes_per_robot=one // 2, max_bytes=one)
+    with pytest.raises(FleetRejected) as e:
+        huge.add(shared(kid=0, features=f, K=K))
+    assert e.value.reason == "fleet_too_large"
+
+
+def test_fuzz_forged_replayed_oversized_and_flooded_keyframes_with_a_key(feats):
+    """Seeded random hostile traffic interleaved with one honest robot: every hostile message refused,
+    every honest one stored, the bytes within bound."""
+    f, K = feats
+    rng = np.random.default_rng(5)
+    one = shared(kid=0, features=f, K=K).nbytes
+    rx = store(key=KEY, max_per_robot=10**6, max_robots=4, max_bytes_per_robot=50 * one, max_bytes=60 * one)
+    honest = store(key=KEY, session=7)
+    honest.robot_id = "robot2"
+    sent, hostile, refused = [], 0, 0
+    for k in range(200):
+        m = signed(honest, shared(kid=k, session=7, features=f, K=K))
+        sent.append(m)
+        assert _reason(rx, m) is None
+        for _ in range(int(rng.integers(1, 4))):
+            kind = rng.integers(4)
+            if kind == 0:     # replay of an earlier genuine message
+                bad = sent[int(rng.integers(len(sent)))]
+            elif kind == 1:   # forged under a random robot id and session
+                bad = wire(shared(robot=f"robot{int(rng.integers(2, 40))}", kid=int(rng.integers(0, 2**63)),
+                                  session=int(rng.integers(0, 2**63))))
+            elif kind == 2:   # genuine but one byte flipped
+                bad = signed(store(key=KEY, session=7), shared(kid=k + 1000, session=7))
+                bad.descriptor_fp16 = bytes(b ^ (1 if i == 0 else 0) for i, b in enumerate(bad.descriptor_fp16))
+            else:             # oversized: 20000 features, wrongly signed
+                bad = wire(shared(kid=k + 10**6))
+                bad.signature = rng.bytes(32)
+            hostile += 1
+            refused += _reason(rx, bad) is not None
+    assert refused == hostile
+    assert rx.stats.counts()["fleet_keyframes"] == 200 and rx.view()["fleet_bytes"] <= 60 * one

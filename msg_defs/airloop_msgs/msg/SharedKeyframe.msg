@@ -6,7 +6,8 @@
 # (no image). A receiver refuses, counting the reason (dropped.fleet_* in the node's
 # diagnostics): an empty or over-long robot_id, another model_family or descriptor_dim,
 # a descriptor of the wrong length, NaN/inf or zero, a duplicated or replayed keyframe,
-# malformed feature arrays or intrinsics.
+# malformed feature arrays or intrinsics, a bad signature (fleet key), a robot not allowed,
+# a stamp too far ahead of the receiver's clock.
 #
 # header.stamp    = the keyframe image's stamp (= LoopCandidate.match_stamp of an
 #                   inter-robot candidate against this keyframe)
@@ -17,6 +18,8 @@ std_msgs/Header header
 string robot_id                 # the sender's fleet.robot_id (default: its namespace, /robot1 -> robot1)
 uint64 session                  # random per node start: a robot that restarts (ids from 0 again) is told
                                 # apart from a replay; its keyframes of the older session are dropped
+uint64 sequence                 # one more per message the sender publishes in this session: with a fleet
+                                # key, a message whose sequence is not above the last one is a replay
 uint64 keyframe_id              # the sender's keyframe id (= its Keyframe.keyframe_id); increasing
 string environment              # the environment the keyframe was seen in
 
@@ -39,3 +42,8 @@ uint8[] local_descriptors       # orb: N x 32 bytes; sift: N x 128 half floats, 
 uint8[] depth_fp16              # N half floats, metres along the optical axis (NaN unknown); empty: no depth
 uint8[] colours                 # 3N: mean RGB around each keypoint; empty: grey image
 float32[] white                 # 3: the image's median RGB (with colours), else empty
+
+# With a fleet key (fleet.key_file): HMAC-SHA256 with the key over every field above, in order
+# (airloop_ros/fleet_auth.py: signed_bytes); a receiver holding the key refuses a message whose
+# signature does not verify before it reads anything else. Empty without a key.
+uint8[] signature
