@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from airloop_core.geometry import QUAT_TOLERANCE
 from airloop_core.learner import STORES, LearnerConfig
 from airloop_core.methods import METHODS, VARIANTS, scaled_lambdas
 from airloop_core.model import BACKBONES
@@ -72,7 +73,7 @@ PARAMS: tuple[ParamSpec, ...] = (
               0.0, 600.0),
     ParamSpec("odom.wait_s", 0.2, "How long the worker waits for odometry to catch up with a newer image.",
               0.0, 10.0),
-    ParamSpec("odom.quat_tolerance", 0.01, "Quaternion norm deviation normalised away; larger is rejected "
+    ParamSpec("odom.quat_tolerance", QUAT_TOLERANCE, "Quaternion norm deviation normalised away; larger is rejected "
               "(reason pose_bad_quaternion).", 0.0, 1.0),
     ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "
               "are a restart (bag looped): history and keyframe timing reset. Smaller backward steps are "
@@ -128,6 +129,8 @@ PARAMS: tuple[ParamSpec, ...] = (
              1, 1000000),
     _learner("training.memory_capacity", "memory_capacity", "Replay memory size (FIFO, per environment).",
              2, 1000000),
+    ParamSpec("training.memory_max_ram_share", 0.5, "Refuse to start when the memory's relation matrix "
+              "(training.memory_capacity^2 bytes) would take more than this share of the machine's RAM.", 0.001, 1.0),
     _learner("training.reset_memory_per_env", "reset_memory_per_env", "Clear the memory at each new "
              "environment (as the paper)."),
     _learner("training.store", "store", "What the memory keeps: frames, or the frozen trunk's features "
@@ -294,6 +297,17 @@ PARAMS: tuple[ParamSpec, ...] = (
               "first (counted: fleet_evicted).", 1, 10000000),
     ParamSpec("fleet.max_robots", 16, "Other robots kept; keyframes of more are refused (reason "
               "fleet_too_many_robots).", 1, 10000),
+    ParamSpec("fleet.key_file", "", "File holding the fleet key (>= 16 bytes, readable by its owner only: chmod "
+              "600); every shared keyframe is signed with it (HMAC-SHA256) and a received one whose signature "
+              "does not verify is refused (fleet_signature_invalid). Empty: unauthenticated (diagnostics WARN)."),
+    ParamSpec("fleet.allowed_robots", "", "Comma-separated robot ids whose keyframes are accepted (reason "
+              "fleet_robot_not_allowed otherwise); empty: any robot (holding the key, with fleet.key_file)."),
+    ParamSpec("fleet.max_mib_per_robot", 64.0, "Bytes kept per other robot (MiB); the oldest keyframes leave "
+              "first (fleet_evicted).", 0.01, 1e6),
+    ParamSpec("fleet.max_mib", 256.0, "Bytes kept for all other robots together (MiB); the oldest keyframe of "
+              "the fleet leaves first.", 0.01, 1e6),
+    ParamSpec("fleet.max_stamp_ahead_s", 60.0, "A received keyframe stamped further ahead of this node's clock is "
+              "refused (fleet_stamp_ahead).", 0.0, 1e9),
     # ---- state
     ParamSpec("state_path", "", "Node state file: learner and keyframe database in one file (~/save_state, "
               "~/load_state default; loaded on start when it exists). Relative: inside state.directory."),
@@ -357,7 +371,24 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
         if spec.choices is not None and v not in spec.choices:
             raise ValueError(f"parameter {name}={v!r} not one of {list(spec.choices)}")
         out[name] = v
+    check_memory_fits(out)
     return out
+
+
+def check_memory_fits(p: dict[str, Any], ram_bytes: int | None = None) -> None:
+    """ValueError naming the size when the training memory's relation matrix (int8, capacity x
+    capacity: :class:`airloop_core.memory.MemoryBuffer`) would exceed ``training.memory_max_ram_share``
+    of the RAM (``ram_bytes``, default this machine's): refused at start rather than killed later."""
+    if not p["training.enabled"]:
+        return
+    import os
+
+    ram = ram_bytes if ram_bytes is not None else os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    need = int(p["training.memory_capacity"]) ** 2
+    if need > p["training.memory_max_ram_share"] * ram:
+        raise ValueError(f"parameter training.memory_capacity={p['training.memory_capacity']} needs a "
+                         f"{need / 2**30:.1f} GiB relation matrix, more than training.memory_max_ram_share="
+                         f"{p['training.memory_max_ram_share']} of this machine's {ram / 2**30:.1f} GiB RAM")
 
 
 def read_params_file(path) -> dict[str, Any]:
