@@ -5,8 +5,9 @@
   ros__parameters:
     use_sim_time: true            # the bag is replayed with /clock
     model:
-      freeze_stages: 8            # train the last backbone stage + head, as the lifelong benchmark that
-                                  # chose the training defaults (docs/results/forgetting); fast CPU steps
+      freeze_stages: 5            # train the last four backbone stages + head: across the conditions of one
+                                  # site that is what learns the change (docs/results/sessions_tuning); at
+                                  # 10 Hz every owed step is still done (docs/results/training_rate)
     training:
       store: "features"           # cache the frozen trunk's output (needs freeze_stages > 0)
       min_frames: 24
