@@ -74,7 +74,7 @@ def signed_bytes(msg) -> bytes:
     each length-prefixed, in the message's order (one byte string per content)."""
     parts = [
         b"airloop-fleet-v1",
-        struct.pack("<iI", int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)), _text(msg.header.frame_id),
+        struct.pack("<qQ", int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)), _text(msg.header.frame_id),
         _text(msg.robot_id), struct.pack("<QQQ", int(msg.session), int(msg.sequence), int(msg.keyframe_id)),
         _text(msg.environment), _text(msg.model_family),
         struct.pack("<IQ", int(msg.descriptor_dim), int(msg.model_version)), _blob(msg.descriptor_fp16),

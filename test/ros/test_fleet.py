@@ -17,6 +17,7 @@ from rclpy.serialization import deserialize_message, serialize_message  # noqa: 
 from airloop_core.verification import FeatureConfig, FeatureExtractor  # noqa: E402
 from airloop_ros.fleet import FleetRejected, FleetStore, SharedKeyframe, decode, encode  # noqa: E402
 from airloop_ros.fleet import robot_id_from_namespace  # noqa: E402
+from airloop_ros.fleet_auth import sign  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 
@@ -248,9 +249,12 @@ def test_with_a_key_forged_messages_touch_nothing_and_the_honest_peer_is_heard(f
     attacker = store(key=b"x" * 32, session=666)
     attacker.robot_id = "robot2"
     assert _reason(rx, signed(honest, shared(kid=0, session=7, features=f, K=K))) is None
+    far = signed(attacker, shared(kid=1, session=7))
+    far.keyframe_id = 2**64 - 1                                      # would lock robot2 out as replays
+    sign(b"x" * 32, far)
     forged = [wire(shared(kid=1, session=7)),                        # unsigned
               signed(attacker, shared(kid=1, session=666)),         # another key: a new "session" of robot2
-              signed(attacker, shared(kid=2**64 - 1, session=7))]   # would lock robot2 out as replays
+              far]
     tampered = signed(honest, shared(kid=1, session=7))
     tampered.keyframe_id = 2**64 - 1
     forged.append(tampered)
@@ -279,7 +283,6 @@ def test_a_sequence_not_above_the_last_is_a_replay_even_with_a_newer_keyframe_id
     assert _reason(rx, second) is None
     first_newer_id = signed(a, shared(kid=5, session=7))
     first_newer_id.sequence = first.sequence
-    from airloop_ros.fleet_auth import sign
     sign(KEY, first_newer_id)   # a key holder re-sending an old sequence with a new id
     assert _reason(rx, first_newer_id) == "fleet_replayed"
 
@@ -289,7 +292,7 @@ def test_allow_list_and_stamps_ahead_of_the_clock():
     now = shared(kid=0).stamp_ns
     assert rx.receive(wire(shared(robot="robot3", kid=0)), now) is False
     assert rx.stats.drops() == {"fleet_robot_not_allowed": 1}
-    year_2038 = dataclasses.replace(shared(kid=1), stamp_ns=2**31 * 10**9)
+    year_2038 = dataclasses.replace(shared(kid=1), stamp_ns=(2**31 - 1) * 10**9)
     assert rx.receive(wire(year_2038), now) is False and rx.stats.drops()["fleet_stamp_ahead"] == 1
     assert rx.receive(wire(shared(kid=2)), now) is True   # 0.2 s ahead: within the margin
     assert rx.receive(wire(shared(kid=3)), 0) is True      # clock unknown (sim time before /clock): no check
