@@ -79,7 +79,7 @@ from .depth_pairing import DepthPairing
 from .fleet import FleetStore
 from .keyframes import KeyframeSelector
 from .learner_setup import learner_from_params, make_snapshot
-from .node_state import StateLock, state_directory, state_file
+from .node_state import StateLock, state_file
 from .params import validate
 from .pose_history import PoseHistory
 from .proximity import ProximityMap
@@ -112,8 +112,8 @@ class Engine:
                  logger=None, learner: LifelongLearner | None = None):
         self.p = p = validate(params or {})
         log = logger or logging.getLogger("airloop")
-        # one node per state directory, before anything reads or cleans it
-        self._lock = StateLock.acquire(state_directory(p)) if p["state_path"] else None
+        # one node per state, before anything reads or cleans it
+        self._lock = StateLock.acquire(state_file(p)) if p["state_path"] else None
         try:
             self._build(p, on_candidate, log, learner)
         except BaseException:

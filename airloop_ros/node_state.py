@@ -39,15 +39,15 @@ from .learner_setup import labeler_from_params, model_cfg_from_params
 from .params import PARAMS
 from .records import sidecar_path
 
-__all__ = ["DEFAULT_STATE_DIRECTORY", "LOCK_NAME", "LoadedState", "STATE_FORMAT", "STATE_KIND", "StateInUse",
+__all__ = ["DEFAULT_STATE_DIRECTORY", "LOCK_SUFFIX", "LoadedState", "STATE_FORMAT", "STATE_KIND", "StateInUse",
            "StateLock", "check_overwritable",
            "config_differences", "read_state", "resolve_state_path", "state_directory", "state_file",
            "write_state"]
 
 STATE_KIND = "airloop_node_state"
-# One node per state directory: this file in it is locked (flock) for the node's lifetime and names
-# its pid. The kernel drops the lock when the process dies, so a crash leaves nothing to clean up.
-LOCK_NAME = ".airloop.lock"
+# One node per state: ``<state file>.lock`` is locked (flock) for the node's lifetime and names its
+# pid. The kernel drops the lock when the process dies, so a crash leaves nothing to clean up.
+LOCK_SUFFIX = ".lock"
 STATE_FORMAT = 1
 DEFAULT_STATE_DIRECTORY = "~/.ros/airloop"
 # Learner parameters a state must agree on (or adopt); the seed only shapes a fresh start.
@@ -108,18 +108,19 @@ class StateInUse(RuntimeError):
 
 
 class StateLock:
-    """The lock of one state directory, held from :meth:`acquire` until :meth:`release` (or the
-    process ends): two nodes saving into one folder would each overwrite the other's keyframes."""
+    """The lock of one state (its file and the keyframe store beside it), held from :meth:`acquire`
+    until :meth:`release` (or the process ends): two nodes saving one state would each overwrite the
+    other's keyframes. Nodes with states of their own may share a folder."""
 
-    def __init__(self, directory: str):
-        self.path = os.path.join(directory, LOCK_NAME)
+    def __init__(self, state: str):
+        self.path = state + LOCK_SUFFIX
         self._fd: int | None = None
 
     @classmethod
-    def acquire(cls, directory: str) -> "StateLock":
-        """The directory's lock; :class:`StateInUse` naming the holder's pid when another process has it."""
-        lock = cls(directory)
-        os.makedirs(directory, exist_ok=True)
+    def acquire(cls, state: str) -> "StateLock":
+        """The state's lock; :class:`StateInUse` naming the holder's pid when another process has it."""
+        lock = cls(state)
+        os.makedirs(os.path.dirname(lock.path) or ".", exist_ok=True)
         fd = os.open(lock.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -128,9 +129,9 @@ class StateLock:
             if e.errno not in (errno.EAGAIN, errno.EACCES):
                 raise
             holder = lock.holder()
-            raise StateInUse(f"state directory {directory} is in use by another AirLoop process "
+            raise StateInUse(f"state {state} is in use by another AirLoop process "
                              f"(pid {holder if holder is not None else 'unknown'}, lock {lock.path}): one node per "
-                             "state directory; give this one another state.directory or state_path") from None
+                             "state; give this one a state_path of its own") from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         lock._fd = fd

@@ -385,15 +385,15 @@ def test_no_state_where_one_is_configured_is_said_at_start(tmp_path, caplog):
         eng.stop(final_save=False)
 
 
-def test_one_engine_per_state_directory_the_second_names_the_first(tmp_path):
+def test_one_engine_per_state_the_second_names_the_first(tmp_path):
     from airloop_ros.node_state import StateInUse
 
     first = Engine(params(training__enabled=False, state_path=str(tmp_path / "a.ckpt")))
     try:
-        # another file in the same folder: its keyframe store and temporaries would collide too
         with pytest.raises(StateInUse, match=f"pid {os.getpid()}"):
-            Engine(params(training__enabled=False, state_path=str(tmp_path / "b.ckpt")))
+            Engine(params(training__enabled=False, state_path=str(tmp_path / "a.ckpt")))
+        # a state of its own in the same folder: two nodes of one robot may share it
+        Engine(params(training__enabled=False, state_path=str(tmp_path / "b.ckpt"))).stop(final_save=False)
     finally:
         first.stop(final_save=False)
-    second = Engine(params(training__enabled=False, state_path=str(tmp_path / "b.ckpt")))   # free once stopped
-    second.stop(final_save=False)
+    Engine(params(training__enabled=False, state_path=str(tmp_path / "a.ckpt"))).stop(final_save=False)  # free now

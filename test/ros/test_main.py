@@ -84,9 +84,9 @@ def test_bad_parameter_or_unreadable_state_exit_nonzero_naming_it(tmp_path):
     assert bad_state.read_bytes() == b"\0" * 100  # never overwritten by an autosave
 
 
-def test_a_second_node_on_a_state_directory_exits_at_start_naming_the_first(ros, tmp_path):
-    """Two nodes saving into one folder would each overwrite the other's keyframes: the second
-    refuses to start and names the pid that holds the folder; the first serves on."""
+def test_a_second_node_on_a_state_exits_at_start_naming_the_first(ros, tmp_path):
+    """Two nodes saving one state would each overwrite the other's keyframes: the second refuses to
+    start and names the pid that holds the state; the first serves on."""
     states = tmp_path / "states"
     logs = [open(tmp_path / "first.log", "w+"), open(tmp_path / "second.log", "w+")]
     # relative state_path: inside state.directory, whatever the working folder (REPO here)
@@ -101,7 +101,7 @@ def test_a_second_node_on_a_state_directory_exits_at_start_naming_the_first(ros,
         second = start(*args, log=logs[1])
         second.wait(60)
         out = (tmp_path / "second.log").read_text()
-        assert second.returncode == 1 and f"pid {first.pid}" in out and str(states) in out, out
+        assert second.returncode == 1 and f"pid {first.pid}" in out and str(states / "robot.ckpt") in out, out
         r = probe.call(SaveState, "save_state", path="", include_memory=False)
         assert r.success and r.path == str(states / "robot.ckpt"), r.message
     finally:
