@@ -41,7 +41,8 @@ __all__ = ["REASONS", "OdometryNoise", "PoseGraph", "Rejected"]
 
 REASONS = {
     # keyframes
-    "keyframe_bad_pose": "keyframe pose has NaN/inf, a quaternion more than 1 % off unit norm or a wrong shape",
+    "keyframe_bad_pose": "keyframe pose has NaN/inf, a quaternion more than 1 % off unit norm, a position beyond "
+                         "max_loop_translation_m or a wrong shape",
     "keyframe_bad_stamp": "keyframe stamp is NaN/inf",
     "keyframe_duplicate": "a keyframe with this id is already in the graph",
     "keyframe_out_of_order": "keyframe id or stamp not newer than the newest keyframe",
@@ -186,9 +187,9 @@ class PoseGraph:
         otherwise (``keyframe_jump_*``): one bad keyframe cannot make every later
         one "out of order". The first keyframe of a graph, and the first after
         :meth:`load_session`, have nothing of their own session to be judged by.
-    max_loop_translation_m: a loop translation beyond this is refused
-        (``loop_bad_pose``): no graph is that large, and the gate's arithmetic on
-        such values overflows.
+    max_loop_translation_m: a loop translation, or a keyframe position, beyond
+        this is refused (``loop_bad_pose``, ``keyframe_bad_pose``): no graph is that
+        large, and the gate's arithmetic on such values overflows.
     relinearize_threshold / extra_iterations: iSAM2 settings (extra update
         calls after a loop closure relinearise, so the robust weights follow
         the graph as it moves).
@@ -326,6 +327,9 @@ class PoseGraph:
             pose = as_pose(odom_pose, f"keyframe {kid} pose", quat_tolerance=QUAT_TOLERANCE)
         except InvalidPose as e:
             self._reject("keyframe_bad_pose", str(e))
+        if not np.abs(pose[:3]).max() <= self.max_loop_translation_m:
+            self._reject("keyframe_bad_pose", f"keyframe {kid} position {pose[:3].tolist()} m is beyond "
+                                              f"max_loop_translation_m {self.max_loop_translation_m:g}")
         if kid in self._index:
             self._reject("keyframe_duplicate", f"keyframe {kid} is already in the graph")
         if self._ids and (kid < self._ids[-1] or t <= self._stamps[-1]):
