@@ -275,3 +275,33 @@ def test_across_seasons_the_depth_fallback_verifies_and_is_shed_under_load(make,
     # "always" lets geometry decide within one environment too
     res = _verify_pairs(make(verification__depth_fallback="always"), K, pairs, query_env="meadow_summer")
     assert sum(r.accepted and r.mode == "depth" for r in res) == len(depth)
+
+
+@pytest.mark.parametrize("loaded", [False, True])
+def test_other_robots_matches_are_verified_after_the_own_and_shed_under_load(make, city, loaded):
+    """A fleet: another robot's keyframes of the same route are in the store. Unloaded, they are
+    verified (after the keyframe's own matches); with verification.shed_queue keyframes waiting,
+    none is (verifications_inter_robot_shed) while the own keyframes still get their fit."""
+    from airloop_ros.fleet import SharedKeyframe
+
+    eng = make(verification__top_k=3, verification__shed_queue=4, fleet__enabled=True, fleet__robot_id="robot1",
+               fleet__top_k=2)
+    stage = eng.verifier
+    if loaded:
+        stage._waiting = lambda: 4
+    assert eng.set_camera_info(city[0].K, 160, 120)
+    K = scale_intrinsics(stage._camera[0], stage._camera[1], city[0].image.shape[:2])
+    rng = np.random.default_rng(0)
+    for i, rec in enumerate(city[:60:3]):   # robot2 drove the first part of the route
+        f = stage.extractor.extract(rec.image, rec.depth)
+        d = rng.normal(size=eng.fleet.dim).astype(np.float32)
+        eng.fleet.add(SharedKeyframe("robot2", 3, i, ns(rec), "camera", eng.environment, eng.fleet.family, 0,
+                                     d / np.linalg.norm(d), f, K))
+    eng.start()
+    feed(eng, city[60:])
+    c = eng.stats.counts()
+    assert c["verifications"] > 0   # the own keyframes are verified either way
+    if loaded:
+        assert c["verifications_inter_robot_shed"] > 0 and "verifications_inter_robot" not in c
+    else:
+        assert c["verifications_inter_robot"] > 0 and "verifications_inter_robot_shed" not in c
