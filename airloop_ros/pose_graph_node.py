@@ -107,6 +107,21 @@ PARAMS = {
 }
 
 
+# counters that mean the map is less than it should be: the backend's diagnostics are WARN while any is
+# non-zero (each named in the message)
+HEALTH = {"loop_held_expired": "held loops expired unconfirmed", "odometry_jump": "odometry jumps (new segments)",
+          "keyframe_jump_refused": "far-ahead keyframes refused", "optimizer_error": "optimiser errors",
+          "loop_pending_expired": "loops whose keyframe never came"}
+
+
+def health_warnings(status: dict) -> list[str]:
+    """What makes the backend's diagnostics WARN, from its :meth:`PoseGraphNode.status` counters."""
+    out = [f"{status[k]} {what}" for k, what in HEALTH.items() if status.get(k)]
+    if status.get("session_tied_in") is False:
+        out.append("today's session not yet tied into the loaded map")
+    return out
+
+
 def _stamp_s(t) -> float:
     return float(t.sec) + float(t.nanosec) * 1e-9
 
@@ -303,7 +318,10 @@ class PoseGraphNode(rclpy.node.Node):
         out["loops_pending"] = self.graph.n_pending
         out["loops_held"] = self.graph.n_held
         out["segments"] = self.graph.n_segments
-        out["session_keyframes_loaded"] = self.graph.n_loaded
+        out["session_keyframes_loaded"] = n0 = self.graph.n_loaded
+        if n0 and len(self.graph) > n0:   # today's newest keyframe in one frame with the loaded session?
+            groups = self.graph.groups()
+            out["session_tied_in"] = bool(groups[-1] == groups[n0 - 1])
         return out
 
     def _publish_diagnostics(self) -> None:
@@ -311,10 +329,14 @@ class PoseGraphNode(rclpy.node.Node):
 
         arr = self._DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(name=f"{self.get_name()}: pose_graph", hardware_id=self.get_fully_qualified_name())
-        st.level = DiagnosticStatus.OK
+        # the fully qualified name: two robots' backends under their namespaces stay apart
+        name = self.get_fully_qualified_name()
+        st = DiagnosticStatus(name=f"{name}: pose_graph", hardware_id=name)
         s = self.status()
-        st.message = f"{s['graph_keyframes']} keyframes, {s['loops_added']} loops"
+        warnings = health_warnings(s)
+        st.level = DiagnosticStatus.WARN if warnings else DiagnosticStatus.OK
+        st.message = f"{s['graph_keyframes']} keyframes, {s['loops_added']} loops" + (
+            f"; {'; '.join(warnings)}" if warnings else "")
         st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(s.items())]
         arr.status = [st]
         self.pub_diag.publish(arr)

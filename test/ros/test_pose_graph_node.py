@@ -113,6 +113,15 @@ class Driver(rclpy.node.Node):
                         return {kv.key: kv.value for kv in st.values}
         return {}
 
+    def status_msg(self):
+        """The newest pose_graph DiagnosticStatus itself (name, level, message)."""
+        with self.lock:
+            for arr in reversed(self.diags):
+                for st in arr.status:
+                    if st.name.endswith(": pose_graph"):
+                        return st
+        return None
+
     def last_path(self):
         with self.lock:
             return self.paths[-1] if self.paths else None
@@ -289,9 +298,11 @@ def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsew
     100, a loop with a 1e300 m translation, then ~/write at a folder outside output.dir that holds a
     user's pose_graph.g2o."""
     from airloop_msgs.srv import SaveState
+    from diagnostic_msgs.msg import DiagnosticStatus
 
     proc = _start(spawn, tmp_path / "out")
     _wait_backend(driver, proc)
+    assert driver.status_msg().level == DiagnosticStatus.OK
     cov = np.diag([1e-3] * 3 + [1e-7] * 3).ravel()
     pose = lambda x: np.array([x, 0, 0, 0, 0, 0, 1.0])  # noqa: E731
     for k in range(3):
@@ -311,6 +322,9 @@ def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsew
              30, "the bent quaternion and the huge loop refused")
     s = driver.status()
     assert s["keyframe_jump_refused"] == "2" and s.get("keyframe_out_of_order", "0") == "0"
+    st = driver.status_msg()   # named by the backend's full name, WARN saying why
+    assert st.name == "/airloop_pose_graph: pose_graph" and st.level == DiagnosticStatus.WARN
+    assert "2 far-ahead keyframes refused" in st.message
     assert s["graph_keyframes"] == "24" and s["loops_added"] == "0" and proc.poll() is None
 
     elsewhere = tmp_path / "users_folder"
@@ -323,3 +337,11 @@ def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsew
         wait_for(fut.done, 30, "~/write")
         assert not fut.result().success and "outside output.dir" in fut.result().message
     assert (elsewhere / "pose_graph.g2o").read_text() == "the user's own graph\n"
+
+
+def test_health_warnings_name_what_makes_the_backend_warn():
+    from airloop_ros.pose_graph_node import health_warnings
+
+    assert health_warnings({"graph_keyframes": 5, "loops_added": 1}) == []
+    assert health_warnings({"loop_held_expired": 2, "session_tied_in": True}) == ["2 held loops expired unconfirmed"]
+    assert health_warnings({"session_tied_in": False}) == ["today's session not yet tied into the loaded map"]
