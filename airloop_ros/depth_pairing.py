@@ -82,13 +82,16 @@ class DepthPairing:
                                          f"{self.tolerance_ns * 1e-9:.3f} s")
 
     def discard(self, stamp_ns: int) -> int:
-        """Let go the depth images within tolerance of ``stamp_ns`` (a frame that is not a keyframe: its depth
-        is not wanted); returns how many left. A depth image arriving after this waits until evicted."""
+        """Let go the depth image of ``stamp_ns`` (the nearest within tolerance: a frame that is not a
+        keyframe, its depth is not wanted); returns how many left (0 or 1). Only the nearest: with a
+        tolerance wider than the frame spacing the next frame's depth is within it too. A depth image
+        arriving after this waits until evicted."""
         with self._cond:
-            gone = [s for s in self._depth if abs(s - stamp_ns) <= self.tolerance_ns]
-            for s in gone:
-                del self._depth[s]
-        return len(gone)
+            hit = self._nearest(stamp_ns)
+            if hit is None:
+                return 0
+            del self._depth[hit]
+        return 1
 
     def evicted_near(self, stamp_ns: int) -> bool:
         """True when a depth image within tolerance of ``stamp_ns`` was evicted for room."""

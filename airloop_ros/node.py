@@ -133,6 +133,21 @@ def _descriptor(spec) -> ParameterDescriptor:
     return d
 
 
+def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2, after: int = 20) -> str:
+    """The inputs WARN when more than ``share`` of the frames (once ``after`` were processed) found no
+    odometry at their stamp: says why (the measured lag against odom.wait_s, or no odometry near the
+    images) and which parameter to change; empty otherwise."""
+    n, missing = counts.get("frames_processed", 0), counts.get("frames_without_pose", 0)
+    if n < after or missing <= share * n:
+        return ""
+    lag = values.get("odom_lag_s")
+    why = (f"odometry lags the images by {lag:.2f} s, more than odom.wait_s {p['odom.wait_s']:g}: raise odom.wait_s"
+           if lag is not None and lag > p["odom.wait_s"] else
+           f"no odometry within odom.tolerance_s {p['odom.tolerance_s']:g} of the image stamps (clocks or frames "
+           "apart, odometry gaps over odom.max_gap_s?)")
+    return f"{missing} of {n} frames without pose: {why}"
+
+
 class AirLoopNode(Node):
     """See the module docstring. ``engine_hook(engine)`` runs before the engine starts (tests)."""
 
@@ -552,6 +567,7 @@ class AirLoopNode(Node):
             ("images", c.get("images", 0)),
             ("odom_messages", c.get("odom", 0)),
             ("frames_without_pose", c.get("frames_without_pose", 0)),
+            ("odom_lag_s", f"{v.get('odom_lag_s', 0.0):.3f}"),
             ("keyframes_without_pose", c.get("keyframes_without_pose", 0)),  # not published on ~/keyframes
             ("odom_resets", c.get("odom_resets", 0)),
             ("image_queue", s["image_queue"]),
@@ -561,7 +577,7 @@ class AirLoopNode(Node):
         # frames lost before they reached the node (DDS, network): only the stamps show it
         lost = (f"image loss: {ratio:.0%} of the frames the stamps imply arrive "
                 f"({gaps['missing']} missing in {gaps['gaps']} gaps)") if gaps["lossy"] else ""
-        warn = [m for m in (lost, dropped) if m]
+        warn = [m for m in (lost, dropped, without_pose_warning(c, v, self.engine.p)) if m]
         if stale:   # a silent input outranks drops: nothing new is being detected
             inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + warn)
         elif warn:

@@ -71,8 +71,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "sample; further out the image has no pose (described and queried, not labelled).", 0.0, 60.0),
     ParamSpec("odom.max_gap_s", 1.0, "Odometry samples further apart than this are not interpolated across.",
               0.0, 600.0),
-    ParamSpec("odom.wait_s", 0.2, "How long the worker waits for odometry to catch up with a newer image.",
-              0.0, 10.0),
+    ParamSpec("odom.wait_s", 0.6, "How long the worker waits for odometry to catch up with a newer image "
+              "(a VIO front end's odometry lags its images by up to ~0.5 s; the measured lag is odom_lag_s on "
+              "the inputs diagnostics).", 0.0, 10.0),
     ParamSpec("odom.quat_tolerance", QUAT_TOLERANCE, "Quaternion norm deviation normalised away; larger is rejected "
               "(reason pose_bad_quaternion).", 0.0, 1.0),
     ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "
@@ -81,8 +82,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("depth.topic", "camera/depth/image_raw", "Depth image topic (sensor_msgs/Image, 32FC1 metres or "
               "16UC1 millimetres, the colour camera's size and intrinsics) for metric verification; relative; "
               "empty: monocular verification only."),
-    ParamSpec("depth.tolerance_s", 0.02, "A depth image pairs with the colour image whose stamp is this close.",
-              0.0, 10.0),
+    ParamSpec("depth.tolerance_s", 0.05, "A depth image pairs with the colour image whose stamp is this close "
+              "(the nearest one; unsynchronised RGB-D cameras stamp the two tens of ms apart).", 0.0, 10.0),
     ParamSpec("depth.buffer_size", 96, "Depth images kept waiting for their colour keyframe: those of frames "
               "still queued for the worker (a frame that is no keyframe lets its depth go), so at least "
               "image.queue_size (when it is full the oldest leave; a "

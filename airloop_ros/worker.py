@@ -133,6 +133,9 @@ class Worker:
         """
         stamp = f.stamp_ns * 1e-9
         latest = self.history.latest_stamp
+        if latest is not None:
+            # how far the odometry was behind this image when the worker took it (inputs diagnostics)
+            self.stats.set("odom_lag_s", max(0.0, stamp - latest))
         if latest is not None and stamp > latest:
             remaining = self.p["odom.wait_s"] - (time.monotonic() - f.t_enqueue)
             if remaining > 0:

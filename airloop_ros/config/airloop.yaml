@@ -35,8 +35,10 @@
       tolerance_s: 0.1
       # Odometry samples further apart than this are not interpolated across. Range [0, 600].
       max_gap_s: 1.0
-      # How long the worker waits for odometry to catch up with a newer image. Range [0, 10].
-      wait_s: 0.2
+      # How long the worker waits for odometry to catch up with a newer image (a VIO front end's
+      # odometry lags its images by up to ~0.5 s; the measured lag is odom_lag_s on the inputs
+      # diagnostics). Range [0, 10].
+      wait_s: 0.6
       # Quaternion norm deviation normalised away; larger is rejected (reason pose_bad_quaternion).
       # Range [0, 1].
       quat_tolerance: 0.01
@@ -48,8 +50,9 @@
       # Depth image topic (sensor_msgs/Image, 32FC1 metres or 16UC1 millimetres, the colour camera's
       # size and intrinsics) for metric verification; relative; empty: monocular verification only.
       topic: "camera/depth/image_raw"
-      # A depth image pairs with the colour image whose stamp is this close. Range [0, 10].
-      tolerance_s: 0.02
+      # A depth image pairs with the colour image whose stamp is this close (the nearest one;
+      # unsynchronised RGB-D cameras stamp the two tens of ms apart). Range [0, 10].
+      tolerance_s: 0.05
       # Depth images kept waiting for their colour keyframe: those of frames still queued for the
       # worker (a frame that is no keyframe lets its depth go), so at least image.queue_size (when
       # it is full the oldest leave; a keyframe that lost its depth so is counted: depth_evicted; a

@@ -57,3 +57,53 @@ def test_silent_inputs_are_stale_until_they_arrive(ros):
         return d.get("_level") == OK and d["_message"] == "ok"
     wait_for(fresh, 20, "OK once both inputs arrive")
     assert node.engine.stats.drops() == {}
+
+
+def test_frames_without_pose_warn_naming_the_lag_and_the_parameter():
+    from airloop_ros.node import without_pose_warning
+    from airloop_ros.params import defaults
+
+    p = defaults()
+    assert without_pose_warning({"frames_processed": 10, "frames_without_pose": 10}, {}, p) == ""  # too few yet
+    assert without_pose_warning({"frames_processed": 100, "frames_without_pose": 20}, {}, p) == ""  # 20 %: fine
+    lagging = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": 0.9}, p)
+    assert lagging.startswith("60 of 100 frames without pose") and "raise odom.wait_s" in lagging
+    apart = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": 0.0}, p)
+    assert "odom.tolerance_s" in apart and "odom.wait_s" not in apart
+
+
+def test_odometry_arriving_0_4_s_after_its_image_loses_no_pose_with_the_defaults():
+    """A VIO front end's odometry comes a few hundred ms after the image it belongs to: each frame
+    waits for it (odom.wait_s) and keeps its pose; the lag shows on the diagnostics."""
+    import threading
+    import time
+
+    from airloop_ros.engine import Engine
+    from airloop_ros.testing import TINY, circle_route
+
+    eng = Engine(dict(TINY, **{"verification.enabled": False, "training.enabled": False}))
+    route = circle_route(8, 1.0, t0_s=10.0)
+    eng.start()
+    try:
+        def late_odometry():
+            for stamp, pose, _, _ in route:
+                sent.wait()
+                sent.clear()
+                time.sleep(0.4)
+                eng.submit_pose(int(round(stamp * 1e9)), pose)
+                done.set()
+        sent, done = threading.Event(), threading.Event()
+        t = threading.Thread(target=late_odometry, daemon=True)
+        t.start()
+        for stamp, pose, k, v in route:
+            done.clear()
+            eng.submit_image(int(round(stamp * 1e9)), "cam", place_image(k, v, (60, 80)))
+            sent.set()
+            assert done.wait(10)
+        t.join(10)
+        wait_for(lambda: eng.stats.counts().get("frames_processed", 0) == len(route), 20, "every frame processed")
+        c = eng.stats.counts()
+        assert c.get("frames_without_pose", 0) <= 1   # the first frame: no odometry at all yet, nothing to wait for
+        assert eng.stats.get("odom_lag_s") > 0.0
+    finally:
+        eng.stop(final_save=False)
