@@ -9,7 +9,13 @@ Arguments:
                   so they become <namespace>/camera/image_raw, <namespace>/odom, ...
     params_file   parameter file (default: the package's config/airloop.yaml, every default);
                   files are keyed /** so they apply under any namespace and node name
-    use_sim_time  follow /clock (bag replay)
+    use_sim_time  follow /clock (bag replay): true / false; empty (default): as params_file says
+    image_topic, odom_topic, depth_topic, camera_info_topic
+                  the node's input topics (empty: the params file's)
+    backend_params_file
+                  the backend's own parameter file (empty: its defaults)
+    output_dir    where the backend writes its graph and trajectories at shutdown
+                  (default ~/.ros/airloop/graph)
     pose_graph    'auto' (default): start ``airloop_pose_graph`` when the package installs that
                   executable; 'true': require it (fail naming it when missing); 'false': never
 
@@ -43,20 +49,51 @@ def include_pose_graph(mode: str, lib_dir: str) -> bool:
     return present and mode != "false"
 
 
+# launch argument -> the node parameter it sets when given (empty: the params file's value stands)
+TOPIC_ARGUMENTS = {"image_topic": "image.topic", "odom_topic": "odom.topic", "depth_topic": "depth.topic",
+                   "camera_info_topic": "camera_info.topic"}
+
+
+def node_parameters(params_file: str, use_sim_time: str, topics: dict[str, str], backend_params_file: str,
+                    output_dir: str) -> tuple[list, list]:
+    """(the detector's ``parameters``, the backend's) for launch_ros ``Node``.
+
+    The detector gets ``params_file`` and then only what an argument sets: ``use_sim_time`` when
+    given ('true' / 'false'; empty leaves the file's, so a preset's ``use_sim_time: true`` holds),
+    and each topic argument given. The backend gets its own file (``backend_params_file``, when
+    given: the detector's file names keys the backend does not have, each a WARN at its start),
+    ``output.dir`` and the same ``use_sim_time``.
+    """
+    sim = use_sim_time.strip().lower()
+    if sim not in ("", "true", "false"):
+        raise ValueError(f"use_sim_time must be '', 'true' or 'false', got {use_sim_time!r}")
+    unknown = set(topics) - set(TOPIC_ARGUMENTS)
+    if unknown:
+        raise ValueError(f"unknown topic arguments {sorted(unknown)}; known: {sorted(TOPIC_ARGUMENTS)}")
+    over = {TOPIC_ARGUMENTS[k]: v for k, v in topics.items() if v}
+    backend = {"output.dir": os.path.expanduser(output_dir)} if output_dir else {}
+    if sim:
+        over["use_sim_time"] = backend["use_sim_time"] = sim == "true"
+    detector = [params_file] + ([over] if over else [])
+    return detector, ([backend_params_file] if backend_params_file else []) + ([backend] if backend else [])
+
+
 def _nodes(context):
     from ament_index_python.packages import get_package_prefix
     from launch.substitutions import LaunchConfiguration
     from launch_ros.actions import Node
 
-    namespace = LaunchConfiguration("namespace").perform(context)
-    params = [LaunchConfiguration("params_file").perform(context),
-              {"use_sim_time": LaunchConfiguration("use_sim_time").perform(context).lower() == "true"}]
-    nodes = [Node(package=PACKAGE, executable=NODE_EXECUTABLE, namespace=namespace, parameters=params,
+    arg = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
+    namespace = arg("namespace")
+    detector, backend = node_parameters(arg("params_file"), arg("use_sim_time"),
+                                        {k: arg(k) for k in TOPIC_ARGUMENTS}, arg("backend_params_file"),
+                                        arg("output_dir"))
+    nodes = [Node(package=PACKAGE, executable=NODE_EXECUTABLE, namespace=namespace, parameters=detector,
                   output="screen", emulate_tty=True)]
     lib_dir = os.path.join(get_package_prefix(PACKAGE), "lib", PACKAGE)
-    if include_pose_graph(LaunchConfiguration("pose_graph").perform(context), lib_dir):
+    if include_pose_graph(arg("pose_graph"), lib_dir):
         nodes.append(Node(package=PACKAGE, executable=POSE_GRAPH_EXECUTABLE, namespace=namespace,
-                          parameters=params, output="screen", emulate_tty=True))
+                          parameters=backend, output="screen", emulate_tty=True))
     return nodes
 
 
@@ -70,7 +107,14 @@ def generate_launch_description():
         DeclareLaunchArgument("namespace", default_value="", description="Namespace of the nodes."),
         DeclareLaunchArgument("params_file", default_value=os.path.join(share, DEFAULT_PARAMS),
                               description="Parameter file (keyed /**)."),
-        DeclareLaunchArgument("use_sim_time", default_value="false", description="Follow /clock."),
+        DeclareLaunchArgument("use_sim_time", default_value="",
+                              description="Follow /clock: true / false; empty: as the params file says."),
+        *[DeclareLaunchArgument(k, default_value="", description=f"The node's {v} (empty: the params file's).")
+          for k, v in TOPIC_ARGUMENTS.items()],
+        DeclareLaunchArgument("backend_params_file", default_value="",
+                              description=f"Parameter file of {POSE_GRAPH_EXECUTABLE} (empty: its defaults)."),
+        DeclareLaunchArgument("output_dir", default_value="~/.ros/airloop/graph",
+                              description=f"Where {POSE_GRAPH_EXECUTABLE} writes its graph at shutdown."),
         DeclareLaunchArgument("pose_graph", default_value="auto", choices=list(POSE_GRAPH_MODES),
                               description=f"Start {POSE_GRAPH_EXECUTABLE}: auto (when installed), true, false."),
         OpaqueFunction(function=_nodes),

@@ -82,3 +82,18 @@ def test_launch_description_generates_where_launch_is_installed():
     ld = load_launch_module().generate_launch_description()
     args = [e.name for e in ld.entities if isinstance(e, DeclareLaunchArgument)]
     assert args == ["namespace", "params_file", "use_sim_time", "pose_graph"]
+
+
+def test_parameters_leave_the_files_values_unless_an_argument_sets_them():
+    mod = load_launch_module()
+    det, back = mod.node_parameters("/p/synthetic.yaml", "", {"image_topic": "", "odom_topic": ""}, "", "/tmp/g")
+    # no use_sim_time override: the preset's true stands; the backend never reads the detector's file
+    assert det == ["/p/synthetic.yaml"] and back == [{"output.dir": "/tmp/g"}]
+    det, back = mod.node_parameters("/p/a.yaml", "True", {"image_topic": "/stereo/left/image_raw"},
+                                    "/p/graph.yaml", "")
+    assert det == ["/p/a.yaml", {"image.topic": "/stereo/left/image_raw", "use_sim_time": True}]
+    assert back == ["/p/graph.yaml", {"use_sim_time": True}]
+    with pytest.raises(ValueError, match="use_sim_time"):
+        mod.node_parameters("/p/a.yaml", "yes", {}, "", "")
+    with pytest.raises(ValueError, match="imag_topic"):
+        mod.node_parameters("/p/a.yaml", "", {"imag_topic": "x"}, "", "")
