@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     from airloop_msgs.msg import LoopCandidate
 
     from airloop_core.geometry import relative_pose
-    from airloop_ros.demo import Replay, diag_status
+    from airloop_ros.replay import diag_status, Replay
     from airloop_ros.node import CANDIDATE_QOS, stamp_to_ns
     from airloop_ros.testing import RosHarness, wait_for
 

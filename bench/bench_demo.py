@@ -1,8 +1,8 @@
 """``make demo`` over several world seeds: does the learning node beat the frozen one, paired by seed?
 
-What it measures: for each world seed, the demo's synthetic world (``airloop_ros.demo.render_bag``:
+What it measures: for each world seed, the demo's synthetic world (``airloop_ros.replay.render_bag``:
 the demo's environments, frames per environment and odometry drift unless changed) is replayed
-with ``airloop_ros.demo.run_replay`` through ``airloop_learning`` (training on) and
+with ``airloop_ros.replay.run_replay`` through ``airloop_learning`` (training on) and
 ``airloop_frozen`` (``training.enabled`` false), both with the synthetic preset
 (``airloop_ros/config/synthetic.yaml``, what ``make demo`` uses) plus any ``--node-param``, each
 feeding its own pose-graph backend. Each node is scored with the demo's own functions
@@ -47,9 +47,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from bench.results import jsonable  # noqa: E402
-from airloop_ros.demo import (  # noqa: E402
-    NODES, add_world_arguments, evaluate, evaluate_verified, preset_params, render_bag, run_replay,
-)
+from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
+from airloop_ros.scoring import evaluate, evaluate_verified
+from airloop_ros.demo import add_world_arguments
+from airloop_ros.params import read_params_file
 
 LEARNING, FROZEN = NODES
 # (key, label): what each node is scored on, per environment and as the mean over environments.
@@ -230,7 +231,7 @@ def main(argv=None) -> int:
     if args.frames_per_env < 1:
         ap.error(f"--frames-per-env must be >= 1, got {args.frames_per_env}")
     extra = dict(kv.split(":=", 1) for kv in args.node_param)
-    p = preset_params()
+    p = read_params_file(PRESET)
     p.update(extra)  # the exclusion the nodes run with is the one they are scored with
     excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
     os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 200))

@@ -25,7 +25,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from airloop_ros.demo import NODES, evaluate_verified, render_bag, run_replay  # noqa: E402
+from airloop_ros.replay import NODES, render_bag, run_replay  # noqa: E402
+from airloop_ros.scoring import evaluate_verified  # noqa: E402
 
 # The node's process life cycle (airloop_ros.main.run) with a MultiThreadedExecutor as main used
 # it before (4 threads): the only difference to ``python -m airloop_ros.main``.

@@ -46,7 +46,8 @@ from airloop_core.geometry import relative_pose  # noqa: E402
 from airloop_core.groundtruth import same_place  # noqa: E402
 from airloop_core.metrics.ate import ate, umeyama_alignment  # noqa: E402
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
-from airloop_ros.demo import backend_name, pose_error, render_bag, run_replay  # noqa: E402
+from airloop_ros.replay import backend_name, render_bag, run_replay  # noqa: E402
+from airloop_core.geometry import pose_error  # noqa: E402
 
 CROSS = {"retrieval.within_environment": "false"}
 

@@ -217,11 +217,12 @@ def bench_reembed_effect(args) -> dict:
     runs in lockstep with the stream -- exactly one step attempt after each
     keyframe -- so the runs with and without re-embedding train identically
     and differ only in how the database follows the model. Every keyframe
-    publishes its best match; ``airloop_ros.demo.evaluate`` scores them.
+    publishes its best match; ``airloop_ros.scoring.evaluate`` scores them.
     """
     from bags_tools.synth import world
 
-    from airloop_ros.demo import EXCLUDE_N, EXCLUDE_S, Match, evaluate
+    from airloop_ros.replay import Match
+    from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, evaluate
     from airloop_ros.engine import Engine
     from airloop_ros.testing import wait_for
 

@@ -2,7 +2,7 @@
 
 For each world seed (seeds the tests do not use): ``airloop-bags synth``'s world with its default
 drifting odometry is written to a bag and replayed by ``bags_tools.play`` at ``--play-rate`` (1.0 =
-the bag's 10 Hz) through two nodes with the synthetic preset (``airloop_ros.demo.node_cmd``):
+the bag's 10 Hz) through two nodes with the synthetic preset (``airloop_ros.replay.node_cmd``):
 ``airloop_learning`` (training on) and ``airloop_frozen`` (training off), each feeding its own
 backend (``airloop_pose_graph``, default parameters), plus a third backend fed by a relay that
 forwards the learning node's candidates and injects wrong ones (``--wrong``, the share of the
@@ -15,7 +15,7 @@ Reported per seed and node (all from the same replay):
   raw keyframe odometry and of the optimised keyframe path against ``/ground_truth/pose``; the
   acceptance (issue 10) is ATE opt <= 0.5 ATE odom with ATE odom >= 1 m;
 - candidate precision / recall / R@100P of the published candidates, verified precision and pose
-  error (``airloop_ros.demo.evaluate`` / ``evaluate_verified``);
+  error (``airloop_ros.scoring.evaluate`` / ``evaluate_verified``);
 - the same ATE without the keyframes the node published with a pose more than 1 cm from the
   bag's /odom at their stamp (columns marked *; ``kf wrong odom`` counts them: a node defect,
   not drift, that would otherwise dominate an environment's ATE); the acceptance is judged on *;
@@ -52,10 +52,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.groundtruth import pose_differences, within  # noqa: E402
-from airloop_ros.demo import (  # noqa: E402
-    NODES, backend_name, evaluate, evaluate_verified, node_trajectories, odometry_mismatch, preset_params, render_bag,
-    run_replay,
-)
+from airloop_ros.replay import NODES, PRESET, backend_name, render_bag, run_replay
+from airloop_ros.scoring import evaluate, evaluate_verified, node_trajectories, odometry_mismatch
+from airloop_ros.params import read_params_file
 
 INJECTED = "airloop_learning_injected_graph"
 RELAY_TOPIC = "/bench_relay/airloop_learning/loop_candidates"
@@ -187,7 +186,7 @@ def run_seed(seed: int, args, work: Path) -> dict:
                      node_extra=node_extra, extra_backends={INJECTED: (NODES[0], RELAY_TOPIC)} if injected else None,
                      relay=relay if injected else None,
                      include_memory=True, log=lambda s: print(f"[seed {seed}] {s}", flush=True))
-    p = preset_params()
+    p = read_params_file(PRESET)
     p.update(extra)  # strings; the values used below are converted
     excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
     pos_d, pos_y = float(p["labels.pos_dist_m"]), float(p["labels.pos_yaw_deg"])

@@ -37,7 +37,8 @@ from airloop_core.atomic import atomic_write_text  # noqa: E402
 from airloop_core.memory import FrameMeta  # noqa: E402
 from airloop_core.model.embed import embed_frames  # noqa: E402
 from airloop_ros.database import KeyframeDatabase  # noqa: E402
-from airloop_ros.demo import preset_params  # noqa: E402
+from airloop_ros.replay import PRESET  # noqa: E402
+from airloop_ros.params import read_params_file  # noqa: E402
 from airloop_ros.params import validate  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
 from airloop_ros.learner_setup import learner_from_params, make_snapshot  # noqa: E402
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    params = preset_params()
+    params = read_params_file(PRESET)
     params.pop("use_sim_time", None)
     p = validate(params | {"training.enabled": True})
     # one learner per way, so that both memories fill alike (a push's cost grows with the memory)

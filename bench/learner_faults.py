@@ -1,6 +1,6 @@
 """Issue 30's fault target: the learner process killed again and again while the node runs at 10 Hz.
 
-One world seed of the synthetic world (``airloop_ros.demo.render_bag``) is replayed over DDS at its
+One world seed of the synthetic world (``airloop_ros.replay.render_bag``) is replayed over DDS at its
 real rate through the learning node with the shipped defaults for this world (the synthetic preset,
 as ``make demo``) and ``training.mode:=process``; ``--every`` seconds after each learner
 appears (each new learner gets that long to work), the bench reads the learner's pid from the
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from airloop_core.atomic import atomic_write_text
-from airloop_ros.demo import render_bag, run_replay
+from airloop_ros.replay import render_bag, run_replay
 from bench.training_rate import NODE, Collector, mode_row, training_counts
 
 

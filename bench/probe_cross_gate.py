@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     from airloop_ros.learner_setup import learner_from_params
     import cv2
 
-    from airloop_ros.demo import PRESET
+    from airloop_ros.replay import PRESET
 
     p = node_params(PRESET)
     model, _ = learner_from_params(p).snapshot_model()

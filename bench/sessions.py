@@ -12,7 +12,7 @@ included) and a fresh ``airloop_pose_graph`` started from the previous session's
 (``graph.load_dir``). Two chains of sessions, in separate replays: the learning node (the synthetic
 preset the demo uses, plus only ``retrieval.within_environment:=false``, which a multi-session user
 sets since the environments are conditions of one site) and the frozen node (the same, training off).
-Both read their backend's map poses (:func:`airloop_ros.demo.node_cmd` points ``proximity.poses_topic`` at
+Both read their backend's map poses (:func:`airloop_ros.replay.node_cmd` points ``proximity.poses_topic`` at
 ``/<node>_graph/keyframe_poses``, the backend's name in these replays).
 
 Reported per session after the first, per node kind (ground truth: two keyframes within ``--gt-dist``
@@ -38,7 +38,7 @@ keyframes with such a keyframe in an older session):
   node's ``dropped.*`` input counters, summed);
 - at the end, forgetting: the first session's keyframes queried against the first session's
   keyframes outside the node's temporal exclusion (``retrieval.exclude_recent_s`` and
-  ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.demo.retrieval_recall`), R@1 with the
+  ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.scoring.retrieval_recall`), R@1 with the
   final model and with the model at the end of the first session.
 
 Between sessions the robot is parked. With ``--idle-steps N`` a third chain, ``learning_idle``, is the
@@ -279,7 +279,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="the nodes' parameter file (default: the synthetic preset, what `make demo` runs); "
                          "also what the states are read and consolidated with")
     args = ap.parse_args(argv)
-    from airloop_ros.demo import PRESET
+    from airloop_ros.replay import PRESET
 
     args.params_file = str(Path(args.params_file or PRESET).resolve())
     if not os.path.isfile(args.params_file):
@@ -307,9 +307,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 # ------------------------------------------------------------------------------------ the runs
 def node_params(params_file) -> dict:
     """The node's parameters as the replays set them (``params_file`` + CROSS), typed, to read its states."""
-    from airloop_ros.demo import preset_params
+    from airloop_ros.params import read_params_file
 
-    p = preset_params(params_file)
+    p = read_params_file(params_file)
     p["retrieval.within_environment"] = False
     p["state.adopt_config"] = True  # only the model is wanted here, whatever the learner settings
     return p
@@ -345,7 +345,7 @@ def db_keyframes(db, gt: dict) -> list[tuple[int, int]]:
 
 def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[Path]]:
     """Replay every session for one node kind, each from the previous one's state and graph."""
-    from airloop_ros.demo import backend_name, run_replay
+    from airloop_ros.replay import backend_name, run_replay
 
     name = f"airloop_{kind}"
     bname = backend_name(name)
@@ -393,11 +393,13 @@ def consolidate_parked(state: Path, steps: int, params_file, log) -> dict:
 
 def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) -> dict:
     """The per-session figures (sessions after the first) and the forgetting probe of one node kind."""
-    from airloop_ros.demo import backend_name, preset_params, retrieval_recall
+    from airloop_ros.replay import backend_name
+    from airloop_ros.scoring import retrieval_recall
+    from airloop_ros.params import read_params_file
 
     name = f"airloop_{kind}"
     bname = backend_name(name)
-    pre = preset_params(args.params_file)
+    pre = read_params_file(args.params_file)
     top_k = int(pre["verification.top_k"])
     p = node_params(args.params_file)
     gt = {ns: v for _, (g, _) in bags for ns, v in g.items()}
@@ -473,7 +475,7 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
 
 
 def run_seed(seed: int, args, log) -> dict:
-    from airloop_ros.demo import render_bag
+    from airloop_ros.replay import render_bag
     from bags_tools.synth.world import DEFAULT_START_STAMP
 
     work = Path(tempfile.mkdtemp(prefix=f"bench_sessions_{seed}_"))
@@ -503,9 +505,9 @@ def main(argv=None) -> int:
     # a DDS domain of its own, away from real robots and other runs on the machine
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 200)))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from airloop_ros.demo import preset_params
+    from airloop_ros.params import read_params_file
 
-    top_k = int(preset_params(args.params_file)["verification.top_k"])
+    top_k = int(read_params_file(args.params_file)["verification.top_k"])
 
     def log(s):
         print(s, flush=True)

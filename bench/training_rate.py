@@ -1,10 +1,10 @@
 """Issue 30 part 5: does the learning node keep its training schedule at 10 Hz, trainer thread vs learner process?
 
-What it measures: per world seed, the demo's synthetic world (``airloop_ros.demo.render_bag``,
+What it measures: per world seed, the demo's synthetic world (``airloop_ros.replay.render_bag``,
 default the demo's first-day environments) is replayed over DDS at its real rate (10 Hz, /clock)
 through ONE node, ``/airloop_learning`` with the shipped defaults for this world (the synthetic
 preset ``airloop_ros/config/synthetic.yaml`` that ``make demo`` uses, training on) and its pose-graph
-backend (``airloop_ros.demo.run_replay``), once with ``training.mode:=thread`` (the trainer thread
+backend (``airloop_ros.replay.run_replay``), once with ``training.mode:=thread`` (the trainer thread
 inside the node process) and once with ``training.mode:=process`` (the learner in a process of its
 own): the two replays of a seed run back to back in this one command, the order alternating by
 seed, so the modes never share the CPU. Per replay:
@@ -70,7 +70,8 @@ import yaml
 
 from airloop_core.atomic import atomic_write_text
 from bench.results import jsonable
-from airloop_ros.demo import NODES, PRESET, preset_params, render_bag, run_replay
+from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
+from airloop_ros.params import read_params_file
 
 NODE = NODES[0]          # /airloop_learning: training on
 MODES = ("thread", "process")
@@ -563,7 +564,7 @@ def main(argv=None) -> int:
         print(f"note: {len(args.seeds)} seed(s); the issue's result asks for at least 3", flush=True)
     os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 200))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    p = preset_params()
+    p = read_params_file(PRESET)
     spk = float(p["training.steps_per_keyframe"])
     mode, source = default_mode()
     print(f"load average at start {os.getloadavg()}; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}; "

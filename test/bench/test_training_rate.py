@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from airloop_ros.demo import ReplayResult
+from airloop_ros.replay import ReplayResult
 from bench import training_rate as T
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from airloop_ros.demo import NODES, Match, ReplayResult, backend_name
+from airloop_ros.replay import NODES, backend_name, Match, ReplayResult
 from airloop_ros.demo_next_day import format_next_day, loop_segments, score_next_day, write_map_plot
 
 DAY = 86_400 * 10**9
