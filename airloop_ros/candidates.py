@@ -8,7 +8,7 @@ it passes the kept matches on to, and is handed to the worker as its
 replaced whole; a reference swap is atomic). Matches that a verifier checked
 (``Matches.checks``) become verified candidates with the verifier's body-frame
 pose and covariance when accepted. A match against another robot's shared
-keyframe (:class:`~airloop_ros.fleet.SharedKeyframe`, ``fleet.enabled``)
+keyframe (:class:`~airloop_ros.fleet_wire.SharedKeyframe`, ``fleet.enabled``)
 becomes an :class:`InterRobotCandidate`: ``query_robot`` this robot's id,
 ``match_robot`` the other's, no match pose (it lives in the other robot's
 odometry frame).
@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from .fleet import SharedKeyframe
+from .fleet_wire import SharedKeyframe
 from .records import Candidate, Matches
 from .stats import Stats
 

@@ -80,7 +80,7 @@ from airloop_msgs.srv import BeginEnvironment, Consolidate, LoadState, SaveState
 from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
-from .fleet import robot_id_from_namespace
+from .fleet_wire import robot_id_from_namespace
 from .params import PARAMS
 from .service_worker import ServiceWorker
 

@@ -35,7 +35,7 @@ shedding load, before keyframes are dropped), ``verification_mono.<fallback>``,
 With a fleet (``fleet.enabled``): each keyframe's features, with K at its image
 size, complete its share (:meth:`FleetStore.own_features`), and the other
 robots' matches in the keyframe's :class:`Matches` (records
-:class:`~airloop_ros.fleet.SharedKeyframe`, carrying their own features) are
+:class:`~airloop_ros.fleet_wire.SharedKeyframe`, carrying their own features) are
 verified too, against the features they came with, when their camera is this
 one (K and image size; else ``verification_skipped.foreign_camera_differs``);
 counted as well under ``verifications_inter_robot`` (``_accepted``), after the
@@ -61,7 +61,7 @@ from airloop_core.verification import (FeatureConfig, FeatureExtractor, LocalFea
                                        check_intrinsics)
 
 from .depth_pairing import DepthPairing
-from .fleet import SharedKeyframe
+from .fleet_wire import SharedKeyframe
 from .queues import DropOldestQueue
 from .records import Matches
 from .retrieval import RetrievalState

@@ -26,7 +26,7 @@ With a fleet (:class:`~airloop_ros.fleet.FleetStore`, ``fleet.enabled``) each
 keyframe is also handed to it to share, and queried against the other robots'
 keyframes (the fleet's own lock, after the retrieval lock is released): those
 matches follow the own ones in :attr:`Matches.matches`, their records
-:class:`~airloop_ros.fleet.SharedKeyframe`.
+:class:`~airloop_ros.fleet_wire.SharedKeyframe`.
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ def _features(n: int, seed: int):
 
 
 def _kf(robot: str, kid: int, session: int, dim: int, family: str, features=None, K=None):
-    from airloop_ros.fleet import SharedKeyframe
+    from airloop_ros.fleet_wire import SharedKeyframe
 
     d = np.random.default_rng(kid).normal(size=dim).astype(np.float32)
     return SharedKeyframe(robot, session, kid, 1_700_000_000_000_000_000 + kid * 10**8, "camera", "meadow", family,
@@ -55,7 +55,8 @@ def bytes_attack(args) -> dict:
     from airloop_msgs.msg import SharedKeyframe as Msg
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from airloop_ros.fleet import FleetStore, encode
+    from airloop_ros.fleet import FleetStore
+    from airloop_ros.fleet_wire import encode
     from airloop_ros.stats import Stats
 
     dim, family = 1024, "efficientnet_lite0-d1024-120x160-0123456789abcdef"
@@ -83,7 +84,8 @@ def forged_flood(n_honest: int = 300) -> dict:
     from airloop_msgs.msg import SharedKeyframe as Msg
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from airloop_ros.fleet import FleetStore, encode
+    from airloop_ros.fleet import FleetStore
+    from airloop_ros.fleet_wire import encode
     from airloop_ros.fleet_auth import sign
     from airloop_ros.stats import Stats
 

@@ -15,8 +15,9 @@ from airloop_msgs.msg import SharedKeyframe as Msg  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
 from airloop_core.verification import FeatureConfig, FeatureExtractor  # noqa: E402
-from airloop_ros.fleet import FleetRejected, FleetStore, SharedKeyframe, decode, encode  # noqa: E402
-from airloop_ros.fleet import robot_id_from_namespace  # noqa: E402
+from airloop_ros.fleet import FleetStore  # noqa: E402
+from airloop_ros.fleet_wire import FleetRejected, SharedKeyframe, decode, encode  # noqa: E402
+from airloop_ros.fleet_wire import robot_id_from_namespace  # noqa: E402
 from airloop_ros.fleet_auth import sign  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
 from bags_tools.synth import world  # noqa: E402

@@ -10,7 +10,8 @@ pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed"
 
 from airloop_msgs.msg import SharedKeyframe as Msg  # noqa: E402
 
-from airloop_ros.fleet import FleetStore, SharedKeyframe, encode  # noqa: E402
+from airloop_ros.fleet import FleetStore  # noqa: E402
+from airloop_ros.fleet_wire import SharedKeyframe, encode  # noqa: E402
 from airloop_ros.node import FLEET_QOS  # noqa: E402
 from airloop_ros.stats import Stats  # noqa: E402
 from airloop_ros.testing import latest_status, wait_for  # noqa: E402

@@ -282,7 +282,7 @@ def test_other_robots_matches_are_verified_after_the_own_and_shed_under_load(mak
     """A fleet: another robot's keyframes of the same route are in the store. Unloaded, they are
     verified (after the keyframe's own matches); with verification.shed_queue keyframes waiting,
     none is (verifications_inter_robot_shed) while the own keyframes still get their fit."""
-    from airloop_ros.fleet import SharedKeyframe
+    from airloop_ros.fleet_wire import SharedKeyframe
 
     eng = make(verification__top_k=3, verification__shed_queue=4, fleet__enabled=True, fleet__robot_id="robot1",
                fleet__top_k=2)
