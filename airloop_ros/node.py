@@ -81,7 +81,7 @@ from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
 from .fleet_wire import robot_id_from_namespace
-from .params import PARAMS
+from .params import PARAMS, RUNTIME, validate
 from .service_worker import ServiceWorker
 
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "FLEET_QOS", "pose_msg_to_array", "stamp_to_ns",
@@ -121,7 +121,9 @@ def _descriptor(spec) -> ParameterDescriptor:
     text = spec.description
     if spec.choices:
         text += f" One of: {', '.join(spec.choices)}."
-    d = ParameterDescriptor(description=text, read_only=True)
+    text += " Changeable at runtime." if spec.name in RUNTIME else " Read at start (a change needs a restart)."
+    # not read_only: a runtime change of the others is refused by _on_set_parameters, saying why
+    d = ParameterDescriptor(description=text, read_only=False)
     if spec.min is not None and not isinstance(spec.default, bool):
         if isinstance(spec.default, int):
             d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
@@ -166,6 +168,7 @@ class AirLoopNode(Node):
             super().destroy_node()  # leave no half-built node in the context
             raise
         p = self.engine.p
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._max_pixels = p["image.max_pixels"]
         # Wall-clock (monotonic) arrival of the last message per input, for STALE in diagnostics;
         # counted from start so an input that never arrives is stale too. One writer per key.
@@ -313,6 +316,30 @@ class AirLoopNode(Node):
                 self.engine.drop(exc.reason, str(exc))
                 return
             self.get_logger().info(f"environment topic: switched to {name!r}")
+
+    def _on_set_parameters(self, params):
+        """``ros2 param set``: the :data:`~airloop_ros.params.RUNTIME` parameters, validated as at start, go
+        into the engine's parameters (read at the next frame); any other is refused: it needs a restart."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        taken = {}
+        for prm in params:
+            if prm.name == "use_sim_time":
+                continue   # rclpy's own
+            if prm.name not in RUNTIME:
+                return SetParametersResult(successful=False, reason=(
+                    f"{prm.name} is read at start: changing it needs a node restart (changeable at runtime: "
+                    f"{', '.join(sorted(RUNTIME))})"))
+            try:
+                taken[prm.name] = validate({prm.name: prm.value})[prm.name]
+            except (KeyError, TypeError, ValueError) as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        self.engine.p.update(taken)
+        if "retrieval.min_similarity" in taken and self.engine.fleet is not None:
+            self.engine.fleet.min_similarity = taken["retrieval.min_similarity"]
+        for name, value in taken.items():
+            self.get_logger().info(f"parameter {name} set to {value!r} (from the next frame)")
+        return SetParametersResult(successful=True)
 
     def _on_shared(self, msg) -> None:
         try:

@@ -340,6 +340,13 @@ def defaults() -> dict[str, Any]:
     return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in PARAMS}
 
 
+# Parameters a running node takes at its next frame (each part reads them where it uses them);
+# ros2 param set on any other is refused with a message saying it needs a restart.
+RUNTIME = frozenset({"retrieval.min_similarity", "retrieval.min_similarity_other_environment",
+                     "verification.shed_queue", "training.idle_after_s", "training.idle_steps",
+                     "diagnostics.stale_after_s"})
+
+
 def validate(values: dict[str, Any]) -> dict[str, Any]:
     """Defaults overridden by ``values``; KeyError/TypeError/ValueError name the bad parameter."""
     out = defaults()

@@ -158,7 +158,8 @@ def test_node_loads_the_yaml_and_declares_descriptors(ros):
     assert sim.floating_point_range[0].from_value == -1.0 and sim.floating_point_range[0].to_value == 1.0
     k = descs["retrieval.exclude_recent_keyframes"]
     assert k.integer_range[0].from_value == 0
-    assert "One of" in descs["training.method"].description and descs["training.method"].read_only
+    assert "One of" in descs["training.method"].description and "needs a restart" in descs["training.method"].description
+    assert "Changeable at runtime" in descs["retrieval.min_similarity"].description
     assert all(d.description for d in descs.values())
 
 
@@ -173,6 +174,32 @@ def test_out_of_range_parameter_is_refused_by_rclpy(ros):
     with pytest.raises(ValueError, match="training.method"):
         AirLoopNode(context=ros.context, parameter_overrides=[
             Parameter("model.backbone", value="tiny"), Parameter("training.method", value="bogus")])
+
+
+def test_runtime_parameters_change_over_dds_and_the_others_say_they_need_a_restart(ros):
+    """ros2 param set, over DDS: a runtime parameter is validated as at start and reaches the engine;
+    any other is refused naming the restart."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterValue, ParameterType
+    from rcl_interfaces.srv import SetParameters
+
+    node = ros.airloop(training__enabled=False)
+    probe = ros.probe()
+
+    def set_one(name, value):
+        v = (ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value) if isinstance(value, float)
+             else ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value))
+        return probe.call(SetParameters, "set_parameters", parameters=[ParameterMsg(name=name, value=v)]).results[0]
+
+    r = set_one("retrieval.min_similarity", 0.7)
+    assert r.successful, r.reason
+    assert node.engine.p["retrieval.min_similarity"] == 0.7 == node.engine.worker.p["retrieval.min_similarity"]
+    r = set_one("retrieval.min_similarity", 1.5)   # out of its range, as at start
+    assert not r.successful and node.engine.p["retrieval.min_similarity"] == 0.7
+    r = set_one("verification.shed_queue", 2)
+    assert r.successful and node.engine.p["verification.shed_queue"] == 2
+    r = set_one("keyframes.min_distance_m", 2.0)
+    assert not r.successful and "needs a node restart" in r.reason and "retrieval.min_similarity" in r.reason
+    assert node.get_parameter("keyframes.min_distance_m").value != 2.0
 
 
 def test_yaml_file_is_the_generated_text():
