@@ -61,7 +61,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -81,7 +80,7 @@ from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
 from .fleet_wire import robot_id_from_namespace
-from .params import PARAMS, RUNTIME, validate
+from .params import PARAMS, RUNTIME, ros_descriptor, validate
 from .service_worker import ServiceWorker
 
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "FLEET_QOS", "pose_msg_to_array", "stamp_to_ns",
@@ -117,24 +116,6 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
-def _descriptor(spec) -> ParameterDescriptor:
-    text = spec.description
-    if spec.choices:
-        text += f" One of: {', '.join(spec.choices)}."
-    text += " Changeable at runtime." if spec.name in RUNTIME else " Read at start (a change needs a restart)."
-    # not read_only: a runtime change of the others is refused by _on_set_parameters, saying why
-    d = ParameterDescriptor(description=text, read_only=False)
-    if spec.min is not None and not isinstance(spec.default, bool):
-        if isinstance(spec.default, int):
-            d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
-        elif isinstance(spec.default, float):
-            d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max),
-                                                         step=0.0)]
-    if spec.choices:
-        d.additional_constraints = f"one of {list(spec.choices)}"
-    return d
-
-
 def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2, after: int = 20) -> str:
     """The inputs WARN when more than ``share`` of the frames (once ``after`` were processed) found no
     odometry at their stamp: says why (the measured lag against odom.wait_s, or no odometry near the
@@ -156,7 +137,7 @@ class AirLoopNode(Node):
     def __init__(self, node_name: str = "airloop_node", engine_hook=None, **kwargs):
         super().__init__(node_name, **kwargs)
         for spec in PARAMS:
-            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+            self.declare_parameter(spec.name, spec.default, ros_descriptor(spec, spec.name in RUNTIME))
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
         if values["fleet.enabled"] and not values["fleet.robot_id"]:
             values["fleet.robot_id"] = robot_id_from_namespace(self.get_namespace())

@@ -336,8 +336,8 @@ PARAMS: tuple[ParamSpec, ...] = (
 _BY_NAME = {p.name: p for p in PARAMS}
 
 
-def defaults() -> dict[str, Any]:
-    return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in PARAMS}
+def defaults(specs: tuple[ParamSpec, ...] = PARAMS) -> dict[str, Any]:
+    return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in specs}
 
 
 # Parameters a running node takes at its next frame (each part reads them where it uses them);
@@ -347,11 +347,13 @@ RUNTIME = frozenset({"retrieval.min_similarity", "retrieval.min_similarity_other
                      "diagnostics.stale_after_s"})
 
 
-def validate(values: dict[str, Any]) -> dict[str, Any]:
-    """Defaults overridden by ``values``; KeyError/TypeError/ValueError name the bad parameter."""
-    out = defaults()
+def validate(values: dict[str, Any], specs: tuple[ParamSpec, ...] | None = None) -> dict[str, Any]:
+    """Defaults overridden by ``values``; KeyError/TypeError/ValueError name the bad parameter.
+    ``specs``: another node's table (the backend's), default this node's :data:`PARAMS`."""
+    by_name = _BY_NAME if specs is None else {p.name: p for p in specs}
+    out = defaults(PARAMS if specs is None else specs)
     for name, v in values.items():
-        spec = _BY_NAME.get(name)
+        spec = by_name.get(name)
         if spec is None:
             raise KeyError(f"unknown parameter {name!r}")
         d = spec.default
@@ -379,8 +381,31 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
         if spec.choices is not None and v not in spec.choices:
             raise ValueError(f"parameter {name}={v!r} not one of {list(spec.choices)}")
         out[name] = v
-    check_memory_fits(out)
+    if specs is None:
+        check_memory_fits(out)
     return out
+
+
+def ros_descriptor(spec: ParamSpec, runtime: bool):
+    """The rcl_interfaces ParameterDescriptor of ``spec``: description (saying whether a running node
+    takes a change), range, choices. Not read_only: the node's set-parameters callback refuses a
+    change it cannot take, saying why."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    text = spec.description
+    if spec.choices:
+        text += f" One of: {', '.join(spec.choices)}."
+    text += " Changeable at runtime." if runtime else " Read at start (a change needs a restart)."
+    d = ParameterDescriptor(description=text, read_only=False)
+    if spec.min is not None and not isinstance(spec.default, bool):
+        if isinstance(spec.default, int):
+            d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
+        elif isinstance(spec.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max),
+                                                         step=0.0)]
+    if spec.choices:
+        d.additional_constraints = f"one of {list(spec.choices)}"
+    return d
 
 
 def check_memory_fits(p: dict[str, Any], ram_bytes: int | None = None) -> None:

@@ -52,6 +52,7 @@ while the bag is paused or not yet playing. Message stamps stay the data's
 
 from __future__ import annotations
 
+import inspect
 import os
 import sys
 from collections import Counter, deque
@@ -64,9 +65,11 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from airloop_core.posegraph import PoseGraph, Rejected
+from airloop_core.posegraph.graph import ROBUST_KERNELS
 from airloop_core.posegraph.io import read_session
 
 from .main import run
+from .params import ParamSpec, ros_descriptor, validate
 
 __all__ = ["PoseGraphNode", "main", "NODE_REASONS"]
 
@@ -84,27 +87,43 @@ NODE_REASONS = {
                         "single-robot graph holds only its own robot's keyframes",
 }
 
-PARAMS = {
-    "keyframes.topic": "airloop_node/keyframes",
-    "candidates.topic": "airloop_node/loop_candidates",
-    "candidates.use_unverified": False,
-    "odom.topic": "odom",
-    "odom.gap_s": 1.0,
-    "graph.robust_kernel": "cauchy",
-    "graph.robust_param": 5.0,
-    "graph.consistency_gate": 50.0,
-    "graph.max_speed_mps": 30.0,
-    "graph.stamp_tolerance_s": 1e-3,
-    "graph.hold_sigma_m": 2.0,
-    "graph.hold_keyframes": 20,
-    "graph.max_stamp_jump_s": 3600.0,
-    "graph.max_id_jump": 1_000_000,
-    "graph.load_dir": "",
-    "map_frame": "map",
-    "output.dir": "",
-    "output.allow_any_path": False,
-    "diagnostics.period_s": 1.0,
-}
+def _graph(name: str):
+    """PoseGraph's own default for ``name``: one home for the backend's graph settings."""
+    return inspect.signature(PoseGraph.__init__).parameters[name].default
+
+
+# The backend's parameters; RUNTIME ones a running backend takes (ros2 param set), the rest need a restart.
+SPECS = (
+    ParamSpec("keyframes.topic", "airloop_node/keyframes", "airloop_msgs/Keyframe topic (relative: in the namespace)."),
+    ParamSpec("candidates.topic", "airloop_node/loop_candidates", "airloop_msgs/LoopCandidate topic."),
+    ParamSpec("candidates.use_unverified", False, "Also add candidates without geometric verification."),
+    ParamSpec("odom.topic", "odom", "nav_msgs/Odometry, watched for gaps, resets and frame changes."),
+    ParamSpec("odom.gap_s", 1.0, "An odometry silence longer than this before a keyframe inflates its edge.",
+              1e-6, 3600.0),
+    ParamSpec("graph.robust_kernel", _graph("robust_kernel"), "Robust kernel of loop edges.",
+              choices=ROBUST_KERNELS),
+    ParamSpec("graph.robust_param", _graph("robust_param"), "The kernel's parameter.", 1e-6, 1e6),
+    ParamSpec("graph.consistency_gate", _graph("consistency_gate"), "Chi-square (6 dof) a loop's residual must "
+              "stay under given the graph's uncertainty; 0 = off.", 0.0, 1e9),
+    ParamSpec("graph.max_speed_mps", _graph("max_speed_mps"), "Faster motion between keyframes is an odometry "
+              "jump: a new segment.", 1e-3, 1e6),
+    ParamSpec("graph.stamp_tolerance_s", _graph("stamp_tolerance_s"), "A loop's stamps must match its keyframes' "
+              "within this.", 0.0, 10.0),
+    ParamSpec("graph.hold_sigma_m", _graph("hold_sigma_m"), "A loop the graph predicts looser than this waits "
+              "for a second consistent one.", 1e-6, 1e6),
+    ParamSpec("graph.hold_keyframes", _graph("hold_keyframes"), "Keyframes a held loop waits.", 1, 1000000),
+    ParamSpec("graph.max_stamp_jump_s", _graph("max_stamp_jump_s"), "A keyframe this far ahead waits for the next "
+              "to confirm it.", 1e-3, 1e12),
+    ParamSpec("graph.max_id_jump", _graph("max_id_jump"), "A keyframe id this far ahead waits for the next to "
+              "confirm it.", 1, 2**62),
+    ParamSpec("graph.load_dir", "", "Start from an earlier session's folder (this node's output.dir then)."),
+    ParamSpec("map_frame", "map", "Frame of ~/path and of the map <- odom correction."),
+    ParamSpec("output.dir", "", "Where the graph and trajectories are written at shutdown and by ~/write."),
+    ParamSpec("output.allow_any_path", False, "Let ~/write write outside output.dir."),
+    ParamSpec("diagnostics.period_s", 1.0, "Seconds between /diagnostics messages.", 1e-3, 3600.0),
+)
+PARAMS = {spec.name: spec.default for spec in SPECS}
+RUNTIME = frozenset({"candidates.use_unverified", "graph.consistency_gate", "graph.hold_sigma_m"})
 
 
 # counters that mean the map is less than it should be: the backend's diagnostics are WARN while any is
@@ -153,13 +172,9 @@ class PoseGraphNode(rclpy.node.Node):
         from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry, Path as PathMsg
 
-        for name, default in PARAMS.items():
-            self.declare_parameter(name, default)
-        p = {name: self.get_parameter(name).value for name in PARAMS}
-        if p["odom.gap_s"] <= 0:
-            raise ValueError(f"odom.gap_s must be > 0 s, got {p['odom.gap_s']}")
-        if p["diagnostics.period_s"] <= 0:
-            raise ValueError(f"diagnostics.period_s must be > 0 s, got {p['diagnostics.period_s']}")
+        for spec in SPECS:
+            self.declare_parameter(spec.name, spec.default, ros_descriptor(spec, spec.name in RUNTIME))
+        p = validate({spec.name: self.get_parameter(spec.name).value for spec in SPECS}, SPECS)
         self.p = p
         self.graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
                                max_speed_mps=p["graph.max_speed_mps"],
@@ -185,6 +200,7 @@ class PoseGraphNode(rclpy.node.Node):
         self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
         self.create_subscription(Odometry, p["odom.topic"], self._on_odom, ODOM_QOS)
         self.create_service(SaveState, "~/write", self._on_write)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -213,6 +229,30 @@ class PoseGraphNode(rclpy.node.Node):
         inside = np.sort(st[(st >= t0) & (st <= t1)])
         edges = np.concatenate([[t0], inside, [t1]])
         return bool(np.diff(edges).max() > self.p["odom.gap_s"])
+
+    def _on_set_parameters(self, params):
+        """``ros2 param set``: the :data:`RUNTIME` parameters validated and applied to the graph now; any
+        other refused: the graph and the subscriptions were built from it at start."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        taken = {}
+        for prm in params:
+            if prm.name == "use_sim_time":
+                continue
+            if prm.name not in RUNTIME:
+                return SetParametersResult(successful=False, reason=(
+                    f"{prm.name} is read at start: changing it needs a restart (changeable at runtime: "
+                    f"{', '.join(sorted(RUNTIME))})"))
+            try:
+                taken[prm.name] = validate({prm.name: prm.value}, SPECS)[prm.name]
+            except (KeyError, TypeError, ValueError) as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        self.p.update(taken)
+        if "graph.consistency_gate" in taken:
+            self.graph.consistency_gate = float(taken["graph.consistency_gate"]) or None
+        if "graph.hold_sigma_m" in taken:
+            self.graph.hold_sigma_m = float(taken["graph.hold_sigma_m"])
+        return SetParametersResult(successful=True)
 
     def _on_keyframe(self, msg) -> None:
         kid = int(msg.keyframe_id)

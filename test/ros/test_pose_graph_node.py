@@ -338,6 +338,23 @@ def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsew
         assert not fut.result().success and "outside output.dir" in fut.result().message
     assert (elsewhere / "pose_graph.g2o").read_text() == "the user's own graph\n"
 
+    # runtime parameters: the gate validated as at start and taken; anything else needs a restart
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    pc = driver.create_client(SetParameters, "/airloop_pose_graph/set_parameters")
+    assert pc.wait_for_service(timeout_sec=30)
+
+    def set_param(name, value):
+        v = (ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value) if isinstance(value, float)
+             else ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
+        fut = pc.call_async(SetParameters.Request(parameters=[ParameterMsg(name=name, value=v)]))
+        wait_for(fut.done, 30, "set_parameters")
+        return fut.result().results[0]
+    assert not set_param("graph.consistency_gate", -7.0).successful   # out of range, as at start
+    assert set_param("graph.consistency_gate", 30.0).successful
+    r = set_param("keyframes.topic", "/elsewhere")
+    assert not r.successful and "needs a restart" in r.reason
+
 
 def test_health_warnings_name_what_makes_the_backend_warn():
     from airloop_ros.pose_graph_node import health_warnings
