@@ -80,7 +80,7 @@ from .admission import InputRejected
 from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
 from .engine import Candidate, Engine
 from .fleet_wire import robot_id_from_namespace
-from .params import PARAMS, RUNTIME, ros_descriptor, validate
+from .params import PARAMS, RUNTIME, ros_descriptor, runtime_changes
 from .service_worker import ServiceWorker
 
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "FLEET_QOS", "pose_msg_to_array", "stamp_to_ns",
@@ -303,18 +303,9 @@ class AirLoopNode(Node):
         into the engine's parameters (read at the next frame); any other is refused: it needs a restart."""
         from rcl_interfaces.msg import SetParametersResult
 
-        taken = {}
-        for prm in params:
-            if prm.name == "use_sim_time":
-                continue   # rclpy's own
-            if prm.name not in RUNTIME:
-                return SetParametersResult(successful=False, reason=(
-                    f"{prm.name} is read at start: changing it needs a node restart (changeable at runtime: "
-                    f"{', '.join(sorted(RUNTIME))})"))
-            try:
-                taken[prm.name] = validate({prm.name: prm.value})[prm.name]
-            except (KeyError, TypeError, ValueError) as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
+        taken, refused = runtime_changes(params, RUNTIME, restart="a node restart")
+        if refused:
+            return SetParametersResult(successful=False, reason=refused)
         self.engine.p.update(taken)
         if "retrieval.min_similarity" in taken and self.engine.fleet is not None:
             self.engine.fleet.min_similarity = taken["retrieval.min_similarity"]

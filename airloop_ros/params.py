@@ -386,6 +386,25 @@ def validate(values: dict[str, Any], specs: tuple[ParamSpec, ...] | None = None)
     return out
 
 
+def runtime_changes(params, runtime: frozenset, specs: tuple[ParamSpec, ...] | None = None,
+                    restart: str = "a restart") -> tuple[dict[str, Any], str]:
+    """What a ``ros2 param set`` (rclpy ``Parameter`` objects) may change on a running node:
+    (validated name -> value, "") when every one is in ``runtime``; ({}, the reason) for the first
+    that is not (it needs ``restart``) or fails validation as at start. rclpy's ``use_sim_time`` passes."""
+    taken = {}
+    for prm in params:
+        if prm.name == "use_sim_time":
+            continue
+        if prm.name not in runtime:
+            return {}, (f"{prm.name} is read at start: changing it needs {restart} (changeable at runtime: "
+                        f"{', '.join(sorted(runtime))})")
+        try:
+            taken[prm.name] = validate({prm.name: prm.value}, specs)[prm.name]
+        except (KeyError, TypeError, ValueError) as exc:
+            return {}, str(exc)
+    return taken, ""
+
+
 def ros_descriptor(spec: ParamSpec, runtime: bool):
     """The rcl_interfaces ParameterDescriptor of ``spec``: description (saying whether a running node
     takes a change), range, choices. Not read_only: the node's set-parameters callback refuses a

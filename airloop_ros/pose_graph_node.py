@@ -69,7 +69,7 @@ from airloop_core.posegraph.graph import ROBUST_KERNELS
 from airloop_core.posegraph.io import read_session
 
 from .main import run
-from .params import ParamSpec, ros_descriptor, validate
+from .params import ParamSpec, ros_descriptor, runtime_changes, validate
 
 __all__ = ["PoseGraphNode", "main", "NODE_REASONS"]
 
@@ -235,18 +235,9 @@ class PoseGraphNode(rclpy.node.Node):
         other refused: the graph and the subscriptions were built from it at start."""
         from rcl_interfaces.msg import SetParametersResult
 
-        taken = {}
-        for prm in params:
-            if prm.name == "use_sim_time":
-                continue
-            if prm.name not in RUNTIME:
-                return SetParametersResult(successful=False, reason=(
-                    f"{prm.name} is read at start: changing it needs a restart (changeable at runtime: "
-                    f"{', '.join(sorted(RUNTIME))})"))
-            try:
-                taken[prm.name] = validate({prm.name: prm.value}, SPECS)[prm.name]
-            except (KeyError, TypeError, ValueError) as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
+        taken, refused = runtime_changes(params, RUNTIME, SPECS)
+        if refused:
+            return SetParametersResult(successful=False, reason=refused)
         self.p.update(taken)
         if "graph.consistency_gate" in taken:
             self.graph.consistency_gate = float(taken["graph.consistency_gate"]) or None

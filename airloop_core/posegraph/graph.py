@@ -327,9 +327,7 @@ class PoseGraph:
             pose = as_pose(odom_pose, f"keyframe {kid} pose", quat_tolerance=QUAT_TOLERANCE)
         except InvalidPose as e:
             self._reject("keyframe_bad_pose", str(e))
-        if not np.abs(pose[:3]).max() <= self.max_loop_translation_m:
-            self._reject("keyframe_bad_pose", f"keyframe {kid} position {pose[:3].tolist()} m is beyond "
-                                              f"max_loop_translation_m {self.max_loop_translation_m:g}")
+        self._check_extent(pose, "keyframe_bad_pose", f"keyframe {kid} position")
         if kid in self._index:
             self._reject("keyframe_duplicate", f"keyframe {kid} is already in the graph")
         if self._ids and (kid < self._ids[-1] or t <= self._stamps[-1]):
@@ -350,6 +348,13 @@ class PoseGraph:
             self._suspect = args
             return None
         return self._add_keyframe(*args)
+
+    def _check_extent(self, pose: np.ndarray, reason: str, what: str) -> None:
+        """Refuse (``reason``) a pose whose translation lies beyond ``max_loop_translation_m`` on any axis
+        (per axis: nothing overflows on the way)."""
+        if not np.abs(pose[:3]).max() <= self.max_loop_translation_m:
+            self._reject(reason, f"{what} {pose[:3].tolist()} m is beyond max_loop_translation_m "
+                                 f"{self.max_loop_translation_m:g}")
 
     def _jumps(self, id0: int, t0: float, id1: int, t1: float) -> bool:
         """Whether keyframe (id1, t1) lies implausibly far after (id0, t0), or not after it at all."""
@@ -533,9 +538,7 @@ class PoseGraph:
             rel = as_pose(relative_pose_match_query, f"loop {m} -> {q} relative pose", quat_tolerance=QUAT_TOLERANCE)
         except InvalidPose as e:
             self._reject("loop_bad_pose", str(e))
-        if not np.abs(rel[:3]).max() <= self.max_loop_translation_m:  # per axis: no overflow on the way
-            self._reject("loop_bad_pose", f"loop {m} -> {q} translation {rel[:3].tolist()} m is beyond "
-                                          f"max_loop_translation_m {self.max_loop_translation_m:g}")
+        self._check_extent(rel, "loop_bad_pose", f"loop {m} -> {q} translation")
         try:
             cov = check_covariance(covariance, f"loop {m} -> {q} covariance")
         except InvalidCovariance as e:
