@@ -6,11 +6,11 @@ Topics (relative names resolve in the node's namespace; ``~`` = node name):
 topic                                     type                                   QoS / when
 ========================================  =====================================  ==============================
 ``image.topic`` (camera/image_raw)        sensor_msgs/Image or CompressedImage   sub, sensor data (best effort, 5)
-``odom.topic`` (odom)                     nav_msgs/Odometry or PoseStamped       sub, reliable keep-last 100
+``odom.topic`` (odom)                     nav_msgs/Odometry or PoseStamped       sub, best effort keep-last 100
 ``environment.topic``                     std_msgs/String                        sub, reliable transient-local
 (airloop/environment)                                                            keep-last 1 (latched)
 ``depth.topic`` (camera/depth/image_raw)  sensor_msgs/Image 32FC1 / 16UC1        sub, sensor data (best effort, 5)
-``camera_info.topic`` (camera/camera_info) sensor_msgs/CameraInfo                sub, reliable keep-last 5
+``camera_info.topic`` (camera/camera_info) sensor_msgs/CameraInfo                sub, best effort keep-last 5
 ``labels.backend_path_topic``             nav_msgs/Path                          sub when labels.pose_source is
 (airloop_pose_graph/path)                                                        backend, reliable keep-last 5
 ``proximity.poses_topic``                 airloop_msgs/KeyframePoses             sub when proximity.enabled,
@@ -92,7 +92,11 @@ KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliabili
 # of old ones (each writer would otherwise hold its history of large messages for every late joiner).
 FLEET_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 _INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE)
-_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# Sensor inputs are read best effort (REP 2003 sensor data): a best-effort reader matches both
+# best-effort and reliable writers, a reliable reader only reliable ones (drivers and VIO front ends
+# often publish best effort). Odometry keeps a deep queue: images wait for it.
+SENSOR_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+SENSOR_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
 # Latched: the environment is a state, not an event; a late subscriber needs the current one.
 # Publishers keep the last name only (a late joiner must not replay old switches); the node's
 # reader queues a few so that quick switches are not lost while an image is being decoded.
@@ -175,15 +179,15 @@ class AirLoopNode(Node):
             self.create_subscription(Image, p["image.topic"], self._on_image, qos_profile_sensor_data,
                                      callback_group=images)
         if p["odom.type"] == "odometry":
-            self.create_subscription(Odometry, p["odom.topic"], self._on_odometry, _ODOM_QOS, callback_group=odom)
+            self.create_subscription(Odometry, p["odom.topic"], self._on_odometry, SENSOR_ODOM_QOS, callback_group=odom)
         else:
-            self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, _ODOM_QOS,
+            self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, SENSOR_ODOM_QOS,
                                      callback_group=odom)
         if p["depth.topic"] and p["verification.enabled"]:
             self.create_subscription(Image, p["depth.topic"], self._on_depth, qos_profile_sensor_data,
                                      callback_group=MutuallyExclusiveCallbackGroup())
         if p["verification.enabled"]:
-            self.create_subscription(CameraInfo, p["camera_info.topic"], self._on_camera_info, _INFO_QOS,
+            self.create_subscription(CameraInfo, p["camera_info.topic"], self._on_camera_info, SENSOR_INFO_QOS,
                                      callback_group=odom)
         if p["labels.pose_source"] == "backend":
             self.create_subscription(Path, p["labels.backend_path_topic"], self._on_backend_path, _INFO_QOS,
