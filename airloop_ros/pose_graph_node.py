@@ -10,6 +10,7 @@ in  airloop_node/loop_candidates        airloop_msgs/LoopCandidate          reli
 in  odom                                nav_msgs/Odometry                   best effort (matches any), 100
 out ~/path                              nav_msgs/Path (frame map_frame)     reliable, after each change
 out ~/map_to_odom                       geometry_msgs/TransformStamped      reliable, after each change
+out /tf                                 tf2_msgs/TFMessage (map <- odom)    reliable, keep last 100, tf.publish_rate_hz
 out ~/keyframe_poses                    airloop_msgs/KeyframePoses          reliable, after each change
 out /diagnostics                        diagnostic_msgs/DiagnosticArray     every diagnostics.period_s (steady clock)
 srv ~/write                             airloop_msgs/SaveState              graph + trajectories to a folder
@@ -32,8 +33,20 @@ the newest one (``graph.max_stamp_jump_s``, ``graph.max_id_jump``) waits for the
 next one to confirm it, so one bad stamp or id cannot lock the graph. Files (``~/write``,
 only inside ``output.dir`` unless ``output.allow_any_path``,
 and at shutdown when ``output.dir`` is set): ``pose_graph.g2o``,
-``trajectory.tum`` (optimised keyframes), ``odometry.tum`` (raw keyframe
-odometry), written atomically, then ``manifest.json`` (their sizes and SHA-256) last.
+``trajectory_segment_<k>.tum`` (optimised keyframes, one file per connected segment:
+segments no loop ties share no frame), ``trajectory.tum`` (the one holding the newest
+keyframe), ``odometry.tum`` (raw keyframe odometry), written atomically, then
+``manifest.json`` (their sizes and SHA-256) last (:func:`airloop_core.posegraph.io.write_session`).
+
+``/tf``: map_frame -> the odometry frame (the keyframes' frame_id, else the odometry's),
+the value of ``~/map_to_odom``, broadcast every 1 / ``tf.publish_rate_hz`` s on the steady
+clock (as diagnostics) so tf2 listeners keep it between graph changes. Stamped with the
+newest odometry stamp received plus ``tf.future_dating_s`` (slam_toolbox's
+transform_timeout): a listener can then look up map -> base_link at the newest odometry
+stamp without extrapolating. Nothing is broadcast before the first odometry message (no
+stamp to give it); from then until the first keyframe the value is identity (the map
+frame starts as the odometry frame). ``tf.enabled`` false (or rate 0) leaves ``/tf`` to
+another node.
 
 Multi-session: ``graph.load_dir`` (a folder this node wrote, e.g. yesterday's
 ``output.dir``) starts the graph from that session
@@ -77,6 +90,8 @@ KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliabili
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 OUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# tf2's TransformBroadcaster default for /tf (volatile): listeners built with tf2's defaults match it.
+TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 NODE_REASONS = {
     "loop_unverified": "candidate not geometrically verified (candidates.use_unverified is false)",
@@ -118,12 +133,18 @@ SPECS = (
               "confirm it.", 1, 2**62),
     ParamSpec("graph.load_dir", "", "Start from an earlier session's folder (this node's output.dir then)."),
     ParamSpec("map_frame", "map", "Frame of ~/path and of the map <- odom correction."),
+    ParamSpec("tf.enabled", True, "Broadcast map_frame -> odometry frame on /tf (tf2_msgs/TFMessage); false when "
+              "another node owns that transform."),
+    ParamSpec("tf.publish_rate_hz", 20.0, "Rate of the /tf broadcast (steady clock); 0 = none.", 0.0, 1000.0),
+    ParamSpec("tf.future_dating_s", 0.1, "Added to the newest odometry stamp to stamp /tf (slam_toolbox's "
+              "transform_timeout), so lookups at the newest odometry stamp need no extrapolation.", 0.0, 10.0),
     ParamSpec("output.dir", "", "Where the graph and trajectories are written at shutdown and by ~/write."),
     ParamSpec("output.allow_any_path", False, "Let ~/write write outside output.dir."),
     ParamSpec("diagnostics.period_s", 1.0, "Seconds between /diagnostics messages.", 1e-3, 3600.0),
 )
 PARAMS = {spec.name: spec.default for spec in SPECS}
-RUNTIME = frozenset({"candidates.use_unverified", "graph.consistency_gate", "graph.hold_sigma_m"})
+RUNTIME = frozenset({"candidates.use_unverified", "graph.consistency_gate", "graph.hold_sigma_m",
+                     "tf.future_dating_s"})
 
 
 # counters that mean the map is less than it should be: the backend's diagnostics are WARN while any is
@@ -203,6 +224,15 @@ class PoseGraphNode(rclpy.node.Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.pub_tf2 = None
+        if p["tf.enabled"] and p["tf.publish_rate_hz"] > 0:
+            from tf2_msgs.msg import TFMessage
+
+            self._TFMessage = TFMessage
+            self.pub_tf2 = self.create_publisher(TFMessage, "/tf", TF_QOS)
+            # Steady clock: like diagnostics, it must run while a bag (use_sim_time) is paused.
+            self.create_timer(1.0 / p["tf.publish_rate_hz"], self._broadcast_tf,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # ------------------------------------------------------------ inputs
 
@@ -307,16 +337,27 @@ class PoseGraphNode(rclpy.node.Node):
             _fill_pose(ps.pose, pose)
             path.poses.append(ps)
         self.pub_path.publish(path)
+        self.pub_tf.publish(self._map_to_odom_msg(stamps[-1]))
+        self._publish_keyframe_poses(stamps[-1], poses)
+
+    def _map_to_odom_msg(self, stamp: float):
+        """map_frame <- odometry frame (the graph's newest segment's correction) at ``stamp``."""
         tf = self._TransformStamped()
         tf.header.frame_id = self.p["map_frame"]
-        tf.child_frame_id = self._kf_frame or "odom"
-        _to_time(tf.header.stamp, stamps[-1])
+        tf.child_frame_id = self._kf_frame or self._odom_frame or "odom"
+        _to_time(tf.header.stamp, stamp)
         c = self.graph.map_to_odom()
         tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (float(v) for v in c[:3])
         r = tf.transform.rotation
         r.x, r.y, r.z, r.w = (float(v) for v in c[3:])
-        self.pub_tf.publish(tf)
-        self._publish_keyframe_poses(stamps[-1], poses)
+        return tf
+
+    def _broadcast_tf(self) -> None:
+        # No odometry yet: no stamp that means anything to a listener, so nothing (as slam_toolbox).
+        if self._last_odom_stamp is None:
+            return
+        stamp = self._last_odom_stamp + self.p["tf.future_dating_s"]
+        self.pub_tf2.publish(self._TFMessage(transforms=[self._map_to_odom_msg(stamp)]))
 
     def _publish_keyframe_poses(self, newest_stamp: float, poses: np.ndarray) -> None:
         """Map poses, tied groups and the newest keyframe's marginal covariance, for airloop_node's proximity."""
@@ -373,7 +414,8 @@ class PoseGraphNode(rclpy.node.Node):
         self.pub_diag.publish(arr)
 
     def write_outputs(self, folder) -> Path:
-        """pose_graph.g2o, trajectory.tum, odometry.tum and manifest.json into ``folder`` (created if missing)."""
+        """pose_graph.g2o, trajectory.tum, trajectory_segment_<k>.tum, odometry.tum and manifest.json into
+        ``folder`` (created if missing)."""
         return self.graph.write_session(folder)
 
     def write_folder(self, path: str) -> str:

@@ -25,7 +25,8 @@ import numpy as np
 
 NODES = ("airloop_learning", "airloop_frozen")
 PRESET = Path(__file__).resolve().parent / "config" / "synthetic.yaml"
-PLAY_TOPICS = ("/camera/image_raw", "/odom", "/airloop/environment", "/camera/depth/image_raw", "/camera/camera_info")
+PLAY_TOPICS = ("/camera/image_raw", "/odom", "/airloop/environment", "/camera/depth/image_raw", "/camera/camera_info",
+               "/tf_static")
 
 
 @dataclass(frozen=True)
@@ -166,6 +167,7 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
 
     from airloop_ros.database import KeyframeDatabase
     from airloop_ros.node import CANDIDATE_QOS
+    from bags_tools.bag_reader import open_reader
     from airloop_ros.testing import RosHarness, wait_for
 
     rp = Replay(work)
@@ -208,7 +210,9 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
             seen = {st.hardware_id for arr in probe.got(probe.diagnostics) for st in arr.status}
             return all(i in seen for i in ids)
         wait_for(up, 180, "nodes and backends up")
-        topics = [t for t in PLAY_TOPICS if probe.count_subscribers(t) >= len(nodes)]
+        with open_reader(bag) as reader:
+            in_bag = set(reader.topics())  # an older bag has no /tf_static
+        topics = [t for t in PLAY_TOPICS if t in in_bag and probe.count_subscribers(t) >= len(nodes)]
         log(f"[replay] nodes and backends up; replaying {n_images} frames at {play_rate}x on {' '.join(topics)}")
         play = rp.start("play", [sys.executable, "-m", "bags_tools.play", str(bag), "--rate", str(play_rate),
                                  "--topics", *topics, "--wait-for-subscribers", str(len(nodes)),
@@ -269,15 +273,14 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
 
 
 def _read_backend(folder: Path):
-    from airloop_core.posegraph.io import read_tum
+    from airloop_core.posegraph.io import read_session
 
-    st, opt = read_tum(folder / "trajectory.tum")
-    st2, odo = read_tum(folder / "odometry.tum")
-    if not len(st):
-        return None
-    if not np.array_equal(st, st2):
-        raise RuntimeError(f"{folder}: trajectory.tum and odometry.tum name different keyframes")
-    return st, opt, odo
+    # Every keyframe, from the graph: trajectory.tum holds only the newest connected segment.
+    try:
+        _, st, opt, _, odo = read_session(folder)
+    except ValueError as e:
+        raise RuntimeError(str(e)) from None
+    return (st, opt, odo) if len(st) else None
 
 
 def render_bag(bag: Path, seed: int, envs: list[str], frames_per_env: int, odom_noise: float = 1.0,

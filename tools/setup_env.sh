@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Reproducible, idempotent setup: .venv with pinned wheels + airloop_msgs built
-# against them with the system cmake/gcc, + this package installed editable.
+# Reproducible, idempotent setup: .venv with pinned wheels + the interface packages
+# (airloop_msgs, and tf2_msgs, which has no wheel) built against them with the
+# system cmake/gcc, + this package installed editable.
 #
 # A stamp (.venv/.airloop-setup) records a hash of everything the setup depends
 # on; it is written last, so a run killed mid-way leaves no stamp and the next
@@ -10,8 +11,9 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.airloop-setup"
-BUILD="$ROOT/build/airloop_msgs"
-MSGS="$ROOT/msg_defs/airloop_msgs"
+# Interface packages built into the venv, in build order. tf2_msgs: /tf and
+# /tf_static need tf2_msgs/msg/TFMessage and no wheel provides it.
+MSG_PKGS=(tf2_msgs airloop_msgs)
 
 die() { echo "setup: $*" >&2; exit 1; }
 
@@ -43,14 +45,16 @@ flock 9
 
 hash_inputs() {
   { cat "$ROOT/requirements.txt" "$ROOT/tools/setup_env.sh" "$ROOT/setup.py" "$ROOT/setup.cfg";
-    find "$MSGS" -type f \( -name '*.msg' -o -name '*.srv' -o -name 'CMakeLists.txt' -o -name 'package.xml' \) \
-      | LC_ALL=C sort | xargs cat; "$PY" -V; } | sha256sum | cut -d' ' -f1
+    for pkg in "${MSG_PKGS[@]}"; do
+      find "$ROOT/msg_defs/$pkg" -type f \( -name '*.msg' -o -name '*.srv' -o -name 'CMakeLists.txt' -o -name 'package.xml' \) \
+        | LC_ALL=C sort | xargs cat
+    done; "$PY" -V; } | sha256sum | cut -d' ' -f1
 }
 WANT="$(hash_inputs)"
 
 venv_ok() { [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import sys' >/dev/null 2>&1; }
 verify() {
-  "$VENV/bin/python" -c 'from airloop_msgs.msg import LoopCandidate; from airloop_msgs.srv import SaveState, LoadState, BeginEnvironment, Consolidate; import rclpy, torch, airloop_core' >/dev/null 2>&1
+  "$VENV/bin/python" -c 'from airloop_msgs.msg import LoopCandidate; from airloop_msgs.srv import SaveState, LoadState, BeginEnvironment, Consolidate; from tf2_msgs.msg import TFMessage; import rclpy, torch, airloop_core' >/dev/null 2>&1
 }
 
 if venv_ok && [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && verify; then
@@ -96,23 +100,27 @@ if left:
     sys.exit(f"setup: could not fix wheel CMake exports: {left[:3]}")
 PYEOF
 
-# --- 5. build + install airloop_msgs into the venv ---------------------------
-echo "setup: building airloop_msgs with $(cmake --version | head -1)" >&2
+# --- 5. build + install the interface packages into the venv ---------------
 export AMENT_PREFIX_PATH="$VENV"
-mkdir -p "$BUILD"
-if ! { cmake -S "$MSGS" -B "$BUILD" -DCMAKE_INSTALL_PREFIX="$VENV" -DCMAKE_PREFIX_PATH="$VENV" \
-        -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release \
-        >"$ROOT/build/airloop_msgs.configure.log" 2>&1 \
-     && cmake --build "$BUILD" -j"$(nproc)" >"$ROOT/build/airloop_msgs.build.log" 2>&1 \
-     && cmake --install "$BUILD" >"$ROOT/build/airloop_msgs.install.log" 2>&1; }; then
-  tail -20 "$ROOT"/build/airloop_msgs.*.log >&2 || true
-  die "building airloop_msgs failed; full logs in build/airloop_msgs.{configure,build,install}.log"
-fi
+build_msgs() {
+  local pkg="$1" src="$ROOT/msg_defs/$1" build="$ROOT/build/$1"
+  echo "setup: building $pkg with $(cmake --version | head -1)" >&2
+  mkdir -p "$build"
+  if ! { cmake -S "$src" -B "$build" -DCMAKE_INSTALL_PREFIX="$VENV" -DCMAKE_PREFIX_PATH="$VENV" \
+          -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release \
+          >"$ROOT/build/$pkg.configure.log" 2>&1 \
+       && cmake --build "$build" -j"$(nproc)" >"$ROOT/build/$pkg.build.log" 2>&1 \
+       && cmake --install "$build" >"$ROOT/build/$pkg.install.log" 2>&1; }; then
+    tail -20 "$ROOT"/build/"$pkg".*.log >&2 || true
+    die "building $pkg failed; full logs in build/$pkg.{configure,build,install}.log"
+  fi
+}
+for pkg in "${MSG_PKGS[@]}"; do build_msgs "$pkg"; done
 
 # --- 6. this package (entry points), editable, no dependency resolution -----
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$ROOT" \
   >"$ROOT/build/pip-editable.log" 2>&1 || { tail -20 "$ROOT/build/pip-editable.log" >&2; die "installing this package (pip install -e .) failed; log: build/pip-editable.log"; }
 
-verify || die "verification failed: '$VENV/bin/python -c \"from airloop_msgs.msg import LoopCandidate\"' does not work"
+verify || die "verification failed: '$VENV/bin/python -c \"from airloop_msgs.msg import LoopCandidate; from tf2_msgs.msg import TFMessage\"' does not work"
 echo "$WANT" > "$STAMP.tmp" && mv "$STAMP.tmp" "$STAMP"
 echo "setup: done in $((SECONDS - T0)) s" >&2

@@ -819,11 +819,12 @@ class PoseGraph:
         return write_tum(path, stamps, poses)
 
     def write_session(self, folder):
-        """The session folder a later session starts from (:func:`.io.write_session`, :meth:`load_session`)."""
+        """The session folder a later session starts from (:func:`.io.write_session`, :meth:`load_session`):
+        one TUM file per group of :meth:`groups`, the segments that share a frame."""
         ids, stamps, poses = self.trajectory()
         _, _, odom = self.odometry_trajectory()
         edges = [(a, b, p, c) for k, a, b, p, c in self.edges() if k != "prior"]
-        return write_session(folder, ids, stamps, poses, odom, edges)
+        return write_session(folder, ids, stamps, poses, odom, edges, groups=self.groups())
 
     def write_g2o(self, path):
         """The graph (optimised poses, odometry and loop edges; priors are not part of g2o) as g2o (atomic)."""

@@ -9,27 +9,51 @@ order (x y z then rotation), i.e. the inverse of the ROS-order covariance.
 Robust kernels are not part of the format; the file keeps the Gaussian part.
 
 A session folder (what the backend writes, what a later session starts from) holds
-:data:`SESSION_FILES`, each written atomically, then :data:`MANIFEST` (their sizes and
-SHA-256) last: a set torn by a crash between two files is refused on reading.
+:data:`SESSION_FILES` and one ``trajectory_segment_<k>.tum`` per connected segment, each
+written atomically, then :data:`MANIFEST` (their sizes and SHA-256) last: a set torn by a
+crash between two files is refused on reading. Segments that no loop ties together have
+no common frame, so one TUM file of all of them misleads evo's aligned APE: each gets a file
+of its own (k = 0, 1, ... in the order of their first keyframes), ``trajectory.tum`` is the
+one holding the newest keyframe (the map the robot is in now), and the whole graph lives in
+``pose_graph.g2o`` and ``odometry.tum`` (every keyframe's stamp), which a later session loads.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import re
 from pathlib import Path
 
 import numpy as np
 
-from airloop_core.atomic import atomic_write_text
+from airloop_core.atomic import atomic_write_text, remove_stale_temporaries
 
 from .covariance import check_covariance
 
-__all__ = ["MANIFEST", "SESSION_FILES", "read_g2o", "read_session", "read_tum", "write_g2o", "write_session",
-           "write_tum"]
+__all__ = ["MANIFEST", "SEGMENT_GLOB", "SESSION_FILES", "read_g2o", "read_session", "read_tum", "segment_files",
+           "segment_name", "write_g2o", "write_session", "write_tum"]
 
 MANIFEST = "manifest.json"
 SESSION_FILES = ("pose_graph.g2o", "trajectory.tum", "odometry.tum")
+SEGMENT_GLOB = "trajectory_segment_*.tum"
+_SEGMENT_RE = re.compile(r"trajectory_segment_(0|[1-9][0-9]*)\.tum\Z")
+
+
+def segment_name(k: int) -> str:
+    """File name of connected segment ``k`` of a session folder."""
+    return f"trajectory_segment_{int(k)}.tum"
+
+
+def segment_files(folder) -> list[Path]:
+    """The ``trajectory_segment_<k>.tum`` files in ``folder``, by k."""
+    folder = Path(folder)
+    try:
+        names = [(int(m.group(1)), n) for n in os.listdir(folder) if (m := _SEGMENT_RE.match(n))]
+    except FileNotFoundError:
+        return []
+    return [folder / n for _, n in sorted(names)]
 
 
 def _poses(poses, n: int, name: str = "poses") -> np.ndarray:
@@ -141,40 +165,86 @@ def _digest(path: Path) -> dict:
     return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def write_session(folder, ids, stamps, poses, odometry, edges) -> Path:
-    """A session folder (module docstring): the g2o graph of ``ids``/``poses``/``edges``, the
-    optimised (``poses``) and raw (``odometry``) keyframe trajectories as TUM, the manifest."""
+def _segments(groups, n: int) -> list[np.ndarray]:
+    """Keyframe indices of each connected segment, ordered by their first keyframe."""
+    g = np.zeros(n, dtype=np.int64) if groups is None else np.asarray(groups).ravel()
+    if len(g) != n:
+        raise ValueError(f"groups must have one entry per keyframe ({n}), got {len(g)}")
+    _, first = np.unique(g, return_index=True)
+    return [np.flatnonzero(g == g[i]) for i in sorted(first)]
+
+
+def write_session(folder, ids, stamps, poses, odometry, edges, groups=None) -> Path:
+    """A session folder (module docstring): the g2o graph of ``ids``/``poses``/``edges``, the raw
+    (``odometry``) keyframe trajectory, the optimised (``poses``) one per connected segment
+    (``groups``: per keyframe its segment's label, e.g. :meth:`PoseGraph.groups`; None: one), the
+    manifest. Segment files of an earlier write that this one does not produce are removed before
+    the manifest, which lists exactly this write's files."""
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    write_g2o(out / "pose_graph.g2o", ids, poses, edges)
-    write_tum(out / "trajectory.tum", stamps, poses)
-    write_tum(out / "odometry.tum", stamps, odometry)
-    atomic_write_text(out / MANIFEST, json.dumps({name: _digest(out / name) for name in SESSION_FILES}, indent=1))
+    st = np.asarray(stamps, dtype=np.float64).ravel()
+    p = _poses(poses, len(st))
+    segs = _segments(groups, len(st))
+    write_g2o(out / "pose_graph.g2o", ids, p, edges)
+    newest = next((s for s in segs if s[-1] == len(st) - 1), np.arange(0))
+    write_tum(out / "trajectory.tum", st[newest], p[newest])
+    write_tum(out / "odometry.tum", st, odometry)
+    names = [segment_name(k) for k in range(len(segs))]
+    for name, s in zip(names, segs):
+        write_tum(out / name, st[s], p[s])
+    # A reader trusting the manifest never mixes writes; one globbing the folder must not find
+    # the higher-numbered segments of an earlier, more fragmented write either.
+    for old in segment_files(out):
+        if old.name not in names and (old.is_symlink() or old.is_file()):
+            old.unlink(missing_ok=True)
+            remove_stale_temporaries(old)
+    listed = list(SESSION_FILES) + names
+    atomic_write_text(out / MANIFEST, json.dumps({name: _digest(out / name) for name in listed}, indent=1))
     return out
+
+
+def _check_part(folder: Path, name: str, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Indices of ``name``'s keyframes among the session's (stamps increase); ValueError where
+    a stamp is not a keyframe's or a pose disagrees with pose_graph.g2o."""
+    st, p = read_tum(folder / name)
+    idx = np.searchsorted(stamps, st)
+    if np.any(idx >= len(stamps)) or not np.array_equal(stamps[np.minimum(idx, len(stamps) - 1)], st):
+        raise ValueError(f"session {folder}: {name} has stamps that are not keyframes of odometry.tum")
+    if not np.allclose(p, poses[idx], atol=1e-6):
+        raise ValueError(f"session {folder}: {name} and pose_graph.g2o disagree on the poses")
+    return idx
 
 
 def read_session(folder):
     """(ids, stamps, poses, edges, odometry) of a session folder, checked against its manifest
     (when there is one: older folders have none) and across its files; ``ValueError`` naming what
-    does not fit."""
+    does not fit. Poses come from pose_graph.g2o, stamps from odometry.tum: ``trajectory.tum``
+    holds only one connected segment (in older folders: every keyframe)."""
     folder = Path(folder)
     for name in SESSION_FILES:
         if not (folder / name).is_file():
             raise ValueError(f"session {folder}: {name} is missing")
+    segments = [f.name for f in segment_files(folder)]
     if (folder / MANIFEST).is_file():
         try:
             manifest = json.loads((folder / MANIFEST).read_text())
         except ValueError as e:
             raise ValueError(f"session {folder}: {MANIFEST} is not JSON ({e})") from None
-        for name in SESSION_FILES:
-            if not isinstance(manifest, dict) or manifest.get(name) != _digest(folder / name):
+        if not isinstance(manifest, dict):
+            raise ValueError(f"session {folder}: {MANIFEST} is not a JSON object")
+        for name in list(SESSION_FILES) + [n for n in manifest if _SEGMENT_RE.match(n)]:
+            if not (folder / name).is_file() or manifest.get(name) != _digest(folder / name):
                 raise ValueError(f"session {folder}: {name} does not match {MANIFEST} (a write torn by a crash?)")
+        for name in segments:
+            if name not in manifest:
+                raise ValueError(f"session {folder}: {name} is not in {MANIFEST} (left by another write?)")
     ids, poses, edges = read_g2o(folder / "pose_graph.g2o")
-    stamps, opt = read_tum(folder / "trajectory.tum")
-    odo_stamps, odo = read_tum(folder / "odometry.tum")
-    if len(stamps) != len(ids) or not np.array_equal(stamps, odo_stamps):
-        raise ValueError(f"session {folder}: pose_graph.g2o has {len(ids)} keyframes, trajectory.tum {len(stamps)}, "
-                         f"odometry.tum {len(odo_stamps)} (or other stamps)")
-    if not np.allclose(opt, poses, atol=1e-6):
-        raise ValueError(f"session {folder}: trajectory.tum and pose_graph.g2o disagree on the poses")
+    stamps, odo = read_tum(folder / "odometry.tum")
+    if len(stamps) != len(ids) or np.any(np.diff(stamps) <= 0):
+        raise ValueError(f"session {folder}: pose_graph.g2o has {len(ids)} keyframes, odometry.tum {len(stamps)} "
+                         "(or stamps that do not increase)")
+    _check_part(folder, "trajectory.tum", stamps, poses)
+    seen = [_check_part(folder, name, stamps, poses) for name in segments]
+    if seen and not np.array_equal(np.sort(np.concatenate(seen)), np.arange(len(ids))):
+        raise ValueError(f"session {folder}: the {SEGMENT_GLOB} files do not hold every keyframe exactly once")
     return ids, stamps, poses, edges, odo

@@ -6,6 +6,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ pytest.importorskip("airloop_msgs.msg", reason="airloop_msgs is not built/instal
 import rclpy  # noqa: E402
 import rclpy.node  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from airloop_ros.pose_graph_node import CANDIDATE_QOS, KEYFRAME_QOS, OUT_QOS  # noqa: E402
 from airloop_ros.testing import wait_for  # noqa: E402
@@ -53,10 +55,18 @@ class Driver(rclpy.node.Node):
         self.pub_lc = self.create_publisher(LoopCandidate, "/airloop_node/loop_candidates", CANDIDATE_QOS)
         self.pub_odom = self.create_publisher(Odometry, "/odom", 100)
         self.lock = threading.Lock()
-        self.paths, self.tfs, self.diags = [], [], []
+        self.paths, self.tfs, self.diags, self.tf_broadcasts = [], [], [], []
         self.create_subscription(Path, "/airloop_pose_graph/path", self._keep(self.paths), OUT_QOS)
         self.create_subscription(TransformStamped, "/airloop_pose_graph/map_to_odom", self._keep(self.tfs), OUT_QOS)
         self.create_subscription(DiagnosticArray, "/diagnostics", self._keep(self.diags), OUT_QOS)
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:   # tf2_msgs not built: only the /tf test needs it (and skips)
+            TFMessage = None
+        if TFMessage is not None:
+            # What a tf2 TransformListener subscribes with: reliable, keep last 100, volatile.
+            tf_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+            self.create_subscription(TFMessage, "/tf", self._keep(self.tf_broadcasts), tf_qos)
 
     def _keep(self, store):
         def cb(msg):
@@ -354,6 +364,105 @@ def test_one_bad_message_cannot_stop_or_bend_the_backend_nor_make_it_write_elsew
     assert set_param("graph.consistency_gate", 30.0).successful
     r = set_param("keyframes.topic", "/elsewhere")
     assert not r.successful and "needs a restart" in r.reason
+
+
+def _ns(t) -> int:
+    return t.sec * 10**9 + t.nanosec
+
+
+def _xyzq(tf) -> tuple:
+    t, r = tf.transform.translation, tf.transform.rotation
+    return (t.x, t.y, t.z, r.x, r.y, r.z, r.w)
+
+
+def test_map_to_odom_is_broadcast_on_tf_at_its_rate_stamped_from_the_newest_odometry(driver, spawn, tmp_path):
+    """/tf (tf2_msgs/TFMessage): nothing before odometry; then at ~tf.publish_rate_hz the value and
+    frames of ~/map_to_odom, stamped newest odometry + tf.future_dating_s (changeable at runtime)."""
+    pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs is not built/installed (tools/setup_env.sh)")
+    proc = _start(spawn, tmp_path / "out", "map_frame:=world", "tf.publish_rate_hz:=20.0",
+                  "tf.future_dating_s:=0.25")
+    _wait_backend(driver, proc)
+    wait_for(lambda: driver.count_publishers("/tf") >= 1, 30, "a /tf publisher (the backend)")
+    # Matched and running, but no odometry yet: no stamp to give /tf, so nothing on it.
+    n_diag = len(driver.diags)
+    wait_for(lambda: len(driver.diags) >= n_diag + 3, 30, "0.6 s of the backend running")
+    with driver.lock:
+        assert driver.tf_broadcasts == []
+
+    # Keyframe 3's odometry drifted 0.3 m; a tight loop 3 -> 1 pulls it back: map <- odom is not identity.
+    cov = np.diag([1e-3] * 3 + [1e-7] * 3).ravel()
+    xs = [0.0, 0.5, 1.0, 1.8]
+    for k, x in enumerate(xs):
+        driver.odom(T0 + k * 0.5, np.array([x, 0, 0, 0, 0, 0, 1.0]), frame="odom_a")
+        driver.keyframe(k, T0 + k * 0.5, np.array([x, 0, 0, 0, 0, 0, 1.0]), cov * (k + 1), frame="odom_a")
+    wait_for(lambda: driver.status().get("graph_keyframes") == "4", 30, "4 keyframes")
+    driver.candidate(3, 1, T0 + 1.5, T0 + 0.5, np.array([1.0, 0, 0, 0, 0, 0, 1.0]), np.eye(6).ravel() * 1e-4)
+    wait_for(lambda: driver.status().get("loops_added") == "1", 30, "the loop in the graph")
+    last_odom = T0 + 1.6
+    driver.odom(last_odom, np.array([1.9, 0, 0, 0, 0, 0, 1.0]), frame="odom_a")   # odometry runs on
+
+    def want_ns(dating):
+        return int(round((last_odom + dating) * 1e9))
+
+    def fresh():
+        with driver.lock:
+            return [m for m in driver.tf_broadcasts if abs(_ns(m.transforms[0].header.stamp) - want_ns(0.25)) <= 1000]
+    wait_for(lambda: fresh() and driver.tfs and abs(driver.tfs[-1].transform.translation.x) > 0.1, 30,
+             "/tf stamped from the newest odometry, and the corrected ~/map_to_odom")
+    with driver.lock:
+        driver.tf_broadcasts.clear()
+        m2o = driver.tfs[-1]
+    time.sleep(2.0)
+    assert proc.poll() is None
+    with driver.lock:
+        got = list(driver.tf_broadcasts)
+    # 20 Hz for 2 s is ~40; bounds generous for a loaded machine, still far from 0 or a runaway.
+    assert 5 <= len(got) <= 100, len(got)
+    stamps = []
+    for msg in got:
+        assert len(msg.transforms) == 1
+        tf = msg.transforms[0]
+        assert (tf.header.frame_id, tf.child_frame_id) == ("world", "odom_a")
+        assert (m2o.header.frame_id, m2o.child_frame_id) == ("world", "odom_a")
+        assert _xyzq(tf) == _xyzq(m2o)   # the very value of ~/map_to_odom
+        stamps.append(_ns(tf.header.stamp))
+    assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+    assert all(abs(s - want_ns(0.25)) <= 1000 for s in stamps), (stamps[:3], want_ns(0.25))
+    assert _xyzq(m2o)[0] == pytest.approx(-0.28, abs=0.1)
+
+    # tf.future_dating_s is taken at runtime; the rate is read at start.
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    pc = driver.create_client(SetParameters, "/airloop_pose_graph/set_parameters")
+    assert pc.wait_for_service(timeout_sec=30)
+
+    def set_param(name, value):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        fut = pc.call_async(SetParameters.Request(parameters=[ParameterMsg(name=name, value=v)]))
+        wait_for(fut.done, 30, "set_parameters")
+        return fut.result().results[0]
+    assert set_param("tf.future_dating_s", 0.5).successful
+    wait_for(lambda: any(abs(_ns(m.transforms[0].header.stamp) - want_ns(0.5)) <= 1000
+                         for m in list(driver.tf_broadcasts)), 30, "/tf stamped with the new future dating")
+    r = set_param("tf.publish_rate_hz", 5.0)
+    assert not r.successful and "needs a restart" in r.reason
+    assert not set_param("tf.future_dating_s", -1.0).successful   # out of range, as at start
+
+
+def test_tf_broadcast_is_off_at_rate_zero(driver, spawn, tmp_path):
+    pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs is not built/installed (tools/setup_env.sh)")
+    proc = _start(spawn, tmp_path / "out", "tf.publish_rate_hz:=0.0")
+    _wait_backend(driver, proc)
+    driver.odom(T0, np.array([0.0, 0, 0, 0, 0, 0, 1.0]))
+    driver.keyframe(0, T0, np.array([0.0, 0, 0, 0, 0, 0, 1.0]), np.diag([1e-3] * 3 + [1e-7] * 3).ravel())
+    wait_for(lambda: driver.status().get("graph_keyframes") == "1", 30, "1 keyframe")
+    # (an earlier test's backend is gone: its /tf publisher leaves the graph)
+    wait_for(lambda: driver.count_publishers("/tf") == 0, 30, "no /tf publisher")
+    with driver.lock:
+        driver.tf_broadcasts.clear()
+    n_diag = len(driver.diags)
+    wait_for(lambda: len(driver.diags) >= n_diag + 3, 30, "0.6 s more of the backend running")
+    assert driver.tf_broadcasts == [] and driver.tfs   # ~/map_to_odom stays
 
 
 def test_health_warnings_name_what_makes_the_backend_warn():
