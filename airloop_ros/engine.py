@@ -302,9 +302,15 @@ class Engine:
         self.stats.count("depth_images")
         return True
 
-    def set_camera_info(self, K, width: int, height: int) -> bool:
-        """The colour camera's K (3x3) for the image size it was calibrated at; False (counted) when unusable."""
-        return self.verifier is not None and self.verifier.set_camera_info(K, width, height)
+    def set_camera_info(self, K, width: int, height: int, D=(), distortion_model: str = "") -> bool:
+        """The colour camera's K (3x3) for the image size it was calibrated at, and its lens distortion
+        (CameraInfo.d and distortion_model; empty: none); False (counted) when unusable."""
+        return self.verifier is not None and self.verifier.set_camera_info(K, width, height, D, distortion_model)
+
+    def set_body_T_camera(self, T) -> None:
+        """The camera's pose in the body frame (4x4, from tf) for the verifications to come."""
+        if self.verifier is not None:
+            self.verifier.set_body_T_camera(T)
 
     # ================================================================ verified loops, optimised poses
     def _busy(self) -> bool:

@@ -169,6 +169,8 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                     counts["train_steps_owed"] += int(owed_total + 1e-9) - int(owed_before + 1e-9)
                 elif kind == "op":
                     events += learner_ops.apply(learner, msg[2], msg[3])
+                elif kind == "hold":   # a deactivated node: no step until released
+                    enabled = bool(params["training.enabled"]) and not msg[2]
                 elif kind == "state":
                     send(("reply", msg[2], state_to_bytes(learner.state_dict(include_memory=msg[3])), seq,
                           learner.version))

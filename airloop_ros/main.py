@@ -19,12 +19,12 @@ from .param_check import warn_parameter_problems
 
 
 def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], Executor],
-        argv: list[str] | None = None, before_destroy: Callable[[object], None] | None = None) -> int:
+        argv: list[str] | None = None) -> int:
     """Start rclpy with ``argv`` (default ``sys.argv``), build the node, spin it; the exit status.
 
     ``make_node`` runs after ``rclpy.init`` (so heavy imports come after argument errors);
-    an exception from it is logged as fatal under ``name`` and gives 1. ``before_destroy(node)``
-    runs once spinning has ended (e.g. to write outputs).
+    an exception from it is logged as fatal under ``name`` and gives 1. Destroying the node
+    (``destroy_node``) does its final save (:mod:`airloop_ros.lifecycle`).
     """
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
@@ -47,8 +47,6 @@ def run(name: str, make_node: Callable[[], object], make_executor: Callable[[], 
         if rclpy.ok():
             raise
     finally:
-        if node is not None and before_destroy is not None:
-            before_destroy(node)
         if executor is not None:
             executor.shutdown(timeout_sec=5.0)
         if node is not None:

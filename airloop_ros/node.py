@@ -11,6 +11,11 @@ topic                                     type                                  
 (airloop/environment)                                                            keep-last 1 (latched)
 ``depth.topic`` (camera/depth/image_raw)  sensor_msgs/Image 32FC1 / 16UC1        sub, sensor data (best effort, 5)
 ``camera_info.topic`` (camera/camera_info) sensor_msgs/CameraInfo                sub, best effort keep-last 5
+``/tf_static``, ``/tf``                    tf2_msgs/TFMessage                     sub when verification.enabled
+                                                                                 and extrinsics.from_tf (/tf:
+                                                                                 extrinsics.dynamic_tf),
+                                                                                 reliable keep-last 100, /tf_static
+                                                                                 transient-local (latched)
 ``labels.backend_path_topic``             nav_msgs/Path                          sub when labels.pose_source is
 (airloop_pose_graph/path)                                                        backend, reliable keep-last 5
 ``proximity.poses_topic``                 airloop_msgs/KeyframePoses             sub when proximity.enabled,
@@ -63,23 +68,24 @@ from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from nav_msgs.msg import Path
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, String
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
-from airloop_core.images import decode_depth
 
 from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
 from airloop_msgs.msg import SharedKeyframe as SharedKeyframeMsg
 from airloop_msgs.srv import BeginEnvironment, Consolidate, LoadState, SaveState
 
 from .admission import InputRejected
-from .conversions import ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb
+from .conversions import ImageDecodeError, compressed_msg_to_rgb, depth_msg_to_depth, image_msg_to_rgb
 from .engine import Candidate, Engine
+from .extrinsics import Extrinsics
 from .fleet_wire import robot_id_from_namespace
+from .lifecycle import ManagedNode
 from .params import PARAMS, RUNTIME, ros_descriptor, runtime_changes
 from .service_worker import ServiceWorker
 
@@ -106,6 +112,12 @@ _ENV_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+# What tf2's listeners use: /tf_static latched (its broadcaster publishes once), /tf volatile.
+TF_STATIC_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
 def stamp_to_ns(t) -> int:
     return int(t.sec) * 1_000_000_000 + int(t.nanosec)
 
@@ -114,6 +126,13 @@ def pose_msg_to_array(pose) -> np.ndarray:
     """geometry_msgs/Pose -> ``[x, y, z, qx, qy, qz, qw]`` (validated by the pose history, not here)."""
     p, q = pose.position, pose.orientation
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+
+
+def _edges(msg: TFMessage):
+    """``(parent, child, child's pose7 in the parent)`` of each transform (validated by the frame tree)."""
+    for t in msg.transforms:
+        tr, q = t.transform.translation, t.transform.rotation
+        yield t.header.frame_id, t.child_frame_id, (tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w)
 
 
 def ns_to_stamp(ns: int) -> Time:
@@ -135,26 +154,68 @@ def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2
     return f"{missing} of {n} frames without pose: {why}"
 
 
-class AirLoopNode(Node):
+class AirLoopNode(ManagedNode):
     """See the module docstring. ``engine_hook(engine)`` runs before the engine starts (tests)."""
 
     def __init__(self, node_name: str = "airloop_node", engine_hook=None, **kwargs):
         super().__init__(node_name, **kwargs)
         for spec in PARAMS:
             self.declare_parameter(spec.name, spec.default, ros_descriptor(spec, spec.name in RUNTIME))
+        self.engine: Engine | None = None   # the last one configured (kept, stopped, after cleanup)
+        self._engine_live = False
+        self._engine_hook = engine_hook
+        self._service_worker = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        if not self.get_parameter("lifecycle.managed").value:
+            self._bring_up()
+
+    # ---------------------------------------------------------------- lifecycle (airloop_ros.lifecycle)
+    def _count(self, name: str) -> None:
+        self.engine.stats.count(name)
+
+    def _set_active(self, on: bool) -> None:
+        self.engine.trainer.hold(not on)
+
+    def _save(self) -> None:
+        """Cleanup: to state_path when set and anything changed since the last save."""
+        eng = self.engine
+        if eng.p["state_path"] and eng.trainer.unsaved():
+            eng.save_state()
+            self.get_logger().info(f"cleanup: saved state to {eng.p['state_path']}")
+
+    def _release(self, final_save: bool) -> None:
+        if self._service_worker is not None:
+            self._service_worker.stop()
+            self._service_worker = None
+        if self._engine_live:
+            self.engine.stop(final_save=final_save)
+            self._engine_live = False
+
+    def _build(self) -> None:
+        """Build the engine (which loads the state), the topics, services and timers; start the engine."""
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMS}
         if values["fleet.enabled"] and not values["fleet.robot_id"]:
             values["fleet.robot_id"] = robot_id_from_namespace(self.get_namespace())
+        self._create(values)
+        if self._engine_hook is not None:
+            self._engine_hook(self.engine)
+        self.engine.start()
+        p = self.engine.p
+        self.get_logger().info(
+            f"airloop_node up: {p['model.backbone']} {p['model.input_height']}x{p['model.input_width']}, "
+            f"method {p['training.method']} (training {'on' if p['training.enabled'] else 'off'}), "
+            f"images {p['image.topic']}{' (compressed)' if p['image.compressed'] else ''}, "
+            f"odometry {p['odom.topic']}, model version {self.engine.learner_version()}")
+
+    def _create(self, values: dict) -> None:
         self._odom_frame = ""
         self._marker_frame = values["output.markers.frame_id"]
-        try:
-            self.engine = Engine(values, on_candidate=self._publish_candidate, logger=self.get_logger())
-        except Exception:
-            super().destroy_node()  # leave no half-built node in the context
-            raise
+        self.engine = Engine(values, on_candidate=self._publish_candidate, logger=self.get_logger())
+        self._engine_live = True
         p = self.engine.p
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._max_pixels = p["image.max_pixels"]
+        self._extrinsics = Extrinsics(p, apply=self.engine.set_body_T_camera,
+                                      tf=p["extrinsics.from_tf"] and p["verification.enabled"])
         # Wall-clock (monotonic) arrival of the last message per input, for STALE in diagnostics;
         # counted from start so an input that never arrives is stale too. One writer per key.
         now = time.monotonic()
@@ -172,9 +233,9 @@ class AirLoopNode(Node):
         # One group per input: each topic's callbacks run in order (stamps are checked against the
         # previous message), and odometry never waits behind an image decode.
         images, odom = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        if p["image.compressed"]:
-            self.create_subscription(CompressedImage, p["image.topic"], self._on_compressed, qos_profile_sensor_data,
-                                     callback_group=images)
+        if p["image.compressed"]:  # image_transport's compressed plugin publishes on <base>/compressed
+            self.create_subscription(CompressedImage, f"{p['image.topic']}/compressed", self._on_compressed,
+                                     qos_profile_sensor_data, callback_group=images)
         else:
             self.create_subscription(Image, p["image.topic"], self._on_image, qos_profile_sensor_data,
                                      callback_group=images)
@@ -184,11 +245,20 @@ class AirLoopNode(Node):
             self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, SENSOR_ODOM_QOS,
                                      callback_group=odom)
         if p["depth.topic"] and p["verification.enabled"]:
-            self.create_subscription(Image, p["depth.topic"], self._on_depth, qos_profile_sensor_data,
+            # image_transport's compressedDepth plugin publishes on <base>/compressedDepth
+            depth_type, depth_topic = ((CompressedImage, f"{p['depth.topic']}/compressedDepth")
+                                       if p["depth.compressed"] else (Image, p["depth.topic"]))
+            self.create_subscription(depth_type, depth_topic, self._on_depth, qos_profile_sensor_data,
                                      callback_group=MutuallyExclusiveCallbackGroup())
         if p["verification.enabled"]:
             self.create_subscription(CameraInfo, p["camera_info.topic"], self._on_camera_info, SENSOR_INFO_QOS,
                                      callback_group=odom)
+        if self._extrinsics.tf:
+            tf_group = MutuallyExclusiveCallbackGroup()
+            self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, TF_STATIC_QOS,
+                                     callback_group=tf_group)
+            if p["extrinsics.dynamic_tf"]:
+                self.create_subscription(TFMessage, "/tf", self._on_tf, TF_QOS, callback_group=tf_group)
         if p["labels.pose_source"] == "backend":
             self.create_subscription(Path, p["labels.backend_path_topic"], self._on_backend_path, _INFO_QOS,
                                      callback_group=MutuallyExclusiveCallbackGroup())
@@ -220,20 +290,6 @@ class AirLoopNode(Node):
         self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup(),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        if engine_hook is not None:
-            engine_hook(self.engine)
-        self.engine.start()
-        self.get_logger().info(
-            f"airloop_node up: {p['model.backbone']} {p['model.input_height']}x{p['model.input_width']}, "
-            f"method {p['training.method']} (training {'on' if p['training.enabled'] else 'off'}), "
-            f"images {p['image.topic']}{' (compressed)' if p['image.compressed'] else ''}, "
-            f"odometry {p['odom.topic']}, model version {self.engine.learner_version()}")
-
-    def destroy_node(self):
-        if getattr(self, "_service_worker", None) is not None:  # None when construction failed early
-            self._service_worker.stop()
-        self.engine.stop()
-        return super().destroy_node()
 
     # ---------------------------------------------------------------- input callbacks
     def _on_image(self, msg: Image) -> None:
@@ -243,25 +299,30 @@ class AirLoopNode(Node):
         self._submit(msg, compressed_msg_to_rgb)
 
     def _submit(self, msg, decode) -> None:
+        if self._inactive():
+            return
         self._last_arrival["image"] = time.monotonic()  # a bad message still shows the input is alive
         try:
             rgb = decode(msg, self._max_pixels)
         except ImageDecodeError as exc:
             self.engine.reject_image(exc.reason, str(exc))
             return
+        self._extrinsics.set_camera_frame(msg.header.frame_id)
         self.engine.submit_image(stamp_to_ns(msg.header.stamp), msg.header.frame_id, rgb)
 
-    def _on_depth(self, msg: Image) -> None:
+    def _on_depth(self, msg: Image | CompressedImage) -> None:
+        if self._inactive():
+            return
         try:
-            depth = decode_depth(msg.encoding, msg.width, msg.height, msg.step, bool(msg.is_bigendian), msg.data,
-                                 max_pixels=self._max_pixels)
+            depth = depth_msg_to_depth(msg, self._max_pixels)
         except ImageDecodeError as exc:
             self.engine.drop(f"depth_{exc.reason}" if not exc.reason.startswith("depth_") else exc.reason, str(exc))
             return
         self.engine.submit_depth(stamp_to_ns(msg.header.stamp), depth)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        self.engine.set_camera_info(np.asarray(msg.k, np.float64).reshape(3, 3), int(msg.width), int(msg.height))
+        self.engine.set_camera_info(np.asarray(msg.k, np.float64).reshape(3, 3), int(msg.width), int(msg.height),
+                                    np.asarray(msg.d, np.float64), msg.distortion_model)
 
     def _on_backend_path(self, msg: Path) -> None:
         try:
@@ -279,15 +340,25 @@ class AirLoopNode(Node):
                                      np.asarray(msg.newest_covariance, np.float64))
 
     def _on_odometry(self, msg: Odometry) -> None:
+        self._extrinsics.set_body_frame(msg.child_frame_id)
         self._submit_pose(msg.header, msg.pose.pose, np.asarray(msg.pose.covariance, np.float64))
 
     def _on_pose_stamped(self, msg: PoseStamped) -> None:
         self._submit_pose(msg.header, msg.pose, None)  # PoseStamped has no covariance
 
     def _submit_pose(self, header, pose, covariance) -> None:
+        if self._inactive():
+            return
         self._last_arrival["odometry"] = time.monotonic()
         self._odom_frame = header.frame_id
         self.engine.submit_pose(stamp_to_ns(header.stamp), pose_msg_to_array(pose), covariance)
+
+    # The transform tree is state, not work: taken while inactive too (a latched /tf_static comes once).
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        self._extrinsics.add_transforms(_edges(msg), static=True)
+
+    def _on_tf(self, msg: TFMessage) -> None:
+        self._extrinsics.add_transforms(_edges(msg), static=False)
 
     def _on_environment(self, msg: String) -> None:
         name = msg.data.strip()
@@ -307,6 +378,8 @@ class AirLoopNode(Node):
         into the engine's parameters (read at the next frame); any other is refused: it needs a restart."""
         from rcl_interfaces.msg import SetParametersResult
 
+        if not self._configured:   # configure reads and validates every parameter
+            return SetParametersResult(successful=True)
         taken, refused = runtime_changes(params, RUNTIME, restart="a node restart")
         if refused:
             return SetParametersResult(successful=False, reason=refused)
@@ -318,6 +391,8 @@ class AirLoopNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_shared(self, msg) -> None:
+        if self._inactive():
+            return
         try:
             self.engine.fleet.receive(msg, self.get_clock().now().nanoseconds)
         except Exception as exc:  # a bug in decoding must not stop the subscription
@@ -383,6 +458,8 @@ class AirLoopNode(Node):
     def _publish_keyframe(self, kf) -> None:
         """One airloop_msgs/Keyframe per keyframe with a pose (worker thread): identity, stamp,
         odometry pose and covariance (the worker does not hand on a keyframe without a pose)."""
+        if self._held_output():
+            return
         m = Keyframe()
         m.header.stamp = ns_to_stamp(kf.frame.stamp_ns)
         m.header.frame_id = self._odom_frame
@@ -398,12 +475,18 @@ class AirLoopNode(Node):
 
     def _publish_shared(self, kf) -> None:
         """This robot's keyframe on the fleet topic (verification thread; the worker's without verification)."""
+        if self._held_output():
+            return
         self.pub_fleet.publish(self.engine.fleet.to_message(kf, SharedKeyframeMsg()))
 
     def _publish_candidate(self, c: Candidate) -> None:
+        if self._held_output():
+            return
         m = LoopCandidate()
         m.header.stamp = ns_to_stamp(c.query_stamp_ns)
-        m.header.frame_id = c.query_frame_id
+        # the pose is between body frames: the body's name (the odometry's child_frame_id), the
+        # image's frame only where the odometry names none
+        m.header.frame_id = self._extrinsics.body or c.query_frame_id
         m.query_keyframe_id = int(c.query_id)
         m.query_stamp = ns_to_stamp(c.query_stamp_ns)
         m.match_keyframe_id = int(c.match_id)
@@ -447,6 +530,8 @@ class AirLoopNode(Node):
 
     # ---------------------------------------------------------------- diagnostics
     def _publish_diagnostics(self) -> None:
+        if not self._active:
+            return
         try:
             self.pub_diag.publish(self.diagnostics())
         except Exception:  # diagnostics must never take the node down
@@ -472,10 +557,11 @@ class AirLoopNode(Node):
             ("without_depth", c.get("verification_without_depth", 0)),
             ("positive_labels", c.get("positive_labels", 0)),
         ] + by_prefix]
-        if c.get("verification_skipped.no_camera_info", 0) and not c.get("verifications", 0):
-            st.level, st.message = DiagnosticStatus.WARN, "no valid CameraInfo: nothing verified"
-        else:
-            st.level, st.message = DiagnosticStatus.OK, "ok"
+        st.values += [KeyValue(key=k, value=str(x)) for k, x in self._extrinsics.view().items()]
+        warn = [m for m in ("no valid CameraInfo: nothing verified"
+                            if c.get("verification_skipped.no_camera_info", 0) and not c.get("verifications", 0)
+                            else "", self._extrinsics.warning()) if m]
+        st.level, st.message = (DiagnosticStatus.WARN, "; ".join(warn)) if warn else (DiagnosticStatus.OK, "ok")
         return st
 
     def _proximity_status(self, name: str, s: dict) -> DiagnosticStatus:

@@ -57,9 +57,12 @@ def _learner(name: str, field: str, description: str, min=None, max=None, choice
 
 PARAMS: tuple[ParamSpec, ...] = (
     # ---- inputs
-    ParamSpec("image.topic", "camera/image_raw", "Camera topic; relative names resolve in the node's namespace "
-              "(sensor-data QoS: best effort, keep last 5)."),
-    ParamSpec("image.compressed", False, "Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image."),
+    ParamSpec("image.topic", "camera/image_raw", "Camera topic (sensor_msgs/Image: mono8/16, rgb8, bgr8, 8UC3, "
+              "rgba8, bgra8, uyvy/yuv422, yuyv/yuv422_yuy2, nv12, nv21, bayer_rggb8/bggr8/gbrg8/grbg8); relative "
+              "names resolve in the node's namespace (sensor-data QoS: best effort, keep last 5)."),
+    ParamSpec("image.compressed", False, "Subscribe to sensor_msgs/CompressedImage (PNG or JPEG) on "
+              "<image.topic>/compressed, where image_transport's compressed plugin publishes, instead of "
+              "sensor_msgs/Image on image.topic."),
     ParamSpec("image.max_pixels", 16777216, "Images with more pixels are dropped (reason too_large).", 1, 2**31 - 1),
     ParamSpec("image.queue_size", 64, "Decoded frames waiting for the worker; when full the oldest is dropped "
               "(reason image_queue_full).", 1, 10000),
@@ -80,8 +83,11 @@ PARAMS: tuple[ParamSpec, ...] = (
               "are a restart (bag looped): history and keyframe timing reset. Smaller backward steps are "
               "dropped. 0 disables the reset.", 0.0, 1e9),
     ParamSpec("depth.topic", "camera/depth/image_raw", "Depth image topic (sensor_msgs/Image, 32FC1 metres or "
-              "16UC1 millimetres, the colour camera's size and intrinsics) for metric verification; relative; "
-              "empty: monocular verification only."),
+              "16UC1 millimetres, the colour camera's size and intrinsics, registered to its raw image) for metric "
+              "verification; relative; empty: monocular verification only."),
+    ParamSpec("depth.compressed", False, "Subscribe to sensor_msgs/CompressedImage from image_transport's "
+              "compressedDepth plugin (PNG; 16UC1 or 32FC1) on <depth.topic>/compressedDepth instead of "
+              "sensor_msgs/Image on depth.topic."),
     ParamSpec("depth.tolerance_s", 0.05, "A depth image pairs with the colour image whose stamp is this close "
               "(the nearest one; unsynchronised RGB-D cameras stamp the two tens of ms apart).", 0.0, 10.0),
     ParamSpec("depth.buffer_size", 96, "Depth images kept waiting for their colour keyframe: those of frames "
@@ -91,9 +97,10 @@ PARAMS: tuple[ParamSpec, ...] = (
               "image: depth_unmatched).", 1, 10000),
     ParamSpec("depth.wait_s", 0.3, "How long verification waits for a keyframe's depth image to arrive.",
               0.0, 10.0),
-    ParamSpec("camera_info.topic", "camera/camera_info", "sensor_msgs/CameraInfo of the colour camera (K); "
+    ParamSpec("camera_info.topic", "camera/camera_info", "sensor_msgs/CameraInfo of the colour camera (K, and D "
+              "of plumb_bob, rational_polynomial or equidistant: keypoints are undistorted for verification); "
               "relative. Verification needs it: keyframes before the first valid one are not verified "
-              "(reason no_camera_info)."),
+              "(reason no_camera_info; a non-zero D of another model is refused: camera_info_distortion_model)."),
     # ---- keyframes
     ParamSpec("keyframes.min_distance_m", 1.5, "New keyframe after moving this far from the last one (0 off).",
               0.0, 1e6),
@@ -229,12 +236,22 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("verification.n_features", 500, "Most keypoints per keyframe.", 8, 100000),
     ParamSpec("verification.detect_width", 320, "Width (pixels) the detector sees the keyframe image at.",
               32, 4096),
-    ParamSpec("verification.body_T_camera", [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5], "Camera pose in the body "
-              "frame the odometry describes, [x y z qx qy qz qw]; default the optical-frame rotation (camera z "
-              "forward, x right, y down) with zero offset, what airloop-bags synth renders."),
+    ParamSpec("verification.body_T_camera", [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5], "Pose of the camera's "
+              "optical frame (z forward, x right, y down) in the body frame the odometry describes, [x y z qx qy "
+              "qz qw]; the fallback when tf (extrinsics.from_tf) does not give the transform between the "
+              "odometry's child_frame_id and the image's frame_id. Default: the optical rotation with zero offset (a camera "
+              "at the body origin looking along x)."),
     ParamSpec("verification.positive_labels", False, "A verified loop is a positive pair in the training "
               "memory whatever the odometry says. Off by default: its effect on recall was within noise "
               "(bench/bench_slam.py, docs/results/slam)."),
+    # ---- camera extrinsics
+    ParamSpec("extrinsics.from_tf", True, "Read the camera extrinsics (the transform from the image's "
+              "header.frame_id to the odometry's child_frame_id) from /tf_static (transient local, as tf2 latches "
+              "it) and /tf when published; they replace verification.body_T_camera, and the verification "
+              "diagnostics WARN when the two disagree (by 1 cm or 1 degree) or when neither is known and the two "
+              "frame names differ."),
+    ParamSpec("extrinsics.dynamic_tf", True, "Also read /tf (the latest transform of each edge: a rigid mount "
+              "that a robot_state_publisher sends at a rate), besides /tf_static."),
     # ---- proximity loops: once today's session is tied into an older map (airloop_core/proximity.py)
     ParamSpec("proximity.enabled", True, "Once the backend ties today's session into the map of an older one "
               "(a state loaded at start), propose the older keyframes near today's map pose as verification "
@@ -321,6 +338,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "diagnostics). Off: such a load is refused, naming the keys. A model configuration that differs "
               "is always refused."),
     ParamSpec("load_on_start", True, "Load state_path on start when the file exists."),
+    ParamSpec("lifecycle.managed", False, "Managed (lifecycle) mode: wait for configure (loads the state) and "
+              "activate (starts processing); deactivate stops publishing and training, cleanup saves. False: "
+              "configure and activate at start."),
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
     # ---- process
@@ -480,8 +500,9 @@ _HEADER = """\
 #   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
 #   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
 # Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
-# test/ros/test_params.py checks the two agree. All are read once at start
-# (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
+# test/ros/test_params.py checks the two agree. Read at start (configure); the
+# thresholds and gates in params.RUNTIME may also change with ros2 param set,
+# the others refuse a change that needs a restart. use_sim_time makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
 # Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,
 # -r __node:=x); input topics are relative and move with the namespace.

@@ -72,7 +72,6 @@ from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
-import rclpy.node
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -81,6 +80,7 @@ from airloop_core.posegraph import PoseGraph, Rejected
 from airloop_core.posegraph.graph import ROBUST_KERNELS
 from airloop_core.posegraph.io import read_session
 
+from .lifecycle import ManagedNode
 from .main import run
 from .params import ParamSpec, ros_descriptor, runtime_changes, validate
 
@@ -141,6 +141,9 @@ SPECS = (
     ParamSpec("output.dir", "", "Where the graph and trajectories are written at shutdown and by ~/write."),
     ParamSpec("output.allow_any_path", False, "Let ~/write write outside output.dir."),
     ParamSpec("diagnostics.period_s", 1.0, "Seconds between /diagnostics messages.", 1e-3, 3600.0),
+    ParamSpec("lifecycle.managed", False, "Managed (lifecycle) mode: wait for configure (loads graph.load_dir) "
+              "and activate; deactivate stops processing and publishing, cleanup writes output.dir. False: "
+              "configure and activate at start."),
 )
 PARAMS = {spec.name: spec.default for spec in SPECS}
 RUNTIME = frozenset({"candidates.use_unverified", "graph.consistency_gate", "graph.hold_sigma_m",
@@ -184,28 +187,54 @@ def _fill_pose(msg_pose, p: np.ndarray):
     return msg_pose
 
 
-class PoseGraphNode(rclpy.node.Node):
+class PoseGraphNode(ManagedNode):
     def __init__(self, node_name: str = "airloop_pose_graph", **kwargs):
         super().__init__(node_name, **kwargs)
+        for spec in SPECS:
+            self.declare_parameter(spec.name, spec.default, ros_descriptor(spec, spec.name in RUNTIME))
+        self.counts: Counter = Counter()
+        self.graph: PoseGraph | None = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        if not self.get_parameter("lifecycle.managed").value:
+            self._bring_up()
+
+    # ------------------------------------------------------------ lifecycle (airloop_ros.lifecycle)
+    def _count(self, name: str) -> None:
+        self.counts[name] += 1
+
+    def _save(self) -> None:
+        """Cleanup: the graph and trajectories into output.dir, when set."""
+        if self.p["output.dir"]:
+            out = self.write_outputs(self.p["output.dir"])
+            self.get_logger().info(f"cleanup: wrote {out}")
+
+    def _release(self, final_save: bool) -> None:
+        if final_save and self.graph is not None and self.p["output.dir"]:
+            try:
+                out = self.write_outputs(self.p["output.dir"])
+                print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
+            except (OSError, ValueError) as e:
+                print(f"airloop_pose_graph: could not write {self.p['output.dir']}: {e}", file=sys.stderr)
+
+    def _build(self) -> None:
+        """The graph (from graph.load_dir when set), the topics, the service and the timers."""
         from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
         from airloop_msgs.srv import SaveState
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry, Path as PathMsg
 
-        for spec in SPECS:
-            self.declare_parameter(spec.name, spec.default, ros_descriptor(spec, spec.name in RUNTIME))
         p = validate({spec.name: self.get_parameter(spec.name).value for spec in SPECS}, SPECS)
         self.p = p
-        self.graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
+        graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
                                max_speed_mps=p["graph.max_speed_mps"],
                                consistency_gate=p["graph.consistency_gate"] or None,
                                stamp_tolerance_s=p["graph.stamp_tolerance_s"],
                                hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"],
                                max_stamp_jump_s=p["graph.max_stamp_jump_s"], max_id_jump=p["graph.max_id_jump"])
         if p["graph.load_dir"]:
-            self.graph.load_session(*read_session(p["graph.load_dir"]))
-        self.counts: Counter = Counter()
+            graph.load_session(*read_session(p["graph.load_dir"]))
+        self.graph = graph
         self._odom_frame: str | None = None
         self._kf_frame: str | None = None
         self._odom_stamps: deque = deque(maxlen=100_000)
@@ -221,7 +250,6 @@ class PoseGraphNode(rclpy.node.Node):
         self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
         self.create_subscription(Odometry, p["odom.topic"], self._on_odom, ODOM_QOS)
         self.create_service(SaveState, "~/write", self._on_write)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.pub_tf2 = None
@@ -237,6 +265,8 @@ class PoseGraphNode(rclpy.node.Node):
     # ------------------------------------------------------------ inputs
 
     def _on_odom(self, msg) -> None:
+        if self._inactive():
+            return
         t = _stamp_s(msg.header.stamp)
         frame = msg.header.frame_id
         if self._odom_frame is not None and frame != self._odom_frame:
@@ -265,6 +295,8 @@ class PoseGraphNode(rclpy.node.Node):
         other refused: the graph and the subscriptions were built from it at start."""
         from rcl_interfaces.msg import SetParametersResult
 
+        if not self._configured:   # configure reads and validates every parameter
+            return SetParametersResult(successful=True)
         taken, refused = runtime_changes(params, RUNTIME, SPECS)
         if refused:
             return SetParametersResult(successful=False, reason=refused)
@@ -276,6 +308,8 @@ class PoseGraphNode(rclpy.node.Node):
         return SetParametersResult(successful=True)
 
     def _on_keyframe(self, msg) -> None:
+        if self._inactive():
+            return
         kid = int(msg.keyframe_id)
         t = _stamp_s(msg.header.stamp)
         reset = self._reset_pending
@@ -301,6 +335,8 @@ class PoseGraphNode(rclpy.node.Node):
         self._publish()
 
     def _on_candidate(self, msg) -> None:
+        if self._inactive():
+            return
         self.counts["candidates"] += 1
         if not msg.verified and not self.p["candidates.use_unverified"]:
             self.counts["loop_unverified"] += 1
@@ -354,7 +390,7 @@ class PoseGraphNode(rclpy.node.Node):
 
     def _broadcast_tf(self) -> None:
         # No odometry yet: no stamp that means anything to a listener, so nothing (as slam_toolbox).
-        if self._last_odom_stamp is None:
+        if self._last_odom_stamp is None or not self._active:
             return
         stamp = self._last_odom_stamp + self.p["tf.future_dating_s"]
         self.pub_tf2.publish(self._TFMessage(transforms=[self._map_to_odom_msg(stamp)]))
@@ -397,6 +433,8 @@ class PoseGraphNode(rclpy.node.Node):
         return out
 
     def _publish_diagnostics(self) -> None:
+        if not self._active:
+            return
         from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
         arr = self._DiagnosticArray()
@@ -453,19 +491,9 @@ class PoseGraphNode(rclpy.node.Node):
         return response
 
 
-def _write_at_shutdown(node: PoseGraphNode) -> None:
-    if not node.p["output.dir"]:
-        return
-    try:
-        out = node.write_outputs(node.p["output.dir"])
-        print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
-    except (OSError, ValueError) as e:
-        print(f"airloop_pose_graph: could not write {node.p['output.dir']}: {e}", file=sys.stderr)
-
-
 def main(argv: list[str] | None = None) -> int:
     # One thread: the graph is touched by one callback at a time, no lock needed.
-    return run("airloop_pose_graph", PoseGraphNode, SingleThreadedExecutor, argv, before_destroy=_write_at_shutdown)
+    return run("airloop_pose_graph", PoseGraphNode, SingleThreadedExecutor, argv)
 
 
 if __name__ == "__main__":

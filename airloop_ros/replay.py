@@ -150,7 +150,8 @@ def process_cpu_s(pid: int) -> float:
 def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: float = 1.0,
                n_images: int, node_extra: dict | None = None, backend_extra: dict | None = None,
                extra_backends: dict[str, tuple[str, str]] | None = None, relay=None, on_candidate=None,
-               include_memory: bool = False, node_argv=None, params_file=PRESET, log=print) -> ReplayResult:
+               include_memory: bool = False, node_argv=None, params_file=PRESET, play_args=(),
+               log=print) -> ReplayResult:
     """Start ``nodes`` (name -> learning on) and one backend each (:func:`backend_name`), replay
     ``bag``, settle, collect.
 
@@ -160,7 +161,8 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
     ``extra_backends``: more backends, name -> (node, candidates topic); ``relay(probe)`` is called
     before the replay (e.g. to republish a node's candidates on such a topic);
     ``on_candidate(node, msg)`` sees every candidate of a node; ``node_argv(cmd)`` rewrites each
-    node's command line (a benchmark starting the node another way).
+    node's command line (a benchmark starting the node another way); ``play_args``: more options of
+    ``bags_tools.play`` (``--best-effort``, say).
     """
     from airloop_msgs.msg import LoopCandidate
     from airloop_msgs.srv import SaveState
@@ -216,7 +218,7 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
         log(f"[replay] nodes and backends up; replaying {n_images} frames at {play_rate}x on {' '.join(topics)}")
         play = rp.start("play", [sys.executable, "-m", "bags_tools.play", str(bag), "--rate", str(play_rate),
                                  "--topics", *topics, "--wait-for-subscribers", str(len(nodes)),
-                                 "--wait-timeout", "60", "--quiet"])
+                                 "--wait-timeout", "60", "--quiet", *play_args])
         deadline = time.monotonic() + max(600.0, 3 * n_images / 10.0 / play_rate)
         wait_for(lambda: (rp.check_alive(), play.poll() is not None)[1], deadline - time.monotonic(), "the replay")
         if play.returncode != 0:

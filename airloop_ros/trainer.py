@@ -114,6 +114,10 @@ class Trainer:
         self._backoff = float(params["training.process_restart_s"])
         self._up_since = 0.0
         self._consolidated_at: float | None = None   # last_image() when idle time was last used
+        # held (a deactivated lifecycle node): no step, no idle consolidation; set from any thread,
+        # sent to the learner process by the trainer thread (which alone numbers its messages)
+        self.held = False
+        self._held_sent = False
         own = state_file(params)
         if own and not os.path.exists(own):
             # no state yet: what a killed earlier run left of one (stores, temporaries) is nobody's
@@ -148,6 +152,11 @@ class Trainer:
         return (self.version, len(self.retrieval.db)) != self._saved_marker
 
     # ---------------------------------------------------------------- commands
+    def hold(self, on: bool) -> None:
+        """Stop (``on``) or resume training steps and idle consolidation; the memory and state stay."""
+        self.held = bool(on)
+        self.notify()
+
     def notify(self) -> None:
         with self.wake:
             self.wake.notify_all()
@@ -353,7 +362,8 @@ class Trainer:
         """``training.idle_after_s`` without an image: consolidate once, until images come again."""
         after = self.p["training.idle_after_s"]
         last = self.last_image()
-        if after <= 0 or last is None or not self.p["training.enabled"] or self.training_error or self.learner_down:
+        if (after <= 0 or last is None or not self.p["training.enabled"] or self.training_error or self.learner_down
+                or self.held):
             return
         if last == self._consolidated_at or time.monotonic() - last < after:
             return
@@ -426,7 +436,7 @@ class Trainer:
             self._idle_check()
             idle = True
             per_keyframe = p["training.steps_per_keyframe"]
-            if p["training.enabled"] and self.training_error is None and not self.busy():
+            if p["training.enabled"] and self.training_error is None and not self.held and not self.busy():
                 if per_keyframe == 0 or self.step_credit >= 1:
                     if per_keyframe:
                         self.step_credit -= 1   # spent even when the memory cannot serve it yet, as in the benchmark
@@ -463,6 +473,7 @@ class Trainer:
             self.learner.memory.clear()   # the child holds it now; this copy would only cost RAM
         self.learner_down = None
         self._up_since = time.monotonic()
+        self._held_sent = False   # a new child starts unheld
 
     def _on_remote_events(self, counts: dict, events: list) -> None:
         for name, n in counts.items():
@@ -509,6 +520,9 @@ class Trainer:
             self._drain_pushes()
             self._run_commands()
             self._poll_remote()
+            if self.held != self._held_sent and self.learner_down is None:
+                self.remote.send("hold", self.held, logged=False)
+                self._held_sent = self.held
             self._autosave()
             self._idle_check()
             with self.wake:

@@ -12,14 +12,16 @@ the worker nor any callback thread runs OpenCV. The thread, per keyframe:
    keyframes verify against them and they are saved with the state;
 3. the top ``verification.top_k`` matches verified with
    :class:`airloop_core.verification.Verifier` against the camera's K (from
-   CameraInfo, scaled to the keyframe image);
+   CameraInfo, scaled to the keyframe image) and its lens distortion (CameraInfo's
+   ``distortion_model`` and ``d``; normalised, so the same at any image size);
 4. the matches passed on to the output with their results (``Matches.checks``):
    only the accepted ones with ``verification.required``, at most
    ``retrieval.max_candidates``; each accepted loop also to
    ``on_verified(query_id, match_id)`` (the training memory's positive pair).
 
-State: the camera model (K and its image size) and the timing window, under
-this part's ``_lock``; the queue has its own. Counts (``Stats``):
+State: the camera model (K, its image size, the distortion) and the timing window, under
+this part's ``_lock``; the queue has its own; the verifier (its ``body_T_camera``)
+is swapped whole by :meth:`VerificationStage.set_body_T_camera`. Counts (``Stats``):
 ``verifications``, ``verifications_accepted``, ``verification_rejected.<reason>``
 (a :data:`airloop_core.verification.REASONS` entry, or ``mono_with_depth_stream``:
 a monocular fit refused by ``verification.mono``), ``verification_mode.<rgbd|mono|depth>``
@@ -30,14 +32,20 @@ features found no evidence either way), ``verification_accepted_mode.<mode>``,
 (matches after the publishable ones were decided), ``verifications_shed`` (matches after the
 best one, skipped while ``verification.shed_queue`` keyframes were waiting: the second step of
 shedding load, before keyframes are dropped), ``verification_mono.<fallback>``,
-``verification_skipped.<reason>`` (:data:`SKIP_REASONS`).
+``verification_skipped.<reason>`` (:data:`SKIP_REASONS`). A CameraInfo is refused, counted
+as a drop, and the camera before it kept: ``camera_info_invalid`` (K, the size or D unusable:
+NaN, a number of coefficients the model does not have, a distortion that turns back inside
+the image), ``camera_info_distortion_model`` (a non-zero D of a model other than plumb_bob,
+rational_polynomial, equidistant: verifying as if there were none would be silently wrong).
 
 With a fleet (``fleet.enabled``): each keyframe's features, with K at its image
 size, complete its share (:meth:`FleetStore.own_features`), and the other
 robots' matches in the keyframe's :class:`Matches` (records
 :class:`~airloop_ros.fleet_wire.SharedKeyframe`, carrying their own features) are
 verified too, against the features they came with, when their camera is this
-one (K and image size; else ``verification_skipped.foreign_camera_differs``);
+one (K and image size; else ``verification_skipped.foreign_camera_differs``). A share carries
+K, not the distortion: with a distorted camera, own keyframes are shared without features and
+other robots' are not verified (``verification_skipped.foreign_camera_distortion``);
 counted as well under ``verifications_inter_robot`` (``_accepted``), after the
 keyframe's own matches, and skipped while ``verification.shed_queue`` keyframes wait
 (``verifications_inter_robot_shed``): the robot's own loops come first. They are
@@ -57,7 +65,8 @@ import cv2
 import numpy as np
 
 from airloop_core.geometry import pose_to_matrix
-from airloop_core.verification import (FeatureConfig, FeatureExtractor, LocalFeatures, Verifier, VerifierConfig,
+from airloop_core.verification import (FeatureConfig, FeatureExtractor, LocalFeatures, UnsupportedDistortion,
+                                       Verifier, VerifierConfig, check_distortion, check_distortion_in_image,
                                        check_intrinsics)
 
 from .depth_pairing import DepthPairing
@@ -78,6 +87,8 @@ SKIP_REASONS = {
     "features_failed": "feature extraction raised on this keyframe",
     "foreign_camera_differs": "another robot's keyframe comes from a camera with other intrinsics or image size "
                               "(one K verifies both sides)",
+    "foreign_camera_distortion": "this camera has lens distortion, and another robot's keyframe says nothing of "
+                                 "its own (a share carries K only)",
 }
 
 # Timing window of the median / p99 in the status.
@@ -119,24 +130,47 @@ class VerificationStage:
                                                         detect_width=p["verification.detect_width"],
                                                         cloud_points=p["verification.cloud_points"]))
         body = pose_to_matrix(np.asarray(p["verification.body_T_camera"], np.float64))
-        # verification.depth_fallback is decided per pair (_depth_policy), so the verifier keeps its default
+        # verification.depth_fallback is decided per pair (_depth_policy), so the verifier keeps its default.
+        # Replaced whole (set_body_T_camera) when tf gives the extrinsics: a verification in progress
+        # keeps the verifier it started with.
         self.verifier = Verifier(VerifierConfig(body_T_camera=body))
         self._lock = threading.Lock()
-        self._camera: tuple[np.ndarray, tuple[int, int]] | None = None  # K, (height, width) it is for
+        self._camera = None  # (K, (height, width) it is for, Distortion)
         self._times: deque[float] = deque(maxlen=_TIMES)
         self._busy = False
 
     # ---------------------------------------------------------------- inputs (other threads)
-    def set_camera_info(self, K, width: int, height: int) -> bool:
-        """The colour camera's intrinsics (CameraInfo.k, width, height); False (counted) when unusable."""
-        why = check_intrinsics(K, (int(height), int(width))) if width > 0 and height > 0 else \
-            f"image size {width}x{height}"
+    def set_camera_info(self, K, width: int, height: int, D=(), distortion_model: str = "") -> bool:
+        """The colour camera's intrinsics and distortion (CameraInfo.k, width, height, d, distortion_model);
+        False (counted) when unusable."""
+        size = (int(height), int(width))
+        why = check_intrinsics(K, size) if width > 0 and height > 0 else f"image size {width}x{height}"
+        if why is not None:
+            self.drop("camera_info_invalid", why)
+            return False
+        try:
+            distortion = check_distortion(distortion_model, D)
+        except UnsupportedDistortion as exc:
+            self.drop("camera_info_distortion_model", str(exc))
+            return False
+        except ValueError as exc:
+            self.drop("camera_info_invalid", str(exc))
+            return False
+        why = check_distortion_in_image(distortion, K, size)
         if why is not None:
             self.drop("camera_info_invalid", why)
             return False
         with self._lock:
-            self._camera = (np.asarray(K, np.float64).reshape(3, 3).copy(), (int(height), int(width)))
+            self._camera = (np.asarray(K, np.float64).reshape(3, 3).copy(), size, distortion)
         return True
+
+    def set_body_T_camera(self, T) -> None:
+        """The camera's pose in the body frame (4x4) for the verifications to come (any thread);
+        ValueError (nothing changed) when it is not a rigid transform."""
+        self.verifier = Verifier(dataclasses.replace(self.verifier.config, body_T_camera=T))
+
+    def body_T_camera(self) -> np.ndarray:
+        return self.verifier.config.body_T_camera.copy()
 
     def __call__(self, result: Matches) -> None:
         # the depth is taken now if it is there (it arrives with its image): a queue that lags
@@ -222,8 +256,11 @@ class VerificationStage:
                 if result.keyframe_id in r.db:  # a load may have replaced the database meanwhile
                     r.db.set_features(result.keyframe_id, feats)
         K = None if camera is None else scale_intrinsics(camera[0], camera[1], rgb.shape[:2])
+        distortion = None if camera is None else camera[2]
         if self.fleet is not None:
-            self.fleet.own_features(result.keyframe_id, feats, K)
+            # a share carries K only: raw keypoints of a distorted camera would mislead the others
+            shareable = distortion is None or distortion.identity
+            self.fleet.own_features(result.keyframe_id, feats if shareable else None, K)
         own, near, foreign = _split(result)
         top = own[:self.p["verification.top_k"]] + near + foreign[:self._fleet_top_k()]
         checks: list = [None] * len(result.matches)
@@ -257,7 +294,7 @@ class VerificationStage:
                 # under load the depth registration is kept for this keyframe's first match only (the best
                 # appearance match, or a proximity one): across conditions it is what can verify anything
                 checks[i] = self._verify(feats, mf, K, self._depth_policy(result.frame.env, rec.env),
-                                         first=tried == 0)
+                                         first=tried == 0, distortion=distortion)
                 tried += 1
                 accepted = checks[i] is not None and checks[i].accepted
                 if proximity:
@@ -271,7 +308,7 @@ class VerificationStage:
                     # own keyframes wait: the fleet's verification is what goes when the queue builds up
                     self.stats.count("verifications_inter_robot_shed")
                     continue
-                checks[i] = self._verify_foreign(feats, result.frame.env, result.matches[i][1], K)
+                checks[i] = self._verify_foreign(feats, result.frame.env, result.matches[i][1], K, distortion)
         self._publish(result, checks)
 
     def _depth_policy(self, query_env: str, match_env: str) -> bool:
@@ -282,10 +319,14 @@ class VerificationStage:
     def _fleet_top_k(self) -> int:
         return self.fleet.top_k if self.fleet is not None else 0
 
-    def _verify_foreign(self, query: LocalFeatures, query_env: str, rec: SharedKeyframe, K: np.ndarray):
+    def _verify_foreign(self, query: LocalFeatures, query_env: str, rec: SharedKeyframe, K: np.ndarray,
+                        distortion=None):
         """Another robot's keyframe against this one: one K must describe both cameras."""
         if rec.features is None or rec.K is None:
             self._skip("match_without_features")
+            return None
+        if distortion is not None and not distortion.identity:
+            self._skip("foreign_camera_distortion")
             return None
         if tuple(rec.features.image_size) != tuple(query.image_size) or not np.allclose(rec.K, K, rtol=1e-3,
                                                                                          atol=1e-3):
@@ -299,7 +340,7 @@ class VerificationStage:
         return res
 
     def _verify(self, query: LocalFeatures, match: LocalFeatures | None, K: np.ndarray, depth_policy: bool = True,
-                first: bool = False):
+                first: bool = False, distortion=None):
         """``depth_policy``: verification.depth_fallback allows the depth registration for this pair; ``first``:
         the keyframe's first match, which keeps it under load (verification.depth_max_queue)."""
         if match is None:
@@ -310,8 +351,9 @@ class VerificationStage:
             return None
         # the depth registration costs several feature fits: under load it goes first, before keyframes do
         loaded = self._waiting() >= self.p["verification.depth_max_queue"] and not first
-        res = self.verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded)
-        if depth_policy and loaded and self.verifier.depth_applies(res, query, match):
+        verifier = self.verifier  # one extrinsics for the whole fit
+        res = verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded, distortion=distortion)
+        if depth_policy and loaded and verifier.depth_applies(res, query, match):
             self.stats.count("verification_depth_shed")
         if res.accepted and res.mode == "mono" and not self._mono_allowed():
             res = dataclasses.replace(res, accepted=False, reason="mono_with_depth_stream")

@@ -17,8 +17,13 @@ drifting estimate), else ``record.pose``, and ``extra['odom_pose_covariance']``
 (6x6), ``extra['odom_twist']`` (6) and ``extra['odom_twist_covariance']`` (6x6)
 when given (zeros, ROS's "unknown", otherwise); the ground-truth topic always carries
 ``record.pose``. Frames: odometry ``header.frame_id = odom_frame`` ('odom'),
-ground truth ``world_frame`` ('world'), both with the camera ``record.frame_id``
-as the body (``child_frame_id``).
+ground truth ``world_frame`` ('world'); the odometry's ``child_frame_id`` is
+``record.extra['body_frame']`` when given (the synthetic world's ``base_link``),
+else the camera ``record.frame_id``.
+- /tf_static: tf2_msgs/TFMessage of ``record.extra['tf_static']`` (the camera's
+  mount), at the first frame carrying it and whenever it changes; recorded with a
+  latched offered QoS, so ``play`` publishes it transient local as tf2's static
+  broadcaster does
 
 :func:`read_frames` re-assembles :class:`~bags_tools.records.FrameRecord`
 objects from such topics (or a foreign bag's, see its parameters). Writing is
@@ -46,6 +51,7 @@ from bags_tools.records import (
     TOPIC_IMAGE,
     TOPIC_IMAGE_COMPRESSED,
     TOPIC_ODOM,
+    TOPIC_TF_STATIC,
     FrameRecord,
 )
 
@@ -60,6 +66,7 @@ DEFAULT_TOPICS = {
     "odom": TOPIC_ODOM,
     "ground_truth": TOPIC_GROUND_TRUTH,
     "environment": TOPIC_ENVIRONMENT,
+    "tf_static": TOPIC_TF_STATIC,
 }
 
 def _resolve_topics(topics: dict | None) -> dict:
@@ -112,11 +119,12 @@ def write_bag(
         raise ValueError("the image topic cannot be disabled")
     if total is None:
         total = getattr(records, "total", None)  # converters' RecordStream knows its length
-    latched = {names["environment"]: LATCHED_QOS} if names["environment"] else {}
+    latched = {names[k]: LATCHED_QOS for k in ("environment", "tf_static") if names[k]}
     with BagWriter(out_dir, overwrite=overwrite, qos=latched) as bag:
         last_ns = -1
         env = None
         size = None
+        tf_static = None  # the edges last written
         for n, rec in enumerate(progress(records, total=total, desc=desc, unit="frame", quiet=quiet)):
             what = f"record {n} (index {getattr(rec, 'index', '?')}, env {getattr(rec, 'env', '?')!r})"
             if not isinstance(rec, FrameRecord):
@@ -145,6 +153,12 @@ def write_bag(
                 bag.write(names["environment"], ts.STRING, ns, ts.string_msg(rec.env))
             env = rec.env
             try:
+                edges = (rec.extra or {}).get("tf_static")
+                if edges and names["tf_static"]:
+                    key = [(str(a), str(b), np.asarray(p, np.float64).tolist()) for a, b, p in edges]
+                    if key != tf_static:
+                        bag.write(names["tf_static"], ts.TF_MESSAGE, ns, ts.tf_message(edges, ns))
+                        tf_static = key
                 if rec.K is not None and names["camera_info"]:
                     bag.write(names["camera_info"], ts.CAMERA_INFO, ns, ts.camera_info_msg(rec.K, wd, h, ns, fid))
                 if fmt:
@@ -163,7 +177,7 @@ def write_bag(
                     if names["odom"]:
                         ex = rec.extra or {}
                         bag.write(names["odom"], ts.ODOMETRY, ns, ts.odometry_msg(
-                            odom, ns, odom_frame, fid, pose_covariance=ex.get("odom_pose_covariance"),
+                            odom, ns, odom_frame, ex.get("body_frame") or fid, pose_covariance=ex.get("odom_pose_covariance"),
                             twist=ex.get("odom_twist"), twist_covariance=ex.get("odom_twist_covariance")))
                     if names["ground_truth"]:
                         bag.write(names["ground_truth"], ts.POSE_STAMPED, ns, ts.pose_stamped_msg(gt, ns, world_frame))
@@ -226,6 +240,7 @@ def read_frames(
     depth_topic: str | None = TOPIC_DEPTH,
     camera_info_topic: str | None = TOPIC_CAMERA_INFO,
     env_topic: str | None = TOPIC_ENVIRONMENT,
+    tf_static_topic: str | None = TOPIC_TF_STATIC,
     pose_source: str = "auto",
     interpolate: bool = False,
     default_env: str | None = None,
@@ -249,13 +264,16 @@ def read_frames(
       message (bag log times), else
       ``default_env`` (default: the bag folder name).
     - index: ordinal of the frame within its environment segment (0, 1, ...).
+    - ``extra['body_frame']``: the odometry's ``child_frame_id`` when it is not the
+      image's frame; ``extra['tf_static']`` (on the first frame): the edges of every
+      ``tf_static_topic`` message, as :func:`write_bag` takes them.
     """
     if pose_source not in ("auto", "ground_truth", "odom"):
         raise ValueError(f"pose_source must be 'auto', 'ground_truth' or 'odom', got {pose_source!r}")
     if limit is not None and limit < 1:
         raise ValueError(f"limit must be >= 1, got {limit}")
     frames = _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
-                       camera_info_topic, env_topic, pose_source, interpolate, default_env)
+                       camera_info_topic, env_topic, tf_static_topic, pose_source, interpolate, default_env)
     try:
         for k, rec in enumerate(frames):
             yield rec
@@ -266,13 +284,16 @@ def read_frames(
 
 
 def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
-              camera_info_topic, env_topic, pose_source, interpolate, default_env):
+              camera_info_topic, env_topic, tf_static_topic, pose_source, interpolate, default_env):
     with open_reader(bag_dir) as reader:
         types = reader.topics()
         img_topic = pick_image_topic(reader, image_topic, depth_topic)
         compressed = types[img_topic] == ts.COMPRESSED_IMAGE
-        side = {t for t in (odom_topic, ground_truth_topic, camera_info_topic, env_topic) if t in types}
+        side = {t for t in (odom_topic, ground_truth_topic, camera_info_topic, env_topic, tf_static_topic)
+                if t in types}
         gt_items, odom_items, infos, envs = [], [], [], []
+        tf_static: list = []
+        body_frames: dict[int, str] = {}  # stamp -> the odometry's child frame
         odom_extras: dict[int, dict] = {}  # stamp -> known covariance / twist of that odometry message
         # Pass 1: the small side streams, kept in memory.
         for conn, ns, raw in reader.messages(side):
@@ -286,6 +307,10 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
                 extras = ts.odometry_extras_from_msg(msg)
                 if extras:
                     odom_extras[ts.time_ns(msg.header.stamp)] = extras
+                if msg.child_frame_id:
+                    body_frames[ts.time_ns(msg.header.stamp)] = msg.child_frame_id
+            elif conn.topic == tf_static_topic and conn.msgtype == ts.TF_MESSAGE:
+                tf_static += ts.transforms_from_msg(msg)
             elif conn.topic == camera_info_topic and conn.msgtype == ts.CAMERA_INFO:
                 infos.append((ts.time_ns(msg.header.stamp), ts.K_from_camera_info(msg)))
         gt, odom = _PoseTrack(gt_items), _PoseTrack(odom_items)
@@ -320,10 +345,16 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
                     extra["odom_pose"] = op
             if ns in odom_extras:
                 extra.update({k: v.copy() for k, v in odom_extras[ns].items()})
+            frame_id = frame_ids.pop(ns, "camera")
+            if body_frames.get(ns, frame_id) != frame_id:
+                extra["body_frame"] = body_frames[ns]
+            if tf_static and first[0]:
+                extra["tf_static"] = [(a, b, p.copy()) for a, b, p in tf_static]
+            first[0] = False
             return FrameRecord(stamp=ts.ns_to_stamp(ns), env=env, image=img, index=index,
-                               pose=pose, depth=depth, K=K, frame_id=frame_ids.pop(ns, "camera"),
-                               extra=extra)
+                               pose=pose, depth=depth, K=K, frame_id=frame_id, extra=extra)
 
+        first = [True]  # the mount goes with the first frame only
         frame_ids: dict[int, str] = {}
         log_times: dict[int, int] = {}
         pending: deque[tuple[int, np.ndarray]] = deque()  # images waiting for their depth

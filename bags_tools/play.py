@@ -21,8 +21,8 @@ QoS: every topic is published reliable, volatile, keep-last ``--qos-depth``
 (default 100). A reliable publisher serves both reliable and best-effort
 (sensor-data) subscriptions, and replay into tests or learners loses nothing;
 ``--best-effort`` switches the data topics to best effort. Latched topics (the
-bag recorded a transient-local offered QoS for them, and /airloop/environment
-always) are published reliable and transient local, so a transient-local
+bag recorded a transient-local offered QoS for them, and /airloop/environment and
+/tf_static always, as tf2's static broadcaster offers it) are published reliable and transient local, so a transient-local
 subscriber that joins later still receives their last ``--qos-depth`` messages
 (the first environment name of a bag is not lost to discovery). At the end of the
 bag the player waits (up to 5 s) until reliable subscribers acknowledged
@@ -284,15 +284,17 @@ class Player:
 
 
 def latched_topics(connections) -> set:
-    """Bag topics to publish latched: recorded with a transient-local offered QoS, and the environment."""
+    """Bag topics to publish latched: recorded with a transient-local offered QoS, the environment and
+    /tf_static (a bag converted from ROS 1 or recorded without QoS metadata has none recorded)."""
     from rosbags.interfaces import QosDurability
 
-    from bags_tools.records import TOPIC_ENVIRONMENT
+    from bags_tools.records import TOPIC_ENVIRONMENT, TOPIC_TF_STATIC
 
     out = set()
     for c in connections:
         profiles = getattr(c.ext, "offered_qos_profiles", None) or []
-        if c.topic == TOPIC_ENVIRONMENT or any(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles):
+        if c.topic in (TOPIC_ENVIRONMENT, TOPIC_TF_STATIC) or any(q.durability == QosDurability.TRANSIENT_LOCAL
+                                                                  for q in profiles):
             out.add(c.topic)
     return out
 

@@ -14,15 +14,19 @@ TOPIC_DEPTH = "/camera/depth/image_raw"
 TOPIC_ODOM = "/odom"
 TOPIC_GROUND_TRUTH = "/ground_truth/pose"
 TOPIC_ENVIRONMENT = "/airloop/environment"
+TOPIC_TF_STATIC = "/tf_static"
 
 
 @dataclass
 class FrameRecord:
     """One camera frame of a data set with what is known about it.
 
-    pose is ``[x, y, z, qx, qy, qz, qw]`` (world <- camera body, ROS axes:
+    pose is ``[x, y, z, qx, qy, qz, qw]`` (world <- body, ROS axes:
     x forward, y left, z up for the body); depth is metres, float32 (H, W);
-    K is the 3x3 intrinsic matrix of ``image``'s resolution.
+    K is the 3x3 intrinsic matrix of ``image``'s resolution. The body is the
+    camera (``frame_id``) unless ``extra['body_frame']`` names another frame
+    (a robot's ``base_link``), whose mount ``extra['tf_static']`` may give:
+    ``(parent, child, pose7)`` edges, the child's pose in the parent.
     """
 
     stamp: float

@@ -23,6 +23,7 @@ CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 @lru_cache(maxsize=1)
 def jazzy():
@@ -202,6 +203,19 @@ def string_msg(text: str):
     return _t(STRING)(data=str(text))
 
 
+def tf_message(transforms, ns: int):
+    """tf2_msgs/TFMessage of ``(parent, child, pose7)`` edges (the child's pose in the parent), stamped ``ns``."""
+    vec, quat = _t("geometry_msgs/msg/Vector3"), _t("geometry_msgs/msg/Quaternion")
+    out = []
+    for parent, child, pose7 in transforms:
+        p = _vector(pose7, 7, f"transform {parent} -> {child}")
+        out.append(_t("geometry_msgs/msg/TransformStamped")(
+            header=header(ns, parent), child_frame_id=str(child),
+            transform=_t("geometry_msgs/msg/Transform")(translation=vec(x=p[0], y=p[1], z=p[2]),
+                                                         rotation=quat(x=p[3], y=p[4], z=p[5], w=p[6]))))
+    return _t(TF_MESSAGE)(transforms=out)
+
+
 # ---------------------------------------------------------------- readers
 
 
@@ -209,6 +223,16 @@ def pose_from_msg(pose) -> np.ndarray:
     """``[x,y,z,qx,qy,qz,qw]`` of a geometry_msgs/Pose."""
     p, q = pose.position, pose.orientation
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+
+
+def transforms_from_msg(msg) -> list[tuple[str, str, np.ndarray]]:
+    """``(parent, child, pose7)`` of each transform of a tf2_msgs/TFMessage."""
+    out = []
+    for t in msg.transforms:
+        tr, q = t.transform.translation, t.transform.rotation
+        out.append((t.header.frame_id, t.child_frame_id,
+                    np.array([tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w], dtype=np.float64)))
+    return out
 
 
 def odometry_extras_from_msg(msg) -> dict[str, np.ndarray]:

@@ -42,6 +42,7 @@ from airloop_core.verification.features import FeatureConfig, FeatureExtractor  
 from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA, camera_to_body  # noqa: E402
 from airloop_core.verification.verifier import Verifier, VerifierConfig  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
+from bags_tools.synth.mounting import MOUNT  # noqa: E402
 
 CONDITIONS = ("meadow_summer", "meadow_fog", "meadow_night", "meadow_winter")
 
@@ -110,7 +111,8 @@ def main(argv=None) -> int:
         v = Verifier()
         check = lambda q, m: v.verify(q, m, K)  # noqa: E731
         describe = lambda r: fx.extract(r.image, r.depth)  # noqa: E731
-    poses = np.array([r.pose for r in keyframes])
+    # the camera's own poses: the default mounting the verifier and _Depth use describes them
+    poses = np.array([MOUNT.camera_pose(r.pose) for r in keyframes])
     rng = np.random.default_rng(args.seed)
     print(f"seed {args.seed}, mode {args.mode}, features {args.features}, {len(keyframes)} map keyframes", flush=True)
     for cond in args.conditions:
@@ -118,7 +120,8 @@ def main(argv=None) -> int:
         pairs = correct = n_wrong = 0
         times, nees = [], []
         for r in list(world.generate(args.seed, [cond], args.frames, start_stamp=2e9))[1::6]:
-            d, dyaw = pose_differences(poses, r.pose)
+            qp = MOUNT.camera_pose(r.pose)
+            d, dyaw = pose_differences(poses, qp)
             q = describe(r)
             m = int(np.argmin(d + 0.05 * dyaw))
             if d[m] <= args.max_dist and dyaw[m] <= args.max_yaw:
@@ -128,12 +131,12 @@ def main(argv=None) -> int:
                 times.append(time.perf_counter() - t0)
                 true_out["accepted" if res.accepted else res.reason] += 1
                 T = res.T if args.mode == "depth" else res.T_match_query
-                te, re = _pose_error(T, keyframes[m].pose, r.pose) if T is not None else (np.inf, np.inf)
+                te, re = _pose_error(T, poses[m], qp) if T is not None else (np.inf, np.inf)
                 if res.accepted:
                     correct += int(te < 0.5 and re < 5.0)
                     modes[res.mode] += 1
                     if te < 0.5 and re < 5.0 and res.mode in ("rgbd", "depth"):
-                        nees.append(_nees(T, res.covariance, keyframes[m].pose, r.pose))
+                        nees.append(_nees(T, res.covariance, poses[m], qp))
                 _dump(dump, cond, "true", res, te, re, d[m])
             far = np.nonzero(d >= args.wrong_dist)[0]
             for w in rng.choice(far, min(args.wrong, len(far)), replace=False):

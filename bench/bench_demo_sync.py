@@ -58,6 +58,7 @@ from airloop_ros.params import read_params_file
 from airloop_ros.engine import Engine  # noqa: E402
 from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
+from bags_tools.synth.mounting import MOUNT  # noqa: E402
 
 ENVS = ["meadow_summer", "meadow_winter", "city"]
 FRAMES = 240
@@ -141,6 +142,8 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
              oracle: bool = False) -> dict:
     p = dict(params)
     p["training.enabled"] = learning and not oracle
+    # the world's camera mount: a node reads it from the bag's /tf_static, the engine alone from here
+    p["verification.body_T_camera"] = MOUNT.body_T_camera_pose7
     eng = Engine(p)
     gt: dict[int, tuple[str, np.ndarray]] = {}
     if oracle:

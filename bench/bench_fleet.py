@@ -52,6 +52,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS  # noqa: E402
 from airloop_ros.testing.sensors import ns, render_route  # noqa: E402
+from bags_tools.synth.mounting import MOUNT  # noqa: E402
 from bags_tools.synth.world import SynthEnvironment  # noqa: E402
 
 TOPIC = "/airloop/fleet/keyframes"
@@ -62,7 +63,9 @@ NODE_ARGS = ["-p", "model.backbone:=tiny", "-p", "model.dim:=64", "-p", "model.i
              "-p", "keyframes.max_interval_s:=0.05", "-p", "retrieval.min_similarity:=-1.0",
              "-p", "retrieval.exclude_recent_s:=1000000.0", "-p", "verification.top_k:=1",
              "-p", "fleet.enabled:=true", "-p", "fleet.top_k:=3", "-p", "autosave_period_s:=0.0",
-             "-p", "diagnostics.period_s:=0.5", "-p", "torch_threads:=1"]
+             "-p", "diagnostics.period_s:=0.5", "-p", "torch_threads:=1",
+             # the world's camera mount (the odometry is base_link's; no tf here)
+             "-p", "verification.body_T_camera:=[" + ",".join(f"{v!r}" for v in MOUNT.body_T_camera_pose7) + "]"]
 
 
 def messages(rec):

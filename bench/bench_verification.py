@@ -56,6 +56,7 @@ from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg,
 from airloop_core.verification import (  # noqa: E402
     FeatureConfig, FeatureExtractor, Verifier, VerifierConfig)
 from bags_tools.synth import world  # noqa: E402
+from bags_tools.synth.mounting import MOUNT  # noqa: E402
 
 POS_TOL_M, ROT_TOL_DEG = 0.5, 5.0
 
@@ -166,7 +167,8 @@ def summarise(rows, mode):
 
 def run_seed(seed, args, extractor, verifier, rng):
     recs = list(world.generate(seed, environments=args.envs, frames_per_env=args.frames_per_env))
-    poses = np.array([r.pose for r in recs])
+    # the camera's own poses: the verifier's default mounting (a monocular translation stays a direction)
+    poses = np.array([MOUNT.camera_pose(r.pose) for r in recs])
     places = [r.extra["place"] for r in recs]
     envs = [r.env for r in recs]
     stamps = np.array([r.stamp for r in recs])

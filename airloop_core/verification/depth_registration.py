@@ -5,7 +5,13 @@ not. Each keyframe keeps a bounded sample of its depth image (``depth_samples``)
 pixel (u, v), the depth z and the depth's pixel gradient (dz/du, dz/dv). Like the keypoints, this
 needs no intrinsics; ``camera_cloud(samples, K)`` makes camera-frame points and unit normals of it
 (the normal is the cross product of the back-projection's derivatives along u and v, which the
-gradient gives: d/du [z r] = z_u r + z (1/fx, 0, 0), r = ((u - cx)/fx, (v - cy)/fy, 1)).
+gradient gives: d/du [z r] = z_u r + z r_u, with r = ((u - cx)/fx, (v - cy)/fy, 1) and
+r_u = (1/fx, 0, 0) for a pinhole).
+
+With lens distortion (``distortion``, :mod:`.distortion`) the samples stay raw pixels, where the
+depth image is registered to the raw colour image: their rays are those of the undistorted pixels
+(r_u and r_v by central differences), and a point is looked up in the other image at its distorted
+projection.
 
 ``register(source, target, K, image_size)`` estimates the pose of the source camera in the target
 camera's frame, ``T_t_s``, by point-to-plane ICP (Chen & Medioni):
@@ -47,6 +53,7 @@ import cv2
 import numpy as np
 
 from .covariance import gauss_newton_covariance, perturb_right
+from .distortion import NO_DISTORTION, Distortion, distort_pixels, undistort_pixels
 
 __all__ = ["SAMPLE_COLUMNS", "RegistrationConfig", "Registration", "depth_samples", "check_samples",
            "camera_cloud", "register", "REGISTRATION_REASONS"]
@@ -130,16 +137,31 @@ def depth_samples(depth, max_points: int = 1024, max_depth_m: float = 20.0, edge
     return out.astype(np.float32)
 
 
-def camera_cloud(samples, K) -> np.ndarray:
-    """float64 (M, 6): camera-frame points (metres) and unit normals facing the camera."""
+def _rays(u, v, k, distortion: Distortion) -> np.ndarray:
+    """(M, 3) rays (z = 1) of raw pixels."""
+    x = undistort_pixels(np.stack([u, v], 1), k, distortion)
+    return np.stack([(x[:, 0] - k[0, 2]) / k[0, 0], (x[:, 1] - k[1, 2]) / k[1, 1], np.ones_like(u)], 1)
+
+
+def camera_cloud(samples, K, distortion: Distortion = NO_DISTORTION) -> np.ndarray:
+    """float64 (M, 6): camera-frame points (metres) and unit normals facing the camera.
+
+    A sample whose pixel has no ray (beyond the distortion model's reach) is NaN.
+    """
     s = check_samples(samples)
     k = np.asarray(K, np.float64)
     if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
         raise ValueError(f"K must be a finite 3x3 pinhole matrix, got {K!r}")
     u, v, z, zu, zv = s.T
-    r = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], 1)
-    pu = zu[:, None] * r + np.stack([z / k[0, 0], 0 * z, 0 * z], 1)
-    pv = zv[:, None] * r + np.stack([0 * z, z / k[1, 1], 0 * z], 1)
+    r = _rays(u, v, k, distortion)
+    if distortion.identity:
+        pu = zu[:, None] * r + np.stack([z / k[0, 0], 0 * z, 0 * z], 1)
+        pv = zv[:, None] * r + np.stack([0 * z, z / k[1, 1], 0 * z], 1)
+    else:
+        ru = _rays(u + 0.5, v, k, distortion) - _rays(u - 0.5, v, k, distortion)
+        rv = _rays(u, v + 0.5, k, distortion) - _rays(u, v - 0.5, k, distortion)
+        pu = zu[:, None] * r + z[:, None] * ru
+        pv = zv[:, None] * r + z[:, None] * rv
     n = np.cross(pu, pv)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     p = r * z[:, None]
@@ -245,9 +267,10 @@ class _Projective:
     image, to the pixel it projects to. One label image per cloud (a distance transform over its
     sample pixels) makes a lookup O(1) per point."""
 
-    def __init__(self, samples: np.ndarray, cloud: np.ndarray, K: np.ndarray, image_size):
+    def __init__(self, samples: np.ndarray, cloud: np.ndarray, K: np.ndarray, image_size,
+                 distortion: Distortion = NO_DISTORTION):
         h, w = image_size
-        self.cloud, self.K, self.h, self.w = cloud, K, h, w
+        self.cloud, self.K, self.h, self.w, self.distortion = cloud, K, h, w, distortion
         u = np.clip(np.rint(samples[:, 0]).astype(np.int64), 0, w - 1)
         v = np.clip(np.rint(samples[:, 1]).astype(np.int64), 0, h - 1)
         mask = np.ones((h, w), np.uint8)
@@ -267,13 +290,9 @@ class _Projective:
 
     def lookup(self, p: np.ndarray):
         """``nearest`` and the pixel gap from the projection to the partner (inf outside)."""
-        K = self.K
-        z = p[:, 2]
-        front = z > 0.1
-        zs = np.where(front, z, 1.0)
-        u = np.rint(K[0, 0] * p[:, 0] / zs + K[0, 2])
-        v = np.rint(K[1, 1] * p[:, 1] / zs + K[1, 2])
-        ok = front & (u >= 0) & (u <= self.w - 1) & (v >= 0) & (v <= self.h - 1)
+        u, v, front = _project(p, self.K, self.distortion)
+        u, v = np.rint(u), np.rint(v)
+        ok = front & (u >= 0) & (u <= self.w - 1) & (v >= 0) & (v <= self.h - 1)  # False for NaN
         j = np.zeros(len(p), np.int64)
         j[ok] = self.labels[v[ok].astype(np.int64), u[ok].astype(np.int64)]
         d = np.full(len(p), np.inf)
@@ -281,6 +300,18 @@ class _Projective:
         g = np.full(len(p), np.inf)
         g[ok] = self.gap[v[ok].astype(np.int64), u[ok].astype(np.int64)]
         return j, d, g
+
+
+def _project(p: np.ndarray, K: np.ndarray, distortion: Distortion):
+    """(u, v, in front) raw pixels of camera-frame points (NaN beyond the distortion model's reach)."""
+    z = p[:, 2]
+    front = z > 0.1
+    zs = np.where(front, z, 1.0)
+    u, v = K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]
+    if distortion.identity:
+        return u, v, front
+    uv = distort_pixels(np.stack([u, v], 1), K, distortion)
+    return uv[:, 0], uv[:, 1], front
 
 
 def _associate(T, src, tgt, tree, gate, cos_normal):
@@ -334,10 +365,8 @@ def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_no
     range (no sample near the pixel, as in the sky)."""
     p = src[:, :3] @ T_t_s[:3, :3].T + T_t_s[:3, 3]
     h, w = image_size
-    z = p[:, 2]
-    zs = np.where(z > 0.1, z, 1.0)
-    u, v = K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]
-    vis = np.nonzero((z > 0.1) & (z <= c.max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))[0]
+    u, v, front = _project(p, K, tree.distortion)
+    vis = np.nonzero(front & (p[:, 2] <= c.max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))[0]
     if len(vis) < c.min_inliers:
         return 0.0, 0.0, 1.0
     i, _, r = _associate(T_t_s, src[vis], tgt, tree, c.fine_gates_m[-1], cos_normal)
@@ -356,16 +385,22 @@ def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_no
     return float(ok.mean()), float(np.mean(k[big] / n[big])) if big.any() else 0.0, violation
 
 
-def register(source, target, K, image_size, config: RegistrationConfig | None = None) -> Registration:
+def register(source, target, K, image_size, config: RegistrationConfig | None = None,
+             distortion: Distortion | None = None) -> Registration:
     """Pose of the source camera in the target camera's frame from their depth samples (module doc).
 
     source, target: ``depth_samples`` arrays of images of ``image_size`` (height, width) seen
-    through the same K. ValueError for malformed input; a failed or doubtful fit is a rejection.
+    through the same K and ``distortion`` (None: none). ValueError for malformed input; a failed or
+    doubtful fit is a rejection.
     """
     c = config if config is not None else RegistrationConfig()
+    dist = NO_DISTORTION if distortion is None else distortion
     K = np.asarray(K, np.float64)
     src_s, tgt_s = check_samples(source, "source samples"), check_samples(target, "target samples")
-    src, tgt = camera_cloud(src_s, K), camera_cloud(tgt_s, K)
+    src, tgt = camera_cloud(src_s, K, dist), camera_cloud(tgt_s, K, dist)
+    if not dist.identity:  # samples without a ray (outside the model's reach) take no part
+        keep_s, keep_t = np.isfinite(src).all(1), np.isfinite(tgt).all(1)
+        src_s, src, tgt_s, tgt = src_s[keep_s], src[keep_s], tgt_s[keep_t], tgt[keep_t]
     try:
         h, w = (int(x) for x in image_size)
     except (TypeError, ValueError):
@@ -375,7 +410,7 @@ def register(source, target, K, image_size, config: RegistrationConfig | None = 
     if len(src) < c.min_inliers or len(tgt) < c.min_inliers:
         return Registration(np.eye(4), None, "too_few_points")
     cos_normal = np.cos(np.radians(c.normal_deg))
-    tree = _Projective(tgt_s, tgt, K, (h, w))
+    tree = _Projective(tgt_s, tgt, K, (h, w), dist)
     sub = src[:c.coarse_points]
     best = None
     for yaw in c.yaw_hypotheses_deg:
@@ -407,7 +442,8 @@ def register(source, target, K, image_size, config: RegistrationConfig | None = 
     S = np.diag([1.0, 1.0, 1.0, 1 / L, 1 / L, 1 / L])
     constraint = float(max(np.linalg.eigvalsh(S @ H @ S / len(i))[0], 0.0))
     o1 = _overlap(T, src, tgt, tree, K, (h, w), c, cos_normal)
-    o2 = _overlap(np.linalg.inv(T), tgt, src, _Projective(src_s, src, K, (h, w)), K, (h, w), c, cos_normal)
+    o2 = _overlap(np.linalg.inv(T), tgt, src, _Projective(src_s, src, K, (h, w), dist), K, (h, w), c,
+                  cos_normal)
     overlap, balanced, violation = min(o1[0], o2[0]), min(o1[1], o2[1]), max(o1[2], o2[2])
     if cov is None or not np.isfinite(cond) or constraint < c.min_constraint:
         reason = "degenerate_geometry"

@@ -4,9 +4,12 @@ Extracted once per keyframe and kept in the keyframe database instead of the
 image. Detection runs on the image resized to ``detect_width`` pixels wide
 (small camera images are upsampled so ORB's 31-pixel patches fit; large ones
 downsampled to bound the cost), but keypoints are stored in the ORIGINAL
-image's pixel frame, so the camera's own intrinsics K apply to them. With a depth
-image, a bounded sample of it (``depth_registration``) is kept too: the geometry a
-place keeps when its appearance changes.
+image's pixel frame, so the camera's own intrinsics K apply to them. They are raw
+pixels, as detected: with lens distortion the verifier undistorts them, while the
+depth and colour of a keypoint are read here at its raw pixel (the depth image is
+registered to the raw colour image). With a depth image, a bounded sample of it
+(``depth_registration``) is kept too: the geometry a place keeps when its
+appearance changes.
 """
 
 from __future__ import annotations

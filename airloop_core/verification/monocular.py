@@ -1,7 +1,8 @@
 """Relative pose without depth: essential matrix (USAC MAGSAC++) + recoverPose.
 
 Gives the rotation and the DIRECTION of translation only (unit vector): the
-metric scale is not observable from two views. The rotation covariance is the
+metric scale is not observable from two views. Pixels are ideal pinhole ones (with
+lens distortion the caller undistorts them first: ``distortion.undistort_pixels``). The rotation covariance is the
 Gauss-Newton one of the Sampson error over the inliers, with rotation and the
 two degrees of freedom of the translation direction as parameters.
 

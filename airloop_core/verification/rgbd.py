@@ -1,7 +1,8 @@
 """Metric relative pose from 3-D points of one keyframe seen in another's image (PnP).
 
 The 3-D points live in camera frame A (back-projected from A's depth with K);
-their 2-D observations are pixels of camera B. OpenCV's USAC (MAGSAC++)
+their 2-D observations are pixels of camera B. Pixels are ideal pinhole ones: with
+lens distortion the caller undistorts them first (``distortion.undistort_pixels``). OpenCV's USAC (MAGSAC++)
 rejects outliers, Levenberg-Marquardt refines on the inliers, and the
 covariance is the Gauss-Newton one of the reprojection error at the solution.
 """

@@ -21,6 +21,11 @@ features, then estimates the query's pose in the match's frame:
 The pose and covariance returned are in BODY frames (``config.body_T_camera``),
 covariance order (x y z rot_x rot_y rot_z) of a right perturbation (see
 ``covariance``). Every rejection carries one of ``REASONS``.
+
+With lens distortion (``distortion``, :mod:`.distortion`, from CameraInfo.d) the keypoints are
+undistorted to ideal pixels of the same K for the geometry (PnP, essential matrix,
+back-projection); the depth, colour and coverage of a keypoint stay those of its raw pixel,
+where the depth image is registered to the raw colour image. No distortion costs nothing.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 from ..geometry import matrix_to_pose
 from .covariance import transform_covariance
 from .depth_registration import RegistrationConfig, register
+from .distortion import NO_DISTORTION, Distortion, check_distortion_in_image, undistort_pixels
 from .features import LocalFeatures
 from .frames import OPTICAL_BODY_T_CAMERA, camera_to_body, check_body_T_camera
 from .matching import match_features
@@ -44,7 +50,8 @@ __all__ = ["VerifierConfig", "VerificationResult", "Verifier", "REASONS", "FALLB
 
 REASONS = (
     "ok",
-    "bad_intrinsics",          # K not a pinhole matrix of this image (zero/negative focal, NaN, wrong shape)
+    "bad_intrinsics",          # K not a pinhole matrix of this image (zero/negative focal, NaN, wrong shape), or a
+                               # distortion that turns back inside it
     "too_few_features",        # a keyframe has fewer than min_features keypoints
     "too_few_matches",         # fewer than min_matches descriptor matches pass ratio + mutual tests
     "no_depth",                # no usable depth and monocular fallback disabled
@@ -244,10 +251,16 @@ class Verifier:
     def __init__(self, config: VerifierConfig | None = None):
         self.config = config if config is not None else VerifierConfig()
 
-    def verify(self, query: LocalFeatures, match: LocalFeatures, K, depth_fallback: bool = True) -> VerificationResult:
-        """``depth_fallback`` False skips the depth registration this once (a caller shedding load)."""
+    def verify(self, query: LocalFeatures, match: LocalFeatures, K, depth_fallback: bool = True,
+               distortion: Distortion | None = None) -> VerificationResult:
+        """``depth_fallback`` False skips the depth registration this once (a caller shedding load);
+        ``distortion``: the camera's lens distortion (:func:`.distortion.check_distortion`; None: none),
+        one for both keyframes as K is."""
         t0 = time.perf_counter()
-        res = self._verify(query, match, K, depth_fallback)
+        dist = NO_DISTORTION if distortion is None else distortion
+        if not isinstance(dist, Distortion):
+            raise TypeError(f"distortion must be a Distortion (check_distortion), got {type(distortion).__name__}")
+        res = self._verify(query, match, K, depth_fallback, dist)
         res.time_s = time.perf_counter() - t0
         return res
 
@@ -258,16 +271,17 @@ class Verifier:
                 and query.has_depth and match.has_depth  # a record stripped of its depth is monocular
                 and tuple(query.image_size) == tuple(match.image_size))
 
-    def _verify(self, query, match, K, depth_fallback: bool = True) -> VerificationResult:
-        res = self._features(query, match, K)
+    def _verify(self, query, match, K, depth_fallback: bool, distortion: Distortion) -> VerificationResult:
+        res = self._features(query, match, K, distortion)
         if depth_fallback and self.depth_applies(res, query, match):
-            return self._depth(query, match, np.asarray(K, np.float64), res)
+            return self._depth(query, match, np.asarray(K, np.float64), res, distortion)
         return res
 
-    def _depth(self, query: LocalFeatures, match: LocalFeatures, K, feature_res) -> VerificationResult:
+    def _depth(self, query: LocalFeatures, match: LocalFeatures, K, feature_res,
+               distortion: Distortion) -> VerificationResult:
         """Depth registration of the query's samples onto the match's (T_match_query, camera frames)."""
         c = self.config
-        reg = register(query.cloud, match.cloud, K, match.image_size, c.registration)
+        reg = register(query.cloud, match.cloud, K, match.image_size, c.registration, distortion)
         common = dict(inliers=reg.inliers, inlier_ratio=float(reg.overlap), mode="depth", matches=feature_res.matches,
                       fallback=feature_res.reason, overlap=float(reg.overlap), rmse_m=float(reg.rmse_m))
         if reg.covariance is None:
@@ -281,14 +295,15 @@ class Verifier:
             reason = "uncertain_pose"
         return VerificationResult(reason == "ok", reason, T_body, cov_body, **common)
 
-    def _features(self, query, match, K) -> VerificationResult:
+    def _features(self, query, match, K, distortion: Distortion) -> VerificationResult:
         c = self.config
         if not isinstance(query, LocalFeatures) or not isinstance(match, LocalFeatures):
             raise TypeError(f"verify needs LocalFeatures, got {type(query).__name__} and {type(match).__name__}")
         if query.kind != match.kind:
             raise ValueError(f"query features are {query.kind}, match features are {match.kind}")
         for rec in (query, match):
-            if check_intrinsics(K, rec.image_size) is not None:
+            if check_intrinsics(K, rec.image_size) is not None or (
+                    not distortion.identity and check_distortion_in_image(distortion, K, rec.image_size) is not None):
                 return VerificationResult(False, "bad_intrinsics")
         K = np.asarray(K, np.float64)
         if len(query) < c.min_features or len(match) < c.min_features:
@@ -297,16 +312,19 @@ class Verifier:
         n = len(iq)
         if n < c.min_matches:
             return VerificationResult(False, "too_few_matches", matches=n)
+        # ideal pixels for the geometry (the raw ones themselves without distortion)
+        xq = undistort_pixels(query.keypoints, K, distortion)
+        xm = undistort_pixels(match.keypoints, K, distortion)
         zm = self._usable_depth(match, im)
         zq = self._usable_depth(query, iq)
         if zm.sum() >= c.min_depth_points:
-            return self._rgbd(match, im[zm], query, iq[zm], K, n, invert=False)
+            return self._rgbd(match, im[zm], xm, query, iq[zm], xq, K, n, invert=False)
         if zq.sum() >= c.min_depth_points:
-            return self._rgbd(query, iq[zq], match, im[zq], K, n, invert=True)
+            return self._rgbd(query, iq[zq], xq, match, im[zq], xm, K, n, invert=True)
         fallback = "few_depth_matches" if (query.has_depth or match.has_depth) else "no_depth"
         if not c.allow_mono:
             return VerificationResult(False, "no_depth", matches=n, fallback=fallback)
-        return self._mono(match, im, query, iq, K, n, fallback)
+        return self._mono(match, im, xm, query, iq, xq, K, n, fallback)
 
     def _usable_depth(self, rec: LocalFeatures, idx: np.ndarray) -> np.ndarray:
         if rec.depth is None:
@@ -315,12 +333,13 @@ class Verifier:
         with np.errstate(invalid="ignore"):
             return np.isfinite(z) & (z > 0) & (z <= self.config.max_depth_m)
 
-    def _rgbd(self, src: LocalFeatures, idx_src, dst: LocalFeatures, idx_dst, K, n_matches,
+    def _rgbd(self, src: LocalFeatures, idx_src, x_src, dst: LocalFeatures, idx_dst, x_dst, K, n_matches,
               invert: bool) -> VerificationResult:
-        """PnP of src's 3-D points against dst's pixels (src = match unless ``invert``)."""
+        """PnP of src's 3-D points against dst's pixels (src = match unless ``invert``); ``x_src``, ``x_dst``:
+        the records' keypoints as ideal pixels."""
         c = self.config
-        X = backproject(src.keypoints[idx_src], src.depth[idx_src], K)
-        est = solve_pnp(X, dst.keypoints[idx_dst], K, c.pnp_threshold_px, c.ransac_confidence, c.ransac_max_iters,
+        X = backproject(x_src[idx_src], src.depth[idx_src], K)
+        est = solve_pnp(X, x_dst[idx_dst], K, c.pnp_threshold_px, c.ransac_confidence, c.ransac_max_iters,
                         c.min_sigma_px)
         if est is None:
             return VerificationResult(False, "pnp_failed", matches=n_matches, mode="rgbd")
@@ -349,18 +368,19 @@ class Verifier:
         z_meas = dst.depth[idx_dst[ok]].astype(np.float64)
         return float(np.mean(np.abs(z_pred - z_meas) <= self.config.depth_consistency_tol * z_meas))
 
-    def _mono(self, match, im, query, iq, K, n_matches, fallback) -> VerificationResult:
+    def _mono(self, match, im, xm, query, iq, xq, K, n_matches, fallback) -> VerificationResult:
         c = self.config
-        x_m, x_q = match.keypoints[im], query.keypoints[iq]
+        x_m, x_q = xm[im], xq[iq]
         est = solve_essential(x_m, x_q, K, c.essential_threshold_px, c.ransac_confidence, c.ransac_max_iters,
                               c.min_sigma_px, c.mono_translation_variance, c.rotation_only_px)
         if est is None:
             return VerificationResult(False, "essential_failed", matches=n_matches, mode="mono", fallback=fallback)
+        inl = est.inliers
         return self._judge(est.T_a_b, est.covariance, est.n_inliers, len(x_m), est.rmse_px, est.cond, n_matches,
                            "mono", c.mono_min_inliers, c.mono_min_inlier_ratio, c.mono_max_error_px, fallback,
-                           min(grid_coverage(x_m[est.inliers], match.image_size, c.coverage_grid),
-                               grid_coverage(x_q[est.inliers], query.image_size, c.coverage_grid)), float("nan"),
-                           colour_consistency(match, im[est.inliers], query, iq[est.inliers], c.colour_tol))
+                           min(grid_coverage(match.keypoints[im[inl]], match.image_size, c.coverage_grid),
+                               grid_coverage(query.keypoints[iq[inl]], query.image_size, c.coverage_grid)),
+                           float("nan"), colour_consistency(match, im[inl], query, iq[inl], c.colour_tol))
 
     def _judge(self, T_cam, cov_cam, n_inl, n_tried, rmse, cond, n_matches, mode, min_inl, min_ratio, max_err,
                fallback, coverage, consistency, colour) -> VerificationResult:

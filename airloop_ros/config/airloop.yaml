@@ -2,8 +2,9 @@
 #   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
 #   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
 # Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
-# test/ros/test_params.py checks the two agree. All are read once at start
-# (read-only afterwards). use_sim_time (declared by rclpy) makes the node clock
+# test/ros/test_params.py checks the two agree. Read at start (configure); the
+# thresholds and gates in params.RUNTIME may also change with ros2 param set,
+# the others refuse a change that needs a restart. use_sim_time makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
 # Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,
 # -r __node:=x); input topics are relative and move with the namespace.
@@ -13,10 +14,12 @@
   ros__parameters:
     use_sim_time: false
     image:
-      # Camera topic; relative names resolve in the node's namespace (sensor-data QoS: best effort,
-      # keep last 5).
+      # Camera topic (sensor_msgs/Image: mono8/16, rgb8, bgr8, 8UC3, rgba8, bgra8, uyvy/yuv422,
+      # yuyv/yuv422_yuy2, nv12, nv21, bayer_rggb8/bggr8/gbrg8/grbg8); relative names resolve in the
+      # node's namespace (sensor-data QoS: best effort, keep last 5).
       topic: "camera/image_raw"
-      # Subscribe to sensor_msgs/CompressedImage instead of sensor_msgs/Image.
+      # Subscribe to sensor_msgs/CompressedImage (PNG or JPEG) on <image.topic>/compressed, where
+      # image_transport's compressed plugin publishes, instead of sensor_msgs/Image on image.topic.
       compressed: false
       # Images with more pixels are dropped (reason too_large). Range [1, 2147483647].
       max_pixels: 16777216
@@ -48,8 +51,13 @@
       reset_backward_jump_s: 5.0
     depth:
       # Depth image topic (sensor_msgs/Image, 32FC1 metres or 16UC1 millimetres, the colour camera's
-      # size and intrinsics) for metric verification; relative; empty: monocular verification only.
+      # size and intrinsics, registered to its raw image) for metric verification; relative; empty:
+      # monocular verification only.
       topic: "camera/depth/image_raw"
+      # Subscribe to sensor_msgs/CompressedImage from image_transport's compressedDepth plugin (PNG;
+      # 16UC1 or 32FC1) on <depth.topic>/compressedDepth instead of sensor_msgs/Image on
+      # depth.topic.
+      compressed: false
       # A depth image pairs with the colour image whose stamp is this close (the nearest one;
       # unsynchronised RGB-D cameras stamp the two tens of ms apart). Range [0, 10].
       tolerance_s: 0.05
@@ -61,8 +69,10 @@
       # How long verification waits for a keyframe's depth image to arrive. Range [0, 10].
       wait_s: 0.3
     camera_info:
-      # sensor_msgs/CameraInfo of the colour camera (K); relative. Verification needs it: keyframes
-      # before the first valid one are not verified (reason no_camera_info).
+      # sensor_msgs/CameraInfo of the colour camera (K, and D of plumb_bob, rational_polynomial or
+      # equidistant: keypoints are undistorted for verification); relative. Verification needs it:
+      # keyframes before the first valid one are not verified (reason no_camera_info; a non-zero D
+      # of another model is refused: camera_info_distortion_model).
       topic: "camera/camera_info"
     keyframes:
       # New keyframe after moving this far from the last one (0 off). Range [0, 1e+06].
@@ -245,13 +255,23 @@
       n_features: 500
       # Width (pixels) the detector sees the keyframe image at. Range [32, 4096].
       detect_width: 320
-      # Camera pose in the body frame the odometry describes, [x y z qx qy qz qw]; default the
-      # optical-frame rotation (camera z forward, x right, y down) with zero offset, what airloop-
-      # bags synth renders.
+      # Pose of the camera's optical frame (z forward, x right, y down) in the body frame the
+      # odometry describes, [x y z qx qy qz qw]; the fallback when tf (extrinsics.from_tf) does not
+      # give the transform between the odometry's child_frame_id and the image's frame_id. Default:
+      # the optical rotation with zero offset (a camera at the body origin looking along x).
       body_T_camera: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
       # A verified loop is a positive pair in the training memory whatever the odometry says. Off by
       # default: its effect on recall was within noise (bench/bench_slam.py, docs/results/slam).
       positive_labels: false
+    extrinsics:
+      # Read the camera extrinsics (the transform from the image's header.frame_id to the odometry's
+      # child_frame_id) from /tf_static (transient local, as tf2 latches it) and /tf when published;
+      # they replace verification.body_T_camera, and the verification diagnostics WARN when the two
+      # disagree (by 1 cm or 1 degree) or when neither is known and the two frame names differ.
+      from_tf: true
+      # Also read /tf (the latest transform of each edge: a rigid mount that a robot_state_publisher
+      # sends at a rate), besides /tf_static.
+      dynamic_tf: true
     proximity:
       # Once the backend ties today's session into the map of an older one (a state loaded at
       # start), propose the older keyframes near today's map pose as verification jobs, whatever
@@ -375,6 +395,11 @@
       adopt_config: false
     # Load state_path on start when the file exists.
     load_on_start: true
+    lifecycle:
+      # Managed (lifecycle) mode: wait for configure (loads the state) and activate (starts
+      # processing); deactivate stops publishing and training, cleanup saves. False: configure and
+      # activate at start.
+      managed: false
     # Save to state_path this often (wall clock; 0 off). Range [0, 1e+09].
     autosave_period_s: 300.0
     # Autosaves include the replay memory.

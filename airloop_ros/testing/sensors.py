@@ -11,6 +11,8 @@ from nav_msgs.msg import Path
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
+from bags_tools.synth.mounting import MOUNT
+
 from .harness import wait_for
 
 __all__ = ["RELIABLE", "Frame", "Sensors", "drive_frames", "ns", "render_route", "verifying_params"]
@@ -34,7 +36,8 @@ class Frame:
 
 
 def render_route(env, frames: int, t0: float = 1_700_000_000.0, period_s: float = 0.1) -> list[Frame]:
-    """The first ``frames`` frames of ``env``'s route, stamped ``t0 + k * period_s`` (10 Hz by default)."""
+    """The first ``frames`` frames of ``env``'s route, stamped ``t0 + k * period_s`` (10 Hz by default);
+    ``pose``: base_link's (the camera rides on it at ``env.mount``)."""
     return [Frame(t0 + period_s * i, *env.render(i), env.poses[i].copy(), env.K.copy()) for i in range(frames)]
 
 
@@ -80,9 +83,11 @@ def drive_frames(sensors, eng, recs, depth=True):
 
 
 def verifying_params(**kw):
-    """Node parameters for verification tests: full-size input, every match tried, no training."""
+    """Node parameters for verification tests: full-size input, every match tried, no training; the
+    synthetic world's camera mount as the parameter (these tests send no tf; its bags carry it)."""
     base = dict(model__input_height=120, model__input_width=160, retrieval__min_similarity=-1.0,
                 retrieval__exclude_recent_s=3.0, keyframes__min_distance_m=0.5, training__enabled=False,
-                depth__wait_s=5.0, verification__enabled=True)
+                depth__wait_s=5.0, verification__enabled=True,
+                verification__body_T_camera=MOUNT.body_T_camera_pose7)
     base.update(kw)
     return base

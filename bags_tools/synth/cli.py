@@ -52,8 +52,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "synth", help="write the built-in procedural multi-environment world to a bag",
         description="Render the procedural world (deterministic from --seed) into a ROS 2 MCAP bag "
-                    "with images, depth, camera info, drifting odometry (/odom), exact ground-truth poses "
-                    "(/ground_truth/pose) and environment switches.")
+                    "with images, depth, camera info (camera_optical_frame), drifting odometry of base_link "
+                    "(/odom), exact ground-truth poses (/ground_truth/pose), the camera's mount (/tf_static) "
+                    "and environment switches.")
     p.add_argument("out", nargs="?", default=None, help="output rosbag2 folder (or --out)")
     p.add_argument("--out", dest="out_opt", default=None, metavar="OUT", help="output rosbag2 folder")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")

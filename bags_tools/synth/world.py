@@ -10,15 +10,22 @@ Everything is deterministic from ``seed``: the same seed gives byte-identical
 frames, and an environment's frames do not depend on which other
 environments are generated with it (only the stamps do).
 
-Ground truth per frame: ``pose`` = [x, y, z, qx, qy, qz, qw] world <- camera
-body (x forward, y left, z up; roll = pitch = 0), ``depth`` = metres along
-the optical axis (float32; sky = ``render.SKY_DEPTH``), ``K`` = intrinsics of
-the image (90° horizontal field of view; see ``render``).
+Frames (:mod:`.mounting`): the route drives ``base_link`` (x forward, y left,
+z up, on the ground; roll = pitch = 0); the camera rides on it at the rigid
+:data:`~.mounting.MOUNT` (offset and turned), and the images are rendered from
+there, stamped ``camera_optical_frame``.
+
+Ground truth per frame: ``pose`` = [x, y, z, qx, qy, qz, qw] world <- base_link,
+``depth`` = metres along the optical axis (float32; sky = ``render.SKY_DEPTH``),
+``K`` = intrinsics of the image (90° horizontal field of view; see ``render``).
 
 Odometry per frame (``extra['odom_pose']``, ``extra['odom_pose_covariance']``,
 ``extra['odom_twist']``, ``extra['odom_twist_covariance']``): the drifting
-estimate of :mod:`.odometry`, restarted at each environment's first pose and
-reproducible from ``seed``; ``odom_noise=0`` makes it equal the ground truth.
+estimate of :mod:`.odometry` of base_link, restarted at each environment's first
+pose and reproducible from ``seed``; ``odom_noise=0`` makes it equal the ground
+truth. ``extra['body_frame']`` names the frame odometry describes (``base_link``);
+each environment's first frame carries ``extra['tf_static']``, the mount's static
+edges ``(parent, child, pose7)`` that a bag writes on ``/tf_static``.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import numpy as np
 
 from ..records import FrameRecord
 from .appearance import Appearance, Condition
+from .mounting import BASE_FRAME, MOUNT, OPTICAL_FRAME, Mount
 from .odometry import OdometryDrift, OdometryTrack, drift_odometry
 from .places import PLACES, Place, build_place
 from .render import Raycaster, check_size, intrinsics
@@ -131,14 +139,15 @@ def build_place_for(seed: int, place_name: str) -> Place:
 
 
 def route_poses(seed: int, name: str, frames: int, place: Place | None = None):
-    """Ground truth of an environment without rendering: (xyz (n, 3), yaw (n,), poses (n, 7))."""
+    """Ground truth (base_link) of an environment without rendering: (xyz (n, 3), yaw (n,), poses (n, 7))."""
     seed = _check_seed(seed)
     (name,) = resolve_environments([name])
     spec = ENVIRONMENTS[name]
     place = place if place is not None else build_place_for(seed, spec.place)
     path = route_path(place.roads, spec.route)
     phase = np.random.default_rng([seed, _crc(name), 3]).random() * 2 * np.pi
-    xyz, yaw = sample_route(path, frames, sway_deg=spec.sway_deg, sway_phase=phase)
+    # the base on the ground: its camera (MOUNT.z above it) sees the world from the height it was designed for
+    xyz, yaw = sample_route(path, frames, sway_deg=spec.sway_deg, sway_phase=phase, z0=0.0)
     poses = np.concatenate([xyz, np.zeros((len(yaw), 2)), np.sin(yaw / 2)[:, None], np.cos(yaw / 2)[:, None]], 1)
     return xyz, yaw, poses
 
@@ -158,10 +167,15 @@ def route_odometry(seed: int, name: str, frames: int, rate_hz: float = DEFAULT_R
 
 
 class SynthEnvironment:
-    """One environment ready to render: its place, ground-truth poses and camera."""
+    """One environment ready to render: its place, ground-truth poses and camera.
+
+    ``xyz``, ``yaw``, ``poses``: base_link (the route); ``camera_xyz``, ``camera_yaw``, ``camera_poses``:
+    camera_link (body axes at the lens), where the images are rendered from; ``body_T_camera``:
+    base_link <- camera_optical_frame (4x4) of ``mount``.
+    """
 
     def __init__(self, seed: int, name: str, frames: int = DEFAULT_FRAMES_PER_ENV, size=DEFAULT_SIZE,
-                 place: Place | None = None, paint_cache: dict | None = None):
+                 place: Place | None = None, paint_cache: dict | None = None, mount: Mount = MOUNT):
         seed = _check_seed(seed)
         (name,) = resolve_environments([name])
         self.spec = ENVIRONMENTS[name]
@@ -171,6 +185,9 @@ class SynthEnvironment:
             raise ValueError(f"place {self.place.spec.name!r} (seed {self.place.seed}) does not belong to {name!r}")
         self.K = intrinsics(self.size)
         self.xyz, self.yaw, self.poses = route_poses(seed, name, frames, self.place)
+        self.mount = mount
+        self.camera_xyz, self.camera_yaw, self.camera_poses = mount.camera_poses(self.xyz, self.yaw)
+        self.body_T_camera = mount.body_T_camera
         self.appearance = Appearance(self.place, self.spec.condition, self.size, [seed, _crc(name)], paint_cache)
         self.caster = Raycaster(self.place, self.size, self.appearance.layout)
 
@@ -179,8 +196,8 @@ class SynthEnvironment:
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(image uint8 (H, W, 3), depth float32 (H, W)) of frame i. Call in order for reproducible noise."""
-        x, y, z = self.xyz[i]
-        idx, depth = self.caster.render(x, y, z, self.yaw[i])
+        x, y, z = self.camera_xyz[i]
+        idx, depth = self.caster.render(x, y, z, self.camera_yaw[i])
         return self.appearance.finish(idx, depth), depth
 
 
@@ -217,9 +234,12 @@ def generate(seed: int = 0, environments=None, frames_per_env: int = DEFAULT_FRA
         odom = drift_odometry(env.xyz, env.yaw, 1.0 / rate_hz, drift, np.random.default_rng([seed, _crc(name), 5]))
         for i in range(len(env)):
             image, depth = env.render(i)
+            extra = {"place": pname, "body_frame": BASE_FRAME, **_odom_extra(odom, i)}
+            if i == 0:
+                extra["tf_static"] = env.mount.static_transforms()
             yield FrameRecord(stamp=float(start_stamp) + k / rate_hz, env=name, image=image, index=i,
-                              pose=env.poses[i].copy(), depth=depth, K=env.K.copy(), frame_id="camera",
-                              extra={"place": pname, **_odom_extra(odom, i)})
+                              pose=env.poses[i].copy(), depth=depth, K=env.K.copy(), frame_id=OPTICAL_FRAME,
+                              extra=extra)
             k += 1
 
 

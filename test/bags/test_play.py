@@ -274,3 +274,62 @@ def test_a_corrupt_bag_is_refused_before_playing(tmp_path):
     r = _run_cli(bag)
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
     assert "chunk CRC mismatch" in r.stderr and "c.mcap" in r.stderr
+
+
+def test_tf_static_is_latched_whatever_qos_the_bag_recorded(tmp_path):
+    # a bag recorded without QoS metadata (converted from ROS 1, an older recorder): tf2's static
+    # transforms are published once, so a replay must latch them all the same
+    from bags_tools import typestore as ts
+    from bags_tools.bag_reader import open_reader
+    from bags_tools.bag_writer import BagWriter
+    from bags_tools.records import TOPIC_TF_STATIC
+
+    with BagWriter(tmp_path / "b") as w:
+        w.write(TOPIC_TF_STATIC, ts.TF_MESSAGE, 5, ts.tf_message([("base_link", "cam", [0, 0, 1, 0, 0, 0, 1])], 5))
+        w.write("/chatter", ts.STRING, 6, ts.string_msg("x"))
+    with open_reader(tmp_path / "b") as reader:
+        assert play.latched_topics(reader.connections) == {TOPIC_TF_STATIC}
+
+
+def test_a_subscriber_that_joins_late_still_receives_the_synthetic_bags_tf_static(ros, tmp_path, spawn):
+    from rclpy.qos import DurabilityPolicy
+    from tf2_msgs.msg import TFMessage
+
+    from bags_tools.frames import write_bag
+    from bags_tools.records import TOPIC_IMAGE, TOPIC_TF_STATIC
+    from bags_tools.synth import world
+    from bags_tools.synth.mounting import BASE_FRAME, CAMERA_FRAME, OPTICAL_FRAME
+
+    bag = tmp_path / "synth"
+    write_bag(world.generate(0, ["city"], 30, (16, 24), rate_hz=1.0), bag, quiet=True)  # 29 s after the mount
+    ctx, domain = ros
+    tf_out, img_out = f"{NS}/late/tf_static", f"{NS}/late/image"
+    node = rclpy.create_node(f"play_tf_{uuid.uuid4().hex[:8]}", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    images, tfs = [], []
+    reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Image, img_out, images.append, reliable)
+    proc = spawn(_player_cmd(bag, "--topics", TOPIC_TF_STATIC, TOPIC_IMAGE, "--remap", f"{TOPIC_TF_STATIC}:={tf_out}",
+                             "--remap", f"{TOPIC_IMAGE}:={img_out}", "--clock-hz", "0"),
+                 cwd=REPO, env=dict(os.environ, ROS_DOMAIN_ID=str(domain)))
+    try:
+        end = time.monotonic() + DEADLINE_S
+        t1 = world.DEFAULT_START_STAMP + 1
+        while not any(m.header.stamp.sec >= t1 for m in images) and time.monotonic() < end and proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        assert any(m.header.stamp.sec >= t1 for m in images), proc.stderr.read() if proc.poll() is not None else ""
+        # as tf2's static listener subscribes
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(TFMessage, tf_out, tfs.append, latched)
+        while not tfs and time.monotonic() < end and proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        assert len(tfs) == 1
+        assert [(t.header.frame_id, t.child_frame_id) for t in tfs[0].transforms] == [
+            (BASE_FRAME, CAMERA_FRAME), (CAMERA_FRAME, OPTICAL_FRAME)]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        ex.remove_node(node)
+        node.destroy_node()

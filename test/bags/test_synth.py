@@ -9,6 +9,7 @@ import pytest
 
 from airloop_core.geometry import wrap_angle_deg, wrap_angle_rad
 from bags_tools.synth import world
+from bags_tools.synth.mounting import BASE_FRAME, CAMERA_FRAME, MOUNT, OPTICAL_FRAME
 from bags_tools.synth.render import SKY_DEPTH, intrinsics
 from bags_tools.synth.trajectory import Leg, Road, ellipse_road, keyframes, leg_points, route_path
 
@@ -53,9 +54,13 @@ def test_records_carry_consistent_ground_truth(all_envs):
             assert r.depth.shape == (60, 80) and r.depth.dtype == np.float32
             assert np.all(r.depth > 0) and np.all(r.depth <= SKY_DEPTH)
             np.testing.assert_allclose(r.K, K)
-            assert r.pose.shape == (7,) and r.pose[3] == 0 and r.pose[4] == 0  # level camera
+            assert r.pose.shape == (7,) and r.pose[3] == 0 and r.pose[4] == 0  # level base
             assert abs(np.linalg.norm(r.pose[3:]) - 1) < 1e-12
-            assert 1.0 < r.pose[2] < 1.4 and r.extra["place"] == world.ENVIRONMENTS[name].place
+            # the pose is base_link's, on the ground; the camera rides MOUNT.z above it
+            assert abs(r.pose[2]) <= 0.05 + 1e-12 and r.extra["place"] == world.ENVIRONMENTS[name].place
+            assert 1.0 < r.pose[2] + MOUNT.z < 1.4
+            assert r.frame_id == OPTICAL_FRAME and r.extra["body_frame"] == BASE_FRAME
+            assert ("tf_static" in r.extra) == (r.index == 0)
     np.testing.assert_allclose(intrinsics((120, 160)), [[80, 0, 79.5], [0, 80, 59.5], [0, 0, 1]])
 
 
@@ -115,11 +120,14 @@ def test_cameras_keep_clear_of_blocks(place_name):
     for name, spec in world.ENVIRONMENTS.items():
         if spec.place != place_name:
             continue
-        xyz, _, _ = world.route_poses(3, name, 300, place)
-        # distance from each camera to each block's square [ix, ix+1] x [iy, iy+1]
-        gx = np.maximum(np.maximum(ix[None] - xyz[:, :1], xyz[:, :1] - ix[None] - 1), 0)
-        gy = np.maximum(np.maximum(iy[None] - xyz[:, 1:2], xyz[:, 1:2] - iy[None] - 1), 0)
-        assert np.hypot(gx, gy).min() > place.spec.clearance - 0.2, name
+        xyz, yaw, _ = world.route_poses(3, name, 300, place)
+        cam, _, _ = MOUNT.camera_poses(xyz, yaw)
+        # distance from each base and each camera to each block's square [ix, ix+1] x [iy, iy+1]; the
+        # camera is as far off the route as its mount reaches
+        for at, margin in ((xyz, 0.0), (cam, np.hypot(MOUNT.x, MOUNT.y))):
+            gx = np.maximum(np.maximum(ix[None] - at[:, :1], at[:, :1] - ix[None] - 1), 0)
+            gy = np.maximum(np.maximum(iy[None] - at[:, 1:2], at[:, 1:2] - iy[None] - 1), 0)
+            assert np.hypot(gx, gy).min() > place.spec.clearance - margin - 0.2, name
 
 
 def test_meadow_environments_share_one_layout():
@@ -129,9 +137,9 @@ def test_meadow_environments_share_one_layout():
     assert not np.array_equal(a.occ, world.build_place_for(5, "meadow").occ)
     summer = world.SynthEnvironment(4, "meadow_summer", 30, SMALL, place=a)
     fog = world.SynthEnvironment(4, "meadow_fog", 30, SMALL, place=a)
-    x, y, z = summer.xyz[7]
-    idx_s, depth_s = summer.caster.render(x, y, z, summer.yaw[7])
-    idx_f, depth_f = fog.caster.render(x, y, z, summer.yaw[7])
+    x, y, z = summer.camera_xyz[7]
+    idx_s, depth_s = summer.caster.render(x, y, z, summer.camera_yaw[7])
+    idx_f, depth_f = fog.caster.render(x, y, z, summer.camera_yaw[7])
     np.testing.assert_array_equal(depth_s, depth_f)  # same terrain seen from the same pose ...
     img_s, img_f = summer.appearance.finish(idx_s, depth_s), fog.appearance.finish(idx_f, depth_f)
     assert np.abs(img_s.astype(int) - img_f.astype(int)).mean() > 20  # ... looks different
@@ -199,7 +207,7 @@ def test_depth_is_consistent_with_K_pose_and_the_world():
     S = place.size
     for i in (40, 250):
         img, depth = env.render(i)
-        P = _backproject(depth.astype(np.float64), env.K, env.poses[i])
+        P = _backproject(depth.astype(np.float64), env.K, env.camera_poses[i])
         seen = depth < SKY_DEPTH
         ground = seen & (np.abs(P[..., 2]) < 1e-3)
         wall = seen & ~ground
@@ -222,7 +230,7 @@ def test_depth_is_consistent_with_K_pose_and_the_world():
         assert (on_x | on_y).mean() > 0.995
         # The next frame sees the same points where its pose says they are, with the same colour.
         img2, depth2 = env.render(i + 1)
-        u, v, zc = _project(P, env.K, env.poses[i + 1])
+        u, v, zc = _project(P, env.K, env.camera_poses[i + 1])
         ui, vi = np.round(u).astype(int), np.round(v).astype(int)
         inb = seen & (zc > 0.1) & (ui >= 0) & (ui < SMALL[1]) & (vi >= 0) & (vi < SMALL[0])
         assert inb.sum() > 300
@@ -415,3 +423,75 @@ def test_cli_writes_drifting_odom_and_exact_ground_truth(tmp_path, capsys):
     assert all("odom_pose" not in r.extra for r in bag_frames.read_frames(exact))  # odometry == ground truth
     assert cli.main(["synth", str(tmp_path / "bad"), "--odom-noise", "-1"]) == 2
     assert "--odom-noise" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- the camera's mount
+
+
+def test_the_camera_rides_on_base_link_at_the_mount():
+    from airloop_core.geometry import pose_to_matrix
+    from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA
+
+    env = world.SynthEnvironment(2, "forest", 300, SMALL)
+    np.testing.assert_array_equal(env.body_T_camera, MOUNT.body_T_camera)
+    np.testing.assert_allclose(MOUNT.body_T_camera[:3, 3], [0.3, 0.1, 1.2])
+    for i in (0, 77, 299):
+        # world <- optical, both ways: through base_link and the mount, and through the rendered camera
+        via_base = pose_to_matrix(env.poses[i]) @ env.body_T_camera
+        np.testing.assert_allclose(via_base, pose_to_matrix(env.camera_poses[i]) @ OPTICAL_BODY_T_CAMERA, atol=1e-12)
+        np.testing.assert_allclose(env.camera_xyz[i], env.camera_poses[i][:3])
+    # turned 10 degrees left of the base, ahead of it along its heading
+    d = np.rad2deg(env.camera_yaw - env.yaw)
+    np.testing.assert_allclose(wrap_angle_deg(d), MOUNT.yaw_deg, atol=1e-9)
+    ahead = env.camera_xyz[:, :2] - env.xyz[:, :2]
+    heading = np.stack([np.cos(env.yaw), np.sin(env.yaw)], 1)
+    np.testing.assert_allclose(np.sum(ahead * heading, 1), MOUNT.x, atol=1e-12)
+    # the images are rendered from the camera, not from the base
+    x, y, z = env.camera_xyz[77]
+    np.testing.assert_array_equal(env.render(77)[1], env.caster.render(x, y, z, env.camera_yaw[77])[1])
+
+
+def test_the_synthetic_bag_carries_the_mount_on_a_latched_tf_static(tmp_path):
+    """Read by mcap's own reader: one /tf_static at the start (the mount is the same in both environments),
+    offered transient local; odometry of base_link in odom; images and camera info in the optical frame."""
+    import yaml
+    from mcap.reader import make_reader
+
+    from airloop_core.geometry import pose_to_matrix
+    from bags_tools import typestore as ts
+    from bags_tools.frames import read_frames, write_bag
+    from bags_tools.records import TOPIC_CAMERA_INFO, TOPIC_IMAGE, TOPIC_ODOM, TOPIC_TF_STATIC
+
+    recs = list(world.generate(3, ["meadow_summer", "city"], 4, (32, 48)))
+    counts = write_bag(recs, tmp_path / "b", quiet=True)
+    assert counts[TOPIC_TF_STATIC] == 1
+    with open(tmp_path / "b" / "b.mcap", "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        msgs = [(ch.topic, sc.name, m.log_time, ts.jazzy().deserialize_cdr(m.data, sc.name))
+                for sc, ch, m in reader.iter_messages(log_time_order=True)]
+    (channel,) = [c for c in summary.channels.values() if c.topic == TOPIC_TF_STATIC]
+    (qos,) = yaml.safe_load(channel.metadata["offered_qos_profiles"])
+    assert qos["durability"] == "transient_local" and qos["reliability"] == "reliable"
+    tf = [(t, name, msg) for topic, name, t, msg in msgs if topic == TOPIC_TF_STATIC]
+    assert len(tf) == 1 and tf[0][1] == "tf2_msgs/msg/TFMessage"
+    assert tf[0][0] == min(t for _, _, t, _ in msgs)   # before the first image
+    edges = {}
+    for t in tf[0][2].transforms:
+        assert t.header.stamp.sec * 10**9 + t.header.stamp.nanosec == tf[0][0]
+        tr, q = t.transform.translation, t.transform.rotation
+        edges[(t.header.frame_id, t.child_frame_id)] = pose_to_matrix([tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w])
+    assert set(edges) == {(BASE_FRAME, CAMERA_FRAME), (CAMERA_FRAME, OPTICAL_FRAME)}
+    np.testing.assert_allclose(edges[(BASE_FRAME, CAMERA_FRAME)] @ edges[(CAMERA_FRAME, OPTICAL_FRAME)],
+                               MOUNT.body_T_camera, atol=1e-12)
+    odom = [m for topic, _, _, m in msgs if topic == TOPIC_ODOM]
+    assert {(m.header.frame_id, m.child_frame_id) for m in odom} == {("odom", BASE_FRAME)}
+    assert {m.header.frame_id for topic, _, _, m in msgs if topic in (TOPIC_IMAGE, TOPIC_CAMERA_INFO)} \
+        == {OPTICAL_FRAME}
+    # and back into records as write_bag takes them
+    back = list(read_frames(tmp_path / "b"))
+    assert [b.extra.get("body_frame") for b in back] == [BASE_FRAME] * len(recs)
+    assert [("tf_static" in b.extra) for b in back] == [True] + [False] * (len(recs) - 1)
+    for (pa, ca, a), (pb, cb, b) in zip(back[0].extra["tf_static"], recs[0].extra["tf_static"]):
+        assert (pa, ca) == (pb, cb)
+        np.testing.assert_allclose(a, b, atol=1e-15)

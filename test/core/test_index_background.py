@@ -13,7 +13,8 @@ import weakref
 import numpy as np
 import pytest
 
-import airloop_core.index as index_mod
+import airloop_core.index.background_build as build_mod
+import airloop_core.index.structure as structure_mod
 from airloop_core.index import DescriptorIndex
 
 DIM = 32
@@ -96,7 +97,7 @@ class Gate:
     def __init__(self, monkeypatch):
         self.entered = threading.Event()
         self.open = threading.Event()
-        orig = index_mod._Structure.add
+        orig = structure_mod.Structure.add
 
         def gated(st, vec, slots):
             if threading.current_thread().name == "descriptor-index-build":
@@ -104,11 +105,11 @@ class Gate:
                 assert self.open.wait(DEADLINE), "gate never opened"
             return orig(st, vec, slots)
 
-        monkeypatch.setattr(index_mod._Structure, "add", gated)
+        monkeypatch.setattr(structure_mod.Structure, "add", gated)
         # small chunks and tail: the gate stops the build after its first chunk,
         # and the entries added meanwhile need a catch-up round
-        monkeypatch.setattr(index_mod, "_BUILD_CHUNK", 256)
-        monkeypatch.setattr(index_mod, "_SWAP_TAIL", 16)
+        monkeypatch.setattr(build_mod, "_BUILD_CHUNK", 256)
+        monkeypatch.setattr(build_mod, "_SWAP_TAIL", 16)
 
 
 def _index(kind, **kw):
@@ -295,7 +296,7 @@ def test_close_stops_a_build_and_failures_stay_exact(places, monkeypatch):
     def broken(st, vec, slots):
         raise MemoryError("no room for the structure")
 
-    monkeypatch.setattr(index_mod._Structure, "add", broken)
+    monkeypatch.setattr(structure_mod.Structure, "add", broken)
     failing = _index("ivf_flat")
     failing.add(ids[:1200], db[:1200], stamps[:1200])
     assert failing.wait_built(DEADLINE)

@@ -17,8 +17,8 @@ SEED, FRAMES = 5, 240
 
 
 def _depth(env, i):
-    x, y, z = env.xyz[i]
-    return env.caster.render(x, y, z, env.yaw[i])[1]
+    x, y, z = env.camera_xyz[i]
+    return env.caster.render(x, y, z, env.camera_yaw[i])[1]
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +30,8 @@ def meadow():
 
 
 def _camera_truth(summer, winter, m, q):
-    """T_match_query in camera frames from the ground-truth body poses."""
-    return np.linalg.inv(B) @ pose_to_matrix(relative_pose(summer.poses[m], winter.poses[q])) @ B
+    """T_match_query in camera frames from the ground-truth camera poses."""
+    return np.linalg.inv(B) @ pose_to_matrix(relative_pose(summer.camera_poses[m], winter.camera_poses[q])) @ B
 
 
 def test_winter_revisits_register_onto_summer_keyframes_at_the_true_pose(meadow):

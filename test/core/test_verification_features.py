@@ -9,11 +9,12 @@ import pytest
 
 from airloop_core.verification.features import FeatureConfig, FeatureExtractor, LocalFeatures, depth_metres
 from bags_tools.synth import world
+from bags_tools.synth.mounting import AT_BASE
 
 
 @pytest.fixture(scope="module")
 def frame():
-    env = world.SynthEnvironment(0, "city", 200)
+    env = world.SynthEnvironment(0, "city", 200, mount=AT_BASE)  # what the image shows, not where from
     image, depth = env.render(40)
     return image, depth, env.K
 

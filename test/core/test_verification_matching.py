@@ -24,7 +24,7 @@ def views():
 
 def _correct_fraction(env, fm, fq, m, q, iq, im):
     """Fraction of matches (with depth in m) that land within 3 px of the ground-truth projection."""
-    T = np.linalg.inv(np.linalg.inv(B) @ pose_to_matrix(relative_pose(env.poses[m], env.poses[q])) @ B)
+    T = np.linalg.inv(np.linalg.inv(B) @ pose_to_matrix(relative_pose(env.camera_poses[m], env.camera_poses[q])) @ B)
     ok = fm.valid_depth[im]
     Xq = backproject(fm.keypoints[im[ok]], fm.depth[im[ok]], env.K) @ T[:3, :3].T + T[:3, 3]
     front = Xq[:, 2] > 0

@@ -81,7 +81,7 @@ def test_real_frames_moving_forward(step):
         est = solve_essential(fm.keypoints[im], fq.keypoints[iq], env.K)
         if est is None or est.n_inliers < 20:
             continue
-        T_cam = np.linalg.inv(B) @ pose_to_matrix(relative_pose(env.poses[m], env.poses[q])) @ B
+        T_cam = np.linalg.inv(B) @ pose_to_matrix(relative_pose(env.camera_poses[m], env.camera_poses[q])) @ B
         results.append((_rot_err(est.T_a_b[:3, :3], T_cam[:3, :3]), _angle(est.T_a_b[:3, 3], T_cam[:3, 3])))
     assert len(results) >= 2
     for rot_err, dir_err in results:

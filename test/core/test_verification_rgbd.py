@@ -83,8 +83,8 @@ def test_too_few_points_give_none():
 @pytest.fixture(scope="module")
 def revisit():
     env = world.SynthEnvironment(0, "meadow_summer", 500)
-    P = env.poses
-    yaw = np.degrees(env.yaw)
+    P = env.camera_poses  # the camera's own (body-axes) frame: B is its optical rotation
+    yaw = np.degrees(env.camera_yaw)
     d = np.linalg.norm(P[:, None, :2] - P[None, :, :2], axis=2)
     dy = np.abs(wrap_angle_deg(yaw[:, None] - yaw[None]))
     i, j = np.nonzero((d < 1.0) & (dy < 10) & (np.arange(500)[None] - np.arange(500)[:, None] > 100))

@@ -14,6 +14,7 @@ from airloop_core.memory.labelers.covisibility import TARTANAIR_K, ned_to_camera
 from airloop_core.verification import (DEPTH_FALLBACK_REASONS, FALLBACKS, REASONS, FeatureConfig, FeatureExtractor,
                                        LocalFeatures, Verifier, VerifierConfig)
 from bags_tools.synth import world
+from bags_tools.synth.mounting import AT_BASE, MOUNT
 from bags_tools.synth.revisits import condition_pairs
 
 N_FRAMES = 500
@@ -26,8 +27,9 @@ def _errors(T_est, T_true):
 
 @pytest.fixture(scope="module")
 def scene():
-    """Seed-0 meadow: features of revisit pairs (same place, >= 10 s apart) and of far-apart pairs."""
-    env = world.SynthEnvironment(0, "meadow_summer", N_FRAMES)
+    """Seed-0 meadow: features of revisit pairs (same place, >= 10 s apart) and of far-apart pairs; the
+    camera at the base's centre (a monocular translation is then the unit direction it saw)."""
+    env = world.SynthEnvironment(0, "meadow_summer", N_FRAMES, mount=AT_BASE)
     P, yaw = env.poses, np.degrees(env.yaw)
     d = np.linalg.norm(P[:, None, :2] - P[None, :, :2], axis=2)
     dy = np.abs(wrap_angle_deg(yaw[:, None] - yaw[None]))
@@ -210,8 +212,9 @@ def test_a_winter_revisit_is_verified_from_depth_when_the_features_find_nothing(
         if not r.accepted:
             continue
         accepted += 1
-        # body-frame T_match_query, as the RGB-D path gives it
-        te, re = _errors(r.T_match_query, pose_to_matrix(relative_pose(summer.poses[m], winter.poses[q])))
+        # body-frame T_match_query, as the RGB-D path gives it (the default mounting: the camera's body)
+        te, re = _errors(r.T_match_query, pose_to_matrix(relative_pose(summer.camera_poses[m],
+                                                                        winter.camera_poses[q])))
         assert te < 0.1 and re < 1.0, (m, q, te, re)
         c = r.covariance
         assert c.shape == (6, 6) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
@@ -260,3 +263,29 @@ def test_real_tartanair_frames_with_depth(shared_data):
                     TARTANAIR_K)
     assert mono.mode == "mono" and mono.T_match_query is not None
     assert _errors(mono.T_match_query, pose_to_matrix(relative_pose(poses[0], poses[1])))[1] < 2.0
+
+
+def test_the_worlds_mount_makes_the_verified_pose_the_base_links_and_the_default_is_off_by_it():
+    """City revisits (<= 2 m, 30 deg, 10 s apart): given the mount, the verified T_match_query is base_link's;
+    the default mounting (camera at the body origin) leaves the mount's lever arm and turn in it."""
+    env = world.SynthEnvironment(0, "city", N_FRAMES)
+    keys = np.arange(0, N_FRAMES, 3)
+    pairs = []
+    for q in range(0, N_FRAMES, 5):
+        older = keys[keys < q - 100]
+        if len(older):
+            d = np.linalg.norm(env.poses[older, :2] - env.poses[q, :2], axis=1)
+            dy = np.abs(wrap_angle_deg(np.degrees(env.yaw[older] - env.yaw[q])))
+            m = int(np.argmin(d + 0.05 * dy))
+            if d[m] < 2.0 and dy[m] < 30:
+                pairs.append((int(older[m]), q))
+    ext = FeatureExtractor()
+    f = {i: ext.extract(*env.render(i)) for i in sorted({i for p in pairs for i in p})}
+    errors = {}
+    for name, B in (("mount", MOUNT.body_T_camera), ("default", None)):
+        v = Verifier(VerifierConfig() if B is None else VerifierConfig(body_T_camera=B))
+        errors[name] = [_errors(r.T_match_query, _gt(env, m, q))[0]
+                        for m, q in pairs if (r := v.verify(f[q], f[m], env.K)).accepted]
+    assert len(pairs) >= 15 and len(errors["mount"]) >= 10, (len(pairs), errors)
+    assert np.median(errors["mount"]) < 0.05, errors
+    assert np.median(errors["default"]) > 2 * np.median(errors["mount"]), errors

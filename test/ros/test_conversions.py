@@ -45,7 +45,7 @@ def test_rgb8_bgr8_rgba8_bgra8_decode_to_the_same_rgb():
 @pytest.mark.parametrize(
     "kwargs, reason",
     [
-        (dict(encoding="yuv422"), "unknown_encoding"),
+        (dict(encoding="yuv444"), "unknown_encoding"),
         (dict(encoding="32FC1"), "unknown_encoding"),
         (dict(h=0), "zero_size"),
         (dict(w=0), "zero_size"),

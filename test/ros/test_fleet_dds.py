@@ -28,6 +28,7 @@ from airloop_core.geometry import quat_normalize, relative_pose  # noqa: E402
 from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS  # noqa: E402
 from airloop_ros.testing import wait_for  # noqa: E402
 from airloop_ros.testing.sensors import ns, render_route  # noqa: E402
+from bags_tools.synth.mounting import MOUNT  # noqa: E402
 from bags_tools.synth.world import SynthEnvironment  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -44,7 +45,9 @@ NODE_ARGS = ["-p", "model.backbone:=tiny", "-p", "model.dim:=32", "-p", "model.i
              "-p", "retrieval.exclude_recent_s:=1000000.0", "-p", "verification.top_k:=1",
              "-p", "fleet.enabled:=true", "-p", "fleet.top_k:=3", "-p", "depth.wait_s:=5.0",
              "-p", "odom.wait_s:=2.0", "-p", "autosave_period_s:=0.0", "-p", "diagnostics.period_s:=0.2",
-             "-p", "torch_threads:=1"]
+             "-p", "torch_threads:=1",
+             # the world's camera mount (the odometry is base_link's; no tf in this test)
+             "-p", "verification.body_T_camera:=[" + ",".join(f"{v!r}" for v in MOUNT.body_T_camera_pose7) + "]"]
 
 
 @pytest.fixture(scope="module")

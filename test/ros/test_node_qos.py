@@ -92,4 +92,6 @@ def test_a_best_effort_replay_of_a_synthetic_bag_finds_verified_loops(ros, tmp_p
     wait_for(lambda: eng.stats.counts().get("keyframes", 0) >= 10 and len(eng.verifier.queue) == 0, 60,
              "keyframes from best-effort odometry")
     wait_for(lambda: any(c.verified for c in probe.got(probe.candidates)), 60, "a verified loop")
-    assert eng.stats.counts().get("frames_without_pose", 0) == 0
+    # best effort may lose a message around discovery; nearly every frame found its odometry
+    c = eng.stats.counts()
+    assert c.get("frames_without_pose", 0) <= 0.05 * c["frames_processed"], c

@@ -44,12 +44,12 @@ def test_bad_messages_are_dropped_counted_and_warned_once(ros):
     wait_for(lambda: node.count_publishers("/camera/image_raw") > 0, 20, "discovery")
     good = place_image(0, 0, (12, 16))
     bad = [
-        dict(height=12, width=16, encoding="yuv422", step=32, data=bytes(12 * 32)),  # unknown_encoding
+        dict(height=12, width=16, encoding="y10p", step=32, data=bytes(12 * 32)),  # unknown_encoding
         dict(height=0, width=16, encoding="rgb8", step=48, data=b""),  # zero_size
         dict(height=12, width=16, encoding="rgb8", step=40, data=bytes(12 * 40)),  # step_mismatch
         dict(height=12, width=16, encoding="rgb8", step=48, data=bytes(12 * 48 - 7)),  # truncated
         dict(height=12, width=16, encoding="rgb8", step=48, data=bytes(12 * 48 + 5)),  # size_mismatch
-        dict(height=12, width=16, encoding="yuv422", step=32, data=bytes(12 * 32)),  # unknown_encoding again
+        dict(height=12, width=16, encoding="y10p", step=32, data=bytes(12 * 32)),  # unknown_encoding again
     ]
     for i, fields in enumerate(bad):
         n = images_seen(eng)
@@ -91,7 +91,8 @@ def test_bad_messages_are_dropped_counted_and_warned_once(ros):
 
 
 def test_corrupt_compressed_dropped_and_valid_decoded(ros):
-    node = ros.airloop(training__enabled=False, image__compressed=True, image__topic="/camera/image_raw/compressed",
+    # image_transport naming: the node reads <image.topic>/compressed, where the probe publishes
+    node = ros.airloop(training__enabled=False, image__compressed=True, image__topic="/camera/image_raw",
                        keyframes__max_interval_s=0.5)
     probe = ros.probe()
     eng = node.engine

@@ -14,6 +14,7 @@ from airloop_ros.engine import Engine
 from airloop_ros.testing import TINY, wait_for, wait_settled
 from airloop_ros.verifier import scale_intrinsics
 from bags_tools.synth import world
+from bags_tools.synth.mounting import MOUNT
 from bags_tools.synth.revisits import condition_pairs
 
 FRAMES = 110
@@ -29,7 +30,7 @@ def params(**kw):
     p = dict(TINY)
     p.update({"model.input_height": 120, "model.input_width": 160, "retrieval.min_similarity": -1.0,
               "retrieval.exclude_recent_s": 3.0, "verification.enabled": True, "training.enabled": False,
-              "depth.wait_s": 5.0})
+              "depth.wait_s": 5.0, "verification.body_T_camera": MOUNT.body_T_camera_pose7})  # the world's camera
     p.update({k.replace("__", "."): v for k, v in kw.items()})
     return p
 

@@ -29,7 +29,9 @@
 # has no inverse: it carries no geometric information.
 #
 # header.stamp    = the QUERY image's stamp (copied from the sensor header)
-# header.frame_id = the QUERY image's frame
+# header.frame_id = the BODY frame the relative pose is expressed in (the odometry's
+#                   child_frame_id, e.g. base_link); the query image's frame only when the
+#                   odometry names no child frame (geometry_msgs/PoseStamped input)
 
 std_msgs/Header header
 
