@@ -288,6 +288,10 @@ class Engine:
         """Decoded RGB frame; resized here so queues hold model-size frames only."""
         if self.pairing is not None:
             self.pairing.note_image(stamp_ns)
+        latest = self.history.latest_stamp
+        if latest is not None:
+            # how far the odometry is behind this image as it arrives (inputs diagnostics)
+            self.stats.set("odom_lag_s", max(0.0, stamp_ns * 1e-9 - latest))
         return self.admission.submit_image(stamp_ns, frame_id, rgb)
 
     def submit_depth(self, stamp_ns: int, depth: DepthImage) -> bool:

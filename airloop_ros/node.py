@@ -220,6 +220,8 @@ class AirLoopNode(ManagedNode):
         # counted from start so an input that never arrives is stale too. One writer per key.
         now = time.monotonic()
         self._last_arrival = {"image": now, "odometry": now}
+        self._odom_checked = 0.0
+        self._odom_topic = self.resolve_topic_name(p["odom.topic"])
 
         self.pub_candidates = self.create_publisher(LoopCandidate, "~/loop_candidates", CANDIDATE_QOS)
         self.pub_lio = (self.create_publisher(Float64MultiArray, p["output.lio_sam.topic"], CANDIDATE_QOS)
@@ -301,6 +303,10 @@ class AirLoopNode(ManagedNode):
     def _submit(self, msg, decode) -> None:
         if self._inactive():
             return
+        now = time.monotonic()
+        if now - self._odom_checked > 1.0:   # a graph query, once a second
+            self._odom_checked = now
+            self.engine.worker.expect_odometry = self.count_publishers(self._odom_topic) > 0
         self._last_arrival["image"] = time.monotonic()  # a bad message still shows the input is alive
         try:
             rgb = decode(msg, self._max_pixels)

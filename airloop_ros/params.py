@@ -74,9 +74,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "sample; further out the image has no pose (described and queried, not labelled).", 0.0, 60.0),
     ParamSpec("odom.max_gap_s", 1.0, "Odometry samples further apart than this are not interpolated across.",
               0.0, 600.0),
-    ParamSpec("odom.wait_s", 0.6, "How long the worker waits for odometry to catch up with a newer image "
-              "(a VIO front end's odometry lags its images by up to ~0.5 s; the measured lag is odom_lag_s on "
-              "the inputs diagnostics).", 0.0, 10.0),
+    ParamSpec("odom.wait_s", 1.0, "How long the worker waits for odometry to catch up with a newer image "
+              "(a VIO front end's odometry lags its images by up to ~0.5 s, and the node's own callbacks add "
+              "to that under load; the measured lag is odom_lag_s on the inputs diagnostics).", 0.0, 10.0),
     ParamSpec("odom.quat_tolerance", QUAT_TOLERANCE, "Quaternion norm deviation normalised away; larger is rejected "
               "(reason pose_bad_quaternion).", 0.0, 1.0),
     ParamSpec("odom.reset_backward_jump_s", 5.0, "Odometry or images this many seconds older than the newest "

@@ -80,6 +80,9 @@ class Worker:
         self.frames = frames
         self.pushes = pushes
         self.history = history
+        # set by the node while a publisher is on the odometry topic: then a frame that comes before
+        # any odometry waits for it too (a late odometry's first samples), camera-only use does not
+        self.expect_odometry = False
         self.selector = selector
         self.retrieval = retrieval
         self.stats = stats
@@ -129,14 +132,12 @@ class Worker:
 
         Waiting even when the newest sample is within tolerance: interpolating
         with the next sample beats taking the previous one. Without any odometry
-        yet there is nothing to wait for (camera-only use).
+        yet it waits only while odometry is expected (``expect_odometry``), not in
+        camera-only use.
         """
         stamp = f.stamp_ns * 1e-9
         latest = self.history.latest_stamp
-        if latest is not None:
-            # how far the odometry was behind this image when the worker took it (inputs diagnostics)
-            self.stats.set("odom_lag_s", max(0.0, stamp - latest))
-        if latest is not None and stamp > latest:
+        if (latest is None and self.expect_odometry) or (latest is not None and stamp > latest):
             remaining = self.p["odom.wait_s"] - (time.monotonic() - f.t_enqueue)
             if remaining > 0:
                 self.history.wait_until(stamp, remaining)

@@ -170,6 +170,7 @@ def main(argv=None) -> int:
         gt, _ = render_bag(work / "bag", args.seed, [args.env], args.frames)
         for v in args.variants:
             print(f"[wiring] {v}", flush=True)
+            (work / v).mkdir()
             row = run_variant(work / v, work / "bag", gt, v, args.frames)
             out["variants"][v] = row
             print(f"[wiring] {v}: {json.dumps(jsonable(row))}", flush=True)

@@ -39,9 +39,9 @@
       # Odometry samples further apart than this are not interpolated across. Range [0, 600].
       max_gap_s: 1.0
       # How long the worker waits for odometry to catch up with a newer image (a VIO front end's
-      # odometry lags its images by up to ~0.5 s; the measured lag is odom_lag_s on the inputs
-      # diagnostics). Range [0, 10].
-      wait_s: 0.6
+      # odometry lags its images by up to ~0.5 s, and the node's own callbacks add to that under
+      # load; the measured lag is odom_lag_s on the inputs diagnostics). Range [0, 10].
+      wait_s: 1.0
       # Quaternion norm deviation normalised away; larger is rejected (reason pose_bad_quaternion).
       # Range [0, 1].
       quat_tolerance: 0.01

@@ -66,7 +66,7 @@ def test_frames_without_pose_warn_naming_the_lag_and_the_parameter():
     p = defaults()
     assert without_pose_warning({"frames_processed": 10, "frames_without_pose": 10}, {}, p) == ""  # too few yet
     assert without_pose_warning({"frames_processed": 100, "frames_without_pose": 20}, {}, p) == ""  # 20 %: fine
-    lagging = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": 0.9}, p)
+    lagging = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": p["odom.wait_s"] + 0.3}, p)
     assert lagging.startswith("60 of 100 frames without pose") and "raise odom.wait_s" in lagging
     apart = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": 0.0}, p)
     assert "odom.tolerance_s" in apart and "odom.wait_s" not in apart
@@ -107,3 +107,33 @@ def test_odometry_arriving_0_4_s_after_its_image_loses_no_pose_with_the_defaults
         assert eng.stats.get("odom_lag_s") > 0.0
     finally:
         eng.stop(final_save=False)
+
+
+def test_odometry_half_a_second_late_over_dds_loses_no_frame_with_the_default_wait(ros):
+    """Images at 10 Hz, each frame's odometry 0.5 s after it (from the very first frame, as a VIO front end
+    that starts late): with odom.wait_s at its default every frame keeps its pose, the first ones too."""
+    import time
+
+    from airloop_ros.params import defaults
+    from airloop_ros.testing import circle_route
+
+    node = ros.airloop(odom__wait_s=defaults()["odom.wait_s"], training__enabled=False)
+    probe = ros.probe()
+    eng = node.engine
+    wait_for(lambda: node.count_publishers("/odom") > 0 and node.count_publishers("/camera/image_raw") > 0, 20,
+             "discovery")
+    route = circle_route(10, 3.0, step_m=0.6, dt_s=0.1, t0_s=10.0)
+    events = sorted([(0.1 * i, 0, r) for i, r in enumerate(route)] + [(0.1 * i + 0.5, 1, r) for i, r in enumerate(route)],
+                    key=lambda e: (e[0], e[1]))
+    t0 = time.monotonic()
+    for due, kind, (stamp, pose, k, v) in events:
+        time.sleep(max(0.0, t0 + due - time.monotonic()))   # pacing the publisher, not a wait for the node
+        ns = int(round(stamp * 1e9))
+        if kind == 0:
+            probe.image(ns, place_image(k, v, (60, 80)))
+        else:
+            probe.odom(ns, pose)
+    wait_for(lambda: eng.stats.counts().get("frames_processed", 0) == len(route), 30, "every frame processed")
+    c = eng.stats.counts()
+    assert c.get("frames_without_pose", 0) == 0, c
+    assert eng.stats.get("odom_lag_s") > 0.3
