@@ -16,7 +16,7 @@ learning on) and its pose-graph backend (``airloop_ros.replay.run_replay``), onc
 
 Per variant: ``images`` (received by the node), ``frames_without_pose``, ``odom_lag_s`` (the node's
 measured lag), ``keyframes``, ``verified`` candidates, ``correct`` (true loops by the ground-truth
-rule of ``scoring.evaluate_verified``), their pose error ``t_median_m`` / ``t_p90_m`` against the
+rule of ``scoring.evaluate_verified``), their pose error ``t_median_m`` / ``t_p95_m`` against the
 ground truth's base_link poses, ``candidate_frames`` (the candidates' ``header.frame_id`` values),
 ``tf_messages`` / ``tf_rate_hz`` (the backend's ``/tf`` broadcasts the probe received, and their
 rate over the replay), ``tf_frames`` (parent -> child), ``depth_unmatched`` (the node's count),
@@ -40,7 +40,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
 from airloop_core.atomic import atomic_write_text
 from airloop_ros.replay import NODES, render_bag, run_replay
@@ -132,7 +131,7 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
             r.close()
     inputs = res.inputs[NODE]
     per = evaluate_verified(res.matches[NODE], gt, 3.0, 30.0)   # the demo's ground-truth rule
-    t = [x for d in per.values() for x in d["t"]]
+    one = next(iter(per.values()), None)   # one environment: its verified candidates
     rate = None
     if len(tf_seen) > 1:
         rate = (len(tf_seen) - 1) / (tf_seen[-1][0] - tf_seen[0][0])
@@ -143,8 +142,8 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
         "keyframes": len(res.keyframes[NODE]),
         "verified": sum(d["verified"] for d in per.values()),
         "correct": sum(d["correct"] for d in per.values()),
-        "t_median_m": float(np.median(t)) if t else None,
-        "t_p90_m": float(np.percentile(t, 90)) if t else None,
+        "t_median_m": one["t_median"] if one else None,
+        "t_p95_m": one["t_p95"] if one else None,
         "candidate_frames": sorted(frames),
         "tf_messages": len(tf_seen),
         "tf_rate_hz": rate,

@@ -103,6 +103,14 @@ def tie_in_index(today_stamps, matches, older: set[int]) -> int | None:
     return min(idx) if idx else None
 
 
+def revisits_after_tie_in(today_stamps, revisits: set[int], until: int | None) -> set[int]:
+    """The revisits among today's keyframes from the tie-in on (``until``: keyframes before it, in
+    stamp order); empty when the session never tied in."""
+    if until is None:
+        return set()
+    return set(sorted(today_stamps)[until:]) & set(revisits)
+
+
 def node_tie_in(status: dict | None) -> tuple[bool, int | None] | None:
     """(tied, keyframes until the tie-in or None) from the node's ``proximity`` status; None when the
     node publishes no such status (or one without ``tied_in``)."""
@@ -183,6 +191,7 @@ def summarise(rows: list[dict]) -> dict:
                 "keyframes_until_tie_in": _mean(s["keyframes_until_tie_in"] for s in ss if s["tied_in"]),
                 "keyframes_until_tie_in_censored": _mean(censored_until(s) for s in ss),
                 "verified_recall": _mean(s["verified_recall"] for s in ss),
+                "verified_recall_after_tie_in": _mean(s.get("verified_recall_after_tie_in") for s in ss),
                 "verified_precision": _mean(s["verified_precision"] for s in ss),
                 "verified_pose_ok": _mean(s["verified_pose_ok"] for s in ss),
                 "within_session_precision": _mean(s["within_session_precision"] for s in ss),
@@ -434,6 +443,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                 ate_opt, ate_odom = (anchored_ate(traj[0], traj[1], traj[2], gt, session_stamps[0], today)
                                      if traj is not None else (NAN, NAN))
                 within = within_session_precision(matches, gt, today, args.gt_dist, args.gt_yaw)
+                after = revisits_after_tie_in(today, revisits, tie["keyframes_until_tie_in"] if tie["tied_in"] else None)
+                ver_after = verified_loops(matches, gt, today, older, after, args.gt_dist, args.gt_yaw)["all"]
                 inputs = res.inputs.get(name, {})
                 sessions.append({
                     "session": k + 1, "environment": args.sessions[k], "keyframes": len(today),
@@ -443,6 +454,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                     "appearance_revisits": app["revisits"],
                     **tie, "tie_in_bench": bench_tie, "proximity_status": prox,
                     "verified_recall": ver["all"]["recall"], "verified_precision": ver["all"]["precision"],
+                    # the target's "after tie-in": revisits among the keyframes from the tie-in on
+                    "verified_recall_after_tie_in": ver_after["recall"], "revisits_after_tie_in": len(after),
                     "verified_pose_ok": ver["all"]["pose_ok"], "verified": ver,
                     "within_session_precision": within["precision"], "within_session_verified": within["verified"],
                     "anchored_ate_opt": ate_opt, "anchored_ate_odom": ate_odom,

@@ -35,6 +35,14 @@ def test_tie_in_index_is_the_first_of_todays_keyframes_with_a_verified_loop_to_a
     assert S.tie_in_index([], matches, older) is None
 
 
+def test_revisits_after_tie_in_are_the_revisits_from_the_tie_in_keyframe_on():
+    today = [300, 100, 200, 400]   # in stamp order: 100, 200, 300, 400
+    revisits = {100, 300, 400}
+    assert S.revisits_after_tie_in(today, revisits, 2) == {300, 400}
+    assert S.revisits_after_tie_in(today, revisits, 0) == revisits
+    assert S.revisits_after_tie_in(today, revisits, None) == set()   # never tied in: no "after"
+
+
 def test_tie_in_prefers_the_nodes_status_and_falls_back_to_the_bench():
     node = {"tied_in": "True", "keyframes_until_tie_in": "7", "tie_ins": "1"}
     assert S.tie_in(node, 3) == {"tied_in": True, "keyframes_until_tie_in": 7, "tie_in_from": "node"}

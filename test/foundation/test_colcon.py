@@ -100,3 +100,21 @@ def test_colcon_build_of_the_readme_builds_both_packages(tmp_path):
     msgs_file, ros_file = out.stdout.split()[-2:]
     assert Path(msgs_file).is_relative_to(install / "airloop_msgs"), msgs_file   # not the venv's copy
     assert Path(ros_file).is_relative_to(install / "airloop_ros"), ros_file       # not the source tree
+
+
+def _colcon_list(ws: Path, tmp_path: Path) -> set[str]:
+    env = dict(os.environ, COLCON_HOME=str(tmp_path / "colcon_home"))
+    out = subprocess.run([str(VENV_BIN / "colcon"), "list", "--names-only"], cwd=ws, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return set(out.stdout.split())
+
+
+def test_a_plain_colcon_list_finds_both_packages_with_the_shipped_workspace_defaults(tmp_path):
+    """colcon stops crawling at a folder that is a package (the repository root): a plain `colcon list`
+    finds airloop_ros alone; with tools/colcon_defaults.yaml copied to the workspace root, both."""
+    ws = tmp_path / "ws"
+    copy_checkout(ws / "src" / "airloop")
+    assert _colcon_list(ws, tmp_path) == {"airloop_ros"}
+    shutil.copy(REPO / "tools" / "colcon_defaults.yaml", ws / "colcon_defaults.yaml")
+    assert _colcon_list(ws, tmp_path) == {"airloop_ros", "airloop_msgs"}
