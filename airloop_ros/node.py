@@ -63,7 +63,7 @@ import traceback
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -86,6 +86,8 @@ from .engine import Candidate, Engine
 from .extrinsics import Extrinsics
 from .fleet_wire import robot_id_from_namespace
 from .lifecycle import ManagedNode
+from .node_diagnostics import (fleet_status, inputs_status, proximity_status, retrieval_status, training_status,
+                               verification_status)
 from .params import PARAMS, RUNTIME, ros_descriptor, runtime_changes
 from .service_worker import ServiceWorker
 
@@ -137,21 +139,6 @@ def _edges(msg: TFMessage):
 
 def ns_to_stamp(ns: int) -> Time:
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-
-
-def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2, after: int = 20) -> str:
-    """The inputs WARN when more than ``share`` of the frames (once ``after`` were processed) found no
-    odometry at their stamp: says why (the measured lag against odom.wait_s, or no odometry near the
-    images) and which parameter to change; empty otherwise."""
-    n, missing = counts.get("frames_processed", 0), counts.get("frames_without_pose", 0)
-    if n < after or missing <= share * n:
-        return ""
-    lag = values.get("odom_lag_s")
-    why = (f"odometry lags the images by {lag:.2f} s, more than odom.wait_s {p['odom.wait_s']:g}: raise odom.wait_s"
-           if lag is not None and lag > p["odom.wait_s"] else
-           f"no odometry within odom.tolerance_s {p['odom.tolerance_s']:g} of the image stamps (clocks or frames "
-           "apart, odometry gaps over odom.max_gap_s?)")
-    return f"{missing} of {n} frames without pose: {why}"
 
 
 class AirLoopNode(ManagedNode):
@@ -543,208 +530,20 @@ class AirLoopNode(ManagedNode):
         except Exception:  # diagnostics must never take the node down
             self.get_logger().error(f"diagnostics failed:\n{traceback.format_exc()}")
 
-    def _verification_status(self, name: str, s: dict) -> DiagnosticStatus:
-        c = s["counts"]
-        st = DiagnosticStatus(name=f"{name}: verification", hardware_id=name)
-        by_prefix = sorted((k, n) for k, n in c.items() if k.startswith(("verification_rejected.",
-                                                                         "verification_skipped.",
-                                                                         "verification_mono.")))
-        tried, accepted = c.get("verifications", 0), c.get("verifications_accepted", 0)
-        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
-            ("tried", tried),
-            ("accepted", accepted),
-            ("rejected", tried - accepted),
-            ("candidates_verified", c.get("candidates_verified", 0)),
-            ("queue", s.get("verification_queue", 0)),
-            ("time_median_ms", f"{1e3 * s.get('verification_time_median_s', 0.0):.2f}"),
-            ("time_p99_ms", f"{1e3 * s.get('verification_time_p99_s', 0.0):.2f}"),
-            ("time_window", s.get("verification_time_window", 0)),
-            ("depth_images", c.get("depth_images", 0)),
-            ("without_depth", c.get("verification_without_depth", 0)),
-            ("positive_labels", c.get("positive_labels", 0)),
-        ] + by_prefix]
-        st.values += [KeyValue(key=k, value=str(x)) for k, x in self._extrinsics.view().items()]
-        warn = [m for m in ("no valid CameraInfo: nothing verified"
-                            if c.get("verification_skipped.no_camera_info", 0) and not c.get("verifications", 0)
-                            else "", self._extrinsics.warning()) if m]
-        st.level, st.message = (DiagnosticStatus.WARN, "; ".join(warn)) if warn else (DiagnosticStatus.OK, "ok")
-        return st
-
-    def _proximity_status(self, name: str, s: dict) -> DiagnosticStatus:
-        """Tie-in to the older map and the proximity loops it brought (airloop_ros/proximity.py)."""
-        c = s["counts"]
-        refused = {k: n for k, n in s["drops"].items() if k.startswith(("map_pose", "cross_session"))}
-        st = DiagnosticStatus(name=f"{name}: proximity", hardware_id=name)
-        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
-            ("tied_in", s["proximity.tied_in"]),
-            ("keyframes_until_tie_in", s["proximity.keyframes_until_tie_in"]),
-            ("session_keyframes", s["proximity.session_keyframes"]),
-            ("older_keyframes_placed", s["proximity.older_keyframes_placed"]),
-            ("tie_ins", s["proximity.tie_ins"]),
-            ("tie_retractions", s["proximity.tie_retractions"]),
-            ("proposals", s["proximity.proposals"]),
-            ("verified_proximity", c.get("verifications_proximity", 0)),
-            ("accepted_proximity", c.get("verifications_proximity_accepted", 0)),
-            ("candidates_proximity", c.get("candidates_source.proximity", 0)),
-            ("candidates_appearance", c.get("candidates_source.appearance", 0)),
-            ("cross_session_positives", c.get("cross_session_positives", 0)),
-        ] + [(f"refused.{k}", n) for k, n in sorted(refused.items())]]
-        if refused:
-            st.level, st.message = DiagnosticStatus.WARN, "; ".join(f"{k} {n}" for k, n in sorted(refused.items()))
-        elif s["proximity.tie_retractions"] and not s["proximity.tied_in"]:
-            st.level, st.message = DiagnosticStatus.WARN, "the backend retracted the tie to the older map"
-        else:
-            st.level = DiagnosticStatus.OK
-            st.message = "tied into the older map" if s["proximity.tied_in"] else "not tied into an older map"
-        return st
-
-    def _fleet_status(self, name: str, s: dict) -> DiagnosticStatus:
-        c = s["counts"]
-        robots = s["fleet_robots"]
-        refused = {k: n for k, n in s["drops"].items() if k.startswith("fleet_")}
-        st = DiagnosticStatus(name=f"{name}: fleet", hardware_id=name)
-        st.values = [KeyValue(key=k, value=str(x)) for k, x in [
-            ("robot_id", s["fleet_robot_id"]),
-            ("authenticated", s["fleet_authenticated"]),
-            ("stored_mib", round(s["fleet_bytes"] / 2**20, 3)),
-            ("session", s["fleet_session"]),
-            ("model_family", s["fleet_model_family"]),
-            ("robots", len(robots)),
-            ("shared", c.get("fleet_shared", 0)),
-            ("shared_without_features", c.get("fleet_shared_without_features", 0)),
-            ("received", c.get("fleet_received", 0)),
-            ("stored", c.get("fleet_keyframes", 0)),
-            ("own_ignored", c.get("fleet_own_ignored", 0)),
-            ("evicted", c.get("fleet_evicted", 0)),
-            ("robot_restarts", c.get("fleet_robot_restarts", 0)),
-            ("refused", sum(refused.values())),
-            ("verifications_inter_robot", c.get("verifications_inter_robot", 0)),
-            ("verifications_inter_robot_accepted", c.get("verifications_inter_robot_accepted", 0)),
-            ("candidates_inter_robot", c.get("candidates_inter_robot", 0)),
-        ] + [(f"keyframes.{r}", n) for r, n in robots.items()]
-            + [(f"refused.{k}", n) for k, n in sorted(refused.items())]]
-        if not s["fleet_authenticated"]:
-            # anyone on the DDS domain can claim any robot id: say so until a key is configured
-            st.level, st.message = DiagnosticStatus.WARN, "fleet unauthenticated (no fleet.key_file)"
-        elif refused:
-            st.level, st.message = DiagnosticStatus.WARN, f"{sum(refused.values())} shared keyframes refused"
-        elif not robots:
-            st.level, st.message = DiagnosticStatus.OK, "no other robot heard yet"
-        else:
-            st.level, st.message = DiagnosticStatus.OK, f"{len(robots)} other robots"
-        return st
-
     def diagnostics(self) -> DiagnosticArray:
+        """The node's statuses (airloop_ros/node_diagnostics.py) from one engine status view."""
         s = self.engine.status()
         name = self.get_fully_qualified_name()
-        c, r, v = s["counts"], s["rates"], s["values"]
-
-        def kv(pairs):
-            return [KeyValue(key=k, value=str(x)) for k, x in pairs]
-
-        drops = s["drops"]
+        p = self.engine.p
         now = time.monotonic()
         silent = {k: now - t for k, t in self._last_arrival.items()}
-        stale_after = self.engine.p["diagnostics.stale_after_s"]
-        stale = [f"no {k} for {x:.1f} s" for k, x in silent.items() if stale_after > 0 and x >= stale_after]
-        gaps = s["image_stamps"]
-        ratio = gaps["received_ratio"]
-        inputs = DiagnosticStatus(name=f"{name}: inputs", hardware_id=name)
-        inputs.values = kv([
-            ("image_silent_s", f"{silent['image']:.1f}"),
-            ("odom_silent_s", f"{silent['odometry']:.1f}"),
-            ("image_rate_hz", f"{r.get('images', 0.0):.2f}"),
-            ("image_stamp_rate_hz", f"{gaps['stamp_rate_hz']:.2f}"),
-            ("image_stamp_gaps", gaps["gaps"]),
-            ("image_frames_missing", gaps["missing"]),
-            ("image_received_ratio", "" if ratio is None else f"{ratio:.2f}"),
-            ("odom_rate_hz", f"{r.get('odom', 0.0):.2f}"),
-            ("images", c.get("images", 0)),
-            ("odom_messages", c.get("odom", 0)),
-            ("frames_without_pose", c.get("frames_without_pose", 0)),
-            ("odom_lag_s", f"{v.get('odom_lag_s', 0.0):.3f}"),
-            ("keyframes_without_pose", c.get("keyframes_without_pose", 0)),  # not published on ~/keyframes
-            ("odom_resets", c.get("odom_resets", 0)),
-            ("image_queue", s["image_queue"]),
-            ("dropped_total", sum(drops.values())),
-        ] + [(f"dropped.{k}", n) for k, n in sorted(drops.items())])
-        dropped = f"{sum(drops.values())} inputs dropped" if drops else ""
-        # frames lost before they reached the node (DDS, network): only the stamps show it
-        lost = (f"image loss: {ratio:.0%} of the frames the stamps imply arrive "
-                f"({gaps['missing']} missing in {gaps['gaps']} gaps)") if gaps["lossy"] else ""
-        warn = [m for m in (lost, dropped, without_pose_warning(c, v, self.engine.p)) if m]
-        if stale:   # a silent input outranks drops: nothing new is being detected
-            inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + warn)
-        elif warn:
-            inputs.level, inputs.message = DiagnosticStatus.WARN, "; ".join(warn)
-        else:
-            inputs.level, inputs.message = DiagnosticStatus.OK, "ok"
-
-        train = DiagnosticStatus(name=f"{name}: training", hardware_id=name)
-        train.values = kv([
-            ("enabled", s["training_enabled"]),
-            ("method", self.engine.p["training.method"]),
-            ("model_version", s["model_version"]),
-            ("mode", self.engine.p["training.mode"]),
-            ("learner_pid", s["learner_pid"] or ""),
-            ("learner_restarts", c.get("learner_restarts", 0)),
-            ("learner_keyframes_lost", c.get("learner_keyframes_lost", 0)),
-            ("steps", c.get("train_steps", 0)),
-            ("steps_owed", c.get("train_steps_owed", 0)),
-            ("steps_owed_done", c.get("train_steps_owed_done", 0)),
-            ("steps_unservable", c.get("train_steps_unservable", 0)),
-            ("steps_extra", c.get("train_steps_extra", 0)),
-            ("steps_idle", c.get("train_steps_idle", 0)),
-            ("consolidations", c.get("consolidations", 0)),
-            ("steps_per_s", f"{r.get('train_steps', 0.0):.3f}"),
-            ("memory_fill", s["memory_fill"]),
-            ("memory_capacity", s["memory_capacity"]),
-            ("memory_queue", s["memory_queue"]),
-            ("environment", s["environment"]),
-            ("learner_environment", s["learner_environment"] or ""),
-            ("environments_learned", c.get("environments", 0)),
-            ("error", s["training_error"] or ""),
-            ("state_adopted", v.get("state_adopted", "")),
-        ] + [(f"loss.{k}", f"{x:.6g}") for k, x in sorted(s["last_losses"].items())])
-        threads = s["threads"]
-        if s["training_error"] or not threads.get("airloop-trainer", True):
-            train.level = DiagnosticStatus.ERROR
-            train.message = f"training stopped: {s['training_error'] or 'trainer thread died'}"
-        elif s["learner_down"]:
-            # the node serves with the last snapshot meanwhile: degraded, not broken
-            train.level = DiagnosticStatus.WARN
-            train.message = f"learner process down ({s['learner_down']}), restarting; serving model version " \
-                            f"{s['query_model_version']}"
-        elif not s["training_enabled"]:
-            train.level, train.message = DiagnosticStatus.OK, "disabled"
-        elif s["memory_fill"] < self.engine.p["training.min_frames"]:
-            train.level, train.message = DiagnosticStatus.OK, "waiting for keyframes"
-        else:
-            train.level, train.message = DiagnosticStatus.OK, "training"
-
-        ret = DiagnosticStatus(name=f"{name}: retrieval", hardware_id=name)
-        ret.values = kv([
-            ("keyframes", c.get("keyframes", 0)),
-            ("keyframe_rate_hz", f"{r.get('keyframes', 0.0):.2f}"),
-            ("candidates", c.get("candidates", 0)),
-            ("database_size", s["database_size"]),
-            ("database_model_version", s["database_version"]),
-            ("query_model_version", s["query_model_version"]),
-            ("thumbnail_bytes", s["thumbnail_bytes"]),
-            ("reembeds", c.get("reembeds", 0)),
-            ("last_reembed_s", f"{v.get('last_reembed_s', 0.0):.3f}"),
-            ("next_keyframe_id", s["next_keyframe_id"]),
-        ])
-        dead = [t for t, alive in threads.items() if not alive and t != "airloop-trainer"]
-        ret.level, ret.message = (DiagnosticStatus.ERROR, f"threads died: {dead}") if dead \
-            else (DiagnosticStatus.OK, "ok")
-        statuses = [inputs, train, ret]
-        if self.engine.p["verification.enabled"]:
-            statuses.append(self._verification_status(name, s))
+        statuses = [inputs_status(name, s, p, silent), training_status(name, s, p), retrieval_status(name, s)]
+        if p["verification.enabled"]:
+            statuses.append(verification_status(name, s, self._extrinsics.view(), self._extrinsics.warning()))
         if self.engine.fleet is not None:
-            statuses.append(self._fleet_status(name, s))
+            statuses.append(fleet_status(name, s))
         if self.engine.proximity is not None:
-            statuses.append(self._proximity_status(name, s))
+            statuses.append(proximity_status(name, s))
         arr = DiagnosticArray(status=statuses)
         arr.header.stamp = self.get_clock().now().to_msg()
         return arr

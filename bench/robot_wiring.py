@@ -14,7 +14,7 @@ learning on) and its pose-graph backend (``airloop_ros.replay.run_replay``), onc
 - ``no_tf``: the node ignores ``/tf_static`` (``extrinsics.from_tf:=false``): the camera mount is
   the parameter's default, as before the node read tf.
 
-Per variant: ``images`` (received by the node), ``frames_without_pose``, ``odom_lag_s`` (the node's
+Per variant: ``images`` (received by the node), ``frames_without_pose``, ``odom_messages`` (received), ``odom_lag_s`` (the node's
 measured lag), ``keyframes``, ``verified`` candidates, ``correct`` (true loops by the ground-truth
 rule of ``scoring.evaluate_verified``), their pose error ``t_median_m`` / ``t_p95_m`` against the
 ground truth's base_link poses, ``candidate_frames`` (the candidates' ``header.frame_id`` values),
@@ -116,6 +116,9 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
         if variant == "depth_30ms":
             relays.append(DelayRelay(probe, Image, "/camera/depth/image_raw", "/depth_late", qos,
                                      stamp_shift_ns=30_000_000))
+        from airloop_ros.testing import wait_for
+        for r in relays:   # matched with the node's reader before the bag starts: nothing lost to discovery
+            wait_for(lambda r=r: r.pub.get_subscription_count() >= 1, 120, "the node's reader of a relayed topic")
         probe.create_subscription(TFMessage, "/tf", lambda m: tf_seen.append(
             (time.monotonic(), [(t.header.frame_id, t.child_frame_id) for t in m.transforms])), qos)
 
@@ -138,6 +141,7 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
     return {
         "images": int(inputs.get("images", 0)),
         "frames_without_pose": int(inputs.get("frames_without_pose", 0)),
+        "odom_messages": int(inputs.get("odom_messages", 0)),
         "odom_lag_s": float(inputs.get("odom_lag_s", "nan")),
         "keyframes": len(res.keyframes[NODE]),
         "verified": sum(d["verified"] for d in per.values()),
@@ -149,6 +153,7 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
         "tf_rate_hz": rate,
         "tf_frames": sorted({f"{a} -> {b}" for _, edges in tf_seen for a, b in edges}),
         "depth_unmatched": int(inputs.get("dropped.depth_unmatched", 0)),
+        "dropped": {k: v for k, v in inputs.items() if k.startswith("dropped.")},
         "wall_s": time.monotonic() - t0,
     }
 
