@@ -96,12 +96,14 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
     from sensor_msgs.msg import Image
     from tf2_msgs.msg import TFMessage
 
-    extra, play_args, relays, tf_seen, frames = {}, (), [], [], set()
+    extra, backend, play_args, relays, tf_seen, frames = {}, {}, (), [], [], set()
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
     if variant == "best_effort":
         play_args = ("--best-effort",)
     elif variant.startswith("odom_late_"):
-        extra["odom.topic"] = "/odom_late"
+        # the backend reads the late odometry too: then the relay is /odom's one reader, and the player
+        # (which waits for one reader per topic) cannot start before the relay hears it
+        extra["odom.topic"] = backend["odom.topic"] = "/odom_late"
     elif variant == "depth_30ms":
         extra["depth.topic"] = "/depth_late"
     elif variant == "no_tf":
@@ -127,7 +129,7 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
 
     t0 = time.monotonic()
     try:
-        res = run_replay(work, bag, {NODE: True}, n_images=n_images, node_extra=extra, relay=relay,
+        res = run_replay(work, bag, {NODE: True}, n_images=n_images, node_extra=extra, backend_extra=backend, relay=relay,
                          on_candidate=on_candidate, play_args=play_args, log=log)
     finally:
         for r in relays:
