@@ -1,7 +1,10 @@
 """Pose-graph backend maths (ROS-free, on GTSAM): keyframe graph, robust loop edges, iSAM2.
 
 - :mod:`.covariance`: 6x6 covariance checks and the ROS <-> GTSAM tangent order.
-- :mod:`.graph`: :class:`PoseGraph`, one node per keyframe, odometry and loop edges.
+- :mod:`.graph`: :class:`PoseGraph`, one node per keyframe, odometry and loop edges; its parts:
+  :mod:`.keyframes` (odometry chain, :class:`OdometryNoise`), :mod:`.segments`, :mod:`.loops`,
+  :mod:`.gate` (consistency gate), :mod:`.sessions` (load, write), :mod:`.optimizer` (iSAM2).
+- :mod:`.reasons`: :data:`REASONS` and :class:`Rejected`; :mod:`.pose3`: pose7 <-> ``gtsam.Pose3``.
 - :mod:`.io`: TUM trajectories, g2o graphs and session folders, written atomically.
 """
 
