@@ -60,7 +60,7 @@ def test_silent_inputs_are_stale_until_they_arrive(ros):
 
 
 def test_frames_without_pose_warn_naming_the_lag_and_the_parameter():
-    from airloop_ros.node import without_pose_warning
+    from airloop_ros.node_diagnostics import without_pose_warning
     from airloop_ros.params import defaults
 
     p = defaults()
