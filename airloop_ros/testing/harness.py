@@ -254,3 +254,21 @@ def drive(probe, engine, route, size_hw=(60, 80), t_offset_ns=0, pace=True, imag
         probe.image(ns, image_fn(k, v))
         if pace:
             wait_for(lambda: engine.stats.counts().get("images", 0) > before, 20, f"image at {stamp}")
+
+
+def play_bag(bag, topics, *args: str, timeout: float = 300.0, what: str = "the replay") -> None:
+    """``airloop-bags play BAG --topics ...`` (no /clock, waiting for one reader per topic) as a child
+    process until it ends; AssertionError with its stderr when it fails; never left running."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "bags_tools", "play", str(bag), *args, "--topics", *topics, "--clock-hz", "0",
+           "--wait-for-subscribers", "1", "--wait-timeout", "60", "--quiet"]
+    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: proc.poll() is not None, timeout, what)
+        assert proc.returncode == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()

@@ -105,27 +105,15 @@ def test_without_tf_different_frame_names_warn_until_a_transform_arrives_on_tf(r
 def _replay_city(ros, tmp_path, **params):
     """The synthetic city bag (its /tf_static and all) played into a verifying node; its candidates and the
     ground truth (base_link) by stamp."""
-    import os
-    import subprocess
-    import sys
-
     from airloop_ros.replay import PLAY_TOPICS, render_bag
+    from airloop_ros.testing import play_bag
     from airloop_ros.testing.sensors import verifying_params
 
     bag = tmp_path / "bag"
     gt, _ = render_bag(bag, seed=7, envs=["city"], frames_per_env=90, odom_noise=0.0)
     node = ros.airloop(**verifying_params(**params))
     probe = ros.probe()
-    cmd = [sys.executable, "-m", "bags_tools", "play", str(bag), "--topics", *PLAY_TOPICS, "--clock-hz", "0",
-           "--wait-for-subscribers", "1", "--wait-timeout", "60", "--quiet"]
-    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for(lambda: proc.poll() is not None, 300, "the replay")
-        assert proc.returncode == 0, proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+    play_bag(bag, PLAY_TOPICS)
     eng = node.engine
     wait_for(lambda: eng.stats.counts().get("images", 0) >= 85 and eng.stats.counts().get("frames_processed", 0)
              == eng.stats.counts().get("images", 0) and eng.verifier.pending() == 0, 120, "the replay processed")

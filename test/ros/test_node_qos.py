@@ -66,28 +66,16 @@ def test_every_sensor_input_matches_both_reliabilities(ros, reliability):
 
 def test_a_best_effort_replay_of_a_synthetic_bag_finds_verified_loops(ros, tmp_path):
     """`airloop-bags play --best-effort` into the node: every data topic best effort, loops verified."""
-    import os
-    import subprocess
-    import sys
-
     from airloop_ros.replay import PLAY_TOPICS, render_bag
+    from airloop_ros.testing import play_bag
     from airloop_ros.testing.sensors import verifying_params
 
     bag = tmp_path / "bag"
     render_bag(bag, seed=7, envs=["city"], frames_per_env=90, odom_noise=0.0)
     node = ros.airloop(**verifying_params())
     probe = ros.probe()
-    cmd = [sys.executable, "-m", "bags_tools", "play", str(bag), "--best-effort", "--topics",
-           *[t for t in PLAY_TOPICS if t != "/airloop/environment"], "--clock-hz", "0",
-           "--wait-for-subscribers", "1", "--wait-timeout", "60", "--quiet"]
-    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for(lambda: proc.poll() is not None, 300, "the best-effort replay")
-        assert proc.returncode == 0, proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+    play_bag(bag, [t for t in PLAY_TOPICS if t != "/airloop/environment"], "--best-effort",
+             what="the best-effort replay")
     eng = node.engine
     wait_for(lambda: eng.stats.counts().get("keyframes", 0) >= 10 and len(eng.verifier.queue) == 0, 60,
              "keyframes from best-effort odometry")
