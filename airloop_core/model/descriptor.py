@@ -71,7 +71,7 @@ class DescriptorNet(nn.Module):
             weights expect (efficientnet_lite0: inception-style 127/128, its TF training
             scaling; vgg19/tiny: torchvision ImageNet mean/std). The reference code feeds
             raw [0, 1] images and the paper says nothing; False reproduces the reference.
-        freeze_stages: freeze the first N backbone stages (0..num_stages).
+        freeze_stages: freeze the first N backbone stages (0..len(stages)).
         weights: None -> backbone default (efficientnet: packaged ImageNet weights;
             vgg19: random, with a warning; tiny: random); False -> random init without
             warning; a path -> that backbone state dict (see each builder).
@@ -149,10 +149,6 @@ class DescriptorNet(nn.Module):
     @property
     def input_size(self) -> tuple[int, int]:
         return self._input_size
-
-    @property
-    def num_stages(self) -> int:
-        return len(self.stages)
 
     @property
     def device(self) -> torch.device:

@@ -125,6 +125,3 @@ class KeyframeBlobs:
         if off < 0:
             return None
         return unpack_features(self.store.read(off, int(kid), FEATURES))
-
-    def feature_bytes(self) -> int:
-        return self._feat_bytes
