@@ -12,6 +12,8 @@ outside (odometry, bag records, memory metadata, keyframes) goes through it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .rejection import ReasonError
@@ -34,6 +36,8 @@ __all__ = [
     "pose_to_matrix",
     "matrix_to_pose",
     "pose_error",
+    "rotation_angle_deg",
+    "matrix_rotation_angle_deg",
 ]
 
 # A sender whose quaternions are more than 1 % off unit norm is broken: refused, not renormalised
@@ -294,6 +298,18 @@ def relative_pose(pose_a, pose_b) -> np.ndarray:
     q = quat_normalize(quat_multiply(quat_conjugate(a[3:]), b[3:]))
     out[3:] = -q if q[3] < 0 else q
     return out
+
+
+def rotation_angle_deg(q0, q1) -> float:
+    """Angle of the rotation between unit quaternions ``q0`` and ``q1``: ``2 acos(|q0 . q1|)`` in degrees."""
+    d = abs(float(np.dot(np.asarray(q0, dtype=np.float64), np.asarray(q1, dtype=np.float64))))
+    return math.degrees(2.0 * math.acos(min(1.0, d)))
+
+
+def matrix_rotation_angle_deg(R) -> float:
+    """Angle of the rotation matrix ``R`` (3x3) in degrees: ``acos((trace R - 1) / 2)``."""
+    c = (float(np.trace(np.asarray(R, dtype=np.float64)[:3, :3])) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def pose_error(estimate, truth) -> tuple[float, float]:

@@ -31,7 +31,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from airloop_core.frame_tree import FrameLookupError, FrameTree, normalise_frame
-from airloop_core.geometry import matrix_to_pose, pose_to_matrix
+from airloop_core.geometry import matrix_rotation_angle_deg, matrix_to_pose, pose_to_matrix
 
 from .params import defaults
 
@@ -45,9 +45,7 @@ _PARAM = "verification.body_T_camera"
 
 def disagreement(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """(translation difference m, rotation angle between them deg) of two 4x4 poses."""
-    dt = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
-    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return dt, float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), matrix_rotation_angle_deg(a[:3, :3].T @ b[:3, :3])
 
 
 def _fmt(T: np.ndarray) -> str:

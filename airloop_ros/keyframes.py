@@ -21,17 +21,13 @@ import math
 
 import numpy as np
 
-from airloop_core.geometry import as_pose
+from airloop_core.geometry import as_pose, rotation_angle_deg
 
-__all__ = ["KeyframeSelector", "rotation_angle_deg"]
+__all__ = ["KeyframeSelector"]
 
 _UINT64_MAX = 2**64 - 1
 
 
-def rotation_angle_deg(q0, q1) -> float:
-    """Angle of the rotation between unit quaternions: ``2 acos(|q0 . q1|)`` in degrees."""
-    d = abs(float(np.dot(np.asarray(q0, dtype=np.float64), np.asarray(q1, dtype=np.float64))))
-    return math.degrees(2.0 * math.acos(min(1.0, d)))
 
 
 class KeyframeSelector:

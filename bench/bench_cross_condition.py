@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from airloop_core.geometry import pose_to_matrix, relative_pose  # noqa: E402
+from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose  # noqa: E402
 from airloop_core.groundtruth import pose_differences  # noqa: E402
 from airloop_core.verification.depth_registration import RegistrationConfig, depth_samples, register  # noqa: E402
 from airloop_core.verification.features import FeatureConfig, FeatureExtractor  # noqa: E402
@@ -68,9 +68,7 @@ class _Depth:
 
 def _pose_error(T_est, pose_match, pose_query):
     gt = pose_to_matrix(relative_pose(pose_match, pose_query))
-    dR = gt[:3, :3].T @ T_est[:3, :3]
-    return (float(np.linalg.norm(T_est[:3, 3] - gt[:3, 3])),
-            float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
+    return (float(np.linalg.norm(T_est[:3, 3] - gt[:3, 3])), matrix_rotation_angle_deg(gt[:3, :3].T @ T_est[:3, :3]))
 
 
 def _nees(T_est, cov, pose_match, pose_query) -> float:

@@ -35,12 +35,6 @@ import numpy as np
 VENV_BIN = Path(sys.executable).parent
 
 
-def pose_error(estimate, truth) -> tuple[float, float]:
-    """(metres, degrees) between two [x y z qx qy qz qw] relative poses."""
-    from airloop_core.geometry import quat_normalize
-    dt = float(np.linalg.norm(np.asarray(estimate[:3]) - np.asarray(truth[:3])))
-    dq = abs(float(np.dot(quat_normalize(np.asarray(estimate[3:])), quat_normalize(np.asarray(truth[3:])))))
-    return dt, float(np.degrees(2 * np.arccos(min(1.0, dq))))
 
 
 def read_ground_truth(bag: Path) -> dict[int, np.ndarray]:
@@ -80,7 +74,7 @@ def main(argv=None) -> int:
 
     from airloop_msgs.msg import LoopCandidate
 
-    from airloop_core.geometry import relative_pose
+    from airloop_core.geometry import pose_error, relative_pose
     from airloop_ros.replay import diag_status, Replay
     from airloop_ros.node import CANDIDATE_QOS, stamp_to_ns
     from airloop_ros.testing import RosHarness, wait_for

@@ -52,7 +52,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg, yaw_from_quat  # noqa: E402
+from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose, wrap_angle_deg, yaw_from_quat  # noqa: E402
 from airloop_core.verification import (  # noqa: E402
     FeatureConfig, FeatureExtractor, Verifier, VerifierConfig)
 from bags_tools.synth import world  # noqa: E402
@@ -67,8 +67,6 @@ def thumbnail(image: np.ndarray) -> np.ndarray:
     return g / max(float(np.linalg.norm(g)), 1e-6)
 
 
-def rot_angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
 def draw_pairs(poses, stamps, thumbs, args, rng):
@@ -110,7 +108,7 @@ def timed_verify(verifier, fq, fm, K):
 def evaluate_pair(res, pose_q, pose_m):
     gt = pose_to_matrix(relative_pose(pose_m, pose_q))
     E = np.linalg.inv(gt) @ res.T_match_query
-    row = {"t_err_m": float(np.linalg.norm(E[:3, 3])), "r_err_deg": rot_angle_deg(E[:3, :3])}
+    row = {"t_err_m": float(np.linalg.norm(E[:3, 3])), "r_err_deg": matrix_rotation_angle_deg(E[:3, :3])}
     baseline = float(np.linalg.norm(gt[:3, 3]))
     row["baseline_m"] = baseline
     if res.mode == "mono":

@@ -176,3 +176,19 @@ def test_as_pose_is_idempotent_bit_for_bit():
     p = np.r_[1.0, 2.0, 3.0, q]
     once = g.as_pose(p)
     assert once.tobytes() == g.as_pose(once).tobytes() == p.tobytes()
+
+
+def test_rotation_angles_of_quaternions_and_matrices_agree():
+    import math
+
+    from airloop_core.geometry import matrix_rotation_angle_deg, quat_to_matrix, rotation_angle_deg
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q0, q1 = (q / np.linalg.norm(q) for q in rng.normal(size=(2, 4)))
+        a = rotation_angle_deg(q0, q1)
+        b = matrix_rotation_angle_deg(quat_to_matrix(q0).T @ quat_to_matrix(q1))
+        assert 0.0 <= a <= 180.0 and a == pytest.approx(b, abs=1e-4)
+    half = math.radians(30.0) / 2
+    assert rotation_angle_deg([0, 0, 0, 1], [0, 0, math.sin(half), math.cos(half)]) == pytest.approx(30.0)
+    assert rotation_angle_deg([0, 0, 0, 1], [0, 0, 0, -1]) == pytest.approx(0.0)   # q and -q: one rotation
+    assert matrix_rotation_angle_deg(np.eye(3)) == 0.0

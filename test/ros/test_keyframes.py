@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from airloop_ros.keyframes import KeyframeSelector, rotation_angle_deg
+from airloop_core.geometry import rotation_angle_deg
+from airloop_ros.keyframes import KeyframeSelector
 
 
 def pose(x=0.0, yaw_deg=0.0, roll_deg=0.0):
