@@ -48,7 +48,7 @@ import numpy as np
 from airloop_ros.params import read_params_file
 
 from .replay import NODES, PRESET, ReplayResult, backend_name, render_bag, run_replay
-from .scoring import evaluate, evaluate_verified, node_trajectories, odometry_mismatch
+from .scoring import GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, node_trajectories, odometry_mismatch
 
 
 def write_plot(path, trajectories: dict[str, dict[str, dict]]) -> Path:
@@ -101,8 +101,8 @@ def add_world_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--odom-noise", type=float, default=1.0, help="odometry drift scale (0: perfect odometry)")
     ap.add_argument("--threshold", type=float, default=-1.0,
                     help="similarity a published candidate needs to count (default: every published one)")
-    ap.add_argument("--gt-dist", type=float, default=3.0)
-    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    ap.add_argument("--gt-dist", type=float, default=GT_DIST_M)
+    ap.add_argument("--gt-yaw", type=float, default=GT_YAW_DEG)
 
 
 def main(argv=None) -> int:

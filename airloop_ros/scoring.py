@@ -22,6 +22,10 @@ from .replay import Match, ReplayResult, backend_name
 # The synthetic preset's retrieval exclusion (bench/bench_node.py scores with it too).
 EXCLUDE_S = 10.0
 EXCLUDE_N = 10
+# The demo's ground-truth rule for the synthetic world: two keyframes show one place when within
+# this distance and yaw (the demo, its benches and the sessions benchmark score with it).
+GT_DIST_M = 3.0
+GT_YAW_DEG = 30.0
 
 
 def _revisits(keyframes: list[tuple[int, str, np.ndarray]], gt_dist: float, gt_yaw_deg: float,

@@ -53,7 +53,7 @@ from airloop_core.geometry import yaw_from_quat  # noqa: E402
 from airloop_core.images import DepthImage  # noqa: E402
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_ros.replay import PRESET, Match
-from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, evaluate, evaluate_verified, matched_gate, retrieval_recall
+from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, matched_gate, retrieval_recall
 from airloop_ros.params import read_params_file
 from airloop_ros.engine import Engine  # noqa: E402
 from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
@@ -70,7 +70,6 @@ RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "
 THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
 ORACLE = "oracle"
 # the demo's ground-truth rule (airloop_ros.demo): a true loop is within this distance and heading
-GT_DIST_M, GT_YAW_DEG = 3.0, 30.0
 
 
 class GroundTruthDescriptor:

@@ -47,6 +47,7 @@ from airloop_core.groundtruth import same_place  # noqa: E402
 from airloop_core.metrics.ate import ate, umeyama_alignment  # noqa: E402
 from airloop_core.metrics.paired import paired_difference  # noqa: E402
 from airloop_ros.replay import backend_name, render_bag, run_replay  # noqa: E402
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG  # noqa: E402
 from airloop_core.geometry import pose_error  # noqa: E402
 
 CROSS = {"retrieval.within_environment": "false"}
@@ -131,8 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=400, help="frames per session")
     ap.add_argument("--day1", default="meadow_summer")
     ap.add_argument("--day2", default="meadow_winter")
-    ap.add_argument("--gt-dist", type=float, default=3.0)
-    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    ap.add_argument("--gt-dist", type=float, default=GT_DIST_M)
+    ap.add_argument("--gt-yaw", type=float, default=GT_YAW_DEG)
     ap.add_argument("--nodes", nargs="+", choices=("learning", "frozen"), default=["learning", "frozen"])
     ap.add_argument("--top-k", type=int, default=None,
                     help="verification.top_k of both sessions' nodes (default: the node's)")

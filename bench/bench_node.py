@@ -222,7 +222,7 @@ def bench_reembed_effect(args) -> dict:
     from bags_tools.synth import world
 
     from airloop_ros.replay import Match
-    from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, evaluate
+    from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate
     from airloop_ros.engine import Engine
     from airloop_ros.testing import wait_for
 
@@ -291,7 +291,7 @@ def bench_reembed_effect(args) -> dict:
         finally:
             eng.stop(final_save=False)
         matches = [Match(c.query_stamp_ns, c.match_stamp_ns, c.similarity) for c in cands]
-        res = evaluate(kfs, matches, args.effect_threshold, 3.0, 30.0, EXCLUDE_S, EXCLUDE_N)
+        res = evaluate(kfs, matches, args.effect_threshold, GT_DIST_M, GT_YAW_DEG, EXCLUDE_S, EXCLUDE_N)
         out[name] = {"per_env": res, "model_version": st["model_version"], "reembeds": st["counts"].get("reembeds", 0),
                      "candidates": len(cands), "seconds": round(time.monotonic() - t0, 1)}
         print(f"  {name}: " + ", ".join(f"{e} R@100P {v['r_at_100p']:.2f} P {v['precision']:.2f} R {v['recall']:.2f}"

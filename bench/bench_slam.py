@@ -53,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from airloop_core.groundtruth import pose_differences, within  # noqa: E402
 from airloop_ros.replay import NODES, PRESET, backend_name, render_bag, run_replay
-from airloop_ros.scoring import evaluate, evaluate_verified, node_trajectories, odometry_mismatch
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, node_trajectories, odometry_mismatch
 from airloop_ros.params import read_params_file
 
 INJECTED = "airloop_learning_injected_graph"
@@ -284,8 +284,8 @@ def main(argv=None) -> int:
                     help="scale of the synthetic odometry drift model (airloop-bags synth --odom-noise)")
     ap.add_argument("--play-rate", type=float, default=1.0)
     ap.add_argument("--wrong", type=float, default=0.1, help="share of injected wrong candidates (0 <= x < 1)")
-    ap.add_argument("--gt-dist", type=float, default=3.0)
-    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    ap.add_argument("--gt-dist", type=float, default=GT_DIST_M)
+    ap.add_argument("--gt-yaw", type=float, default=GT_YAW_DEG)
     ap.add_argument("--node-param", action="append", default=[], metavar="KEY:=VALUE",
                     help="extra -p for both nodes (e.g. labels.pose_source:=backend)")
     ap.add_argument("--pose-source", choices=("odometry", "backend"), default="odometry",

@@ -19,6 +19,7 @@ import numpy as np
 
 from airloop_core.groundtruth import same_place
 from bags_tools.synth import world
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.sessions import embed, node_params
 
 
@@ -54,8 +55,8 @@ def main(argv=None) -> int:
             q, q_poses = frames(seed, env)
             sims = q @ db.T
             top = sims.argmax(1)
-            revisit = np.array([same_place(qp, db_poses, 3.0, 30.0).any() for qp in q_poses])
-            right = np.array([bool(same_place(q_poses[i], db_poses[top[i]], 3.0, 30.0)) for i in range(len(q))])
+            revisit = np.array([same_place(qp, db_poses, GT_DIST_M, GT_YAW_DEG).any() for qp in q_poses])
+            right = np.array([bool(same_place(q_poses[i], db_poses[top[i]], GT_DIST_M, GT_YAW_DEG)) for i in range(len(q))])
             s1 = sims[np.arange(len(q)), top]
             cells = []
             for g in args.gates:

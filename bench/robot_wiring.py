@@ -43,7 +43,7 @@ from pathlib import Path
 
 from airloop_core.atomic import atomic_write_text
 from airloop_ros.replay import NODES, render_bag, run_replay
-from airloop_ros.scoring import evaluate_verified
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
 from bench.results import jsonable
 
 NODE = NODES[0]
@@ -135,7 +135,7 @@ def run_variant(work: Path, bag: Path, gt: dict, variant: str, n_images: int, lo
         for r in relays:
             r.close()
     inputs = res.inputs[NODE]
-    per = evaluate_verified(res.matches[NODE], gt, 3.0, 30.0)   # the demo's ground-truth rule
+    per = evaluate_verified(res.matches[NODE], gt, GT_DIST_M, GT_YAW_DEG)
     one = next(iter(per.values()), None)   # one environment: its verified candidates
     rate = None
     if len(tf_seen) > 1:

@@ -78,6 +78,7 @@ from airloop_core.atomic import atomic_write_text
 from airloop_core.metrics.sessions import (SOURCES, anchored_ate, cross_session_recall,  # noqa: F401
                                            revisit_stamps, verified_loops, within_session_precision)
 from airloop_core.metrics.paired import paired_difference
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.results import jsonable
 
 KINDS = ("learning", "frozen")
@@ -280,8 +281,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="frames per session (10 Hz). A session drives its whole route (about 400 m) in them: "
                          "below about 200 the robot moves faster than the backend's graph.max_speed_mps "
                          "(30 m/s) and every keyframe starts a segment of its own (odometry_jump)")
-    ap.add_argument("--gt-dist", type=float, default=3.0)
-    ap.add_argument("--gt-yaw", type=float, default=30.0)
+    ap.add_argument("--gt-dist", type=float, default=GT_DIST_M)
+    ap.add_argument("--gt-yaw", type=float, default=GT_YAW_DEG)
     ap.add_argument("--json", required=True, help="where the results go (written atomically)")
     ap.add_argument("--keep", action="store_true", help="keep each seed's work folder (bags, states, logs)")
     ap.add_argument("--params-file", default=None,
