@@ -49,6 +49,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from bench.process_memory import rss_mib  # noqa: E402
 from airloop_core.verification import LocalFeatures  # noqa: E402
 from airloop_ros.database import KeyframeDatabase  # noqa: E402
 from airloop_ros.keyframe_store import KeyframeStore, remove_unreferenced  # noqa: E402
@@ -62,12 +63,6 @@ from airloop_ros.node_state import write_state  # noqa: E402
 SIZES = {64: (60, 80), 1024: (120, 160)}
 
 
-def rss_mib() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
 
 
 def orb(n: int, rng) -> LocalFeatures:
@@ -81,7 +76,7 @@ def one(dim: int, args, folder: Path) -> dict:
     rng = np.random.default_rng(dim)
     state = folder / f"state_{dim}.ckpt"
     gc.collect()
-    base = rss_mib()
+    base = rss_mib()[0]
     db = KeyframeDatabase(dim, True, 90, True, store=KeyframeStore.create(state))
     jpegs = [db.make_thumbnail(place_image(i, i % 3, SIZES.get(dim, (120, 160))))[0] for i in range(args.distinct)]
     feats = [orb(args.features, rng) for _ in range(8)] if args.features else []
@@ -102,7 +97,7 @@ def one(dim: int, args, folder: Path) -> dict:
     build_wait_s = time.perf_counter() - t
     del jpegs, feats
     gc.collect()
-    grown = rss_mib() - base
+    grown = rss_mib()[0] - base
     n = args.keyframes
     columns = db.bookkeeping_bytes()
     desc_mib = n * dim * 4 / 2**20

@@ -70,6 +70,7 @@ import faiss
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.process_memory import rss_mib  # noqa: E402
 from airloop_core.atomic import atomic_write_text  # noqa: E402
 from airloop_core.index import APPEND_ONLY_KINDS, GRAPH_KINDS, DescriptorIndex  # noqa: E402
 
@@ -80,16 +81,6 @@ DURING_HZ = 2.0
 UPDATE_SLICE, UPDATE_REPS = 64, 30  # queries while a background build runs: one per keyframe, not per frame
 
 
-def _rss_mb() -> tuple[float, float]:
-    """(current, peak) resident set size of this process, MiB."""
-    cur = peak = float("nan")
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                cur = int(line.split()[1]) / 1024
-            elif line.startswith("VmHWM:"):
-                peak = int(line.split()[1]) / 1024
-    return cur, peak
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -196,7 +187,7 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
                background: bool = False, deltas: tuple[float, ...] = ()) -> list[dict]:
     n = len(x)
     gc.collect()
-    rss0, _ = _rss_mb()
+    rss0, _ = rss_mib()
     index = make_index()
     qargs = _query_args(stamps)
     bg = {}
@@ -207,7 +198,7 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
     else:
         index.add(np.arange(n, dtype=np.uint64), x, stamps)
         build_s = time.perf_counter() - t0
-    rss1, peak = _rss_mb()
+    rss1, peak = rss_mib()
     assert index.mode == label, (index.mode, label, index.build_error)
     base = {"label": label, "n": n, "dim": x.shape[1], "build_s": build_s, "background": bool(bg), **bg,
             "train_s": None if index.last_build is None else index.last_build["train_s"],
@@ -456,7 +447,7 @@ def main(argv=None) -> int:
     for p in paper:
         print(f"  on paper {p['n']:.0e} {p['data']:<8} {p['label']:<9} {p['ram_gb']:6.1f} GB (from {p['from_n']:.0e}), "
               f"build {p['build_s_extrapolated']:.0f} s (extrapolated)")
-    _, peak = _rss_mb()
+    _, peak = rss_mib()
     meta["rss_peak_mb"] = peak
     print(f"# peak RSS {peak:.0f} MiB")
     if args.out:

@@ -49,17 +49,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from bench.process_memory import rss_mib  # noqa: E402
 
 
-def rss_mb() -> tuple[float, float]:
-    """(VmRSS, VmHWM) of this process in MiB."""
-    vals = {}
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                k, v = line.split(":")
-                vals[k] = int(v.split()[0]) / 1024.0
-    return vals["VmRSS"], vals["VmHWM"]
 
 
 def pct(xs, q):
@@ -177,7 +169,7 @@ def bench_rss(args) -> dict:
     n = args.rss_keyframes
     radius = 1000.0 / (2 * np.pi)
     samples = []
-    rss0, _ = rss_mb()
+    rss0, _ = rss_mib()
     t0 = time.monotonic()
     try:
         for i in range(n):
@@ -190,14 +182,14 @@ def bench_rss(args) -> dict:
             wait_for(lambda: len(eng._frames) == 0, 60, "worker")
             if (i + 1) % 1000 == 0:
                 wait_for(lambda: len(eng.db) == i + 1, 60, "keyframe")
-                r, hwm = rss_mb()
+                r, hwm = rss_mib()
                 samples.append({"keyframes": i + 1, "rss_mb": round(r, 1), "hwm_mb": round(hwm, 1),
                                 "elapsed_s": round(time.monotonic() - t0, 1)})
                 print(f"  {i + 1} keyframes: RSS {r:.0f} MiB", file=sys.stderr, flush=True)
         st = eng.status()
     finally:
         eng.stop(final_save=False)
-    rss, hwm = rss_mb()
+    rss, hwm = rss_mib()
     return {
         "backbone": args.rss_backbone, "dim": 1024, "input": [120, 160], "fed": "in-process, no DDS",
         "keyframes": st["database_size"], "rss_start_mb": round(rss0, 1), "rss_end_mb": round(rss, 1),

@@ -37,14 +37,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from bench.process_memory import rss_mib  # noqa: E402
 
 
-def rss_mib() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
 
 
 def main() -> None:
@@ -106,7 +101,7 @@ def main() -> None:
                     probe.markers.clear()
                     probe.lio.clear()
                 r = eng.retrieval.view()
-                samples.append({"t": round(now - t0, 1), "rss_mib": round(rss_mib(), 1), "images": i,
+                samples.append({"t": round(now - t0, 1), "rss_mib": round(rss_mib()[0], 1), "images": i,
                                 "keyframes": st["database_size"], "model_version": st["model_version"],
                                 "database_behind": r["database_behind"], "database_max_age": r["database_max_age"],
                                 "drops": dict(st["drops"]), "image_queue": st["image_queue"]})

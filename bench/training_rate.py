@@ -69,6 +69,7 @@ import numpy as np
 import yaml
 
 from airloop_core.atomic import atomic_write_text
+from bench.process_memory import rss_mib
 from bench.results import jsonable
 from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
 from airloop_ros.params import read_params_file
@@ -269,19 +270,11 @@ def proc_sample(pid: int) -> dict | None:
     """``{'start', 'cpu_s', 'rss_mib', 'hwm_mib'}`` of ``pid`` now; None when it is gone (or a zombie)."""
     try:
         f = _stat_fields(pid)
-        status = Path(f"/proc/{pid}/status").read_text()
-    except (OSError, IndexError):
-        return None
-    vals = {}
-    for line in status.splitlines():
-        if line.startswith(("VmRSS:", "VmHWM:")):
-            k, v = line.split(":", 1)
-            vals[k] = int(v.split()[0]) / MIB
-    if "VmHWM" not in vals:
+        rss, hwm = rss_mib(pid)
+    except (OSError, IndexError, RuntimeError):
         return None
     tck = os.sysconf("SC_CLK_TCK")
-    return {"start": int(f[19]), "cpu_s": (int(f[11]) + int(f[12])) / tck,
-            "rss_mib": vals.get("VmRSS", 0.0), "hwm_mib": vals["VmHWM"]}
+    return {"start": int(f[19]), "cpu_s": (int(f[11]) + int(f[12])) / tck, "rss_mib": rss, "hwm_mib": hwm}
 
 
 def child_pid(needle: str, parent: int | None = None) -> int | None:
