@@ -77,7 +77,7 @@ import numpy as np
 from airloop_core.atomic import atomic_write_text
 from airloop_core.metrics.sessions import (SOURCES, anchored_ate, cross_session_recall,  # noqa: F401
                                            revisit_stamps, verified_loops, within_session_precision)
-from airloop_core.metrics.paired import paired_difference
+from airloop_core.metrics.paired import PairedDifference, paired_difference
 from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.results import jsonable
 
@@ -254,8 +254,8 @@ def format_table(summary: dict, top_k: int) -> str:
                          f"({f(s['anchored_ate_opt_median'])}) | {f(s['anchored_ate_odom'])} "
                          f"| {f(s['images_dropped'])} / {f(s['images_missing'])} |")
 
-    def iv(d):
-        return f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] (n={d['n']})"
+    def iv(d):   # the one interval format (PairedDifference), from the summary's dict
+        return str(PairedDifference(**{k: d[k] for k in PairedDifference._fields}))
     fg = summary["forgetting"]
     lines += ["", f"appearance R@1 at the last session, learning - frozen (95 % t): {iv(summary['paired_r1_last'])}",
               "keyframes until tie-in at the last session (untied = all of today's), learning - frozen: "
