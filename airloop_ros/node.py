@@ -374,6 +374,10 @@ class AirLoopNode(ManagedNode):
         if not self._configured:   # configure reads and validates every parameter
             return SetParametersResult(successful=True)
         taken, refused = runtime_changes(params, RUNTIME, restart="a node restart")
+        if not refused and taken.get("training.enabled") and self.engine.p["training.mode"] == "process" \
+                and self.engine.trainer.remote is None:
+            refused = ("training.enabled: this node started without a learner process (training off in "
+                       "training.mode process); turning training on needs a node restart")
         if refused:
             return SetParametersResult(successful=False, reason=refused)
         self.engine.p.update(taken)

@@ -124,7 +124,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("model.device", "cpu", "Torch device for training and inference (cpu, cuda, cuda:0, ...)."),
     ParamSpec("torch_threads", 0, "torch.set_num_threads for this process; 0 leaves torch's default.", 0, 256),
     # ---- lifelong training
-    ParamSpec("training.enabled", True, "Train the model online in a background thread."),
+    ParamSpec("training.enabled", True, "Train the model online (training.mode says where); off: no step and no "
+              "new memory, the descriptor stays as it is. A runtime change takes effect at the next step."),
     _learner("training.method", "method", "Lifelong method (airloop_core.methods).", choices=tuple(METHODS)),
     _learner("training.lr", "lr", "SGD learning rate.", 0.0, 10.0, default=TUNED["lr"]),
     _learner("training.momentum", "momentum", "SGD momentum (reference code 0, paper 0.9).", 0.0, 1.0,
@@ -362,7 +363,8 @@ def defaults(specs: tuple[ParamSpec, ...] = PARAMS) -> dict[str, Any]:
 
 # Parameters a running node takes at its next frame (each part reads them where it uses them);
 # ros2 param set on any other is refused with a message saying it needs a restart.
-RUNTIME = frozenset({"retrieval.min_similarity", "retrieval.min_similarity_other_environment",
+RUNTIME = frozenset({"training.enabled",
+                     "retrieval.min_similarity", "retrieval.min_similarity_other_environment",
                      "verification.shed_queue", "training.idle_after_s", "training.idle_steps",
                      "diagnostics.stale_after_s"})
 

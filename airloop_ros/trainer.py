@@ -520,9 +520,11 @@ class Trainer:
             self._drain_pushes()
             self._run_commands()
             self._poll_remote()
-            if self.held != self._held_sent and self.learner_down is None:
-                self.remote.send("hold", self.held, logged=False)
-                self._held_sent = self.held
+            # held: a deactivated node, or training.enabled turned off at runtime
+            held = self.held or not self.p["training.enabled"]
+            if held != self._held_sent and self.learner_down is None:
+                self.remote.send("hold", held, logged=False)
+                self._held_sent = held
             self._autosave()
             self._idle_check()
             with self.wake:

@@ -107,7 +107,8 @@
     # torch.set_num_threads for this process; 0 leaves torch's default. Range [0, 256].
     torch_threads: 0
     training:
-      # Train the model online in a background thread.
+      # Train the model online (training.mode says where); off: no step and no new memory, the
+      # descriptor stays as it is. A runtime change takes effect at the next step.
       enabled: true
       # Lifelong method (airloop_core.methods). One of: finetune, joint, ewc, si, mas, rmas, kd,
       # rkd, airloop, ifgir.

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 
 import pytest
 
@@ -117,3 +118,45 @@ def test_consolidate_service_refuses_nothing_to_train_on_with_a_message(ros):
     resp = probe.call(Consolidate, "consolidate", steps=5)
     assert resp.success and resp.steps_done == 0 and not resp.saved   # an empty memory yields no triplet
     assert node.engine.stats.counts().get("consolidations") == 1
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_training_enabled_turned_off_and_on_at_runtime_over_dds(ros, mode):
+    """ros2 param set training.enabled false stops the steps (the learner process too), true resumes them."""
+    from rclpy.parameter import Parameter
+
+    # free training (0 steps per keyframe): steps go on without new keyframes, so only the switch stops them
+    node = ros.airloop(training__mode=mode, **{**TRAIN, "training__steps_per_keyframe": 0.0})
+    probe = ros.probe()
+    eng = node.engine
+    route = circle_route(12, 4.0)
+    drive(probe, eng, route[:20])
+    steps = lambda: eng.stats.counts().get("train_steps", 0)  # noqa: E731
+    wait_for(lambda: steps() > 0, 120, "training steps")
+    assert node.set_parameters([Parameter("training.enabled", value=False)])[0].successful
+    if mode == "process":   # the trainer thread tells the learner process
+        wait_for(lambda: eng.trainer._held_sent, 30, "the learner process held")
+    # the steps done before the switch reach the counters (the learner process reports in batches)
+    last = {"n": -1, "since": time.monotonic()}
+
+    def settled():
+        n = steps()
+        if n != last["n"]:
+            last.update(n=n, since=time.monotonic())
+        return time.monotonic() - last["since"] > 1.5
+    wait_for(settled, 60, "the step count settled after the switch")
+    before = steps()
+    drive(probe, eng, route[20:32])
+    time.sleep(1.0)   # long enough for several steps of this tiny model, had training gone on
+    assert steps() <= before + 1
+    assert node.set_parameters([Parameter("training.enabled", value=True)])[0].successful
+    wait_for(lambda: steps() > before + 2, 120, "training resumed")
+
+
+def test_turning_training_on_in_a_process_mode_node_started_without_it_needs_a_restart(ros):
+    from rclpy.parameter import Parameter
+
+    node = ros.airloop(training__mode="process", training__enabled=False)
+    r = node.set_parameters([Parameter("training.enabled", value=True)])[0]
+    assert not r.successful and "restart" in r.reason
+    assert node.engine.p["training.enabled"] is False
