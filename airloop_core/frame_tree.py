@@ -23,7 +23,7 @@ import numpy as np
 from .geometry import QUAT_TOLERANCE, InvalidPose, as_pose, pose_to_matrix
 
 __all__ = ["MAX_FRAMES", "MAX_FRAME_NAME_BYTES", "REFUSALS", "Edge", "FrameLookupError", "FrameTree",
-           "normalise_frame"]
+           "normalise_frame", "tf_edges"]
 
 MAX_FRAMES = 256
 MAX_FRAME_NAME_BYTES = 256
@@ -58,6 +58,17 @@ class Edge:
 def normalise_frame(name: str) -> str:
     """A frame name as tf2 compares it: surrounding blanks and a leading ``/`` (ROS 1 style) dropped."""
     return str(name).strip().lstrip("/")
+
+
+def tf_edges(msg) -> list[tuple[str, str, np.ndarray]]:
+    """``(parent, child, child's pose7 in the parent)`` of each transform of a tf2_msgs/TFMessage (an rclpy
+    message or a rosbags one: only its fields are read), for :meth:`FrameTree.set`, which validates them."""
+    out = []
+    for t in msg.transforms:
+        tr, q = t.transform.translation, t.transform.rotation
+        out.append((t.header.frame_id, t.child_frame_id,
+                    np.array([tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w], dtype=np.float64)))
+    return out
 
 
 class FrameTree:

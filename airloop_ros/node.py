@@ -75,6 +75,7 @@ from std_msgs.msg import Float64MultiArray, String
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
+from airloop_core.frame_tree import tf_edges
 
 from airloop_msgs.msg import Keyframe, KeyframePoses, LoopCandidate
 from airloop_msgs.msg import SharedKeyframe as SharedKeyframeMsg
@@ -128,13 +129,6 @@ def pose_msg_to_array(pose) -> np.ndarray:
     """geometry_msgs/Pose -> ``[x, y, z, qx, qy, qz, qw]`` (validated by the pose history, not here)."""
     p, q = pose.position, pose.orientation
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
-
-
-def _edges(msg: TFMessage):
-    """``(parent, child, child's pose7 in the parent)`` of each transform (validated by the frame tree)."""
-    for t in msg.transforms:
-        tr, q = t.transform.translation, t.transform.rotation
-        yield t.header.frame_id, t.child_frame_id, (tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w)
 
 
 def ns_to_stamp(ns: int) -> Time:
@@ -348,10 +342,10 @@ class AirLoopNode(ManagedNode):
 
     # The transform tree is state, not work: taken while inactive too (a latched /tf_static comes once).
     def _on_tf_static(self, msg: TFMessage) -> None:
-        self._extrinsics.add_transforms(_edges(msg), static=True)
+        self._extrinsics.add_transforms(tf_edges(msg), static=True)
 
     def _on_tf(self, msg: TFMessage) -> None:
-        self._extrinsics.add_transforms(_edges(msg), static=False)
+        self._extrinsics.add_transforms(tf_edges(msg), static=False)
 
     def _on_environment(self, msg: String) -> None:
         name = msg.data.strip()

@@ -38,6 +38,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
+from airloop_core.frame_tree import tf_edges
 from airloop_core.geometry import as_pose, interpolate_pose
 from bags_tools import typestore as ts
 from bags_tools.bag_reader import BagFormatError, BagReader, open_reader
@@ -310,7 +311,7 @@ def _assemble(bag_dir, image_topic, odom_topic, ground_truth_topic, depth_topic,
                 if msg.child_frame_id:
                     body_frames[ts.time_ns(msg.header.stamp)] = msg.child_frame_id
             elif conn.topic == tf_static_topic and conn.msgtype == ts.TF_MESSAGE:
-                tf_static += ts.transforms_from_msg(msg)
+                tf_static += tf_edges(msg)
             elif conn.topic == camera_info_topic and conn.msgtype == ts.CAMERA_INFO:
                 infos.append((ts.time_ns(msg.header.stamp), ts.K_from_camera_info(msg)))
         gt, odom = _PoseTrack(gt_items), _PoseTrack(odom_items)

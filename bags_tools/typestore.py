@@ -225,16 +225,6 @@ def pose_from_msg(pose) -> np.ndarray:
     return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
 
 
-def transforms_from_msg(msg) -> list[tuple[str, str, np.ndarray]]:
-    """``(parent, child, pose7)`` of each transform of a tf2_msgs/TFMessage."""
-    out = []
-    for t in msg.transforms:
-        tr, q = t.transform.translation, t.transform.rotation
-        out.append((t.header.frame_id, t.child_frame_id,
-                    np.array([tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w], dtype=np.float64)))
-    return out
-
-
 def odometry_extras_from_msg(msg) -> dict[str, np.ndarray]:
     """The parts of a nav_msgs/Odometry beyond its pose that are known (not all zero):
     ``odom_pose_covariance`` (6, 6), ``odom_twist`` (6,) and ``odom_twist_covariance`` (6, 6)."""

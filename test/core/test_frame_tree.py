@@ -121,3 +121,15 @@ def test_frames_and_names_are_bounded():
     np.testing.assert_allclose(t.lookup("a", "d")[:3, 3], [2, 0, 0])
     with pytest.raises(ValueError, match="max_frames"):
         FrameTree(max_frames=1)
+
+
+def test_tf_edges_reads_any_tfmessage_shaped_object():
+    from types import SimpleNamespace as NS
+
+    from airloop_core.frame_tree import tf_edges
+    t = NS(header=NS(frame_id="base_link"), child_frame_id="camera_link",
+           transform=NS(translation=NS(x=0.3, y=0.1, z=1.2), rotation=NS(x=0.0, y=0.0, z=0.0, w=1.0)))
+    (parent, child, pose), = tf_edges(NS(transforms=[t]))
+    assert (parent, child) == ("base_link", "camera_link")
+    np.testing.assert_array_equal(pose, [0.3, 0.1, 1.2, 0.0, 0.0, 0.0, 1.0])
+    assert tf_edges(NS(transforms=[])) == []
