@@ -288,7 +288,7 @@ class AirLoopNode(ManagedNode):
         if now - self._odom_checked > 1.0:   # a graph query, once a second
             self._odom_checked = now
             self.engine.worker.expect_odometry = self.count_publishers(self._odom_topic) > 0
-        self._last_arrival["image"] = time.monotonic()  # a bad message still shows the input is alive
+        self._last_arrival["image"] = now  # a bad message still shows the input is alive
         try:
             rgb = decode(msg, self._max_pixels)
         except ImageDecodeError as exc:
