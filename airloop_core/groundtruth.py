@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import require_non_negative
 from .geometry import wrap_angle_deg, yaw_from_quat
 
 __all__ = ["pose_differences", "within", "same_place"]
@@ -52,9 +53,7 @@ def pose_differences(a, b, *, planar: bool = False, wrap_yaw: bool = True) -> tu
 
 def within(dist, dyaw_deg, max_dist_m: float, max_yaw_deg: float) -> np.ndarray:
     """The rule on precomputed :func:`pose_differences`: ``dist < max_dist_m and dyaw_deg < max_yaw_deg``."""
-    for k, v in (("max_dist_m", max_dist_m), ("max_yaw_deg", max_yaw_deg)):
-        if not np.isfinite(v) or v < 0:
-            raise ValueError(f"{k} must be finite and >= 0, got {v}")
+    require_non_negative(dict(max_dist_m=max_dist_m, max_yaw_deg=max_yaw_deg))
     return (np.asarray(dist) < max_dist_m) & (np.asarray(dyaw_deg) < max_yaw_deg)
 
 

@@ -49,6 +49,10 @@ memory lock; ``step`` holds the model lock from forward to update;
 eval-mode model and the ``version`` it corresponds to; ``embed(frames,
 model=snapshot)`` then runs without touching the training model.
 ``embed(frames)`` on the training model waits for the model lock.
+
+This module holds the learner itself (storage, training step, environments,
+inference); its settings are :class:`~airloop_core.learner_config.LearnerConfig`
+and its checkpoints :mod:`airloop_core.learner_checkpoint`.
 """
 
 from __future__ import annotations
@@ -56,116 +60,30 @@ from __future__ import annotations
 import contextlib
 import copy
 import hashlib
-import math
 import threading
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, fields
 
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .learner_checkpoint import LearnerCheckpoint
+from .learner_config import STORES, LearnerConfig, positive_int
 from .losses import StepBatch, triplet_loss
 from .losses.base import capture_raw
 from .losses.distill import Distillation
-from .losses.triplet import DEFAULT_MARGIN
-from .memory import CROSS_ENV_POLICIES, SimilarityMemory, TripletSampler
+from .memory import SimilarityMemory, TripletSampler
 from .memory.frame_meta import FrameMeta
-from .memory.labelers import CovisibilityLabeler, FrameOffsetLabeler, PoseLabeler
-from .methods import METHODS, VARIANTS, build_regularizers
+from .methods import build_regularizers
 from .model import build_model, frames_to_tensor
 from .model.embed import embed_frames, trunk_features
 from .model.descriptor import check_bn_mode
 
-STORES = ("frames", "features")
-CKPT_FORMAT = 1
-_LABELERS = {c.__name__: c for c in (PoseLabeler, FrameOffsetLabeler, CovisibilityLabeler)}
+# LearnerConfig and STORES live in .learner_config; the node (airloop_ros.params) imports them from here.
+__all__ = ["LifelongLearner", "LearnerConfig", "STORES"]
 
 
-def labeler_from_config(cfg: dict):
-    """Rebuild a built-in labeler from its ``config()`` dict (KeyError for other types)."""
-    kind = cfg.get("type")
-    if kind not in _LABELERS:
-        raise KeyError(f"cannot rebuild labeler of type {kind!r} from a checkpoint "
-                       f"(built-in: {sorted(_LABELERS)}); pass labeler= to load()")
-    return _LABELERS[kind](**{k: v for k, v in cfg.items() if k != "type"})
-
-
-def _positive_int(name: str, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name} must be a positive int, got {v!r}")
-    return int(v)
-
-
-def _finite(name: str, v, lo: float = 0.0, strict: bool = False) -> float:
-    f = float(v)
-    if not math.isfinite(f) or f < lo or (strict and f == lo):
-        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} {lo}, got {v!r}")
-    return f
-
-
-@dataclass
-class LearnerConfig:
-    """The learner's arguments besides the model and the labeler: one typed record, checked on creation.
-
-    The home of their defaults and allowed values: the node's parameters
-    (``airloop_ros.params``) and the benchmark's config (``airloop_bench.config``)
-    take theirs from here. ``lambdas`` / ``method_options`` / ``variant`` go to
-    ``methods.build_regularizers`` (e.g. ``lambdas={'rmas': 50}``,
-    ``method_options={'rmas': {'every': 2}}``, ``variant='reference'``).
-    ``cross_env`` is the memory's policy for frames of different environments
-    when the memory is not reset per environment. ``bn_mode``: 'train' | 'frozen'
-    (module docstring); None = ``model_cfg['bn_mode']`` when given, else 'train'.
-    """
-
-    method: str = "airloop"
-    memory_capacity: int = 1000
-    lr: float = 2e-3
-    momentum: float = 0.0
-    triplets_per_step: int = 4
-    min_frames: int = 32
-    seed: int = 0
-    lambdas: dict = field(default_factory=dict)
-    reset_memory_per_env: bool = True
-    store: str = "frames"
-    margin: float = DEFAULT_MARGIN
-    method_options: dict = field(default_factory=dict)
-    variant: str = "paper"
-    cross_env: str = "unknown"
-    bn_mode: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise KeyError(f"unknown lifelong method {self.method!r}; valid methods: {sorted(METHODS)}")
-        if self.store not in STORES:
-            raise ValueError(f"store must be one of {STORES}, got {self.store!r}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
-        if self.cross_env not in CROSS_ENV_POLICIES:
-            raise ValueError(f"cross_env must be one of {CROSS_ENV_POLICIES}, got {self.cross_env!r}")
-        if self.bn_mode is not None:
-            check_bn_mode(self.bn_mode)
-        self.lr = _finite("lr", self.lr, strict=True)
-        self.momentum = _finite("momentum", self.momentum)
-        if self.momentum >= 1:
-            raise ValueError(f"momentum must be < 1, got {self.momentum!r}")
-        self.margin = _finite("margin", self.margin, lo=-math.inf)
-        self.triplets_per_step = _positive_int("triplets_per_step", self.triplets_per_step)
-        self.min_frames = _positive_int("min_frames", self.min_frames)
-        self.memory_capacity = _positive_int("memory_capacity", self.memory_capacity)
-        self.seed = int(self.seed)
-        self.reset_memory_per_env = bool(self.reset_memory_per_env)
-        self.lambdas = dict(self.lambdas or {})
-        self.method_options = copy.deepcopy(dict(self.method_options or {}))
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "LearnerConfig":
-        """The fields of ``d`` that are config fields (a checkpoint's ``config`` has more keys)."""
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
-
-
-class LifelongLearner:
+class LifelongLearner(LearnerCheckpoint):
     """See the module docstring. ``model_cfg``: keywords of ``airloop_core.model.build_model``.
 
     The other arguments are a :class:`LearnerConfig`, given as ``config`` or as its
@@ -432,7 +350,7 @@ class LifelongLearner:
 
         ``model``: a ``snapshot_model()`` copy to use instead of the training model.
         """
-        batch_size = _positive_int("batch_size", batch_size)
+        batch_size = positive_int("batch_size", batch_size)
         if model is not None:
             return embed_frames(model, frames, batch_size)
         with self._model_lock:
@@ -442,124 +360,6 @@ class LifelongLearner:
                 return embed_frames(self.model, frames, batch_size)
             finally:
                 self.model.train(was_training)
-
-    # ------------------------------------------------------------------ persistence
-    def state_dict(self, include_memory: bool = False) -> dict:
-        with self._mem_lock, self._model_lock:
-            return {
-                "format": CKPT_FORMAT,
-                "config": self.config,
-                "model": self.model.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "regularizers": {r.name: r.state_dict() for r in self.regularizers},
-                "version": self.version,
-                "env": {"name": self.env_name, "active": self.env_active,
-                        "environments": list(self.environments)},
-                "sampler": self.sampler.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-                "memory": self.memory.state_dict() if include_memory else None,
-            }
-
-    def save(self, path, include_memory: bool = False) -> None:
-        """Write the whole state to one file atomically (memory only if ``include_memory``)."""
-        save_checkpoint(path, self.state_dict(include_memory))
-
-    def _check_compatible(self, cfg: dict, source: str) -> None:
-        try:
-            self.model.check_config(cfg["model"])
-        except ValueError as e:
-            raise ValueError(f"{source}: {e}") from None
-        for key in ("method", "store", "variant"):
-            if cfg.get(key) != getattr(self, key):
-                raise ValueError(f"{source}: {key} {cfg.get(key)!r} != this learner's {getattr(self, key)!r}")
-        terms = [r.name for r in self.regularizers]
-        if cfg.get("method_options", {}) != self.method_options:
-            raise ValueError(f"{source}: method_options {cfg.get('method_options')!r} != "
-                             f"this learner's {self.method_options!r} (terms {terms})")
-
-    def load_state_dict(self, state: dict, source: str = "state") -> None:
-        """Restore ``state_dict()`` output; ValueError naming the mismatch for another
-        backbone/model config, method, store or method options.
-
-        Optimiser hyper-parameters, lambdas and ``bn_mode`` (absent: 'train') come
-        from the state. The memory is
-        restored when the state has one; otherwise the memory is left as is.
-        """
-        if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
-            got = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"{source}: unsupported checkpoint format {got!r} (expected {CKPT_FORMAT})")
-        need = {"config", "model", "optimizer", "regularizers", "version", "env", "sampler", "torch_rng", "memory"}
-        missing = sorted(need - set(state))
-        if missing:
-            raise ValueError(f"{source}: checkpoint lacks {missing}")
-        self._check_compatible(state["config"], source)
-        regs = state["regularizers"]
-        names = [r.name for r in self.regularizers]
-        if sorted(regs) != sorted(names):
-            raise ValueError(f"{source}: regularizers {sorted(regs)} != this learner's {sorted(names)}")
-        bn_mode = check_bn_mode(state["config"].get("bn_mode", "train"))
-        with self._mem_lock, self._model_lock:
-            self.model.load_state_dict(state["model"], strict=True)
-            self.bn_mode = bn_mode
-            self.model.set_bn_mode(bn_mode)
-            self.optimizer.load_state_dict(state["optimizer"])
-            for r in self.regularizers:
-                r.load_state_dict(regs[r.name])
-            self.version = int(state["version"])
-            env = state["env"]
-            self.env_name, self.env_active = env["name"], bool(env["active"])
-            self.environments = list(env["environments"])
-            self.sampler.load_state_dict(state["sampler"])
-            torch.set_rng_state(state["torch_rng"])
-            if state["memory"] is not None:
-                self.memory.load_state_dict(state["memory"])
-
-    def restore(self, path) -> None:
-        """Load a checkpoint file into this learner (see ``load_state_dict``)."""
-        self.load_state_dict(load_checkpoint(path), source=f"checkpoint {path}")
-
-    @classmethod
-    def load(cls, path, labeler=None, expect_model_cfg: dict | None = None,
-             device: str | None = None) -> "LifelongLearner":
-        """Rebuild a learner from a checkpoint file.
-
-        ``labeler``: used instead of rebuilding the saved built-in labeler.
-        ``expect_model_cfg``: refuse (ValueError naming the keys) a checkpoint whose
-        model config differs, e.g. another backbone than the node was configured with.
-        ``device``: where to put the model (default CPU).
-        Truncated/corrupt files raise ValueError naming the file.
-        """
-        return cls.from_state(load_checkpoint(path), f"checkpoint {path}", labeler, expect_model_cfg, device)
-
-    @classmethod
-    def from_state(cls, state: dict, source: str = "state", labeler=None, expect_model_cfg: dict | None = None,
-                   device: str | None = None) -> "LifelongLearner":
-        """Rebuild a learner from ``state_dict()`` output already read (see :meth:`load`);
-        ``source`` names it in errors (a container holding a learner state among others)."""
-        if not isinstance(state, dict):
-            raise ValueError(f"{source} holds a {type(state).__name__}, not a learner state")
-        if not isinstance(state.get("config"), dict) or "model" not in state["config"]:
-            raise ValueError(f"{source} has no learner config")
-        cfg = state["config"]
-        if expect_model_cfg is not None:
-            want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in expect_model_cfg.items()
-                    if k not in ("weights", "device", "bn_mode")}
-            got = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["model"].items()}
-            diffs = [f"{k}: checkpoint {got.get(k)!r} != expected {want[k]!r}"
-                     for k in sorted(want) if got.get(k) != want[k]]
-            if diffs:
-                raise ValueError(f"{source}: model config mismatch: " + "; ".join(diffs))
-        if labeler is None:
-            if cfg.get("labeler") is None:
-                raise ValueError(f"{source} has no labeler config; pass labeler=")
-            labeler = labeler_from_config(cfg["labeler"])
-        model_cfg = dict(cfg["model"], weights=False)   # weights come from the checkpoint
-        if device is not None:
-            model_cfg["device"] = device
-        learner = cls(model_cfg, LearnerConfig.from_dict(dict(cfg, bn_mode=cfg.get("bn_mode", "train"))),
-                      labeler=labeler)
-        learner.load_state_dict(state, source=source)
-        return learner
 
     def __repr__(self) -> str:
         return (f"LifelongLearner(method={self.method!r}, backbone={self.model_cfg['backbone']!r}, "

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import require_non_negative
 from .geometry import wrap_angle_deg
 from .rejection import ReasonError
 
@@ -59,10 +60,8 @@ class ProximityConfig:
     max_per_keyframe: int = 2
 
     def __post_init__(self):
-        for name in ("base_radius_m", "n_sigma", "max_radius_m", "drift_per_m", "max_yaw_deg"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        require_non_negative({name: getattr(self, name)
+                              for name in ("base_radius_m", "n_sigma", "max_radius_m", "drift_per_m", "max_yaw_deg")})
         if self.max_radius_m < self.base_radius_m:
             raise ValueError(f"max_radius_m {self.max_radius_m} < base_radius_m {self.base_radius_m}")
         k = self.max_per_keyframe

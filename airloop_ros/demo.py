@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from airloop_ros.params import read_params_file
+from airloop_ros.settings import NodeConfig, read_params_file
 
 from .replay import NODES, PRESET, ReplayResult, backend_name, render_bag, run_replay
 from .scoring import GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, node_trajectories, odometry_mismatch
@@ -170,8 +170,8 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
                          on_candidate=show, log=lambda s: print(s, flush=True))
         for f in fields(ReplayResult):
             getattr(res, f.name).update(getattr(one, f.name))
-    p = read_params_file(PRESET)
-    excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
+    r = NodeConfig.from_params(read_params_file(PRESET)).retrieval
+    excl_s, excl_n = float(r.exclude_recent_s), int(r.exclude_recent_keyframes)
     summaries, trajs = {}, {}
     for name in NODES:
         kfs = [(ns, env, gt[ns][1]) for ns, env in res.keyframes[name] if ns in gt]

@@ -50,7 +50,9 @@ The parts are sibling modules of ``airloop_ros`` rather than a package:
 they sit beside the pieces they are built from (queues, keyframes, database,
 pose history), the import order is flat (records <- parts <- engine), and
 ``from airloop_ros.engine import Engine, Candidate, sidecar_path`` stays as
-it was.
+it was. Their construction from the configuration (which part takes which
+sections) is :mod:`~airloop_ros.engine_build`'s; what verification and the
+backend send back (positive pairs, optimised poses) :mod:`~airloop_ros.engine_feedback`'s.
 """
 
 from __future__ import annotations
@@ -63,36 +65,15 @@ import traceback
 from typing import Callable
 
 import numpy as np
-import torch
 
-from airloop_core.geometry import pose_to_matrix
 from airloop_core.images import DepthImage
 from airloop_core.learner import LifelongLearner
-from airloop_core.memory import FrameMeta
-from airloop_core.proximity import ProximityConfig
 
-from .admission import Admission
-from .allocator import limit_arenas
-from .candidates import CandidateOutput
 from .database import KeyframeDatabase
-from .depth_pairing import DepthPairing
-from .fleet import FleetStore
-from .keyframes import KeyframeSelector
-from .learner_setup import learner_from_params, make_snapshot
+from .engine_build import build_parts
 from .node_state import StateLock, state_file
-from .params import validate
-from .pose_history import PoseHistory
-from .proximity import ProximityMap
-from .queues import DropOldestQueue
-from .records import Candidate, Snapshot, embed_snapshot, sidecar_path
-from .reembedder import Reembedder
-from .retrieval import RetrievalState
-from .stats import Stats
-from .status import StatusView
-from .trainer import Trainer
-from .trunk_cache import TrunkCache
-from .verifier import VerificationStage
-from .worker import Worker
+from .records import Candidate, Snapshot, sidecar_path
+from .settings import NodeConfig, StateConfig, validate
 
 __all__ = ["Candidate", "Engine", "sidecar_path"]
 
@@ -100,7 +81,9 @@ __all__ = ["Candidate", "Engine", "sidecar_path"]
 class Engine:
     """Online loop-closure detection with lifelong learning (see module docstring).
 
-    ``params``: overrides of :data:`airloop_ros.params.PARAMS` (validated).
+    ``params``: overrides of :data:`airloop_ros.settings.PARAMS` (validated), built once into
+    :attr:`config` (:class:`~airloop_ros.settings.NodeConfig`); each part is handed only its
+    sections (:mod:`airloop_ros.engine_build`) and a runtime change set on them reaches it.
     ``on_candidate(Candidate)`` is called from the verification thread (the worker's without verification).
     ``logger``: anything with debug/info/warning/error (a logging.Logger or an
     rclpy logger). ``log``, ``on_candidate`` and ``_embed`` may be replaced
@@ -110,89 +93,38 @@ class Engine:
 
     def __init__(self, params: dict | None = None, on_candidate: Callable[[Candidate], None] | None = None,
                  logger=None, learner: LifelongLearner | None = None):
-        self.p = p = validate(params or {})
+        # the composition root: the configuration built once, its sections handed to the parts
+        self.config = cfg = NodeConfig.from_params(validate(params or {}))
         log = logger or logging.getLogger("airloop")
         # one node per state, before anything reads or cleans it
-        self._lock = StateLock.acquire(state_file(p)) if p["state_path"] else None
+        self._lock = StateLock.acquire(state_file(cfg.state)) if cfg.state.path else None
         try:
-            self._build(p, on_candidate, log, learner)
+            build_parts(self, cfg, on_candidate, log, learner)
+            self._load_at_start(cfg.state, log)
+            self._session_started()
         except BaseException:
             self._release_lock()
             raise
 
-    def _build(self, p: dict, on_candidate, log, learner) -> None:
-        self.stats = Stats()
-        if p["torch_threads"] > 0:
-            torch.set_num_threads(p["torch_threads"])
-        limit_arenas(p["memory.malloc_arenas"])  # before this engine starts its threads
-        self.input_size = (p["model.input_height"], p["model.input_width"])
-        self.history = PoseHistory(p["odom.history_size"], p["odom.tolerance_s"], p["odom.max_gap_s"],
-                                   p["odom.quat_tolerance"], p["odom.reset_backward_jump_s"])
-        self.selector = KeyframeSelector(p["keyframes.min_distance_m"], p["keyframes.min_rotation_deg"],
-                                         p["keyframes.max_interval_s"], p["keyframes.min_interval_s"])
-        self._frames = DropOldestQueue(p["image.queue_size"])
-        self._pushes = DropOldestQueue(p["training.queue_size"])
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+    @property
+    def p(self) -> dict:
+        """The parameters as a flat dict: a copy of :attr:`config` now (runtime changes and adopted
+        settings included), for benches and tests; a change goes through ``config.set``."""
+        return self.config.to_params()
 
-        learner = learner if learner is not None else learner_from_params(p)
-        db = KeyframeDatabase(p["model.dim"], p["retrieval.within_environment"], p["reembed.thumbnail_quality"],
-                              keep_thumbnails=p["reembed.enabled"])
-        self.retrieval = RetrievalState(db, make_snapshot(learner), p["reembed.enabled"])
-        self.admission = Admission(self._frames, self.history, self.stats, log, self.input_size,
-                                   p["environment.initial"], p["odom.reset_backward_jump_s"])
-        self.fleet = (FleetStore.from_params(p, self.retrieval.query.model, self.stats, self.admission.drop)
-                      if p["fleet.enabled"] else None)
-        self.output = CandidateOutput(self.stats, on_candidate, robot_id=self.fleet.robot_id if self.fleet else "")
-        self.pairing = (DepthPairing(p["depth.buffer_size"], int(round(p["depth.tolerance_s"] * 1e9)),
-                                     self.admission.drop) if p["depth.topic"] else None)
-        self.verifier = (VerificationStage(p, self.retrieval, self.pairing, self.stats, log, self.output,
-                                           self.admission.drop, self._stop, on_verified=self._on_verified,
-                                           fleet=self.fleet)
-                         if p["verification.enabled"] else None)
-        self.trainer = Trainer(p, learner, self._pushes, self.retrieval, self.selector, self.stats, log,
-                               set_environment=self.admission.set_environment,
-                               wake_reembedder=lambda: self.reembedder.notify(),
-                               drop=self.admission.drop, stop=self._stop, busy=self._busy,
-                               last_image=lambda: self.admission.last_image_mono, reembed_to=self._reembed_to)
-        self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
-        # Frozen stages: the worker describes through their output once per keyframe (the trainer's
-        # memory item too), and the re-embedder runs only the trained stages on what it cached.
-        trunk = (TrunkCache(p["reembed.trunk_cache_mb"] * 2**20 if p["reembed.enabled"] else 0, self.stats)
-                 if learner.model.freeze_stages > 0 else None)
-        self.reembedder = Reembedder(p, self.retrieval, self.stats, log, embed_snapshot,
-                                     latest=lambda: self.trainer.latest, stop=self._stop, busy=self._busy,
-                                     trunk=trunk if trunk is not None and trunk.max_bytes else None)
-        self.proximity = (ProximityMap(ProximityConfig(p["proximity.base_radius_m"], p["proximity.n_sigma"],
-                                                       p["proximity.max_radius_m"], p["proximity.drift_per_m"],
-                                                       p["proximity.max_yaw_deg"], p["proximity.max_per_keyframe"]),
-                                       self.stats, log, self.admission.drop)
-                          if p["proximity.enabled"] and self.verifier is not None else None)
-        self.worker = Worker(p, self._frames, self._pushes, self.history, self.selector, self.retrieval,
-                             self.stats, log, embed_snapshot, latest=lambda: self.trainer.latest,
-                             on_matches=self.verifier or self.output,
-                             begin_environment=self.admission.begin_environment,
-                             wake_trainer=self.trainer.notify, drop=self.admission.drop, stop=self._stop,
-                             fleet=self.fleet, trunk=trunk, pairing=self.pairing, proximity=self.proximity)
-        if self.pairing is not None and p["depth.buffer_size"] < p["image.queue_size"]:
-            log.warning(f"depth.buffer_size {p['depth.buffer_size']} < image.queue_size {p['image.queue_size']}: "
-                        "when the worker lags, keyframes lose their depth before verification (depth_evicted)")
-        self._status = StatusView(p, self.stats, self.admission, self.trainer, self.retrieval, self._frames,
-                                  self._pushes, self.selector, self.alive)
-        self._log = log
-        state = state_file(p)   # a relative state_path lies in state.directory, whatever the working folder
-        if state and p["load_on_start"]:
+    def _load_at_start(self, st: StateConfig, log) -> None:
+        state = state_file(st)   # a relative state_path lies in state.directory, whatever the working folder
+        if state and st.load_on_start:
             if os.path.exists(state):
                 # A bad file is an error the operator must see: refuse to start rather than
                 # autosave over it.
                 self.trainer.install(state)
                 log.info(f"loaded state {state} (model version {self.learner_version()})")
             else:
-                log.warning(f"no state at {state} (state_path {p['state_path']!r}"
-                            f"{', state.directory ' + repr(p['state.directory']) if p['state.directory'] else ''}): "
+                log.warning(f"no state at {state} (state_path {st.path!r}"
+                            f"{', state.directory ' + repr(st.directory) if st.directory else ''}): "
                             "starting empty; the first save creates it")
                 self.stats.set("state_missing_at_start", state)
-        self._session_started()
 
     def _session_started(self) -> None:
         """Keyframes numbered from here on are today's; the ones held now are older sessions'."""
@@ -322,86 +254,16 @@ class Engine:
         return len(self._frames) > 0 or (self.verifier is not None and self.verifier.pending() > 0)
 
     def _on_verified(self, query_id: int, match_id: int) -> None:
-        """A verified loop is a positive pair whatever the poses say (verification.positive_labels); one to an
-        older session's keyframe brings that keyframe into the memory first (training.cross_session_positives)."""
-        if not self.p["training.enabled"]:
-            return
-        if self.p["training.cross_session_positives"] and match_id < self.session_first_id <= query_id:
-            self.trainer.submit(lambda: self._cross_session_positive(query_id, match_id))
-            return
-        if self.p["verification.positive_labels"]:
-            self.trainer.apply("mark_positive", query_id, match_id)
-
-    def _cross_session_positive(self, query_id: int, match_id: int) -> None:
-        """Trainer thread: the older keyframe's stored thumbnail (what the memory trains on when it
-        does not hold that keyframe) to :func:`airloop_ros.learner_ops.cross_session_positive`."""
-        with self.retrieval.lock:
-            db = self.retrieval.db
-            if match_id not in db:
-                self.stats.count("cross_session_positive_unknown")
-                return
-            rec = db.record(match_id)
-            try:
-                rgb = db.thumbnails([match_id])[0]
-            except (KeyError, ValueError, OSError):  # a store without it (reembed off, or a torn older store)
-                rgb = None
-        meta = FrameMeta(id=match_id, stamp=rec.stamp, env=rec.env, pose=rec.pose)
-        self.trainer.apply_now("cross_session_positive", query_id, match_id, rgb, meta)
+        """A verified loop (verification thread): :meth:`LoopFeedback.on_verified`."""
+        self.feedback.on_verified(query_id, match_id)
 
     def update_map_poses(self, ids, poses, groups, newest_id: int, newest_covariance) -> int:
-        """The backend's KeyframePoses (:class:`airloop_ros.proximity.ProximityMap`); how many poses were taken."""
-        if self.proximity is None:
-            return 0
-        self.stats.count("map_pose_messages")
-        ids = np.asarray(ids, np.int64).reshape(-1)
-        with self.retrieval.lock:
-            held = np.isin(ids, np.asarray(self.retrieval.db.ids(), np.int64))
-
-        def odom_of(kid: int):
-            with self.retrieval.lock:
-                db = self.retrieval.db
-                return db.record(kid).pose if kid in db else None
-        return self.proximity.update(ids, poses, groups, newest_id, newest_covariance, held, odom_of)
+        """The backend's KeyframePoses: :meth:`LoopFeedback.update_map_poses`."""
+        return self.feedback.update_map_poses(ids, poses, groups, newest_id, newest_covariance)
 
     def update_keyframe_poses(self, stamps_ns, poses) -> int:
-        """Relabel the training memory with optimised keyframe poses (labels.pose_source backend).
-
-        ``stamps_ns`` (n,) keyframe image stamps, ``poses`` (n, 7) world <- body
-        in the backend's map frame. Stamps of no keyframe are skipped; poses that
-        moved less than 1 mm / 0.01 degree since last time are not sent again.
-        The newest matched keyframe's map <- odom correction moves the odometry
-        poses of keyframes pushed later (until the next update). The relabelling
-        runs on the trainer thread (a command); returns how many poses were sent.
-        """
-        poses = np.asarray(poses, np.float64).reshape(-1, 7)
-        stamps = [int(s) for s in stamps_ns]
-        if len(stamps) != len(poses):
-            raise ValueError(f"update_keyframe_poses: {len(stamps)} stamps but {len(poses)} poses")
-        with self.retrieval.lock:
-            db = self.retrieval.db
-            # (keyframe id, index into poses) for the stamps that are keyframes: one lookup for the path
-            found = [(k, i) for i, k in enumerate(db.ids_at_stamps(stamps)) if k is not None]
-            odom = {k: db.record(k).pose for k, _ in found}
-        ids, send = [], []
-        for kid, i in found:
-            old = self._backend_poses.get(kid)
-            if old is not None and np.abs(old[:3] - poses[i, :3]).max() < 1e-3 \
-                    and abs(abs(float(np.dot(old[3:], poses[i, 3:]))) - 1.0) < 1e-8:
-                continue
-            ids.append(kid)
-            send.append(poses[i])
-        if found:
-            newest, i = max(found)
-            if odom[newest] is not None:
-                self.worker.label_correction = pose_to_matrix(poses[i]) @ np.linalg.inv(pose_to_matrix(odom[newest]))
-        if not ids or not self.p["training.enabled"]:
-            return 0
-        for kid, pose in zip(ids, send):
-            self._backend_poses[kid] = pose.copy()
-        ids_a, poses_a = np.array(ids, np.uint64), np.array(send)
-
-        self.trainer.apply("update_poses", ids_a, poses_a)
-        return len(ids)
+        """Optimised keyframe poses (labels.pose_source backend): :meth:`LoopFeedback.update_keyframe_poses`."""
+        return self.feedback.update_keyframe_poses(stamps_ns, poses)
 
     def begin_environment(self, name: str) -> dict:
         """Frames received from now on belong to environment ``name``.
@@ -425,13 +287,13 @@ class Engine:
     # ================================================================ services
     def save_state(self, path: str = "", include_memory: bool = False, wait_s: float = 120.0) -> dict:
         """Learner state to ``path`` (default state_path) + keyframe database beside it."""
-        path = path or self.p["state_path"]
+        path = path or self.config.state.path
         if not path:
             raise ValueError("no path given and the state_path parameter is empty")
         return self.trainer.call(lambda: self.trainer.save(path, include_memory), wait_s)
 
     def load_state(self, path: str = "", wait_s: float = 120.0) -> dict:
-        path = path or self.p["state_path"]
+        path = path or self.config.state.path
         if not path:
             raise ValueError("no path given and the state_path parameter is empty")
         out = self.trainer.call(lambda: self.trainer.load(path), wait_s)
@@ -441,7 +303,7 @@ class Engine:
     def consolidate(self, steps: int = 0, wait_s: float = 3600.0) -> dict:
         """:meth:`Trainer.consolidate` of ``steps`` (0: ``training.idle_steps``): on the trainer thread
         when the engine runs (a new image ends it early), else here."""
-        steps = int(steps) or self.p["training.idle_steps"]
+        steps = int(steps) or self.config.training.idle_steps
         if not self.alive().get("airloop-trainer"):
             return self.trainer.consolidate(steps)
         last = self.admission.last_image_mono
@@ -455,7 +317,7 @@ class Engine:
         if not self.alive().get("airloop-reembed"):
             return self.reembed_now(snap)
         self.reembedder.move_to(snap)   # that thread moves the query model now and re-embeds
-        deadline = time.monotonic() + self.p["training.idle_reembed_wait_s"]
+        deadline = time.monotonic() + self.config.training.idle_reembed_wait_s
         while time.monotonic() < deadline and not self._stop.is_set():
             with self.retrieval.lock:
                 r = self.retrieval
@@ -476,7 +338,7 @@ class Engine:
         parts = [("airloop-worker", self.worker), ("airloop-trainer", self.trainer)]
         if self.verifier is not None:
             parts.append(("airloop-verifier", self.verifier))
-        if self.p["reembed.enabled"]:
+        if self.config.reembed.enabled:
             parts.append(("airloop-reembed", self.reembedder))
         self._threads = [threading.Thread(target=self._guard(part.run), name=name, daemon=True)
                          for name, part in parts]
@@ -495,11 +357,12 @@ class Engine:
         for t in self._threads:
             t.join(timeout_s)
         self.trainer.fail_pending(RuntimeError("engine stopped"))
-        path = self.p["state_path"]
-        if (final_save and path and self.p["autosave_period_s"] > 0 and self.trainer.unsaved()
+        st = self.config.state
+        path = st.path
+        if (final_save and path and st.autosave_period_s > 0 and self.trainer.unsaved()
                 and not any(t.is_alive() for t in self._threads)):
             try:
-                self.trainer.save(path, self.p["autosave_include_memory"])
+                self.trainer.save(path, st.autosave_include_memory)
                 self.log.info(f"saved state to {path} on shutdown")
             except Exception as exc:
                 self.log.error(f"saving state on shutdown failed: {exc}")

@@ -33,7 +33,7 @@ import numpy as np
 from airloop_core.frame_tree import FrameLookupError, FrameTree, normalise_frame
 from airloop_core.geometry import matrix_rotation_angle_deg, matrix_to_pose, pose_to_matrix
 
-from .params import defaults
+from .settings import VerificationConfig, defaults
 
 __all__ = ["AGREE_DEG", "AGREE_M", "GRACE_S", "Extrinsics", "disagreement"]
 
@@ -53,16 +53,17 @@ def _fmt(T: np.ndarray) -> str:
 
 
 class Extrinsics:
-    """See the module docstring. ``p``: the node's parameters; ``tf``: whether tf is read at all."""
+    """See the module docstring. ``verification_cfg``: the node's ``verification`` section (its
+    ``body_T_camera``, the fallback); ``tf``: whether tf is read at all."""
 
-    def __init__(self, p: dict, apply: Callable[[np.ndarray], None] | None = None, tf: bool = True,
+    def __init__(self, verification_cfg: VerificationConfig, apply: Callable[[np.ndarray], None] | None = None, tf: bool = True,
                  clock: Callable[[], float] = time.monotonic):
         self._lock = threading.Lock()
         self._apply = apply
         self._clock = clock
         self.tf = bool(tf)
         self.tree = FrameTree()
-        value = [float(v) for v in p[_PARAM]]
+        value = [float(v) for v in verification_cfg.body_T_camera]
         self.parameter = pose_to_matrix(np.asarray(value, np.float64))
         self.parameter_explicit = value != [float(v) for v in defaults()[_PARAM]]
         self.body = ""       # the odometry's child_frame_id

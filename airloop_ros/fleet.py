@@ -67,6 +67,7 @@ from airloop_core.index import Match
 from airloop_core.verification import LocalFeatures
 
 from .database import text_too_long
+from .settings import FleetConfig, ModelConfig, RetrievalConfig, VerificationConfig
 from .stats import Stats
 
 from .fleet_wire import (MAX_MODEL_FAMILY_BYTES, FleetRejected, SharedKeyframe, check_robot_id, decode, encode,
@@ -154,7 +155,7 @@ class FleetStore:
                  stats: Stats | None = None, drop: Callable[[str, str], None] | None = None,
                  session: int | None = None, key: bytes | None = None, allowed_robots: tuple[str, ...] = (),
                  max_bytes_per_robot: int = 64 << 20, max_bytes: int = 256 << 20,
-                 max_stamp_ahead_s: float = 60.0):
+                 max_stamp_ahead_s: float = 60.0, gate: RetrievalConfig | None = None):
         try:
             self.robot_id = check_robot_id(robot_id)
         except FleetRejected as exc:
@@ -168,6 +169,7 @@ class FleetStore:
         self.within_environment = bool(within_environment)
         self.top_k = int(top_k)
         self.min_similarity = float(min_similarity)
+        self.gate = gate   # the node's retrieval section (from_config): its min_similarity, read at each query
         self.max_per_robot = int(max_per_robot)
         self.max_robots = int(max_robots)
         self.share_features = bool(share_features)
@@ -194,25 +196,38 @@ class FleetStore:
         self._sequence = 0  # of this node's own shared messages (this session)
 
     @classmethod
-    def from_params(cls, p: dict, model, stats: Stats, drop) -> "FleetStore":
-        family = p["fleet.model_family"] or model_family(model, p["model.backbone"], p["model.dim"],
-                                                         (p["model.input_height"], p["model.input_width"]))
+    def from_config(cls, cfg: FleetConfig, model_cfg: ModelConfig, retrieval_cfg: RetrievalConfig,
+                    verification_cfg: VerificationConfig, model, stats: Stats, drop) -> "FleetStore":
+        """The node's store: ``fleet`` section; the model's name from ``model``; the similarity gate read
+        from ``retrieval`` at each query (a runtime parameter); features awaited with verification on."""
+        m = model_cfg
+        family = cfg.model_family or model_family(model, m.backbone, m.dim, (m.input_height, m.input_width))
         from .fleet_auth import read_key
 
-        key = read_key(os.path.expanduser(p["fleet.key_file"])) if p["fleet.key_file"] else None
-        allowed = tuple(r.strip() for r in p["fleet.allowed_robots"].split(",") if r.strip())
+        key = read_key(os.path.expanduser(cfg.key_file)) if cfg.key_file else None
+        allowed = tuple(r.strip() for r in cfg.allowed_robots.split(",") if r.strip())
         for r in allowed:
             try:
                 check_robot_id(r)
             except FleetRejected as exc:
                 raise ValueError(f"fleet.allowed_robots: {exc.detail}") from None
-        return cls(p["fleet.robot_id"], p["model.dim"], family, within_environment=p["retrieval.within_environment"],
-                   top_k=p["fleet.top_k"], min_similarity=p["retrieval.min_similarity"],
-                   max_per_robot=p["fleet.max_keyframes_per_robot"], max_robots=p["fleet.max_robots"],
-                   share_features=p["fleet.share_features"], await_features=p["verification.enabled"],
-                   pending_size=p["verification.queue_size"], stats=stats, drop=drop, key=key,
-                   allowed_robots=allowed, max_bytes_per_robot=int(p["fleet.max_mib_per_robot"] * 2**20),
-                   max_bytes=int(p["fleet.max_mib"] * 2**20), max_stamp_ahead_s=p["fleet.max_stamp_ahead_s"])
+        return cls(cfg.robot_id, m.dim, family, within_environment=retrieval_cfg.within_environment,
+                   top_k=cfg.top_k, max_per_robot=cfg.max_keyframes_per_robot, max_robots=cfg.max_robots,
+                   share_features=cfg.share_features, await_features=verification_cfg.enabled,
+                   pending_size=verification_cfg.queue_size, stats=stats, drop=drop, key=key,
+                   allowed_robots=allowed, max_bytes_per_robot=int(cfg.max_mib_per_robot * 2**20),
+                   max_bytes=int(cfg.max_mib * 2**20), max_stamp_ahead_s=cfg.max_stamp_ahead_s,
+                   gate=retrieval_cfg)
+
+    @property
+    def min_similarity(self) -> float:
+        """The similarity a match needs: ``gate.min_similarity`` when a section is given (the node's
+        ``retrieval``), else the constructor's."""
+        return self.gate.min_similarity if self.gate is not None else self._min_similarity
+
+    @min_similarity.setter
+    def min_similarity(self, value: float) -> None:
+        self._min_similarity = float(value)
 
     @property
     def authenticated(self) -> bool:

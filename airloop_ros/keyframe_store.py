@@ -30,7 +30,7 @@ committed length, a store shorter than that length is refused at open, and
 every :meth:`KeyframeStore.read` checks the record at the offset (magic,
 keyframe id, kind, length within the file, CRC-32 of the payload), so a record
 damaged after the state was written fails the one read that touches it, naming
-it, instead of failing the whole load. A full walk (:meth:`KeyframeStore.scan`)
+it, instead of failing the whole load. A full walk over the records
 would add nothing the reads do not check, and would still miss damage that
 comes later.
 
@@ -238,22 +238,6 @@ class KeyframeStore:
         if len(data) != n or zlib.crc32(data) != crc:
             raise ValueError(f"keyframe store {self.name}: record of keyframe {kid} at {offset} is torn or corrupt")
         return data
-
-    def scan(self, start: int = HEADER_BYTES) -> tuple[list[tuple[int, int, int, int]], int]:
-        """(records ``(offset, keyframe id, kind, payload length)`` from ``start`` on, end of the last
-        whole one): the walk stops at the first torn or corrupt record."""
-        out = []
-        off = int(start)
-        size = os.fstat(self._fd).st_size
-        while off + _RECORD.size <= size:
-            magic, k, kd, n, crc = _RECORD.unpack(os.pread(self._fd, _RECORD.size, off))
-            if magic != _RECORD_MAGIC or kd not in _KINDS or off + _RECORD.size + n > size:
-                break
-            if zlib.crc32(os.pread(self._fd, n, off + _RECORD.size)) != crc:
-                break
-            out.append((off, k, kd, n))
-            off += _RECORD.size + n
-        return out, off
 
     def sync(self) -> None:
         """Make everything appended so far durable."""

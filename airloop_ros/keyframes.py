@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from airloop_core.checks import require_non_negative
 from airloop_core.geometry import as_pose, rotation_angle_deg
 
 __all__ = ["KeyframeSelector"]
@@ -39,10 +40,8 @@ class KeyframeSelector:
         min_interval_s: float = 0.0,
         next_id: int = 0,
     ):
-        for name, v in (("min_distance_m", min_distance_m), ("min_rotation_deg", min_rotation_deg),
-                        ("max_interval_s", max_interval_s), ("min_interval_s", min_interval_s)):
-            if not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        require_non_negative(dict(min_distance_m=min_distance_m, min_rotation_deg=min_rotation_deg,
+                                  max_interval_s=max_interval_s, min_interval_s=min_interval_s))
         if min_distance_m == 0 and min_rotation_deg == 0 and max_interval_s == 0:
             # All-zero would make every frame a keyframe by accident of config; say so instead.
             raise ValueError("at least one of min_distance_m, min_rotation_deg, max_interval_s must be > 0")

@@ -68,13 +68,17 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
 
     from . import learner_ops
     from .learner_ops import STEP_COUNTERS
-    from .learner_setup import labeler_from_params, model_cfg_from_params
+    from .learner_setup import labeler, model_cfg
+    from .settings import LabelsConfig, ModelConfig, TrainingConfig
+
+    # the node's flat parameters (LearnerProcess sends them): the sections this process reads
+    training, model = TrainingConfig.from_params(params), ModelConfig.from_params(params)
 
     try:
-        os.nice(int(params["training.process_nice"]))
+        os.nice(int(training.process_nice))
     except OSError:
         pass  # not allowed to lower priority here: train at the node's
-    torch.set_num_threads(int(params["training.process_threads"]))
+    torch.set_num_threads(int(training.process_threads))
     send_lock = threading.Lock()
     slots, slot_busy = shared.slots, shared.busy
 
@@ -85,9 +89,8 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
     try:
         learner = LifelongLearner.from_state(state_from_bytes(init_state.pop(), "learner start state"),
                                              "learner process start",
-                                             labeler=labeler_from_params(params),
-                                             expect_model_cfg=model_cfg_from_params(params),
-                                             device=params["model.device"])
+                                             labeler=labeler(LabelsConfig.from_params(params)),
+                                             expect_model_cfg=model_cfg(model), device=model.device)
         if weights is not None:
             w = state_from_bytes(weights, "learner start weights")
             learner.model.load_state_dict(w["model"], strict=True)
@@ -97,10 +100,10 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
         send(("fatal", traceback.format_exc()))
         return
     inbox = _Inbox(conn)
-    per_keyframe = float(params["training.steps_per_keyframe"])
-    enabled = bool(params["training.enabled"])
-    extra_rate = float(params["training.max_steps_per_s"])
-    every = int(params["training.snapshot_every_steps"])
+    per_keyframe = float(training.steps_per_keyframe)
+    enabled = bool(training.enabled)
+    extra_rate = float(training.max_steps_per_s)
+    every = int(training.snapshot_every_steps)
     credit = 0.0
     owed_total = 0.0   # steps owed since the start (training.steps_per_keyframe per keyframe)
     counts: collections.Counter = collections.Counter()
@@ -170,7 +173,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                 elif kind == "op":
                     events += learner_ops.apply(learner, msg[2], msg[3])
                 elif kind == "hold":   # a deactivated node: no step until released
-                    enabled = bool(params["training.enabled"]) and not msg[2]
+                    enabled = bool(training.enabled) and not msg[2]
                 elif kind == "state":
                     send(("reply", msg[2], state_to_bytes(learner.state_dict(include_memory=msg[3])), seq,
                           learner.version))

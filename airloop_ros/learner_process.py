@@ -50,6 +50,7 @@ from multiprocessing.connection import Connection
 import torch
 
 from .records import Snapshot
+from .settings import NodeConfig
 from .weight_slots import SharedSlots, layout_size, read_weights, weight_layout
 
 __all__ = ["LearnerProcess"]
@@ -65,8 +66,9 @@ class LearnerProcess:
     ``memory_fill``, ``last_losses``, ``error``, ``pid``) are single reads.
     """
 
-    def __init__(self, params: dict, template: torch.nn.Module, log_size: int, on_events=None, on_snapshot=None):
-        self.p = params
+    def __init__(self, config: NodeConfig, template: torch.nn.Module, log_size: int, on_events=None,
+                 on_snapshot=None):
+        self.config = config   # the child gets its flat form (to_params) and builds its learner from it
         self.on_events = on_events       # (counts, events) from each progress message
         self.on_snapshot = on_snapshot   # (Snapshot) for each new snapshot
         self.template = template   # eval-mode model the snapshots are copies of
@@ -109,7 +111,7 @@ class LearnerProcess:
         self.traceback = None
         self.restore = state
         self.shared.busy.zero_()
-        child_params = {k: v for k, v in self.p.items() if isinstance(v, (bool, int, float, str))}
+        child_params = {k: v for k, v in self.config.to_params().items() if isinstance(v, (bool, int, float, str))}
         parent, child = socket.socketpair()
         try:
             # a fresh interpreter: nothing of the node (ROS, DDS threads) is inherited or re-imported

@@ -62,18 +62,16 @@ import time
 import traceback
 
 import numpy as np
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Point, PoseStamped
-from nav_msgs.msg import Odometry
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry, Path
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from nav_msgs.msg import Path
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, String
 from tf2_msgs.msg import TFMessage
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
 from airloop_core.frame_tree import tf_edges
 
@@ -89,53 +87,19 @@ from .fleet_wire import robot_id_from_namespace
 from .lifecycle import ManagedNode
 from .node_diagnostics import (fleet_status, inputs_status, proximity_status, retrieval_status, training_status,
                                verification_status)
-from .params import PARAMS, RUNTIME, ros_descriptor, runtime_changes
+# the topics' QoS and message conversions (importable from here too: tests and benches do)
+from .node_messages import (CANDIDATE_QOS, ENV_READER_QOS, ENVIRONMENT_QOS, FLEET_QOS, INFO_QOS,  # noqa: F401
+                            KEYFRAME_QOS, SENSOR_INFO_QOS, SENSOR_ODOM_QOS, TF_QOS, TF_STATIC_QOS, candidate_msg,
+                            edge_marker, keyframe_msg, ns_to_stamp, pose_msg_to_array, stamp_to_ns)
+from .node_services import NodeServices
 from .service_worker import ServiceWorker
+from .settings import PARAMS, RUNTIME, ros_descriptor, runtime_changes
 
 __all__ = ["AirLoopNode", "CANDIDATE_QOS", "ENVIRONMENT_QOS", "FLEET_QOS", "pose_msg_to_array", "stamp_to_ns",
            "ns_to_stamp"]
 
-CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-# Volatile: a robot joining later learns the others' places from their keyframes to come, not from a replay
-# of old ones (each writer would otherwise hold its history of large messages for every late joiner).
-FLEET_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE)
-# Sensor inputs are read best effort (REP 2003 sensor data): a best-effort reader matches both
-# best-effort and reliable writers, a reliable reader only reliable ones (drivers and VIO front ends
-# often publish best effort). Odometry keeps a deep queue: images wait for it.
-SENSOR_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-SENSOR_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-# Latched: the environment is a state, not an event; a late subscriber needs the current one.
-# Publishers keep the last name only (a late joiner must not replay old switches); the node's
-# reader queues a few so that quick switches are not lost while an image is being decoded.
-ENVIRONMENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-_ENV_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
-
-# What tf2's listeners use: /tf_static latched (its broadcaster publishes once), /tf volatile.
-TF_STATIC_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
-
-
-def stamp_to_ns(t) -> int:
-    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
-
-
-def pose_msg_to_array(pose) -> np.ndarray:
-    """geometry_msgs/Pose -> ``[x, y, z, qx, qy, qz, qw]`` (validated by the pose history, not here)."""
-    p, q = pose.position, pose.orientation
-    return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
-
-
-def ns_to_stamp(ns: int) -> Time:
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-
-
-class AirLoopNode(ManagedNode):
+class AirLoopNode(NodeServices, ManagedNode):
     """See the module docstring. ``engine_hook(engine)`` runs before the engine starts (tests)."""
 
     def __init__(self, node_name: str = "airloop_node", engine_hook=None, **kwargs):
@@ -160,9 +124,9 @@ class AirLoopNode(ManagedNode):
     def _save(self) -> None:
         """Cleanup: to state_path when set and anything changed since the last save."""
         eng = self.engine
-        if eng.p["state_path"] and eng.trainer.unsaved():
+        if eng.config.state.path and eng.trainer.unsaved():
             eng.save_state()
-            self.get_logger().info(f"cleanup: saved state to {eng.p['state_path']}")
+            self.get_logger().info(f"cleanup: saved state to {eng.config.state.path}")
 
     def _release(self, final_save: bool) -> None:
         if self._service_worker is not None:
@@ -181,34 +145,35 @@ class AirLoopNode(ManagedNode):
         if self._engine_hook is not None:
             self._engine_hook(self.engine)
         self.engine.start()
-        p = self.engine.p
+        c = self.engine.config
         self.get_logger().info(
-            f"airloop_node up: {p['model.backbone']} {p['model.input_height']}x{p['model.input_width']}, "
-            f"method {p['training.method']} (training {'on' if p['training.enabled'] else 'off'}), "
-            f"images {p['image.topic']}{' (compressed)' if p['image.compressed'] else ''}, "
-            f"odometry {p['odom.topic']}, model version {self.engine.learner_version()}")
+            f"airloop_node up: {c.model.backbone} {c.model.input_height}x{c.model.input_width}, "
+            f"method {c.training.method} (training {'on' if c.training.enabled else 'off'}), "
+            f"images {c.image.topic}{' (compressed)' if c.image.compressed else ''}, "
+            f"odometry {c.odom.topic}, model version {self.engine.learner_version()}")
 
     def _create(self, values: dict) -> None:
         self._odom_frame = ""
-        self._marker_frame = values["output.markers.frame_id"]
         self.engine = Engine(values, on_candidate=self._publish_candidate, logger=self.get_logger())
         self._engine_live = True
-        p = self.engine.p
-        self._max_pixels = p["image.max_pixels"]
-        self._extrinsics = Extrinsics(p, apply=self.engine.set_body_T_camera,
-                                      tf=p["extrinsics.from_tf"] and p["verification.enabled"])
+        c = self.engine.config   # the sections this node reads (the engine hands the others to its parts)
+        self._max_pixels = c.image.max_pixels
+        self._marker_frame = c.output.markers_frame_id
+        self._extrinsics = Extrinsics(c.verification, apply=self.engine.set_body_T_camera,
+                                      tf=c.extrinsics.from_tf and c.verification.enabled)
         # Wall-clock (monotonic) arrival of the last message per input, for STALE in diagnostics;
         # counted from start so an input that never arrives is stale too. One writer per key.
         now = time.monotonic()
         self._last_arrival = {"image": now, "odometry": now}
         self._odom_checked = 0.0
-        self._odom_topic = self.resolve_topic_name(p["odom.topic"])
+        self._odom_topic = self.resolve_topic_name(c.odom.topic)
 
         self.pub_candidates = self.create_publisher(LoopCandidate, "~/loop_candidates", CANDIDATE_QOS)
-        self.pub_lio = (self.create_publisher(Float64MultiArray, p["output.lio_sam.topic"], CANDIDATE_QOS)
-                        if p["output.lio_sam.enabled"] else None)
-        self.pub_markers = (self.create_publisher(MarkerArray, p["output.markers.topic"], CANDIDATE_QOS)
-                            if p["output.markers.enabled"] else None)
+        out = c.output
+        self.pub_lio = (self.create_publisher(Float64MultiArray, out.lio_sam_topic, CANDIDATE_QOS)
+                        if out.lio_sam_enabled else None)
+        self.pub_markers = (self.create_publisher(MarkerArray, out.markers_topic, CANDIDATE_QOS)
+                            if out.markers_enabled else None)
         self.pub_keyframes = self.create_publisher(Keyframe, "~/keyframes", KEYFRAME_QOS)
         self.engine.on_keyframe = self._publish_keyframe
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -216,47 +181,47 @@ class AirLoopNode(ManagedNode):
         # One group per input: each topic's callbacks run in order (stamps are checked against the
         # previous message), and odometry never waits behind an image decode.
         images, odom = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        if p["image.compressed"]:  # image_transport's compressed plugin publishes on <base>/compressed
-            self.create_subscription(CompressedImage, f"{p['image.topic']}/compressed", self._on_compressed,
+        if c.image.compressed:  # image_transport's compressed plugin publishes on <base>/compressed
+            self.create_subscription(CompressedImage, f"{c.image.topic}/compressed", self._on_compressed,
                                      qos_profile_sensor_data, callback_group=images)
         else:
-            self.create_subscription(Image, p["image.topic"], self._on_image, qos_profile_sensor_data,
+            self.create_subscription(Image, c.image.topic, self._on_image, qos_profile_sensor_data,
                                      callback_group=images)
-        if p["odom.type"] == "odometry":
-            self.create_subscription(Odometry, p["odom.topic"], self._on_odometry, SENSOR_ODOM_QOS, callback_group=odom)
+        if c.odom.type == "odometry":
+            self.create_subscription(Odometry, c.odom.topic, self._on_odometry, SENSOR_ODOM_QOS, callback_group=odom)
         else:
-            self.create_subscription(PoseStamped, p["odom.topic"], self._on_pose_stamped, SENSOR_ODOM_QOS,
+            self.create_subscription(PoseStamped, c.odom.topic, self._on_pose_stamped, SENSOR_ODOM_QOS,
                                      callback_group=odom)
-        if p["depth.topic"] and p["verification.enabled"]:
+        if c.depth.topic and c.verification.enabled:
             # image_transport's compressedDepth plugin publishes on <base>/compressedDepth
-            depth_type, depth_topic = ((CompressedImage, f"{p['depth.topic']}/compressedDepth")
-                                       if p["depth.compressed"] else (Image, p["depth.topic"]))
+            depth_type, depth_topic = ((CompressedImage, f"{c.depth.topic}/compressedDepth")
+                                       if c.depth.compressed else (Image, c.depth.topic))
             self.create_subscription(depth_type, depth_topic, self._on_depth, qos_profile_sensor_data,
                                      callback_group=MutuallyExclusiveCallbackGroup())
-        if p["verification.enabled"]:
-            self.create_subscription(CameraInfo, p["camera_info.topic"], self._on_camera_info, SENSOR_INFO_QOS,
+        if c.verification.enabled:
+            self.create_subscription(CameraInfo, c.camera_info.topic, self._on_camera_info, SENSOR_INFO_QOS,
                                      callback_group=odom)
         if self._extrinsics.tf:
             tf_group = MutuallyExclusiveCallbackGroup()
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, TF_STATIC_QOS,
                                      callback_group=tf_group)
-            if p["extrinsics.dynamic_tf"]:
+            if c.extrinsics.dynamic_tf:
                 self.create_subscription(TFMessage, "/tf", self._on_tf, TF_QOS, callback_group=tf_group)
-        if p["labels.pose_source"] == "backend":
-            self.create_subscription(Path, p["labels.backend_path_topic"], self._on_backend_path, _INFO_QOS,
+        if c.labels.pose_source == "backend":
+            self.create_subscription(Path, c.labels.backend_path_topic, self._on_backend_path, INFO_QOS,
                                      callback_group=MutuallyExclusiveCallbackGroup())
         if self.engine.proximity is not None:
-            self.create_subscription(KeyframePoses, p["proximity.poses_topic"], self._on_map_poses, _INFO_QOS,
+            self.create_subscription(KeyframePoses, c.proximity.poses_topic, self._on_map_poses, INFO_QOS,
                                      callback_group=MutuallyExclusiveCallbackGroup())
-        if p["environment.topic"]:
+        if c.environment.topic:
             # with the images: a switch and the frames around it keep their order
-            self.create_subscription(String, p["environment.topic"], self._on_environment, _ENV_READER_QOS,
+            self.create_subscription(String, c.environment.topic, self._on_environment, ENV_READER_QOS,
                                      callback_group=images)
         self.pub_fleet = None
         if self.engine.fleet is not None:
-            self.pub_fleet = self.create_publisher(SharedKeyframeMsg, p["fleet.topic"], FLEET_QOS)
+            self.pub_fleet = self.create_publisher(SharedKeyframeMsg, c.fleet.topic, FLEET_QOS)
             self.engine.fleet.on_share = self._publish_shared
-            self.create_subscription(SharedKeyframeMsg, p["fleet.topic"], self._on_shared, FLEET_QOS,
+            self.create_subscription(SharedKeyframeMsg, c.fleet.topic, self._on_shared, FLEET_QOS,
                                      callback_group=MutuallyExclusiveCallbackGroup())
 
         # Reentrant: a save suspended on the service thread does not keep the next request
@@ -270,7 +235,7 @@ class AirLoopNode(ManagedNode):
         self.create_service(Consolidate, "~/consolidate", self._srv_consolidate, callback_group=services)
         # Steady clock: diagnostics keep coming while a replayed /clock pauses or ends; their
         # header stamp is the node clock (sim time under use_sim_time).
-        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
+        self.create_timer(c.diagnostics.period_s, self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup(),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -361,23 +326,22 @@ class AirLoopNode(ManagedNode):
             self.get_logger().info(f"environment topic: switched to {name!r}")
 
     def _on_set_parameters(self, params):
-        """``ros2 param set``: the :data:`~airloop_ros.params.RUNTIME` parameters, validated as at start, go
-        into the engine's parameters (read at the next frame); any other is refused: it needs a restart."""
+        """``ros2 param set``: the :data:`~airloop_ros.settings.RUNTIME` parameters, validated as at start, are
+        set on the engine's configuration (``config.set``: the section objects the parts hold and read at
+        their next frame); any other is refused: it needs a restart."""
         from rcl_interfaces.msg import SetParametersResult
 
         if not self._configured:   # configure reads and validates every parameter
             return SetParametersResult(successful=True)
         taken, refused = runtime_changes(params, RUNTIME, restart="a node restart")
-        if not refused and taken.get("training.enabled") and self.engine.p["training.mode"] == "process" \
+        if not refused and taken.get("training.enabled") and self.engine.config.training.mode == "process" \
                 and self.engine.trainer.remote is None:
             refused = ("training.enabled: this node started without a learner process (training off in "
                        "training.mode process); turning training on needs a node restart")
         if refused:
             return SetParametersResult(successful=False, reason=refused)
-        self.engine.p.update(taken)
-        if "retrieval.min_similarity" in taken and self.engine.fleet is not None:
-            self.engine.fleet.min_similarity = taken["retrieval.min_similarity"]
         for name, value in taken.items():
+            self.engine.config.set(name, value)
             self.get_logger().info(f"parameter {name} set to {value!r} (from the next frame)")
         return SetParametersResult(successful=True)
 
@@ -389,80 +353,12 @@ class AirLoopNode(ManagedNode):
         except Exception as exc:  # a bug in decoding must not stop the subscription
             self.engine.drop("fleet_decode_error", f"{type(exc).__name__}: {exc}")
 
-    # ---------------------------------------------------------------- services
-    def _srv_begin_environment(self, req, resp):
-        name = req.name.strip()
-        if not name:
-            resp.success, resp.message = False, "name must be non-empty"
-            return resp
-        try:
-            out = self.engine.begin_environment(name)
-            resp.success = True
-            resp.previous = out["previous"]
-            resp.model_version = int(out["model_version"])
-            resp.message = "already in this environment" if out["unchanged"] else \
-                f"now {name!r}; {out['previous']!r} is consolidated when the first keyframe of {name!r} is learned"
-        except Exception as exc:
-            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
-        return resp
-
-    async def _srv_save_state(self, req, resp):
-        try:
-            out = await self._service_worker.run(lambda: self.engine.save_state(req.path, bool(req.include_memory)))
-            resp.success, resp.path, resp.model_version = True, out["path"], int(out["model_version"])
-            resp.message = f"saved model version {out['model_version']}"
-            self.get_logger().info(f"state saved to {out['path']} (model version {out['model_version']})")
-        except Exception as exc:
-            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
-            self.get_logger().error(f"save_state failed: {resp.message}")
-        return resp
-
-    async def _srv_load_state(self, req, resp):
-        try:
-            out = await self._service_worker.run(lambda: self.engine.load_state(req.path))
-            resp.success, resp.model_version = True, int(out["model_version"])
-            resp.message = f"loaded {out['path']} (model version {out['model_version']})"
-            self.get_logger().info(resp.message)
-        except Exception as exc:
-            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
-            resp.model_version = self.engine.learner_version()
-            self.get_logger().error(f"load_state failed (state unchanged): {resp.message}")
-        return resp
-
-    async def _srv_consolidate(self, req, resp):
-        try:
-            out = await self._service_worker.run(lambda: self.engine.consolidate(int(req.steps)))
-            resp.success = True
-            resp.steps_done, resp.model_version = int(out["steps"]), int(out["model_version"])
-            resp.reembedded, resp.saved = bool(out["reembedded"]), bool(out["saved"])
-            resp.message = (f"{out['steps']} steps in {out['seconds']:.1f} s, model version {out['model_version']}"
-                            f"{', database re-embedded' if out['reembedded'] else ''}"
-                            f"{', state saved' if out['saved'] else ''}")
-            self.get_logger().info(f"consolidate: {resp.message}")
-        except Exception as exc:
-            resp.success, resp.message = False, f"{type(exc).__name__}: {exc}"
-            resp.model_version = self.engine.learner_version()
-            self.get_logger().error(f"consolidate failed: {resp.message}")
-        return resp
-
     # ---------------------------------------------------------------- outputs
     def _publish_keyframe(self, kf) -> None:
-        """One airloop_msgs/Keyframe per keyframe with a pose (worker thread): identity, stamp,
-        odometry pose and covariance (the worker does not hand on a keyframe without a pose)."""
+        """One airloop_msgs/Keyframe per keyframe with a pose (worker thread; :func:`keyframe_msg`)."""
         if self._held_output():
             return
-        m = Keyframe()
-        m.header.stamp = ns_to_stamp(kf.frame.stamp_ns)
-        m.header.frame_id = self._odom_frame
-        m.keyframe_id = int(kf.keyframe_id)
-        m.environment = kf.frame.env
-        p = kf.pose
-        m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z = (float(v) for v in p[:3])
-        o = m.pose.pose.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
-        if kf.pose_covariance is not None:  # none (PoseStamped odometry): all zero = unknown (Keyframe.msg)
-            m.pose.covariance = [float(v) for v in np.asarray(kf.pose_covariance).reshape(36)]
-        self.pub_keyframes.publish(m)
+        self.pub_keyframes.publish(keyframe_msg(kf, self._odom_frame))
 
     def _publish_shared(self, kf) -> None:
         """This robot's keyframe on the fleet topic (verification thread; the worker's without verification)."""
@@ -473,51 +369,13 @@ class AirLoopNode(ManagedNode):
     def _publish_candidate(self, c: Candidate) -> None:
         if self._held_output():
             return
-        m = LoopCandidate()
-        m.header.stamp = ns_to_stamp(c.query_stamp_ns)
         # the pose is between body frames: the body's name (the odometry's child_frame_id), the
         # image's frame only where the odometry names none
-        m.header.frame_id = self._extrinsics.body or c.query_frame_id
-        m.query_keyframe_id = int(c.query_id)
-        m.query_stamp = ns_to_stamp(c.query_stamp_ns)
-        m.match_keyframe_id = int(c.match_id)
-        m.match_stamp = ns_to_stamp(c.match_stamp_ns)
-        m.similarity = float(np.clip(c.similarity, -1.0, 1.0))
-        m.environment = c.environment
-        m.model_version = int(c.model_version)
-        m.match_model_version = int(c.match_model_version)
-        m.query_robot = getattr(c, "query_robot", "")  # empty: this robot (LoopCandidate.msg)
-        m.match_robot = getattr(c, "match_robot", "")
-        m.source = c.source
-        m.verified = bool(c.verified)
-        if c.verified:
-            p = c.relative_pose
-            rp = m.relative_pose_match_query
-            rp.position.x, rp.position.y, rp.position.z = (float(v) for v in p[:3])
-            rp.orientation.x, rp.orientation.y, rp.orientation.z, rp.orientation.w = (float(v) for v in p[3:])
-            m.covariance = [float(v) for v in np.asarray(c.covariance, np.float64).reshape(36)]
-        else:  # appearance only: relative pose identity, covariance zero (see LoopCandidate.msg)
-            m.relative_pose_match_query.orientation.w = 1.0
-        self.pub_candidates.publish(m)
+        self.pub_candidates.publish(candidate_msg(c, self._extrinsics.body or c.query_frame_id))
         if self.pub_lio is not None:
             self.pub_lio.publish(Float64MultiArray(data=[c.query_stamp_ns * 1e-9, c.match_stamp_ns * 1e-9]))
         if self.pub_markers is not None and c.query_pose is not None and c.match_pose is not None:
-            self.pub_markers.publish(self._edge_marker(c))
-
-    def _edge_marker(self, c: Candidate) -> MarkerArray:
-        mk = Marker()
-        mk.header.frame_id = self._marker_frame or self._odom_frame or "odom"
-        mk.header.stamp = ns_to_stamp(c.query_stamp_ns)
-        mk.ns = "airloop_loops"
-        mk.id = int((c.query_id * 101 + c.match_id) % 2**31)  # one marker per edge (int32 id space)
-        mk.type = Marker.LINE_LIST
-        mk.action = Marker.ADD
-        mk.pose.orientation.w = 1.0
-        mk.scale.x = 0.05
-        mk.color.r, mk.color.g, mk.color.b, mk.color.a = 1.0, 0.2, 0.1, 1.0
-        mk.points = [Point(x=float(c.match_pose[0]), y=float(c.match_pose[1]), z=float(c.match_pose[2])),
-                     Point(x=float(c.query_pose[0]), y=float(c.query_pose[1]), z=float(c.query_pose[2]))]
-        return MarkerArray(markers=[mk])
+            self.pub_markers.publish(edge_marker(c, self._marker_frame or self._odom_frame or "odom"))
 
     # ---------------------------------------------------------------- diagnostics
     def _publish_diagnostics(self) -> None:
@@ -532,11 +390,12 @@ class AirLoopNode(ManagedNode):
         """The node's statuses (airloop_ros/node_diagnostics.py) from one engine status view."""
         s = self.engine.status()
         name = self.get_fully_qualified_name()
-        p = self.engine.p
+        c = self.engine.config
         now = time.monotonic()
         silent = {k: now - t for k, t in self._last_arrival.items()}
-        statuses = [inputs_status(name, s, p, silent), training_status(name, s, p), retrieval_status(name, s)]
-        if p["verification.enabled"]:
+        statuses = [inputs_status(name, s, c.odom, c.diagnostics, silent), training_status(name, s, c.training),
+                    retrieval_status(name, s)]
+        if c.verification.enabled:
             statuses.append(verification_status(name, s, self._extrinsics.view(), self._extrinsics.warning()))
         if self.engine.fleet is not None:
             statuses.append(fleet_status(name, s))

@@ -1,12 +1,14 @@
 """The loop-closure node's /diagnostics statuses, built from one engine status view (``Engine.status``).
 
-Pure functions of that view and the node's parameters: ``airloop_ros.node`` only gathers what they
-need (the silence of each input, the camera mount in use) and publishes the array.
+Pure functions of that view and the node's configuration sections: ``airloop_ros.node`` only gathers
+what they need (the silence of each input, the camera mount in use) and publishes the array.
 """
 
 from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+from .settings import DiagnosticsConfig, OdomConfig, TrainingConfig
 
 __all__ = ["fleet_status", "inputs_status", "proximity_status", "retrieval_status", "training_status",
            "verification_status", "without_pose_warning"]
@@ -16,7 +18,7 @@ def _kv(pairs) -> list:
     return [KeyValue(key=k, value=str(x)) for k, x in pairs]
 
 
-def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2, after: int = 20) -> str:
+def without_pose_warning(counts: dict, values: dict, odom: OdomConfig, share: float = 0.2, after: int = 20) -> str:
     """The inputs WARN when more than ``share`` of the frames (once ``after`` were processed) found no
     odometry at their stamp: says why (the measured lag against odom.wait_s, or no odometry near the
     images) and which parameter to change; empty otherwise."""
@@ -24,20 +26,21 @@ def without_pose_warning(counts: dict, values: dict, p: dict, share: float = 0.2
     if n < after or missing <= share * n:
         return ""
     lag = values.get("odom_lag_s")
-    why = (f"odometry lags the images by {lag:.2f} s, more than odom.wait_s {p['odom.wait_s']:g}: raise odom.wait_s"
-           if lag is not None and lag > p["odom.wait_s"] else
-           f"no odometry within odom.tolerance_s {p['odom.tolerance_s']:g} of the image stamps (clocks or frames "
+    why = (f"odometry lags the images by {lag:.2f} s, more than odom.wait_s {odom.wait_s:g}: raise odom.wait_s"
+           if lag is not None and lag > odom.wait_s else
+           f"no odometry within odom.tolerance_s {odom.tolerance_s:g} of the image stamps (clocks or frames "
            "apart, odometry gaps over odom.max_gap_s?)")
     return f"{missing} of {n} frames without pose: {why}"
 
 
-def inputs_status(name: str, s: dict, p: dict, silent: dict[str, float]) -> DiagnosticStatus:
+def inputs_status(name: str, s: dict, odom: OdomConfig, diagnostics: DiagnosticsConfig,
+                  silent: dict[str, float]) -> DiagnosticStatus:
     """Arrivals, drops by reason, frames without pose; STALE while an input is silent (``silent``: seconds
     since each input's last message)."""
     c, r, v = s["counts"], s["rates"], s["values"]
     kv = _kv
     drops = s["drops"]
-    stale_after = p["diagnostics.stale_after_s"]
+    stale_after = diagnostics.stale_after_s
     stale = [f"no {k} for {x:.1f} s" for k, x in silent.items() if stale_after > 0 and x >= stale_after]
     gaps = s["image_stamps"]
     ratio = gaps["received_ratio"]
@@ -64,7 +67,7 @@ def inputs_status(name: str, s: dict, p: dict, silent: dict[str, float]) -> Diag
     # frames lost before they reached the node (DDS, network): only the stamps show it
     lost = (f"image loss: {ratio:.0%} of the frames the stamps imply arrive "
             f"({gaps['missing']} missing in {gaps['gaps']} gaps)") if gaps["lossy"] else ""
-    warn = [m for m in (lost, dropped, without_pose_warning(c, v, p)) if m]
+    warn = [m for m in (lost, dropped, without_pose_warning(c, v, odom)) if m]
     if stale:   # a silent input outranks drops: nothing new is being detected
         inputs.level, inputs.message = DiagnosticStatus.STALE, "; ".join(stale + warn)
     elif warn:
@@ -74,7 +77,7 @@ def inputs_status(name: str, s: dict, p: dict, silent: dict[str, float]) -> Diag
     return inputs
 
 
-def training_status(name: str, s: dict, p: dict) -> DiagnosticStatus:
+def training_status(name: str, s: dict, training: TrainingConfig) -> DiagnosticStatus:
     """The learner: steps owed and done, the memory, losses; ERROR when training stopped, WARN while the
     learner process is down."""
     c, r, v = s["counts"], s["rates"], s["values"]
@@ -82,9 +85,9 @@ def training_status(name: str, s: dict, p: dict) -> DiagnosticStatus:
     train = DiagnosticStatus(name=f"{name}: training", hardware_id=name)
     train.values = kv([
         ("enabled", s["training_enabled"]),
-        ("method", p["training.method"]),
+        ("method", training.method),
         ("model_version", s["model_version"]),
-        ("mode", p["training.mode"]),
+        ("mode", training.mode),
         ("learner_pid", s["learner_pid"] or ""),
         ("learner_restarts", c.get("learner_restarts", 0)),
         ("learner_keyframes_lost", c.get("learner_keyframes_lost", 0)),
@@ -116,7 +119,7 @@ def training_status(name: str, s: dict, p: dict) -> DiagnosticStatus:
                         f"{s['query_model_version']}"
     elif not s["training_enabled"]:
         train.level, train.message = DiagnosticStatus.OK, "disabled"
-    elif s["memory_fill"] < p["training.min_frames"]:
+    elif s["memory_fill"] < training.min_frames:
         train.level, train.message = DiagnosticStatus.OK, "waiting for keyframes"
     else:
         train.level, train.message = DiagnosticStatus.OK, "training"

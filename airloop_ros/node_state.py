@@ -35,9 +35,9 @@ from airloop_core.checkpoint import is_checkpoint, load_checkpoint, save_checkpo
 from airloop_core.learner import LifelongLearner
 
 from .database import KeyframeDatabase
-from .learner_setup import labeler_from_params, model_cfg_from_params
-from .params import PARAMS
+from .learner_setup import labeler, model_cfg
 from .records import sidecar_path
+from .settings import PARAMS, NodeConfig, StateConfig, node_config
 
 __all__ = ["DEFAULT_STATE_DIRECTORY", "LOCK_SUFFIX", "LoadedState", "STATE_FORMAT", "STATE_KIND", "StateInUse",
            "StateLock", "check_overwritable",
@@ -62,39 +62,39 @@ class LoadedState(NamedTuple):
 
 
 # ---------------------------------------------------------------- where states live
-def state_file(p: dict) -> str:
+def state_file(state: StateConfig) -> str:
     """``state_path`` made absolute (relative: inside ``state.directory`` when set, else the working folder)."""
-    sp = os.path.expanduser(p["state_path"])
+    sp = os.path.expanduser(state.path)
     if not sp:
         return ""
-    base = os.path.expanduser(p["state.directory"]) if p["state.directory"] else os.getcwd()
+    base = os.path.expanduser(state.directory) if state.directory else os.getcwd()
     return os.path.abspath(os.path.join(base, sp))
 
 
-def state_directory(p: dict) -> str:
+def state_directory(state: StateConfig) -> str:
     """The folder saves and loads are confined to (absolute)."""
-    if p["state.directory"]:
-        return os.path.abspath(os.path.expanduser(p["state.directory"]))
-    if p["state_path"]:
-        return os.path.dirname(state_file(p))
+    if state.directory:
+        return os.path.abspath(os.path.expanduser(state.directory))
+    if state.path:
+        return os.path.dirname(state_file(state))
     return os.path.abspath(os.path.expanduser(DEFAULT_STATE_DIRECTORY))
 
 
-def resolve_state_path(p: dict, path: str) -> str:
+def resolve_state_path(state: StateConfig, path: str) -> str:
     """Absolute path of a save / load target (empty: ``state_path``); ValueError when it leaves the
     state directory.
 
     Relative paths resolve inside the state directory; symlinks are resolved
     before the check, so a link inside pointing outside is refused too.
     """
-    if not path or path == p["state_path"]:
-        full = state_file(p)
+    if not path or path == state.path:
+        full = state_file(state)
         if not full:
             raise ValueError("no state path given and the state_path parameter is empty")
     else:
-        full = os.path.abspath(os.path.join(state_directory(p), os.path.expanduser(path)))
-    base = state_directory(p)
-    if p["state.allow_any_path"]:
+        full = os.path.abspath(os.path.join(state_directory(state), os.path.expanduser(path)))
+    base = state_directory(state)
+    if state.allow_any_path:
         return full
     real_base, real = os.path.realpath(base), os.path.realpath(full)
     if os.path.commonpath([real_base, real]) != real_base or real == real_base:
@@ -176,14 +176,14 @@ def write_state(path: str, learner_state: dict, database_arrays: dict) -> None:
                            "database": arrays})
 
 
-def config_differences(file_cfg: dict, p: dict) -> tuple[list[str], dict]:
+def config_differences(file_cfg: dict, cfg: NodeConfig) -> tuple[list[str], dict]:
     """(model config differences, learner parameter -> (node's value, file's value)) of a state's config."""
-    want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in model_cfg_from_params(p).items()}
+    want = {k: (tuple(v) if isinstance(v, list) else v) for k, v in model_cfg(cfg.model).items()}
     got = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (file_cfg.get("model") or {}).items()}
     model = [f"model {k}: file {got.get(k)!r}, node {want[k]!r}" for k in sorted(want) if got.get(k) != want[k]]
     learner = {}
     for spec in _COMPARED:
-        mine = p[spec.name]
+        mine = cfg.get(spec.name)
         theirs = file_cfg.get(spec.learner_field, "train" if spec.learner_field == "bn_mode" else None)
         same = (theirs == mine if not isinstance(mine, float) or not isinstance(theirs, (int, float))
                 else float(theirs) == float(mine))
@@ -192,12 +192,14 @@ def config_differences(file_cfg: dict, p: dict) -> tuple[list[str], dict]:
     return model, learner
 
 
-def read_state(path: str, p: dict) -> LoadedState:
-    """A node state file (or an older learner file + sidecar), checked against the node's parameters ``p``.
+def read_state(path: str, cfg: NodeConfig | dict) -> LoadedState:
+    """A node state file (or an older learner file + sidecar), checked against the node's configuration
+    ``cfg`` (or its flat parameters, as benches pass them).
 
     ValueError naming the keys when the file's model configuration differs from
     the node's, or its learner settings do and ``state.adopt_config`` is off.
     """
+    cfg = node_config(cfg)
     source = f"state {path}"
     state = load_checkpoint(path)
     if state.get("kind") == STATE_KIND:
@@ -208,26 +210,26 @@ def read_state(path: str, p: dict) -> LoadedState:
             raise ValueError(f"{source} lacks its learner or database part")
     else:  # before one-file states: a learner checkpoint, its database in a sidecar (if any)
         learner_state, arrays, side = state, None, sidecar_path(path)
-    cfg = learner_state.get("config")
-    if not isinstance(cfg, dict):
+    learner_cfg = learner_state.get("config")
+    if not isinstance(learner_cfg, dict):
         raise ValueError(f"{source} has no learner config")
-    model_diffs, learner_diffs = config_differences(cfg, p)
+    model_diffs, learner_diffs = config_differences(learner_cfg, cfg)
     if model_diffs:
         raise ValueError(f"{source} was made with another model configuration than this node's: "
                          + "; ".join(model_diffs) + " (restart the node with the file's model parameters)")
-    if learner_diffs and not p["state.adopt_config"]:
+    if learner_diffs and not cfg.state.adopt_config:
         raise ValueError(f"{source} differs from this node's parameters: "
                          + "; ".join(f"{k}: file {f!r}, node {n!r}" for k, (n, f) in learner_diffs.items())
                          + " (set state.adopt_config=true to take the file's)")
     # The node's labeler parameters win over the file's (they may have been retuned).
-    learner = LifelongLearner.from_state(learner_state, source, labeler=labeler_from_params(p),
-                                         expect_model_cfg=model_cfg_from_params(p), device=p["model.device"])
+    learner = LifelongLearner.from_state(learner_state, source, labeler=labeler(cfg.labels),
+                                         expect_model_cfg=model_cfg(cfg.model), device=cfg.model.device)
     db, extra = None, {}
-    db_args = (p["retrieval.within_environment"], p["reembed.thumbnail_quality"], p["reembed.enabled"])
+    db_args = (cfg.retrieval.within_environment, cfg.reembed.thumbnail_quality, cfg.reembed.enabled)
     if arrays is not None:
         db, extra = KeyframeDatabase.from_arrays(arrays, source, *db_args, state_path=path)
     elif os.path.exists(side):
         db, extra = KeyframeDatabase.load(side, *db_args)
-    if db is not None and db.dim != p["model.dim"]:
-        raise ValueError(f"keyframe database of {source} has dim {db.dim}, model.dim is {p['model.dim']}")
+    if db is not None and db.dim != cfg.model.dim:
+        raise ValueError(f"keyframe database of {source} has dim {db.dim}, model.dim is {cfg.model.dim}")
     return LoadedState(learner, db, int(extra.get("next_keyframe_id", 0)), learner_diffs)

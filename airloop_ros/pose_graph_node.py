@@ -65,7 +65,6 @@ while the bag is paused or not yet playing. Message stamps stay the data's
 
 from __future__ import annotations
 
-import inspect
 import os
 import sys
 from collections import Counter, deque
@@ -77,12 +76,14 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from airloop_core.posegraph import PoseGraph, Rejected
-from airloop_core.posegraph.graph import ROBUST_KERNELS
 from airloop_core.posegraph.io import read_session
 
 from .lifecycle import ManagedNode
 from .main import run
-from .params import ParamSpec, ros_descriptor, runtime_changes, validate
+from .pose_graph_msgs import TF_QOS, TfBroadcaster, fill_pose, map_to_odom_msg, pose7, stamp_s, to_time  # noqa: F401
+from .settings import ros_descriptor, runtime_changes, validate
+# the backend's parameter table and its sections (PARAMS: importable here too)
+from .settings.backend import PARAMS, RUNTIME, SPECS, BackendConfig  # noqa: F401
 
 __all__ = ["PoseGraphNode", "main", "NODE_REASONS"]
 
@@ -90,8 +91,6 @@ KEYFRAME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliabili
 CANDIDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 OUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-# tf2's TransformBroadcaster default for /tf (volatile): listeners built with tf2's defaults match it.
-TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 NODE_REASONS = {
     "loop_unverified": "candidate not geometrically verified (candidates.use_unverified is false)",
@@ -101,54 +100,6 @@ NODE_REASONS = {
     "loop_other_robot": "candidate names another robot's keyframe (query_robot / match_robot set): this "
                         "single-robot graph holds only its own robot's keyframes",
 }
-
-def _graph(name: str):
-    """PoseGraph's own default for ``name``: one home for the backend's graph settings."""
-    return inspect.signature(PoseGraph.__init__).parameters[name].default
-
-
-# The backend's parameters; RUNTIME ones a running backend takes (ros2 param set), the rest need a restart.
-SPECS = (
-    ParamSpec("keyframes.topic", "airloop_node/keyframes", "airloop_msgs/Keyframe topic (relative: in the namespace)."),
-    ParamSpec("candidates.topic", "airloop_node/loop_candidates", "airloop_msgs/LoopCandidate topic."),
-    ParamSpec("candidates.use_unverified", False, "Also add candidates without geometric verification."),
-    ParamSpec("odom.topic", "odom", "nav_msgs/Odometry, watched for gaps, resets and frame changes."),
-    ParamSpec("odom.gap_s", 1.0, "An odometry silence longer than this before a keyframe inflates its edge.",
-              1e-6, 3600.0),
-    ParamSpec("graph.robust_kernel", _graph("robust_kernel"), "Robust kernel of loop edges.",
-              choices=ROBUST_KERNELS),
-    ParamSpec("graph.robust_param", _graph("robust_param"), "The kernel's parameter.", 1e-6, 1e6),
-    ParamSpec("graph.consistency_gate", _graph("consistency_gate"), "Chi-square (6 dof) a loop's residual must "
-              "stay under given the graph's uncertainty; 0 = off.", 0.0, 1e9),
-    ParamSpec("graph.max_speed_mps", _graph("max_speed_mps"), "Faster motion between keyframes is an odometry "
-              "jump: a new segment.", 1e-3, 1e6),
-    ParamSpec("graph.stamp_tolerance_s", _graph("stamp_tolerance_s"), "A loop's stamps must match its keyframes' "
-              "within this.", 0.0, 10.0),
-    ParamSpec("graph.hold_sigma_m", _graph("hold_sigma_m"), "A loop the graph predicts looser than this waits "
-              "for a second consistent one.", 1e-6, 1e6),
-    ParamSpec("graph.hold_keyframes", _graph("hold_keyframes"), "Keyframes a held loop waits.", 1, 1000000),
-    ParamSpec("graph.max_stamp_jump_s", _graph("max_stamp_jump_s"), "A keyframe this far ahead waits for the next "
-              "to confirm it.", 1e-3, 1e12),
-    ParamSpec("graph.max_id_jump", _graph("max_id_jump"), "A keyframe id this far ahead waits for the next to "
-              "confirm it.", 1, 2**62),
-    ParamSpec("graph.load_dir", "", "Start from an earlier session's folder (this node's output.dir then)."),
-    ParamSpec("map_frame", "map", "Frame of ~/path and of the map <- odom correction."),
-    ParamSpec("tf.enabled", True, "Broadcast map_frame -> odometry frame on /tf (tf2_msgs/TFMessage); false when "
-              "another node owns that transform."),
-    ParamSpec("tf.publish_rate_hz", 20.0, "Rate of the /tf broadcast (steady clock); 0 = none.", 0.0, 1000.0),
-    ParamSpec("tf.future_dating_s", 0.1, "Added to the newest odometry stamp to stamp /tf (slam_toolbox's "
-              "transform_timeout), so lookups at the newest odometry stamp need no extrapolation.", 0.0, 10.0),
-    ParamSpec("output.dir", "", "Where the graph and trajectories are written at shutdown and by ~/write."),
-    ParamSpec("output.allow_any_path", False, "Let ~/write write outside output.dir."),
-    ParamSpec("diagnostics.period_s", 1.0, "Seconds between /diagnostics messages.", 1e-3, 3600.0),
-    ParamSpec("lifecycle.managed", False, "Managed (lifecycle) mode: wait for configure (loads graph.load_dir) "
-              "and activate; deactivate stops processing and publishing, cleanup writes output.dir. False: "
-              "configure and activate at start."),
-)
-PARAMS = {spec.name: spec.default for spec in SPECS}
-RUNTIME = frozenset({"candidates.use_unverified", "graph.consistency_gate", "graph.hold_sigma_m",
-                     "tf.future_dating_s"})
-
 
 # counters that mean the map is less than it should be: the backend's diagnostics are WARN while any is
 # non-zero (each named in the message)
@@ -165,29 +116,22 @@ def health_warnings(status: dict) -> list[str]:
     return out
 
 
-def _stamp_s(t) -> float:
-    return float(t.sec) + float(t.nanosec) * 1e-9
-
-
-def _to_time(msg_time, s: float):
-    ns = int(round(s * 1e9))
-    msg_time.sec, msg_time.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
-    return msg_time
-
-
-def _pose7(p) -> np.ndarray:
-    return np.array([p.position.x, p.position.y, p.position.z,
-                     p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w], dtype=np.float64)
-
-
-def _fill_pose(msg_pose, p: np.ndarray):
-    msg_pose.position.x, msg_pose.position.y, msg_pose.position.z = (float(v) for v in p[:3])
-    o = msg_pose.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in p[3:])
-    return msg_pose
+def graph_from_config(g) -> PoseGraph:
+    """The graph of the ``graph`` section (:class:`~airloop_ros.settings.backend.BackendGraphConfig`),
+    from ``graph.load_dir`` when set."""
+    graph = PoseGraph(robust_kernel=g.robust_kernel, robust_param=g.robust_param, max_speed_mps=g.max_speed_mps,
+                      consistency_gate=g.consistency_gate or None, stamp_tolerance_s=g.stamp_tolerance_s,
+                      hold_sigma_m=g.hold_sigma_m, hold_keyframes=g.hold_keyframes,
+                      max_stamp_jump_s=g.max_stamp_jump_s, max_id_jump=g.max_id_jump)
+    if g.load_dir:
+        graph.load_session(*read_session(g.load_dir))
+    return graph
 
 
 class PoseGraphNode(ManagedNode):
+    """See the module docstring; ``cfg`` (:class:`~airloop_ros.settings.backend.BackendConfig`) is built
+    at configure from the declared parameters."""
+
     def __init__(self, node_name: str = "airloop_pose_graph", **kwargs):
         super().__init__(node_name, **kwargs)
         for spec in SPECS:
@@ -204,17 +148,17 @@ class PoseGraphNode(ManagedNode):
 
     def _save(self) -> None:
         """Cleanup: the graph and trajectories into output.dir, when set."""
-        if self.p["output.dir"]:
-            out = self.write_outputs(self.p["output.dir"])
+        if self.cfg.output.dir:
+            out = self.write_outputs(self.cfg.output.dir)
             self.get_logger().info(f"cleanup: wrote {out}")
 
     def _release(self, final_save: bool) -> None:
-        if final_save and self.graph is not None and self.p["output.dir"]:
+        if final_save and self.graph is not None and self.cfg.output.dir:
             try:
-                out = self.write_outputs(self.p["output.dir"])
+                out = self.write_outputs(self.cfg.output.dir)
                 print(f"airloop_pose_graph: wrote {out}", file=sys.stderr)
             except (OSError, ValueError) as e:
-                print(f"airloop_pose_graph: could not write {self.p['output.dir']}: {e}", file=sys.stderr)
+                print(f"airloop_pose_graph: could not write {self.cfg.output.dir}: {e}", file=sys.stderr)
 
     def _build(self) -> None:
         """The graph (from graph.load_dir when set), the topics, the service and the timers."""
@@ -224,17 +168,9 @@ class PoseGraphNode(ManagedNode):
         from geometry_msgs.msg import TransformStamped
         from nav_msgs.msg import Odometry, Path as PathMsg
 
-        p = validate({spec.name: self.get_parameter(spec.name).value for spec in SPECS}, SPECS)
-        self.p = p
-        graph = PoseGraph(robust_kernel=p["graph.robust_kernel"], robust_param=p["graph.robust_param"],
-                               max_speed_mps=p["graph.max_speed_mps"],
-                               consistency_gate=p["graph.consistency_gate"] or None,
-                               stamp_tolerance_s=p["graph.stamp_tolerance_s"],
-                               hold_sigma_m=p["graph.hold_sigma_m"], hold_keyframes=p["graph.hold_keyframes"],
-                               max_stamp_jump_s=p["graph.max_stamp_jump_s"], max_id_jump=p["graph.max_id_jump"])
-        if p["graph.load_dir"]:
-            graph.load_session(*read_session(p["graph.load_dir"]))
-        self.graph = graph
+        cfg = self.cfg = BackendConfig.from_params(
+            validate({spec.name: self.get_parameter(spec.name).value for spec in SPECS}, SPECS))
+        self.graph = graph_from_config(cfg.graph)
         self._odom_frame: str | None = None
         self._kf_frame: str | None = None
         self._odom_stamps: deque = deque(maxlen=100_000)
@@ -246,28 +182,21 @@ class PoseGraphNode(ManagedNode):
         self.pub_tf = self.create_publisher(TransformStamped, "~/map_to_odom", OUT_QOS)
         self.pub_poses = self.create_publisher(KeyframePoses, "~/keyframe_poses", OUT_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", OUT_QOS)
-        self.create_subscription(Keyframe, p["keyframes.topic"], self._on_keyframe, KEYFRAME_QOS)
-        self.create_subscription(LoopCandidate, p["candidates.topic"], self._on_candidate, CANDIDATE_QOS)
-        self.create_subscription(Odometry, p["odom.topic"], self._on_odom, ODOM_QOS)
+        self.create_subscription(Keyframe, cfg.keyframes.topic, self._on_keyframe, KEYFRAME_QOS)
+        self.create_subscription(LoopCandidate, cfg.candidates.topic, self._on_candidate, CANDIDATE_QOS)
+        self.create_subscription(Odometry, cfg.odom.topic, self._on_odom, ODOM_QOS)
         self.create_service(SaveState, "~/write", self._on_write)
-        self.create_timer(p["diagnostics.period_s"], self._publish_diagnostics,
+        self.create_timer(cfg.diagnostics.period_s, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.pub_tf2 = None
-        if p["tf.enabled"] and p["tf.publish_rate_hz"] > 0:
-            from tf2_msgs.msg import TFMessage
-
-            self._TFMessage = TFMessage
-            self.pub_tf2 = self.create_publisher(TFMessage, "/tf", TF_QOS)
-            # Steady clock: like diagnostics, it must run while a bag (use_sim_time) is paused.
-            self.create_timer(1.0 / p["tf.publish_rate_hz"], self._broadcast_tf,
-                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.tf = TfBroadcaster(self, cfg.tf, lambda: self._last_odom_stamp, self._map_to_odom_msg,
+                                lambda: self._active)
 
     # ------------------------------------------------------------ inputs
 
     def _on_odom(self, msg) -> None:
         if self._inactive():
             return
-        t = _stamp_s(msg.header.stamp)
+        t = stamp_s(msg.header.stamp)
         frame = msg.header.frame_id
         if self._odom_frame is not None and frame != self._odom_frame:
             self.counts["odom_frame_changed"] += 1
@@ -288,11 +217,12 @@ class PoseGraphNode(ManagedNode):
         st = np.fromiter(self._odom_stamps, dtype=np.float64)
         inside = np.sort(st[(st >= t0) & (st <= t1)])
         edges = np.concatenate([[t0], inside, [t1]])
-        return bool(np.diff(edges).max() > self.p["odom.gap_s"])
+        return bool(np.diff(edges).max() > self.cfg.odom.gap_s)
 
     def _on_set_parameters(self, params):
-        """``ros2 param set``: the :data:`RUNTIME` parameters validated and applied to the graph now; any
-        other refused: the graph and the subscriptions were built from it at start."""
+        """``ros2 param set``: the :data:`RUNTIME` parameters validated and applied now (on the sections the
+        callbacks read, and on the graph's own copy of its settings); any other refused: the graph and
+        the subscriptions were built from it at start."""
         from rcl_interfaces.msg import SetParametersResult
 
         if not self._configured:   # configure reads and validates every parameter
@@ -300,7 +230,8 @@ class PoseGraphNode(ManagedNode):
         taken, refused = runtime_changes(params, RUNTIME, SPECS)
         if refused:
             return SetParametersResult(successful=False, reason=refused)
-        self.p.update(taken)
+        for name, value in taken.items():
+            self.cfg.set(name, value)
         if "graph.consistency_gate" in taken:
             self.graph.consistency_gate = float(taken["graph.consistency_gate"]) or None
         if "graph.hold_sigma_m" in taken:
@@ -311,7 +242,7 @@ class PoseGraphNode(ManagedNode):
         if self._inactive():
             return
         kid = int(msg.keyframe_id)
-        t = _stamp_s(msg.header.stamp)
+        t = stamp_s(msg.header.stamp)
         reset = self._reset_pending
         if self._kf_frame is not None and msg.header.frame_id != self._kf_frame:
             self.counts["keyframe_frame_changed"] += 1
@@ -320,7 +251,7 @@ class PoseGraphNode(ManagedNode):
         if len(self.graph) and not reset:
             gap = self._odometry_gap(self.graph.trajectory()[1][-1], t)
         try:
-            idx = self.graph.add_keyframe(kid, t, _pose7(msg.pose.pose), np.asarray(msg.pose.covariance),
+            idx = self.graph.add_keyframe(kid, t, pose7(msg.pose.pose), np.asarray(msg.pose.covariance),
                                           reset=reset and len(self.graph) > 0, gap=gap)
         except Rejected as e:
             self.get_logger().warning(f"keyframe {kid} refused: {e}", throttle_duration_sec=5.0)
@@ -338,7 +269,7 @@ class PoseGraphNode(ManagedNode):
         if self._inactive():
             return
         self.counts["candidates"] += 1
-        if not msg.verified and not self.p["candidates.use_unverified"]:
+        if not msg.verified and not self.cfg.candidates.use_unverified:
             self.counts["loop_unverified"] += 1
             return
         if msg.query_robot or msg.match_robot:  # ids of another robot would alias this robot's keyframes
@@ -347,8 +278,8 @@ class PoseGraphNode(ManagedNode):
         q, m = int(msg.query_keyframe_id), int(msg.match_keyframe_id)
         loops_before = self.graph.n_loops
         try:
-            status = self.graph.add_loop(q, m, _pose7(msg.relative_pose_match_query), np.asarray(msg.covariance),
-                                         query_stamp=_stamp_s(msg.query_stamp), match_stamp=_stamp_s(msg.match_stamp))
+            status = self.graph.add_loop(q, m, pose7(msg.relative_pose_match_query), np.asarray(msg.covariance),
+                                         query_stamp=stamp_s(msg.query_stamp), match_stamp=stamp_s(msg.match_stamp))
         except Rejected as e:
             self.get_logger().warning(f"loop {m} -> {q} refused: {e}", throttle_duration_sec=5.0)
             return
@@ -364,13 +295,13 @@ class PoseGraphNode(ManagedNode):
         if not len(stamps):
             return
         path = self._Path()
-        path.header.frame_id = self.p["map_frame"]
-        _to_time(path.header.stamp, stamps[-1])
+        path.header.frame_id = self.cfg.map.frame
+        to_time(path.header.stamp, stamps[-1])
         for s, pose in zip(stamps, poses):
             ps = PoseStamped()
-            ps.header.frame_id = self.p["map_frame"]
-            _to_time(ps.header.stamp, s)
-            _fill_pose(ps.pose, pose)
+            ps.header.frame_id = self.cfg.map.frame
+            to_time(ps.header.stamp, s)
+            fill_pose(ps.pose, pose)
             path.poses.append(ps)
         self.pub_path.publish(path)
         self.pub_tf.publish(self._map_to_odom_msg(stamps[-1]))
@@ -378,22 +309,8 @@ class PoseGraphNode(ManagedNode):
 
     def _map_to_odom_msg(self, stamp: float):
         """map_frame <- odometry frame (the graph's newest segment's correction) at ``stamp``."""
-        tf = self._TransformStamped()
-        tf.header.frame_id = self.p["map_frame"]
-        tf.child_frame_id = self._kf_frame or self._odom_frame or "odom"
-        _to_time(tf.header.stamp, stamp)
-        c = self.graph.map_to_odom()
-        tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (float(v) for v in c[:3])
-        r = tf.transform.rotation
-        r.x, r.y, r.z, r.w = (float(v) for v in c[3:])
-        return tf
-
-    def _broadcast_tf(self) -> None:
-        # No odometry yet: no stamp that means anything to a listener, so nothing (as slam_toolbox).
-        if self._last_odom_stamp is None or not self._active:
-            return
-        stamp = self._last_odom_stamp + self.p["tf.future_dating_s"]
-        self.pub_tf2.publish(self._TFMessage(transforms=[self._map_to_odom_msg(stamp)]))
+        return map_to_odom_msg(self._TransformStamped(), self.cfg.map.frame,
+                               self._kf_frame or self._odom_frame or "odom", stamp, self.graph.map_to_odom())
 
     def _publish_keyframe_poses(self, newest_stamp: float, poses: np.ndarray) -> None:
         """Map poses, tied groups and the newest keyframe's marginal covariance, for airloop_node's proximity."""
@@ -402,12 +319,12 @@ class PoseGraphNode(ManagedNode):
 
         ids = self.graph.keyframe_ids
         msg = KeyframePoses()
-        msg.header.frame_id = self.p["map_frame"]
-        _to_time(msg.header.stamp, newest_stamp)
+        msg.header.frame_id = self.cfg.map.frame
+        to_time(msg.header.stamp, newest_stamp)
         msg.keyframe_ids = [int(i) for i in ids]
         for pose in poses:
             p = Pose()
-            _fill_pose(p, pose)
+            fill_pose(p, pose)
             msg.poses.append(p)
         msg.groups = [int(g) for g in self.graph.groups()]
         msg.newest_keyframe_id = int(ids[-1])
@@ -460,12 +377,12 @@ class PoseGraphNode(ManagedNode):
         """Where ``~/write`` with ``path`` writes (empty: ``output.dir``); ValueError when it leaves
         ``output.dir`` (relative paths lie inside it; symlinks resolved first), unless
         ``output.allow_any_path``: a service call must not replace files elsewhere."""
-        base = self.p["output.dir"]
+        base = self.cfg.output.dir
         if not path:
             if not base:
                 raise ValueError("no folder: give path or set output.dir")
             return os.path.abspath(os.path.expanduser(base))
-        if self.p["output.allow_any_path"]:
+        if self.cfg.output.allow_any_path:
             return os.path.abspath(os.path.join(os.path.expanduser(base) or os.getcwd(), os.path.expanduser(path)))
         if not base:
             raise ValueError(f"refusing to write {path!r}: output.dir is not set, and ~/write only writes inside it "

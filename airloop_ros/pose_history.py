@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from airloop_core.checks import require_non_negative
 from airloop_core.geometry import InvalidPose, as_pose, interpolate_pose
 from airloop_core.rejection import ReasonError
 
@@ -91,10 +92,8 @@ class PoseHistory:
     ):
         if max_samples < 2:
             raise ValueError(f"max_samples must be >= 2, got {max_samples}")
-        for name, v in (("tolerance_s", tolerance_s), ("max_gap_s", max_gap_s),
-                        ("quat_tolerance", quat_tolerance), ("reset_backward_jump_s", reset_backward_jump_s)):
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        require_non_negative(dict(tolerance_s=tolerance_s, max_gap_s=max_gap_s, quat_tolerance=quat_tolerance,
+                                  reset_backward_jump_s=reset_backward_jump_s))
         self.max_samples = int(max_samples)
         self.tolerance_s = float(tolerance_s)
         self.max_gap_s = float(max_gap_s)

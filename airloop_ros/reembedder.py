@@ -36,6 +36,7 @@ import numpy as np
 
 from .records import Snapshot
 from .retrieval import RetrievalState
+from .settings import ReembedConfig
 from .stats import Stats
 from .trunk_cache import TrunkCache
 
@@ -48,10 +49,11 @@ class Reembedder:
     Callables: ``embed(snapshot, frames) -> (B, D)``; ``latest() -> Snapshot``.
     """
 
-    def __init__(self, params: dict, retrieval: RetrievalState, stats: Stats, log,
+    def __init__(self, cfg: ReembedConfig | dict, retrieval: RetrievalState, stats: Stats, log,
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
                  stop: threading.Event, busy: Callable[[], bool] | None = None, trunk: TrunkCache | None = None):
-        self.p = params
+        # bench/bench_reembed.py passes the node's flat parameters: their reembed section
+        self.cfg = cfg if isinstance(cfg, ReembedConfig) else ReembedConfig.from_params(cfg)
         # With frozen stages: cached trunk outputs need only the head (None: ``embed`` on thumbnails).
         self.trunk = trunk
         # Re-embedding is training's cost: it yields the CPU to retrieval and verification.
@@ -94,7 +96,7 @@ class Reembedder:
                 return False
             if r.stale:
                 return True
-            return latest is not r.query and latest.version - r.query.version >= self.p["reembed.min_version_delta"]
+            return latest is not r.query and latest.version - r.query.version >= self.cfg.min_version_delta
 
     def run(self) -> None:
         while not self.stop.is_set():
@@ -130,13 +132,13 @@ class Reembedder:
                 return 0
             target = snap or self.latest()
             ahead = target.version - r.query.version
-            due = snap is not None or ahead >= self.p["reembed.min_version_delta"] or not len(db)
+            due = snap is not None or ahead >= self.cfg.min_version_delta or not len(db)
             if target is not r.query and ahead >= 0 and due:
                 r.query = target
                 if not len(db):
                     db.version = target.version
             query = r.query
-            ids = db.stalest(self.p["reembed.batch_size"], query.version)
+            ids = db.stalest(self.cfg.batch_size, query.version)
             if not ids:
                 return 0
             refs = db.thumbnail_refs(ids)

@@ -14,6 +14,7 @@ from .admission import Admission
 from .keyframes import KeyframeSelector
 from .queues import DropOldestQueue
 from .retrieval import RetrievalState
+from .settings import TrainingConfig
 from .stats import Stats
 from .trainer import Trainer
 
@@ -23,10 +24,10 @@ __all__ = ["StatusView"]
 class StatusView:
     """``threads() -> {name: alive}`` comes from the engine, which starts them."""
 
-    def __init__(self, params: dict, stats: Stats, admission: Admission, trainer: Trainer,
+    def __init__(self, training_cfg: TrainingConfig, stats: Stats, admission: Admission, trainer: Trainer,
                  retrieval: RetrievalState, frames: DropOldestQueue, pushes: DropOldestQueue,
                  selector: KeyframeSelector, threads: Callable[[], dict[str, bool]]):
-        self.p = params
+        self.training_cfg = training_cfg  # memory_capacity (an adopted state may change it), enabled
         self.stats = stats
         self.admission = admission
         self.trainer = trainer
@@ -55,8 +56,8 @@ class StatusView:
             "database_size": r["database_size"],
             "thumbnail_bytes": r["thumbnail_bytes"],
             "memory_fill": mem,
-            "memory_capacity": self.p["training.memory_capacity"],
-            "training_enabled": self.p["training.enabled"],
+            "memory_capacity": self.training_cfg.memory_capacity,
+            "training_enabled": self.training_cfg.enabled,
             "training_error": t.training_error,
             "learner_down": t.learner_down,
             "learner_pid": t.learner_pid(),

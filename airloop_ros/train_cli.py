@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.isfile(args.state):
         ap.error(f"no state file {args.state}")
     from .engine import Engine
-    from .params import defaults, read_params_file
+    from .settings import defaults, read_params_file
 
     params = read_params_file(args.params_file) if args.params_file else defaults()
     out = os.path.abspath(args.out or args.state)

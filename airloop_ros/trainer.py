@@ -26,7 +26,8 @@ the database to the new model and saves the state.
 State, under the one condition ``wake`` (its lock guards the command list; waiting on it is how
 the thread idles): the learner, the newest snapshot, the error and last losses, the autosave
 bookkeeping. Only this thread changes them once started (a load runs here too), so other threads
-read them without the lock, as single reference reads. The state file's format and paths are
+read them without the lock, as single reference reads. Save, load and autosave are
+:mod:`airloop_ros.trainer_state`'s (a mixin); the state file's format and paths are
 :mod:`airloop_ros.node_state`'s.
 """
 
@@ -42,22 +43,22 @@ from typing import Callable
 import numpy as np
 
 from airloop_core.atomic import remove_stale_temporaries
-from airloop_core.checkpoint import state_from_bytes, state_to_bytes
+from airloop_core.checkpoint import state_to_bytes
 from airloop_core.learner import LifelongLearner
 
 from . import learner_ops
-from .allocator import trim
 from .keyframe_store import KeyframeStore, remove_unreferenced
 from .keyframes import KeyframeSelector
 from .learner_ops import STEP_COUNTERS
 from .learner_process import LearnerProcess
 from .learner_setup import make_snapshot
-from .node_state import (check_overwritable, read_state, resolve_state_path, state_directory, state_file,
-                         write_state)
+from .node_state import state_file
 from .queues import DropOldestQueue
 from .records import Command, Snapshot
 from .retrieval import RetrievalState
+from .settings import NodeConfig
 from .stats import Stats
+from .trainer_state import StateKeeping
 
 __all__ = ["Trainer"]
 
@@ -65,7 +66,7 @@ RESTART_MAX_S = 30.0     # back-off ceiling between learner process restarts
 STABLE_S = 10.0          # a learner up this long is healthy again: the back-off starts over
 
 
-class Trainer:
+class Trainer(StateKeeping):
     """``run()`` is the thread body, until ``stop`` is set (see module docstring).
 
     Callables: ``set_environment(name)`` (admission takes a loaded state's environment),
@@ -73,15 +74,21 @@ class Trainer:
     or verification has work queued), ``last_image()`` (monotonic time of the newest image; None
     before the first), ``reembed_to(snapshot)`` (move the database to a consolidated model; returns
     when done or given up).
+
+    ``config``: the node's configuration; the trainer reads its ``training``, ``state`` and ``reembed``
+    sections, and hands the whole to the state file's check (a state must match the node's model,
+    labels and learner settings; an adopted setting is set on it) and to the learner process, which
+    builds its learner from it.
     """
 
-    def __init__(self, params: dict, learner: LifelongLearner, pushes: DropOldestQueue, retrieval: RetrievalState,
+    def __init__(self, config: NodeConfig, learner: LifelongLearner, pushes: DropOldestQueue, retrieval: RetrievalState,
                  selector: KeyframeSelector, stats: Stats, log, set_environment: Callable[[str], None],
                  wake_reembedder: Callable[[], None], drop: Callable[[str, str], None],
                  stop: threading.Event, busy: Callable[[], bool] | None = None,
                  last_image: Callable[[], float | None] | None = None,
                  reembed_to: Callable[[Snapshot], bool] | None = None):
-        self.p = params
+        self.config = config
+        self.training_cfg, self.state_cfg, self.reembed_cfg = config.training, config.state, config.reembed
         self.learner = learner
         self.pushes = pushes
         self.retrieval = retrieval
@@ -111,14 +118,14 @@ class Trainer:
         self._saved_marker = (self.version, len(retrieval.db))
         self.learner_down: str | None = None
         self._restart_at = 0.0
-        self._backoff = float(params["training.process_restart_s"])
+        self._backoff = float(self.training_cfg.process_restart_s)
         self._up_since = 0.0
         self._consolidated_at: float | None = None   # last_image() when idle time was last used
         # held (a deactivated lifecycle node): no step, no idle consolidation; set from any thread,
         # sent to the learner process by the trainer thread (which alone numbers its messages)
         self.held = False
         self._held_sent = False
-        own = state_file(params)
+        own = state_file(self.state_cfg)
         if own and not os.path.exists(own):
             # no state yet: what a killed earlier run left of one (stores, temporaries) is nobody's
             remove_unreferenced(own, None)
@@ -129,7 +136,7 @@ class Trainer:
 
     @property
     def mode(self) -> str:
-        return self.p["training.mode"]
+        return self.training_cfg.mode
 
     # ---------------------------------------------------------------- views
     @property
@@ -147,9 +154,6 @@ class Trainer:
 
     def learner_pid(self) -> int | None:
         return self.remote.pid if self.remote is not None else None
-
-    def unsaved(self) -> bool:
-        return (self.version, len(self.retrieval.db)) != self._saved_marker
 
     # ---------------------------------------------------------------- commands
     def hold(self, on: bool) -> None:
@@ -210,111 +214,6 @@ class Trainer:
             except Exception as exc:
                 cmd.future.set_exception(exc)
 
-    # ---------------------------------------------------------------- save / load
-    def learner_state(self, include_memory: bool) -> dict:
-        """The learner's state now (process mode: asked of the child, in order with what was sent)."""
-        if self.remote is None:
-            return self.learner.state_dict(include_memory=include_memory)
-        if self.learner_down:
-            # a save does not wait out the back-off: restart now (the log replayed), then ask
-            self._restart_at = 0.0
-            self._poll_remote()
-            if self.learner_down:
-                raise RuntimeError(f"learner process down ({self.learner_down}): its state cannot be saved now")
-        blob = self.remote.request("state", include_memory, timeout=120.0)
-        return state_from_bytes(blob, "learner process state")
-
-    def save(self, path: str, include_memory: bool) -> dict:
-        """Learner + keyframe database to one state file (inside the state directory); all or nothing."""
-        target = resolve_state_path(self.p, path)
-        folder = os.path.dirname(target)
-        if folder == state_directory(self.p):
-            os.makedirs(folder, mode=0o700, exist_ok=True)  # the state directory itself may be new
-        if not os.path.isdir(folder):
-            raise FileNotFoundError(f"folder for state file {path} does not exist: {folder}")
-        check_overwritable(target)
-        learner_state = self.learner_state(include_memory)
-        version = int(learner_state["version"])
-        r = self.retrieval
-        with r.lock:
-            db = r.db
-            arrays = db.state_arrays(extra={"next_keyframe_id": self.selector.next_id,
-                                            "environment": self.learner_env or ""})
-        # The store first (durable, outside the lock: appends go on past the committed length), then
-        # the state file that commits it; the state's other stores go only once it is in place.
-        length = int(arrays["store_length"])
-        store = db.persist_store(target, length)
-        arrays["store_id"] = np.array(store.id)
-        try:
-            write_state(target, learner_state, arrays)
-        except BaseException:
-            if store is not db.store:
-                store.close()
-            raise
-        with r.lock:
-            if r.db is db:
-                db.continue_in(store, length)  # a copy: later keyframes go into it too
-        remove_unreferenced(target, store.id)
-        self._saved_marker = (version, len(arrays["ids"]))
-        self.stats.count("saves")
-        return {"path": target, "model_version": version}
-
-    def install(self, path: str) -> Snapshot:
-        """Replace learner (+ database when the state has one) by ``path``'s; nothing changes on error."""
-        r = self.retrieval
-        path = resolve_state_path(self.p, path)
-        with r.lock:  # the worker must not see a half-swapped learner/database pair
-            state = read_state(path, self.p)
-            self.learner = state.learner
-            db = r.db
-            if state.db is not None:
-                db = state.db
-                self.selector.load_state_dict({"next_id": state.next_keyframe_id})
-            env = self.learner.env_name if self.learner.env_active else None
-            if env:
-                self.set_environment(env)
-            snap = make_snapshot(self.learner)
-            self.latest = snap
-            old = r.db
-            r.install(db, snap)
-            if old is not db and old.has_store() and (not db.has_store() or old.store is not db.store):
-                old.close_store()  # no part reads the replaced database any more (all go through r.db)
-        if self.remote is not None:
-            self._spawn()   # the loaded learner replaces the running one (nothing replayed)
-        if state.db is not None and state.db.has_store() and state.db.store.path is not None:
-            remove_unreferenced(path, state.db.store.id)
-        if state.adopted:
-            for name, (_, theirs) in state.adopted.items():
-                self.p[name] = theirs  # the parameters the status and diagnostics report
-            text = "; ".join(f"{k}: {n!r} -> {f!r}" for k, (n, f) in state.adopted.items())
-            self.stats.set("state_adopted", text)
-            self.log.warning(f"state {path}: adopted the file's settings (state.adopt_config): {text}")
-        self._saved_marker = (snap.version, len(db))
-        return snap
-
-    def load(self, path: str) -> dict:
-        """:meth:`install`, then training restarts and the re-embedder looks at the new pair."""
-        snap = self.install(path)
-        self.training_error = None
-        self.wake_reembedder()
-        self.stats.count("loads")
-        return {"model_version": snap.version, "path": resolve_state_path(self.p, path)}
-
-    def _autosave(self) -> None:
-        period = self.p["autosave_period_s"]
-        path = self.p["state_path"]
-        if not path or period <= 0 or time.monotonic() - self._last_save_mono < period:
-            return
-        self._last_save_mono = time.monotonic()
-        if not self.unsaved():
-            return  # nothing new since the last save
-        try:
-            self.save(path, self.p["autosave_include_memory"])
-            self.log.info(f"autosaved state to {path} (model version {self._saved_marker[0]})")
-            trim()  # a save's temporaries are freed now: hand their pages back
-        except Exception as exc:
-            self.drop("autosave_error", f"{type(exc).__name__}: {exc}")
-
     # ---------------------------------------------------------------- consolidation
     def consolidate(self, steps: int, save: bool = True, interrupt: Callable[[], bool] | None = None) -> dict:
         """Up to ``steps`` steps on the memory, the database moved to the new model, the state saved.
@@ -347,11 +246,12 @@ class Trainer:
                 self.stats.count("snapshots")
         snap = self.latest
         reembedded = False
-        if done and self.p["reembed.enabled"] and self.reembed_to is not None:
+        if done and self.reembed_cfg.enabled and self.reembed_to is not None:
             reembedded = bool(self.reembed_to(snap))
         saved = False
-        if save and self.p["state_path"] and (done or self.unsaved()):
-            self.save(self.p["state_path"], self.p["autosave_include_memory"])
+        st = self.state_cfg
+        if save and st.path and (done or self.unsaved()):
+            self.save(st.path, st.autosave_include_memory)
             saved = True
         self.stats.count("consolidations")
         self.stats.count("consolidation_steps", done)
@@ -360,16 +260,16 @@ class Trainer:
 
     def _idle_check(self) -> None:
         """``training.idle_after_s`` without an image: consolidate once, until images come again."""
-        after = self.p["training.idle_after_s"]
+        after = self.training_cfg.idle_after_s
         last = self.last_image()
-        if (after <= 0 or last is None or not self.p["training.enabled"] or self.training_error or self.learner_down
+        if (after <= 0 or last is None or not self.training_cfg.enabled or self.training_error or self.learner_down
                 or self.held):
             return
         if last == self._consolidated_at or time.monotonic() - last < after:
             return
         self._consolidated_at = last
         try:
-            out = self.consolidate(self.p["training.idle_steps"],
+            out = self.consolidate(self.training_cfg.idle_steps,
                                    interrupt=lambda: self.stop.is_set() or self.last_image() != last)
             self.log.info(f"idle for {after:.0f} s: consolidated {out['steps']} steps (model version "
                           f"{out['model_version']}, re-embedded {out['reembedded']}, saved {out['saved']}) "
@@ -380,7 +280,7 @@ class Trainer:
 
     # ---------------------------------------------------------------- training (thread mode)
     def _owe(self) -> None:
-        per_keyframe = self.p["training.steps_per_keyframe"]
+        per_keyframe = self.training_cfg.steps_per_keyframe
         before = self._owed_total
         self._owed_total += per_keyframe
         self.step_credit += per_keyframe
@@ -416,18 +316,18 @@ class Trainer:
         self.stats.count(STEP_COUNTERS[kind])
         self.last_losses = {k: float(v) for k, v in out.items()}
         # relative to the newest snapshot (a load replaces it with the loaded model's)
-        if self.version - self.latest.version >= self.p["training.snapshot_every_steps"]:
+        if self.version - self.latest.version >= self.training_cfg.snapshot_every_steps:
             self.latest = make_snapshot(self.learner)
             self.stats.count("snapshots")
             self.wake_reembedder()
         return True
 
     def run(self) -> None:
-        if self.mode == "process" and self.p["training.enabled"]:   # a frozen node needs no learner process
+        t = self.training_cfg
+        if self.mode == "process" and t.enabled:   # a frozen node needs no learner process
             self._run_process()
             return
-        p = self.p
-        extra_period = 1.0 / p["training.max_steps_per_s"] if p["training.max_steps_per_s"] > 0 else 0.0
+        extra_period = 1.0 / t.max_steps_per_s if t.max_steps_per_s > 0 else 0.0
         last_extra = 0.0
         while not self.stop.is_set():
             self._drain_pushes()  # first: a command about a keyframe (a verified loop) finds it stored
@@ -435,8 +335,8 @@ class Trainer:
             self._autosave()
             self._idle_check()
             idle = True
-            per_keyframe = p["training.steps_per_keyframe"]
-            if p["training.enabled"] and self.training_error is None and not self.held and not self.busy():
+            per_keyframe = t.steps_per_keyframe
+            if t.enabled and self.training_error is None and not self.held and not self.busy():
                 if per_keyframe == 0 or self.step_credit >= 1:
                     if per_keyframe:
                         self.step_credit -= 1   # spent even when the memory cannot serve it yet, as in the benchmark
@@ -455,8 +355,8 @@ class Trainer:
         point with the newest snapshot's weights and the log replayed (a restart)."""
         r = self.remote
         if r is None:
-            r = self.remote = LearnerProcess(self.p, self.latest.model,
-                                             log_size=2 * self.p["training.memory_capacity"] + 256,
+            r = self.remote = LearnerProcess(self.config, self.latest.model,
+                                             log_size=2 * self.training_cfg.memory_capacity + 256,
                                              on_events=self._on_remote_events, on_snapshot=self._on_snapshot)
         if replay and r.restore is not None:
             state = r.restore
@@ -511,7 +411,7 @@ class Trainer:
             self.log.info(f"learner process restarted (pid {r.pid}) from model version {self.latest.version}, "
                           f"{len(r.log)} keyframes and operations replayed")
         elif self.learner_down is None and now - self._up_since > STABLE_S:
-            self._backoff = float(self.p["training.process_restart_s"])
+            self._backoff = float(self.training_cfg.process_restart_s)
 
     def _run_process(self) -> None:
         """Process mode's round; the child stays up after ``stop`` for a final save (:meth:`close`)."""
@@ -521,7 +421,7 @@ class Trainer:
             self._run_commands()
             self._poll_remote()
             # held: a deactivated node, or training.enabled turned off at runtime
-            held = self.held or not self.p["training.enabled"]
+            held = self.held or not self.training_cfg.enabled
             if held != self._held_sent and self.learner_down is None:
                 self.remote.send("hold", held, logged=False)
                 self._held_sent = held

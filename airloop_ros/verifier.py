@@ -74,9 +74,10 @@ from .fleet_wire import SharedKeyframe
 from .queues import DropOldestQueue
 from .records import Matches
 from .retrieval import RetrievalState
+from .settings import DepthConfig, RetrievalConfig, VerificationConfig
 from .stats import Stats
 
-__all__ = ["VerificationStage", "SKIP_REASONS", "scale_intrinsics"]
+__all__ = ["VerificationStage", "SKIP_REASONS", "fetch_count", "scale_intrinsics"]
 
 # Why a keyframe or a match was not verified (counted as verification_skipped.<reason>).
 SKIP_REASONS = {
@@ -107,14 +108,25 @@ def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, 
     return k
 
 
-class VerificationStage:
-    """``__call__(Matches)`` (worker thread), ``run()`` (its own thread), ``set_camera_info``, ``view()``."""
+def fetch_count(verification: VerificationConfig, retrieval: RetrievalConfig) -> int:
+    """Own matches retrieval fetches per keyframe for verification: the top ``verification.top_k`` are
+    verified and at most ``retrieval.max_candidates`` published, so the larger of the two."""
+    return max(retrieval.max_candidates, verification.top_k)
 
-    def __init__(self, params: dict, retrieval: RetrievalState, pairing: DepthPairing | None, stats: Stats, log,
+
+class VerificationStage:
+    """``__call__(Matches)`` (worker thread), ``run()`` (its own thread), ``set_camera_info``, ``view()``,
+    ``fetch_count()`` (asked by the worker).
+
+    Sections read: ``verification`` (``shed_queue`` at each keyframe: a runtime parameter),
+    ``retrieval`` (``max_candidates``: how many are published), ``depth`` (``wait_s``).
+    """
+
+    def __init__(self, cfg: VerificationConfig, retrieval_cfg: RetrievalConfig, depth_cfg: DepthConfig,
+                 retrieval: RetrievalState, pairing: DepthPairing | None, stats: Stats, log,
                  output: Callable[[Matches], None], drop: Callable[[str, str], None], stop: threading.Event,
                  on_verified: Callable[[int, int], None] | None = None, fleet=None):
-        p = params
-        self.p = p
+        self.cfg, self.retrieval_cfg, self.depth_cfg = cfg, retrieval_cfg, depth_cfg
         self.retrieval = retrieval
         self.pairing = pairing
         self.stats = stats
@@ -124,12 +136,10 @@ class VerificationStage:
         self.stop = stop
         self.on_verified = on_verified
         self.fleet = fleet
-        self.queue = DropOldestQueue(p["verification.queue_size"])
-        self.extractor = FeatureExtractor(FeatureConfig(kind=p["verification.features"],
-                                                        n_features=p["verification.n_features"],
-                                                        detect_width=p["verification.detect_width"],
-                                                        cloud_points=p["verification.cloud_points"]))
-        body = pose_to_matrix(np.asarray(p["verification.body_T_camera"], np.float64))
+        self.queue = DropOldestQueue(cfg.queue_size)
+        self.extractor = FeatureExtractor(FeatureConfig(kind=cfg.features, n_features=cfg.n_features,
+                                                        detect_width=cfg.detect_width, cloud_points=cfg.cloud_points))
+        body = pose_to_matrix(np.asarray(cfg.body_T_camera, np.float64))
         # verification.depth_fallback is decided per pair (_depth_policy), so the verifier keeps its default.
         # Replaced whole (set_body_T_camera) when tf gives the extrinsics: a verification in progress
         # keeps the verifier it started with.
@@ -221,7 +231,7 @@ class VerificationStage:
         if self.pairing is None:
             return None
         if depth is None:
-            depth = self.pairing.take(result.frame.stamp_ns, self.p["depth.wait_s"])
+            depth = self.pairing.take(result.frame.stamp_ns, self.depth_cfg.wait_s)
         if depth is None:
             self.stats.count("verification_without_depth")
             if self.pairing.evicted_near(result.frame.stamp_ns):
@@ -262,7 +272,7 @@ class VerificationStage:
             shareable = distortion is None or distortion.identity
             self.fleet.own_features(result.keyframe_id, feats if shareable else None, K)
         own, near, foreign = _split(result)
-        top = own[:self.p["verification.top_k"]] + near + foreign[:self._fleet_top_k()]
+        top = own[:self.cfg.top_k] + near + foreign[:self._fleet_top_k()]
         checks: list = [None] * len(result.matches)
         if camera is None:
             if top:
@@ -270,9 +280,9 @@ class VerificationStage:
         elif feats is not None:
             # Own matches best first, until as many as can be published are decided: the rest
             # could not change what _publish sends, and each costs a feature fit.
-            wanted = self.p["retrieval.max_candidates"]
-            required = self.p["verification.required"]
-            shed_at = self.p["verification.shed_queue"]
+            wanted = self.retrieval_cfg.max_candidates
+            required = self.cfg.required
+            shed_at = self.cfg.shed_queue
             loaded = bool(shed_at) and self._waiting() >= shed_at
             tries = 1 if loaded else len(top)  # under load: the best one only
             settled = tried = 0
@@ -313,8 +323,12 @@ class VerificationStage:
 
     def _depth_policy(self, query_env: str, match_env: str) -> bool:
         """verification.depth_fallback for this pair: may the depth registration decide it?"""
-        policy = self.p["verification.depth_fallback"]
+        policy = self.cfg.depth_fallback
         return policy == "always" or (policy == "cross_environment" and query_env != match_env)
+
+    def fetch_count(self) -> int:
+        """Own matches the worker retrieves per keyframe for this stage (:func:`fetch_count`)."""
+        return fetch_count(self.cfg, self.retrieval_cfg)
 
     def _fleet_top_k(self) -> int:
         return self.fleet.top_k if self.fleet is not None else 0
@@ -350,7 +364,7 @@ class VerificationStage:
             self._skip("feature_kind_mismatch")
             return None
         # the depth registration costs several feature fits: under load it goes first, before keyframes do
-        loaded = self._waiting() >= self.p["verification.depth_max_queue"] and not first
+        loaded = self._waiting() >= self.cfg.depth_max_queue and not first
         verifier = self.verifier  # one extrinsics for the whole fit
         res = verifier.verify(query, match, K, depth_fallback=depth_policy and not loaded, distortion=distortion)
         if depth_policy and loaded and verifier.depth_applies(res, query, match):
@@ -373,7 +387,7 @@ class VerificationStage:
 
     def _mono_allowed(self) -> bool:
         """verification.mono: 'always', 'never', or 'without_depth' (only while no depth stream exists)."""
-        policy = self.p["verification.mono"]
+        policy = self.cfg.mono
         if policy == "without_depth":
             return self.pairing is None or self.pairing.received == 0
         return policy == "always"
@@ -381,16 +395,16 @@ class VerificationStage:
     def _publish(self, result: Matches, checks: list) -> None:
         """Own appearance matches up to retrieval.max_candidates, accepted proximity ones, other robots'."""
         keep = [i for i, c in enumerate(checks)
-                if not self.p["verification.required"] or (c is not None and c.accepted)]
+                if not self.cfg.required or (c is not None and c.accepted)]
         own, near, foreign = _split(result, keep)
         near = [i for i in near if checks[i] is not None and checks[i].accepted]  # a proximity guess needs its check
-        chosen = own[:self.p["retrieval.max_candidates"]] + near + foreign[:self._fleet_top_k()]
+        chosen = own[:self.retrieval_cfg.max_candidates] + near + foreign[:self._fleet_top_k()]
         for i in chosen:
             m, rec = result.matches[i]
             c = checks[i]
             if c is not None and c.accepted and self.on_verified is not None and not isinstance(rec, SharedKeyframe):
                 self.on_verified(result.keyframe_id, int(m.id))
-        if chosen or not self.p["verification.required"]:
+        if chosen or not self.cfg.required:
             self.output(dataclasses.replace(result, matches=tuple(result.matches[i] for i in chosen),
                                             checks=tuple(checks[i] for i in chosen),
                                             sources=tuple(result.source(i) for i in chosen)))

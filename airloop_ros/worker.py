@@ -49,6 +49,7 @@ from .proximity import ProximityMap
 from .queues import DropOldestQueue
 from .records import Frame, Matches, Snapshot
 from .retrieval import RetrievalState
+from .settings import EnvironmentConfig, OdomConfig, RetrievalConfig, TrainingConfig
 from .stats import Stats
 from .trunk_cache import TrunkCache
 
@@ -63,20 +64,29 @@ class Worker:
     (the trainer's newest); ``on_matches(Matches)``; ``begin_environment(name)``
     (automatic environments); ``wake_trainer()`` after a keyframe is queued for
     it; ``drop(reason, detail)``; ``on_keyframe(Matches)`` for every keyframe
-    that has a pose, before its matches (one without is counted as ``keyframes_without_pose``).
-    With verification on, ``max(retrieval.max_candidates, verification.top_k)``
-    matches are retrieved (the verifier publishes at most max_candidates).
+    that has a pose, before its matches (one without is counted as ``keyframes_without_pose``);
+    ``fetch_count() -> int``: how many own matches to retrieve per keyframe, asked of whoever
+    checks them (:meth:`VerificationStage.fetch_count`); default ``retrieval.max_candidates``.
+    ``verifies``: the matches go to verification, so a keyframe's depth image stays paired for it.
+
+    Sections read: ``retrieval`` (gates, exclusions; the gates at each keyframe: runtime
+    parameters), ``odom`` (``wait_s``), ``training`` (``enabled``), ``environment``.
     """
 
-    def __init__(self, params: dict, frames: DropOldestQueue, pushes: DropOldestQueue, history: PoseHistory,
+    def __init__(self, retrieval_cfg: RetrievalConfig, odom_cfg: OdomConfig, training_cfg: TrainingConfig,
+                 environment_cfg: EnvironmentConfig, frames: DropOldestQueue, pushes: DropOldestQueue, history: PoseHistory,
                  selector: KeyframeSelector, retrieval: RetrievalState, stats: Stats, log,
                  embed: Callable[[Snapshot, np.ndarray], np.ndarray], latest: Callable[[], Snapshot],
                  on_matches: Callable[[Matches], None], begin_environment: Callable[[str], object],
                  wake_trainer: Callable[[], None], drop: Callable[[str, str], None],
                  stop: threading.Event, on_keyframe: Callable[[Matches], None] | None = None, fleet=None,
                  trunk: TrunkCache | None = None, pairing: DepthPairing | None = None,
-                 proximity: ProximityMap | None = None):
-        self.p = params
+                 proximity: ProximityMap | None = None, fetch_count: Callable[[], int] | None = None,
+                 verifies: bool = False):
+        self.retrieval_cfg, self.odom_cfg = retrieval_cfg, odom_cfg
+        self.training_cfg, self.environment_cfg = training_cfg, environment_cfg
+        self.fetch_count = fetch_count or (lambda: self.retrieval_cfg.max_candidates)
+        self.verifies = verifies
         self.frames = frames
         self.pushes = pushes
         self.history = history
@@ -107,10 +117,7 @@ class Worker:
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
         self.label_correction: np.ndarray | None = None
-        # verification checks the top verification.top_k matches: retrieve that many
-        self._k = max(params["retrieval.max_candidates"],
-                      params["verification.top_k"] if params["verification.enabled"] else 0)
-        self._env = params["environment.initial"]  # environment of the last frame
+        self._env = environment_cfg.initial  # environment of the last frame
         self._env_keyframes = 0  # keyframes in it (auto environments)
         self._auto_env_count = 0
 
@@ -138,7 +145,7 @@ class Worker:
         stamp = f.stamp_ns * 1e-9
         latest = self.history.latest_stamp
         if (latest is None and self.expect_odometry) or (latest is not None and stamp > latest):
-            remaining = self.p["odom.wait_s"] - (time.monotonic() - f.t_enqueue)
+            remaining = self.odom_cfg.wait_s - (time.monotonic() - f.t_enqueue)
             if remaining > 0:
                 self.history.wait_until(stamp, remaining)
         return self.history.lookup(stamp)
@@ -146,10 +153,10 @@ class Worker:
     def _other_environment_gate(self) -> float:
         """The similarity a match from another environment needs: lower until today is tied into the older
         map (retrieval.min_similarity_other_environment), then the usual gate (proximity finds those places)."""
-        p = self.p
+        c = self.retrieval_cfg
         if self.proximity is not None and self.proximity.tied_in:
-            return p["retrieval.min_similarity"]
-        return p["retrieval.min_similarity_other_environment"]
+            return c.min_similarity
+        return c.min_similarity_other_environment
 
     def _near(self, desc: np.ndarray, pose, found) -> tuple:
         """Proximity matches of a new keyframe (under the retrieval lock): (Match, record) pairs, nearest first."""
@@ -173,7 +180,7 @@ class Worker:
         try:
             kept = self._process(f)
         finally:
-            if self.pairing is not None and not (kept and self.p["verification.enabled"]):
+            if self.pairing is not None and not (kept and self.verifies):
                 self.pairing.discard(f.stamp_ns)  # only a keyframe's depth is verified
 
     def _process(self, f: Frame) -> bool:
@@ -191,7 +198,7 @@ class Worker:
         kid = self.selector.consider(stamp, pose)
         if kid is None:
             return False
-        p = self.p
+        c = self.retrieval_cfg
         r = self.retrieval
         if not r.reembed:
             newest = self.latest()
@@ -209,9 +216,9 @@ class Worker:
                 desc, feats = d[0], feats[0]
             else:
                 desc = self.embed(snap, seen[None])[0]
-            gate, other = p["retrieval.min_similarity"], self._other_environment_gate()
-            found = r.db.query(desc, f.env, stamp, self._k, min(gate, other),
-                               p["retrieval.exclude_recent_s"], p["retrieval.exclude_recent_keyframes"])
+            gate, other = c.min_similarity, self._other_environment_gate()
+            found = r.db.query(desc, f.env, stamp, self.fetch_count(), min(gate, other),
+                               c.exclude_recent_s, c.exclude_recent_keyframes)
             pairs = tuple((m, rec) for m, rec in ((m, r.db.record(m.id)) for m in found)
                           if m.similarity >= gate or rec.env != f.env)
             found = [m for m, _ in pairs]
@@ -242,7 +249,7 @@ class Worker:
                                  "~/keyframes [further ones only counted: keyframes_without_pose]")
             self.stats.count("keyframes_without_pose")
         self.on_matches(result)
-        if pose is not None and p["training.enabled"]:
+        if pose is not None and self.training_cfg.enabled:
             correction = self.label_correction
             label_pose = pose if correction is None else matrix_to_pose(correction @ pose_to_matrix(pose))
             meta = FrameMeta(id=kid, stamp=stamp, env=f.env, pose=label_pose)
@@ -250,8 +257,8 @@ class Worker:
                 self.drop("memory_queue_full", "training falls behind the keyframe rate")
             self.wake_trainer()
         self._env_keyframes += 1
-        n = p["environment.auto_every_keyframes"]
+        n = self.environment_cfg.auto_every_keyframes
         if n > 0 and self._env_keyframes >= n:
             self._auto_env_count += 1
-            self.begin_environment(f"{p['environment.initial']}_{self._auto_env_count}")
+            self.begin_environment(f"{self.environment_cfg.initial}_{self._auto_env_count}")
         return True

@@ -48,6 +48,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+from bags_tools.arguments import non_negative_number, positive_number
+
 NODE_NAME = "airloop_bag_player"
 CLOCK_TOPIC = "/clock"
 ACK_TIMEOUT_S = 5.0
@@ -59,26 +61,6 @@ def parse_remap(text: str) -> tuple[str, str]:
     if not sep or not src.strip() or not dst.strip():
         raise argparse.ArgumentTypeError(f"remap must look like /from:=/to, got {text!r}")
     return src.strip(), dst.strip()
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return v
-
-
-def _non_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return v
 
 
 def _count(text: str) -> int:
@@ -93,21 +75,21 @@ def _count(text: str) -> int:
 
 def _configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("bag", help="rosbag2 folder (MCAP or sqlite3)")
-    p.add_argument("--rate", type=_positive, default=1.0, help="playback speed factor (default 1.0)")
+    p.add_argument("--rate", type=positive_number, default=1.0, help="playback speed factor (default 1.0)")
     p.add_argument("--loop", action="store_true", help="replay until interrupted")
     p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                    help="play only these topics (bag names; commas also separate)")
     p.add_argument("--remap", action="append", type=parse_remap, default=[], metavar="FROM:=TO",
                    help="publish bag topic FROM on TO (repeatable)")
-    p.add_argument("--start", type=_non_negative, default=0.0, help="skip the first S seconds of the bag")
-    p.add_argument("--duration", type=_positive, default=None, help="play only S seconds from --start")
-    p.add_argument("--clock-hz", type=_non_negative, default=100.0,
+    p.add_argument("--start", type=non_negative_number, default=0.0, help="skip the first S seconds of the bag")
+    p.add_argument("--duration", type=positive_number, default=None, help="play only S seconds from --start")
+    p.add_argument("--clock-hz", type=non_negative_number, default=100.0,
                    help="/clock ticks per second of bag time between messages (0: no /clock)")
     p.add_argument("--best-effort", action="store_true", help="publish data topics best effort (default reliable)")
     p.add_argument("--qos-depth", type=_count, default=100, help="keep-last history depth (default 100)")
     p.add_argument("--wait-for-subscribers", type=_count, default=0, metavar="N",
                    help="wait until every published topic has N subscribers")
-    p.add_argument("--wait-timeout", type=_positive, default=30.0, help="seconds to wait for subscribers")
+    p.add_argument("--wait-timeout", type=positive_number, default=30.0, help="seconds to wait for subscribers")
     p.add_argument("--quiet", action="store_true", help="no summary line")
     return p
 

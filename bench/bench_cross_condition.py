@@ -18,7 +18,7 @@ accepted are correct (within 0.5 m and 5 deg of the ground-truth relative pose),
 their outcomes (every accepted wrong pair is a false accept), the median time per verification, and
 the median NEES of the correct metric poses (the covariance's calibration: 5.3 if it fits).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_cross_condition.py [--seed 5] [--features orb|sift]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_cross_condition [--seed 5] [--features orb|sift]
         [--mode features|depth|both] [--wrong 2]
 """
 
@@ -29,20 +29,19 @@ import collections
 import json
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose  # noqa: E402
-from airloop_core.groundtruth import pose_differences  # noqa: E402
-from airloop_core.verification.depth_registration import RegistrationConfig, depth_samples, register  # noqa: E402
-from airloop_core.verification.features import FeatureConfig, FeatureExtractor  # noqa: E402
-from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA, camera_to_body  # noqa: E402
-from airloop_core.verification.verifier import Verifier, VerifierConfig  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
-from bags_tools.synth.mounting import MOUNT  # noqa: E402
+from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose
+from airloop_core.groundtruth import pose_differences
+from airloop_core.verification.depth_registration import RegistrationConfig, depth_samples, register
+from airloop_core.verification.features import FeatureConfig, FeatureExtractor
+from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA, camera_to_body
+from airloop_core.verification.verifier import Verifier, VerifierConfig
+from bags_tools.synth import world
+from bags_tools.synth.mounting import MOUNT
+from bench.results import write_text
 
 CONDITIONS = ("meadow_summer", "meadow_fog", "meadow_night", "meadow_winter")
 
@@ -79,7 +78,7 @@ def _nees(T_est, cov, pose_match, pose_query) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_cross_condition", description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--features", choices=("orb", "sift"), default="orb")
     ap.add_argument("--mode", choices=("features", "depth", "both"), default="features")
@@ -94,14 +93,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.dump and args.mode != "depth":
         ap.error("--dump needs --mode depth")
-    dump = open(args.dump, "w") if args.dump else None
+    dump = [] if args.dump else None   # JSON lines, written at the end
     fcfg = FeatureConfig(kind=args.features, cloud_points=1024 if args.mode == "both" else 0)
     fx = FeatureExtractor(fcfg)
     keyframes = list(world.generate(args.seed, ["meadow_summer"], args.frames))[::2]
     K, size = keyframes[0].K, keyframes[0].depth.shape
     if args.mode == "depth":
         feats = [depth_samples(r.depth) for r in keyframes]
-        ver = _Depth(OPEN if dump else None)
+        ver = _Depth(OPEN if dump is not None else None)
         check = lambda q, m: ver.verify(q, m, K, size)  # noqa: E731
         describe = lambda r: depth_samples(r.depth)  # noqa: E731
     else:
@@ -148,16 +147,16 @@ def main(argv=None) -> int:
               f"wrong pairs {n_wrong}, {dict(wrong_out)}, false accepts {wrong_out['accepted']} | "
               f"median {1000 * np.median(times):.0f} ms per verification | NEES of the correct ones: median "
               f"{np.median(nees) if nees else float('nan'):.1f} (chi-square 6 DoF: 5.3)", flush=True)
-    if dump:
-        dump.close()
+    if dump is not None:
+        write_text(args.dump, "".join(dump))
     return 0
 
 
-def _dump(f, cond, kind, res, te, re, dist):
-    if f is None:
+def _dump(lines, cond, kind, res, te, re, dist):
+    if lines is None:
         return
     g = res.reg
-    f.write(json.dumps({"condition": cond, "pair": kind, "distance_m": round(float(dist), 2), "reason": g.reason,
+    lines.append(json.dumps({"condition": cond, "pair": kind, "distance_m": round(float(dist), 2), "reason": g.reason,
                         "inliers": g.inliers, "overlap": g.overlap, "balanced_overlap": g.balanced_overlap,
                         "constraint": g.constraint, "violation": g.free_space_violation, "rmse_m": g.rmse_m, "t_err_m": min(te, 1e9),
                         "r_err_deg": min(re, 1e9)}) + "\n")

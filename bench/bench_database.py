@@ -28,7 +28,7 @@ Each dim's state file and store (gigabytes) are deleted as soon as that dim
 is measured, and the folder the bench made at the end (also on Ctrl-C or
 SIGTERM); with ``--dir`` the folder itself is kept.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_database.py [--keyframes 100000] [--dims 64,1024]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_database [--keyframes 100000] [--dims 64,1024]
         [--features 500] [--dir /tmp/x] [--json out.json]
 """
 
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import platform
 import shutil
 import signal
@@ -47,18 +46,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from bench.process_memory import rss_mib  # noqa: E402
-from airloop_core.verification import LocalFeatures  # noqa: E402
-from airloop_ros.database import KeyframeDatabase  # noqa: E402
-from airloop_ros.keyframe_store import KeyframeStore, remove_unreferenced  # noqa: E402
-from airloop_ros.params import validate  # noqa: E402
-from airloop_ros.testing import TINY  # noqa: E402
-from airloop_ros.testing.synthetic import place_image  # noqa: E402
-from airloop_core.checkpoint import load_checkpoint  # noqa: E402
-from airloop_ros.learner_setup import learner_from_params  # noqa: E402
-from airloop_ros.node_state import write_state  # noqa: E402
+from bench.process_memory import rss_mib
+from airloop_core.verification import LocalFeatures
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.keyframe_store import KeyframeStore, remove_unreferenced
+from airloop_ros.params import validate
+from airloop_ros.testing import TINY
+from airloop_ros.testing.synthetic import place_image
+from airloop_core.checkpoint import load_checkpoint
+from airloop_ros.learner_setup import learner_from_params
+from airloop_ros.node_state import write_state
+from bench.results import write_json
 
 SIZES = {64: (60, 80), 1024: (120, 160)}
 
@@ -152,7 +150,7 @@ def one(dim: int, args, folder: Path) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_database", description=__doc__.splitlines()[0])
     ap.add_argument("--keyframes", type=int, default=100_000)
     ap.add_argument("--dims", default="64,1024")
     ap.add_argument("--features", type=int, default=500)
@@ -184,8 +182,7 @@ def main() -> None:
         if args.dir is None:
             shutil.rmtree(folder, ignore_errors=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"platform": platform.platform(), "rows": rows}, indent=1))
+        write_json(args.json, {"platform": platform.platform(), "rows": rows})
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The node with its DEFAULT parameters on the project's synthetic world, replayed over DDS at 10 Hz.
 
-    .venv/bin/python bench/bench_defaults.py [--bag /tmp/w] [--seed 7] [--frames-per-env 600]
+    .venv/bin/python -m bench.bench_defaults [--bag /tmp/w] [--seed 7] [--frames-per-env 600]
         [--envs meadow_summer,city] [--rate 1] [--warmup-s 20] [--out /tmp/bench_defaults]
         [-p name:=value ...]   (overrides, to compare against the defaults; none by default)
 
@@ -21,9 +21,7 @@ Prints one JSON object (also written to ``OUT/bench_defaults.json``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import random
 import subprocess
 import sys
 import threading
@@ -31,6 +29,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.results import write_json
+from bench.seed_runs import own_ros_domain
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -53,7 +54,8 @@ def read_ground_truth(bag: Path) -> dict[int, np.ndarray]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_defaults",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", default="/tmp/w")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--frames-per-env", type=int, default=600)
@@ -63,8 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/bench_defaults")
     ap.add_argument("-p", dest="overrides", action="append", default=[], help="node parameter name:=value")
     args = ap.parse_args(argv)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 200))
+    own_ros_domain()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     bag = Path(args.bag)
@@ -169,8 +170,7 @@ def main(argv=None) -> int:
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
         "cpus": os.cpu_count(),
     }
-    (out / "bench_defaults.json").write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    print(write_json(out / "bench_defaults.json", result, indent=2))
     return 0
 
 

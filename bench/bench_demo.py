@@ -24,7 +24,7 @@ when the interval contains 0.
 Each run happens in a ROS domain of its own (random); every process started is stopped
 (``run_replay``); the work folders (bags, states, logs) are removed unless ``--keep``.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo.py [--seeds 51 52 53 54 55]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_demo [--seeds 51 52 53 54 55]
         [--envs meadow_summer,meadow_winter,city] [--frames-per-env 240] [--odom-noise 1.0]
         [--play-rate 1.0] [--together] [--node-param KEY:=VALUE ...] [--json out.json] [--keep]
 """
@@ -32,25 +32,20 @@ Each run happens in a ROS domain of its own (random); every process started is s
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import random
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.metrics.paired import paired_difference  # noqa: E402
-from bench.results import jsonable  # noqa: E402
-from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
-from airloop_ros.scoring import evaluate, evaluate_verified
+from airloop_core.metrics.paired import paired_difference
 from airloop_ros.demo import add_world_arguments
 from airloop_ros.params import read_params_file
+from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
+from airloop_ros.scoring import evaluate, evaluate_verified
+from bench.results import jsonable, write_json
+from bench.seed_runs import environments, node_params, own_ros_domain, work_folder
 
 LEARNING, FROZEN = NODES
 # (key, label): what each node is scored on, per environment and as the mean over environments.
@@ -209,7 +204,7 @@ def tables(results: list[dict], pairs: dict, envs: list[str]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_demo", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53, 54, 55],
                     help="world seeds (default: seeds no test or other benchmark uses)")
     add_world_arguments(ap)
@@ -220,51 +215,33 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", action="store_true", help="keep the work folders (bags, states, logs, graphs)")
     args = ap.parse_args(argv)
-    for kv in args.node_param:
-        if ":=" not in kv or not kv.split(":=", 1)[0]:
-            ap.error(f"--node-param needs KEY:=VALUE, got {kv!r}")
-    if len(set(args.seeds)) != len(args.seeds):
-        ap.error(f"--seeds must be distinct, got {args.seeds}")
-    envs = [e.strip() for e in args.envs.split(",") if e.strip()]
-    if not envs:
-        ap.error("--envs names no environment")
-    if args.frames_per_env < 1:
-        ap.error(f"--frames-per-env must be >= 1, got {args.frames_per_env}")
-    extra = dict(kv.split(":=", 1) for kv in args.node_param)
+    extra = node_params(ap, args.node_param)
+    envs = environments(ap, args.seeds, args.envs, args.frames_per_env, "--frames-per-env")
     p = read_params_file(PRESET)
     p.update(extra)  # the exclusion the nodes run with is the one they are scored with
     excl_s, excl_n = float(p["retrieval.exclude_recent_s"]), int(p["retrieval.exclude_recent_keyframes"])
-    os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 200))
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    print(f"load average at start: {os.getloadavg()}; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}; "
+    domain = own_ros_domain()
+    print(f"load average at start: {os.getloadavg()}; ROS_DOMAIN_ID {domain}; "
           f"{'together' if args.together else 'one replay per node'}; node params {extra or 'preset only'}; "
           f"exclusion {excl_s} s / {excl_n} keyframes", flush=True)
     t0 = time.monotonic()
     results = []
     for i, seed in enumerate(args.seeds):
-        work = Path(tempfile.mkdtemp(prefix=f"bench_demo_{seed}_"))
-        try:
+        with work_folder("bench_demo", seed, args.keep) as work:
             results.append(run_seed(i, seed, args, envs, extra, excl_s, excl_n, work))
-        finally:
-            if args.keep:
-                print(f"[seed {seed}] kept {work}", flush=True)
-            else:
-                shutil.rmtree(work, ignore_errors=True)
         print(f"[seed {seed}] done in {results[-1]['wall_s']} s", flush=True)
     pairs = paired(results, envs)
     print()
     print(tables(results, pairs, envs))
     print(f"\ntotal {time.monotonic() - t0:.0f} s")
     if args.json:
-        from airloop_core.atomic import atomic_write_text
-
         doc = {"config": {"seeds": args.seeds, "envs": envs, "frames_per_env": args.frames_per_env,
                           "odom_noise": args.odom_noise, "play_rate": args.play_rate, "threshold": args.threshold,
                           "gt_dist": args.gt_dist, "gt_yaw": args.gt_yaw, "together": args.together,
                           "node_params": extra, "exclude_recent_s": excl_s, "exclude_recent_keyframes": excl_n,
                           "preset": "airloop_ros/config/synthetic.yaml"},
                "seeds": results, "paired_learning_minus_frozen": pairs}
-        atomic_write_text(args.json, json.dumps(jsonable(doc), indent=1))
+        write_json(args.json, jsonable(doc))
         print(f"wrote {args.json}")
     return 0
 

@@ -1,6 +1,6 @@
 """``make demo``'s world through the engine in-process, one frame at a time: learning vs frozen without CPU contention.
 
-Why: in ``bench/bench_demo.py`` (real time, real ROS processes) the learning node scores below
+Why: in ``bench.bench_demo`` (real time, real ROS processes) the learning node scores below
 the frozen one. Its suspects are CPU contention (the learning node drops verification jobs),
 queries and stored keyframes described by different model versions while re-embedding catches
 up, and the training itself. This bench takes the first two away: the same world, the same
@@ -11,7 +11,7 @@ re-embedded with the query model. Nothing can be dropped for lack of CPU, and ev
 database of its own model version. If learning still scores below frozen here, the training
 itself is what costs; if not, the real-time node's deficit is its scheduling.
 
-Scored like ``bench/bench_demo.py`` (``airloop_ros.scoring.evaluate`` / ``evaluate_verified``, the
+Scored like ``bench.bench_demo`` (``airloop_ros.scoring.evaluate`` / ``evaluate_verified``, the
 preset's exclusion), paired over world seeds with a Student-t 95 % interval. Also reported: the
 share of candidates whose match descriptor's model version differs from the query's.
 
@@ -26,39 +26,34 @@ node's ``retrieval.min_similarity`` does on its own descriptors
 (:mod:`airloop_core.similarity_gate`), with the revisits it keeps and the verification work it hands
 on, beside the fixed gate's.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_demo_sync.py [--seeds 51 52 53]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_demo_sync [--seeds 51 52 53]
         [--no-sync-reembed] [--oracle] [--odom-noise 1.0] [--node-param KEY:=VALUE ...] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
-from bench_demo import (  # noqa: E402
-    FROZEN, LEARNING, METRICS, env_mean, env_scores, learning_minus_frozen, paired, tables, verdict,
-)
-
-from airloop_core.atomic import atomic_write_text  # noqa: E402
-from airloop_core.geometry import yaw_from_quat  # noqa: E402
-from airloop_core.images import DepthImage  # noqa: E402
-from airloop_core.metrics.paired import paired_difference  # noqa: E402
-from airloop_ros.replay import PRESET, Match
-from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, matched_gate, retrieval_recall
+from airloop_core.geometry import yaw_from_quat
+from airloop_core.images import DepthImage
+from airloop_core.metrics.paired import paired_difference
+from airloop_ros.engine import Engine
 from airloop_ros.params import read_params_file
-from airloop_ros.engine import Engine  # noqa: E402
-from airloop_ros.testing import wait_for, wait_settled  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
-from bags_tools.synth.mounting import MOUNT  # noqa: E402
+from airloop_ros.replay import PRESET, Match
+from airloop_ros.scoring import (EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, matched_gate,
+                                 retrieval_recall)
+from airloop_ros.testing import wait_for, wait_settled
+from bags_tools.synth import world
+from bags_tools.synth.mounting import MOUNT
+from bench.bench_demo import (FROZEN, LEARNING, METRICS, env_mean, env_scores, learning_minus_frozen, paired, tables,
+                              verdict)
+from bench.results import write_json
+from bench.seed_runs import node_params
 
 ENVS = ["meadow_summer", "meadow_winter", "city"]
 FRAMES = 240
@@ -69,7 +64,6 @@ RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "
 # retrieval.min_similarity values the final database is also scored at (retrievable share)
 THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
 ORACLE = "oracle"
-# the demo's ground-truth rule (airloop_ros.demo): a true loop is within this distance and heading
 
 
 class GroundTruthDescriptor:
@@ -82,7 +76,7 @@ class GroundTruthDescriptor:
     gate passes the true loops and the nearest poses rank first.
     """
 
-    def __init__(self, dim: int, seed: int, boundary_m: float = 3.0, boundary_deg: float = 30.0,
+    def __init__(self, dim: int, seed: int, boundary_m: float = GT_DIST_M, boundary_deg: float = GT_YAW_DEG,
                  at_boundary: float = 0.8):
         rng = np.random.default_rng([seed, 7])
         self.w = rng.standard_normal((dim, 4))
@@ -301,7 +295,7 @@ def retrieval_table(results: list[dict], pairs: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_demo_sync", description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[51, 52, 53])
     ap.add_argument("--no-sync-reembed", dest="sync_reembed", action="store_false",
                     help="let re-embedding lag as it does in the node (queries may meet older descriptors)")
@@ -315,11 +309,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     params = read_params_file(PRESET)
     params.pop("use_sim_time", None)
-    for kv in args.node_param:
-        key, sep, value = kv.partition(":=")
-        if not sep or not key:
-            ap.error(f"--node-param needs KEY:=VALUE, got {kv!r}")
-        params[key] = yaml.safe_load(value)  # typed as a ROS parameter file would type it
+    params.update(node_params(ap, args.node_param, yaml.safe_load))  # typed as a ROS parameter file types it
     results = []
     for i, seed in enumerate(args.seeds):
         out = {"seed": seed, "order": [[LEARNING], [FROZEN]], "nodes": {}}
@@ -350,11 +340,10 @@ def main(argv=None) -> int:
     if args.oracle:
         print(oracle_table(results, ENVS))
     if args.json:
-        atomic_write_text(args.json, json.dumps({"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
-                                                            "odom_noise": args.odom_noise, "oracle": args.oracle,
-                                                            "node_params": args.node_param},
-                                                 "seeds": results, "paired_learning_minus_frozen": pairs},
-                                                indent=1, default=float))
+        write_json(args.json, {"config": {"seeds": args.seeds, "sync_reembed": args.sync_reembed,
+                                          "odom_noise": args.odom_noise, "oracle": args.oracle,
+                                          "node_params": args.node_param},
+                               "seeds": results, "paired_learning_minus_frozen": pairs}, default=float)
     return 0
 
 

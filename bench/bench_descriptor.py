@@ -1,6 +1,6 @@
 """Descriptor throughput (images/s) on this CPU, torch.inference_mode.
 
-    .venv/bin/python bench/bench_descriptor.py [--threads N] [--backbones tiny efficientnet_lite0]
+    .venv/bin/python -m bench.bench_descriptor [--threads N] [--backbones tiny efficientnet_lite0]
         [--batches 1 16] [--size 120 160] [--seconds 3]
 
 Per (backbone, batch): build the model in eval mode, warm up, then time
@@ -15,16 +15,12 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from airloop_core.model import BACKBONES, DescriptorNet, frames_to_tensor  # noqa: E402
+from airloop_core.model import BACKBONES, DescriptorNet, frames_to_tensor
 
 
 def time_calls(fn, seconds: float, min_iters: int) -> tuple[int, float]:
@@ -39,7 +35,8 @@ def time_calls(fn, seconds: float, min_iters: int) -> tuple[int, float]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_descriptor",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     ap.add_argument("--backbones", nargs="+", default=["tiny", "efficientnet_lite0"], choices=sorted(BACKBONES))
     ap.add_argument("--batches", nargs="+", type=int, default=[1, 16])

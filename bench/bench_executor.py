@@ -8,7 +8,7 @@ candidates, and the node process's CPU seconds (user + system, ``/proc``) over t
 then, per seed, the multi / single ratios of CPU and keyframes. The node's own ``main`` uses
 the single-threaded executor (``airloop_ros/service_worker.py`` says why).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_executor.py [--seeds 32] [--envs meadow_summer,city]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_executor [--seeds 32] [--envs meadow_summer,city]
         [--frames-per-env 500] [--json out.json]
 """
 
@@ -17,16 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_ros.replay import NODES, render_bag, run_replay  # noqa: E402
-from airloop_ros.scoring import evaluate_verified  # noqa: E402
+from airloop_ros.replay import NODES, render_bag, run_replay
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
+from bench.results import write_json
+from bench.seed_runs import work_folder
 
 # The node's process life cycle (airloop_ros.main.run) with a MultiThreadedExecutor as main used
 # it before (4 threads): the only difference to ``python -m airloop_ros.main``.
@@ -43,15 +40,14 @@ def argv_for(executor: str):
 
 
 def run_one(seed: int, executor: str, envs: list[str], frames: int) -> dict:
-    work = Path(tempfile.mkdtemp(prefix=f"bench_executor_{seed}_{executor}_"))
-    try:
+    with work_folder(f"bench_executor_{executor}", seed) as work:
         gt, _ = render_bag(work / "bag", seed, envs, frames)
         name = NODES[0]
         t0 = time.monotonic()
         res = run_replay(work, work / "bag", {name: True}, n_images=len(gt), node_argv=argv_for(executor),
                          log=lambda s: print(f"[seed {seed} {executor}] {s}", flush=True))
         inputs = res.inputs[name]
-        ver = evaluate_verified(res.matches[name], gt, 3.0, 30.0)
+        ver = evaluate_verified(res.matches[name], gt, GT_DIST_M, GT_YAW_DEG)
         return {"seed": seed, "executor": executor, "frames": len(gt), "wall_s": round(time.monotonic() - t0, 1),
                 "images": int(inputs.get("images", 0)),
                 "image_queue_full": int(inputs.get("dropped.image_queue_full", 0)),
@@ -59,12 +55,10 @@ def run_one(seed: int, executor: str, envs: list[str], frames: int) -> dict:
                 "keyframes": len(res.keyframes[name]), "verified": sum(v["verified"] for v in ver.values()),
                 "verified_correct": sum(v["correct"] for v in ver.values()),
                 "cpu_s": round(res.cpu_s[name], 1), "load_end": os.getloadavg()[0]}
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_executor", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[32])
     ap.add_argument("--envs", default="meadow_summer,city")
     ap.add_argument("--frames-per-env", type=int, default=500)
@@ -90,7 +84,7 @@ def main(argv=None) -> int:
         s = next(r for r in rows if r["seed"] == seed and r["executor"] == "single")
         print(f"| {seed} | {m['cpu_s'] / max(s['cpu_s'], 1e-9):.2f} | {m['keyframes'] / max(s['keyframes'], 1):.2f} |")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+        write_json(args.json, rows)
     return 0
 
 

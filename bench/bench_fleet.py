@@ -16,7 +16,7 @@ drops are counted), and records:
 
 The probe runs in this process, so its own callbacks' delays are part of the latencies.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_fleet.py [--robots 2,4] [--steps 40] [--rate 2]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_fleet [--robots 2,4] [--steps 40] [--rate 2]
         [--seed 5] [--json docs/results/fleet/results.json]
 """
 
@@ -35,26 +35,25 @@ import time
 from pathlib import Path
 
 import numpy as np
+import rclpy
+import rclpy.node
+from airloop_msgs.msg import LoopCandidate
+from airloop_msgs.msg import SharedKeyframe as SharedMsg
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import CameraInfo, Image
+
+from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS
+from airloop_ros.testing.sensors import ns, render_route
+from bags_tools.synth.mounting import MOUNT
+from bags_tools.synth.world import SynthEnvironment
+from bench.process_stat import cpu_seconds, stat_fields
+from bench.results import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import rclpy  # noqa: E402
-import rclpy.node  # noqa: E402
-from airloop_msgs.msg import LoopCandidate  # noqa: E402
-from airloop_msgs.msg import SharedKeyframe as SharedMsg  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from nav_msgs.msg import Odometry  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from rclpy.serialization import serialize_message  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
-
-from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS  # noqa: E402
-from airloop_ros.testing.sensors import ns, render_route  # noqa: E402
-from bags_tools.synth.mounting import MOUNT  # noqa: E402
-from bags_tools.synth.world import SynthEnvironment  # noqa: E402
-
 TOPIC = "/airloop/fleet/keyframes"
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 NODE_ARGS = ["-p", "model.backbone:=tiny", "-p", "model.dim:=64", "-p", "model.input_height:=120",
@@ -88,9 +87,9 @@ def messages(rec):
 
 
 def cpu_s(pid: int) -> float:
+    """CPU seconds of ``pid`` so far; NaN when it is gone."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return cpu_seconds(stat_fields(pid))
     except (OSError, IndexError, ValueError):
         return float("nan")
 
@@ -243,7 +242,7 @@ def run(n_robots: int, routes: dict, rate: float, log_dir: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_fleet", description=__doc__.splitlines()[0])
     ap.add_argument("--robots", default="2,4")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--rate", type=float, default=2.0, help="frames per second per robot (wall clock)")
@@ -257,7 +256,7 @@ def main(argv=None) -> int:
     env = SynthEnvironment(a.seed, "meadow_summer", 1000)
     recs = render_route(env, frames)
     print(f"rendered {frames} frames in {time.monotonic() - t:.1f} s", flush=True)
-    out = {"command": " ".join(["bench/bench_fleet.py", *(argv if argv is not None else sys.argv[1:])]),
+    out = {"command": " ".join(["python -m bench.bench_fleet", *(argv if argv is not None else sys.argv[1:])]),
            "seed": a.seed, "cpus": os.cpu_count(), "runs": []}
     log_dir = Path(tempfile.mkdtemp(prefix="bench_fleet_"))
     for n in sizes:
@@ -279,8 +278,7 @@ def main(argv=None) -> int:
               f"{res['bytes_per_keyframe_descriptor_only']['median']} | {s['p50']} / {s['p95']} s | "
               f"{e['p50']} / {e['p95']} s ({e['n']}) | {res['dropped_total']} | {cpu} |")
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
+        write_json(a.json, out, indent=2)
     return 0
 
 

@@ -14,7 +14,7 @@ reads the peak again. Cases:
 - unguarded (``--unguarded``): the same bomb given straight to
   ``cv2.imdecode``, i.e. what the decode costs without the header check.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_hostile.py [--unguarded] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_hostile [--unguarded] [--json out.json]
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ import struct
 import subprocess
 import sys
 import zlib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 BOMB_SIDE = 16000
 
@@ -86,7 +89,7 @@ def run_case(name: str) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_hostile", description=__doc__.split("\n")[0])
     ap.add_argument("--unguarded", action="store_true", help="also decode the bomb with cv2.imdecode directly")
     ap.add_argument("--json", help="write the rows here")
     ap.add_argument("--case", help=argparse.SUPPRESS)  # internal: run one case and print its row
@@ -98,8 +101,8 @@ def main(argv=None) -> int:
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     rows = []
     for name in cases:
-        out = subprocess.run([sys.executable, __file__, "--case", name], capture_output=True, text=True, env=env,
-                             check=True)
+        out = subprocess.run([sys.executable, "-m", "bench.bench_hostile", "--case", name], capture_output=True,
+                             text=True, env=env, cwd=ROOT, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     normal = rows[0]["peak_after_mib"]
     print(f"{'case':<10} {'payload':>10} {'peak before':>12} {'peak after':>11} {'growth':>8} {'x normal':>9}  outcome")
@@ -107,8 +110,9 @@ def main(argv=None) -> int:
         print(f"{r['case']:<10} {r['payload_bytes']:>10} {r['peak_before_mib']:>10.1f}Mi {r['peak_after_mib']:>9.1f}Mi "
               f"{r['growth_mib']:>6.1f}Mi {r['peak_after_mib'] / normal:>9.2f}  {r['outcome']}")
     if a.json:
-        from airloop_core.atomic import atomic_write_text
-        atomic_write_text(a.json, json.dumps(rows, indent=2) + "\n")
+        from bench.results import write_json  # not at the top: a case's process imports only what it measures
+
+        write_json(a.json, rows, indent=2)
     return 0
 
 

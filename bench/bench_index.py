@@ -47,8 +47,11 @@ DescriptorIndex would choose it). The graph kinds (``hnsw``, ``hnsw_sq``) are
 built up to ``--hnsw-max`` entries only; their larger-n build time is
 extrapolated from the measured insertion rate (n log n).
 
+The data sets and the query setting are :mod:`bench.index_workload`'s, the 1e7 row and the files
+(``results.json``, ``README.md``) :mod:`bench.index_report`'s.
+
 Run single-threaded, as the node runs (the command of docs/results/index/):
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py --sizes 1e5,1e6 \
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python -m bench.bench_index --sizes 1e5,1e6 \
         --data places --kinds ivf_fastscan,hnsw_sq --hnsw-max 1e5 --nprobe default,128,512 --ef 128,512 \
         --delta 0.01,0.05 --background --queries 300 --out docs/results/index
 """
@@ -57,8 +60,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
-import math
 import os
 import platform
 import subprocess
@@ -69,54 +70,10 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.process_memory import rss_mib  # noqa: E402
-from airloop_core.atomic import atomic_write_text  # noqa: E402
-from airloop_core.index import APPEND_ONLY_KINDS, GRAPH_KINDS, DescriptorIndex  # noqa: E402
-
-K = 10
-EXCLUDE_S = 10.0
-HZ = 10.0
-DURING_HZ = 2.0
-UPDATE_SLICE, UPDATE_REPS = 64, 30  # queries while a background build runs: one per keyframe, not per frame
-
-
-
-
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    return x
-
-
-def make_data(kind: str, n: int, dim: int, n_queries: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(database (n, dim), queries (q, dim)), float32 unit rows, built in chunks
-    so that no float64 or second full-size temporary is made."""
-    rng = np.random.default_rng(seed)
-    x = np.empty((n, dim), dtype=np.float32)
-    chunk = 65536
-    if kind == "gaussian":
-        for a in range(0, n, chunk):
-            b = min(n, a + chunk)
-            x[a:b] = rng.standard_normal((b - a, dim), dtype=np.float32)
-            _unit_rows(x[a:b])
-        q = _unit_rows(rng.standard_normal((n_queries, dim), dtype=np.float32))
-        return x, q
-    if kind != "places":
-        raise ValueError(f"unknown data set {kind!r}")
-    views, visits = 5, 2
-    n_places = max(1, n // (views * visits))
-    centres = _unit_rows(rng.standard_normal((n_places, dim), dtype=np.float32))
-    order = np.concatenate([rng.permutation(n_places) for _ in range(visits)])
-    place_of = np.repeat(order, views)
-    place_of = np.concatenate([place_of, rng.integers(0, n_places, n - len(place_of))])[:n]
-    sigma = np.float32(0.75 / math.sqrt(dim))
-    for a in range(0, n, chunk):
-        b = min(n, a + chunk)
-        x[a:b] = centres[place_of[a:b]] + sigma * rng.standard_normal((b - a, dim), dtype=np.float32)
-        _unit_rows(x[a:b])
-    picks = rng.integers(0, n_places, n_queries)
-    q = _unit_rows(centres[picks] + sigma * rng.standard_normal((n_queries, dim), dtype=np.float32))
-    return x, q
+from airloop_core.index import APPEND_ONLY_KINDS, GRAPH_KINDS, DescriptorIndex
+from bench.index_report import on_paper, write_results
+from bench.index_workload import DURING_HZ, EXCLUDE_S, HZ, K, UPDATE_REPS, UPDATE_SLICE, make_data
+from bench.process_memory import rss_mib
 
 
 def _query_args(stamps: np.ndarray) -> dict:
@@ -266,7 +223,6 @@ def bench_mode(label: str, make_index, x, queries, stamps, truth, sweep: list[tu
     return rows, truth
 
 
-
 def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max: int, seed: int,
         nprobes: list[int], efs: list[int], graph: dict, background: bool, deltas: list[float],
         flush=lambda rows: None) -> list[dict]:
@@ -293,106 +249,9 @@ def run(data: str, n: int, dim: int, kinds: list[str], n_queries: int, hnsw_max:
     return rows
 
 
-def on_paper(rows: list[dict], target_n: int) -> list[dict]:
-    """1e7 (or target_n) extrapolated from the largest measured n per (data, label)."""
-    out = []
-    best = {}
-    for r in rows:
-        key = (r["data"], r["label"])
-        if key not in best or r["n"] > best[key]["n"]:
-            best[key] = r
-    for (data, label), r in sorted(best.items()):
-        scale = target_n / r["n"]
-        if label == "exact":
-            build = r["build_s"] * scale
-        elif label in GRAPH_KINDS:
-            build = r["build_s"] * scale * math.log(target_n) / math.log(r["n"])
-        else:
-            nl_then = r["nlist"]
-            nl_now = DescriptorIndex(r["dim"], exact=False, approx=label)._nlist_for(target_n)
-            build = r["train_s"] * (nl_now / nl_then) ** 2 + r["faiss_add_s"] * scale * (nl_now / nl_then)
-        out.append({"data": data, "label": label, "n": target_n, "from_n": r["n"],
-                    "bytes_per_kf": r["bytes_per_kf"], "ram_gb": r["bytes_per_kf"] * target_n / 1e9,
-                    "build_s_extrapolated": build})
-    return out
-
-
-def write_results(out: Path, rows: list[dict], paper: list[dict], meta: dict) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    rows = sorted(rows, key=lambda r: (r["data"], r["n"]))  # stable: modes keep their order
-    atomic_write_text(out / "results.json", json.dumps({"meta": meta, "rows": rows, "on_paper": paper}, indent=1))
-    lines = [
-        "# DescriptorIndex at scale (`bench/bench_index.py`)",
-        "",
-        f"Command: `{meta['command']}`  ",
-        f"Machine: {meta['machine']}; faiss {meta['faiss']}, numpy {meta['numpy']}; "
-        f"OMP_NUM_THREADS={meta['omp']} (faiss threads {meta['faiss_threads']}), the node's setting; "
-        f"git {meta['git']}. Graph kinds: hnsw_m {meta['graph']['hnsw_m']}, ef_construction "
-        f"{meta['graph']['ef_construction']}; re-rank shortlist {meta['graph']['rerank']}. "
-        f"Load average at the start: {meta['load']}.",
-        "",
-        f"Query: one descriptor, top-{K}, `exclude_recent_s={EXCLUDE_S:g}` at {HZ:g} Hz stamps (what the node asks); "
-        f"{meta['queries']} queries per row, after 5 warm-up queries. recall@10 = overlap with the exact top-10 "
-        "under the same exclusion. score err = largest |returned similarity - float64 cosine|. "
-        "B/kf = the index's arrays (float32 vectors, ids, stamps, slots) + the serialised faiss index, per "
-        "keyframe; RSS B/kf = process RSS growth during the build per keyframe (allocator effects included). "
-        "build = one `add` of all n entries (for IVF: train + add = the switch-over / rebuild cost); "
-        "add1 = a single-entry `add` afterwards (p50 / p99); "
-        f"upd{UPDATE_SLICE} = `update_descriptors` of {UPDATE_SLICE} random entries (a re-embedded slice; "
-        "in place for IVF, the delta set for graphs), p50 / p99 of "
-        f"{UPDATE_REPS}.",
-        "",
-        f"| data | n | mode | setting | build s (train) | add1 p50/p99 ms | upd{UPDATE_SLICE} p50/p99 ms | p50 ms | "
-        "p99 ms | recall@10 | score err | B/kf | RSS B/kf |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        train = "" if r["train_s"] is None else f" ({r['train_s']:.1f})"
-        upd = (f"{r['update_slice_p50_ms']:.2f} / {r['update_slice_p99_ms']:.2f}" if "update_slice_p50_ms" in r
-               else "")
-        lines.append(
-            f"| {r['data']} | {r['n']:.0e} | {r['label']} | {r['setting']} | {r['build_s']:.1f}{train} | "
-            f"{r['add_one_p50_ms']:.2f} / {r['add_one_p99_ms']:.2f} | {upd} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
-            f"{r['recall_at_10']:.3f} | {r['max_score_error']:.1e} | {r['bytes_per_kf']:.0f} | "
-            f"{r['rss_growth_bytes_per_kf']:.0f} |")
-    bg_rows = {(r["data"], r["n"], r["label"]): r for r in rows if r.get("background")}
-    if bg_rows:
-        lines += [
-            "",
-            "## Background build",
-            "",
-            "One `add` of all n entries with the builder thread on (the node's setting): the `add` returns at "
-            f"once; queries issued at up to {DURING_HZ:g} Hz meanwhile are answered by the exact scan until the structure is "
-            "swapped in.",
-            "",
-            "| data | n | mode | add returned s | approximate path live s | queries during | during p50 ms | "
-            "during p99 ms |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for (data, n, label), r in bg_rows.items():
-            lines.append(f"| {data} | {n:.0e} | {label} | {r['add_return_s']:.3f} | {r['live_s']:.1f} | "
-                         f"{r['queries_during']} | {r['during_p50_ms']:.1f} | {r['during_p99_ms']:.1f} |")
-    lines += [
-        "",
-        f"## {paper[0]['n']:.0e} keyframes ON PAPER (extrapolated, not measured)" if paper else "",
-        "",
-        "RAM = measured B/kf at the largest measured n times the target n. Build time extrapolated from the "
-        "measured rates at that n: IVF train x (nlist ratio)^2 + add x (n ratio) x (nlist ratio); HNSW "
-        "x n log n; exact x n.",
-        "",
-        "| data | mode | from n | B/kf | RAM GB (extrapolated) | build s (extrapolated) |",
-        "|---|---|---|---|---|---|",
-    ]
-    for p in paper:
-        lines.append(f"| {p['data']} | {p['label']} | {p['from_n']:.0e} | {p['bytes_per_kf']:.0f} | "
-                     f"{p['ram_gb']:.1f} | {p['build_s_extrapolated']:.0f} |")
-    if meta.get("notes"):
-        lines += ["", "## Notes", "", *meta["notes"]]
-    atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
-
-
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_index",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1e5,1e6", help="comma list of n")
     ap.add_argument("--dim", type=int, default=256)
     ap.add_argument("--data", default="places,gaussian", help="comma list of: places, gaussian")
@@ -423,7 +282,7 @@ def main(argv=None) -> int:
     except OSError:
         git = "?"
     meta = {"command": "OMP_NUM_THREADS=" + str(os.environ.get("OMP_NUM_THREADS")) + " " + " ".join(
-                [".venv/bin/python", "bench/bench_index.py", *(argv if argv is not None else sys.argv[1:])]),
+                [".venv/bin/python", "-m", "bench.bench_index", *(argv if argv is not None else sys.argv[1:])]),
             "machine": f"{platform.machine()} {os.cpu_count()} cores", "faiss": faiss.__version__,
             "numpy": np.__version__, "omp": os.environ.get("OMP_NUM_THREADS"),
             "faiss_threads": faiss.omp_get_max_threads(), "git": git, "queries": args.queries,

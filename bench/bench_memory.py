@@ -16,25 +16,22 @@ along the track) and FrameOffsetLabeler (index = frame number). With
 TartanAir depth maps (../shared/data/tartanair_office2_tiny) with room-scale
 varied poses, depth stored at 60x80 (sampling cost does not depend on the labeler).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_memory.py [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_memory [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.geometry import matrix_to_pose, pose_to_matrix  # noqa: E402
-from airloop_core.memory import (  # noqa: E402
+from airloop_core.geometry import matrix_to_pose, pose_to_matrix
+from airloop_core.memory import (
     CovisibilityLabeler,
     FrameMeta,
     FrameOffsetLabeler,
@@ -43,6 +40,7 @@ from airloop_core.memory import (  # noqa: E402
     TripletSampler,
     ned_to_camera_pose,
 )
+from bench.results import write_json
 
 FRAME_SHAPE = (120, 160, 3)
 
@@ -175,7 +173,8 @@ def bench_covisibility(capacity: int, n_push: int, make_meta) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_memory",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--capacity", type=int, default=1000)
     ap.add_argument("--pushes", type=int, default=2000)
     ap.add_argument("--samples", type=int, default=2000)
@@ -210,7 +209,7 @@ def main(argv=None) -> int:
     if args.json:
         out = {"machine": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
                "numpy": np.__version__, "results": results}
-        args.json.write_text(json.dumps(out, indent=2))
+        write_json(args.json, out, indent=2)
     return 0
 
 

@@ -23,7 +23,7 @@ Reported per seed and node (session 2 only):
 - the paired difference learning - frozen of cross-session recall over the seeds, with a 95 %
   t-interval.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_multisession.py [--seeds 41 42 43] [--frames 400]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_multisession [--seeds 41 42 43] [--frames 400]
         [--day1 meadow_summer] [--day2 meadow_winter] [--top-k K] [--json out.json]
 """
 
@@ -34,21 +34,20 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.geometry import relative_pose  # noqa: E402
-from airloop_core.groundtruth import same_place  # noqa: E402
-from airloop_core.metrics.ate import ate, umeyama_alignment  # noqa: E402
-from airloop_core.metrics.paired import paired_difference  # noqa: E402
-from airloop_ros.replay import backend_name, render_bag, run_replay  # noqa: E402
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG  # noqa: E402
-from airloop_core.geometry import pose_error  # noqa: E402
+from airloop_core.geometry import relative_pose
+from airloop_core.groundtruth import same_place
+from airloop_core.metrics.ate import ate, umeyama_alignment
+from airloop_core.metrics.paired import paired_difference
+from airloop_ros.replay import backend_name, render_bag, run_replay
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
+from airloop_core.geometry import pose_error
+from bench.results import write_json
+from bench.seed_runs import work_folder
 
 CROSS = {"retrieval.within_environment": "false"}
 
@@ -127,7 +126,7 @@ def session_pair(seed: int, learning: bool, args, bags: dict, work: Path) -> dic
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_multisession", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
     ap.add_argument("--frames", type=int, default=400, help="frames per session")
     ap.add_argument("--day1", default="meadow_summer")
@@ -142,8 +141,7 @@ def main(argv=None) -> int:
     print(f"load average at start: {os.getloadavg()}", flush=True)
     results = []
     for seed in args.seeds:
-        work = Path(tempfile.mkdtemp(prefix=f"bench_multisession_{seed}_"))
-        try:
+        with work_folder("bench_multisession", seed) as work:
             t0 = time.monotonic()
             bags = {"day1": render_bag(work / "bag_day1", seed, [args.day1], args.frames)}
             # the next day: stamps continue a day later
@@ -155,8 +153,6 @@ def main(argv=None) -> int:
                 print(json.dumps({kind: row[kind]}), flush=True)
             row["wall_s"] = round(time.monotonic() - t0, 1)
             results.append(row)
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
     f = lambda x: "-" if x is None or x != x else f"{x:.2f}"  # noqa: E731
     print("\n| seed | node | today's kf | revisits | cross cand | verified | v.prec | cross recall | m p95 | deg p95 "
           "| anchored ATE odom | anchored ATE opt | today ATE odom / opt (own alignment) | loaded kf |")
@@ -174,7 +170,7 @@ def main(argv=None) -> int:
                               [r["frozen"]["cross_recall"] for r in results])
         print(f"\ncross-session recall, learning - frozen, paired over seeds (95 % t): {d}")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1, default=float))
+        write_json(args.json, results, default=float)
     return 0
 
 

@@ -29,7 +29,7 @@ at a fixed descriptor dim and input size; pass efficientnet_lite0 to measure it)
 Run the parts as separate processes (``--skip-rss`` / ``--skip-dds``) for a clean RSS:
 part 1 leaves its own allocations in the process.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_node.py [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_node [--json out.json]
         [--backbone efficientnet_lite0] [--rate 2] [--places 20] [--laps 4]
         [--rss-keyframes 10000] [--rss-backbone tiny] [--threads 1] [--skip-dds] [--skip-rss]
 """
@@ -43,13 +43,12 @@ import platform
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from bench.process_memory import rss_mib  # noqa: E402
+from bench.process_memory import rss_mib
+from bench.results import write_json
+from bench.seed_runs import own_ros_domain
 
 
 
@@ -59,8 +58,7 @@ def pct(xs, q):
 
 
 def bench_dds(args) -> dict:
-    if "ROS_DOMAIN_ID" not in os.environ:
-        os.environ["ROS_DOMAIN_ID"] = str(np.random.default_rng().integers(1, 200))
+    own_ros_domain(keep_set=True)
     from airloop_ros.testing import circle_route, place_image
     from airloop_ros.testing import RosHarness, wait_for
 
@@ -292,7 +290,7 @@ def bench_reembed_effect(args) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_node", description=__doc__.split("\n\n")[0])
     ap.add_argument("--backbone", default="efficientnet_lite0")
     ap.add_argument("--rate", type=float, default=2.0, help="image rate of the DDS part (Hz)")
     ap.add_argument("--places", type=int, default=20)
@@ -326,10 +324,9 @@ def main(argv=None) -> int:
     if not args.skip_effect:
         print("part 3: effect of re-embedding, in-process ...", file=sys.stderr, flush=True)
         res["reembed_effect"] = bench_reembed_effect(args)
-    text = json.dumps(res, indent=2)
-    print(text)
+    print(json.dumps(res, indent=2))
     if args.json:
-        Path(args.json).write_text(text + "\n")
+        write_json(args.json, res, indent=2)
     return 0
 
 

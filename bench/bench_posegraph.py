@@ -3,7 +3,8 @@
 For each world seed and environment: the route's drifting odometry
 (``bags_tools.synth.world.route_odometry``, default drift model), one keyframe
 every ``--spacing`` frames, true loops from the ground truth (each query's
-nearest earlier revisit within 3 m / 30 deg, measured with sigma 5 cm / 1 deg:
+nearest earlier revisit within the demo's ground-truth rule, ``airloop_ros.scoring.GT_DIST_M`` /
+``GT_YAW_DEG``, measured with sigma 5 cm / 1 deg:
 what a geometric verifier reports) and a share ``--wrong`` of false loops
 (perceptual aliases: a keyframe really >= 10 m away, claimed as a small offset
 with the same confident covariance). The graph is built incrementally in
@@ -13,25 +14,24 @@ loop sets; the table gives ATE (RMSE after SE(3)
 alignment, ``airloop_core.metrics.ate``) of the raw odometry and of each
 optimised trajectory, all from one run.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_posegraph.py [--seeds 0 1 2] [--wrong 0.1] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_posegraph [--seeds 0 1 2] [--wrong 0.1] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.metrics.ate import ate  # noqa: E402
-from airloop_core.posegraph import PoseGraph, Rejected  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
-from bags_tools.synth.loops import true_loops, wrong_loops  # noqa: E402
+from airloop_core.metrics.ate import ate
+from airloop_core.posegraph import PoseGraph, Rejected
+from bags_tools.synth import world
+from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
+from bags_tools.synth.loops import true_loops, wrong_loops
+from bench.results import write_json
 
 # label -> PoseGraph options; "default" is PoseGraph() as shipped (Cauchy 5 + consistency gate 50, loops the
 # gate cannot check held for a second consistent one); with consistency_gate None nothing is held.
@@ -65,7 +65,7 @@ def run_graph(options, odom, cov, stamps, loops) -> tuple[np.ndarray, float, int
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_posegraph", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[10, 11, 12])
     ap.add_argument("--envs", nargs="+", default=list(world.DEFAULT_ENVIRONMENTS))
     ap.add_argument("--frames", type=int, default=world.DEFAULT_FRAMES_PER_ENV)
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
             gt, odom, cov = gt_all[idx], track.poses[idx], track.pose_covariance[idx]
             stamps = idx / world.DEFAULT_RATE_HZ
             rng = np.random.default_rng([seed, 99])
-            loops = true_loops(gt, rng)
+            loops = true_loops(gt, rng, GT_DIST_M, GT_YAW_DEG)
             if not loops:
                 continue
             n_wrong = max(1, int(round(args.wrong * len(loops) / (1 - args.wrong))))
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     t = np.median([r["default_clean_s"] / r["keyframes"] for r in rows])
     print(f"  time per keyframe (default, clean, incl. loops): {1e3 * t:.2f} ms median")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        write_json(args.json, rows)
     return 0
 
 

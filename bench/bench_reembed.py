@@ -25,7 +25,7 @@ from those the steady-state lag that EfficientNet would give is derived:
 a full catch-up takes ``N * cost`` seconds of one core, during which the
 model moves ``catch_up_s / snapshot_period_s`` times.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_reembed.py [--keyframes 100000] [--rate 10]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_reembed [--keyframes 100000] [--rate 10]
         [--duration 120] [--steps-per-s 5] [--delta 50] [--batch-size 64] [--json out.json]
 """
 
@@ -33,10 +33,8 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import logging
 import platform
-import sys
 import threading
 import time
 from pathlib import Path
@@ -44,17 +42,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_ros.database import KeyframeDatabase  # noqa: E402
-from airloop_ros.params import validate  # noqa: E402
-from airloop_ros.records import Snapshot, embed_snapshot  # noqa: E402
-from airloop_ros.reembedder import Reembedder  # noqa: E402
-from airloop_ros.retrieval import RetrievalState  # noqa: E402
-from airloop_ros.stats import Stats  # noqa: E402
-from airloop_ros.testing import TINY  # noqa: E402
-from airloop_ros.testing.synthetic import place_image  # noqa: E402
-from airloop_ros.learner_setup import learner_from_params, make_snapshot  # noqa: E402
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.params import validate
+from airloop_ros.records import Snapshot, embed_snapshot
+from airloop_ros.reembedder import Reembedder
+from airloop_ros.retrieval import RetrievalState
+from airloop_ros.stats import Stats
+from airloop_ros.testing import TINY
+from airloop_ros.testing.synthetic import place_image
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
+from bench.results import write_json
 
 BACKBONE_PARAMS = {
     "tiny": {k: TINY[k] for k in ("model.backbone", "model.dim", "model.input_height", "model.input_width")}
@@ -235,7 +232,7 @@ def derived(costs: list[dict], lag: dict, n: int) -> list[dict]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_reembed", description=__doc__.splitlines()[0])
     ap.add_argument("--keyframes", type=int, default=100_000)
     ap.add_argument("--distinct", type=int, default=512, help="distinct synthetic thumbnails, reused round-robin")
     ap.add_argument("--rate", type=float, default=10.0)
@@ -276,8 +273,7 @@ def main() -> None:
               f"{d['model_moves_per_catch_up']} model moves -> oldest descriptor ~"
               f"{d['oldest_age_versions_if_moves_keep_coming']} versions old")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1))
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ Reported per seed and node (all from the same replay):
   path). Next to it a proxy from the backend's files: the same rule applied to every
   same-environment keyframe pair with the raw keyframe odometry vs the optimised poses.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_slam.py [--seeds 31 32 33] [--envs meadow_summer,city]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_slam [--seeds 31 32 33] [--envs meadow_summer,city]
         [--frames-per-env 500] [--odom-noise 1.0] [--play-rate 1.0] [--wrong 0.1] [--pose-source odometry|backend]
         [--json out.json] [--node-param K:=V ...]
 """
@@ -37,24 +37,20 @@ Reported per seed and node (all from the same replay):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import random
-import shutil
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.groundtruth import pose_differences, within  # noqa: E402
+from airloop_core.groundtruth import pose_differences, within
 from airloop_ros.replay import NODES, PRESET, backend_name, render_bag, run_replay
 from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, node_trajectories, odometry_mismatch
 from airloop_ros.params import read_params_file
+from bench.results import write_json
+from bench.seed_runs import node_params, own_ros_domain, work_folder
 
 INJECTED = "airloop_learning_injected_graph"
 RELAY_TOPIC = "/bench_relay/airloop_learning/loop_candidates"
@@ -168,13 +164,12 @@ class WrongCandidateRelay:
         self.injected += 1
 
 
-def run_seed(seed: int, args, work: Path) -> dict:
+def run_seed(seed: int, args, work: Path, extra: dict) -> dict:
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     bag = work / "bag"
     t0 = time.monotonic()
     gt, odom = render_bag(bag, seed, envs, args.frames_per_env, odom_noise=args.odom_noise)
     relay = WrongCandidateRelay(NODES[0], gt, args.wrong, seed)
-    extra = dict(kv.split(":=", 1) for kv in args.node_param)
 
     def node_extra(name):
         if args.pose_source == "odometry":
@@ -276,7 +271,7 @@ def table(results: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_slam", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[31, 32, 33])
     ap.add_argument("--envs", default="meadow_summer,city")
     ap.add_argument("--frames-per-env", type=int, default=500)
@@ -297,22 +292,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not 0 <= args.wrong < 1:
         ap.error(f"--wrong must be in [0, 1), got {args.wrong}")
-    for kv in args.node_param:
-        if ":=" not in kv:
-            ap.error(f"--node-param needs KEY:=VALUE, got {kv!r}")
-    os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 200))
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    extra = node_params(ap, args.node_param)
+    own_ros_domain()
     results = []
     print(f"load average at start: {os.getloadavg()}", flush=True)
     for seed in args.seeds:
-        work = Path(tempfile.mkdtemp(prefix=f"bench_slam_{seed}_"))
-        try:
-            results.append(run_seed(seed, args, work))
-        finally:
-            if args.keep:
-                print(f"[seed {seed}] kept {work}")
-            else:
-                shutil.rmtree(work, ignore_errors=True)
+        with work_folder("bench_slam", seed, args.keep) as work:
+            results.append(run_seed(seed, args, work, extra))
         r = results[-1]
         print(f"[seed {seed}] done in {r['wall_s']} s; relay {r['relay']}; load average {os.getloadavg()}",
               flush=True)
@@ -323,7 +309,7 @@ def main(argv=None) -> int:
     print()
     print(table(results))
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1, default=float))
+        write_json(args.json, results, default=float)
     return 0
 
 

@@ -15,7 +15,7 @@ Every ``--sample-s`` seconds: VmRSS of the process, keyframes, database
 lag, drops. Reported: RSS at the end of ``--warmup`` seconds and at the
 end, their ratio (the target: within 5 %), and the slope after warm-up.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_soak.py [--duration 3600] [--warmup 300]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_soak [--duration 3600] [--warmup 300]
         [--rate 10] [--json out.json]
 """
 
@@ -24,26 +24,23 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import platform
-import random
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from bench.process_memory import rss_mib  # noqa: E402
+from bench.process_memory import rss_mib
+from bench.results import write_json
+from bench.seed_runs import own_ros_domain
 
 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_soak", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--warmup", type=float, default=300.0)
     ap.add_argument("--rate", type=float, default=10.0)
@@ -54,7 +51,7 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(100, 200)))
+    own_ros_domain(keep_set=True)
     from airloop_ros.testing import RosHarness, wait_matched
     from airloop_ros.testing.synthetic import place_image
 
@@ -131,8 +128,7 @@ def main() -> None:
     else:
         print("run shorter than the warm-up: no after-warm-up comparison")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1))
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":

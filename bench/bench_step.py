@@ -32,13 +32,12 @@ Paper Table II (GPU, VGG-19 at 240x320): store 66.5, sample 23.4, triplet
 17.8, back-propagation 185.5 ms; AirLoop 292.3, AirLoop w/o RKD 193.1, w/o
 RMAS 97.9, IFGIR* 452.9 ms.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_step.py [--threads 1] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_step [--threads 1] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -47,10 +46,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.learner import LifelongLearner  # noqa: E402
-from airloop_core.memory import FrameMeta, FrameOffsetLabeler  # noqa: E402
+from airloop_core.learner import LifelongLearner
+from airloop_core.memory import FrameMeta, FrameOffsetLabeler
+from bench.results import write_json
 
 INPUT = (120, 160)
 RAW = (240, 320)
@@ -163,7 +161,7 @@ def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_step", description=__doc__.split("\n\n")[0])
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--methods", nargs="+", default=METHODS + list(EXTRAS),
                     choices=METHODS + list(EXTRAS))
@@ -199,8 +197,7 @@ def main(argv=None) -> int:
             print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}{memo}",
                   flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                         "results": results}, indent=2))
+        write_json(args.json, {"args": {k: str(v) for k, v in vars(args).items()}, "results": results}, indent=2)
     return 0
 
 

@@ -6,7 +6,7 @@ measured both as wall time and as process CPU time. On a shared machine the
 CPU-time figure is the one that says what one core can do; wall time includes
 waiting for other processes.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_synth.py [--frames 300] [--size 120x160] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_synth [--frames 300] [--size 120x160] [--json out.json]
 """
 
 from __future__ import annotations
@@ -18,17 +18,15 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.cli import parse_size  # noqa: E402
+from bench.results import write_json  # noqa: E402
 
 
 def bench_env(seed: int, name: str, frames: int, size) -> dict:
@@ -44,7 +42,8 @@ def bench_env(seed: int, name: str, frames: int, size) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_synth",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=300, help="frames rendered per environment")
     ap.add_argument("--size", type=parse_size, default=(120, 160), help="HEIGHTxWIDTH")
     ap.add_argument("--seed", type=int, default=0)
@@ -74,7 +73,7 @@ def main(argv=None) -> int:
           f"{summary['fps_wall']} frames/s (wall), {summary['fps_cpu_incl_setup']} frames/s incl. setup; "
           f"load average {summary['load_avg'][0]:.2f} on {summary['cores_online']} cores")
     if args.json:
-        Path(args.json).write_text(json.dumps(summary, indent=2))
+        write_json(args.json, summary, indent=2)
     return 0
 
 

@@ -4,26 +4,24 @@ Cross-session positives (``training.cross_session_positives``) train on an older
 thumbnail at the model's input size, kept in the keyframe store (``reembed.enabled``). This prints
 the mean bytes per keyframe per environment of the synthetic world and what 10^5 keyframes take.
 
-    .venv/bin/python bench/bench_thumbnails.py [--seed 3] [--frames 60] [--quality 90]
+    .venv/bin/python -m bench.bench_thumbnails [--seed 3] [--frames 60] [--quality 90]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from airloop_ros.conversions import encode_thumbnail  # noqa: E402
-from airloop_ros.params import defaults  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
+from airloop_ros.conversions import encode_thumbnail
+from airloop_ros.params import defaults
+from bags_tools.synth import world
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_thumbnails", description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--quality", type=int, default=defaults()["reembed.thumbnail_quality"])

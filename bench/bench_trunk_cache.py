@@ -16,13 +16,12 @@ Reported: CPU seconds (process time) per keyframe and per slice, and split / who
 (median and range): ratios measured in one run, as this machine is noisy. Also the cache's bytes
 per keyframe, which with ``reembed.trunk_cache_mb`` bounds how many keyframes it holds.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_trunk_cache.py [--repeats 5] [--keyframes 32] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_trunk_cache [--repeats 5] [--keyframes 32] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -31,19 +30,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from airloop_core.atomic import atomic_write_text  # noqa: E402
-from airloop_core.memory import FrameMeta  # noqa: E402
-from airloop_core.model.embed import embed_frames  # noqa: E402
-from airloop_ros.database import KeyframeDatabase  # noqa: E402
-from airloop_ros.replay import PRESET  # noqa: E402
-from airloop_ros.params import read_params_file  # noqa: E402
-from airloop_ros.params import validate  # noqa: E402
-from airloop_ros.stats import Stats  # noqa: E402
-from airloop_ros.learner_setup import learner_from_params, make_snapshot  # noqa: E402
-from airloop_ros.trunk_cache import TrunkCache  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
+from airloop_core.memory import FrameMeta
+from airloop_core.model.embed import embed_frames
+from airloop_ros.database import KeyframeDatabase
+from airloop_ros.replay import PRESET
+from airloop_ros.params import read_params_file
+from airloop_ros.params import validate
+from airloop_ros.stats import Stats
+from airloop_ros.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.trunk_cache import TrunkCache
+from bags_tools.synth import world
+from bench.results import write_json
 
 
 def cpu(fn) -> float:
@@ -53,7 +50,7 @@ def cpu(fn) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_trunk_cache", description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--keyframes", type=int, default=32, help="keyframes per repeat (and cache size)")
     ap.add_argument("--json", type=Path)
@@ -129,7 +126,7 @@ def main(argv=None) -> int:
           f"{p['reembed.trunk_cache_mb']} holds {p['reembed.trunk_cache_mb'] * 2**20 // out['cache_bytes_per_keyframe']} "
           "keyframes")
     if args.json:
-        atomic_write_text(args.json, json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out, indent=2)
     return 0
 
 

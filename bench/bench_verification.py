@@ -29,7 +29,7 @@ true baseline exceeds 0.5 m), the normalised estimation error squared
 dof has median 5.35) for RGB-D, time per verification (wall and CPU, median /
 p99) on one thread, feature extraction time and feature record size.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_verification.py [--seeds 10,11,12] [--json out.json]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_verification [--seeds 10,11,12] [--json out.json]
 """
 
 from __future__ import annotations
@@ -43,20 +43,18 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose, wrap_angle_deg, yaw_from_quat  # noqa: E402
 from airloop_core.verification import (  # noqa: E402
     FeatureConfig, FeatureExtractor, Verifier, VerifierConfig)
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.mounting import MOUNT  # noqa: E402
+from bench.results import write_json  # noqa: E402
 
 POS_TOL_M, ROT_TOL_DEG = 0.5, 5.0
 
@@ -209,7 +207,8 @@ def run_seed(seed, args, extractor, verifier, rng):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.bench_verification",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="10,11,12", help="world seeds (the tests use 0 and 1)")
     ap.add_argument("--envs", default=",".join(world.DEFAULT_ENVIRONMENTS))
     ap.add_argument("--frames-per-env", type=int, default=500)
@@ -262,12 +261,11 @@ def main(argv=None) -> int:
         "mono": summarise(all_rows["mono"], "mono"),
         "bench_wall_s": round(time.perf_counter() - t0, 1),
     }
-    text = json.dumps(summary, indent=1)
-    print(text)
+    print(json.dumps(summary, indent=1))
     if args.json:
-        Path(args.json).write_text(text + "\n")
+        write_json(args.json, summary)
     if args.dump:
-        Path(args.dump).write_text(json.dumps(all_rows))
+        write_json(args.dump, all_rows, indent=None)
     return 0
 
 

@@ -50,7 +50,6 @@ validation split (docs/results/cross_season/README.md), so this reproduces the r
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -63,7 +62,6 @@ import cv2
 import numpy as np
 import torch
 
-from airloop_core.atomic import atomic_write_text
 from airloop_core.images import ImageDecodeError, decode_compressed
 from airloop_core.memory import FrameMeta
 from airloop_core.metrics.paired import paired_difference
@@ -71,6 +69,7 @@ from airloop_core.metrics.recall_at_n import recall_at_n
 from airloop_core.model.embed import embed_trunk_features, trunk_features
 from airloop_ros.params import defaults, validate
 from airloop_ros.learner_setup import learner_from_params
+from bench.results import write_json
 
 SEASONS = ("summer", "winter")          # database season, query season
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -393,9 +392,7 @@ def main(argv=None) -> dict:
     finally:
         torch.set_num_threads(threads)   # a caller's process (a test run) keeps its own setting
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result, indent=2)
     s = result["summary"]
     pd = s["paired"]
     def f(v):

@@ -27,7 +27,7 @@ true one) and the paper's per-query recall at 100 % precision
 (``airloop_core.metrics.recall_at_100p_per_query``, rows without a positive
 left out).
 
-    OMP_NUM_THREADS=2 .venv/bin/python bench/eval_synth_difficulty.py [--frames 300] [--json out.json]
+    OMP_NUM_THREADS=2 .venv/bin/python -m bench.eval_synth_difficulty [--frames 300] [--json out.json]
 """
 
 from __future__ import annotations
@@ -36,16 +36,15 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from airloop_core.groundtruth import same_place  # noqa: E402
-from bags_tools.synth import world  # noqa: E402
-from bags_tools.synth.cli import parse_size  # noqa: E402
+from airloop_core.groundtruth import same_place
+from bags_tools.synth import world
+from bags_tools.synth.cli import parse_size
+from bench.results import write_json
 
 
 def environment_frames(seed: int, name: str, n: int, size) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +133,8 @@ def finetune(env: str, seed: int, n: int, size, epochs: int, lr: float, momentum
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m bench.eval_synth_difficulty",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--size", type=parse_size, default=(120, 160))
@@ -199,7 +199,7 @@ def main(argv=None) -> int:
     if "finetune" in report:
         print("finetune:", json.dumps(report["finetune"]))
     if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        write_json(args.json, report, indent=2)
     return 0
 
 

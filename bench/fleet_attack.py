@@ -26,7 +26,8 @@ import sys
 
 import numpy as np
 
-from airloop_core.atomic import atomic_write_text
+from bench.results import write_json
+
 
 
 def _peak_mib() -> float:
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
     out = {"args": vars(args), "bytes": bytes_attack(args), "forged": forged_flood()}
     print(json.dumps(out, indent=1))
     if args.json:
-        atomic_write_text(args.json, json.dumps(out, indent=1))
+        write_json(args.json, out)
     return 0
 
 

@@ -17,17 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
-import shutil
 import signal
-import tempfile
 import threading
 import time
-from pathlib import Path
 
-from airloop_core.atomic import atomic_write_text
 from airloop_ros.replay import render_bag, run_replay
-from bench.training_rate import NODE, Collector, mode_row, training_counts
+from bench.results import write_json
+from bench.seed_runs import own_ros_domain, work_folder
+from bench.training_rate_counts import training_counts
+from bench.training_rate_replay import NODE, Collector, mode_row
 
 
 class Killer:
@@ -66,7 +64,7 @@ class Killer:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.learner_faults", description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=94)
     ap.add_argument("--envs", default="meadow_summer,city")
     ap.add_argument("--frames", type=int, default=1000, help="frames per environment")
@@ -77,9 +75,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.kills < 1 or args.every <= 0 or args.frames < 1:
         ap.error("--kills, --every and --frames must be positive")
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 200)))
-    work = Path(tempfile.mkdtemp(prefix="airloop_learner_faults_"))
-    try:
+    own_ros_domain(keep_set=True)
+    with work_folder("airloop_learner_faults", args.seed, args.keep) as work:
         envs = args.envs.split(",")
         gt, _ = render_bag(work / "bag", args.seed, envs, args.frames)
         (work / "run").mkdir()
@@ -102,15 +99,12 @@ def main(argv=None) -> int:
                "learner_keyframes_lost": final["learner_keyframes_lost"],
                "every_restart_recovered": final["learner_restarts"] == len(killer.sent) and bool(final["learner_pid"]),
                "replay": {k: v for k, v in row.items() if k not in ("latencies_ms", "reembed_lags")}}
-        atomic_write_text(args.json, json.dumps(out, indent=1))
+        write_json(args.json, out)
         print(json.dumps({k: out[k] for k in ("kills_sent", "learner_restarts", "learner_keyframes_lost",
                                               "every_restart_recovered")}
                          | {k: row[k] for k in ("images_dropped", "verification_jobs_dropped", "candidates",
                                                 "latency_p99_ms", "owed_steps", "done_steps")}), flush=True)
         return 0
-    finally:
-        if not args.keep:
-            shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Paired differences between methods of one or two benchmark runs, seed by seed.
 
-    .venv/bin/python bench/paired_runs.py RUN_A:METHOD_A RUN_B:METHOD_B [--measure per_query]
+    .venv/bin/python -m bench.paired_runs RUN_A:METHOD_A RUN_B:METHOD_B [--measure per_query]
         [--metrics acc ap bwt]
 
 ``RUN`` is an ``airloop_bench run`` output folder (its ``results.json``). For
@@ -54,7 +54,7 @@ def _side(text: str) -> tuple[Path, str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.paired_runs", description=__doc__.split("\n\n")[0])
     ap.add_argument("a", type=_side, metavar="RUN_A:METHOD_A")
     ap.add_argument("b", type=_side, metavar="RUN_B:METHOD_B")
     ap.add_argument("--measure", choices=MEASURES, default="per_query")

@@ -7,7 +7,7 @@ through the frozen trunk). Per condition it prints, for the queries that truly r
 place, the share whose top-1 is right, and for each candidate gate the share of those right top-1s
 that pass it against the share of wrong top-1s that pass it (what the verifier would then work on).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/probe_cross_gate.py --seeds 61 62 [--frames 400]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.probe_cross_gate --seeds 61 62 [--frames 400]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from bench.sessions import embed, node_params
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.probe_cross_gate", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[61, 62])
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--first", default="meadow_summer")

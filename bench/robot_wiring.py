@@ -32,19 +32,14 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import os
-import random
-import shutil
-import tempfile
 import threading
 import time
 from pathlib import Path
 
-
-from airloop_core.atomic import atomic_write_text
 from airloop_ros.replay import NODES, render_bag, run_replay
 from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
-from bench.results import jsonable
+from bench.results import jsonable, write_json
+from bench.seed_runs import own_ros_domain, work_folder
 
 NODE = NODES[0]
 VARIANTS = ("reliable", "best_effort", "odom_late_0.25", "odom_late_0.4", "odom_late_0.5", "depth_30ms", "no_tf")
@@ -169,10 +164,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", required=True)
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args(argv)
-    os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 200))
-    work = Path(tempfile.mkdtemp(prefix="airloop_wiring_"))
+    own_ros_domain()
     out = {"seed": args.seed, "env": args.env, "frames": args.frames, "variants": {}}
-    try:
+    with work_folder("airloop_wiring", args.seed, args.keep) as work:
         gt, _ = render_bag(work / "bag", args.seed, [args.env], args.frames)
         for v in args.variants:
             print(f"[wiring] {v}", flush=True)
@@ -180,10 +174,7 @@ def main(argv=None) -> int:
             row = run_variant(work / v, work / "bag", gt, v, args.frames)
             out["variants"][v] = row
             print(f"[wiring] {v}: {json.dumps(jsonable(row))}", flush=True)
-            atomic_write_text(args.json, json.dumps(jsonable(out), indent=2) + "\n")
-    finally:
-        if not args.keep:
-            shutil.rmtree(work, ignore_errors=True)
+            write_json(args.json, jsonable(out), indent=2)
     return 0
 
 

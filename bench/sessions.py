@@ -1,7 +1,7 @@
 """Many sessions of one site: does the node find yesterday's (and the day before's) map, session after session?
 
     .venv/bin/python -m bench.sessions --seeds S [S ...] [--sessions ENV ...] [--frames N] --json OUT
-        [--idle-steps N] [--params-file YAML] [--gt-dist 3.0] [--gt-yaw 30.0] [--keep]
+        [--idle-steps N] [--params-file YAML] [--gt-dist M] [--gt-yaw DEG] [--keep]
 
 Per world seed, one site (default: the meadow) is visited in ``--sessions`` (default meadow_summer,
 meadow_winter, meadow_fog, meadow_night, meadow_dense_fog: one layout and one world frame under five
@@ -58,6 +58,8 @@ that never tied counts today's keyframe count), ``verified_recall``, ``verified_
 ``high``, ``n``: :func:`airloop_core.metrics.paired.paired_difference`) and ``forgetting``; ``seeds``:
 the per-seed raw rows (per node kind ``sessions`` and ``forgetting``) with their ``wall_s``;
 ``wall_s``: seed -> seconds.
+
+The tie-in, the summary over seeds and its table are :mod:`bench.sessions_summary`'s.
 """
 
 from __future__ import annotations
@@ -65,25 +67,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from airloop_core.atomic import atomic_write_text
-from airloop_core.metrics.sessions import (SOURCES, anchored_ate, cross_session_recall,  # noqa: F401
-                                           revisit_stamps, verified_loops, within_session_precision)
-from airloop_core.metrics.paired import PairedDifference, paired_difference
+from airloop_core.metrics.sessions import (anchored_ate, cross_session_recall, revisit_stamps, verified_loops,
+                                           within_session_precision)
 from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
-from bench.results import jsonable
+from bench.results import jsonable, write_json
+from bench.seed_runs import own_ros_domain, work_folder
+from bench.sessions_summary import (IDLE, KINDS, NAN, format_table, images_dropped, revisits_after_tie_in, summarise,
+                                    tie_in, tie_in_index)
 
-KINDS = ("learning", "frozen")
-# with --idle-steps: the learning node consolidated while parked between sessions (airloop-train)
-IDLE = "learning_idle"
 DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog")
 # One seed (5 sessions x 2 node kinds, 10 Hz real time, ~90 s a replay) took 1042 s at 800 frames on the
 # 2-core development machine with other work on it (load ~4): well within 40 min. 800 frames drive the
@@ -91,180 +89,6 @@ DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_nigh
 DEFAULT_FRAMES = 800
 CROSS = {"retrieval.within_environment": "false"}
 DAY_S = 86400.0
-NAN = float("nan")
-
-
-# ------------------------------------------------------------------------------------ pure scoring
-def tie_in_index(today_stamps, matches, older: set[int]) -> int | None:
-    """The bench's tie-in: the index, in today's keyframe order (by stamp), of the first of today's
-    keyframes that is the query of a verified candidate to an older session's keyframe; None: none."""
-    pos = {ns: i for i, ns in enumerate(sorted(today_stamps))}
-    idx = [pos[m.query_stamp_ns] for m in matches
-           if m.verified and m.query_stamp_ns in pos and m.match_stamp_ns in older]
-    return min(idx) if idx else None
-
-
-def revisits_after_tie_in(today_stamps, revisits: set[int], until: int | None) -> set[int]:
-    """The revisits among today's keyframes from the tie-in on (``until``: keyframes before it, in
-    stamp order); empty when the session never tied in."""
-    if until is None:
-        return set()
-    return set(sorted(today_stamps)[until:]) & set(revisits)
-
-
-def node_tie_in(status: dict | None) -> tuple[bool, int | None] | None:
-    """(tied, keyframes until the tie-in or None) from the node's ``proximity`` status; None when the
-    node publishes no such status (or one without ``tied_in``)."""
-    if not status or "tied_in" not in status:
-        return None
-    tied = str(status["tied_in"]).strip().lower() == "true"
-    try:
-        n = int(status.get("keyframes_until_tie_in", -1))
-    except (TypeError, ValueError):
-        n = -1
-    return tied, (n if tied and n >= 0 else None)
-
-
-def tie_in(status: dict | None, bench_index: int | None) -> dict:
-    """The tie-in figure of a session: the node's when it reports one, else the bench's."""
-    node = node_tie_in(status)
-    if node is not None:
-        return {"tied_in": node[0], "keyframes_until_tie_in": node[1], "tie_in_from": "node"}
-    return {"tied_in": bench_index is not None, "keyframes_until_tie_in": bench_index, "tie_in_from": "bench"}
-
-
-def images_dropped(inputs: dict) -> int:
-    """Sum of the node's ``dropped.*`` input counters (its inputs diagnostics)."""
-    total = 0
-    for k, v in (inputs or {}).items():
-        if k.startswith("dropped."):
-            try:
-                total += int(float(v))
-            except ValueError:
-                pass
-    return total
-
-
-# ------------------------------------------------------------------------------------ aggregation
-def _mean(values) -> float:
-    v = np.array([x for x in values if x is not None], dtype=np.float64)
-    v = v[np.isfinite(v)]
-    return float(v.mean()) if v.size else NAN
-
-
-def _median(values) -> float:
-    v = np.array([x for x in values if x is not None], dtype=np.float64)
-    v = v[np.isfinite(v)]
-    return float(np.median(v)) if v.size else NAN
-
-
-def _interval(d) -> dict:
-    return {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n, "skipped": d.skipped}
-
-
-def censored_until(row: dict) -> float:
-    """Keyframes until the tie-in; a session that never tied counts all its keyframes (a lower bound)."""
-    if row["tied_in"] and row["keyframes_until_tie_in"] is not None:
-        return float(row["keyframes_until_tie_in"])
-    return float(row["keyframes"])
-
-
-def summarise(rows: list[dict]) -> dict:
-    """The ``summary`` of per-seed ``rows`` (each ``{kind: {"sessions": [...], "forgetting": {...}}}``)."""
-    if not rows:
-        raise ValueError("no seeds to summarise")
-    kinds = [k for k in (*KINDS, IDLE) if all(k in r for r in rows)]
-    n_sessions = {len(r[k]["sessions"]) for r in rows for k in kinds}
-    if len(n_sessions) != 1:
-        raise ValueError(f"seeds disagree on the number of sessions: {sorted(n_sessions)}")
-    out: dict = {}
-    for kind in kinds:
-        per = []
-        for j in range(len(rows[0][kind]["sessions"])):
-            ss = [r[kind]["sessions"][j] for r in rows]
-            tied = [bool(s["tied_in"]) for s in ss]
-            per.append({
-                "session": ss[0]["session"], "environment": ss[0]["environment"],
-                "appearance_r1": _mean(s["appearance_r1"] for s in ss),
-                "appearance_rk": _mean(s["appearance_rk"] for s in ss),
-                "tied_in": {"all": all(tied), "share": float(np.mean(tied))},
-                "tie_in_from_node": float(np.mean([s["tie_in_from"] == "node" for s in ss])),
-                "keyframes_until_tie_in": _mean(s["keyframes_until_tie_in"] for s in ss if s["tied_in"]),
-                "keyframes_until_tie_in_censored": _mean(censored_until(s) for s in ss),
-                "verified_recall": _mean(s["verified_recall"] for s in ss),
-                "verified_recall_after_tie_in": _mean(s.get("verified_recall_after_tie_in") for s in ss),
-                "verified_precision": _mean(s["verified_precision"] for s in ss),
-                "verified_pose_ok": _mean(s["verified_pose_ok"] for s in ss),
-                "within_session_precision": _mean(s["within_session_precision"] for s in ss),
-                "anchored_ate_opt": _mean(s["anchored_ate_opt"] for s in ss),
-                "anchored_ate_odom": _mean(s["anchored_ate_odom"] for s in ss),
-                # an untied session lies anywhere (hundreds of metres off): one seed can swamp the mean
-                "anchored_ate_opt_median": _median(s["anchored_ate_opt"] for s in ss),
-                "images_dropped": _mean(s["images_dropped"] for s in ss),
-                "images_missing": _mean(s.get("images_missing") for s in ss),
-                "keyframes": _mean(s["keyframes"] for s in ss),
-                "revisits": _mean(s["revisits"] for s in ss),
-            })
-        out[kind] = per
-
-    def last(kind, f):
-        return [f(r[kind]["sessions"][-1]) for r in rows]
-    out["paired_r1_last"] = _interval(paired_difference(last("learning", lambda s: s["appearance_r1"]),
-                                                        last("frozen", lambda s: s["appearance_r1"])))
-    out["paired_until_tie_in_last"] = _interval(paired_difference(last("learning", censored_until),
-                                                                  last("frozen", censored_until)))
-    if IDLE in kinds:  # what the parked time adds: against the frozen node and against learning online only
-        out["paired_r1_last_idle"] = _interval(paired_difference(last(IDLE, lambda s: s["appearance_r1"]),
-                                                                 last("frozen", lambda s: s["appearance_r1"])))
-        out["paired_r1_last_idle_minus_learning"] = _interval(paired_difference(
-            last(IDLE, lambda s: s["appearance_r1"]), last("learning", lambda s: s["appearance_r1"])))
-        out["paired_until_tie_in_last_idle"] = _interval(paired_difference(last(IDLE, censored_until),
-                                                                           last("frozen", censored_until)))
-    fl = [r["learning"]["forgetting"] for r in rows]
-    ff = [r["frozen"]["forgetting"] for r in rows]
-    out["forgetting"] = {
-        "learning_r1_first_model": _mean(f["r1_first_model"] for f in fl),
-        "learning_r1_final_model": _mean(f["r1_final_model"] for f in fl),
-        "frozen_r1_final_model": _mean(f["r1_final_model"] for f in ff),
-        # what the learning node keeps of the first session, against the never-changing frozen model
-        "paired_learning_minus_frozen": _interval(paired_difference([f["r1_final_model"] for f in fl],
-                                                                    [f["r1_final_model"] for f in ff])),
-        # the learning node's own loss since the end of the first session
-        "paired_learning_final_minus_first": _interval(paired_difference([f["r1_final_model"] for f in fl],
-                                                                         [f["r1_first_model"] for f in fl])),
-    }
-    return out
-
-
-def format_table(summary: dict, top_k: int) -> str:
-    """The markdown table of the summary (means over seeds) and the paired lines."""
-    def f(x):
-        return "-" if x is None or x != x else f"{x:.2f}"
-    lines = [f"| node | session | environment | kf | revisits | R@1 | R@{top_k} | tied (share) | kf until tie-in "
-             "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt (median) | anchored ATE odom "
-             "| dropped / missing |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for kind in (*KINDS, IDLE):
-        for s in summary.get(kind, []):
-            lines.append(f"| {kind} | {s['session']} | {s['environment']} | {f(s['keyframes'])} | {f(s['revisits'])} "
-                         f"| {f(s['appearance_r1'])} | {f(s['appearance_rk'])} | {f(s['tied_in']['share'])} "
-                         f"| {f(s['keyframes_until_tie_in'])} | {f(s['verified_recall'])} "
-                         f"| {f(s['verified_precision'])} | {f(s['verified_pose_ok'])} "
-                         f"| {f(s['within_session_precision'])} | {f(s['anchored_ate_opt'])} "
-                         f"({f(s['anchored_ate_opt_median'])}) | {f(s['anchored_ate_odom'])} "
-                         f"| {f(s['images_dropped'])} / {f(s['images_missing'])} |")
-
-    def iv(d):   # the one interval format (PairedDifference), from the summary's dict
-        return str(PairedDifference(**{k: d[k] for k in PairedDifference._fields}))
-    fg = summary["forgetting"]
-    lines += ["", f"appearance R@1 at the last session, learning - frozen (95 % t): {iv(summary['paired_r1_last'])}",
-              "keyframes until tie-in at the last session (untied = all of today's), learning - frozen: "
-              f"{iv(summary['paired_until_tie_in_last'])}",
-              f"forgetting, first session's R@1: learning {f(fg['learning_r1_first_model'])} at the end of it -> "
-              f"{f(fg['learning_r1_final_model'])} with the final model; frozen {f(fg['frozen_r1_final_model'])}; "
-              f"learning - frozen {iv(fg['paired_learning_minus_frozen'])}; learning final - first "
-              f"{iv(fg['paired_learning_final_minus_first'])}"]
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ arguments
@@ -492,9 +316,8 @@ def run_seed(seed: int, args, log) -> dict:
     from airloop_ros.replay import render_bag
     from bags_tools.synth.world import DEFAULT_START_STAMP
 
-    work = Path(tempfile.mkdtemp(prefix=f"bench_sessions_{seed}_"))
     t0 = time.monotonic()
-    try:
+    with work_folder("bench_sessions", seed, args.keep, log) as work:
         bags = []
         for k, env in enumerate(args.sessions):
             bag = work / f"bag_s{k + 1}"
@@ -507,18 +330,11 @@ def run_seed(seed: int, args, log) -> dict:
             row[kind] = score_chain(kind, args, bags, results, dirs)
         row["wall_s"] = round(time.monotonic() - t0, 1)
         return row
-    finally:
-        if args.keep:
-            log(f"[seed {seed}] work folder kept: {work}")
-        else:
-            shutil.rmtree(work, ignore_errors=True)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    # a DDS domain of its own, away from real robots and other runs on the machine
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 200)))
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    domain = own_ros_domain(keep_set=True)
     from airloop_ros.params import read_params_file
 
     top_k = int(read_params_file(args.params_file)["verification.top_k"])
@@ -526,7 +342,7 @@ def main(argv=None) -> int:
     def log(s):
         print(s, flush=True)
     load = os.getloadavg()
-    log(f"load average at start: {load}; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}")
+    log(f"load average at start: {load}; ROS_DOMAIN_ID {domain}")
     t0 = time.monotonic()
     rows = []
     out = {"args": {k: v for k, v in vars(args).items()}, "load_average_start": list(load)}
@@ -536,7 +352,7 @@ def main(argv=None) -> int:
         # after every seed: a long run killed later keeps what it measured
         out.update(summary=summarise(rows), seeds=rows, wall_s={str(r["seed"]): r["wall_s"] for r in rows},
                    total_wall_s=round(time.monotonic() - t0, 1))
-        atomic_write_text(args.json, json.dumps(jsonable(out), indent=1, allow_nan=False))
+        write_json(args.json, jsonable(out), allow_nan=False)
     print("\n" + format_table(out["summary"], top_k))
     print(f"\nwall time per seed: {out['wall_s']} s; results in {args.json}")
     return 0

@@ -1,6 +1,6 @@
 """Tune the lifelong schedule on the VALIDATION split, for Finetune and AirLoop alike.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/tune_lifelong.py --out DIR [--preset forgetting]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.tune_lifelong --out DIR [--preset forgetting]
         [--seeds 100 101] [--jobs 2]
 
 Every configuration is one ``airloop_bench run --preset P --evaluate val`` folder
@@ -49,6 +49,7 @@ import yaml
 
 from airloop_bench.cli import main as bench_main
 from airloop_core.methods import build_regularizers, scaled_lambdas
+from bench.results import write_json, write_text
 
 METHODS = ("finetune", "airloop")
 # Table I rows -> the tuned method whose settings they run with (the baselines without terms take
@@ -168,7 +169,7 @@ def markdown(chosen: dict, rows: list[dict], preset: str, seeds) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.tune_lifelong", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--preset", default="forgetting")
     ap.add_argument("--seeds", type=int, nargs="+", default=[100, 101])
@@ -179,8 +180,6 @@ def main(argv=None) -> int:
                          "METHOD:STAGE for one")
     ap.add_argument("--lambda-scales", type=float, nargs="+", default=list(LAMBDA_SCALES))
     args = ap.parse_args(argv)
-    from airloop_core.atomic import atomic_write_text
-
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
@@ -194,14 +193,13 @@ def main(argv=None) -> int:
         c, r = search(args.out, args.preset, method, args.seeds, args.jobs, log, skip,
                       [s if s != int(s) else int(s) for s in args.lambda_scales])
         chosen[method], rows = c, rows + r
-    atomic_write_text(args.out / "tuning.json", json.dumps({"preset": args.preset, "seeds": args.seeds,
-                                                            "chosen": chosen, "rows": rows}, indent=1))
-    atomic_write_text(args.out / "tuning.md", markdown(chosen, rows, args.preset, args.seeds))
-    atomic_write_text(args.out / "chosen.yaml", yaml.safe_dump(
+    write_json(args.out / "tuning.json", {"preset": args.preset, "seeds": args.seeds, "chosen": chosen, "rows": rows})
+    write_text(args.out / "tuning.md", markdown(chosen, rows, args.preset, args.seeds))
+    write_text(args.out / "chosen.yaml", yaml.safe_dump(
         {"method_settings": {m: settings(m, c) for m, c in chosen.items()}}, sort_keys=True))
     # Table I's other rows take the tuned settings of the method they are a variant of
     table = {m: settings(m, chosen[tuned]) for tuned, family in FAMILIES.items() if tuned in chosen for m in family}
-    atomic_write_text(args.out / "table1.yaml", yaml.safe_dump({"method_settings": table}, sort_keys=True))
+    write_text(args.out / "table1.yaml", yaml.safe_dump({"method_settings": table}, sort_keys=True))
     log(f"tune_lifelong: chosen {', '.join(f'{m} {name(c)}' for m, c in chosen.items())}; see {args.out / 'tuning.md'}")
     return 0
 

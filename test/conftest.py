@@ -4,6 +4,8 @@
   with a lock file for the whole run, so two runs on one machine never share a
   DDS domain (every rclpy process the tests start inherits it).
 - ``shared_data``: the real data sets in ../shared/data (skips when absent).
+- ``condition_pairs``: frame pairs of one synthetic place under two conditions
+  (the verification tests' cross-condition revisits).
 """
 
 from __future__ import annotations
@@ -59,6 +61,42 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not available: {SHARED_DATA} is absent (CI has it)")
     return SHARED_DATA
+
+
+def _condition_pairs(seed: int, map_env: str, query_env: str, frames: int, map_step: int = 2,
+                     query_step: int = 6, max_dist_m: float = 1.5, max_yaw_deg: float = 20.0,
+                     far_m: float = 8.0):
+    """(map, query, revisits, far): the two :class:`~bags_tools.synth.world.SynthEnvironment` s of one
+    layout (its geometry is the same under every condition), ``(map frame, query frame)`` pairs where
+    the query (every ``query_step``-th frame from 1) is within ``max_dist_m`` / ``max_yaw_deg`` of its
+    nearest map keyframe (every ``map_step``-th frame), and for the queries with ``q % 4 == 1`` a map
+    keyframe at least ``far_m`` away (drawn by the frame number: reproducible)."""
+    import numpy as np
+
+    from airloop_core.groundtruth import pose_differences
+    from bags_tools.synth.world import SynthEnvironment
+
+    world_map = SynthEnvironment(seed, map_env, frames)
+    world_query = SynthEnvironment(seed, query_env, frames)
+    keys = np.arange(0, frames, map_step)
+    revisits, far = [], []
+    for q in range(1, frames, query_step):
+        d, dyaw = pose_differences(world_map.poses[keys], world_query.poses[q])
+        m = int(np.argmin(d + 0.05 * dyaw))
+        if d[m] <= max_dist_m and dyaw[m] <= max_yaw_deg:
+            revisits.append((int(keys[m]), q))
+        if q % 4 == 1:
+            other = keys[d >= far_m]
+            if len(other):
+                far.append((int(other[(7 * q) % len(other)]), q))
+    return world_map, world_query, revisits, far
+
+
+@pytest.fixture(scope="session")
+def condition_pairs():
+    """``condition_pairs(seed, map_env, query_env, frames, ...)`` -> (map world, query world, revisits,
+    far) (:func:`_condition_pairs`)."""
+    return _condition_pairs
 
 
 class _Spawner:

@@ -275,21 +275,6 @@ class DescriptorIndex(ApproximateSearch, BackgroundBuild, IndexState):
             ]
 
     # ---------------------------------------------------------- re-embedding
-    def replace_descriptors(self, descriptors) -> None:
-        """Swap every stored vector (after re-embedding with a new model).
-
-        ``descriptors`` is (len(self), dim) in insertion order; ids and stamps
-        are kept. The old vectors stay in place if validation fails. Any
-        approximate index is dropped (a new model moves the descriptor
-        distribution) and rebuilt; search is exact until the rebuild is in.
-        """
-        with self._lock:
-            vec = prepare(descriptors, self._n, "descriptors", self.dim, self.normalize)
-            self._vecs[: self._n] = vec
-            self._abandon_build()
-            self._drop_structure()
-            self._maybe_build()
-
     def update_descriptors(self, ids, descriptors) -> None:
         """Replace the vectors of some entries (a re-embedded slice).
 

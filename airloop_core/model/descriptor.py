@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .backbone import WeightsArg, check_weights_arg
-from .frames import check_input_size, frames_to_tensor
+from .frames import check_input_size
 from .gem import GeM
 from .registry import get_backbone_builder
 
@@ -65,7 +65,7 @@ class DescriptorNet(nn.Module):
     Args:
         backbone: a name in ``BACKBONES`` ('efficientnet_lite0', 'vgg19', 'tiny').
         dim: descriptor dimension D.
-        input_size: (H, W) frames are resized to by ``preprocess``/``frames_to_tensor``.
+        input_size: (H, W) frames are resized to by ``frames_to_tensor``.
             ``forward`` itself accepts any size (GeM pools over all positions).
         imagenet_norm: normalise inputs with the mean/std the backbone's pretrained
             weights expect (efficientnet_lite0: inception-style 127/128, its TF training
@@ -235,10 +235,6 @@ class DescriptorNet(nn.Module):
         return self.head(self.trunk(x))
 
     # ------------------------------------------------------------- conveniences
-    def preprocess(self, frames: np.ndarray) -> torch.Tensor:
-        """uint8 RGB frames (H,W,3)/(B,H,W,3) -> (B, 3, h, w) float on this model's device."""
-        return frames_to_tensor(frames, self._input_size).to(self.device)
-
     def trunk_output_shape(self) -> tuple[int, ...]:
         """(C, h, w) of ``trunk`` for an input of ``input_size`` (what a feature cache stores)."""
         if self._trunk_shape is None:

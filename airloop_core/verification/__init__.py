@@ -1,7 +1,7 @@
 """Geometric verification of loop candidates (ROS-free).
 
 features (extract once per keyframe) -> matching -> rgbd (PnP) | monocular
-(essential matrix) | depth_registration (ICP of depth samples, when the features
+(essential matrix) | depth_registration (ICP of depth samples, its machinery in icp, when the features
 find nothing) -> covariance -> frames (camera -> body) -> verifier (accept/reject
 rules with reasons); distortion: CameraInfo's lens models, raw <-> ideal pixels.
 """

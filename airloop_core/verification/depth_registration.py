@@ -21,7 +21,7 @@ camera's frame, ``T_t_s``, by point-to-plane ICP (Chen & Medioni):
 over the nearest target point q_i (normal n_i, normals within ``normal_deg``) of each transformed
 source point p_i. It starts from a few rotations about the camera's vertical axis (a loop can be
 seen from another heading), each run on a balanced prefix of the source with coarse gates; the
-best is refined on all points with fine gates.
+best is refined on all points with fine gates (the ICP machinery: :mod:`.icp`).
 
 Accepting is strict because a wrong place can also be made of planes:
 
@@ -53,7 +53,8 @@ import cv2
 import numpy as np
 
 from .covariance import gauss_newton_covariance, perturb_right
-from .distortion import NO_DISTORTION, Distortion, distort_pixels, undistort_pixels
+from .distortion import NO_DISTORTION, Distortion, undistort_pixels
+from .icp import ProjectiveAssociation, associate, icp, point_to_plane_step, project_points
 
 __all__ = ["SAMPLE_COLUMNS", "RegistrationConfig", "Registration", "depth_samples", "check_samples",
            "camera_cloud", "register", "REGISTRATION_REASONS"]
@@ -262,94 +263,6 @@ class Registration:
         return self.reason == "ok"
 
 
-class _Projective:
-    """Projective data association (as KinectFusion): a point's partner is the sample nearest, in the
-    image, to the pixel it projects to. One label image per cloud (a distance transform over its
-    sample pixels) makes a lookup O(1) per point."""
-
-    def __init__(self, samples: np.ndarray, cloud: np.ndarray, K: np.ndarray, image_size,
-                 distortion: Distortion = NO_DISTORTION):
-        h, w = image_size
-        self.cloud, self.K, self.h, self.w, self.distortion = cloud, K, h, w, distortion
-        u = np.clip(np.rint(samples[:, 0]).astype(np.int64), 0, w - 1)
-        v = np.clip(np.rint(samples[:, 1]).astype(np.int64), 0, h - 1)
-        mask = np.ones((h, w), np.uint8)
-        mask[v, u] = 0
-        gap, labels = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
-        self.gap = gap  # pixels from each pixel to its nearest sample
-        self.spacing = float(np.sqrt(h * w / max(len(samples), 1)))  # their typical spacing if spread evenly
-        # labels number the zero pixels in row-major order; a pixel holding two samples keeps one
-        flat = v * w + u
-        order = np.unique(flat, return_index=True)[1]
-        self.labels = order[labels.astype(np.int64) - 1]
-
-    def nearest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(partner index, 3-D distance; inf where p projects outside the image or lies behind)."""
-        j, d, _ = self.lookup(p)
-        return j, d
-
-    def lookup(self, p: np.ndarray):
-        """``nearest`` and the pixel gap from the projection to the partner (inf outside)."""
-        u, v, front = _project(p, self.K, self.distortion)
-        u, v = np.rint(u), np.rint(v)
-        ok = front & (u >= 0) & (u <= self.w - 1) & (v >= 0) & (v <= self.h - 1)  # False for NaN
-        j = np.zeros(len(p), np.int64)
-        j[ok] = self.labels[v[ok].astype(np.int64), u[ok].astype(np.int64)]
-        d = np.full(len(p), np.inf)
-        d[ok] = np.linalg.norm(p[ok] - self.cloud[j[ok], :3], axis=1)
-        g = np.full(len(p), np.inf)
-        g[ok] = self.gap[v[ok].astype(np.int64), u[ok].astype(np.int64)]
-        return j, d, g
-
-
-def _project(p: np.ndarray, K: np.ndarray, distortion: Distortion):
-    """(u, v, in front) raw pixels of camera-frame points (NaN beyond the distortion model's reach)."""
-    z = p[:, 2]
-    front = z > 0.1
-    zs = np.where(front, z, 1.0)
-    u, v = K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]
-    if distortion.identity:
-        return u, v, front
-    uv = distort_pixels(np.stack([u, v], 1), K, distortion)
-    return uv[:, 0], uv[:, 1], front
-
-
-def _associate(T, src, tgt, tree, gate, cos_normal):
-    """(source index, target index, signed plane distance) of the gated correspondences under T."""
-    p = src[:, :3] @ T[:3, :3].T + T[:3, 3]
-    j, d = tree.nearest(p)
-    keep = (d < gate) & (np.sum((src[:, 3:] @ T[:3, :3].T) * tgt[j, 3:], 1) > cos_normal)
-    i, j = np.nonzero(keep)[0], j[keep]
-    return i, j, np.sum((p[i] - tgt[j, :3]) * tgt[j, 3:], 1)
-
-
-def _step(T, p_s, q_t, n_t):
-    """One Gauss-Newton step (left update Exp(omega, t) T); (new T, largest step component)."""
-    p = p_s @ T[:3, :3].T + T[:3, 3]
-    r = np.sum((p - q_t) * n_t, 1)
-    J = np.concatenate([np.cross(p, n_t), n_t], 1)
-    try:
-        x = -np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), J.T @ r)
-    except np.linalg.LinAlgError:
-        return T, 0.0
-    D = np.eye(4)
-    D[:3, :3] = cv2.Rodrigues(x[:3].reshape(3, 1))[0]
-    D[:3, 3] = x[3:]
-    return D @ T, float(np.abs(x).max())
-
-
-def _icp(T, src, tgt, tree, gates, iterations, cos_normal):
-    for gate in gates:
-        for _ in range(iterations):
-            i, j, _ = _associate(T, src, tgt, tree, gate, cos_normal)
-            if len(i) < 6:
-                return T
-            T, dx = _step(T, src[i, :3], tgt[j, :3], tgt[j, 3:])
-            if dx < 1e-4:
-                break
-    return T
-
-
 def _normal_cells(n: np.ndarray) -> np.ndarray:
     az = np.arctan2(n[:, 0], n[:, 2])
     el = np.arcsin(np.clip(n[:, 1], -1, 1))
@@ -365,11 +278,11 @@ def _overlap(T_t_s, src, tgt, tree, K, image_size, c: RegistrationConfig, cos_no
     range (no sample near the pixel, as in the sky)."""
     p = src[:, :3] @ T_t_s[:3, :3].T + T_t_s[:3, 3]
     h, w = image_size
-    u, v, front = _project(p, K, tree.distortion)
+    u, v, front = project_points(p, K, tree.distortion)
     vis = np.nonzero(front & (p[:, 2] <= c.max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))[0]
     if len(vis) < c.min_inliers:
         return 0.0, 0.0, 1.0
-    i, _, r = _associate(T_t_s, src[vis], tgt, tree, c.fine_gates_m[-1], cos_normal)
+    i, _, r = associate(T_t_s, src[vis], tgt, tree, c.fine_gates_m[-1], cos_normal)
     ok = np.zeros(len(vis), bool)
     ok[i[np.abs(r) < c.inlier_m]] = True
     j, _, g = tree.lookup(p[vis])
@@ -410,26 +323,26 @@ def register(source, target, K, image_size, config: RegistrationConfig | None = 
     if len(src) < c.min_inliers or len(tgt) < c.min_inliers:
         return Registration(np.eye(4), None, "too_few_points")
     cos_normal = np.cos(np.radians(c.normal_deg))
-    tree = _Projective(tgt_s, tgt, K, (h, w), dist)
+    tree = ProjectiveAssociation(tgt_s, tgt, K, (h, w), dist)
     sub = src[:c.coarse_points]
     best = None
     for yaw in c.yaw_hypotheses_deg:
         T = np.eye(4)
         axis = np.asarray(c.up_axis, np.float64)
         T[:3, :3] = cv2.Rodrigues((axis / np.linalg.norm(axis) * np.radians(yaw)).reshape(3, 1))[0]
-        T = _icp(T, sub, tgt, tree, c.coarse_gates_m, c.iterations, cos_normal)
-        _, _, r = _associate(T, sub, tgt, tree, c.fine_gates_m[0], cos_normal)
+        T = icp(T, sub, tgt, tree, c.coarse_gates_m, c.iterations, cos_normal)
+        _, _, r = associate(T, sub, tgt, tree, c.fine_gates_m[0], cos_normal)
         score = int(np.sum(np.abs(r) < c.inlier_m))
         if best is None or score > best[0]:
             best = (score, T)
-    T = _icp(best[1], src, tgt, tree, c.fine_gates_m, c.iterations, cos_normal)
-    i, j, r = _associate(T, src, tgt, tree, c.fine_gates_m[-1], cos_normal)
+    T = icp(best[1], src, tgt, tree, c.fine_gates_m, c.iterations, cos_normal)
+    i, j, r = associate(T, src, tgt, tree, c.fine_gates_m[-1], cos_normal)
     keep = np.abs(r) < c.inlier_m
     i, j = i[keep], j[keep]
     if len(i) < c.min_inliers:
         return Registration(T, None, "too_few_inliers", inliers=len(i))
     for _ in range(3):  # polish on the inlier set
-        T, _ = _step(T, src[i, :3], tgt[j, :3], tgt[j, 3:])
+        T, _ = point_to_plane_step(T, src[i, :3], tgt[j, :3], tgt[j, 3:])
     p_s, q_t, n_t = src[i, :3], tgt[j, :3], tgt[j, 3:]
 
     def residuals(delta):
@@ -442,7 +355,7 @@ def register(source, target, K, image_size, config: RegistrationConfig | None = 
     S = np.diag([1.0, 1.0, 1.0, 1 / L, 1 / L, 1 / L])
     constraint = float(max(np.linalg.eigvalsh(S @ H @ S / len(i))[0], 0.0))
     o1 = _overlap(T, src, tgt, tree, K, (h, w), c, cos_normal)
-    o2 = _overlap(np.linalg.inv(T), tgt, src, _Projective(src_s, src, K, (h, w), dist), K, (h, w), c,
+    o2 = _overlap(np.linalg.inv(T), tgt, src, ProjectiveAssociation(src_s, src, K, (h, w), dist), K, (h, w), c,
                   cos_normal)
     overlap, balanced, violation = min(o1[0], o2[0]), min(o1[1], o2[1]), max(o1[2], o2[2])
     if cov is None or not np.isfinite(cond) or constraint < c.min_constraint:

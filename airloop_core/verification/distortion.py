@@ -145,7 +145,7 @@ def check_distortion_in_image(distortion: Distortion, K, image_size) -> str | No
     h, w = image_size
     k = np.asarray(K, np.float64)
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
-    x = (corners - k[:2, 2]) / [k[0, 0], k[1, 1]]
+    x = _normalized(corners, k)
     reach = float(np.hypot(x[:, 0], x[:, 1]).max())
     if reach >= distortion.max_distorted_radius:
         return (f"{distortion.model} D {list(distortion.coeffs)} turns back at normalised radius "
@@ -160,28 +160,29 @@ def _points(pts) -> np.ndarray:
     return p
 
 
+def _normalized(p: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) as normalised image coordinates ``((u - cx) / fx, (v - cy) / fy)``."""
+    return (p - k[:2, 2]) / [k[0, 0], k[1, 1]]
+
+
+def _map_pixels(pts, K, distortion: Distortion, mapping) -> np.ndarray:
+    """``mapping(pixels (N, 2) float64, K float64, distortion)`` of ``pts``; ``pts`` itself for the
+    identity, and no call for no pixels."""
+    if distortion.identity:
+        return pts
+    p = _points(pts)
+    if len(p) == 0:
+        return p
+    return mapping(p, np.ascontiguousarray(K, np.float64), distortion)
+
+
 def undistort_pixels(pts, K, distortion: Distortion) -> np.ndarray:
     """Ideal pixels (N, 2), float64, of raw pixels ``pts`` (N, 2): the undistorted ray re-projected with K.
 
     The identity returns ``pts`` itself. A raw pixel beyond the model's reach
     (``max_distorted_radius``) has no ray: NaN.
     """
-    if distortion.identity:
-        return pts
-    p = _points(pts)
-    if len(p) == 0:
-        return p
-    k = np.ascontiguousarray(K, np.float64)
-    src = np.ascontiguousarray(p).reshape(-1, 1, 2)
-    if distortion.model == "equidistant":
-        out = cv2.fisheye.undistortPoints(src, k, distortion.D, R=np.eye(3), P=k, criteria=_CRITERIA)
-    else:
-        out = cv2.undistortPoints(src, k, distortion.D, P=k, criteria=_CRITERIA)
-    out = out.reshape(-1, 2).astype(np.float64)
-    if math.isfinite(distortion.max_distorted_radius):
-        x = (p - k[:2, 2]) / [k[0, 0], k[1, 1]]
-        out[np.hypot(x[:, 0], x[:, 1]) >= distortion.max_distorted_radius] = np.nan
-    return out
+    return _map_pixels(pts, K, distortion, _undistort)
 
 
 def distort_pixels(pts, K, distortion: Distortion) -> np.ndarray:
@@ -190,13 +191,24 @@ def distort_pixels(pts, K, distortion: Distortion) -> np.ndarray:
     The identity returns ``pts`` itself. A ray beyond the model's turning point (``max_radius``) is
     not in its image: NaN.
     """
-    if distortion.identity:
-        return pts
-    p = _points(pts)
-    if len(p) == 0:
-        return p
-    k = np.ascontiguousarray(K, np.float64)
-    x = (p - k[:2, 2]) / [k[0, 0], k[1, 1]]
+    return _map_pixels(pts, K, distortion, _distort)
+
+
+def _undistort(p: np.ndarray, k: np.ndarray, distortion: Distortion) -> np.ndarray:
+    src = np.ascontiguousarray(p).reshape(-1, 1, 2)
+    if distortion.model == "equidistant":
+        out = cv2.fisheye.undistortPoints(src, k, distortion.D, R=np.eye(3), P=k, criteria=_CRITERIA)
+    else:
+        out = cv2.undistortPoints(src, k, distortion.D, P=k, criteria=_CRITERIA)
+    out = out.reshape(-1, 2).astype(np.float64)
+    if math.isfinite(distortion.max_distorted_radius):
+        x = _normalized(p, k)
+        out[np.hypot(x[:, 0], x[:, 1]) >= distortion.max_distorted_radius] = np.nan
+    return out
+
+
+def _distort(p: np.ndarray, k: np.ndarray, distortion: Distortion) -> np.ndarray:
+    x = _normalized(p, k)
     far = np.hypot(x[:, 0], x[:, 1]) >= distortion.max_radius
     x[far] = 0.0  # computed harmlessly, then masked
     if distortion.model == "equidistant":

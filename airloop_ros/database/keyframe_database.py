@@ -157,13 +157,9 @@ class KeyframeDatabase(KeyframeBlobs, DescriptorVersions, DatabaseState):
                               None if np.isnan(pose[0]) else pose.copy(), self._strings[c["frames"][row]],
                               int(c["versions"][row]))
 
-    def id_at_stamp(self, stamp_ns: int) -> int | None:
-        """The keyframe whose image is stamped ``stamp_ns`` (the newest if several), or None."""
-        found = self.ids_at_stamps([stamp_ns])
-        return found[0]
-
     def ids_at_stamps(self, stamps_ns) -> list[int | None]:
-        """:meth:`id_at_stamp` of each of ``stamps_ns`` (one vectorised lookup for a whole path)."""
+        """For each of ``stamps_ns``, the keyframe whose image is stamped so (the newest if several),
+        or None (one vectorised lookup for a whole path)."""
         s = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         if self._n == 0 or len(s) == 0:
             return [None] * len(s)

@@ -37,10 +37,6 @@ class DescriptorVersions:
         v = self._col("versions")
         return v.copy() if self._ids_sorted else v[np.argsort(self._col("ids"), kind="stable")]
 
-    def version_counts(self) -> dict[int, int]:
-        """Model version -> how many descriptors are at it."""
-        return dict(sorted(self._version_counts.items()))
-
     def lag(self, newest: int) -> dict:
         """How far the descriptors are behind model version ``newest``: ``behind`` (keyframes at an
         older version), ``max_age`` and ``mean_age`` (in versions, over all keyframes)."""

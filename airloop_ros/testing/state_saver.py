@@ -14,9 +14,9 @@ import numpy as np
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.keyframes import KeyframeSelector
 from airloop_ros.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.params import validate
 from airloop_ros.queues import DropOldestQueue
 from airloop_ros.retrieval import RetrievalState
+from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.stats import Stats
 from airloop_ros.trainer import Trainer
 
@@ -28,19 +28,19 @@ __all__ = ["save_forever"]
 def save_forever(folder: str, saved) -> None:
     """Load the state in ``folder`` if any, then add keyframes and save, forever; ``saved.value``: the
     keyframes of the last save that completed."""
-    p = validate(TINY | {"state.directory": folder, "state_path": "state.ckpt"})
-    learner = learner_from_params(p)
-    retrieval = RetrievalState(KeyframeDatabase(p["model.dim"], True, 90, keep_thumbnails=True),
+    cfg = NodeConfig.from_params(validate(TINY | {"state.directory": folder, "state_path": "state.ckpt"}))
+    learner = learner_from_params(cfg)
+    retrieval = RetrievalState(KeyframeDatabase(cfg.model.dim, True, 90, keep_thumbnails=True),
                                make_snapshot(learner), True)
     selector = KeyframeSelector(0.5, 15.0, 0.0)
-    t = Trainer(p, learner, DropOldestQueue(4), retrieval, selector, Stats(), logging.getLogger("child"),
+    t = Trainer(cfg, learner, DropOldestQueue(4), retrieval, selector, Stats(), logging.getLogger("child"),
                 lambda env: None, lambda: None, lambda reason, detail: None, threading.Event())
     if os.path.exists(os.path.join(folder, "state.ckpt")):
         t.install("state.ckpt")
     rng = np.random.default_rng(len(retrieval.db))
     while True:
         n = selector.next_id
-        desc = rng.normal(size=p["model.dim"]).astype(np.float32)
+        desc = rng.normal(size=cfg.model.dim).astype(np.float32)
         # thumbnails of noise: large enough that a write takes a while
         for k in range(n, n + 8):
             retrieval.db.add(k, (k + 1) * 10**9, "env", None, "cam", desc, 0,

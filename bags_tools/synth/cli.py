@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..arguments import non_negative_number
 from . import world
 
 
@@ -37,16 +38,6 @@ def parse_envs(text: str) -> list[str]:
     return names
 
 
-def parse_noise(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--odom-noise must be a number >= 0, got {text!r}") from None
-    if not (v >= 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"--odom-noise must be a finite number >= 0, got {text!r}")
-    return v
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the ``synth`` subcommand (handler: :func:`run`)."""
     p = subparsers.add_parser(
@@ -68,7 +59,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=world.DEFAULT_RATE_HZ, help="frame rate of the stamps, Hz")
     p.add_argument("--start-stamp", type=float, default=world.DEFAULT_START_STAMP,
                    help="stamp of the first frame, s")
-    p.add_argument("--odom-noise", type=parse_noise, default=1.0, metavar="SCALE",
+    p.add_argument("--odom-noise", type=non_negative_number, default=1.0, metavar="SCALE",
                    help="scale of the odometry drift model (bags_tools/synth/odometry.py): 1 = default drift "
                         "(metres over a few hundred metres), 0 = perfect odometry equal to the ground truth")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")

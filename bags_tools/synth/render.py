@@ -77,6 +77,19 @@ class TexelLayout:
         return self.sky_offset + SKY_H * SKY_W
 
 
+def _grid_crossings(k, a0, a, b, da, db, sides):
+    """Crossings of each column's ray (origin (a, b), direction (da, db)) with the grid lines
+    a = const in front of it (``a0`` = floor(a), ``k`` the line numbers): (ray parameter t, cell
+    along a, cell along b, entered side: ``sides[0]`` moving towards +a, else ``sides[1]``)."""
+    pos = (da > 0)[:, None]
+    line = np.where(pos, a0 + 1 + k, a0 - k)
+    t = (line - a) / da[:, None]
+    cell_a = np.where(pos, line, line - 1)
+    cell_b = np.floor(b + t * db[:, None])
+    side = np.where(pos, *sides)
+    return t, cell_a, cell_b, side
+
+
 class Raycaster:
     """Renders texel-index images and depth of one place at one image size."""
 
@@ -126,20 +139,8 @@ class Raycaster:
         # Only as many grid lines as lie between the camera and the far map edge.
         k = self.k[:, : int(max(S - fx0, fx0 + 1, S - fy0, fy0 + 1))]
         with np.errstate(divide="ignore", invalid="ignore"):
-            # Vertical grid lines x = const crossed by each column's ray.
-            pos = (dx > 0)[:, None]
-            xl = np.where(pos, fx0 + 1 + k, fx0 - k)
-            tx = (xl - x) / dx[:, None]
-            ixx = np.where(pos, xl, xl - 1)
-            iyx = np.floor(y + tx * dy[:, None])
-            sx = np.where(pos, 0, 1)
-            # Horizontal grid lines y = const.
-            pos = (dy > 0)[:, None]
-            yl = np.where(pos, fy0 + 1 + k, fy0 - k)
-            ty = (yl - y) / dy[:, None]
-            iyy = np.where(pos, yl, yl - 1)
-            ixy = np.floor(x + ty * dx[:, None])
-            sy = np.where(pos, 2, 3)
+            tx, ixx, iyx, sx = _grid_crossings(k, fx0, x, y, dx, dy, (0, 1))  # vertical lines x = const
+            ty, iyy, ixy, sy = _grid_crossings(k, fy0, y, x, dy, dx, (2, 3))  # horizontal lines y = const
         T = np.concatenate([tx, ty], 1)
         IX = np.concatenate([ixx, ixy], 1)
         IY = np.concatenate([iyx, iyy], 1)

@@ -12,7 +12,7 @@ import pytest
 from airloop_core.geometry import quat_to_matrix
 from airloop_core.memory.frame_meta import FrameMeta
 from airloop_core.memory.labelers.base import stack_metas
-from airloop_core.memory.labelers.covisibility import ned_to_camera_pose
+from airloop_core.memory.labelers.depth_camera import ned_to_camera_pose
 from airloop_core.memory.labelers.frame_offset import FrameOffsetLabeler
 from airloop_core.memory.labelers.pose import PoseLabeler
 from bags_tools.frames import read_frames, write_bag

@@ -1,15 +1,12 @@
-"""bench/bench_demo_sync.py's gate probe: the learning node's descriptors gated at the threshold
+"""bench.bench_demo_sync's gate probe: the learning node's descriptors gated at the threshold
 matched by share to the frozen node's gate, on a hand-made trajectory."""
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from bench_demo_sync import FROZEN, LEARNING, gate_probe  # noqa: E402
+from bench.bench_demo_sync import FROZEN, LEARNING, gate_probe
 
 
 def pose(x, yaw_deg=0.0):

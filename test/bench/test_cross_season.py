@@ -1,4 +1,4 @@
-"""bench/cross_season.py: a tiny real run (the node's learner trains; JSON keys and ranges) and bad inputs."""
+"""bench.cross_season: a tiny real run (the node's learner trains; JSON keys and ranges) and bad inputs."""
 
 from __future__ import annotations
 

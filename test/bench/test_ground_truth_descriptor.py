@@ -1,14 +1,10 @@
-"""bench/bench_demo_sync.py's oracle descriptor: similarity falls with pose distance, the ground-truth
+"""bench.bench_demo_sync's oracle descriptor: similarity falls with pose distance, the ground-truth
 boundary sits at the gate, and the nearest pose ranks first."""
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from bench_demo_sync import GroundTruthDescriptor  # noqa: E402
+from bench.bench_demo_sync import GroundTruthDescriptor
 
 
 def pose(x, y, yaw_deg):

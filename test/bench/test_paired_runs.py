@@ -1,17 +1,13 @@
-"""bench/paired_runs.py: methods of two runs paired by seed, against hand-worked values."""
+"""bench.paired_runs: methods of two runs paired by seed, against hand-worked values."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "paired_runs.py"
-spec = importlib.util.spec_from_file_location("paired_runs", SCRIPT)
-paired_runs = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(paired_runs)
+from bench import paired_runs
 
 
 def _run(folder: Path, method: str, acc_by_seed: dict, bwt=None) -> Path:

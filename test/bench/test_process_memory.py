@@ -1,4 +1,4 @@
-"""bench/process_memory.py: this process's resident memory, and a process that is gone."""
+"""bench.process_memory: this process's resident memory, and a process that is gone."""
 
 from __future__ import annotations
 

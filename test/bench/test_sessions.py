@@ -1,5 +1,6 @@
-"""bench/sessions.py's pure parts on hand-made inputs: cross-session R@1 / R@K, tie-in, verified loops by
-source, anchored ATE, the summary and its paired intervals, the JSON, and argument checks (no DDS)."""
+"""bench.sessions' pure parts (most of them bench.sessions_summary's) on hand-made inputs: cross-session R@1 /
+R@K, tie-in, verified loops by source, anchored ATE, the summary and its paired intervals, the JSON, and argument
+checks (no DDS)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import pytest
 
 from airloop_ros.replay import Match
 from bench import sessions as S
+from bench import sessions_summary as SU
+from bench.results import jsonable
 
 
 def pose(x, y=0.0, yaw_deg=0.0):
@@ -30,27 +33,27 @@ def test_tie_in_index_is_the_first_of_todays_keyframes_with_a_verified_loop_to_a
     matches = [Match(400, 5, 0.9, True), Match(100, 6, 0.9, False),   # unverified: not a tie
                Match(200, 100, 0.9, True),                            # within today: not a tie
                Match(300, 6, 0.9, True)]
-    assert S.tie_in_index(today, matches, older) == 2
-    assert S.tie_in_index(today, matches[1:3], older) is None
-    assert S.tie_in_index([], matches, older) is None
+    assert SU.tie_in_index(today, matches, older) == 2
+    assert SU.tie_in_index(today, matches[1:3], older) is None
+    assert SU.tie_in_index([], matches, older) is None
 
 
 def test_revisits_after_tie_in_are_the_revisits_from_the_tie_in_keyframe_on():
     today = [300, 100, 200, 400]   # in stamp order: 100, 200, 300, 400
     revisits = {100, 300, 400}
-    assert S.revisits_after_tie_in(today, revisits, 2) == {300, 400}
-    assert S.revisits_after_tie_in(today, revisits, 0) == revisits
-    assert S.revisits_after_tie_in(today, revisits, None) == set()   # never tied in: no "after"
+    assert SU.revisits_after_tie_in(today, revisits, 2) == {300, 400}
+    assert SU.revisits_after_tie_in(today, revisits, 0) == revisits
+    assert SU.revisits_after_tie_in(today, revisits, None) == set()   # never tied in: no "after"
 
 
 def test_tie_in_prefers_the_nodes_status_and_falls_back_to_the_bench():
     node = {"tied_in": "True", "keyframes_until_tie_in": "7", "tie_ins": "1"}
-    assert S.tie_in(node, 3) == {"tied_in": True, "keyframes_until_tie_in": 7, "tie_in_from": "node"}
+    assert SU.tie_in(node, 3) == {"tied_in": True, "keyframes_until_tie_in": 7, "tie_in_from": "node"}
     untied = {"tied_in": "False", "keyframes_until_tie_in": "-1"}
-    assert S.tie_in(untied, 3) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "node"}
+    assert SU.tie_in(untied, 3) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "node"}
     for absent in (None, {}, {"proposals": "4"}):
-        assert S.tie_in(absent, 3) == {"tied_in": True, "keyframes_until_tie_in": 3, "tie_in_from": "bench"}
-        assert S.tie_in(absent, None) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "bench"}
+        assert SU.tie_in(absent, 3) == {"tied_in": True, "keyframes_until_tie_in": 3, "tie_in_from": "bench"}
+        assert SU.tie_in(absent, None) == {"tied_in": False, "keyframes_until_tie_in": None, "tie_in_from": "bench"}
 
 
 # --------------------------------------------------------------------------- verified loops
@@ -60,8 +63,8 @@ def gt_of(poses: dict) -> dict:
 
 # --------------------------------------------------------------------------- anchored ATE
 def test_images_dropped_sums_the_dropped_counters():
-    assert S.images_dropped({"images": "120", "dropped.queue_full": "3", "dropped.no_odom": "2"}) == 5
-    assert S.images_dropped({}) == 0 and S.images_dropped(None) == 0
+    assert SU.images_dropped({"images": "120", "dropped.queue_full": "3", "dropped.no_odom": "2"}) == 5
+    assert SU.images_dropped({}) == 0 and SU.images_dropped(None) == 0
 
 
 # --------------------------------------------------------------------------- summary and JSON
@@ -75,7 +78,7 @@ def session_row(k, r1, tied, until, keyframes=20, dropped=0, source="bench"):
 
 def seed_row(seed, kind_sessions, forgetting):
     return {"seed": seed, "wall_s": 1.0,
-            **{kind: {"sessions": kind_sessions[kind], "forgetting": forgetting[kind]} for kind in S.KINDS}}
+            **{kind: {"sessions": kind_sessions[kind], "forgetting": forgetting[kind]} for kind in SU.KINDS}}
 
 
 def rows():
@@ -93,7 +96,7 @@ def rows():
 
 
 def test_summarise_means_tie_in_share_and_paired_intervals():
-    s = S.summarise(rows())
+    s = SU.summarise(rows())
     assert [x["session"] for x in s["learning"]] == [2, 3] and [x["environment"] for x in s["frozen"]] == ["env2", "env3"]
     l2, l3 = s["learning"]
     assert l2["appearance_r1"] == 0.5            # the NaN seed is left out of the mean
@@ -103,7 +106,7 @@ def test_summarise_means_tie_in_share_and_paired_intervals():
     assert l2["images_dropped"] == 2.0 and l3["appearance_r1"] == pytest.approx(0.7)
     assert l2["tie_in_from_node"] == 0.5 and l3["tie_in_from_node"] == 0.0
     assert l2["anchored_ate_opt"] == 1.0 and l2["anchored_ate_opt_median"] == 1.0
-    assert S._median([1.0, 600.0, None, float("nan"), 2.0]) == 2.0 and math.isnan(S._median([None]))
+    assert SU._median([1.0, 600.0, None, float("nan"), 2.0]) == 2.0 and math.isnan(SU._median([None]))
     f3 = s["frozen"][1]
     assert f3["tied_in"]["all"] is False and f3["keyframes_until_tie_in"] == 12.0
     # learning - frozen at the last session: R@1 0.6-0.4, 0.8-0.4 -> 0.2, 0.4; t(1) = 12.7062
@@ -124,9 +127,9 @@ def test_summarise_refuses_seeds_with_different_session_counts_and_no_seeds():
     bad = rows()
     bad[1]["frozen"]["sessions"] = bad[1]["frozen"]["sessions"][:1]
     with pytest.raises(ValueError, match="number of sessions"):
-        S.summarise(bad)
+        SU.summarise(bad)
     with pytest.raises(ValueError):
-        S.summarise([])
+        SU.summarise([])
 
 
 REQUIRED = {"appearance_r1", "appearance_rk", "tied_in", "keyframes_until_tie_in", "verified_recall",
@@ -134,10 +137,10 @@ REQUIRED = {"appearance_r1", "appearance_rk", "tied_in", "keyframes_until_tie_in
 
 
 def test_the_summary_json_has_the_issue_keys_and_is_strict_json():
-    s = S.summarise(rows())
-    text = json.dumps(S.jsonable({"summary": s}), allow_nan=False)
+    s = SU.summarise(rows())
+    text = json.dumps(jsonable({"summary": s}), allow_nan=False)
     back = json.loads(text)["summary"]
-    for kind in S.KINDS:
+    for kind in SU.KINDS:
         assert isinstance(back[kind], list) and len(back[kind]) == 2
         for x in back[kind]:
             assert REQUIRED <= set(x)
@@ -147,12 +150,12 @@ def test_the_summary_json_has_the_issue_keys_and_is_strict_json():
     assert "paired_learning_minus_frozen" in back["forgetting"]
     assert back["learning"][0]["appearance_rk"] == pytest.approx(0.6)
     # NaN (nothing to score) becomes null; numpy scalars plain numbers
-    assert S.jsonable({"a": float("nan"), "b": np.float32(0.5), "c": np.int64(3), "d": np.bool_(True)}) == \
+    assert jsonable({"a": float("nan"), "b": np.float32(0.5), "c": np.int64(3), "d": np.bool_(True)}) == \
         {"a": None, "b": 0.5, "c": 3, "d": True}
 
 
 def test_format_table_lists_every_session_of_both_nodes():
-    t = S.format_table(S.summarise(rows()), top_k=3)
+    t = SU.format_table(SU.summarise(rows()), top_k=3)
     assert "R@3" in t and t.count("| learning |") == 2 and t.count("| frozen |") == 2
     assert "+0.300" in t  # the paired R@1 at the last session
 
@@ -179,16 +182,16 @@ def test_arguments_need_two_sessions_of_one_place(capsys, tmp_path):
 
 def test_summarise_adds_the_parked_chain_when_every_seed_has_it():
     rs = rows()
-    assert "learning_idle" not in S.summarise(rs) and "paired_r1_last_idle" not in S.summarise(rs)
+    assert "learning_idle" not in SU.summarise(rs) and "paired_r1_last_idle" not in SU.summarise(rs)
     for r, (a, b) in zip(rs, [(0.7, 0.9), (0.6, 0.9)]):
-        r[S.IDLE] = {"sessions": [session_row(2, a, True, 3), session_row(3, b, True, 1)],
+        r[SU.IDLE] = {"sessions": [session_row(2, a, True, 3), session_row(3, b, True, 1)],
                      "forgetting": {"r1_first_model": 0.8, "r1_final_model": 0.8}}
-    s = S.summarise(rs)
-    assert [x["appearance_r1"] for x in s[S.IDLE]] == [pytest.approx(0.65), pytest.approx(0.9)]
+    s = SU.summarise(rs)
+    assert [x["appearance_r1"] for x in s[SU.IDLE]] == [pytest.approx(0.65), pytest.approx(0.9)]
     assert s["paired_r1_last_idle"]["mean"] == pytest.approx(0.5)                   # 0.9-0.4, 0.9-0.4
     assert s["paired_r1_last_idle_minus_learning"]["mean"] == pytest.approx(0.2)    # 0.9-0.6, 0.9-0.8
     assert s["paired_until_tie_in_last_idle"]["mean"] == pytest.approx(-20.0)       # 1-30, 1-12
-    assert "learning_idle" in S.format_table(s, 3)
+    assert "learning_idle" in SU.format_table(s, 3)
 
 
 def test_arguments_refuse_negative_idle_steps(capsys, tmp_path):

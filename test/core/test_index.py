@@ -156,29 +156,6 @@ def test_approximate_mode_agrees_and_never_starves(data, restrictive):
         _assert_same(got, _brute(big, big_ids, st, q, 25, st == 0.0))
 
 
-def test_replace_descriptors_changes_results(data):
-    db, ids, stamps, _ = data
-    index = _filled(data)
-    rng = np.random.default_rng(99)
-    new = rng.standard_normal(db.shape)
-    q = new[42]
-    assert index.query(q, k=1)[0].id != int(ids[42])
-    index.replace_descriptors(new)
-    got = index.query(q, k=4)
-    assert got[0].id == int(ids[42]) and got[0].similarity == pytest.approx(1.0, abs=1e-5)
-    _assert_same(got, _brute(new, ids, stamps, q, 4))
-    np.testing.assert_allclose(index.descriptors(), _unit(new), atol=1e-6)
-    np.testing.assert_array_equal(index.ids(), ids)
-    with pytest.raises(ValueError, match="rows"):
-        index.replace_descriptors(new[:-1])
-    bad = new.copy()
-    bad[3, 0] = np.nan
-    with pytest.raises(ValueError, match="row 3"):
-        index.replace_descriptors(bad)
-    # a failed replace leaves the previous vectors in place
-    assert index.query(q, k=1)[0].id == int(ids[42])
-
-
 @pytest.mark.parametrize("exact", [True, False])
 def test_state_roundtrip(data, exact, tmp_path):
     db, ids, stamps, queries = data

@@ -261,18 +261,6 @@ def test_remove_and_update_in_approximate_mode(places, kind):
     assert index.query(db[gone[0]], k=1)[0].id == 10**9
 
 
-def test_replace_descriptors_retrains(places):
-    db, ids, stamps, _ = places
-    index = _approx_index("ivf_pq")
-    index.add(ids, db, stamps)
-    old_index = index._approx
-    new = np.random.default_rng(12).standard_normal(db.shape)
-    index.replace_descriptors(new)
-    assert index.mode == "ivf_pq" and index._approx is not old_index and index._approx.ntotal == N
-    for i in (3, 4000, N - 1):
-        assert index.query(new[i], k=1)[0].id == int(ids[i])
-
-
 def test_state_roundtrip_auto_mode(places, tmp_path):
     db, ids, stamps, queries = places
     index = _built("ivf_pq", places)

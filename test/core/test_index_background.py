@@ -330,17 +330,4 @@ def test_edits_that_void_a_build_restart_it(places, monkeypatch):
     _assert_exact(index, queries[0], 10, exclude_recent_n=20)
     index.add(ids[1200:1400], db[1200:1400], stamps[1200:1400])  # crosses again
     assert index.wait_built(DEADLINE) and index.builds == 1 and index.mode == "hnsw_sq"
-    # re-embedding everything at once drops the structure (a new model) and rebuilds it
-    new = np.random.default_rng(9).standard_normal((1100, DIM)).astype(np.float32)
-    gate.open.clear()
-    gate.entered.clear()
-    index.replace_descriptors(new)
-    assert gate.entered.wait(DEADLINE)
-    assert index.mode == "exact" and index.building
-    _assert_exact(index, new[7], 5)
-    gate.open.set()
-    assert index.wait_built(DEADLINE) and index.builds == 2 and index.mode == "hnsw_sq"
-    for i in (0, 500, 1099):
-        top = index.query(new[i], k=1)[0]
-        assert top.id == int(index.ids()[i]) and top.similarity == pytest.approx(1.0, abs=1e-5)
     index.close()

@@ -16,14 +16,8 @@ from airloop_core.memory import (
     FrameMeta,
     SimilarityMemory,
 )
-from airloop_core.memory.labelers.covisibility import (
-    TARTANAIR_K,
-    downsample_depth,
-    ned_to_camera_pose,
-    probe_grid,
-    siou,
-    siou_batch,
-)
+from airloop_core.memory.labelers.depth_camera import TARTANAIR_K, downsample_depth, ned_to_camera_pose
+from airloop_core.memory.labelers.surface_iou import probe_grid, siou, siou_batch
 
 
 def meta(pose=None, index=None, depth=None, k=0) -> FrameMeta:
@@ -231,25 +225,26 @@ def test_covisibility_adaptive_thresholds():
 
 
 def test_frustum_culling_is_exact():
-    from airloop_core.memory.labelers import covisibility as cov
+    from airloop_core.memory.labelers import surface_iou
 
     rng = np.random.default_rng(9)
     depth = (PLANE[None] + rng.uniform(0, 3, (1, 60, 80))).astype(np.float32)
     vv, uu = probe_grid(60, 80, 1200)
     kx = ((uu - K_SYN[0, 2]) / K_SYN[0, 0]).astype(np.float32)
     ky = ((vv - K_SYN[1, 2]) / K_SYN[1, 1]).astype(np.float32)
-    X, Y, Z, ok = cov._backproject(depth, vv * 80 + uu, kx, ky)
+    X, Y, Z, ok = surface_iou._backproject(depth, vv * 80 + uu, kx, ky)
     n = 400
     q = rng.normal(size=(n, 4))
     q[: n // 2] = np.r_[0, 0, 0, 1.0] + 0.15 * q[: n // 2]  # half near-identity
     poses = np.c_[rng.normal(scale=2.0, size=(n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True)]
-    R, t = cov._rel_transform(quat_to_matrix(ID[3:])[None], ID[None, :3], quat_to_matrix(poses[:, 3:]), poses[:, :3])
+    R, t = surface_iou._rel_transform(quat_to_matrix(ID[3:])[None], ID[None, :3],
+                                      quat_to_matrix(poses[:, 3:]), poses[:, :3])
     tgts = np.repeat(depth, n, axis=0)
-    tmax = cov._max4_map(tgts)
-    keep = cov._visible_mask(X, Y, Z, ok, R, t, K_SYN, 60, 80)
+    tmax = surface_iou._max4_map(tgts)
+    keep = surface_iou._visible_mask(X, Y, Z, ok, R, t, K_SYN, 60, 80)
     assert 0.05 < 1 - keep.mean() < 0.5  # both culled and kept pairs occur (16 % culled)
-    ax, ac = cov._directional(X, Y, Z, ok, R, t, tgts, tmax, K_SYN, (16, 12), 0.01)
-    ax0, ac0 = cov._project(X, Y, Z, ok, R, t, tgts, tmax, K_SYN, (16, 12), 0.01)
+    ax, ac = surface_iou._directional(X, Y, Z, ok, R, t, tgts, tmax, K_SYN, (16, 12), 0.01)
+    ax0, ac0 = surface_iou._project(X, Y, Z, ok, R, t, tgts, tmax, K_SYN, (16, 12), 0.01)
     np.testing.assert_array_equal(ax, ax0)
     np.testing.assert_array_equal(ac, ac0)
     assert np.all(ax0[~keep] == 0) and np.any(ax0[keep] > 0)

@@ -378,14 +378,14 @@ def test_checkpoint_resume_is_bit_exact(tmp_path, method, kw):
         assert s1.keys() == s2.keys()
 
 
-def test_checkpoint_without_memory_and_restore(tmp_path):
+def test_checkpoint_without_memory_loads_into_a_learner(tmp_path):
     lrn = _learner()
     _run_two_envs(lrn)
     lrn.save(tmp_path / "m.pt")
     state = load_checkpoint(tmp_path / "m.pt")
     assert state["memory"] is None and state["config"]["model"]["backbone"] == "tiny"
     other = _learner()
-    other.restore(tmp_path / "m.pt")
+    other.load_state_dict(load_checkpoint(tmp_path / "m.pt"))
     assert other.version == lrn.version and len(other.memory) == 0
     assert all(torch.equal(a, b) for a, b in zip(other.model.parameters(), lrn.model.parameters()))
     rmas = other.regularizers[0]
@@ -399,9 +399,9 @@ def test_checkpoint_refuses_other_backbone_or_config(tmp_path):
     with pytest.raises(ValueError, match="backbone"):
         LifelongLearner.load(tmp_path / "c.pt", expect_model_cfg={"backbone": "efficientnet_lite0"})
     with pytest.raises(ValueError, match="dim"):
-        _learner(model_cfg=dict(TINY, dim=16)).restore(tmp_path / "c.pt")
+        _learner(model_cfg=dict(TINY, dim=16)).load_state_dict(load_checkpoint(tmp_path / "c.pt"))
     with pytest.raises(ValueError, match="method"):
-        _learner(method="rkd").restore(tmp_path / "c.pt")
+        _learner(method="rkd").load_state_dict(load_checkpoint(tmp_path / "c.pt"))
     LifelongLearner.load(tmp_path / "c.pt", expect_model_cfg=dict(TINY))   # matching: fine
 
 

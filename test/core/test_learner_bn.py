@@ -9,6 +9,7 @@ from torch import nn
 
 from airloop_bench.cli import _parser, build_config
 from airloop_bench.config import BenchConfig
+from airloop_core.checkpoint import load_checkpoint
 from airloop_core.learner import LifelongLearner
 from airloop_core.memory import FrameMeta, FrameOffsetLabeler
 from airloop_core.model import build_model
@@ -135,9 +136,9 @@ def test_checkpoint_keeps_bn_mode(tmp_path):
     stats = _bn_buffers(back.model)
     assert back.step() is not None
     assert all(torch.equal(v, _bn_buffers(back.model)[k]) for k, v in stats.items())
-    # restore() into a default learner takes the mode from the checkpoint
+    # loading the state into a default learner takes the mode from the checkpoint
     other = _learner()
-    other.restore(path)
+    other.load_state_dict(load_checkpoint(path))
     assert other.bn_mode == "frozen" and other.model.bn_mode == "frozen"
     other.model.train()
     assert not any(m.training for m in other.model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm))

@@ -66,8 +66,6 @@ def test_fifo_order_after_wrap_around():
     assert order.tolist() == [2, 3, 4, 0, 1]
     assert [m.meta(s).id for s in order] == [7, 8, 9, 10, 11]
     np.testing.assert_array_equal(m.items(order)[:, 0, 0, 0], [7, 8, 9, 10, 11])
-    # relations_fifo is S permuted into that order
-    np.testing.assert_array_equal(m.relations_fifo(), m.relations[np.ix_(order, order)])
 
 
 @pytest.mark.parametrize("labeler", [PoseLabeler(), FrameOffsetLabeler(), PoseLabeler(15.0, 60.0, 30.0, 90.0, planar=True)])

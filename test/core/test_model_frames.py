@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
 
-from airloop_core.model import DescriptorNet, frames_to_tensor
+from airloop_core.model import frames_to_tensor
 
 
 def test_frames_to_tensor_values_channels_and_shape():
@@ -76,9 +74,3 @@ def test_frames_to_tensor_bad_arguments():
         frames_to_tensor(np.zeros((4, 4, 3), np.uint8), (0, 4))
     with pytest.raises(ValueError, match="input_size"):
         frames_to_tensor(np.zeros((4, 4, 3), np.uint8), 4)
-
-
-def test_preprocess_uses_model_input_size():
-    m = DescriptorNet("tiny", input_size=(30, 40))
-    t = m.preprocess(np.full((60, 80, 3), 255, np.uint8))
-    assert t.shape == (1, 3, 30, 40) and math.isclose(float(t.min()), 1.0)

@@ -11,7 +11,6 @@ from airloop_core.geometry import pose_to_matrix, relative_pose
 from airloop_core.verification.depth_registration import (REGISTRATION_REASONS, RegistrationConfig, camera_cloud,
                                                           check_samples, depth_samples, register)
 from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA as B
-from bags_tools.synth.revisits import condition_pairs
 
 SEED, FRAMES = 5, 240
 
@@ -22,7 +21,7 @@ def _depth(env, i):
 
 
 @pytest.fixture(scope="module")
-def meadow():
+def meadow(condition_pairs):
     """Summer map keyframes, winter frames that revisit one of them (<= 1.5 m, 20 deg), and
     winter frames paired with a map keyframe >= 8 m away."""
     summer, winter, revisits, far = condition_pairs(SEED, "meadow_summer", "meadow_winter", FRAMES)

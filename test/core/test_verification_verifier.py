@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg
-from airloop_core.memory.labelers.covisibility import TARTANAIR_K, ned_to_camera_pose
+from airloop_core.memory.labelers.depth_camera import TARTANAIR_K, ned_to_camera_pose
 from airloop_core.verification import (DEPTH_FALLBACK_REASONS, FALLBACKS, REASONS, FeatureConfig, FeatureExtractor,
                                        LocalFeatures, Verifier, VerifierConfig)
 from bags_tools.synth import world
 from bags_tools.synth.mounting import AT_BASE, MOUNT
-from bags_tools.synth.revisits import condition_pairs
 
 N_FRAMES = 500
 
@@ -186,7 +185,7 @@ def test_bad_features_and_config(scene):
 
 
 @pytest.fixture(scope="module")
-def seasons():
+def seasons(condition_pairs):
     """Seed-5 meadow: summer keyframes and the winter frames (every 6th) that revisit one of them
     (<= 1.5 m, 20 deg), and winter frames paired with a summer keyframe >= 8 m away: features of both."""
     summer, winter, revisits, far = condition_pairs(5, "meadow_summer", "meadow_winter", 240)

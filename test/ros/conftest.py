@@ -15,9 +15,9 @@ from airloop_core.memory import FrameMeta
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.keyframes import KeyframeSelector
 from airloop_ros.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.params import validate
 from airloop_ros.queues import DropOldestQueue
 from airloop_ros.retrieval import RetrievalState
+from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.stats import Stats
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import circle_route, place_image
@@ -41,19 +41,25 @@ class Rig:
     """A :class:`Trainer` on its own thread with the parts it talks to (no engine, no ROS)."""
 
     def __init__(self, **over):
-        self.p = validate(TINY | {"training.enabled": True, "labels.pos_dist_m": 1.5, "labels.neg_dist_m": 4.0}
-                          | over)
-        learner = learner_from_params(self.p)
-        db = KeyframeDatabase(self.p["model.dim"], True, 90, keep_thumbnails=self.p["reembed.enabled"])
-        self.retrieval = RetrievalState(db, make_snapshot(learner), self.p["reembed.enabled"])
+        self.config = NodeConfig.from_params(validate(
+            TINY | {"training.enabled": True, "labels.pos_dist_m": 1.5, "labels.neg_dist_m": 4.0} | over))
+        learner = learner_from_params(self.config)
+        reembed = self.config.reembed.enabled
+        db = KeyframeDatabase(self.config.model.dim, True, 90, keep_thumbnails=reembed)
+        self.retrieval = RetrievalState(db, make_snapshot(learner), reembed)
         self.selector = KeyframeSelector(0.5, 15.0, 0.0)
         self.pushes = DropOldestQueue(64)
         self.envs, self.wakes = [], []
         self.stop = threading.Event()
-        self.trainer = Trainer(self.p, learner, self.pushes, self.retrieval, self.selector, Stats(),
+        self.trainer = Trainer(self.config, learner, self.pushes, self.retrieval, self.selector, Stats(),
                                logging.getLogger("test"), self.envs.append, lambda: self.wakes.append(1),
                                lambda reason, detail: None, self.stop)
         self.thread = None
+
+    @property
+    def p(self) -> dict:
+        """The trainer's parameters now, flat (an adopted state's settings included)."""
+        return self.config.to_params()
 
     def start(self):
         self.thread = threading.Thread(target=self.trainer.run, name="trainer-under-test", daemon=True)

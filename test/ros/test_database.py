@@ -67,7 +67,7 @@ def test_update_descriptors_moves_single_keyframes_and_their_versions():
     assert db.layout() == {"a": [0, 1], "b": [2]}
     th = db.thumbnails([0, 1])
     assert th.shape == (2, 12, 16, 3) and abs(int(th[1].mean()) - 20) <= 2
-    assert db.version == 5 and db.version_counts() == {5: 2, 6: 1}
+    assert db.version == 5 and sorted(db.versions().tolist()) == [5, 5, 6]
     assert db.stalest(10, below=9) == [0, 1, 2] and db.stalest(1, below=9) == [0] and db.stalest(5, below=6) == [0, 1]
     # a new model turns keyframe 1 towards (1, 0, 0); keyframe 0 keeps its old descriptor
     assert db.update_descriptors([1], unit([1, 0, 0])[None], 9) == 1
@@ -268,8 +268,7 @@ def test_strings_are_stored_once_and_bounded(tmp_path):
 
 def test_keyframe_by_image_stamp():
     db = filled()
-    assert db.id_at_stamp(10_000_000_000) == 1 and db.id_at_stamp(20_000_000_000) == 2
-    assert db.id_at_stamp(0) == 0 and db.id_at_stamp(5) is None
+    assert db.ids_at_stamps([10_000_000_000, 20_000_000_000, 0, 5]) == [1, 2, 0, None]
 
 
 def saved_state(tmp_path, db=None):
@@ -334,8 +333,7 @@ def test_keyframes_added_out_of_order_are_found_saved_and_loaded(tmp_path):
         db.add(kid, stamp, env, np.array([kid, 0, 0, 0, 0, 0, 1.0]), "cam", unit([1, kid, 0]), kid, thumb(kid))
     assert db.ids() == [1, 2, 5, 9] and 9 in db and 3 not in db and len(db) == 4
     assert db.versions().tolist() == [1, 2, 5, 9] and db.record(9).env == "a" and db.record(2).pose[0] == 2
-    assert db.id_at_stamp(20) == 9 and db.id_at_stamp(90) == 1 and db.id_at_stamp(21) is None
-    assert db.ids_at_stamps([20, 50, 7, 90]) == [9, 5, None, 1]
+    assert db.ids_at_stamps([20, 50, 7, 90, 21]) == [9, 5, None, 1, None]
     assert db.layout() == {"a": [5, 9, 1], "b": [2]}
     assert db.stalest(3, below=9) == [1, 2, 5]
     with pytest.raises(ValueError, match="keyframe 2 is already"):
@@ -345,7 +343,7 @@ def test_keyframes_added_out_of_order_are_found_saved_and_loaded(tmp_path):
     back, _ = KeyframeDatabase.load(path)
     # loaded in id order (ids stand for arrival order in a saved state)
     assert back.ids() == [1, 2, 5, 9] and back.layout() == {"a": [1, 5, 9], "b": [2]}
-    assert back.versions().tolist() == [1, 2, 5, 9] and back.id_at_stamp(20) == 9
+    assert back.versions().tolist() == [1, 2, 5, 9] and back.ids_at_stamps([20]) == [9]
     np.testing.assert_array_equal(back.thumbnails([9, 1]), db.thumbnails([9, 1]))
     for kid in (1, 2, 5, 9):
         a, b = db.record(kid), back.record(kid)
@@ -362,7 +360,7 @@ def test_stalest_follows_the_order_keyframes_reached_their_version():
     db.update_descriptors([0], unit([1, 0, 0])[None], 3)
     assert db.stalest(10, below=9) == [2, 3, 5, 4, 1, 0]
     assert db.stalest(4, below=9) == [2, 3, 5, 4] and db.stalest(10, below=3) == [2, 3, 5]
-    assert db.version_counts() == {0: 3, 3: 3} and db.version == 0
+    assert sorted(db.versions().tolist()) == [0, 0, 0, 3, 3, 3] and db.version == 0
 
 
 def test_bookkeeping_per_keyframe_is_a_row_of_columns_not_python_objects():

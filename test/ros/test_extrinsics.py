@@ -7,7 +7,7 @@ import numpy as np
 
 from airloop_core.geometry import pose_to_matrix
 from airloop_ros.extrinsics import GRACE_S, Extrinsics
-from airloop_ros.params import defaults
+from airloop_ros.settings import NodeConfig, defaults
 from bags_tools.synth.mounting import MOUNT
 
 
@@ -24,7 +24,7 @@ def _make(param=None, tf=True):
     if param is not None:
         p["verification.body_T_camera"] = list(param)
     applied, clock = [], Clock()
-    return Extrinsics(p, apply=applied.append, tf=tf, clock=clock), applied, clock
+    return Extrinsics(NodeConfig.from_params(p).verification, apply=applied.append, tf=tf, clock=clock), applied, clock
 
 
 def _mount(ex):

@@ -30,9 +30,6 @@ def test_blobs_round_trip_and_a_read_checks_what_it_reads(tmp_path):
         store.read(store.length + 10, 0, THUMBNAIL)
     with pytest.raises(ValueError, match="blob kind"):
         store.append(1, 7, b"x")
-    records, end = store.scan()
-    assert [(o, kid, kd, n) for o, kid, kd, n in records] == [(o, k, kd, len(d)) for k, kd, d, o in written]
-    assert end == store.length
     # a flipped byte inside a payload is caught by the record's checksum
     with open(store.path, "r+b") as fh:
         fh.seek(written[2][3] + 30)
@@ -56,8 +53,6 @@ def test_a_torn_append_is_detected_and_cut_off_when_the_state_opens_it(tmp_path)
     off = head_and_half.append(3, THUMBNAIL, b"t" * 100)
     torn = os.pread(head_and_half._fd, 24 + 50, off)
     os.pwrite(store._fd, torn, committed)
-    records, end = store.scan()
-    assert [r[1] for r in records] == [0, 1, 2] and end == committed  # the walk stops before the torn one
     store.close()
     assert os.path.getsize(store_name(state, sid)) == committed + len(torn)
     back = KeyframeStore.open(state, sid, committed)  # to read: the file is left as it is
@@ -68,7 +63,7 @@ def test_a_torn_append_is_detected_and_cut_off_when_the_state_opens_it(tmp_path)
     new = back.append(9, THUMBNAIL, b"after")  # writing cuts the torn tail and goes on from the commit
     assert new == committed and back.read(new, 9, THUMBNAIL) == b"after"
     assert os.path.getsize(back.path) == committed + 24 + len(b"after")
-    assert [r[1] for r in back.scan()[0]] == [0, 1, 2, 9]
+    assert [back.read(o, k, THUMBNAIL) for k, o in enumerate(offs)] == [b"j" * 100] * 3  # the records before stay
     back.close()
     head_and_half.close()
 

@@ -61,12 +61,12 @@ def test_silent_inputs_are_stale_until_they_arrive(ros):
 
 def test_frames_without_pose_warn_naming_the_lag_and_the_parameter():
     from airloop_ros.node_diagnostics import without_pose_warning
-    from airloop_ros.params import defaults
+    from airloop_ros.settings import NodeConfig, defaults
 
-    p = defaults()
+    p = NodeConfig.from_params(defaults()).odom
     assert without_pose_warning({"frames_processed": 10, "frames_without_pose": 10}, {}, p) == ""  # too few yet
     assert without_pose_warning({"frames_processed": 100, "frames_without_pose": 20}, {}, p) == ""  # 20 %: fine
-    lagging = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": p["odom.wait_s"] + 0.3}, p)
+    lagging = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": p.wait_s + 0.3}, p)
     assert lagging.startswith("60 of 100 frames without pose") and "raise odom.wait_s" in lagging
     apart = without_pose_warning({"frames_processed": 100, "frames_without_pose": 60}, {"odom_lag_s": 0.0}, p)
     assert "odom.tolerance_s" in apart and "odom.wait_s" not in apart

@@ -87,8 +87,8 @@ def test_an_idle_node_consolidates_once_and_the_service_on_request(ros, tmp_path
     # the database moved to the consolidated model before the save (the process's learner may have
     # gone on with owed steps meanwhile: the learner part is from the moment of the save)
     saved = read_state(str(state), eng.p)
-    assert len(saved.db) == 32 and min(saved.db.version_counts()) >= 4   # every keyframe re-embedded
-    assert saved.learner.version >= max(saved.db.version_counts())
+    assert len(saved.db) == 32 and min(saved.db.versions()) >= 4   # every keyframe re-embedded
+    assert saved.learner.version >= max(saved.db.versions())
     stamp = os.stat(state).st_mtime_ns
     wait_for(lambda: _training(probe).get("consolidations") == "1", 20, "the count on diagnostics")
     assert eng.stats.counts()["consolidations"] == 1   # once per idle period, not again and again

@@ -192,7 +192,8 @@ def test_runtime_parameters_change_over_dds_and_the_others_say_they_need_a_resta
 
     r = set_one("retrieval.min_similarity", 0.7)
     assert r.successful, r.reason
-    assert node.engine.p["retrieval.min_similarity"] == 0.7 == node.engine.worker.p["retrieval.min_similarity"]
+    # set on the section objects the parts hold: the worker and the fleet gate read the new value
+    assert node.engine.p["retrieval.min_similarity"] == 0.7 == node.engine.worker.retrieval_cfg.min_similarity
     r = set_one("retrieval.min_similarity", 1.5)   # out of its range, as at start
     assert not r.successful and node.engine.p["retrieval.min_similarity"] == 0.7
     r = set_one("verification.shed_queue", 2)

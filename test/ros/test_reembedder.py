@@ -12,7 +12,7 @@ import torch
 from airloop_ros.candidates import CandidateOutput
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.keyframes import KeyframeSelector
-from airloop_ros.params import validate
+from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.pose_history import PoseHistory
 from airloop_ros.queues import DropOldestQueue
 from airloop_ros.records import Frame, Snapshot, embed_snapshot
@@ -116,7 +116,8 @@ def test_retrieval_runs_between_and_during_slices_and_says_which_versions_it_mix
     r = RetrievalState(KeyframeDatabase(p["model.dim"], True, 90, keep_thumbnails=True), s0, True)
     newest = [s0]
     got = []
-    worker = Worker(p, DropOldestQueue(8), DropOldestQueue(8), PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0),
+    c = NodeConfig.from_params(p)
+    worker = Worker(c.retrieval, c.odom, c.training, c.environment, DropOldestQueue(8), DropOldestQueue(8), PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0),
                     KeyframeSelector(0.5, 15.0, 0.0), r, Stats(), logging.getLogger("test"), embed_snapshot,
                     lambda: newest[0], CandidateOutput(Stats(), got.append), lambda env: None, lambda: None,
                     lambda reason, detail: None, threading.Event())

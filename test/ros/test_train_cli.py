@@ -58,7 +58,7 @@ def test_consolidation_trains_on_the_saved_memory_and_reembeds_the_database(save
     eng = Engine({**PARAMS, "state_path": str(out)})
     try:
         assert eng.learner_version() == v0 + 6 and eng.db.version == v0 + 6
-        assert set(eng.db.version_counts()) == {v0 + 6}
+        assert set(eng.db.versions().tolist()) == {v0 + 6}
         before = Engine({**PARAMS, "state_path": str(state)})
         try:  # the input state is untouched and its weights differ from the trained ones
             assert before.learner_version() == v0 and len(eng.db) == len(before.db) > 0

@@ -121,11 +121,12 @@ def test_save_refuses_an_unrelated_file_and_paths_outside_the_state_directory(ri
 
 def test_default_state_directory_follows_state_path(tmp_path):
     from airloop_ros.node_state import resolve_state_path, state_directory
-    p = validate(TINY | {"state_path": str(tmp_path / "run" / "s.ckpt")})
+    from airloop_ros.settings import StateConfig
+    p = StateConfig.from_params(validate(TINY | {"state_path": str(tmp_path / "run" / "s.ckpt")}))
     assert state_directory(p) == str(tmp_path / "run")
     assert resolve_state_path(p, "") == str(tmp_path / "run" / "s.ckpt")
     assert resolve_state_path(p, "other.ckpt") == str(tmp_path / "run" / "other.ckpt")
-    assert state_directory(validate(TINY)) == os.path.expanduser("~/.ros/airloop")
+    assert state_directory(StateConfig.from_params(validate(TINY))) == os.path.expanduser("~/.ros/airloop")
 
 
 def test_a_failing_database_part_leaves_the_previous_state(rig, tmp_path, monkeypatch):

@@ -19,7 +19,7 @@ import torch
 from airloop_core.model.embed import embed_trunk_features, trunk_features
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.keyframes import KeyframeSelector
-from airloop_ros.params import validate
+from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.pose_history import PoseHistory
 from airloop_ros.queues import DropOldestQueue
 from airloop_ros.records import Frame, Snapshot
@@ -82,7 +82,8 @@ def test_worker_describes_once_and_hands_the_trunk_output_on():
     r = RetrievalState(db, s0, True)
     stats, pushes, history = Stats(), DropOldestQueue(64), PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0)
     cache = TrunkCache(2**20, stats)
-    worker = Worker(P | {"training.enabled": True}, DropOldestQueue(8), pushes, history,
+    c = NodeConfig.from_params(P | {"training.enabled": True})
+    worker = Worker(c.retrieval, c.odom, c.training, c.environment, DropOldestQueue(8), pushes, history,
                     KeyframeSelector(0.5, 15.0, 0.0), r, stats, logging.getLogger("test"),
                     lambda snap, frames: pytest.fail("the split form does not call embed"), lambda: s0,
                     lambda m: None, lambda env: None, lambda: None, lambda reason, detail: stats.drop(reason),

@@ -15,7 +15,6 @@ from airloop_ros.testing import TINY, wait_for, wait_settled
 from airloop_ros.verifier import scale_intrinsics
 from bags_tools.synth import world
 from bags_tools.synth.mounting import MOUNT
-from bags_tools.synth.revisits import condition_pairs
 
 FRAMES = 110
 
@@ -230,7 +229,7 @@ def test_features_are_saved_with_the_state_and_old_states_load(make, city, tmp_p
 
 
 @pytest.fixture(scope="module")
-def winter_revisits():
+def winter_revisits(condition_pairs):
     """(summer frame, winter frame) pairs of the same place (<= 1.5 m, 20 deg), rendered at 120x160."""
     summer, winter, revisits, _ = condition_pairs(5, "meadow_summer", "meadow_winter", 240)
     pairs = [(summer.render(m), winter.render(q)) for m, q in revisits]

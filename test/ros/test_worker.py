@@ -10,7 +10,7 @@ import numpy as np
 from airloop_ros.candidates import CandidateOutput
 from airloop_ros.database import KeyframeDatabase
 from airloop_ros.keyframes import KeyframeSelector
-from airloop_ros.params import validate
+from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.pose_history import PoseHistory
 from airloop_ros.queues import DropOldestQueue
 from airloop_ros.records import Frame, Snapshot, embed_snapshot
@@ -19,6 +19,7 @@ from airloop_ros.stats import Stats
 from airloop_ros.testing.synthetic import circle_route, place_image
 from airloop_ros.testing import TINY
 from airloop_ros.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.verifier import fetch_count
 from airloop_ros.worker import Worker
 
 
@@ -27,7 +28,8 @@ class Rig:
 
     def __init__(self, reembed=False, on_matches=None, **over):
         self.p = validate(TINY | {"reembed.enabled": reembed, "training.enabled": True} | over)
-        self.learner = learner_from_params(self.p)
+        cfg = NodeConfig.from_params(self.p)
+        self.learner = learner_from_params(cfg)
         self.snap = make_snapshot(self.learner)
         self.newest = self.snap
         db = KeyframeDatabase(self.p["model.dim"], True, 90, keep_thumbnails=reembed)
@@ -36,11 +38,13 @@ class Rig:
         self.history = PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0)
         self.stats = Stats()
         self.results, self.envs, self.wakes = [], [], []
+        # with verification on, the verifier's rule says how many matches to fetch (as the engine wires it)
+        fetch = (lambda: fetch_count(cfg.verification, cfg.retrieval)) if cfg.verification.enabled else None
         self.worker = Worker(
-            self.p, DropOldestQueue(8), self.pushes, self.history, KeyframeSelector(0.5, 15.0, 0.0), self.retrieval,
+            cfg.retrieval, cfg.odom, cfg.training, cfg.environment, DropOldestQueue(8), self.pushes, self.history, KeyframeSelector(0.5, 15.0, 0.0), self.retrieval,
             self.stats, logging.getLogger("test"), embed_snapshot, lambda: self.newest,
             on_matches or self.results.append, self.envs.append, lambda: self.wakes.append(1),
-            lambda reason, detail: self.stats.drop(reason), threading.Event())
+            lambda reason, detail: self.stats.drop(reason), threading.Event(), fetch_count=fetch)
 
     def frame(self, stamp, pose, place, visit, env="default"):
         ns = int(round(stamp * 1e9))

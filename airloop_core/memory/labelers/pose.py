@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...checks import require_non_negative
 from ...groundtruth import pose_differences, within
 from ..frame_meta import FrameMeta, StoredMeta
 from ..relations import NEGATIVE, POSITIVE, UNKNOWN
@@ -42,10 +43,8 @@ class PoseLabeler(Labeler):
         wrap_yaw: bool = True,
         planar: bool = False,
     ):
-        vals = dict(pos_dist_m=pos_dist_m, pos_yaw_deg=pos_yaw_deg, neg_dist_m=neg_dist_m, neg_yaw_deg=neg_yaw_deg)
-        for k, v in vals.items():
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"PoseLabeler {k} must be finite and >= 0, got {v}")
+        require_non_negative(dict(pos_dist_m=pos_dist_m, pos_yaw_deg=pos_yaw_deg, neg_dist_m=neg_dist_m,
+                                  neg_yaw_deg=neg_yaw_deg), "PoseLabeler ")
         if pos_dist_m > neg_dist_m:
             raise ValueError(f"PoseLabeler pos_dist_m={pos_dist_m} must be <= neg_dist_m={neg_dist_m}")
         if pos_yaw_deg > neg_yaw_deg:
