@@ -15,15 +15,15 @@ setup:
 # best-effort image (the node's camera QoS), so the test now resends a step's frames when the
 # node's diagnostics say that image never arrived.
 test: lint
-	$(PY) -m pytest -q --ignore=test/ros/test_fleet_dds.py
-	$(PY) -m pytest -q test/ros/test_fleet_dds.py
+	$(PY) -m pytest -q --ignore=test/ros/fleet/test_fleet_dds.py
+	$(PY) -m pytest -q test/ros/fleet/test_fleet_dds.py
 
 # Mechanical checks (ruff.toml): unused imports/variables, undefined names, syntax.
 lint: setup
 	.venv/bin/ruff check .
 
 demo: setup
-	$(PY) -m airloop_ros.demo
+	$(PY) -m airloop_ros.replay.demo
 
 clean:
 	rm -rf build .venv

@@ -26,11 +26,11 @@ setup(
     license="BSD-3-Clause",
     entry_points={
         "console_scripts": [
-            "airloop_node = airloop_ros.main:main",
-            "airloop_pose_graph = airloop_ros.pose_graph_node:main",
+            "airloop_node = airloop_ros.loop_node.main:main",
+            "airloop_pose_graph = airloop_ros.backend.pose_graph_node:main",
             "airloop-bags = bags_tools.cli:main",
             "airloop-bench = airloop_bench.cli:main",
-            "airloop-train = airloop_ros.train_cli:main",
+            "airloop-train = airloop_ros.training.train_cli:main",
         ],
     },
 )

@@ -13,7 +13,7 @@ This is the one home of the rule. Its users:
   ``same_place`` at the positive thresholds, negative = not ``same_place`` at
   the negative thresholds (so ``d >= neg_dist`` or ``|dyaw| >= neg_yaw``);
 * the benchmark's all-vs-all test ground truth (``airloop_bench.groundtruth``);
-* the demo's scoring of the node's candidates (``airloop_ros.demo``).
+* the demo's scoring of the node's candidates (``airloop_ros.replay.demo``).
 """
 
 from __future__ import annotations

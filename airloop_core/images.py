@@ -1,6 +1,6 @@
 """Decode camera payloads (raw, PNG/JPEG compressed, depth) into arrays, or reject them with a reason.
 
-The one decoder of the project: the node (``airloop_ros.conversions``) and the
+The one decoder of the project: the node (``airloop_ros.ros.conversions``) and the
 bag tools (``bags_tools.typestore``) both call it. It is ROS-free: callers pass
 the fields of a ``sensor_msgs/Image`` (encoding, width, height, step,
 is_bigendian, data) or of a ``sensor_msgs/CompressedImage`` (format, data).

@@ -79,7 +79,7 @@ from .model import build_model, frames_to_tensor
 from .model.embed import embed_frames, trunk_features
 from .model.descriptor import check_bn_mode
 
-# LearnerConfig and STORES live in .learner_config; the node (airloop_ros.params) imports them from here.
+# LearnerConfig and STORES live in .learner_config; the node (airloop_ros.settings) imports them from here.
 __all__ = ["LifelongLearner", "LearnerConfig", "STORES"]
 
 

@@ -43,7 +43,7 @@ class LearnerConfig:
     """The learner's arguments besides the model and the labeler: one typed record, checked on creation.
 
     The home of their defaults and allowed values: the node's parameters
-    (``airloop_ros.params``) and the benchmark's config (``airloop_bench.config``)
+    (``airloop_ros.settings``) and the benchmark's config (``airloop_bench.config``)
     take theirs from here. ``lambdas`` / ``method_options`` / ``variant`` go to
     ``methods.build_regularizers`` (e.g. ``lambdas={'rmas': 50}``,
     ``method_options={'rmas': {'every': 2}}``, ``variant='reference'``).

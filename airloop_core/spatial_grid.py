@@ -7,7 +7,7 @@ k-d tree would need rebuilding as poses move. Cells are squares of ``cell_m``: a
 radius r reads ``(2 ceil(r / cell_m) + 1)^2`` cells, so ``cell_m`` near the usual radius keeps
 that at 9.
 
-Not thread-safe: its owner holds the lock (:class:`airloop_ros.proximity.ProximityMap`).
+Not thread-safe: its owner holds the lock (:class:`airloop_ros.pipeline.proximity.ProximityMap`).
 """
 
 from __future__ import annotations

@@ -46,16 +46,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.process_memory import rss_mib
+from airloop_core.checkpoint import load_checkpoint
 from airloop_core.verification import LocalFeatures
-from airloop_ros.database import KeyframeDatabase
-from airloop_ros.keyframe_store import KeyframeStore, remove_unreferenced
-from airloop_ros.params import validate
+from airloop_ros.settings import validate
+from airloop_ros.storage.database import KeyframeDatabase
+from airloop_ros.storage.keyframe_store import KeyframeStore, remove_unreferenced
+from airloop_ros.storage.state_file import write_state
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import place_image
-from airloop_core.checkpoint import load_checkpoint
-from airloop_ros.learner_setup import learner_from_params
-from airloop_ros.node_state import write_state
+from airloop_ros.training.learner_setup import learner_from_params
+from bench.process_memory import rss_mib
 from bench.results import write_json
 
 SIZES = {64: (60, 80), 1024: (120, 160)}

@@ -40,14 +40,14 @@ VENV_BIN = Path(sys.executable).parent
 
 def read_ground_truth(bag: Path) -> dict[int, np.ndarray]:
     """header stamp (ns) -> [x y z qx qy qz qw] of every /ground_truth/pose message of the bag."""
+    from airloop_ros.ros.messages import pose_to_array, stamp_to_ns
+
     from bags_tools.bag_reader import BagReader
     out = {}
     with BagReader(bag) as r:
         for conn, _t, raw in r.messages(["/ground_truth/pose"]):
             m = r.deserialize(raw, conn.msgtype)
-            p, q = m.pose.position, m.pose.orientation
-            out[int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)] = np.array(
-                [p.x, p.y, p.z, q.x, q.y, q.z, q.w], np.float64)
+            out[stamp_to_ns(m.header.stamp)] = pose_to_array(m.pose)
     if not out:
         raise ValueError(f"bag {bag} has no /ground_truth/pose messages")
     return out
@@ -76,8 +76,9 @@ def main(argv=None) -> int:
     from airloop_msgs.msg import LoopCandidate
 
     from airloop_core.geometry import pose_error, relative_pose
-    from airloop_ros.replay import diag_status, Replay
-    from airloop_ros.node import CANDIDATE_QOS, stamp_to_ns
+    from airloop_ros.replay.bag_replay import Replay, diag_status
+    from airloop_ros.ros.messages import pose_to_array, stamp_to_ns
+    from airloop_ros.ros.qos import CANDIDATE_QOS
     from airloop_ros.testing import RosHarness, wait_for
 
     load_before = os.getloadavg()
@@ -144,10 +145,7 @@ def main(argv=None) -> int:
         if q not in gt or m not in gt:
             missing_gt += 1
             continue
-        p = c.relative_pose_match_query
-        est = [p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z,
-               p.orientation.w]
-        errors.append(pose_error(est, relative_pose(gt[m], gt[q])))
+        errors.append(pose_error(pose_to_array(c.relative_pose_match_query), relative_pose(gt[m], gt[q])))
     e = np.array(errors).reshape(-1, 2)
     within = int(((e[:, 0] <= 0.5) & (e[:, 1] <= 5.0)).sum())
     drops = {k[len("dropped."):]: int(v) for k, v in inputs.items() if k.startswith("dropped.")}

@@ -1,8 +1,8 @@
 """``make demo`` over several world seeds: does the learning node beat the frozen one, paired by seed?
 
-What it measures: for each world seed, the demo's synthetic world (``airloop_ros.replay.render_bag``:
+What it measures: for each world seed, the demo's synthetic world (``airloop_ros.replay.bag_replay.render_bag``:
 the demo's environments, frames per environment and odometry drift unless changed) is replayed
-with ``airloop_ros.replay.run_replay`` through ``airloop_learning`` (training on) and
+with ``airloop_ros.replay.bag_replay.run_replay`` through ``airloop_learning`` (training on) and
 ``airloop_frozen`` (``training.enabled`` false), both with the synthetic preset
 (``airloop_ros/config/synthetic.yaml``, what ``make demo`` uses) plus any ``--node-param``, each
 feeding its own pose-graph backend. Each node is scored with the demo's own functions
@@ -40,10 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from airloop_core.metrics.paired import paired_difference
-from airloop_ros.demo import add_world_arguments
-from airloop_ros.params import read_params_file
-from airloop_ros.replay import NODES, PRESET, render_bag, run_replay
-from airloop_ros.scoring import evaluate, evaluate_verified
+from airloop_ros.replay.bag_replay import NODES, PRESET, render_bag, run_replay
+from airloop_ros.replay.demo import add_world_arguments
+from airloop_ros.replay.scoring import evaluate, evaluate_verified
+from airloop_ros.settings import read_params_file
 from bench.results import jsonable, write_json
 from bench.seed_runs import environments, node_params, own_ros_domain, work_folder
 

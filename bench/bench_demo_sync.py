@@ -11,7 +11,7 @@ re-embedded with the query model. Nothing can be dropped for lack of CPU, and ev
 database of its own model version. If learning still scores below frozen here, the training
 itself is what costs; if not, the real-time node's deficit is its scheduling.
 
-Scored like ``bench.bench_demo`` (``airloop_ros.scoring.evaluate`` / ``evaluate_verified``, the
+Scored like ``bench.bench_demo`` (``airloop_ros.replay.scoring.evaluate`` / ``evaluate_verified``, the
 preset's exclusion), paired over world seeds with a Student-t 95 % interval. Also reported: the
 share of candidates whose match descriptor's model version differs from the query's.
 
@@ -42,23 +42,40 @@ import yaml
 from airloop_core.geometry import yaw_from_quat
 from airloop_core.images import DepthImage
 from airloop_core.metrics.paired import paired_difference
-from airloop_ros.engine import Engine
-from airloop_ros.params import read_params_file
-from airloop_ros.replay import PRESET, Match
-from airloop_ros.scoring import (EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, matched_gate,
-                                 retrieval_recall)
+from airloop_ros.pipeline.engine import Engine
+from airloop_ros.replay.bag_replay import PRESET, Match
+from airloop_ros.replay.scoring import (
+    EXCLUDE_N,
+    EXCLUDE_S,
+    GT_DIST_M,
+    GT_YAW_DEG,
+    evaluate,
+    evaluate_verified,
+    matched_gate,
+    retrieval_recall,
+)
+from airloop_ros.settings import read_params_file
 from airloop_ros.testing import wait_for, wait_settled
 from bags_tools.synth import world
 from bags_tools.synth.mounting import MOUNT
-from bench.bench_demo import (FROZEN, LEARNING, METRICS, env_mean, env_scores, learning_minus_frozen, paired, tables,
-                              verdict)
+from bench.bench_demo import (
+    FROZEN,
+    LEARNING,
+    METRICS,
+    env_mean,
+    env_scores,
+    learning_minus_frozen,
+    paired,
+    tables,
+    verdict,
+)
 from bench.results import write_json
 from bench.seed_runs import node_params
 
 ENVS = ["meadow_summer", "meadow_winter", "city"]
 FRAMES = 240
 TIMEOUT_S = 600.0
-# (key, label): the final database's retrieval before verification (airloop_ros.scoring.retrieval_recall)
+# (key, label): the final database's retrieval before verification (airloop_ros.replay.scoring.retrieval_recall)
 RETRIEVAL = (("retrieval_recall_at_1", "retr. R@1"), ("retrieval_recall_at_k", "retr. R@top_k"),
              ("retrieval_retrievable", "retr. top_k >= min sim"))
 # retrieval.min_similarity values the final database is also scored at (retrievable share)
@@ -200,7 +217,7 @@ def run_node(seed: int, learning: bool, params: dict, sync_reembed: bool, odom_n
 
 def gate_probe(out: dict, params: dict) -> dict:
     """The learning node's final descriptors gated at the threshold matched by share to the frozen
-    node's retrieval.min_similarity (:func:`airloop_ros.scoring.matched_gate`): retrievable revisits and
+    node's retrieval.min_similarity (:func:`airloop_ros.replay.scoring.matched_gate`): retrievable revisits and
     verification load, beside the fixed gate's. Both nodes select the same keyframes (by pose)."""
     learn, frozen = out["nodes"][LEARNING], out["nodes"][FROZEN]
     if [ns for ns, _, _ in learn["_keyframes"]] != [ns for ns, _, _ in frozen["_keyframes"]]:

@@ -6,7 +6,7 @@ executor in turn (the order alternates per seed; a fresh process each time). Rep
 images taken, images dropped because the worker's queue was full, keyframes, verified
 candidates, and the node process's CPU seconds (user + system, ``/proc``) over the whole run;
 then, per seed, the multi / single ratios of CPU and keyframes. The node's own ``main`` uses
-the single-threaded executor (``airloop_ros/service_worker.py`` says why).
+the single-threaded executor (``airloop_ros/ros/service_worker.py`` says why).
 
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_executor [--seeds 32] [--envs meadow_summer,city]
         [--frames-per-env 500] [--json out.json]
@@ -20,21 +20,21 @@ import os
 import sys
 import time
 
-from airloop_ros.replay import NODES, render_bag, run_replay
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
+from airloop_ros.replay.bag_replay import NODES, render_bag, run_replay
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
 from bench.results import write_json
 from bench.seed_runs import work_folder
 
-# The node's process life cycle (airloop_ros.main.run) with a MultiThreadedExecutor as main used
-# it before (4 threads): the only difference to ``python -m airloop_ros.main``.
+# The node's process life cycle (airloop_ros.loop_node.main.run) with a MultiThreadedExecutor as main used
+# it before (4 threads): the only difference to ``python -m airloop_ros.loop_node.main``.
 _MULTI = ("import sys; from rclpy.executors import MultiThreadedExecutor; "
-          "from airloop_ros.main import _airloop_node, run; "
+          "from airloop_ros.loop_node.main import _airloop_node, run; "
           "sys.exit(run('airloop_node', _airloop_node, lambda: MultiThreadedExecutor(num_threads=4)))")
 
 
 def argv_for(executor: str):
     def rewrite(cmd: list[str]) -> list[str]:
-        assert cmd[1:3] == ["-m", "airloop_ros.main"], cmd
+        assert cmd[1:3] == ["-m", "airloop_ros.loop_node.main"], cmd
         return cmd if executor == "single" else [cmd[0], "-c", _MULTI, *cmd[3:]]
     return rewrite
 

@@ -46,7 +46,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
-from airloop_ros.node import CANDIDATE_QOS, FLEET_QOS
+from airloop_ros.ros.messages import fill_pose, stamp_to_ns
+from airloop_ros.ros.qos import CANDIDATE_QOS, FLEET_QOS
 from airloop_ros.testing.sensors import ns, render_route
 from bags_tools.synth.mounting import MOUNT
 from bags_tools.synth.world import SynthEnvironment
@@ -74,9 +75,7 @@ def messages(rec):
     info.k = [float(v) for v in rec.K.reshape(9)]
     o = Odometry()
     o.header.stamp, o.header.frame_id = stamp, "odom"
-    o.pose.pose.position.x, o.pose.pose.position.y, o.pose.pose.position.z = (float(v) for v in rec.pose[:3])
-    q = o.pose.pose.orientation
-    q.x, q.y, q.z, q.w = (float(v) for v in rec.pose[3:])
+    fill_pose(o.pose.pose, rec.pose)
     z = rec.depth.astype(np.float32)
     d = Image(height=z.shape[0], width=z.shape[1], encoding="32FC1", step=z.shape[1] * 4, data=z.tobytes())
     d.header.stamp = stamp
@@ -138,7 +137,7 @@ def run(n_robots: int, routes: dict, rate: float, log_dir: Path) -> dict:
     procs = {}
     for r in robots:
         with open(log_dir / f"{n_robots}_{r}.log", "w") as log:
-            procs[r] = subprocess.Popen([sys.executable, "-m", "airloop_ros.main", "--ros-args", "-r", f"__ns:=/{r}",
+            procs[r] = subprocess.Popen([sys.executable, "-m", "airloop_ros.loop_node.main", "--ros-args", "-r", f"__ns:=/{r}",
                                          *NODE_ARGS], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
                                         start_new_session=True)
     ctx = rclpy.Context()
@@ -171,7 +170,7 @@ def run(n_robots: int, routes: dict, rate: float, log_dir: Path) -> dict:
         end = time.monotonic() + 30
         while time.monotonic() < end:  # let the queues drain: every keyframe shared (or given up after 30 s)
             with probe.lock:
-                got = {(m.robot_id, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) for _, m in probe.shared}
+                got = {(m.robot_id, stamp_to_ns(m.header.stamp)) for _, m in probe.shared}
             if want <= got:
                 break
             time.sleep(0.2)
@@ -205,13 +204,13 @@ def run(n_robots: int, routes: dict, rate: float, log_dir: Path) -> dict:
         stripped.local_descriptors = stripped.depth_fp16 = stripped.colours = b""
         bare.append(len(serialize_message(stripped)))
         with_features += bool(m.feature_kind)
-        key = (m.robot_id, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
+        key = (m.robot_id, stamp_to_ns(m.header.stamp))
         if key in published:
             share_lat.append(t - published[key])
     e2e = []
     inter = [c for c in candidates if c[2].match_robot]
     for t, r, c in inter:
-        key = (r, c.query_stamp.sec * 10**9 + c.query_stamp.nanosec)
+        key = (r, stamp_to_ns(c.query_stamp))
         if key in published:
             e2e.append(t - published[key])
     per_robot = {}

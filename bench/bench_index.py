@@ -72,7 +72,7 @@ import numpy as np
 
 from airloop_core.index import APPEND_ONLY_KINDS, GRAPH_KINDS, DescriptorIndex
 from bench.index_report import on_paper, write_results
-from bench.index_workload import DURING_HZ, EXCLUDE_S, HZ, K, UPDATE_REPS, UPDATE_SLICE, make_data
+from bench.index_workload import DURING_HZ, EXCLUDE_S, HZ, UPDATE_REPS, UPDATE_SLICE, K, make_data
 from bench.process_memory import rss_mib
 
 

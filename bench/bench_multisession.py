@@ -39,13 +39,12 @@ from pathlib import Path
 
 import numpy as np
 
-from airloop_core.geometry import relative_pose
+from airloop_core.geometry import pose_error, relative_pose
 from airloop_core.groundtruth import same_place
 from airloop_core.metrics.ate import ate, umeyama_alignment
 from airloop_core.metrics.paired import paired_difference
-from airloop_ros.replay import backend_name, render_bag, run_replay
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
-from airloop_core.geometry import pose_error
+from airloop_ros.replay.bag_replay import backend_name, render_bag, run_replay
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.results import write_json
 from bench.seed_runs import work_folder
 

@@ -46,11 +46,10 @@ import time
 
 import numpy as np
 
+from airloop_ros.ros.messages import stamp_to_ns
 from bench.process_memory import rss_mib
 from bench.results import write_json
 from bench.seed_runs import own_ros_domain
-
-
 
 
 def pct(xs, q):
@@ -59,8 +58,7 @@ def pct(xs, q):
 
 def bench_dds(args) -> dict:
     own_ros_domain(keep_set=True)
-    from airloop_ros.testing import circle_route, place_image
-    from airloop_ros.testing import RosHarness, wait_for
+    from airloop_ros.testing import RosHarness, circle_route, place_image, wait_for
 
     route = circle_route(args.places, args.laps, step_m=1.0, dt_s=1.0 / args.rate, t0_s=1000.0)
     images = {}
@@ -99,11 +97,11 @@ def bench_dds(args) -> dict:
         lock = threading.Lock()
         from airloop_msgs.msg import LoopCandidate
 
-        from airloop_ros.node import CANDIDATE_QOS
+        from airloop_ros.ros.qos import CANDIDATE_QOS
 
         def on_cand(msg):
             with lock:
-                recv[msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec] = time.monotonic()
+                recv[stamp_to_ns(msg.header.stamp)] = time.monotonic()
         probe.create_subscription(LoopCandidate, "/airloop_node/loop_candidates", on_cand, CANDIDATE_QOS)
         wait_for(lambda: node.count_publishers("/camera/image_raw") > 0 and
                  probe.count_subscribers("/airloop_node/loop_candidates") >= 1, 30, "discovery")
@@ -150,9 +148,8 @@ def bench_dds(args) -> dict:
 
 
 def bench_rss(args) -> dict:
-    from airloop_ros.engine import Engine
-    from airloop_ros.testing import place_image
-    from airloop_ros.testing import wait_for
+    from airloop_ros.pipeline.engine import Engine
+    from airloop_ros.testing import place_image, wait_for
 
     params = {
         "model.backbone": args.rss_backbone, "model.dim": 1024, "model.input_height": 120,
@@ -207,14 +204,13 @@ def bench_reembed_effect(args) -> dict:
     runs in lockstep with the stream -- exactly one step attempt after each
     keyframe -- so the runs with and without re-embedding train identically
     and differ only in how the database follows the model. Every keyframe
-    publishes its best match; ``airloop_ros.scoring.evaluate`` scores them.
+    publishes its best match; ``airloop_ros.replay.scoring.evaluate`` scores them.
     """
-    from bags_tools.synth import world
-
-    from airloop_ros.replay import Match
-    from airloop_ros.scoring import EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate
-    from airloop_ros.engine import Engine
+    from airloop_ros.pipeline.engine import Engine
+    from airloop_ros.replay.bag_replay import Match
+    from airloop_ros.replay.scoring import EXCLUDE_N, EXCLUDE_S, GT_DIST_M, GT_YAW_DEG, evaluate
     from airloop_ros.testing import wait_for
+    from bags_tools.synth import world
 
     envs = args.effect_envs.split(",")
     # 2 Hz stamps: a lap spans enough time for the exclusion window (10 s) to leave revisits

@@ -3,7 +3,7 @@
 For each world seed and environment: the route's drifting odometry
 (``bags_tools.synth.world.route_odometry``, default drift model), one keyframe
 every ``--spacing`` frames, true loops from the ground truth (each query's
-nearest earlier revisit within the demo's ground-truth rule, ``airloop_ros.scoring.GT_DIST_M`` /
+nearest earlier revisit within the demo's ground-truth rule, ``airloop_ros.replay.scoring.GT_DIST_M`` /
 ``GT_YAW_DEG``, measured with sigma 5 cm / 1 deg:
 what a geometric verifier reports) and a share ``--wrong`` of false loops
 (perceptual aliases: a keyframe really >= 10 m away, claimed as a small offset
@@ -28,8 +28,8 @@ import numpy as np
 
 from airloop_core.metrics.ate import ate
 from airloop_core.posegraph import PoseGraph, Rejected
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG
 from bags_tools.synth import world
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
 from bags_tools.synth.loops import true_loops, wrong_loops
 from bench.results import write_json
 

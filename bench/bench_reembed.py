@@ -42,15 +42,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from airloop_ros.database import KeyframeDatabase
-from airloop_ros.params import validate
-from airloop_ros.records import Snapshot, embed_snapshot
-from airloop_ros.reembedder import Reembedder
-from airloop_ros.retrieval import RetrievalState
-from airloop_ros.stats import Stats
+from airloop_ros.pipeline.records import Snapshot, embed_snapshot
+from airloop_ros.pipeline.reembedder import Reembedder
+from airloop_ros.pipeline.retrieval import RetrievalState
+from airloop_ros.pipeline.stats import Stats
+from airloop_ros.settings import validate
+from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import place_image
-from airloop_ros.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
 from bench.results import write_json
 
 BACKBONE_PARAMS = {

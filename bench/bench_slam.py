@@ -2,7 +2,7 @@
 
 For each world seed (seeds the tests do not use): ``airloop-bags synth``'s world with its default
 drifting odometry is written to a bag and replayed by ``bags_tools.play`` at ``--play-rate`` (1.0 =
-the bag's 10 Hz) through two nodes with the synthetic preset (``airloop_ros.replay.node_cmd``):
+the bag's 10 Hz) through two nodes with the synthetic preset (``airloop_ros.replay.bag_replay.node_cmd``):
 ``airloop_learning`` (training on) and ``airloop_frozen`` (training off), each feeding its own
 backend (``airloop_pose_graph``, default parameters), plus a third backend fed by a relay that
 forwards the learning node's candidates and injects wrong ones (``--wrong``, the share of the
@@ -15,7 +15,7 @@ Reported per seed and node (all from the same replay):
   raw keyframe odometry and of the optimised keyframe path against ``/ground_truth/pose``; the
   acceptance (issue 10) is ATE opt <= 0.5 ATE odom with ATE odom >= 1 m;
 - candidate precision / recall / R@100P of the published candidates, verified precision and pose
-  error (``airloop_ros.scoring.evaluate`` / ``evaluate_verified``);
+  error (``airloop_ros.replay.scoring.evaluate`` / ``evaluate_verified``);
 - the same ATE without the keyframes the node published with a pose more than 1 cm from the
   bag's /odom at their stamp (columns marked *; ``kf wrong odom`` counts them: a node defect,
   not drift, that would otherwise dominate an environment's ATE); the acceptance is judged on *;
@@ -46,9 +46,17 @@ from pathlib import Path
 import numpy as np
 
 from airloop_core.groundtruth import pose_differences, within
-from airloop_ros.replay import NODES, PRESET, backend_name, render_bag, run_replay
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate, evaluate_verified, node_trajectories, odometry_mismatch
-from airloop_ros.params import read_params_file
+from airloop_ros.replay.bag_replay import NODES, PRESET, backend_name, render_bag, run_replay
+from airloop_ros.replay.scoring import (
+    GT_DIST_M,
+    GT_YAW_DEG,
+    evaluate,
+    evaluate_verified,
+    node_trajectories,
+    odometry_mismatch,
+)
+from airloop_ros.ros.messages import stamp_to_ns
+from airloop_ros.settings import read_params_file
 from bench.results import write_json
 from bench.seed_runs import node_params, own_ros_domain, work_folder
 
@@ -121,8 +129,7 @@ class WrongCandidateRelay:
     def __call__(self, probe) -> None:
         from airloop_msgs.msg import Keyframe, LoopCandidate
 
-        from airloop_ros.node import CANDIDATE_QOS
-        from airloop_ros.pose_graph_node import KEYFRAME_QOS
+        from airloop_ros.ros.qos import CANDIDATE_QOS, KEYFRAME_QOS
 
         self.LoopCandidate = LoopCandidate
         self.pub = probe.create_publisher(LoopCandidate, RELAY_TOPIC, CANDIDATE_QOS)
@@ -131,14 +138,14 @@ class WrongCandidateRelay:
 
     def _on_keyframe(self, msg) -> None:
         with self.lock:
-            self.keyframes.append((int(msg.keyframe_id), msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec))
+            self.keyframes.append((int(msg.keyframe_id), stamp_to_ns(msg.header.stamp)))
 
     def _on_candidate(self, msg) -> None:
         self.pub.publish(msg)
         self.forwarded += 1
         if not msg.verified or self.rng.random() >= self.share / (1.0 - self.share):
             return
-        q_ns = msg.query_stamp.sec * 10**9 + msg.query_stamp.nanosec
+        q_ns = stamp_to_ns(msg.query_stamp)
         q = self.gt.get(q_ns)
         with self.lock:
             older = [(k, ns) for k, ns in self.keyframes if ns < q_ns - 20 * 10**9]

@@ -37,8 +37,6 @@ from bench.results import write_json
 from bench.seed_runs import own_ros_domain
 
 
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_soak", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=3600.0)

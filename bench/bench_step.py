@@ -75,8 +75,8 @@ HEADERS = ["store", "sample", "fwd+triplet", "penalty", "backward", "importance"
 
 
 def node_learner_fields() -> dict:
-    """The node's defaults for the learner fields that change how a step computes (airloop_ros.params)."""
-    from airloop_ros.params import defaults, learner_config
+    """The node's defaults for the learner fields that change how a step computes (airloop_ros.settings)."""
+    from airloop_ros.settings import defaults, learner_config
 
     c = learner_config(defaults())
     return {k: getattr(c, k) for k in ("lr", "momentum", "margin", "variant", "bn_mode")}

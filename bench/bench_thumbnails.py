@@ -15,8 +15,8 @@ import sys
 import cv2
 import numpy as np
 
-from airloop_ros.conversions import encode_thumbnail
-from airloop_ros.params import defaults
+from airloop_ros.ros.conversions import encode_thumbnail
+from airloop_ros.settings import defaults
 from bags_tools.synth import world
 
 

@@ -49,9 +49,14 @@ from collections import Counter  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from airloop_core.geometry import matrix_rotation_angle_deg, pose_to_matrix, relative_pose, wrap_angle_deg, yaw_from_quat  # noqa: E402
-from airloop_core.verification import (  # noqa: E402
-    FeatureConfig, FeatureExtractor, Verifier, VerifierConfig)
+from airloop_core.geometry import (  # noqa: E402
+    matrix_rotation_angle_deg,
+    pose_to_matrix,
+    relative_pose,
+    wrap_angle_deg,
+    yaw_from_quat,
+)
+from airloop_core.verification import FeatureConfig, FeatureExtractor, Verifier, VerifierConfig  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 from bags_tools.synth.mounting import MOUNT  # noqa: E402
 from bench.results import write_json  # noqa: E402

@@ -4,7 +4,7 @@
         [--robots 16] [--max-mib 64] [--json OUT]
 
 Two parts, each in this process, through real CDR (``rclpy.serialization``) as DDS delivers a
-message, into the node's :class:`airloop_ros.fleet.FleetStore`:
+message, into the node's :class:`airloop_ros.fleet.sharing.FleetStore`:
 
 - ``bytes``: an unauthenticated fleet (anyone can claim any robot id) fed ``--keyframes``
   keyframes of ``--features`` ORB features each (the largest a message may carry), spread over
@@ -29,7 +29,6 @@ import numpy as np
 from bench.results import write_json
 
 
-
 def _peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -45,7 +44,7 @@ def _features(n: int, seed: int):
 
 
 def _kf(robot: str, kid: int, session: int, dim: int, family: str, features=None, K=None):
-    from airloop_ros.fleet_wire import SharedKeyframe
+    from airloop_ros.fleet.wire import SharedKeyframe
 
     d = np.random.default_rng(kid).normal(size=dim).astype(np.float32)
     return SharedKeyframe(robot, session, kid, 1_700_000_000_000_000_000 + kid * 10**8, "camera", "meadow", family,
@@ -56,9 +55,9 @@ def bytes_attack(args) -> dict:
     from airloop_msgs.msg import SharedKeyframe as Msg
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from airloop_ros.fleet import FleetStore
-    from airloop_ros.fleet_wire import encode
-    from airloop_ros.stats import Stats
+    from airloop_ros.fleet.sharing import FleetStore
+    from airloop_ros.fleet.wire import encode
+    from airloop_ros.pipeline.stats import Stats
 
     dim, family = 1024, "efficientnet_lite0-d1024-120x160-0123456789abcdef"
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
@@ -85,10 +84,10 @@ def forged_flood(n_honest: int = 300) -> dict:
     from airloop_msgs.msg import SharedKeyframe as Msg
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from airloop_ros.fleet import FleetStore
-    from airloop_ros.fleet_wire import encode
-    from airloop_ros.fleet_auth import sign
-    from airloop_ros.stats import Stats
+    from airloop_ros.fleet.auth import sign
+    from airloop_ros.fleet.sharing import FleetStore
+    from airloop_ros.fleet.wire import encode
+    from airloop_ros.pipeline.stats import Stats
 
     dim, family, key = 64, "tiny-d64-60x80-0123456789abcdef", b"fleet-bench-key-0123456789"
     rx = FleetStore("receiver", dim, family, stats=Stats(), key=key)

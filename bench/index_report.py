@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 from airloop_core.index import GRAPH_KINDS, DescriptorIndex
-from bench.index_workload import DURING_HZ, EXCLUDE_S, HZ, K, UPDATE_REPS, UPDATE_SLICE
+from bench.index_workload import DURING_HZ, EXCLUDE_S, HZ, UPDATE_REPS, UPDATE_SLICE, K
 from bench.results import write_json, write_text
 
 

@@ -1,6 +1,6 @@
 """Issue 30's fault target: the learner process killed again and again while the node runs at 10 Hz.
 
-One world seed of the synthetic world (``airloop_ros.replay.render_bag``) is replayed over DDS at its
+One world seed of the synthetic world (``airloop_ros.replay.bag_replay.render_bag``) is replayed over DDS at its
 real rate through the learning node with the shipped defaults for this world (the synthetic preset,
 as ``make demo``) and ``training.mode:=process``; ``--every`` seconds after each learner
 appears (each new learner gets that long to work), the bench reads the learner's pid from the
@@ -21,7 +21,7 @@ import signal
 import threading
 import time
 
-from airloop_ros.replay import render_bag, run_replay
+from airloop_ros.replay.bag_replay import render_bag, run_replay
 from bench.results import write_json
 from bench.seed_runs import own_ros_domain, work_folder
 from bench.training_rate_counts import training_counts

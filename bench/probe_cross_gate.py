@@ -18,8 +18,8 @@ import sys
 import numpy as np
 
 from airloop_core.groundtruth import same_place
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG
 from bags_tools.synth import world
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.sessions import embed, node_params
 
 
@@ -31,11 +31,11 @@ def main(argv=None) -> int:
     ap.add_argument("--later", nargs="+", default=["meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog"])
     ap.add_argument("--gates", type=float, nargs="+", default=[0.8, 0.7, 0.6, 0.5, 0.4])
     args = ap.parse_args(argv)
-    from airloop_ros.conversions import decode_thumbnail, encode_thumbnail
-    from airloop_ros.learner_setup import learner_from_params
     import cv2
 
-    from airloop_ros.replay import PRESET
+    from airloop_ros.replay.bag_replay import PRESET
+    from airloop_ros.ros.conversions import decode_thumbnail, encode_thumbnail
+    from airloop_ros.training.learner_setup import learner_from_params
 
     p = node_params(PRESET)
     model, _ = learner_from_params(p).snapshot_model()

@@ -2,7 +2,7 @@
 
 One world seed, one environment, replayed over DDS at its real rate (10 Hz, /clock) through one node
 with the shipped synthetic preset (``airloop_ros/config/synthetic.yaml``, what ``make demo`` runs,
-learning on) and its pose-graph backend (``airloop_ros.replay.run_replay``), once per variant:
+learning on) and its pose-graph backend (``airloop_ros.replay.bag_replay.run_replay``), once per variant:
 
 - ``reliable``: the bag as written (reliable publishers, odometry on time, depth with its image);
 - ``best_effort``: every data topic published best effort (``airloop-bags play --best-effort``);
@@ -36,8 +36,9 @@ import threading
 import time
 from pathlib import Path
 
-from airloop_ros.replay import NODES, render_bag, run_replay
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
+from airloop_ros.replay.bag_replay import NODES, render_bag, run_replay
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
+from airloop_ros.ros.messages import stamp_to_ns
 from bench.results import jsonable, write_json
 from bench.seed_runs import own_ros_domain, work_folder
 
@@ -61,7 +62,7 @@ class DelayRelay:
 
     def _take(self, msg) -> None:
         if self.shift:
-            ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec + self.shift
+            ns = stamp_to_ns(msg.header.stamp) + self.shift
             msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 10**9, ns % 10**9
         with self._cv:
             self._n += 1

@@ -12,7 +12,7 @@ included) and a fresh ``airloop_pose_graph`` started from the previous session's
 (``graph.load_dir``). Two chains of sessions, in separate replays: the learning node (the synthetic
 preset the demo uses, plus only ``retrieval.within_environment:=false``, which a multi-session user
 sets since the environments are conditions of one site) and the frozen node (the same, training off).
-Both read their backend's map poses (:func:`airloop_ros.replay.node_cmd` points ``proximity.poses_topic`` at
+Both read their backend's map poses (:func:`airloop_ros.replay.bag_replay.node_cmd` points ``proximity.poses_topic`` at
 ``/<node>_graph/keyframe_poses``, the backend's name in these replays).
 
 Reported per session after the first, per node kind (ground truth: two keyframes within ``--gt-dist``
@@ -38,7 +38,7 @@ keyframes with such a keyframe in an older session):
   node's ``dropped.*`` input counters, summed);
 - at the end, forgetting: the first session's keyframes queried against the first session's
   keyframes outside the node's temporal exclusion (``retrieval.exclude_recent_s`` and
-  ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.scoring.retrieval_recall`), R@1 with the
+  ``retrieval.exclude_recent_keyframes``, :func:`airloop_ros.replay.scoring.retrieval_recall`), R@1 with the
   final model and with the model at the end of the first session.
 
 Between sessions the robot is parked. With ``--idle-steps N`` a third chain, ``learning_idle``, is the
@@ -74,13 +74,27 @@ from pathlib import Path
 
 import numpy as np
 
-from airloop_core.metrics.sessions import (anchored_ate, cross_session_recall, revisit_stamps, verified_loops,
-                                           within_session_precision)
-from airloop_ros.scoring import GT_DIST_M, GT_YAW_DEG
+from airloop_core.metrics.sessions import (
+    anchored_ate,
+    cross_session_recall,
+    revisit_stamps,
+    verified_loops,
+    within_session_precision,
+)
+from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG
 from bench.results import jsonable, write_json
 from bench.seed_runs import own_ros_domain, work_folder
-from bench.sessions_summary import (IDLE, KINDS, NAN, format_table, images_dropped, revisits_after_tie_in, summarise,
-                                    tie_in, tie_in_index)
+from bench.sessions_summary import (
+    IDLE,
+    KINDS,
+    NAN,
+    format_table,
+    images_dropped,
+    revisits_after_tie_in,
+    summarise,
+    tie_in,
+    tie_in_index,
+)
 
 DEFAULT_SESSIONS = ("meadow_summer", "meadow_winter", "meadow_fog", "meadow_night", "meadow_dense_fog")
 # One seed (5 sessions x 2 node kinds, 10 Hz real time, ~90 s a replay) took 1042 s at 800 frames on the
@@ -113,7 +127,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="the nodes' parameter file (default: the synthetic preset, what `make demo` runs); "
                          "also what the states are read and consolidated with")
     args = ap.parse_args(argv)
-    from airloop_ros.replay import PRESET
+    from airloop_ros.replay.bag_replay import PRESET
 
     args.params_file = str(Path(args.params_file or PRESET).resolve())
     if not os.path.isfile(args.params_file):
@@ -141,7 +155,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 # ------------------------------------------------------------------------------------ the runs
 def node_params(params_file) -> dict:
     """The node's parameters as the replays set them (``params_file`` + CROSS), typed, to read its states."""
-    from airloop_ros.params import read_params_file
+    from airloop_ros.settings import read_params_file
 
     p = read_params_file(params_file)
     p["retrieval.within_environment"] = False
@@ -151,7 +165,7 @@ def node_params(params_file) -> dict:
 
 def load_state(path: Path, p: dict):
     """(model snapshot in eval mode, its version, keyframe database) of a saved node state."""
-    from airloop_ros.node_state import read_state
+    from airloop_ros.storage.state_file import read_state
 
     st = read_state(str(path), p)
     model, version = st.learner.snapshot_model()
@@ -179,7 +193,7 @@ def db_keyframes(db, gt: dict) -> list[tuple[int, int]]:
 
 def run_chain(kind: str, args, bags: list, work: Path, log) -> tuple[list, list[Path]]:
     """Replay every session for one node kind, each from the previous one's state and graph."""
-    from airloop_ros.replay import backend_name, run_replay
+    from airloop_ros.replay.bag_replay import backend_name, run_replay
 
     name = f"airloop_{kind}"
     bname = backend_name(name)
@@ -215,7 +229,7 @@ def consolidate_parked(state: Path, steps: int, params_file, log) -> dict:
     import subprocess
 
     t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "airloop_ros.train_cli", str(state), "--steps", str(steps),
+    out = subprocess.run([sys.executable, "-m", "airloop_ros.training.train_cli", str(state), "--steps", str(steps),
                           "--params-file", str(params_file)], capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"airloop-train failed on {state}: {out.stderr.strip()[-2000:]}")
@@ -227,9 +241,9 @@ def consolidate_parked(state: Path, steps: int, params_file, log) -> dict:
 
 def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) -> dict:
     """The per-session figures (sessions after the first) and the forgetting probe of one node kind."""
-    from airloop_ros.replay import backend_name
-    from airloop_ros.scoring import retrieval_recall
-    from airloop_ros.params import read_params_file
+    from airloop_ros.replay.bag_replay import backend_name
+    from airloop_ros.replay.scoring import retrieval_recall
+    from airloop_ros.settings import read_params_file
 
     name = f"airloop_{kind}"
     bname = backend_name(name)
@@ -313,7 +327,7 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
 
 
 def run_seed(seed: int, args, log) -> dict:
-    from airloop_ros.replay import render_bag
+    from airloop_ros.replay.bag_replay import render_bag
     from bags_tools.synth.world import DEFAULT_START_STAMP
 
     t0 = time.monotonic()
@@ -335,7 +349,7 @@ def run_seed(seed: int, args, log) -> dict:
 def main(argv=None) -> int:
     args = parse_args(argv)
     domain = own_ros_domain(keep_set=True)
-    from airloop_ros.params import read_params_file
+    from airloop_ros.settings import read_params_file
 
     top_k = int(read_params_file(args.params_file)["verification.top_k"])
 

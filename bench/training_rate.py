@@ -1,10 +1,10 @@
 """Issue 30 part 5: does the learning node keep its training schedule at 10 Hz, trainer thread vs learner process?
 
-What it measures: per world seed, the demo's synthetic world (``airloop_ros.replay.render_bag``,
+What it measures: per world seed, the demo's synthetic world (``airloop_ros.replay.bag_replay.render_bag``,
 default the demo's first-day environments) is replayed over DDS at its real rate (10 Hz, /clock)
 through ONE node, ``/airloop_learning`` with the shipped defaults for this world (the synthetic
 preset ``airloop_ros/config/synthetic.yaml`` that ``make demo`` uses, training on) and its pose-graph
-backend (``airloop_ros.replay.run_replay``), once with ``training.mode:=thread`` (the trainer thread
+backend (``airloop_ros.replay.bag_replay.run_replay``), once with ``training.mode:=thread`` (the trainer thread
 inside the node process) and once with ``training.mode:=process`` (the learner in a process of its
 own): the two replays of a seed run back to back in this one command, the order alternating by
 seed, so the modes never share the CPU. Per replay:
@@ -43,7 +43,7 @@ Over seeds, under ``modes.<mode>``: ``owed_steps``, ``done_steps``, ``images_dro
 ``verification_jobs_dropped`` (sums; ``owed_share`` of the sums), ``latency_p50_ms`` / ``latency_p99_ms`` (over every seed's
 candidates together; ``latency_p99_ms_worst_seed``), ``steps_per_s`` (summed steps / summed
 seconds), CPU seconds per process (sums), peak RSS per process (worst). ``default_mode`` is
-``training.mode``'s shipped default (``airloop_ros.params.PARAMS``; "thread" while the parameter
+``training.mode``'s shipped default (``airloop_ros.settings.PARAMS``; "thread" while the parameter
 does not exist). Every run happens in a ROS domain of its own (random); every process started is
 stopped; work folders (bags, states, logs) are removed unless ``--keep``.
 
@@ -63,8 +63,8 @@ import time
 
 import yaml
 
-from airloop_ros.params import read_params_file
-from airloop_ros.replay import PRESET
+from airloop_ros.replay.bag_replay import PRESET
+from airloop_ros.settings import read_params_file
 from bench.results import jsonable, write_json
 from bench.seed_runs import environments, node_params, own_ros_domain, work_folder
 from bench.training_rate_counts import MODES, aggregate, default_mode

@@ -177,9 +177,9 @@ def aggregate(rows: list[dict]) -> dict:
 
 def default_mode() -> tuple[str, str]:
     """(``training.mode``'s shipped default, where it came from)."""
-    from airloop_ros.params import PARAMS
+    from airloop_ros.settings import PARAMS
 
     for spec in PARAMS:
         if spec.name == "training.mode":
-            return str(spec.default), "airloop_ros.params.PARAMS"
-    return "thread", "fallback: airloop_ros.params.PARAMS has no training.mode"
+            return str(spec.default), "airloop_ros.settings.PARAMS"
+    return "thread", "fallback: airloop_ros.settings.PARAMS has no training.mode"

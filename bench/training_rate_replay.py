@@ -8,11 +8,23 @@ import threading
 import time
 from pathlib import Path
 
-from airloop_ros.replay import NODES, render_bag, run_replay
+from airloop_ros.replay.bag_replay import NODES, render_bag, run_replay
+from airloop_ros.ros.messages import stamp_to_ns
 from bench.process_memory import rss_mib
 from bench.process_stat import child_pid, cpu_seconds, stat_fields
-from bench.training_rate_counts import (MODES, drop_counts, first_after, header_stamp_ns, lag_summary, paid,
-                                        pair_latencies, percentile, reembed_lags, share, training_counts)
+from bench.training_rate_counts import (
+    MODES,
+    drop_counts,
+    first_after,
+    header_stamp_ns,
+    lag_summary,
+    paid,
+    pair_latencies,
+    percentile,
+    reembed_lags,
+    share,
+    training_counts,
+)
 from bench.training_rate_report import line
 
 NODE = NODES[0]          # /airloop_learning: training on
@@ -94,7 +106,7 @@ class Collector:
         t = time.monotonic()
         if name != self.node:
             return
-        q = msg.query_stamp.sec * 1_000_000_000 + msg.query_stamp.nanosec
+        q = stamp_to_ns(msg.query_stamp)
         with self.lock:
             self.candidates.append((t, q, int(msg.model_version), int(msg.match_model_version)))
 

@@ -4,7 +4,7 @@ Ground truth is :func:`airloop_core.groundtruth.same_place` (two keyframes withi
 heading); a *revisit* is one of today's keyframes with such a keyframe in an older session. Used by
 ``bench.sessions`` and ``make demo``'s second session. A candidate here is anything with
 ``query_stamp_ns``, ``match_stamp_ns``, ``verified``, ``pose`` (T_match_query (7,) or None) and
-``source`` (``airloop_ros.replay.Match``).
+``source`` (``airloop_ros.replay.bag_replay.Match``).
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 # airloop_node parameters: every one, with its default and what it does.
 #   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
-#   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
-# Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
-# test/ros/test_params.py checks the two agree. Read at start (configure); the
-# thresholds and gates in params.RUNTIME may also change with ros2 param set,
+#   (or: .venv/bin/python -m airloop_ros.loop_node.main --ros-args --params-file ...)
+# Generated from airloop_ros/settings/ (python -m airloop_ros.settings > this file);
+# test/ros/settings/test_params.py checks the two agree. Read at start (configure); the
+# thresholds and gates in settings.RUNTIME may also change with ros2 param set,
 # the others refuse a change that needs a restart. use_sim_time makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
 # Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,
@@ -157,7 +157,7 @@
       max_steps_per_s: 0.0
       # Where the learner runs: 'thread' (a thread of the node, yielding to retrieval and
       # verification) or 'process' (a process of its own at a lower priority:
-      # airloop_ros.learner_process). One of: thread, process.
+      # airloop_ros.training.learner_process). One of: thread, process.
       mode: "thread"
       # Process mode: torch threads of the learner process. Range [1, 256].
       process_threads: 1
@@ -406,8 +406,8 @@
     # Autosaves include the replay memory.
     autosave_include_memory: false
     memory:
-      # Cap on glibc malloc arenas for this process (airloop_ros/allocator.py says why: many arenas
-      # let RSS climb in steps over hours). 0: glibc's default. Range [0, 64].
+      # Cap on glibc malloc arenas for this process (airloop_ros/training/allocator.py says why:
+      # many arenas let RSS climb in steps over hours). 0: glibc's default. Range [0, 64].
       malloc_arenas: 2
     diagnostics:
       # Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time

@@ -14,19 +14,19 @@ module                        owns
 ``backend``                   the pose-graph backend's table and :class:`BackendConfig`
 ============================  ==============================================================
 
-``airloop_ros.params`` is an alias of this package (benches and tests import it).
+``python -m airloop_ros.settings > airloop_ros/config/airloop.yaml`` regenerates the parameter file.
 """
 
-from .config_base import Config, Section
-from .learner import learner_config
-from .ros import ros_descriptor, runtime_changes
-from . import sections as _sections
-from .sections import *  # noqa: F403 (the section dataclasses)
-from .sections import NodeConfig, node_config
-from .spec import ParamSpec, defaults
-from .table import PARAMS, RUNTIME, TUNED
-from .validate import check_memory_fits, read_params_file, validate
-from .yaml_doc import yaml_text
+from airloop_ros.settings import sections as _sections
+from airloop_ros.settings.config_base import Config, Section
+from airloop_ros.settings.learner import learner_config
+from airloop_ros.settings.ros import ros_descriptor, runtime_changes
+from airloop_ros.settings.sections import *  # noqa: F403 (the section dataclasses)
+from airloop_ros.settings.sections import NodeConfig, node_config
+from airloop_ros.settings.spec import ParamSpec, defaults
+from airloop_ros.settings.table import PARAMS, RUNTIME, TUNED
+from airloop_ros.settings.validate import check_memory_fits, read_params_file, validate
+from airloop_ros.settings.yaml_doc import yaml_text
 
 __all__ = ["Config", "NodeConfig", "PARAMS", "ParamSpec", "RUNTIME", "Section", "TUNED", "check_memory_fits",
            "defaults", "learner_config", "node_config", "read_params_file", "ros_descriptor", "runtime_changes",

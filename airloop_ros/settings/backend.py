@@ -15,9 +15,8 @@ from typing import ClassVar
 
 from airloop_core.posegraph import PoseGraph
 from airloop_core.posegraph.graph import ROBUST_KERNELS
-
-from .config_base import Config, Section, bind
-from .spec import ParamSpec
+from airloop_ros.settings.config_base import Config, Section, bind
+from airloop_ros.settings.spec import ParamSpec
 
 __all__ = ["BackendConfig", "PARAMS", "RUNTIME", "SPECS", "graph_default"]
 

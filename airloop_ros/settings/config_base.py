@@ -20,7 +20,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from .spec import ParamSpec
+from airloop_ros.settings.spec import ParamSpec
 
 __all__ = ["Config", "Section", "bind"]
 

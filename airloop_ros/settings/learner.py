@@ -8,8 +8,7 @@ from typing import Any
 
 from airloop_core.learner import LearnerConfig
 from airloop_core.methods import scaled_lambdas
-
-from .table import PARAMS
+from airloop_ros.settings.table import PARAMS
 
 __all__ = ["learner_config"]
 

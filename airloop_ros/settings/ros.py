@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from .spec import ParamSpec
-from .validate import validate
+from airloop_ros.settings.spec import ParamSpec
+from airloop_ros.settings.validate import validate
 
 __all__ = ["ros_descriptor", "runtime_changes"]
 

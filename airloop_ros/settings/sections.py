@@ -15,8 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from .config_base import Config, Section, bind
-from .table import PARAMS
+from airloop_ros.settings.config_base import Config, Section, bind
+from airloop_ros.settings.table import PARAMS
 
 __all__ = ["CameraInfoConfig", "ComputeConfig", "DepthConfig", "DiagnosticsConfig", "EnvironmentConfig",
            "ExtrinsicsConfig", "FleetConfig", "ImageConfig", "KeyframesConfig", "LabelsConfig", "LifecycleConfig",

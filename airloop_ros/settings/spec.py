@@ -26,5 +26,5 @@ class ParamSpec:
 def defaults(specs: tuple[ParamSpec, ...] | None = None) -> dict[str, Any]:
     """name -> default of ``specs`` (default the node's table), lists copied."""
     if specs is None:
-        from .table import PARAMS as specs
+        from airloop_ros.settings.table import PARAMS as specs
     return {p.name: list(p.default) if isinstance(p.default, list) else p.default for p in specs}

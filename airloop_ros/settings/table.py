@@ -9,11 +9,11 @@ are derived from the names.
 
 from __future__ import annotations
 
-from .spec import ParamSpec
-from .table_inputs import INPUTS
-from .table_learning import LEARNING, TUNED
-from .table_matching import MATCHING
-from .table_node import NODE
+from airloop_ros.settings.spec import ParamSpec
+from airloop_ros.settings.table_inputs import INPUTS
+from airloop_ros.settings.table_learning import LEARNING, TUNED
+from airloop_ros.settings.table_matching import MATCHING
+from airloop_ros.settings.table_node import NODE
 
 __all__ = ["BY_NAME", "PARAMS", "RUNTIME", "TUNED"]
 

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 from airloop_core.geometry import QUAT_TOLERANCE
-
-from .spec import ParamSpec
+from airloop_ros.settings.spec import ParamSpec
 
 INPUTS: tuple[ParamSpec, ...] = (
     # ---- inputs

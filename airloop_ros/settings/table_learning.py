@@ -13,8 +13,7 @@ from airloop_core.learner import STORES, LearnerConfig
 from airloop_core.methods import METHODS, VARIANTS
 from airloop_core.model import BACKBONES
 from airloop_core.model.descriptor import BN_MODES
-
-from .spec import ParamSpec
+from airloop_ros.settings.spec import ParamSpec
 
 __all__ = ["LEARNING", "TUNED"]
 
@@ -93,7 +92,7 @@ LEARNING: tuple[ParamSpec, ...] = (
               "learner's lower priority); 0 = the owed steps only.", 0.0, 1000.0),
     ParamSpec("training.mode", "thread", "Where the learner runs: 'thread' (a thread of the node, yielding to "
               "retrieval and verification) or 'process' (a process of its own at a lower priority: "
-              "airloop_ros.learner_process).", choices=("thread", "process")),
+              "airloop_ros.training.learner_process).", choices=("thread", "process")),
     ParamSpec("training.process_threads", 1, "Process mode: torch threads of the learner process.", 1, 256),
     ParamSpec("training.process_nice", 10, "Process mode: how much lower the learner process's CPU priority is "
               "(nice increment): the node's callbacks, retrieval and verification come first.", 0, 19),

@@ -3,7 +3,7 @@ loops and the database's re-embedding."""
 
 from __future__ import annotations
 
-from .spec import ParamSpec
+from airloop_ros.settings.spec import ParamSpec
 
 MATCHING: tuple[ParamSpec, ...] = (
     # ---- retrieval

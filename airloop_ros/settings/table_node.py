@@ -3,7 +3,7 @@ process and the diagnostics."""
 
 from __future__ import annotations
 
-from .spec import ParamSpec
+from airloop_ros.settings.spec import ParamSpec
 
 NODE: tuple[ParamSpec, ...] = (
     # ---- environments
@@ -19,7 +19,7 @@ NODE: tuple[ParamSpec, ...] = (
     ParamSpec("output.markers.enabled", False, "Also publish visualization_msgs/MarkerArray loop edges."),
     ParamSpec("output.markers.topic", "~/loop_markers", "Marker topic."),
     ParamSpec("output.markers.frame_id", "", "Frame of the markers; empty = the odometry header frame."),
-    # ---- fleet (several robots sharing keyframes over DDS: airloop_ros/fleet.py)
+    # ---- fleet (several robots sharing keyframes over DDS: airloop_ros/fleet/sharing.py)
     ParamSpec("fleet.enabled", False, "Share this robot's keyframes on fleet.topic, keep the other robots' "
               "(bounded, per robot), query each new keyframe against them too and publish verified "
               "inter-robot candidates on ~/loop_candidates (match_robot set)."),
@@ -68,7 +68,7 @@ NODE: tuple[ParamSpec, ...] = (
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
     # ---- process
-    ParamSpec("memory.malloc_arenas", 2, "Cap on glibc malloc arenas for this process (airloop_ros/allocator.py "
+    ParamSpec("memory.malloc_arenas", 2, "Cap on glibc malloc arenas for this process (airloop_ros/training/allocator.py "
               "says why: many arenas let RSS climb in steps over hours). 0: glibc's default.", 0, 64),
     # ---- diagnostics
     ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the "

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from .spec import ParamSpec, defaults
-from .table import BY_NAME, PARAMS
+from airloop_ros.settings.spec import ParamSpec, defaults
+from airloop_ros.settings.table import BY_NAME, PARAMS
 
 __all__ = ["check_memory_fits", "read_params_file", "validate"]
 

@@ -3,19 +3,18 @@ every parameter with its default, its description, choices and range, nested by 
 
 from __future__ import annotations
 
-from .table import PARAMS
+from airloop_ros.settings.table import PARAMS
 
 __all__ = ["yaml_text"]
 
-# The header is part of the shipped file, byte for byte: it names airloop_ros/params.py, the alias of
-# this package that ``python -m airloop_ros.params`` regenerates the file with.
+# The header is part of the shipped file, byte for byte: it names the command that regenerates it.
 _HEADER = """\
 # airloop_node parameters: every one, with its default and what it does.
 #   airloop_node --ros-args --params-file airloop_ros/config/airloop.yaml
-#   (or: .venv/bin/python -m airloop_ros.main --ros-args --params-file ...)
-# Generated from airloop_ros/params.py (python -m airloop_ros.params > this file);
-# test/ros/test_params.py checks the two agree. Read at start (configure); the
-# thresholds and gates in params.RUNTIME may also change with ros2 param set,
+#   (or: .venv/bin/python -m airloop_ros.loop_node.main --ros-args --params-file ...)
+# Generated from airloop_ros/settings/ (python -m airloop_ros.settings > this file);
+# test/ros/settings/test_params.py checks the two agree. Read at start (configure); the
+# thresholds and gates in settings.RUNTIME may also change with ros2 param set,
 # the others refuse a change that needs a restart. use_sim_time makes the node clock
 # follow /clock; image and odometry stamps always come from the message headers.
 # Keyed /** so it applies under any namespace and node name (-r __ns:=/robot1,

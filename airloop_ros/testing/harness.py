@@ -21,6 +21,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+from airloop_ros.ros.messages import fill_pose, ns_to_stamp, stamp_to_ns
+
 # Small, fast, deterministic node for tests: tiny backbone at 60x80, every frame a keyframe
 # on the 1 m-step test route, no autosave.
 TINY = {
@@ -107,7 +109,7 @@ class RosHarness:
         self.nodes.remove(node)
 
     def airloop(self, name: str = "airloop_node", engine_hook=None, **params):
-        from airloop_ros.node import AirLoopNode
+        from airloop_ros.loop_node.node import AirLoopNode
         values = dict(TINY)
         values.update({k.replace("__", "."): v for k, v in params.items()})
         overrides = [Parameter(k, value=v) for k, v in values.items()]
@@ -143,7 +145,7 @@ class Probe(rclpy.node.Node):
         from std_msgs.msg import Float64MultiArray
         from visualization_msgs.msg import MarkerArray
 
-        from airloop_ros.node import CANDIDATE_QOS
+        from airloop_ros.ros.qos import CANDIDATE_QOS
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.target = target
         self.pub_image = self.create_publisher(Image, "/camera/image_raw", reliable)
@@ -175,8 +177,7 @@ class Probe(rclpy.node.Node):
     # ------------------------------------------------------------ publishing helpers
     @staticmethod
     def stamp(ns):
-        from builtin_interfaces.msg import Time
-        return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        return ns_to_stamp(ns)
 
     def image(self, ns, rgb, frame_id="camera", encoding="rgb8"):
         from sensor_msgs.msg import Image
@@ -198,9 +199,7 @@ class Probe(rclpy.node.Node):
         m = Odometry()
         m.header.stamp = self.stamp(ns)
         m.header.frame_id = frame_id
-        p, q = m.pose.pose.position, m.pose.pose.orientation
-        p.x, p.y, p.z = (float(v) for v in pose[:3])
-        q.x, q.y, q.z, q.w = (float(v) for v in pose[3:])
+        fill_pose(m.pose.pose, pose)
         self.pub_odom.publish(m)
 
     def clock(self, ns):
@@ -238,14 +237,14 @@ def latest_status(probe: Probe, part: str) -> dict | None:
                 d = {kv.key: kv.value for kv in st.values}
                 d["_level"] = int.from_bytes(st.level, "little") if isinstance(st.level, bytes) else int(st.level)
                 d["_message"] = st.message
-                d["_stamp_ns"] = arr.header.stamp.sec * 1_000_000_000 + arr.header.stamp.nanosec
+                d["_stamp_ns"] = stamp_to_ns(arr.header.stamp)
                 return d
     return None
 
 
 def drive(probe, engine, route, size_hw=(60, 80), t_offset_ns=0, pace=True, image_fn=None):
     """Publish odometry + image for each route frame; with ``pace`` wait until the node took each image."""
-    from .synthetic import place_image
+    from airloop_ros.testing.synthetic import place_image
     image_fn = image_fn or (lambda k, v: place_image(k, v, size_hw))
     for stamp, pose, k, v in route:
         ns = int(round(stamp * 1e9)) + t_offset_ns

@@ -11,9 +11,8 @@ from nav_msgs.msg import Path
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
+from airloop_ros.testing.harness import wait_for
 from bags_tools.synth.mounting import MOUNT
-
-from .harness import wait_for
 
 __all__ = ["RELIABLE", "Frame", "Sensors", "drive_frames", "ns", "render_route", "verifying_params"]
 

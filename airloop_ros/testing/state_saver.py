@@ -1,4 +1,4 @@
-"""A process that saves a node state over and over: the victim of test/ros/test_state_crashloop.py's kills.
+"""A process that saves a node state over and over: the victim of test/ros/storage/test_state_crashloop.py's kills.
 
 A module of its own (not the test's) so that a forkserver child can import it by name.
 """
@@ -11,16 +11,15 @@ import threading
 
 import numpy as np
 
-from airloop_ros.database import KeyframeDatabase
-from airloop_ros.keyframes import KeyframeSelector
-from airloop_ros.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.queues import DropOldestQueue
-from airloop_ros.retrieval import RetrievalState
+from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.queues import DropOldestQueue
+from airloop_ros.pipeline.retrieval import RetrievalState
+from airloop_ros.pipeline.stats import Stats
 from airloop_ros.settings import NodeConfig, validate
-from airloop_ros.stats import Stats
-from airloop_ros.trainer import Trainer
-
-from .harness import TINY
+from airloop_ros.storage.database import KeyframeDatabase
+from airloop_ros.testing.harness import TINY
+from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.training.trainer import Trainer
 
 __all__ = ["save_forever"]
 

@@ -15,9 +15,9 @@ from airloop_core.memory.labelers.base import stack_metas
 from airloop_core.memory.labelers.depth_camera import ned_to_camera_pose
 from airloop_core.memory.labelers.frame_offset import FrameOffsetLabeler
 from airloop_core.memory.labelers.pose import PoseLabeler
-from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import folder, multi, nordland, tartanair
 from bags_tools.converters.common import scale_K
+from bags_tools.frames import read_frames, write_bag
 from bags_tools.records import TOPIC_ENVIRONMENT
 
 

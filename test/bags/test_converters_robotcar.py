@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import quat_to_matrix, wrap_angle_deg, yaw_from_quat
-from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import robotcar
 from bags_tools.converters.common import load_image
+from bags_tools.frames import read_frames, write_bag
 
 HEADER = ("timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
           "velocity_north,velocity_east,velocity_down,roll,pitch,yaw")

@@ -8,8 +8,8 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 
 from bags_tools import typestore as ts
-from bags_tools.frames import read_frames, write_bag
 from bags_tools.converters import ros1
+from bags_tools.frames import read_frames, write_bag
 from bags_tools.records import TOPIC_ENVIRONMENT
 
 IMG = "/camera/fisheye1/image_raw"

@@ -35,7 +35,7 @@ def test_forgetting_preset_then_quick_then_command_line():
 
 
 def test_adverse_preset_runs_at_the_nodes_input_size_on_named_environments():
-    from airloop_ros.params import PARAMS
+    from airloop_ros.settings import PARAMS
     from bags_tools.synth import world
 
     cfg, synth_args = _cfg("--preset", "adverse")

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from airloop_ros.replay import Match
+from airloop_ros.replay.bag_replay import Match
 from bench import sessions as S
 from bench import sessions_summary as SU
 from bench.results import jsonable
@@ -201,7 +201,7 @@ def test_arguments_refuse_negative_idle_steps(capsys, tmp_path):
 
 
 def test_arguments_params_file_defaults_to_the_preset_and_must_exist(capsys, tmp_path):
-    from airloop_ros.replay import PRESET
+    from airloop_ros.replay.bag_replay import PRESET
 
     out = str(tmp_path / "o.json")
     assert S.parse_args(["--seeds", "1", "--json", out]).params_file == str(PRESET.resolve())

@@ -1,8 +1,8 @@
+import numpy as np
 import pytest
 
 from airloop_bench.splits import split_env, split_positions
 from bags_tools.records import FrameRecord
-import numpy as np
 
 
 def test_tail_split_counts():

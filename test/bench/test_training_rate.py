@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from airloop_ros.replay import ReplayResult
+from airloop_ros.replay.bag_replay import ReplayResult
 from bench import training_rate as T
 from bench import training_rate_counts as C
 from bench import training_rate_replay as R
@@ -130,12 +130,12 @@ def test_the_end_of_replay_status_is_the_first_at_or_after_the_last_image():
 
 
 def test_default_mode_is_the_parameters_shipped_default(monkeypatch):
-    from airloop_ros import params
+    from airloop_ros import settings as params
 
     spec = params.ParamSpec("training.mode", "process", "where the learner runs", choices=("thread", "process"))
     others = tuple(p for p in params.PARAMS if p.name != "training.mode")
     monkeypatch.setattr(params, "PARAMS", others + (spec,))
-    assert C.default_mode() == ("process", "airloop_ros.params.PARAMS")
+    assert C.default_mode() == ("process", "airloop_ros.settings.PARAMS")
     monkeypatch.setattr(params, "PARAMS", others)
     mode, source = C.default_mode()
     assert mode == "thread" and source.startswith("fallback")

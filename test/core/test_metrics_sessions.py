@@ -10,7 +10,7 @@ import pytest
 
 from airloop_core.geometry import relative_pose
 from airloop_core.metrics import sessions as S
-from airloop_ros.replay import Match  # what a replay records of a candidate
+from airloop_ros.replay.bag_replay import Match  # what a replay records of a candidate
 
 
 def pose(x, y=0.0, yaw_deg=0.0):

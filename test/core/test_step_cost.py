@@ -339,8 +339,7 @@ def test_quadratic_step_penalty_and_add_grad_equal_penalty(monkeypatch, power):
     slices smaller than a parameter, and Omega changed in place between two steps."""
     from torch import nn
 
-    from airloop_core.losses import RMAS
-    from airloop_core.losses import quadratic
+    from airloop_core.losses import RMAS, quadratic
 
     monkeypatch.setattr(quadratic, "CHUNK", 5)
     torch.manual_seed(0)

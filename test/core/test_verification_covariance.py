@@ -6,8 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
-from airloop_core.verification.covariance import (adjoint, ensure_spd, gauss_newton_covariance, monocular_covariance,
-                                                   perturb_right, transform_covariance)
+from airloop_core.verification.covariance import (
+    adjoint,
+    ensure_spd,
+    gauss_newton_covariance,
+    monocular_covariance,
+    perturb_right,
+    transform_covariance,
+)
 
 
 def _random_T(rng):

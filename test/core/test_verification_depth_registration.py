@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose
-from airloop_core.verification.depth_registration import (REGISTRATION_REASONS, RegistrationConfig, camera_cloud,
-                                                          check_samples, depth_samples, register)
+from airloop_core.verification.depth_registration import (
+    REGISTRATION_REASONS,
+    RegistrationConfig,
+    camera_cloud,
+    check_samples,
+    depth_samples,
+    register,
+)
 from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA as B
 
 SEED, FRAMES = 5, 240

@@ -10,9 +10,18 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg
-from airloop_core.verification import (NO_DISTORTION, FeatureExtractor, LocalFeatures, UnsupportedDistortion,
-                                       Verifier, check_distortion, check_distortion_in_image, distort_pixels,
-                                       register, undistort_pixels)
+from airloop_core.verification import (
+    NO_DISTORTION,
+    FeatureExtractor,
+    LocalFeatures,
+    UnsupportedDistortion,
+    Verifier,
+    check_distortion,
+    check_distortion_in_image,
+    distort_pixels,
+    register,
+    undistort_pixels,
+)
 from airloop_core.verification.frames import OPTICAL_BODY_T_CAMERA as B
 from bags_tools.synth import world
 

@@ -11,8 +11,16 @@ import pytest
 
 from airloop_core.geometry import pose_to_matrix, relative_pose, wrap_angle_deg
 from airloop_core.memory.labelers.depth_camera import TARTANAIR_K, ned_to_camera_pose
-from airloop_core.verification import (DEPTH_FALLBACK_REASONS, FALLBACKS, REASONS, FeatureConfig, FeatureExtractor,
-                                       LocalFeatures, Verifier, VerifierConfig)
+from airloop_core.verification import (
+    DEPTH_FALLBACK_REASONS,
+    FALLBACKS,
+    REASONS,
+    FeatureConfig,
+    FeatureExtractor,
+    LocalFeatures,
+    Verifier,
+    VerifierConfig,
+)
 from bags_tools.synth import world
 from bags_tools.synth.mounting import AT_BASE, MOUNT
 

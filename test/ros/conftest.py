@@ -12,16 +12,16 @@ import threading
 import pytest
 
 from airloop_core.memory import FrameMeta
-from airloop_ros.database import KeyframeDatabase
-from airloop_ros.keyframes import KeyframeSelector
-from airloop_ros.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.queues import DropOldestQueue
-from airloop_ros.retrieval import RetrievalState
+from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.queues import DropOldestQueue
+from airloop_ros.pipeline.retrieval import RetrievalState
+from airloop_ros.pipeline.stats import Stats
 from airloop_ros.settings import NodeConfig, validate
-from airloop_ros.stats import Stats
+from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import circle_route, place_image
-from airloop_ros.trainer import Trainer
+from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.training.trainer import Trainer
 
 
 @pytest.fixture

@@ -1,0 +1,8 @@
+"""Lifelong training beside the node: the trainer thread (``trainer``) or the learner in a process of
+its own (``learner_process`` / ``learner_child``, weights back through ``weight_slots``).
+
+``learner_setup`` builds the learner from the settings, ``learner_ops`` is what the node does to its
+memory in both modes, ``trainer_state`` saves and loads the node's state file through the trainer,
+``train_cli`` is ``airloop-train STATE --steps N`` (idle consolidation offline) and ``allocator``
+tunes the C allocator of a long-running training process.
+"""
