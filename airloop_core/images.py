@@ -1,6 +1,6 @@
 """Decode camera payloads (raw, PNG/JPEG compressed, depth) into arrays, or reject them with a reason.
 
-The one decoder of the project: the node (``airloop_ros.ros.conversions``) and the
+The one decoder of the project: the node (``airloop_ros.ros.image_messages``) and the
 bag tools (``bags_tools.typestore``) both call it. It is ROS-free: callers pass
 the fields of a ``sensor_msgs/Image`` (encoding, width, height, step,
 is_bigendian, data) or of a ``sensor_msgs/CompressedImage`` (format, data).
@@ -36,6 +36,7 @@ import numpy as np
 from .rejection import ReasonError
 
 __all__ = [
+    "resize_rgb",
     "DEFAULT_MAX_PIXELS",
     "DEPTH_ENCODINGS",
     "ENCODINGS",
@@ -367,3 +368,16 @@ def decode_compressed_depth(fmt: str, data, *, max_pixels: int = DEFAULT_MAX_PIX
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(metres) & (metres > 0)
     return DepthImage(metres=metres, valid=valid)
+
+
+def resize_rgb(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Resize RGB uint8 to ``(h, w)``: INTER_AREA when shrinking (no aliasing), linear otherwise."""
+    h, w = int(size_hw[0]), int(size_hw[1])
+    if h <= 0 or w <= 0:
+        raise ValueError(f"resize size must be positive, got {size_hw}")
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"resize_rgb needs uint8 (H, W, 3), got {img.dtype} {img.shape}")
+    if img.shape[:2] == (h, w):
+        return img
+    shrink = img.shape[0] >= h and img.shape[1] >= w
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)

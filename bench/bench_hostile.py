@@ -55,7 +55,8 @@ def run_case(name: str) -> dict:
     import cv2
     import numpy as np
 
-    from airloop_ros.ros.conversions import ImageDecodeError, compressed_msg_to_rgb, resize_rgb
+    from airloop_core.images import resize_rgb
+    from airloop_ros.ros.image_messages import ImageDecodeError, compressed_msg_to_rgb
     from airloop_ros.settings import defaults
 
     p = defaults()

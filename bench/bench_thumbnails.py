@@ -15,7 +15,7 @@ import sys
 import cv2
 import numpy as np
 
-from airloop_ros.ros.conversions import encode_thumbnail
+from airloop_ros.storage.database.thumbnails import encode_thumbnail
 from airloop_ros.settings import defaults
 from bags_tools.synth import world
 

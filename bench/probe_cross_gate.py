@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     import cv2
 
     from airloop_ros.replay.bag_replay import PRESET
-    from airloop_ros.ros.conversions import decode_thumbnail, encode_thumbnail
+    from airloop_ros.storage.database.thumbnails import decode_thumbnail, encode_thumbnail
     from airloop_ros.training.learner_setup import learner_from_params
 
     p = node_params(PRESET)

@@ -64,6 +64,7 @@ from typing import Callable
 import numpy as np
 
 from airloop_core.index import Match
+from airloop_core.index.exact import exact_search
 from airloop_core.verification import LocalFeatures
 from airloop_ros.fleet.wire import (
     MAX_MODEL_FAMILY_BYTES,
@@ -324,14 +325,16 @@ class FleetStore:
                 n = len(r.rows)
                 if n == 0:
                     continue
-                sims = r.desc[:n] @ q
+                mask = None
                 if self.within_environment or r.free:  # freed rows (evicted) never match
-                    sims = np.where([kf is not None and (not self.within_environment or kf.environment == env)
-                                     for kf in r.rows], sims, -np.inf)
-                k = min(self.top_k, n)
-                best = np.argpartition(-sims, k - 1)[:k]
-                found += [(float(sims[i]), r.rows[i]) for i in best if sims[i] >= self.min_similarity
-                          and r.rows[i] is not None]
+                    mask = np.array([kf is not None and (not self.within_environment or kf.environment == env)
+                                     for kf in r.rows], bool)
+                    if not mask.any():
+                        continue
+                # the descriptor index's own exact top-k (airloop_core.index.exact), over this robot's rows
+                sims, best = exact_search(r.desc[:n], q, min(self.top_k, n if mask is None else int(mask.sum())),
+                                          n, mask)
+                found += [(float(v), r.rows[i]) for v, i in zip(sims, best) if v >= self.min_similarity]
         found.sort(key=lambda x: -x[0])
         return [(Match(kf.keyframe_id, kf.stamp_ns * 1e-9, s), kf) for s, kf in found[:self.top_k]]
 

@@ -93,7 +93,7 @@ from airloop_ros.loop_node.outputs import candidate_msg, edge_marker, keyframe_m
 from airloop_ros.loop_node.services import NodeServices
 from airloop_ros.pipeline.admission import InputRejected
 from airloop_ros.pipeline.engine import Candidate, Engine
-from airloop_ros.ros.conversions import ImageDecodeError, compressed_msg_to_rgb, depth_msg_to_depth, image_msg_to_rgb
+from airloop_ros.ros.image_messages import ImageDecodeError, compressed_msg_to_rgb, depth_msg_to_depth, image_msg_to_rgb
 from airloop_ros.ros.lifecycle import ManagedNode
 from airloop_ros.ros.messages import pose_to_array, stamp_to_ns
 from airloop_ros.ros.qos import (

@@ -35,7 +35,7 @@ from airloop_ros.pipeline.admission import Admission
 from airloop_ros.pipeline.candidates import CandidateOutput
 from airloop_ros.pipeline.depth_pairing import DepthPairing
 from airloop_ros.pipeline.engine_feedback import LoopFeedback
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.proximity import ProximityMap
 from airloop_ros.pipeline.queues import DropOldestQueue

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Callable
 
 from airloop_ros.pipeline.admission import Admission
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.retrieval import RetrievalState
 from airloop_ros.pipeline.stats import Stats

@@ -42,7 +42,7 @@ from airloop_core.geometry import matrix_to_pose, pose_to_matrix
 from airloop_core.index import Match
 from airloop_core.memory import FrameMeta
 from airloop_ros.pipeline.depth_pairing import DepthPairing
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.pose_history import PoseHistory, PoseLookup
 from airloop_ros.pipeline.proximity import ProximityMap
 from airloop_ros.pipeline.queues import DropOldestQueue

@@ -1,5 +1,5 @@
 """The ROS plumbing both nodes share: message <-> numpy conversions (``messages``: stamps, poses;
-``conversions``: images and depth), QoS profiles (``qos``), the managed lifecycle mode
+``image_messages``: images and depth), QoS profiles (``qos``), the managed lifecycle mode
 (``lifecycle``), blocking service work off the executor (``service_worker``) and the WARN for
 unknown parameters (``param_check``).
 """

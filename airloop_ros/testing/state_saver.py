@@ -11,7 +11,7 @@ import threading
 
 import numpy as np
 
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.retrieval import RetrievalState
 from airloop_ros.pipeline.stats import Stats

@@ -45,7 +45,7 @@ import numpy as np
 from airloop_core.atomic import remove_stale_temporaries
 from airloop_core.checkpoint import state_to_bytes
 from airloop_core.learner import LifelongLearner
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Command, Snapshot
 from airloop_ros.pipeline.retrieval import RetrievalState

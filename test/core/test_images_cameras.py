@@ -14,7 +14,7 @@ import pytest
 
 from airloop_core import images
 from airloop_core.images import ENCODINGS, REASONS, ImageDecodeError, decode_compressed_depth, decode_raw
-from airloop_ros.ros.conversions import depth_msg_to_depth
+from airloop_ros.ros.image_messages import depth_msg_to_depth
 
 
 def _reason(call) -> str:

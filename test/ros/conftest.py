@@ -12,7 +12,7 @@ import threading
 import pytest
 
 from airloop_core.memory import FrameMeta
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.retrieval import RetrievalState
 from airloop_ros.pipeline.stats import Stats

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from airloop_core.verification import LocalFeatures
-from airloop_ros.ros.conversions import decode_thumbnail, encode_thumbnail
+from airloop_ros.storage.database.thumbnails import decode_thumbnail, encode_thumbnail
 from airloop_ros.storage.database.feature_blobs import pack_features, unpack_features
 from airloop_ros.storage.keyframe_store import FEATURES, THUMBNAIL, KeyframeStore
 

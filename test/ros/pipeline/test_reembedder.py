@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from airloop_ros.pipeline.candidates import CandidateOutput
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame, Snapshot, embed_snapshot

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from airloop_core.model.embed import embed_trunk_features, trunk_features
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame, Snapshot

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 
 from airloop_ros.pipeline.candidates import CandidateOutput
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame, Snapshot, embed_snapshot

@@ -11,14 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from airloop_ros.ros.conversions import (
+from airloop_ros.ros.image_messages import (
     REASONS,
     ImageDecodeError,
     compressed_msg_to_rgb,
-    decode_thumbnail,
-    encode_thumbnail,
     image_msg_to_rgb,
-    resize_rgb,
 )
 
 # A 2x3 RGB image with distinct channel values per pixel.
@@ -129,26 +126,3 @@ def test_real_sensor_msgs_image_decodes():
     np.testing.assert_array_equal(image_msg_to_rgb(m), RGB)
     c = CompressedImage(format="png", data=_png(RGB))
     np.testing.assert_array_equal(compressed_msg_to_rgb(c), RGB)
-
-
-def test_resize_and_thumbnail_roundtrip():
-    img = np.zeros((40, 60, 3), np.uint8)
-    img[:, 30:] = 255  # a vertical edge
-    small = resize_rgb(img, (20, 30))
-    assert small.shape == (20, 30, 3)
-    assert small[:, :14].max() == 0 and small[:, 16:].min() == 255  # area averaging keeps halves
-    assert resize_rgb(img, (40, 60)) is img
-    big = resize_rgb(img, (80, 120))
-    assert big.shape == (80, 120, 3)
-    with pytest.raises(ValueError, match="positive"):
-        resize_rgb(img, (0, 5))
-    with pytest.raises(ValueError, match="uint8"):
-        resize_rgb(img.astype(np.float32), (10, 10))
-    thumb = encode_thumbnail(small, 95)
-    back = decode_thumbnail(thumb)
-    assert back.shape == small.shape
-    assert np.abs(back.astype(int) - small.astype(int)).mean() < 6
-    with pytest.raises(ValueError, match="quality"):
-        encode_thumbnail(small, 0)
-    with pytest.raises(ValueError, match="did not decode"):
-        decode_thumbnail(b"junk")

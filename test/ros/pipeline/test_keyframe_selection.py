@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from airloop_core.geometry import rotation_angle_deg
-from airloop_ros.pipeline.keyframes import KeyframeSelector
+from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 
 
 def pose(x=0.0, yaw_deg=0.0, roll_deg=0.0):
