@@ -30,7 +30,7 @@ setup(
             "airloop_pose_graph = airloop_ros.backend.pose_graph_node:main",
             "airloop-bags = bags_tools.cli:main",
             "airloop-bench = airloop_bench.cli:main",
-            "airloop-train = airloop_ros.training.train_cli:main",
+            "airloop-train = airloop_ros.pipeline.training.train_cli:main",
         ],
     },
 )

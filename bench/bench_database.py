@@ -51,10 +51,10 @@ from airloop_core.verification import LocalFeatures
 from airloop_ros.settings import validate
 from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.storage.keyframe_store import KeyframeStore, remove_unreferenced
-from airloop_ros.storage.state_file import write_state
+from airloop_ros.pipeline.training.state_file import write_state
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import place_image
-from airloop_ros.training.learner_setup import learner_from_params
+from airloop_ros.pipeline.training.learner_setup import learner_from_params
 from bench.process_memory import rss_mib
 from bench.results import write_json
 

@@ -25,10 +25,10 @@ from airloop_ros.replay.scoring import GT_DIST_M, GT_YAW_DEG, evaluate_verified
 from bench.results import write_json
 from bench.seed_runs import work_folder
 
-# The node's process life cycle (airloop_ros.loop_node.main.run) with a MultiThreadedExecutor as main used
+# The node's process life cycle (airloop_ros.ros.process.run) with a MultiThreadedExecutor as main used
 # it before (4 threads): the only difference to ``python -m airloop_ros.loop_node.main``.
 _MULTI = ("import sys; from rclpy.executors import MultiThreadedExecutor; "
-          "from airloop_ros.loop_node.main import _airloop_node, run; "
+          "from airloop_ros.loop_node.main import _airloop_node; from airloop_ros.ros.process import run; "
           "sys.exit(run('airloop_node', _airloop_node, lambda: MultiThreadedExecutor(num_threads=4)))")
 
 

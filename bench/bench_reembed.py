@@ -45,12 +45,12 @@ import torch
 from airloop_ros.pipeline.records import Snapshot, embed_snapshot
 from airloop_ros.pipeline.reembedder import Reembedder
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import validate
 from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import place_image
-from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
 from bench.results import write_json
 
 BACKBONE_PARAMS = {

@@ -32,12 +32,12 @@ import torch
 
 from airloop_core.memory import FrameMeta
 from airloop_core.model.embed import embed_frames
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.trunk_cache import TrunkCache
 from airloop_ros.replay.bag_replay import PRESET
 from airloop_ros.settings import read_params_file, validate
 from airloop_ros.storage.database import KeyframeDatabase
-from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
 from bags_tools.synth import world
 from bench.results import write_json
 

@@ -14,7 +14,7 @@ Split, in sorted file-name order (place index i = position in that order):
 
 Per seed, two descriptors:
 
-- learning: the learner the node builds, ``airloop_ros.training.learner_setup.learner_from_params`` of
+- learning: the learner the node builds, ``airloop_ros.pipeline.training.learner_setup.learner_from_params`` of
   ``airloop_ros.settings.validate(node_params(...))`` (node defaults; every override commented
   there), taught the way the node's trainer teaches it: the summer keyframes of the training
   part are pushed as one environment, then the winter ones as the next (the trainer begins an
@@ -68,7 +68,7 @@ from airloop_core.metrics.paired import paired_difference
 from airloop_core.metrics.recall_at_n import recall_at_n
 from airloop_core.model.embed import embed_trunk_features, trunk_features
 from airloop_ros.settings import defaults, validate
-from airloop_ros.training.learner_setup import learner_from_params
+from airloop_ros.pipeline.training.learner_setup import learner_from_params
 from bench.results import write_json
 
 SEASONS = ("summer", "winter")          # database season, query season

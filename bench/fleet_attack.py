@@ -57,7 +57,7 @@ def bytes_attack(args) -> dict:
 
     from airloop_ros.fleet.sharing import FleetStore
     from airloop_ros.fleet.wire import encode
-    from airloop_ros.pipeline.stats import Stats
+    from airloop_ros.ros.stats import Stats
 
     dim, family = 1024, "efficientnet_lite0-d1024-120x160-0123456789abcdef"
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
@@ -87,7 +87,7 @@ def forged_flood(n_honest: int = 300) -> dict:
     from airloop_ros.fleet.auth import sign
     from airloop_ros.fleet.sharing import FleetStore
     from airloop_ros.fleet.wire import encode
-    from airloop_ros.pipeline.stats import Stats
+    from airloop_ros.ros.stats import Stats
 
     dim, family, key = 64, "tiny-d64-60x80-0123456789abcdef", b"fleet-bench-key-0123456789"
     rx = FleetStore("receiver", dim, family, stats=Stats(), key=key)

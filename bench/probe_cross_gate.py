@@ -35,7 +35,7 @@ def main(argv=None) -> int:
 
     from airloop_ros.replay.bag_replay import PRESET
     from airloop_ros.storage.database.thumbnails import decode_thumbnail, encode_thumbnail
-    from airloop_ros.training.learner_setup import learner_from_params
+    from airloop_ros.pipeline.training.learner_setup import learner_from_params
 
     p = node_params(PRESET)
     model, _ = learner_from_params(p).snapshot_model()

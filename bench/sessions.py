@@ -165,7 +165,7 @@ def node_params(params_file) -> dict:
 
 def load_state(path: Path, p: dict):
     """(model snapshot in eval mode, its version, keyframe database) of a saved node state."""
-    from airloop_ros.storage.state_file import read_state
+    from airloop_ros.pipeline.training.state_file import read_state
 
     st = read_state(str(path), p)
     model, version = st.learner.snapshot_model()
@@ -229,7 +229,7 @@ def consolidate_parked(state: Path, steps: int, params_file, log) -> dict:
     import subprocess
 
     t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "airloop_ros.training.train_cli", str(state), "--steps", str(steps),
+    out = subprocess.run([sys.executable, "-m", "airloop_ros.pipeline.training.train_cli", str(state), "--steps", str(steps),
                           "--params-file", str(params_file)], capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"airloop-train failed on {state}: {out.stderr.strip()[-2000:]}")

@@ -77,7 +77,7 @@ from rclpy.executors import SingleThreadedExecutor
 from airloop_core.posegraph import PoseGraph, Rejected
 from airloop_core.posegraph.io import read_session
 from airloop_ros.backend.tf_broadcast import TfBroadcaster, map_to_odom_msg
-from airloop_ros.loop_node.main import run
+from airloop_ros.ros.process import run
 from airloop_ros.ros.lifecycle import ManagedNode
 from airloop_ros.ros.messages import fill_pose, pose_to_array, set_stamp_s, stamp_s
 from airloop_ros.ros.qos import CANDIDATE_QOS, KEYFRAME_QOS, OUT_QOS, SENSOR_ODOM_QOS

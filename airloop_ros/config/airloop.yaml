@@ -157,7 +157,7 @@
       max_steps_per_s: 0.0
       # Where the learner runs: 'thread' (a thread of the node, yielding to retrieval and
       # verification) or 'process' (a process of its own at a lower priority:
-      # airloop_ros.training.learner_process). One of: thread, process.
+      # airloop_ros.pipeline.training.learner_process). One of: thread, process.
       mode: "thread"
       # Process mode: torch threads of the learner process. Range [1, 256].
       process_threads: 1
@@ -406,7 +406,7 @@
     # Autosaves include the replay memory.
     autosave_include_memory: false
     memory:
-      # Cap on glibc malloc arenas for this process (airloop_ros/training/allocator.py says why:
+      # Cap on glibc malloc arenas for this process (airloop_ros/pipeline/training/allocator.py says why:
       # many arenas let RSS climb in steps over hours). 0: glibc's default. Range [0, 64].
       malloc_arenas: 2
     diagnostics:

@@ -75,7 +75,7 @@ from airloop_ros.fleet.wire import (
     encode,
     model_family,
 )
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import FleetConfig, ModelConfig, RetrievalConfig, VerificationConfig
 from airloop_ros.storage.database import text_too_long
 

@@ -28,7 +28,7 @@ from airloop_core.rejection import ReasonError
 from airloop_ros.pipeline.pose_history import PoseHistory, PoseRejected
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame
-from airloop_ros.pipeline.stats import StampGaps, Stats
+from airloop_ros.ros.stats import StampGaps, Stats
 from airloop_core.images import resize_rgb
 from airloop_ros.storage.database import MAX_ENVIRONMENT_BYTES, MAX_FRAME_ID_BYTES, check_name, text_too_long
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from airloop_ros.fleet.wire import SharedKeyframe
 from airloop_ros.pipeline.records import Candidate, Matches
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 
 __all__ = ["CandidateOutput", "InterRobotCandidate"]
 

@@ -23,9 +23,9 @@ and imports nothing from here:
 * candidate output -- :mod:`~airloop_ros.pipeline.candidates` (verification thread, or
   the worker's without verification): one :class:`Candidate` per match to
   ``on_candidate``.
-* trainer thread -- :mod:`~airloop_ros.training.trainer`: owns the learner (or, with
-  ``training.mode`` process, the learner process: :mod:`~airloop_ros.training.learner_process`);
-  memory pushes and operations (:mod:`~airloop_ros.training.learner_ops`), steps, inference
+* trainer thread -- :mod:`~airloop_ros.pipeline.training.trainer`: owns the learner (or, with
+  ``training.mode`` process, the learner process: :mod:`~airloop_ros.pipeline.training.learner_process`);
+  memory pushes and operations (:mod:`~airloop_ros.pipeline.training.learner_ops`), steps, inference
   snapshots, save / load commands, autosave, consolidation when the robot is idle.
 * re-embedder thread (``reembed.enabled``) -- :mod:`~airloop_ros.pipeline.reembedder`:
   moves the query model to a newer snapshot and recomputes the database's
@@ -72,7 +72,7 @@ from airloop_ros.pipeline.engine_build import build_parts
 from airloop_ros.pipeline.records import Candidate, Snapshot, sidecar_path
 from airloop_ros.settings import NodeConfig, StateConfig, validate
 from airloop_ros.storage.database import KeyframeDatabase
-from airloop_ros.storage.state_file import StateLock, state_file
+from airloop_ros.pipeline.training.state_file import StateLock, state_file
 
 __all__ = ["Candidate", "Engine", "sidecar_path"]
 

@@ -42,16 +42,16 @@ from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import embed_snapshot
 from airloop_ros.pipeline.reembedder import Reembedder
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.status import StatusView
 from airloop_ros.pipeline.trunk_cache import TrunkCache
 from airloop_ros.pipeline.verifier import VerificationStage
 from airloop_ros.pipeline.worker import Worker
 from airloop_ros.settings import NodeConfig
 from airloop_ros.storage.database import KeyframeDatabase
-from airloop_ros.training.allocator import limit_arenas
-from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.training.trainer import Trainer
+from airloop_ros.pipeline.training.allocator import limit_arenas
+from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.pipeline.training.trainer import Trainer
 
 __all__ = ["build_parts"]
 

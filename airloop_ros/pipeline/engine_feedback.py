@@ -18,10 +18,10 @@ from airloop_core.geometry import pose_to_matrix
 from airloop_core.memory import FrameMeta
 from airloop_ros.pipeline.proximity import ProximityMap
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.worker import Worker
 from airloop_ros.settings import TrainingConfig, VerificationConfig
-from airloop_ros.training.trainer import Trainer
+from airloop_ros.pipeline.training.trainer import Trainer
 
 __all__ = ["LoopFeedback"]
 
@@ -52,7 +52,7 @@ class LoopFeedback:
 
     def _cross_session_positive(self, query_id: int, match_id: int) -> None:
         """Trainer thread: the older keyframe's stored thumbnail (what the memory trains on when it
-        does not hold that keyframe) to :func:`airloop_ros.training.learner_ops.cross_session_positive`."""
+        does not hold that keyframe) to :func:`airloop_ros.pipeline.training.learner_ops.cross_session_positive`."""
         with self.retrieval.lock:
             db = self.retrieval.db
             if match_id not in db:

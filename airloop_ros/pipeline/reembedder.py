@@ -36,7 +36,7 @@ import numpy as np
 
 from airloop_ros.pipeline.records import Snapshot
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.trunk_cache import TrunkCache
 from airloop_ros.settings import ReembedConfig
 

@@ -14,9 +14,9 @@ from airloop_ros.pipeline.admission import Admission
 from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import TrainingConfig
-from airloop_ros.training.trainer import Trainer
+from airloop_ros.pipeline.training.trainer import Trainer
 
 __all__ = ["StatusView"]
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from airloop_core.model.embed import embed_trunk_features, trunk_features
 from airloop_ros.pipeline.records import Snapshot
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 
 __all__ = ["TrunkCache"]
 

@@ -81,7 +81,7 @@ from airloop_ros.pipeline.depth_pairing import DepthPairing
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Matches
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import DepthConfig, RetrievalConfig, VerificationConfig
 
 __all__ = ["VerificationStage", "SKIP_REASONS", "fetch_count", "scale_intrinsics"]

@@ -48,7 +48,7 @@ from airloop_ros.pipeline.proximity import ProximityMap
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame, Matches, Snapshot
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.trunk_cache import TrunkCache
 from airloop_ros.settings import EnvironmentConfig, OdomConfig, RetrievalConfig, TrainingConfig
 

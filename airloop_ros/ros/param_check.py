@@ -5,7 +5,7 @@ that matches the node (``/**``, its name, its fully qualified name, with ``*`` /
 wildcards) and keeps quiet about the rest, and a key that is misspelt under the right
 section is ignored just as quietly. Both leave a robot running on defaults its operator
 thinks they changed. :func:`warn_parameter_problems` (called by
-:func:`airloop_ros.loop_node.main.run` for every node of this package) says so once at start.
+:func:`airloop_ros.ros.process.run` for every node of this package) says so once at start.
 """
 
 from __future__ import annotations

@@ -92,7 +92,7 @@ LEARNING: tuple[ParamSpec, ...] = (
               "learner's lower priority); 0 = the owed steps only.", 0.0, 1000.0),
     ParamSpec("training.mode", "thread", "Where the learner runs: 'thread' (a thread of the node, yielding to "
               "retrieval and verification) or 'process' (a process of its own at a lower priority: "
-              "airloop_ros.training.learner_process).", choices=("thread", "process")),
+              "airloop_ros.pipeline.training.learner_process).", choices=("thread", "process")),
     ParamSpec("training.process_threads", 1, "Process mode: torch threads of the learner process.", 1, 256),
     ParamSpec("training.process_nice", 10, "Process mode: how much lower the learner process's CPU priority is "
               "(nice increment): the node's callbacks, retrieval and verification come first.", 0, 19),

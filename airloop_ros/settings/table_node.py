@@ -68,7 +68,7 @@ NODE: tuple[ParamSpec, ...] = (
     ParamSpec("autosave_period_s", 300.0, "Save to state_path this often (wall clock; 0 off).", 0.0, 1e9),
     ParamSpec("autosave_include_memory", False, "Autosaves include the replay memory."),
     # ---- process
-    ParamSpec("memory.malloc_arenas", 2, "Cap on glibc malloc arenas for this process (airloop_ros/training/allocator.py "
+    ParamSpec("memory.malloc_arenas", 2, "Cap on glibc malloc arenas for this process (airloop_ros/pipeline/training/allocator.py "
               "says why: many arenas let RSS climb in steps over hours). 0: glibc's default.", 0, 64),
     # ---- diagnostics
     ParamSpec("diagnostics.period_s", 1.0, "Period of /diagnostics in wall-clock seconds (the stamps follow the "

@@ -10,7 +10,7 @@ magic, the keyframe id, the blob kind, the payload length and its CRC-32, so
 a read checks that the bytes at an offset are the record asked for and
 intact, and a torn append (a crash mid-write) is recognised as such.
 
-Atomic states (see :mod:`airloop_ros.storage.state_file`): a node state ``X`` is the
+Atomic states (see :mod:`airloop_ros.pipeline.training.state_file`): a node state ``X`` is the
 state file ``X`` plus the store ``X.<store id>.kfstore`` in the same folder,
 and the state records the store's id and its committed length. Only the
 state file ``X`` ever refers to ``X.*.kfstore``, and a store file is only

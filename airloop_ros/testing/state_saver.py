@@ -1,4 +1,4 @@
-"""A process that saves a node state over and over: the victim of test/ros/storage/test_state_crashloop.py's kills.
+"""A process that saves a node state over and over: the victim of test/ros/pipeline/training/test_state_crashloop.py's kills.
 
 A module of its own (not the test's) so that a forkserver child can import it by name.
 """
@@ -14,12 +14,12 @@ import numpy as np
 from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing.harness import TINY
-from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
-from airloop_ros.training.trainer import Trainer
+from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.pipeline.training.trainer import Trainer
 
 __all__ = ["save_forever"]
 

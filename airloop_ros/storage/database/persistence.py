@@ -2,7 +2,7 @@
 
 :meth:`DatabaseState.state_arrays` is a flat dict of named numpy
 arrays, the section of a node state file the database owns (see
-:mod:`airloop_ros.storage.state_file`); format 3 holds, per keyframe, the offsets of its
+:mod:`airloop_ros.pipeline.training.state_file`); format 3 holds, per keyframe, the offsets of its
 thumbnail and features in the store (-1: none) and the store's id and
 committed length (``store_id``, ``store_length``): the state is that file and
 its store together. Formats 1 and 2 held the blobs in the arrays

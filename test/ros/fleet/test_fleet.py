@@ -24,7 +24,7 @@ from airloop_ros.fleet.wire import (  # noqa: E402
     encode,
     robot_id_from_namespace,  # noqa: E402
 )
-from airloop_ros.pipeline.stats import Stats  # noqa: E402
+from airloop_ros.ros.stats import Stats  # noqa: E402
 from bags_tools.synth import world  # noqa: E402
 
 DIM = 16

@@ -12,7 +12,7 @@ from airloop_msgs.msg import SharedKeyframe as Msg  # noqa: E402
 
 from airloop_ros.fleet.sharing import FleetStore  # noqa: E402
 from airloop_ros.fleet.wire import SharedKeyframe, encode  # noqa: E402
-from airloop_ros.pipeline.stats import Stats  # noqa: E402
+from airloop_ros.ros.stats import Stats  # noqa: E402
 from airloop_ros.ros.qos import FLEET_QOS  # noqa: E402
 from airloop_ros.testing import latest_status, wait_for  # noqa: E402
 

@@ -16,9 +16,9 @@ from std_msgs.msg import String  # noqa: E402
 from airloop_ros.ros.qos import ENVIRONMENT_QOS  # noqa: E402
 from airloop_ros.settings import validate  # noqa: E402
 from airloop_ros.storage.database import MAX_ENVIRONMENT_BYTES, KeyframeDatabase  # noqa: E402
-from airloop_ros.storage.state_file import write_state  # noqa: E402
+from airloop_ros.pipeline.training.state_file import write_state  # noqa: E402
 from airloop_ros.testing import TINY, latest_status, place_image, wait_for  # noqa: E402
-from airloop_ros.training.learner_setup import learner_from_params  # noqa: E402
+from airloop_ros.pipeline.training.learner_setup import learner_from_params  # noqa: E402
 
 IMG = place_image(0, 0, (60, 80))
 

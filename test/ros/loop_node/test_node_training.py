@@ -21,7 +21,7 @@ pytest.importorskip("airloop_msgs", reason="airloop_msgs is not built/installed"
 from airloop_msgs.srv import Consolidate  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 
-from airloop_ros.storage.state_file import read_state  # noqa: E402
+from airloop_ros.pipeline.training.state_file import read_state  # noqa: E402
 from airloop_ros.testing import circle_route, drive, latest_status, place_image, wait_for  # noqa: E402
 
 TRAIN = dict(training__enabled=True, training__min_frames=4, training__steps_per_keyframe=0.5,

@@ -8,7 +8,7 @@ import pytest
 from airloop_ros.pipeline.admission import Admission
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.queues import DropOldestQueue
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 
 
 class Log:

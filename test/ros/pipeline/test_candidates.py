@@ -7,7 +7,7 @@ import numpy as np
 from airloop_core.index import Match
 from airloop_ros.pipeline.candidates import CandidateOutput
 from airloop_ros.pipeline.records import Frame, Matches
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.storage.database import KeyframeRecord
 
 

@@ -386,7 +386,7 @@ def test_no_state_where_one_is_configured_is_said_at_start(tmp_path, caplog):
 
 
 def test_one_engine_per_state_the_second_names_the_first(tmp_path):
-    from airloop_ros.storage.state_file import StateInUse
+    from airloop_ros.pipeline.training.state_file import StateInUse
 
     first = Engine(params(training__enabled=False, state_path=str(tmp_path / "a.ckpt")))
     try:

@@ -16,13 +16,13 @@ from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Frame, Snapshot, embed_snapshot
 from airloop_ros.pipeline.reembedder import Reembedder
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.pipeline.worker import Worker
 from airloop_ros.settings import NodeConfig, validate
 from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing import TINY
 from airloop_ros.testing.synthetic import place_image
-from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
 
 
 class Log:

@@ -24,7 +24,7 @@ from airloop_ros.pipeline.admission import Admission, InputRejected  # noqa: E40
 from airloop_ros.pipeline.pose_history import REASONS as POSE_REASONS  # noqa: E402
 from airloop_ros.pipeline.pose_history import PoseHistory
 from airloop_ros.pipeline.queues import DropOldestQueue  # noqa: E402
-from airloop_ros.pipeline.stats import Stats  # noqa: E402
+from airloop_ros.ros.stats import Stats  # noqa: E402
 from airloop_ros.ros.image_messages import REASONS, ImageDecodeError, compressed_msg_to_rgb, image_msg_to_rgb  # noqa: E402
 from airloop_ros.ros.messages import pose_to_array, stamp_to_ns  # noqa: E402
 

@@ -140,11 +140,11 @@ def test_the_flat_dict_entry_points_benches_call_still_take_the_flat_dict(tmp_pa
     from airloop_ros.pipeline.records import embed_snapshot
     from airloop_ros.pipeline.reembedder import Reembedder
     from airloop_ros.pipeline.retrieval import RetrievalState
-    from airloop_ros.pipeline.stats import Stats
+    from airloop_ros.ros.stats import Stats
     from airloop_ros.settings import ReembedConfig, learner_config
     from airloop_ros.storage.database import KeyframeDatabase
-    from airloop_ros.storage.state_file import read_state, write_state
-    from airloop_ros.training.learner_setup import learner_from_params, make_snapshot
+    from airloop_ros.pipeline.training.state_file import read_state, write_state
+    from airloop_ros.pipeline.training.learner_setup import learner_from_params, make_snapshot
 
     p = validate(TINY | {"reembed.batch_size": 7})
     learner = learner_from_params(p)

@@ -383,7 +383,7 @@ def test_bookkeeping_per_keyframe_is_a_row_of_columns_not_python_objects():
 
 def test_a_node_state_gives_the_descriptors_back_bit_for_bit(tmp_path):
     from airloop_core.checkpoint import load_checkpoint
-    from airloop_ros.storage.state_file import write_state
+    from airloop_ros.pipeline.training.state_file import write_state
     db = filled()
     db.update_descriptors([1], unit([0.3, 0.7, 0.1])[None], 8)
     arrays = db.state_arrays()

@@ -1,4 +1,4 @@
-"""airloop_ros/training/allocator.py: glibc arena cap and trim, in a fresh process each (they are process-wide)."""
+"""airloop_ros/pipeline/training/allocator.py: glibc arena cap and trim, in a fresh process each (they are process-wide)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from airloop_ros.training.allocator import limit_arenas
+from airloop_ros.pipeline.training.allocator import limit_arenas
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[4]
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 # Threads that each allocate and free, with and without a cap; glibc's own statistics
@@ -19,7 +19,7 @@ GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 _PROBE = r"""
 import ctypes, ctypes.util, re, sys, threading
 sys.path.insert(0, sys.argv[2])
-from airloop_ros.training.allocator import limit_arenas, trim
+from airloop_ros.pipeline.training.allocator import limit_arenas, trim
 cap = int(sys.argv[1])
 applied = limit_arenas(cap)
 libc = ctypes.CDLL(ctypes.util.find_library("c"))

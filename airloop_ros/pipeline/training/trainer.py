@@ -12,7 +12,7 @@ Two modes (``training.mode``):
   this thread, ``training.steps_per_keyframe`` per keyframe stored, but never while retrieval or
   verification has work queued (they share the interpreter). An exception in ``step()`` stops
   training (``training_error``); a successful load restarts it.
-- process: the learner runs in a child process (:mod:`airloop_ros.training.learner_process`), which
+- process: the learner runs in a child process (:mod:`airloop_ros.pipeline.training.learner_process`), which
   schedules its own steps; this thread sends it keyframes and memory operations, takes its
   progress and snapshots, and restarts it with back-off when it dies (``learner_down`` says why
   meanwhile; retrieval goes on with the last snapshot).
@@ -27,8 +27,8 @@ State, under the one condition ``wake`` (its lock guards the command list; waiti
 the thread idles): the learner, the newest snapshot, the error and last losses, the autosave
 bookkeeping. Only this thread changes them once started (a load runs here too), so other threads
 read them without the lock, as single reference reads. Save, load and autosave are
-:mod:`airloop_ros.training.trainer_state`'s (a mixin); the state file's format and paths are
-:mod:`airloop_ros.storage.state_file`'s.
+:mod:`airloop_ros.pipeline.training.trainer_state`'s (a mixin); the state file's format and paths are
+:mod:`airloop_ros.pipeline.training.state_file`'s.
 """
 
 from __future__ import annotations
@@ -49,15 +49,15 @@ from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
 from airloop_ros.pipeline.records import Command, Snapshot
 from airloop_ros.pipeline.retrieval import RetrievalState
-from airloop_ros.pipeline.stats import Stats
+from airloop_ros.ros.stats import Stats
 from airloop_ros.settings import NodeConfig
 from airloop_ros.storage.keyframe_store import KeyframeStore, remove_unreferenced
-from airloop_ros.storage.state_file import state_file
-from airloop_ros.training import learner_ops
-from airloop_ros.training.learner_ops import STEP_COUNTERS
-from airloop_ros.training.learner_process import LearnerProcess
-from airloop_ros.training.learner_setup import make_snapshot
-from airloop_ros.training.trainer_state import StateKeeping
+from airloop_ros.pipeline.training.state_file import state_file
+from airloop_ros.pipeline.training import learner_ops
+from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
+from airloop_ros.pipeline.training.learner_process import LearnerProcess
+from airloop_ros.pipeline.training.learner_setup import make_snapshot
+from airloop_ros.pipeline.training.trainer_state import StateKeeping
 
 __all__ = ["Trainer"]
 
@@ -177,7 +177,7 @@ class Trainer(StateKeeping):
         return cmd.future
 
     def apply(self, name: str, *args) -> cf.Future:
-        """A memory operation (:mod:`airloop_ros.training.learner_ops`) on the trainer thread, in order with the pushes."""
+        """A memory operation (:mod:`airloop_ros.pipeline.training.learner_ops`) on the trainer thread, in order with the pushes."""
         return self.submit(lambda: self.apply_now(name, *args))
 
     def apply_now(self, name: str, *args) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from airloop_ros.pipeline.stats import RateMeter, Stats
+from airloop_ros.ros.stats import RateMeter, Stats
 
 
 class FakeClock:
@@ -51,7 +51,7 @@ def test_stats_counts_drops_values_snapshot():
 
 
 def test_stamp_gaps_period_survives_heavy_loss_and_jitter():
-    from airloop_ros.pipeline.stats import StampGaps
+    from airloop_ros.ros.stats import StampGaps
     g = StampGaps(k=2.5, window=50, history=200)
     assert g.view()["received_ratio"] is None  # nothing known yet
     rng = np.random.default_rng(3)

@@ -1,10 +1,10 @@
 """The trainer's side of the node state: the learner's state, save (the store first, the state file
 last), install / load of a state file, and autosave.
 
-A mixin of :class:`airloop_ros.training.trainer.Trainer` (it runs on the trainer thread, as the rest): it uses
+A mixin of :class:`airloop_ros.pipeline.training.trainer.Trainer` (it runs on the trainer thread, as the rest): it uses
 the trainer's ``config`` / ``state_cfg``, ``learner``, ``remote`` (process mode), ``retrieval``,
 ``selector``, ``stats``, ``log`` and its save bookkeeping (``_saved_marker``, ``_last_save_mono``).
-Where states may live and what a file holds is :mod:`airloop_ros.storage.state_file`'s.
+Where states may live and what a file holds is :mod:`airloop_ros.pipeline.training.state_file`'s.
 """
 
 from __future__ import annotations
@@ -17,21 +17,21 @@ import numpy as np
 from airloop_core.checkpoint import state_from_bytes
 from airloop_ros.pipeline.records import Snapshot
 from airloop_ros.storage.keyframe_store import remove_unreferenced
-from airloop_ros.storage.state_file import (
+from airloop_ros.pipeline.training.state_file import (
     check_overwritable,
     read_state,
     resolve_state_path,
     state_directory,
     write_state,
 )
-from airloop_ros.training.allocator import trim
-from airloop_ros.training.learner_setup import make_snapshot
+from airloop_ros.pipeline.training.allocator import trim
+from airloop_ros.pipeline.training.learner_setup import make_snapshot
 
 __all__ = ["StateKeeping"]
 
 
 class StateKeeping:
-    """Save, load and autosave of :class:`~airloop_ros.training.trainer.Trainer` (see module docstring)."""
+    """Save, load and autosave of :class:`~airloop_ros.pipeline.training.trainer.Trainer` (see module docstring)."""
 
     def unsaved(self) -> bool:
         """Anything new (model version, database size) since the last save or load."""

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from airloop_ros.settings import validate
-from airloop_ros.storage.state_file import read_state
+from airloop_ros.pipeline.training.state_file import read_state
 from airloop_ros.testing import TINY, wait_for
 from airloop_ros.testing.state_saver import save_forever
 

@@ -1,6 +1,6 @@
-"""The learner process's body: ``python -m airloop_ros.training.learner_child SOCKET_FD SLOTS_FD N_FLOATS``.
+"""The learner process's body: ``python -m airloop_ros.pipeline.training.learner_child SOCKET_FD SLOTS_FD N_FLOATS``.
 
-Started by :class:`airloop_ros.training.learner_process.LearnerProcess` (see there for the protocol). The
+Started by :class:`airloop_ros.pipeline.training.learner_process.LearnerProcess` (see there for the protocol). The
 child owns the :class:`~airloop_core.learner.LifelongLearner`; :func:`serve` applies what the node
 sends, in order, and schedules the steps: ``training.steps_per_keyframe`` per keyframe (the floor)
 and up to ``training.max_steps_per_s`` beyond it. A reader thread (:class:`_Inbox`) empties the
@@ -20,7 +20,7 @@ from multiprocessing.connection import Connection
 
 import torch
 
-from airloop_ros.training.weight_slots import SharedSlots, weight_layout, write_weights
+from airloop_ros.pipeline.training.weight_slots import SharedSlots, weight_layout, write_weights
 
 __all__ = ["main", "serve"]
 
@@ -66,9 +66,9 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
     from airloop_core.checkpoint import state_from_bytes, state_to_bytes
     from airloop_core.learner import LifelongLearner
     from airloop_ros.settings import LabelsConfig, ModelConfig, TrainingConfig
-    from airloop_ros.training import learner_ops
-    from airloop_ros.training.learner_ops import STEP_COUNTERS
-    from airloop_ros.training.learner_setup import labeler, model_cfg
+    from airloop_ros.pipeline.training import learner_ops
+    from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
+    from airloop_ros.pipeline.training.learner_setup import labeler, model_cfg
 
     # the node's flat parameters (LearnerProcess sends them): the sections this process reads
     training, model = TrainingConfig.from_params(params), ModelConfig.from_params(params)
@@ -216,7 +216,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
 
 
 def main(argv: list[str]) -> int:
-    """``python -m airloop_ros.training.learner_child SOCKET_FD SLOTS_FD N_FLOATS`` (started by ``LearnerProcess``)."""
+    """``python -m airloop_ros.pipeline.training.learner_child SOCKET_FD SLOTS_FD N_FLOATS`` (started by ``LearnerProcess``)."""
     conn = Connection(int(argv[0]))
     shared = SharedSlots(int(argv[2]), fd=int(argv[1]))
     try:

@@ -8,7 +8,7 @@ Loads the state the node saved (with its memory: ``~/save_state`` with ``include
 database with the new model and writes the state back atomically (to ``--out``, default over
 STATE): the next ``airloop_node`` started from it searches with the consolidated descriptor.
 ``--params-file`` is the parameter file the node ran with (its learner settings must agree with
-the state's, as at a node start). :meth:`airloop_ros.training.trainer.Trainer.consolidate` does the work, the
+the state's, as at a node start). :meth:`airloop_ros.pipeline.training.trainer.Trainer.consolidate` does the work, the
 same code path as the node's idle consolidation and its ``~/consolidate`` service.
 """
 

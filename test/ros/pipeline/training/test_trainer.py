@@ -119,7 +119,7 @@ def test_save_refuses_an_unrelated_file_and_paths_outside_the_state_directory(ri
 
 def test_default_state_directory_follows_state_path(tmp_path):
     from airloop_ros.settings import StateConfig
-    from airloop_ros.storage.state_file import resolve_state_path, state_directory
+    from airloop_ros.pipeline.training.state_file import resolve_state_path, state_directory
     p = StateConfig.from_params(validate(TINY | {"state_path": str(tmp_path / "run" / "s.ckpt")}))
     assert state_directory(p) == str(tmp_path / "run")
     assert resolve_state_path(p, "") == str(tmp_path / "run" / "s.ckpt")

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
-from airloop_ros.storage.state_file import read_state
+from airloop_ros.pipeline.training.state_file import read_state
 from airloop_ros.testing import wait_for
-from airloop_ros.training.weight_slots import SharedSlots, read_weights, weight_layout, write_weights
+from airloop_ros.pipeline.training.weight_slots import SharedSlots, read_weights, weight_layout, write_weights
 
 PROCESS = {"training.mode": "process", "training.min_frames": 4, "training.steps_per_keyframe": 0.5,
            "training.process_restart_s": 0.1, "training.snapshot_every_steps": 1}  # every step: the last one too

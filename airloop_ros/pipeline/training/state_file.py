@@ -6,7 +6,7 @@ A node state is a file (:func:`write_state`): a checkpoint
 'database': <the database's named arrays>}``, written atomically, plus the
 keyframe store beside it that the arrays commit a prefix of
 (:mod:`airloop_ros.storage.keyframe_store`: thumbnails and features). The trainer
-(:mod:`airloop_ros.training.trainer`) saves the store first and this file last, so a save
+(:mod:`airloop_ros.pipeline.training.trainer`) saves the store first and this file last, so a save
 leaves the previous state or the new one, never half of one. Older states
 (blobs inside the file, or a learner checkpoint with a ``.keyframes.npz``
 sidecar beside it) still load.
@@ -36,7 +36,7 @@ from airloop_core.learner import LifelongLearner
 from airloop_ros.pipeline.records import sidecar_path
 from airloop_ros.settings import PARAMS, NodeConfig, StateConfig, node_config
 from airloop_ros.storage.database import KeyframeDatabase
-from airloop_ros.training.learner_setup import labeler, model_cfg
+from airloop_ros.pipeline.training.learner_setup import labeler, model_cfg
 
 __all__ = ["DEFAULT_STATE_DIRECTORY", "LOCK_SUFFIX", "LoadedState", "STATE_FORMAT", "STATE_KIND", "StateInUse",
            "StateLock", "check_overwritable",

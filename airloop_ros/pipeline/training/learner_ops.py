@@ -2,7 +2,7 @@
 
 The trainer applies these to a :class:`~airloop_core.learner.LifelongLearner` on its own thread
 (``training.mode`` thread) or sends them to the learner process, which applies the same functions
-there (:mod:`airloop_ros.training.learner_process`). Each returns what happened as events the node's side
+there (:mod:`airloop_ros.pipeline.training.learner_process`). Each returns what happened as events the node's side
 counts: ``("count", name, n)`` and ``("drop", reason, detail)``, so that counters read the same in
 both modes.
 """

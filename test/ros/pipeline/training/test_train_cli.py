@@ -11,7 +11,7 @@ import yaml
 from airloop_ros.pipeline.engine import Engine
 from airloop_ros.testing import TINY, wait_for, wait_settled
 from airloop_ros.testing.synthetic import circle_route, place_image
-from airloop_ros.training.train_cli import main
+from airloop_ros.pipeline.training.train_cli import main
 
 # little training while the state is made: the benchmark's schedule (one step owed per two keyframes)
 PARAMS = dict(TINY, **{"verification.enabled": False, "training.steps_per_keyframe": 0.5,

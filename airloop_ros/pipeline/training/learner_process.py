@@ -9,22 +9,22 @@ a process of its own, at a lower CPU priority (``training.process_nice``) and wi
 thread count (``training.process_threads``), the learner takes the CPU the node leaves free and the
 operating system, not a busy flag, keeps the node's work first.
 
-The child is a fresh interpreter (``python -m airloop_ros.training.learner_child``, :mod:`airloop_ros.training.learner_child`), not a
+The child is a fresh interpreter (``python -m airloop_ros.pipeline.training.learner_child``, :mod:`airloop_ros.pipeline.training.learner_child`), not a
 ``multiprocessing`` spawn, which would re-import the node's main module (rclpy with it) in the
 child and require every script that builds an engine to guard its main.
 
-Split: the child (:func:`airloop_ros.training.learner_child.serve`) owns the :class:`~airloop_core.learner.LifelongLearner` --
+Split: the child (:func:`airloop_ros.pipeline.training.learner_child.serve`) owns the :class:`~airloop_core.learner.LifelongLearner` --
 optimiser, memory, regularisers -- and schedules its own steps: ``training.steps_per_keyframe`` per
 keyframe pushed (the floor) and, beyond it, up to ``training.max_steps_per_s``. The node's process
 keeps everything else and talks to it through :class:`LearnerProcess`:
 
 - node -> learner, one socket pair (``multiprocessing.connection`` framing), in order: keyframes (trunk features or frames, as the memory stores
-  them), memory operations (:mod:`airloop_ros.training.learner_ops`), requests (the learner's state for a
+  them), memory operations (:mod:`airloop_ros.pipeline.training.learner_ops`), requests (the learner's state for a
   save, a consolidation of N steps). A reader thread in the child empties the pipe
   at once, so a send never waits for a step.
 - learner -> node: progress (version, losses, counters), replies, and snapshots: every
   ``training.snapshot_every_steps`` steps the model's floating-point tensors are copied into one
-  of two slots of an anonymous shared buffer (:mod:`airloop_ros.training.weight_slots`, a memfd that the node hands to
+  of two slots of an anonymous shared buffer (:mod:`airloop_ros.pipeline.training.weight_slots`, a memfd that the node hands to
   each child it starts) that the node hands back once it has copied them, so weights never
   travel through the pipe and a slot is never overwritten while it is read.
 
@@ -51,7 +51,7 @@ import torch
 
 from airloop_ros.pipeline.records import Snapshot
 from airloop_ros.settings import NodeConfig
-from airloop_ros.training.weight_slots import SharedSlots, layout_size, read_weights, weight_layout
+from airloop_ros.pipeline.training.weight_slots import SharedSlots, layout_size, read_weights, weight_layout
 
 __all__ = ["LearnerProcess"]
 
@@ -116,7 +116,7 @@ class LearnerProcess:
         try:
             # a fresh interpreter: nothing of the node (ROS, DDS threads) is inherited or re-imported
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "airloop_ros.training.learner_child", str(child.fileno()), str(self.shared.fd),
+                [sys.executable, "-m", "airloop_ros.pipeline.training.learner_child", str(child.fileno()), str(self.shared.fd),
                  str(self.n_floats)], pass_fds=(child.fileno(), self.shared.fd), stdin=subprocess.DEVNULL,
                 env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)})  # imports as here
         finally:
