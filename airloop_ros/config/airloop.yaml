@@ -406,8 +406,8 @@
     # Autosaves include the replay memory.
     autosave_include_memory: false
     memory:
-      # Cap on glibc malloc arenas for this process (airloop_ros/pipeline/training/allocator.py says why:
-      # many arenas let RSS climb in steps over hours). 0: glibc's default. Range [0, 64].
+      # Cap on glibc malloc arenas for this process (airloop_ros/pipeline/training/allocator.py says
+      # why: many arenas let RSS climb in steps over hours). 0: glibc's default. Range [0, 64].
       malloc_arenas: 2
     diagnostics:
       # Period of /diagnostics in wall-clock seconds (the stamps follow the node clock, sim time
