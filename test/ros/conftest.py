@@ -89,3 +89,20 @@ def rig():
     yield make
     for r in made:
         r.close()
+
+
+@pytest.fixture
+def engines():
+    """``build(params) -> Engine``: engines of whole parameter dicts, stopped (no final save) at the end."""
+    from airloop_ros.pipeline.engine import Engine
+
+    made = []
+
+    def build(params: dict):
+        e = Engine(params)
+        made.append(e)
+        return e
+    yield build
+    for e in made:
+        e.stop(final_save=False)
+

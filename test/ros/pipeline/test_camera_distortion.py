@@ -12,7 +12,6 @@ import pytest
 from airloop_core.geometry import quat_normalize, relative_pose
 from airloop_core.images import DepthImage
 from airloop_core.verification import FeatureExtractor, check_distortion, undistort_pixels
-from airloop_ros.pipeline.engine import Engine
 from airloop_ros.pipeline.verifier import scale_intrinsics
 from airloop_ros.testing import TINY, wait_for, wait_settled
 from bags_tools.synth import world
@@ -32,16 +31,8 @@ def params(**kw):
 
 
 @pytest.fixture
-def make():
-    made = []
-
-    def factory(**kw):
-        e = Engine(params(**kw))
-        made.append(e)
-        return e
-    yield factory
-    for e in made:
-        e.stop(final_save=False)
+def make(engines):
+    return lambda **kw: engines(params(**kw))
 
 
 def test_D_and_its_model_travel_with_K(make):

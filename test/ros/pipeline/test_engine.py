@@ -32,16 +32,8 @@ def feed(eng, route, visit_offset=0, poses=True):
 
 
 @pytest.fixture
-def engine_factory():
-    made = []
-
-    def make(**kw):
-        e = Engine(params(**kw))
-        made.append(e)
-        return e
-    yield make
-    for e in made:
-        e.stop(final_save=False)
+def engine_factory(engines):
+    return lambda **kw: engines(params(**kw))
 
 
 @pytest.mark.parametrize("split", [False, True], ids=["whole_model", "frozen_trunk_cached"])

@@ -9,7 +9,6 @@ import pytest
 from airloop_core.geometry import quat_normalize, relative_pose
 from airloop_core.images import DepthImage
 from airloop_core.verification import DEPTH_FALLBACK_REASONS
-from airloop_ros.pipeline.engine import Engine
 from airloop_ros.pipeline.verifier import scale_intrinsics
 from airloop_ros.storage.database import KeyframeDatabase
 from airloop_ros.testing import TINY, wait_for, wait_settled
@@ -35,16 +34,8 @@ def params(**kw):
 
 
 @pytest.fixture
-def make():
-    made = []
-
-    def factory(**kw):
-        e = Engine(params(**kw))
-        made.append(e)
-        return e
-    yield factory
-    for e in made:
-        e.stop(final_save=False)
+def make(engines):
+    return lambda **kw: engines(params(**kw))
 
 
 def ns(rec) -> int:
