@@ -198,7 +198,7 @@ def _run(args, work: Path, out: Path, t0: float) -> int:
 
 def _next_day(args, work: Path, out: Path, gt1: dict, day1_dirs: dict, envs: list[str], show, seen: dict) -> None:
     """The second session (:mod:`airloop_ros.replay.demo_next_day`): run, print, plot."""
-    from airloop_ros.replay.bag_replay import demo_next_day as nd
+    from airloop_ros.replay import demo_next_day as nd
     from bags_tools.synth.world import DEFAULT_START_STAMP, ENVIRONMENTS
     place = ENVIRONMENTS[args.next_day].place
     same = [e for e in envs if ENVIRONMENTS[e].place == place]
