@@ -131,7 +131,7 @@ def _trainer_settled(eng: Engine) -> bool:
     tr = eng.trainer
 
     def owed() -> bool:
-        return bool(len(eng._pushes)) or (eng.p["training.enabled"] and tr.training_error is None
+        return bool(len(eng._pushes)) or (eng.config.training.enabled and tr.training_error is None
                                           and tr.step_credit >= 1)
     if owed():
         return False

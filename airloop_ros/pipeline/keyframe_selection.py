@@ -29,8 +29,6 @@ __all__ = ["KeyframeSelector"]
 _UINT64_MAX = 2**64 - 1
 
 
-
-
 class KeyframeSelector:
     def __init__(
         self,
