@@ -22,6 +22,7 @@ __all__ = [
     "QUAT_TOLERANCE",
     "InvalidPose",
     "as_pose",
+    "as_rigid",
     "quat_normalize",
     "quat_multiply",
     "quat_conjugate",
@@ -93,6 +94,21 @@ def as_pose(pose, name: str = "pose", *, quat_tolerance: float | None = None) ->
     if abs(n - 1.0) > _UNIT_NORM_TOL:
         out[3:] /= n
     return out
+
+
+def as_rigid(T, name: str = "transform") -> np.ndarray:
+    """Validated float64 copy of a 4x4 rigid transform (ValueError naming ``name`` and what is wrong):
+    finite, an orthonormal rotation (det +1) and a last row ``0 0 0 1``."""
+    B = np.asarray(T, np.float64)
+    if B.shape != (4, 4):
+        raise ValueError(f"{name} must be 4x4, got shape {B.shape}")
+    if not np.all(np.isfinite(B)):
+        raise ValueError(f"{name} contains NaN/inf")
+    R = B[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0.999 \
+            or not np.allclose(B[3], [0, 0, 0, 1]):
+        raise ValueError(f"{name} is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    return B.copy()
 
 
 def quat_normalize(q) -> np.ndarray:

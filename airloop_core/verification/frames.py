@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import as_rigid
 from .covariance import transform_covariance
 
 __all__ = ["OPTICAL_BODY_T_CAMERA", "check_body_T_camera", "camera_to_body"]
@@ -25,16 +26,7 @@ OPTICAL_BODY_T_CAMERA.setflags(write=False)
 
 def check_body_T_camera(T) -> np.ndarray:
     """Validated float64 4x4 rigid transform (ValueError naming what is wrong)."""
-    B = np.asarray(T, np.float64)
-    if B.shape != (4, 4):
-        raise ValueError(f"body_T_camera must be 4x4, got shape {B.shape}")
-    if not np.all(np.isfinite(B)):
-        raise ValueError("body_T_camera contains NaN/inf")
-    R = B[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0.999 \
-            or not np.allclose(B[3], [0, 0, 0, 1]):
-        raise ValueError("body_T_camera is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
-    return B.copy()
+    return as_rigid(T, "body_T_camera")
 
 
 def camera_to_body(T_cam: np.ndarray, cov_cam: np.ndarray, body_T_camera=OPTICAL_BODY_T_CAMERA):

@@ -298,6 +298,12 @@
       # Older keyframes heading more than this away from today's look elsewhere and are not
       # proposed. Range [0, 180].
       max_yaw_deg: 30.0
+      # Before the tie-in, a verified loop to an older keyframe places today's odometry in the older
+      # map as a hypothesis: for this many keyframes the older keyframes near that prediction are
+      # proposed too, so the second loop the backend needs to tie the session in is looked for where
+      # it must be (graph.hold_keyframes: how long the backend holds the first); 0 = off. Range [0,
+      # 100000].
+      hypothesis_keyframes: 20
     reembed:
       # Re-embed stored keyframes when the model advances: the query model moves to the newer
       # snapshot and the stored descriptors follow, a slice at a time, the stalest first (candidates

@@ -252,9 +252,9 @@ class Engine:
         """Retrieval or verification has work waiting: training does not start a step."""
         return len(self._frames) > 0 or (self.verifier is not None and self.verifier.pending() > 0)
 
-    def _on_verified(self, query_id: int, match_id: int) -> None:
+    def _on_verified(self, query_id: int, match_id: int, query_pose=None, check=None) -> None:
         """A verified loop (verification thread): :meth:`LoopFeedback.on_verified`."""
-        self.feedback.on_verified(query_id, match_id)
+        self.feedback.on_verified(query_id, match_id, query_pose, check)
 
     def update_map_poses(self, ids, poses, groups, newest_id: int, newest_covariance) -> int:
         """The backend's KeyframePoses: :meth:`LoopFeedback.update_map_poses`."""

@@ -105,7 +105,7 @@ def build_parts(eng, cfg: NodeConfig, on_candidate, log, learner) -> None:
     pc = cfg.proximity
     eng.proximity = (ProximityMap(ProximityGeometry(pc.base_radius_m, pc.n_sigma, pc.max_radius_m, pc.drift_per_m,
                                                     pc.max_yaw_deg, pc.max_per_keyframe),
-                                  eng.stats, log, eng.admission.drop)
+                                  eng.stats, log, eng.admission.drop, hypothesis_keyframes=pc.hypothesis_keyframes)
                      if pc.enabled and eng.verifier is not None else None)
     eng.worker = Worker(cfg.retrieval, odom, cfg.training, cfg.environment, eng._frames, eng._pushes, eng.history,
                         eng.selector, eng.retrieval, eng.stats, log, embed_snapshot, latest=lambda: eng.trainer.latest,

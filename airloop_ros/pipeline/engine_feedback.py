@@ -2,7 +2,8 @@
 
 A verified loop becomes a positive pair of the training memory (``verification.positive_labels``);
 one to an older session's keyframe first brings that keyframe into the memory
-(``training.cross_session_positives``). The backend's KeyframePoses feed the proximity map
+(``training.cross_session_positives``) and, before the tie-in, is the proximity map's hypothesis of
+where today lies in the older map (``proximity.hypothesis_keyframes``). The backend's KeyframePoses feed the proximity map
 (:class:`~airloop_ros.pipeline.proximity.ProximityMap`); its optimised path relabels the memory
 (``labels.pose_source`` backend) and moves the worker's label correction. Sections read:
 ``training`` (``enabled`` at each loop: a runtime parameter), ``verification``.
@@ -38,13 +39,18 @@ class LoopFeedback:
         self.session_first_id = session_first_id
         self._backend_poses: dict[int, np.ndarray] = {}  # keyframe id -> pose last handed to the memory
 
-    def on_verified(self, query_id: int, match_id: int) -> None:
+    def on_verified(self, query_id: int, match_id: int, query_pose=None, check=None) -> None:
         """A verified loop is a positive pair whatever the poses say (verification.positive_labels); one to an
-        older session's keyframe brings that keyframe into the memory first (training.cross_session_positives)."""
+        older session's keyframe brings that keyframe into the memory first (training.cross_session_positives)
+        and, with its relative pose (``check.T_match_query``) and the query's odometry pose, places today in
+        the older map until the tie-in (:meth:`ProximityMap.hypothesise`)."""
+        cross = match_id < self.session_first_id() <= query_id
+        if cross and check is not None and self.proximity is not None:
+            self.proximity.hypothesise(match_id, query_pose, check.T_match_query, metric=check.mode != "mono")
         t = self.training_cfg
         if not t.enabled:
             return
-        if t.cross_session_positives and match_id < self.session_first_id() <= query_id:
+        if t.cross_session_positives and cross:
             self.trainer.submit(lambda: self._cross_session_positive(query_id, match_id))
             return
         if self.verification_cfg.positive_labels:

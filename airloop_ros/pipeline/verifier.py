@@ -17,7 +17,8 @@ the worker nor any callback thread runs OpenCV. The thread, per keyframe:
 4. the matches passed on to the output with their results (``Matches.checks``):
    only the accepted ones with ``verification.required``, at most
    ``retrieval.max_candidates``; each accepted loop also to
-   ``on_verified(query_id, match_id)`` (the training memory's positive pair).
+   ``on_verified(query_id, match_id, query_pose, check)`` (the training memory's positive pair, the proximity
+   map's hypothesis; ``check``: the :class:`~airloop_core.verification.verifier.VerificationResult`).
 
 State: the camera model (K, its image size, the distortion) and the timing window, under
 this part's ``_lock``; the queue has its own; the verifier (its ``body_T_camera``)
@@ -132,7 +133,7 @@ class VerificationStage:
     def __init__(self, cfg: VerificationConfig, retrieval_cfg: RetrievalConfig, depth_cfg: DepthConfig,
                  retrieval: RetrievalState, pairing: DepthPairing | None, stats: Stats, log,
                  output: Callable[[Matches], None], drop: Callable[[str, str], None], stop: threading.Event,
-                 on_verified: Callable[[int, int], None] | None = None, fleet=None):
+                 on_verified: Callable[..., None] | None = None, fleet=None):
         self.cfg, self.retrieval_cfg, self.depth_cfg = cfg, retrieval_cfg, depth_cfg
         self.retrieval = retrieval
         self.pairing = pairing
@@ -410,7 +411,7 @@ class VerificationStage:
             m, rec = result.matches[i]
             c = checks[i]
             if c is not None and c.accepted and self.on_verified is not None and not isinstance(rec, SharedKeyframe):
-                self.on_verified(result.keyframe_id, int(m.id))
+                self.on_verified(result.keyframe_id, int(m.id), result.pose, c)
         if chosen or not self.cfg.required:
             self.output(dataclasses.replace(result, matches=tuple(result.matches[i] for i in chosen),
                                             checks=tuple(checks[i] for i in chosen),

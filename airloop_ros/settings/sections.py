@@ -170,6 +170,7 @@ class ProximityConfig(Section):
     drift_per_m: float
     max_radius_m: float
     max_yaw_deg: float
+    hypothesis_keyframes: int
 
 
 @section

@@ -87,6 +87,11 @@ MATCHING: tuple[ParamSpec, ...] = (
               "is unusable).", 0.0, 1e6),
     ParamSpec("proximity.max_yaw_deg", 30.0, "Older keyframes heading more than this away from today's "
               "look elsewhere and are not proposed.", 0.0, 180.0),
+    ParamSpec("proximity.hypothesis_keyframes", 20, "Before the tie-in, a verified loop to an older keyframe "
+              "places today's odometry in the older map as a hypothesis: for this many keyframes the older "
+              "keyframes near that prediction are proposed too, so the second loop the backend needs to tie the "
+              "session in is looked for where it must be (graph.hold_keyframes: how long the backend holds the "
+              "first); 0 = off.", 0, 100000),
     # ---- database consistency
     ParamSpec("reembed.enabled", True, "Re-embed stored keyframes when the model advances: the query model moves "
               "to the newer snapshot and the stored descriptors follow, a slice at a time, the stalest first "

@@ -215,6 +215,68 @@ def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pos
         p = c.relative_pose_match_query.position
         assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.5
     assert st["counts"].get("verifications_proximity_accepted", 0) == len(near)
-    # bounded: never more proposals than keyframes after the tie-in allow
+    # bounded: never more proposals than keyframes after the tie-in allow (and before it, the hypotheses')
     after = st["proximity.session_keyframes"] - st["proximity.keyframes_until_tie_in"]
-    assert st["proximity.proposals"] <= after * eng.p["proximity.max_per_keyframe"]
+    tied_proposals = st["proximity.proposals"] - st["proximity.hypothesis_proposals"]
+    assert tied_proposals <= after * eng.p["proximity.max_per_keyframe"]
+
+
+def _close_appearance_gates(probe):
+    """Over DDS (ros2 param set): no appearance match passes any more, within today or across."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    one = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.0)
+    r = probe.call(SetParameters, "set_parameters", parameters=[
+        ParameterMsg(name=n, value=one)
+        for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")])
+    assert all(x.successful for x in r.results), [x.reason for x in r.results]
+
+
+def test_one_loop_before_the_tie_in_places_today_and_its_proposals_find_the_loop_that_ties_it(ros, tmp_path,
+                                                                                               winter_day):
+    """proximity.hypothesis_keyframes: the backend holds a first loop to yesterday until a second, consistent
+    one comes. Here appearance retrieval is switched off (both similarity gates at 1.0, over DDS) as soon as
+    the first verified loop to yesterday has made a hypothesis, with today still untied: every later loop can
+    only come from the proposals near where that loop puts today, and they tie the session in."""
+    summer, winter = winter_day
+    state, day1_graph = tmp_path / "state.ckpt", tmp_path / "day1_graph"
+    params = node_params(state_path=str(state), environment__initial="meadow_summer",
+                         retrieval__exclude_recent_s=5.0, verification__top_k=3)
+    probe, _, published, c1 = _yesterday(ros, summer, params, day1_graph)
+    day1 = {ns(x) for x in summer}
+    node = ros.airloop(**{**params, "environment__initial": "meadow_winter_day2", "load_on_start": True})
+    _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
+    s = Sensors(probe, node)
+    s.camera_info(winter[0].K)
+    eng = node.engine
+    wait_for(lambda: eng.verifier._camera is not None, 20, "CameraInfo taken")
+    T = pose_to_matrix(as_pose([20.0, -5.0, 0.0, 0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)]))
+    closed_at = None  # candidates received when the gates closed
+    for r in [dataclasses.replace(x, pose=_offset_pose(T, x.pose)) for x in winter]:
+        msgs = eng.stats.counts().get("map_pose_messages", 0)
+        before = eng.stats.counts().get("keyframes", 0)
+        drive(s, eng, [r])
+        if eng.stats.counts().get("keyframes", 0) > before:
+            wait_for(lambda: eng.stats.counts().get("map_pose_messages", 0) > msgs, 20, "map poses back at the node")
+        if closed_at is None and eng.status()["proximity.hypotheses"] >= 1:
+            _close_appearance_gates(probe)
+            wait_for(lambda: eng.verifier.pending() == 0, 60, "verification of the keyframes queued before")
+            n = eng.stats.counts().get("candidates", 0)
+            wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "candidates so far delivered")
+            closed_at = len(probe.got(probe.candidates))
+            assert eng.status()["proximity.tied_in"] is False, "appearance alone tied today in: nothing to show"
+    assert closed_at is not None, "no verified loop to yesterday: no hypothesis"
+    n = eng.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "today's candidates delivered")
+    st = eng.status()
+    later = probe.got(probe.candidates)[closed_at:]
+    assert all(c.source == "proximity" for c in later), [c.source for c in later]  # the gates held
+    assert st["proximity.hypothesis_proposals"] >= 1 and st["proximity.tied_in"] is True, st
+    truth = {ns(x): x.pose for x in winter} | {ns(x): x.pose for x in summer}
+    assert later and all(c.verified and ns_of(c.match_stamp) in day1 for c in later)
+    for c in later:  # the right places
+        gt = relative_pose(truth[ns_of(c.match_stamp)], truth[ns_of(c.query_stamp)])
+        p = c.relative_pose_match_query.position
+        assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.5

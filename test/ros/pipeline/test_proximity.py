@@ -68,14 +68,14 @@ class Stats:
 class Scene:
     """A ProximityMap with recorders, and KeyframePoses messages built from OLDER and TODAY_ODOM."""
 
-    def __init__(self, max_per_keyframe=2, **cfg):
+    def __init__(self, max_per_keyframe=2, hypothesis_keyframes=0, **cfg):
         self.drops: list[tuple[str, str]] = []
         self.log = Log()
         self.odom = dict(TODAY_ODOM)
         self.cfg = ProximityConfig(**{"base_radius_m": 3.0, "n_sigma": 3.0, "max_radius_m": 10.0, "drift_per_m": 0.05,
                                       "max_yaw_deg": 30.0, "max_per_keyframe": max_per_keyframe, **cfg})
         self.pm = ProximityMap(self.cfg, Stats(), self.log, lambda reason, detail: self.drops.append((reason, detail)),
-                               session_first_id=FIRST)
+                               session_first_id=FIRST, hypothesis_keyframes=hypothesis_keyframes)
 
     def message(self, today_group=0, older=None, newest_cov=None, today=None):
         """(ids, poses (n, 7), groups, newest_id, newest_cov, held): today's keyframes placed by T_MAP_ODOM."""
@@ -354,9 +354,115 @@ def test_reset_forgets_everything(scene):
     scene.pm.reset(200)  # a state load: ids are numbered anew
     assert scene.pm.session_first_id == 200
     assert scene.pm.view() == {"tied_in": False, "keyframes_until_tie_in": -1, "tie_ins": 0, "tie_retractions": 0,
-                               "proposals": 0, "older_keyframes_placed": 0, "session_keyframes": 0}
+                               "proposals": 0, "hypotheses": 0, "hypothesis_proposals": 0,
+                               "older_keyframes_placed": 0, "session_keyframes": 0}
     assert scene.pm.propose(QUERY) == []
     # today's keyframes 100..105 are older ones now: placed, and nothing of today's to tie with
     scene.send(today_group=0)
     v = scene.pm.view()
     assert v["older_keyframes_placed"] == len(OLDER) + len(TODAY_ODOM) and v["tied_in"] is False
+
+
+# ---------------------------------------------------------------- a hypothesis before the tie-in
+def loop_to(match_id: int, query_odom) -> np.ndarray:
+    """T_match_query of a true loop from today's keyframe at ``query_odom`` to older keyframe ``match_id``."""
+    T_map_query = pose_to_matrix(T_MAP_ODOM) @ pose_to_matrix(query_odom)
+    return np.linalg.inv(pose_to_matrix(OLDER[match_id][0])) @ T_map_query
+
+
+def test_one_verified_loop_before_the_tie_in_proposes_near_where_it_puts_today():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=3)
+    s.send(today_group=1)  # older keyframes placed, today not tied
+    assert s.pm.propose(QUERY) == []  # no hypothesis yet
+    q0 = TODAY_ODOM[NEWEST]
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0)) is True
+    # the loop's T_map_odom is the true one: the tied-in proposals, nearest first, the group's only
+    assert s.pm.propose(QUERY) == [1, 2, 3]
+    assert s.pm.propose(QUERY, exclude=[1]) == [2, 3]
+    assert s.pm.propose(QUERY) == [1, 2, 3]
+    assert s.pm.propose(QUERY) == []  # hypothesis_keyframes used up
+    v = s.pm.view()
+    assert v["tied_in"] is False and v["hypotheses"] == 1 and v["hypothesis_proposals"] == 8 == v["proposals"]
+    assert s.drops == []
+
+
+def test_a_hypothesis_is_anchored_in_its_match_s_group():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=5)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    s.pm.hypothesise(20, q0, loop_to(2, q0))  # a loop to group 5's keyframe 20, placing today as keyframe 2 does
+    assert s.pm.propose(QUERY) == [20, 21]  # group 5's keyframes near the prediction, not group 0's
+
+
+def test_a_wrong_hypothesis_proposes_elsewhere_and_the_newest_comes_first():
+    s = Scene(max_per_keyframe=2, hypothesis_keyframes=5)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    wrong = pose_to_matrix(pose(9.0, 0.0)) @ loop_to(8, q0)  # puts today 9 m past keyframe 8: near nothing
+    assert s.pm.hypothesise(8, q0, wrong)
+    assert s.pm.propose(QUERY) == []
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0))
+    assert s.pm.propose(QUERY) == [1, 2]  # at most max_per_keyframe over all hypotheses
+
+
+def test_a_monocular_loop_puts_the_query_at_its_match():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=5)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    unit = loop_to(2, q0)
+    unit[:3, 3] /= np.linalg.norm(unit[:3, 3])  # a direction only: a metric reading would put today 1 m off
+    assert s.pm.hypothesise(2, q0, unit, metric=False)
+    # the query keyframe itself is put at keyframe 2 (its true place is 1.5 m away): 2 comes first
+    assert s.pm.propose(q0) == [2, 1, 3]
+
+
+def test_no_hypothesis_once_tied_in_off_or_without_a_placed_match():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=5)
+    q0 = TODAY_ODOM[NEWEST]
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0)) is False  # keyframe 2 not placed yet
+    s.send(today_group=0)  # tied in
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0)) is False
+    assert s.pm.view()["hypotheses"] == 0
+    off = Scene(max_per_keyframe=10, hypothesis_keyframes=0)
+    off.send(today_group=1)
+    assert off.pm.hypothesise(2, q0, loop_to(2, q0)) is False
+    assert off.pm.propose(QUERY) == []
+
+
+def test_the_tie_in_replaces_the_hypotheses():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=50)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    wrong = pose_to_matrix(pose(0.0, 30.0)) @ loop_to(2, q0)
+    assert s.pm.hypothesise(2, q0, wrong)
+    s.send(today_group=0)  # the backend ties today in (its own T_map_odom)
+    s.send(today_group=1)  # ... and splits it off again: the wrong hypothesis does not come back
+    assert s.pm.view()["tie_retractions"] == 1
+    assert s.pm.propose(QUERY) == []
+
+
+@pytest.mark.parametrize("query, rel", [
+    (None, "good"), (TODAY_ODOM[NEWEST], None), (TODAY_ODOM[NEWEST], "nan"),
+    (TODAY_ODOM[NEWEST], "shape"), (TODAY_ODOM[NEWEST], "scaled"), (np.array([0, 0, 0, 0, 0, 0, 0.0]), "good"),
+])
+def test_a_loop_without_a_usable_pose_is_counted_and_makes_no_hypothesis(query, rel):
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=5)
+    s.send(today_group=1)
+    T = loop_to(2, TODAY_ODOM[NEWEST])
+    T = {"good": T, None: None, "nan": np.full((4, 4), np.nan), "shape": T[:3], "scaled": 2.0 * T}[rel]
+    assert s.pm.hypothesise(2, query, T) is False
+    assert s.reasons() == ["hypothesis_bad_pose"]
+    assert s.pm.propose(QUERY) == [] and s.pm.view()["hypotheses"] == 0
+
+
+def test_hypotheses_are_bounded():
+    from airloop_ros.pipeline.proximity import MAX_HYPOTHESES
+
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=50)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0))  # the true one, oldest
+    for k in range(MAX_HYPOTHESES):
+        s.pm.hypothesise(8, q0, pose_to_matrix(pose(0.0, 40.0 + 5 * k)) @ loop_to(8, q0))
+    assert s.pm.view()["hypotheses"] == MAX_HYPOTHESES + 1
+    assert s.pm.propose(QUERY) == []  # the true one fell out
