@@ -1,4 +1,5 @@
-"""Benchmark the loop-closure node: latency with training running, training rate, RSS at 10k keyframes.
+"""Benchmark the loop-closure node: latency with training running (or off: ``--frozen``), training rate, RSS at 10k
+keyframes.
 
 Part 1, over DDS (real rclpy, in-process node + probe node on this run's own
 ROS domain): the probe publishes 240x320 rgb8 images + odometry at ``--rate``
@@ -87,7 +88,7 @@ def bench_dds(args) -> dict:
     try:
         node = h.airloop(
             engine_hook=hook, model__backbone=args.backbone, model__dim=1024, model__input_height=120,
-            model__input_width=160, training__enabled=True, training__min_frames=32,
+            model__input_width=160, training__enabled=not args.frozen, training__min_frames=32,
             retrieval__min_similarity=-1.0, retrieval__exclude_recent_s=2.0, retrieval__exclude_recent_keyframes=3,
             odom__wait_s=0.5, torch_threads=args.threads, image__queue_size=8, diagnostics__period_s=1.0,
             labels__pos_dist_m=1.5, labels__neg_dist_m=4.0)
@@ -128,6 +129,7 @@ def bench_dds(args) -> dict:
         train_s = (t_end - fs) if fs else 0.0
         out = {
             "backbone": args.backbone, "input": [120, 160], "rate_hz": args.rate, "frames": len(route),
+            "training": not args.frozen,
             "keyframes": counts.get("keyframes", 0), "candidates": n_cand, "drops": eng.stats.drops(),
             "latency_dds_ms": {"p50": pct([d for _, d in dds], 50), "p99": pct([d for _, d in dds], 99),
                                "n": len(dds)},
@@ -294,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rss-keyframes", type=int, default=10000)
     ap.add_argument("--rss-backbone", default="tiny")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (torch_threads parameter)")
+    ap.add_argument("--frozen", action="store_true",
+                    help="the DDS part with training off (a frozen node: its latency alone)")
     ap.add_argument("--skip-dds", action="store_true")
     ap.add_argument("--skip-rss", action="store_true")
     ap.add_argument("--skip-effect", action="store_true")
