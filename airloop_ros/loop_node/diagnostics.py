@@ -182,7 +182,7 @@ def verification_status(name: str, s: dict, extrinsics: dict, extrinsics_warning
 def proximity_status(name: str, s: dict) -> DiagnosticStatus:
     """Tie-in to the older map and the proximity loops it brought (airloop_ros/pipeline/proximity.py)."""
     c = s["counts"]
-    refused = {k: n for k, n in s["drops"].items() if k.startswith(("map_pose", "cross_session"))}
+    refused = {k: n for k, n in s["drops"].items() if k.startswith(("map_pose", "cross_session", "hypothesis"))}
     st = DiagnosticStatus(name=f"{name}: proximity", hardware_id=name)
     st.values = [KeyValue(key=k, value=str(x)) for k, x in [
         ("tied_in", s["proximity.tied_in"]),
@@ -192,6 +192,8 @@ def proximity_status(name: str, s: dict) -> DiagnosticStatus:
         ("tie_ins", s["proximity.tie_ins"]),
         ("tie_retractions", s["proximity.tie_retractions"]),
         ("proposals", s["proximity.proposals"]),
+        ("hypotheses", s["proximity.hypotheses"]),
+        ("hypothesis_proposals", s["proximity.hypothesis_proposals"]),
         ("verified_proximity", c.get("verifications_proximity", 0)),
         ("accepted_proximity", c.get("verifications_proximity_accepted", 0)),
         ("candidates_proximity", c.get("candidates_source.proximity", 0)),
