@@ -66,7 +66,7 @@ class _Hypothesis:
 
     correction: np.ndarray  # T_map_odom
     anchor_xyz: np.ndarray  # odometry position of the loop's query keyframe
-    group: int  # the match's group in the older map
+    match_id: int  # its group (as the backend's latest message has it) is where proposals come from
     left: int  # keyframes it still proposes for
 
 
@@ -217,7 +217,7 @@ class ProximityMap:
             placed = self._placed[row]
             T_map_match = pose_to_matrix(placed[:7])
             self._hypotheses.append(_Hypothesis(T_map_match @ rel @ np.linalg.inv(odom), odom[:3, 3].copy(),
-                                                int(placed[7]), self.hypothesis_keyframes))
+                                                int(match_id), self.hypothesis_keyframes))
             self._hypothesis_count += 1
         return True
 
@@ -243,7 +243,8 @@ class ProximityMap:
             for h in reversed(self._hypotheses):  # newest first
                 room = self.cfg.max_per_keyframe - len(out)
                 if room > 0:
-                    got = self._nearby(h.correction, odom_pose, h.anchor_xyz, h.group, 0.0, 0.0, skip, room)
+                    group = int(self._placed[self._row[h.match_id], 7])  # group labels may change
+                    got = self._nearby(h.correction, odom_pose, h.anchor_xyz, group, 0.0, 0.0, skip, room)
                     out += got
                     skip.update(got)
                 h.left -= 1

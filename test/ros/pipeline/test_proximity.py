@@ -466,3 +466,13 @@ def test_hypotheses_are_bounded():
         s.pm.hypothesise(8, q0, pose_to_matrix(pose(0.0, 40.0 + 5 * k)) @ loop_to(8, q0))
     assert s.pm.view()["hypotheses"] == MAX_HYPOTHESES + 1
     assert s.pm.propose(QUERY) == []  # the true one fell out
+
+
+def test_a_hypothesis_follows_its_match_when_the_backend_renumbers_the_groups():
+    s = Scene(max_per_keyframe=10, hypothesis_keyframes=5)
+    s.send(today_group=1)
+    q0 = TODAY_ODOM[NEWEST]
+    assert s.pm.hypothesise(2, q0, loop_to(2, q0))
+    # the next message labels the older segments anew: group 0 is now 7, group 5 is now 0
+    s.send(today_group=1, older={k: (p, {0: 7, 5: 0}[g]) for k, (p, g) in OLDER.items()})
+    assert s.pm.propose(QUERY) == [1, 2, 3]  # keyframe 2's group, whatever its label
