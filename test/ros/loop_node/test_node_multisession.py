@@ -170,35 +170,48 @@ def ns_of(t) -> int:
     return t.sec * 10**9 + t.nanosec
 
 
-def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pose(ros, tmp_path, winter_day):
-    """Proximity loops: after the backend ties today's winter drive into yesterday's summer map (from the
-    first verified loops), the node proposes yesterday's keyframes near today's map pose whatever their
-    descriptor similarity; they are verified (depth geometry across seasons), published with source
-    'proximity', and they are the right places."""
+def _winter_session(ros, tmp_path, winter_day):
+    """Yesterday's summer session over DDS, then today's node (from its state) and backend (from its graph)
+    ready for the winter drive. Returns (probe, node, sensors, published, candidates of yesterday)."""
     summer, winter = winter_day
     state, day1_graph = tmp_path / "state.ckpt", tmp_path / "day1_graph"
     # the shipped top_k: appearance finds a few loops across seasons, enough to tie today in
     params = node_params(state_path=str(state), environment__initial="meadow_summer",
                          retrieval__exclude_recent_s=5.0, verification__top_k=3)
     probe, _, published, c1 = _yesterday(ros, summer, params, day1_graph)
-    day1 = {ns(x) for x in summer}
-
     node = ros.airloop(**{**params, "environment__initial": "meadow_winter_day2", "load_on_start": True})
-    first = node.engine.proximity.session_first_id
-    assert first == published and node.engine.status()["proximity.tied_in"] is False
+    assert node.engine.proximity.session_first_id == published and node.engine.status()["proximity.tied_in"] is False
     _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))  # it answers each keyframe with map poses
     s = Sensors(probe, node)
     s.camera_info(winter[0].K)
     wait_for(lambda: node.engine.verifier._camera is not None, 20, "CameraInfo taken")
+    return probe, node, s, published, c1
+
+
+def _drive_winter(s, eng, winter):
+    """Today's winter frames, one at a time, in an odometry frame 20 m and 30 deg off yesterday's; after each
+    keyframe, as on a robot at 10 Hz, the backend's answer (map poses) reaches the node before the next.
+    Yields after each frame."""
     T = pose_to_matrix(as_pose([20.0, -5.0, 0.0, 0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)]))
-    eng = node.engine
     for r in [dataclasses.replace(x, pose=_offset_pose(T, x.pose)) for x in winter]:
         msgs = eng.stats.counts().get("map_pose_messages", 0)
         before = eng.stats.counts().get("keyframes", 0)
         drive(s, eng, [r])
         if eng.stats.counts().get("keyframes", 0) > before:
-            # as on a robot, the backend's answer to a keyframe arrives before the next one (10 Hz)
             wait_for(lambda: eng.stats.counts().get("map_pose_messages", 0) > msgs, 20, "map poses back at the node")
+        yield
+
+
+def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pose(ros, tmp_path, winter_day):
+    """Proximity loops: after the backend ties today's winter drive into yesterday's summer map (from the
+    first verified loops), the node proposes yesterday's keyframes near today's map pose whatever their
+    descriptor similarity; they are verified (depth geometry across seasons), published with source
+    'proximity', and they are the right places."""
+    summer, winter = winter_day
+    probe, node, s, published, c1 = _winter_session(ros, tmp_path, winter_day)
+    first, day1, eng = published, {ns(x) for x in summer}, node.engine
+    for _ in _drive_winter(s, eng, winter):
+        pass
     n = eng.stats.counts().get("candidates", 0)
     wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "today's candidates delivered")
     st = eng.status()
@@ -241,25 +254,10 @@ def test_one_loop_before_the_tie_in_places_today_and_its_proposals_find_the_loop
     the first verified loop to yesterday has made a hypothesis, with today still untied: every later loop can
     only come from the proposals near where that loop puts today, and they tie the session in."""
     summer, winter = winter_day
-    state, day1_graph = tmp_path / "state.ckpt", tmp_path / "day1_graph"
-    params = node_params(state_path=str(state), environment__initial="meadow_summer",
-                         retrieval__exclude_recent_s=5.0, verification__top_k=3)
-    probe, _, published, c1 = _yesterday(ros, summer, params, day1_graph)
-    day1 = {ns(x) for x in summer}
-    node = ros.airloop(**{**params, "environment__initial": "meadow_winter_day2", "load_on_start": True})
-    _backend(ros, "airloop_pose_graph", graph__load_dir=str(day1_graph))
-    s = Sensors(probe, node)
-    s.camera_info(winter[0].K)
-    eng = node.engine
-    wait_for(lambda: eng.verifier._camera is not None, 20, "CameraInfo taken")
-    T = pose_to_matrix(as_pose([20.0, -5.0, 0.0, 0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)]))
+    probe, node, s, published, c1 = _winter_session(ros, tmp_path, winter_day)
+    day1, eng = {ns(x) for x in summer}, node.engine
     closed_at = None  # candidates received when the gates closed
-    for r in [dataclasses.replace(x, pose=_offset_pose(T, x.pose)) for x in winter]:
-        msgs = eng.stats.counts().get("map_pose_messages", 0)
-        before = eng.stats.counts().get("keyframes", 0)
-        drive(s, eng, [r])
-        if eng.stats.counts().get("keyframes", 0) > before:
-            wait_for(lambda: eng.stats.counts().get("map_pose_messages", 0) > msgs, 20, "map poses back at the node")
+    for _ in _drive_winter(s, eng, winter):
         if closed_at is None and eng.status()["proximity.hypotheses"] >= 1:
             _close_appearance_gates(probe)
             wait_for(lambda: eng.verifier.pending() == 0, 60, "verification of the keyframes queued before")
