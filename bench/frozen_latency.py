@@ -36,10 +36,13 @@ TREES = ("after", "before")
 
 # ------------------------------------------------------------------------------------ one replay (worker)
 def _replay_api():
-    """(run_replay, render_bag) of whichever tree is first on the path (the module moved in between)."""
-    try:
+    """(run_replay, render_bag) of the tree first on the path (the module moved in between). Chosen by that
+    tree's files: an installed checkout would supply a module the tree lacks."""
+    import airloop_ros
+
+    if (Path(airloop_ros.__file__).parent / "replay" / "bag_replay.py").is_file():
         from airloop_ros.replay.bag_replay import render_bag, run_replay
-    except ImportError:
+    else:
         from airloop_ros.demo import render_bag, run_replay
     return run_replay, render_bag
 
