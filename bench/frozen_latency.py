@@ -38,13 +38,14 @@ TREES = ("after", "before")
 def _replay_api():
     """(run_replay, render_bag) of the tree first on the path (the module moved in between). Chosen by that
     tree's files: an installed checkout would supply a module the tree lacks."""
+    import importlib
+
     import airloop_ros
 
-    if (Path(airloop_ros.__file__).parent / "replay" / "bag_replay.py").is_file():
-        from airloop_ros.replay.bag_replay import render_bag, run_replay
-    else:
-        from airloop_ros.demo import render_bag, run_replay
-    return run_replay, render_bag
+    moved = (Path(airloop_ros.__file__).parent / "replay" / "bag_replay.py").is_file()
+    # by name: this tree has only the first; an earlier one (before the rooms) only the second
+    mod = importlib.import_module("airloop_ros.replay.bag_replay" if moved else "airloop_ros.demo")
+    return mod.run_replay, mod.render_bag
 
 
 def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
