@@ -81,6 +81,7 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
                 cands.append((t, ns_of(msg.query_stamp)))
 
     t0 = time.monotonic()
+    (work / "run").mkdir()
     res = run_replay(work / "run", bag, {NODE: False}, n_images=len(gt), relay=relay, on_candidate=on_candidate,
                      log=lambda s: print(f"  {s}", file=sys.stderr, flush=True))
     with lock:
