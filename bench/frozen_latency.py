@@ -14,8 +14,8 @@ both DDS hops). Reported per tree and seed: p50 / p99, candidates, images droppe
 ratio of this tree's p99 to the earlier one's, with the mean and a 95 % t-interval of the paired
 difference of p99 over seeds.
 
-    OMP_NUM_THREADS=1 .venv/bin/python -m bench.frozen_latency --before /tmp/before --seeds 91 92 93 \
-        --json docs/results/training_rate/frozen_latency.json
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.frozen_latency --before /tmp/before --seeds 91 92 --frames 300 \
+        --json docs/results/frozen_latency/frozen_latency.json
 """
 
 from __future__ import annotations
