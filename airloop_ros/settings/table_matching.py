@@ -67,8 +67,10 @@ MATCHING: tuple[ParamSpec, ...] = (
               "it) and /tf when published; they replace verification.body_T_camera, and the verification "
               "diagnostics WARN when the two disagree (by 1 cm or 1 degree) or when neither is known and the two "
               "frame names differ."),
-    ParamSpec("extrinsics.dynamic_tf", True, "Also read /tf (the latest transform of each edge: a rigid mount "
-              "that a robot_state_publisher sends at a rate), besides /tf_static."),
+    ParamSpec("extrinsics.dynamic_tf", False, "Also read /tf (the latest transform of each edge: a camera on a "
+              "moving joint, or a mount that is sent at a rate), besides /tf_static. Off by default: a fixed "
+              "mount is on /tf_static, and /tf carries every moving frame of the robot (the backend's map -> "
+              "odom at 20 Hz too), each message decoded in Python (docs/results/frozen_latency)."),
     # ---- proximity loops: once today's session is tied into an older map (airloop_core/proximity.py)
     ParamSpec("proximity.enabled", True, "Once the backend ties today's session into the map of an older one "
               "(a state loaded at start), propose the older keyframes near today's map pose as verification "

@@ -84,9 +84,20 @@ def test_a_parameter_that_disagrees_with_tf_warns_and_tf_is_used(ros):
     np.testing.assert_allclose(node.engine.verifier.body_T_camera(), MOUNT.body_T_camera, atol=1e-9)
 
 
+def test_by_default_the_mount_comes_from_tf_static_only(ros):
+    """/tf carries every moving frame of a robot (the backend's map -> odom at 20 Hz too): not read
+    unless extrinsics.dynamic_tf is set."""
+    node = ros.airloop(verification__enabled=True)
+    other = ros.airloop("airloop_dynamic", verification__enabled=True, extrinsics__dynamic_tf=True)
+    # the node's own entities: in its graph as soon as they exist
+    assert node.count_subscribers("/tf_static") >= 1
+    assert [i.node_name for i in node.get_subscriptions_info_by_topic("/tf")].count(node.get_name()) == 0
+    assert [i.node_name for i in other.get_subscriptions_info_by_topic("/tf")].count(other.get_name()) == 1
+
+
 def test_without_tf_different_frame_names_warn_until_a_transform_arrives_on_tf(ros):
     probe = ros.probe()
-    node = ros.airloop(verification__enabled=True)
+    node = ros.airloop(verification__enabled=True, extrinsics__dynamic_tf=True)
     _frames(probe, node)
     s = _status(probe, lambda s: s["_level"] == 1, "the unknown-extrinsics WARN")
     assert f"'{BASE_FRAME}'" in s["_message"] and f"'{OPTICAL_FRAME}'" in s["_message"]
