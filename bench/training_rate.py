@@ -14,8 +14,10 @@ seed, so the modes never share the CPU. Per replay:
   the robot was driving): ``owed_steps`` (the node's ``steps_owed``: ``training.steps_per_keyframe``
   per keyframe stored), ``done_steps`` (its ``steps_owed_done``: owed steps that trained; a node
   without that key: its ``steps``, every step then being paid from the schedule, ``done_from``
-  says which), ``owed_share`` = done / owed, ``paid_share`` = (done + ``steps_unservable``, credit
-  spent while the memory could not serve a step yet) / owed, ``all_steps`` (``steps``: owed, extra
+  says which), ``owed_share`` = done / owed, ``paid_share`` = (done + ``steps_forgiven``, credit
+  dropped beyond what a filling memory may keep owing: ``airloop_ros.pipeline.training.schedule``) / owed,
+  ``unservable_steps`` (``steps_unservable``: times a due step found the memory unable to serve it, its
+  credit kept), ``all_steps`` (``steps``: owed, extra
   and idle ones), ``extra_steps``, ``idle_steps``; the same after the node settled (``*_final``:
   the trainer catches up once the input stops); ``steps_per_s`` = all steps / seconds from the
   first image to the last; ``mode_reported``, ``learner_pid``, ``learner_restarts`` as the node

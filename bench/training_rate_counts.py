@@ -67,7 +67,8 @@ def as_int(value) -> int | None:
     return int(float(s))
 
 
-SCHEDULE_KEYS = ("steps", "steps_owed", "steps_owed_done", "steps_unservable", "steps_extra", "steps_idle",
+SCHEDULE_KEYS = ("steps", "steps_owed", "steps_owed_done", "steps_unservable", "steps_forgiven", "steps_extra",
+                 "steps_idle",
                  "learner_pid", "learner_restarts", "learner_keyframes_lost", "model_version")
 
 
@@ -86,9 +87,9 @@ def training_counts(status: dict | None) -> dict:
     return out
 
 
-def paid(done: int | None, unservable: int | None) -> int | None:
-    """Owed steps the trainer got to: done, or spent while the memory could not serve a step yet."""
-    return None if done is None or unservable is None else done + unservable
+def paid(done: int | None, forgiven: int | None) -> int | None:
+    """Owed steps the schedule settled: done, or forgiven (credit beyond what a filling memory may keep owing)."""
+    return None if done is None or forgiven is None else done + forgiven
 
 
 def share(num, den) -> float | None:
@@ -150,6 +151,7 @@ def aggregate(rows: list[dict]) -> dict:
         "paid_steps": paid_, "paid_share": share(paid_, owed),
         "all_steps": _sum(r["all_steps"] for r in rows),
         "unservable_steps": _sum(r["unservable_steps"] for r in rows),
+        "forgiven_steps": _sum(r["forgiven_steps"] for r in rows),
         "extra_steps": _sum(r["extra_steps"] for r in rows), "idle_steps": _sum(r["idle_steps"] for r in rows),
         "done_from": sorted({str(r["done_from"]) for r in rows}),
         "owed_steps_final": _sum(r["owed_steps_final"] for r in rows),

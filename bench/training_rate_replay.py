@@ -163,9 +163,10 @@ def mode_row(seed: int, mode: str, frames: int, col: Collector, res, wall_s: flo
         "seed": seed, "mode": mode, "mode_reported": final["mode"], "frames": frames, **drops,
         "keyframes": keyframes, "model_version": res.model_version.get(col.node),
         "owed_steps": owed, "done_steps": done, "done_from": live["done_from"], "owed_share": share(done, owed),
-        "paid_steps": paid(done, live["steps_unservable"]),
-        "paid_share": share(paid(done, live["steps_unservable"]), owed),
-        "all_steps": live["steps"], "unservable_steps": live["steps_unservable"], "extra_steps": live["steps_extra"],
+        "paid_steps": paid(done, live["steps_forgiven"]),
+        "paid_share": share(paid(done, live["steps_forgiven"]), owed),
+        "all_steps": live["steps"], "unservable_steps": live["steps_unservable"],
+        "forgiven_steps": live["steps_forgiven"], "extra_steps": live["steps_extra"],
         "idle_steps": live["steps_idle"], "learner_keyframes_lost": final["learner_keyframes_lost"],
         # the schedule by the bench's own count (steps_per_keyframe x keyframes the node saved): a check
         # of the node's steps_owed, not a replacement for it

@@ -42,7 +42,7 @@ def _cells(r: dict) -> str:
 
 def table(doc: dict) -> str:
     lines = [f"Training rate, thread vs process (default mode {doc['default_mode']}); owed / done steps at the end "
-             "of the replay (paid: done + unservable); latency over all seeds' candidates; CPU summed, peak RSS "
+             "of the replay (paid: done + forgiven); latency over all seeds' candidates; CPU summed, peak RSS "
              "worst over seeds", "",
              HEAD.format(first="mode"), "|---" * 17 + "|"]
     for mode in MODES:

@@ -147,9 +147,10 @@
       cross_session_positives: true
       # Copy the training weights for inference every N steps. Range [1, 1000000].
       snapshot_every_steps: 10
-      # Training steps owed per keyframe stored in the memory, as the lifelong benchmark schedules
-      # them (a step the memory cannot yet serve still uses its credit); 0 = train as fast as the
-      # CPU allows. Range [0, 1000].
+      # Training steps owed per keyframe stored in the memory (the floor). A step the memory cannot
+      # serve yet (fewer than training.min_frames keyframes of the environment) keeps its credit
+      # until it can, up to the steps that min_frames keyframes owe; beyond that it is forgiven
+      # (steps_forgiven). 0 = train as fast as the CPU allows. Range [0, 1000].
       steps_per_keyframe: 0.5
       # Extra training steps per second beyond the owed ones, taken when the CPU is free (thread
       # mode: no retrieval or verification queued; process mode: the learner's lower priority); 0 =
@@ -271,9 +272,9 @@
       # disagree (by 1 cm or 1 degree) or when neither is known and the two frame names differ.
       from_tf: true
       # Also read /tf (the latest transform of each edge: a camera on a moving joint, or a mount
-      # that is sent at a rate), besides /tf_static. Off by default: a fixed mount is on /tf_static,
-      # and /tf carries every moving frame of the robot (the backend's map -> odom at 20 Hz too),
-      # each message decoded in Python (docs/results/frozen_latency).
+      # that is sent at a rate), besides /tf_static. Off by default: a fixed mount is on /tf_static
+      # (robot_state_publisher's fixed joints), while /tf carries every moving frame of the robot
+      # (odometry, the backend's map -> odom), each message decoded in Python.
       dynamic_tf: false
     proximity:
       # Once the backend ties today's session into the map of an older one (a state loaded at

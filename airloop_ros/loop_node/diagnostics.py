@@ -95,6 +95,7 @@ def training_status(name: str, s: dict, training: TrainingConfig) -> DiagnosticS
         ("steps_owed", c.get("train_steps_owed", 0)),
         ("steps_owed_done", c.get("train_steps_owed_done", 0)),
         ("steps_unservable", c.get("train_steps_unservable", 0)),
+        ("steps_forgiven", c.get("train_steps_forgiven", 0)),
         ("steps_extra", c.get("train_steps_extra", 0)),
         ("steps_idle", c.get("train_steps_idle", 0)),
         ("consolidations", c.get("consolidations", 0)),

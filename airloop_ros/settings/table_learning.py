@@ -85,8 +85,10 @@ LEARNING: tuple[ParamSpec, ...] = (
     ParamSpec("training.snapshot_every_steps", 10, "Copy the training weights for inference every N steps.",
               1, 1000000),
     ParamSpec("training.steps_per_keyframe", TUNED["steps_per_frame"], "Training steps owed per keyframe "
-              "stored in the memory, as the lifelong benchmark schedules them (a step the memory cannot yet "
-              "serve still uses its credit); 0 = train as fast as the CPU allows.", 0.0, 1000.0),
+              "stored in the memory (the floor). A step the memory cannot serve yet (fewer than "
+              "training.min_frames keyframes of the environment) keeps its credit until it can, up to the "
+              "steps that min_frames keyframes owe; beyond that it is forgiven (steps_forgiven). 0 = train "
+              "as fast as the CPU allows.", 0.0, 1000.0),
     ParamSpec("training.max_steps_per_s", 0.0, "Extra training steps per second beyond the owed ones, taken "
               "when the CPU is free (thread mode: no retrieval or verification queued; process mode: the "
               "learner's lower priority); 0 = the owed steps only.", 0.0, 1000.0),

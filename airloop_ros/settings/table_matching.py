@@ -69,8 +69,8 @@ MATCHING: tuple[ParamSpec, ...] = (
               "frame names differ."),
     ParamSpec("extrinsics.dynamic_tf", False, "Also read /tf (the latest transform of each edge: a camera on a "
               "moving joint, or a mount that is sent at a rate), besides /tf_static. Off by default: a fixed "
-              "mount is on /tf_static, and /tf carries every moving frame of the robot (the backend's map -> "
-              "odom at 20 Hz too), each message decoded in Python (docs/results/frozen_latency)."),
+              "mount is on /tf_static (robot_state_publisher's fixed joints), while /tf carries every moving "
+              "frame of the robot (odometry, the backend's map -> odom), each message decoded in Python."),
     # ---- proximity loops: once today's session is tied into an older map (airloop_core/proximity.py)
     ParamSpec("proximity.enabled", True, "Once the backend ties today's session into the map of an older one "
               "(a state loaded at start), propose the older keyframes near today's map pose as verification "

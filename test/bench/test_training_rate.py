@@ -78,7 +78,8 @@ def test_reembed_lag_is_query_version_minus_match_version():
 # a training status as the node publishes it today (no schedule keys) and with the lead's keys
 TODAY = {"enabled": "True", "method": "airloop", "model_version": "31", "steps": "31", "steps_per_s": "2.100",
          "memory_fill": "40", "error": ""}
-WITH_SCHEDULE = dict(TODAY, steps="52", steps_owed="50", steps_owed_done="40", steps_unservable="8",
+WITH_SCHEDULE = dict(TODAY, steps="52", steps_owed="50", steps_owed_done="40", steps_unservable="3",
+                     steps_forgiven="8",
                      steps_extra="4", steps_idle="8", mode="process", learner_pid="4242", learner_restarts="0",
                      learner_keyframes_lost="0")
 
@@ -88,6 +89,7 @@ def test_training_counts_are_null_where_the_node_has_no_such_key():
     assert c["steps"] == 31 and c["model_version"] == 31
     assert c["steps_owed"] is None and c["steps_extra"] is None and c["mode"] is None
     assert c["learner_pid"] is None and c["learner_restarts"] is None and c["steps_unservable"] is None
+    assert c["steps_forgiven"] is None
     # no steps_owed_done: every step of such a node was paid from the schedule's credit
     assert (c["done"], c["done_from"]) == (31, "steps")
     empty = C.training_counts(None)
@@ -98,9 +100,9 @@ def test_training_counts_are_null_where_the_node_has_no_such_key():
 
 def test_training_counts_read_the_schedule_keys():
     c = C.training_counts(WITH_SCHEDULE)
-    assert (c["steps"], c["steps_owed"], c["steps_owed_done"], c["steps_unservable"], c["steps_extra"],
-            c["steps_idle"], c["mode"], c["learner_pid"], c["learner_restarts"]) \
-        == (52, 50, 40, 8, 4, 8, "process", 4242, 0)
+    assert (c["steps"], c["steps_owed"], c["steps_owed_done"], c["steps_unservable"], c["steps_forgiven"],
+            c["steps_extra"], c["steps_idle"], c["mode"], c["learner_pid"], c["learner_restarts"]) \
+        == (52, 50, 40, 3, 8, 4, 8, "process", 4242, 0)
     assert (c["done"], c["done_from"]) == (40, "steps_owed_done")   # not steps: extra and idle ones are no debt
 
 
@@ -207,14 +209,15 @@ def test_mode_row_reads_the_counters_at_the_end_of_the_replay():
     pairs = [(s, 0.0, 0.030), (2 * s, 1.0, 0.050), (3 * s, 2.0, None), (4 * s, 10.0, 0.010)]
     training = [(5.0, dict(WITH_SCHEDULE, steps="20", steps_owed="30", steps_owed_done="15")),
                 (10.2, dict(WITH_SCHEDULE, steps="44", steps_owed="50", steps_owed_done="38",  # end of the replay
-                            steps_unservable="5", steps_extra="1", steps_idle="0")),
+                            steps_unservable="2", steps_forgiven="5", steps_extra="1", steps_idle="0")),
                 (15.0, dict(WITH_SCHEDULE, steps="70", steps_owed="50", steps_owed_done="45",  # after settling
                             steps_idle="20"))]
     inputs = {"images": "5", "dropped.image_queue_full": "1", "dropped.verification_queue_full": "2"}
     row = _replay_row(7, "process", pairs, training, inputs, cpu=(10.0, 30.0), rss=(800.0, 600.0))
     assert (row["owed_steps"], row["done_steps"], row["all_steps"], row["extra_steps"]) == (50, 38, 44, 1)
     assert row["owed_share"] == pytest.approx(0.76) and row["done_from"] == "steps_owed_done"
-    assert row["paid_steps"] == 43 and row["paid_share"] == pytest.approx(0.86)
+    assert row["paid_steps"] == 43 and row["paid_share"] == pytest.approx(0.86)   # done + forgiven
+    assert row["unservable_steps"] == 2 and row["forgiven_steps"] == 5
     assert (row["owed_steps_final"], row["done_steps_final"], row["all_steps_final"]) == (50, 45, 70)
     assert row["replay_s"] == 10.0 and row["steps_per_s"] == pytest.approx(4.4)
     assert row["mode_reported"] == "process" and row["learner_pid"] == 4242 and row["learner_restarts"] == 0
@@ -257,7 +260,7 @@ def test_aggregate_sums_over_seeds_and_pools_the_latencies():
     assert m["latency_candidates"] == 4
     assert m["cpu_s"] == {"node": 22.0, "learner": 61.0}
     assert m["peak_rss_mib"] == {"node": 850.0, "learner": 600.0}
-    assert m["paid_steps"] == 106 and m["paid_share"] == pytest.approx(1.06)   # 8 unservable per seed
+    assert m["paid_steps"] == 106 and m["paid_share"] == pytest.approx(1.06)   # 8 forgiven per seed
     assert m["all_steps"] == 92 and m["extra_steps"] == 2
     assert m["steps_per_s"] == pytest.approx(92 / (a["replay_s"] + b["replay_s"]))
     assert m["reembed_lag"]["candidates"] == 4 and m["seeds"] == [1, 2]

@@ -72,8 +72,9 @@ class Rig:
             self.thread.join(30)
         self.trainer.close()   # the learner process of process mode
 
-    def push_lap(self, env="a", t0=10.0):
-        for stamp, pose, k, v in circle_route(16, 1.0, t0_s=t0):
+    def push_lap(self, env="a", t0=10.0, start=0, stop=None):
+        """The keyframes ``start:stop`` of a 16-keyframe lap into the trainer's queue."""
+        for stamp, pose, k, v in list(circle_route(16, 1.0, t0_s=t0))[start:stop]:
             self.pushes.put((place_image(k, v, (60, 80)), FrameMeta(id=int(stamp), stamp=stamp, env=env, pose=pose), None))
         self.trainer.notify()
 

@@ -69,6 +69,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
     from airloop_ros.pipeline.training import learner_ops
     from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
     from airloop_ros.pipeline.training.learner_setup import labeler, model_cfg
+    from airloop_ros.pipeline.training.schedule import StepSchedule, max_debt
 
     # the node's flat parameters (LearnerProcess sends them): the sections this process reads
     training, model = TrainingConfig.from_params(params), ModelConfig.from_params(params)
@@ -103,8 +104,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
     enabled = bool(training.enabled)
     extra_rate = float(training.max_steps_per_s)
     every = int(training.snapshot_every_steps)
-    credit = 0.0
-    owed_total = 0.0   # steps owed since the start (training.steps_per_keyframe per keyframe)
+    schedule = StepSchedule(per_keyframe, max_debt(per_keyframe, training.min_frames))
     counts: collections.Counter = collections.Counter()
     events: list = []
     last_snap = learner.version
@@ -165,12 +165,10 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                     counts["learner_replayed"] += 1
                 elif kind == "push":
                     events += learner_ops.apply(learner, "push", msg[2])
-                    owed_before = owed_total
-                    owed_total += per_keyframe
-                    credit += per_keyframe
-                    counts["train_steps_owed"] += int(owed_total + 1e-9) - int(owed_before + 1e-9)
+                    counts["train_steps_owed"] += schedule.owe()
                 elif kind == "op":
                     events += learner_ops.apply(learner, msg[2], msg[3])
+                    schedule.memory_changed()
                 elif kind == "hold":   # a deactivated node: no step until released
                     enabled = bool(training.enabled) and not msg[2]
                 elif kind == "state":
@@ -197,9 +195,11 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
             if inbox.closed:
                 return
             stepped = False
-            if enabled and (credit >= 1.0 or per_keyframe == 0):
-                credit = max(0.0, credit - 1.0)
+            if enabled and schedule.due:
                 stepped = run_step("owed" if per_keyframe else "free")
+                forgiven = schedule.ran(stepped)   # unserved: its credit waits for the next keyframe
+                if forgiven:
+                    counts["train_steps_forgiven"] += forgiven
             elif enabled and extra_rate > 0 and time.monotonic() - last_extra >= 1.0 / extra_rate:
                 last_extra = time.monotonic()
                 stepped = run_step("extra")

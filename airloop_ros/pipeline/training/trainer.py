@@ -57,6 +57,7 @@ from airloop_ros.pipeline.training import learner_ops
 from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
 from airloop_ros.pipeline.training.learner_process import LearnerProcess
 from airloop_ros.pipeline.training.learner_setup import make_snapshot
+from airloop_ros.pipeline.training.schedule import StepSchedule, max_debt
 from airloop_ros.pipeline.training.trainer_state import StateKeeping
 
 __all__ = ["Trainer"]
@@ -111,8 +112,8 @@ class Trainer(StateKeeping):
         self.training_error: str | None = None
         self.last_losses: dict[str, float] = {}
         # steps owed by stored keyframes (training.steps_per_keyframe); trainer thread only
-        self.step_credit = 0.0
-        self._owed_total = 0.0
+        t = self.training_cfg
+        self.schedule = StepSchedule(t.steps_per_keyframe, max_debt(t.steps_per_keyframe, t.min_frames))
         self._last_save_mono = time.monotonic()
         self._saved_marker = (self.version, len(retrieval.db))
         self.learner_down: str | None = None
@@ -212,6 +213,8 @@ class Trainer(StateKeeping):
                 cmd.future.set_result(cmd.fn())
             except Exception as exc:
                 cmd.future.set_exception(exc)
+        if cmds:
+            self.schedule.memory_changed()   # a load, an environment, a memory operation
 
     # ---------------------------------------------------------------- consolidation
     def consolidate(self, steps: int, save: bool = True, interrupt: Callable[[], bool] | None = None) -> dict:
@@ -278,12 +281,13 @@ class Trainer(StateKeeping):
             self.log.debug(f"idle consolidation failed:\n{traceback.format_exc()}")
 
     # ---------------------------------------------------------------- training (thread mode)
+    @property
+    def steps_due(self) -> bool:
+        """Whether the schedule has a step to try now (thread mode; :mod:`.schedule`)."""
+        return self.schedule.due
+
     def _owe(self) -> None:
-        per_keyframe = self.training_cfg.steps_per_keyframe
-        before = self._owed_total
-        self._owed_total += per_keyframe
-        self.step_credit += per_keyframe
-        self.stats.count("train_steps_owed", int(self._owed_total + 1e-9) - int(before + 1e-9))
+        self.stats.count("train_steps_owed", self.schedule.owe())
 
     def _drain_pushes(self) -> None:
         store_features = self.learner.store == "features"
@@ -334,12 +338,13 @@ class Trainer(StateKeeping):
             self._autosave()
             self._idle_check()
             idle = True
-            per_keyframe = t.steps_per_keyframe
             if t.enabled and self.training_error is None and not self.held and not self.busy():
-                if per_keyframe == 0 or self.step_credit >= 1:
-                    if per_keyframe:
-                        self.step_credit -= 1   # spent even when the memory cannot serve it yet, as in the benchmark
-                    idle = not self._step("owed" if per_keyframe else "free")
+                if self.schedule.due:
+                    served = self._step("owed" if t.steps_per_keyframe else "free")
+                    forgiven = self.schedule.ran(served)   # unserved: its credit waits for the next keyframe
+                    if forgiven:
+                        self.stats.count("train_steps_forgiven", forgiven)
+                    idle = not served
                 elif extra_period and time.monotonic() - last_extra >= extra_period:
                     last_extra = time.monotonic()
                     idle = not self._step("extra")

@@ -200,20 +200,26 @@ def test_an_old_two_file_state_still_loads(rig, tmp_path):
     assert b.retrieval.db.ids() == [3] and b.retrieval.db.record(3).env == "hall" and b.selector.next_id == 4
 
 
-def test_steps_per_keyframe_owes_steps_as_the_benchmark_does(rig):
+def test_steps_per_keyframe_owes_steps_and_pays_those_owed_while_the_memory_filled(rig):
     r = rig(**{"training.steps_per_keyframe": 0.5, "training.min_frames": 4})
     r.start()
-    r.push_lap()   # 16 keyframes -> 8 steps owed, the first ones before min_frames spent unserved
-    wait_for(lambda: r.trainer.stats.counts().get("memory_pushes") == 16 and r.trainer.step_credit < 1, 60,
-             "16 pushes and their steps")
-    assert r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps_owed"), 20) == 8
-    steps = r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps", 0), 20)
-    assert 0 < steps <= 8
-    # the next keyframes owe their own steps, no more
+
+    def counts():
+        return r.trainer.call(lambda: dict(r.trainer.stats.counts()), 20)
+
+    r.push_lap(stop=2)   # 2 keyframes: 1 step owed, which a memory of 2 < min_frames cannot serve
+    wait_for(lambda: r.trainer.stats.counts().get("train_steps_unservable", 0) >= 1, 60, "the step tried and waiting")
+    assert counts().get("train_steps_owed_done", 0) == 0 and r.trainer.schedule.pending
+    r.push_lap(start=2)  # the rest of the lap: 8 steps owed in all, the waiting one paid too
+    wait_for(lambda: r.trainer.stats.counts().get("train_steps_owed_done", 0) == 8, 60, "all 8 owed steps done")
+    c = counts()
+    assert c["train_steps_owed"] == 8 and c.get("train_steps_forgiven", 0) == 0
+    # the next keyframes owe their own steps, no more; nothing left due
     r.push_lap(t0=100.0)
-    wait_for(lambda: r.trainer.stats.counts().get("memory_pushes") == 32 and r.trainer.step_credit < 1, 60,
-             "32 pushes and their steps")
-    assert r.trainer.call(lambda: r.trainer.stats.counts().get("train_steps_owed"), 20) == 16
+    wait_for(lambda: r.trainer.stats.counts().get("train_steps_owed_done", 0) == 16, 60, "16 owed steps done")
+    c = counts()
+    assert c["train_steps_owed"] == 16 and c["train_steps_owed_done"] == 16
+    assert not r.trainer.call(lambda: r.trainer.steps_due, 20)
 
 
 def test_steps_per_keyframe_zero_trains_freely(rig):

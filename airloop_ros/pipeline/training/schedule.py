@@ -1,0 +1,85 @@
+"""The training steps the node owes: ``training.steps_per_keyframe`` per keyframe stored (the floor).
+
+One rule for both places that schedule steps (the trainer thread, :mod:`.trainer`, and the learner
+process, :mod:`.learner_child`):
+
+- each keyframe stored in the memory adds ``per_keyframe`` to the credit; a whole step of credit is
+  due;
+- a due step that the memory cannot serve yet (the environment holds fewer than
+  ``training.min_frames`` keyframes, or no triplet can be mined) keeps its credit, and the schedule
+  waits for the next keyframe before trying again (no busy retry): the steps owed while a new
+  environment's memory fills are paid as soon as it can serve them;
+- the credit kept while the memory cannot serve is bounded by ``max_debt`` steps (what the fill of
+  ``min_frames`` keyframes owes): beyond it credit is forgiven and counted, so that a memory that
+  cannot serve for a long time does not owe a burst of steps later.
+
+``per_keyframe`` 0: no schedule, a step is due whenever the memory may serve (train as fast as the
+CPU allows).
+"""
+
+from __future__ import annotations
+
+__all__ = ["StepSchedule", "max_debt"]
+
+
+def max_debt(per_keyframe: float, min_frames: int) -> float:
+    """The steps a schedule may keep owing: those of a memory filling up to ``min_frames`` keyframes (>= 1)."""
+    return max(1.0, float(per_keyframe) * int(min_frames))
+
+
+class StepSchedule:
+    """Owed training steps, their credit and what was forgiven (module docstring). One thread owns it."""
+
+    def __init__(self, per_keyframe: float, debt_limit: float):
+        if not per_keyframe >= 0 or not debt_limit >= 1:
+            raise ValueError(f"per_keyframe must be >= 0 and debt_limit >= 1, got {per_keyframe!r}, {debt_limit!r}")
+        self.per_keyframe = float(per_keyframe)
+        self.debt_limit = float(debt_limit)
+        self.credit = 0.0
+        # the last step tried found the memory unable to serve it; ``_retry``: something changed since
+        self.waiting = False
+        self._retry = False
+        self._owed = 0.0          # since the start
+        self._forgiven = 0.0
+
+    def owe(self) -> int:
+        """A keyframe was stored: the whole steps newly owed."""
+        self._retry = True
+        if not self.per_keyframe:
+            return 0
+        owed0 = self._owed
+        self._owed += self.per_keyframe
+        self.credit += self.per_keyframe
+        return int(self._owed + 1e-9) - int(owed0 + 1e-9)
+
+    def memory_changed(self) -> None:
+        """The memory changed otherwise (loaded, an environment begun): a waiting step may be served now."""
+        self._retry = True
+
+    @property
+    def due(self) -> bool:
+        """Whether a step should be tried now."""
+        if self.waiting and not self._retry:
+            return False
+        return not self.per_keyframe or self.credit >= 1.0 - 1e-9
+
+    @property
+    def pending(self) -> bool:
+        """Whole steps of credit are kept (due or waiting for the memory)."""
+        return bool(self.per_keyframe) and self.credit >= 1.0 - 1e-9
+
+    def ran(self, served: bool) -> int:
+        """The due step ran (``served``) or found the memory unable to serve it: its credit is kept, up to
+        the bound. The whole steps newly forgiven. Only then is credit bounded: keyframes stored
+        together (the trainer was busy) into a memory that serves owe all their steps."""
+        self.waiting, self._retry = not served, False
+        if not self.per_keyframe:
+            return 0
+        if served:
+            self.credit = max(0.0, self.credit - 1.0)
+            return 0
+        forgiven0 = self._forgiven
+        if self.credit > self.debt_limit:
+            self._forgiven += self.credit - self.debt_limit
+            self.credit = self.debt_limit
+        return int(self._forgiven + 1e-9) - int(forgiven0 + 1e-9)
