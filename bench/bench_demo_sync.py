@@ -326,6 +326,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     params = read_params_file(PRESET)
     params.pop("use_sim_time", None)
+    params["training.mode"] = "thread"   # the synchronous protocol waits on the trainer thread's own schedule
     params.update(node_params(ap, args.node_param, yaml.safe_load))  # typed as a ROS parameter file types it
     results = []
     for i, seed in enumerate(args.seeds):

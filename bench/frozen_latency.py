@@ -10,9 +10,12 @@ tree, so the node and backend processes it starts run that tree's code.
 
 Latency = the candidate's arrival at the bench's probe minus the arrival there of its query image
 (the same probe, the same clock: decode, queues, pose wait, embedding, retrieval, verification and
-both DDS hops). Reported per tree and seed: p50 / p99, candidates, images dropped; and per seed the
-ratio of this tree's p99 to the earlier one's, with the mean and a 95 % t-interval of the paired
-difference of p99 over seeds.
+both DDS hops). Reported per tree and seed: p50 / p99, candidates, images dropped, and the CPU seconds
+(user + system, sampled every 0.5 s from ``/proc``) of the node and of its backend, the replay's two
+processes that share the machine; per seed the ratio of this tree's p99 to the earlier one's, with the
+mean and a 95 % t-interval of the paired difference of p99 (and of p50) over seeds; and per tree the
+p50 / p99 of all seeds' candidates pooled (a p99 of one replay's ~50 candidates is its largest one or
+two, so the pooled figure is the steadier one).
 
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.frozen_latency --before /tmp/before --seeds 91 92 --frames 300 \
         --json docs/results/frozen_latency/frozen_latency.json
@@ -29,6 +32,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+import numpy as np
 
 NODE = "airloop_frozen"
 TREES = ("after", "before")
@@ -50,7 +55,6 @@ def _replay_api():
 
 def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
     """One replay with the tree on the path; its row (latencies in ms)."""
-    import numpy as np
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
 
@@ -82,8 +86,12 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
 
     t0 = time.monotonic()
     (work / "run").mkdir()
-    res = run_replay(work / "run", bag, {NODE: False}, n_images=len(gt), relay=relay, on_candidate=on_candidate,
-                     log=lambda s: print(f"  {s}", file=sys.stderr, flush=True))
+    cpu = ProcessCpu()
+    try:
+        res = run_replay(work / "run", bag, {NODE: False}, n_images=len(gt), relay=relay,
+                         on_candidate=on_candidate, log=lambda s: print(f"  {s}", file=sys.stderr, flush=True))
+    finally:
+        cpu.stop()
     with lock:
         lat = [1e3 * (t - images[q]) for t, q in cands if q in images]
         unpaired = sum(1 for _, q in cands if q not in images)
@@ -91,7 +99,60 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
     return {"seed": seed, "frames": len(gt), "keyframes": len(res.keyframes.get(NODE, [])), "candidates": len(cands),
             "latency_unpaired": unpaired, "latency_p50_ms": pct(50), "latency_p99_ms": pct(99),
             "inputs": {str(k): str(v) for k, v in (res.inputs.get(NODE) or {}).items()},
-            "wall_s": round(time.monotonic() - t0, 1), "latencies_ms": [round(x, 2) for x in lat]}
+            "wall_s": round(time.monotonic() - t0, 1), "latencies_ms": [round(x, 2) for x in lat],
+            "cpu_s": cpu.seconds()}
+
+
+class ProcessCpu:
+    """CPU seconds of this process's children by role (``node``, ``backend``: the module each runs),
+    sampled every 0.5 s until :meth:`stop` (a child's last sample before it ended)."""
+
+    ROLES = {"node": ("airloop_ros.loop_node.main", "airloop_ros.main"),
+             "backend": ("airloop_ros.backend.pose_graph_node", "airloop_ros.pose_graph_node")}
+
+    def __init__(self, roles: dict[str, tuple[str, ...]] | None = None):
+        self.roles = self.ROLES if roles is None else roles
+        self._last: dict[int, tuple[str, float]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cpu-sampler", daemon=True)
+        self._thread.start()
+
+    def _role(self, pid: int) -> str | None:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        module = args[args.index(b"-m") + 1].decode() if b"-m" in args[:-1] else ""
+        return next((r for r, mods in self.roles.items() if module in mods), None)
+
+    def _sample(self) -> None:
+        from bench.process_stat import cpu_seconds, stat_fields
+
+        me = os.getpid()
+        for d in os.listdir("/proc"):
+            if not d.isdigit():
+                continue
+            try:
+                f = stat_fields(int(d))
+                if int(f[1]) != me:
+                    continue
+                role = self._role(int(d))
+                if role is not None:
+                    self._last[int(d)] = (role, cpu_seconds(f))
+            except (OSError, IndexError, ValueError):
+                continue   # gone meanwhile
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            self._sample()
+
+    def stop(self) -> None:
+        self._sample()
+        self._stop.set()
+        self._thread.join(5)
+
+    def seconds(self) -> dict[str, float | None]:
+        out: dict[str, float | None] = {r: None for r in self.roles}
+        for role, s in self._last.values():
+            out[role] = round((out[role] or 0.0) + s, 2)
+        return out
 
 
 # ------------------------------------------------------------------------------------ the bench
@@ -147,6 +208,15 @@ def main(argv=None) -> int:
                                               for a, b in zip(p99["after"], p99["before"])]
     d = paired_difference(p99["after"], p99["before"])
     summary["p99_paired_after_minus_before_ms"] = {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n}
+    d = paired_difference(summary["after"]["latency_p50_ms"], summary["before"]["latency_p50_ms"])
+    summary["p50_paired_after_minus_before_ms"] = {"mean": d.mean, "low": d.low, "high": d.high, "n": d.n}
+    for t in TREES:
+        pooled = [x for r in rows[t] for x in r["latencies_ms"]]
+        summary[t]["pooled_p50_ms"] = round(float(np.percentile(pooled, 50)), 2) if pooled else None
+        summary[t]["pooled_p99_ms"] = round(float(np.percentile(pooled, 99)), 2) if pooled else None
+        summary[t]["cpu_s"] = {role: [r.get("cpu_s", {}).get(role) for r in rows[t]] for role in ProcessCpu.ROLES}
+    a, b = summary["after"]["pooled_p99_ms"], summary["before"]["pooled_p99_ms"]
+    summary["pooled_p99_ratio_after_over_before"] = round(a / b, 3) if a and b else None
     out = {"args": {k: v for k, v in vars(args).items() if k != "worker"}, "before": str(roots["before"]),
            "summary": summary, "rows": rows, "wall_s": round(time.monotonic() - t0, 1)}
     write_json(args.json, out, indent=2)

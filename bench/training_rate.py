@@ -45,8 +45,8 @@ Over seeds, under ``modes.<mode>``: ``owed_steps``, ``done_steps``, ``images_dro
 ``verification_jobs_dropped`` (sums; ``owed_share`` of the sums), ``latency_p50_ms`` / ``latency_p99_ms`` (over every seed's
 candidates together; ``latency_p99_ms_worst_seed``), ``steps_per_s`` (summed steps / summed
 seconds), CPU seconds per process (sums), peak RSS per process (worst). ``default_mode`` is
-``training.mode``'s shipped default (``airloop_ros.settings.PARAMS``; "thread" while the parameter
-does not exist). Every run happens in a ROS domain of its own (random); every process started is
+``training.mode``'s shipped default for this world: the synthetic preset's where it sets one, else
+``airloop_ros.settings.PARAMS``' ("thread" while the parameter does not exist). Every run happens in a ROS domain of its own (random); every process started is
 stopped; work folders (bags, states, logs) are removed unless ``--keep``.
 
 The parts: :mod:`bench.training_rate_counts` (the pure counting and aggregation),
@@ -79,8 +79,8 @@ DEFAULT_ENVS = "meadow_summer,city"   # the demo's first day
 DEFAULT_FRAMES = 500
 
 
-def build_doc(seeds: list[dict], config: dict) -> dict:
-    mode, source = default_mode()
+def build_doc(seeds: list[dict], config: dict, preset: dict | None = None) -> dict:
+    mode, source = default_mode(preset)
     return {"bench": "training_rate", "config": config, "default_mode": mode, "default_mode_source": source,
             "modes": {m: aggregate([s["modes"][m] for s in seeds]) for m in MODES}, "seeds": seeds,
             "wall_s": round(sum(s["wall_s"] for s in seeds), 1)}
@@ -106,7 +106,8 @@ def main(argv=None) -> int:
     domain = own_ros_domain()
     p = read_params_file(PRESET)
     spk = float(p["training.steps_per_keyframe"])
-    mode, source = default_mode()
+    preset = dict(p, preset_name=str(PRESET.relative_to(PRESET.parents[2])))
+    mode, source = default_mode(preset)
     print(f"load average at start {os.getloadavg()}; ROS_DOMAIN_ID {domain}; "
           f"default training.mode {mode!r} ({source}); steps_per_keyframe {spk}", flush=True)
     t0 = time.monotonic()
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
               "node_params": {m: {**extra, "training.mode": m} for m in MODES}, "steps_per_keyframe": spk,
               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "cpus": os.cpu_count(),
               "argv": sys.argv[1:] if argv is None else list(argv)}
-    doc = build_doc(seeds, config)
+    doc = build_doc(seeds, config, preset)
     print()
     print(table(doc))
     print(f"\ntotal {time.monotonic() - t0:.0f} s")

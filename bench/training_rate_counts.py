@@ -177,10 +177,13 @@ def aggregate(rows: list[dict]) -> dict:
     }
 
 
-def default_mode() -> tuple[str, str]:
-    """(``training.mode``'s shipped default, where it came from)."""
+def default_mode(preset: dict | None = None) -> tuple[str, str]:
+    """(``training.mode``'s shipped default for the benchmarked world, where it came from): the preset's
+    (``preset``: its flat parameters, with ``preset_name``) when it sets one, else the table's."""
     from airloop_ros.settings import PARAMS
 
+    if preset and "training.mode" in preset:
+        return str(preset["training.mode"]), str(preset.get("preset_name", "the preset"))
     for spec in PARAMS:
         if spec.name == "training.mode":
             return str(spec.default), "airloop_ros.settings.PARAMS"

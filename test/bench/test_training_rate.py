@@ -143,6 +143,11 @@ def test_default_mode_is_the_parameters_shipped_default(monkeypatch):
     assert mode == "thread" and source.startswith("fallback")
 
 
+def test_default_mode_is_the_presets_where_it_sets_one():
+    assert C.default_mode({"training.mode": "process", "preset_name": "config/x.yaml"}) == ("process", "config/x.yaml")
+    assert C.default_mode({"training.enabled": True})[1] == "airloop_ros.settings.PARAMS"
+
+
 # --------------------------------------------------------------------------- /proc
 def test_a_child_is_found_by_its_command_line_and_sampled():
     p = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(64 << 20); time.sleep(30)",
