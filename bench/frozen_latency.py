@@ -103,6 +103,20 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
             "cpu_s": cpu.seconds()}
 
 
+def _process_stat():
+    """This file's own ``bench/process_stat.py``: a worker's ``bench`` package is the other tree's."""
+    import importlib.util
+
+    mod = sys.modules.get("_frozen_latency_process_stat")
+    if mod is None:
+        spec = importlib.util.spec_from_file_location("_frozen_latency_process_stat",
+                                                      Path(__file__).resolve().parent / "process_stat.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        sys.modules[spec.name] = mod
+    return mod
+
+
 class ProcessCpu:
     """CPU seconds of this process's children by role (``node``, ``backend``: the module each runs),
     sampled every 0.5 s until :meth:`stop` (a child's last sample before it ended)."""
@@ -123,8 +137,7 @@ class ProcessCpu:
         return next((r for r, mods in self.roles.items() if module in mods), None)
 
     def _sample(self) -> None:
-        from bench.process_stat import cpu_seconds, stat_fields
-
+        cpu_seconds, stat_fields = _process_stat().cpu_seconds, _process_stat().stat_fields
         me = os.getpid()
         for d in os.listdir("/proc"):
             if not d.isdigit():
