@@ -163,7 +163,7 @@ class ProcessCpu:
 
     def seconds(self) -> dict[str, float | None]:
         out: dict[str, float | None] = {r: None for r in self.roles}
-        for role, s in self._last.values():
+        for role, s in list(self._last.values()):   # the sampler may be adding to it
             out[role] = round((out[role] or 0.0) + s, 2)
         return out
 

@@ -5,17 +5,20 @@ from __future__ import annotations
 import subprocess
 import sys
 
+from airloop_ros.testing import wait_for
 from bench.frozen_latency import ProcessCpu
 
 
 def test_process_cpu_counts_the_children_of_a_role_and_ignores_the_others():
     cpu = ProcessCpu(roles={"busy": ("timeit",), "other": ("airloop_no_such_module",)})
+    busy = subprocess.Popen([sys.executable, "-m", "timeit", "-n", "2000000000", "pass"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)   # spins until killed
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
     try:
-        busy = subprocess.run([sys.executable, "-m", "timeit", "-n", "20000000", "pass"], capture_output=True)
-        idle = subprocess.run([sys.executable, "-c", "import time; time.sleep(1.2)"], capture_output=True)
+        wait_for(lambda: (cpu.seconds()["busy"] or 0.0) > 0.2, 60, "the busy child's CPU, sampled while it runs")
     finally:
+        for p in (busy, idle):
+            p.kill()
+            p.wait()
         cpu.stop()
-    assert busy.returncode == 0 and idle.returncode == 0
-    s = cpu.seconds()
-    assert s["busy"] is not None and s["busy"] > 0.2     # the busy child, sampled while it ran
-    assert s["other"] is None                           # no child ran that module; the sleeper has none
+    assert cpu.seconds()["other"] is None   # no child ran that module; the sleeper runs none
