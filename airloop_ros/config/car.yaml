@@ -6,6 +6,7 @@
     model:
       freeze_stages: 5
     training:
+      mode: "process"             # as indoor_robot.yaml: the learner beside the node, not in it
       store: "features"
     keyframes:
       min_distance_m: 2.0         # a keyframe every couple of metres at speed

@@ -4,8 +4,10 @@
 /**:
   ros__parameters:
     model:
-      freeze_stages: 5            # head-only training keeps up on a robot's CPU
+      freeze_stages: 5            # train the last four backbone stages + head on the cached trunk output
     training:
+      mode: "process"             # steps that heavy keep up beside the node in a process of their own
+                                  # (the synthetic preset's training, measured: docs/results/training_rate)
       store: "features"
     keyframes:                    # rooms are small and turns sharp: denser keyframes
       min_distance_m: 0.3
