@@ -9,9 +9,10 @@ process, :mod:`.learner_child`):
   ``training.min_frames`` keyframes, or no triplet can be mined) keeps its credit, and the schedule
   waits for the next keyframe before trying again (no busy retry): the steps owed while a new
   environment's memory fills are paid as soon as it can serve them;
-- the credit kept while the memory cannot serve is bounded by ``max_debt`` steps (what the fill of
+- the credit added while the memory cannot serve is bounded by ``max_debt`` steps (what the fill of
   ``min_frames`` keyframes owes): beyond it credit is forgiven and counted, so that a memory that
-  cannot serve for a long time does not owe a burst of steps later.
+  cannot serve for a long time does not owe a burst of steps later. What was owed before it stopped
+  serving (a learner behind its schedule) is never forgiven.
 
 ``per_keyframe`` 0: no schedule, a step is due whenever the memory may serve (train as fast as the
 CPU allows).
@@ -39,6 +40,7 @@ class StepSchedule:
         # the last step tried found the memory unable to serve it; ``_retry``: something changed since
         self.waiting = False
         self._retry = False
+        self._wait_base = 0.0     # the credit when the memory stopped serving (a backlog: never forgiven)
         self._owed = 0.0          # since the start
         self._forgiven = 0.0
 
@@ -70,16 +72,21 @@ class StepSchedule:
 
     def ran(self, served: bool) -> int:
         """The due step ran (``served``) or found the memory unable to serve it: its credit is kept, up to
-        the bound. The whole steps newly forgiven. Only then is credit bounded: keyframes stored
-        together (the trainer was busy) into a memory that serves owe all their steps."""
+        the bound over what was owed when the memory stopped serving. The whole steps newly forgiven.
+        Only then is credit bounded: keyframes stored together (the trainer was busy) into a memory
+        that serves owe all their steps."""
+        began = not served and not self.waiting
         self.waiting, self._retry = not served, False
         if not self.per_keyframe:
             return 0
         if served:
             self.credit = max(0.0, self.credit - 1.0)
             return 0
+        if began:
+            self._wait_base = self.credit
         forgiven0 = self._forgiven
-        if self.credit > self.debt_limit:
-            self._forgiven += self.credit - self.debt_limit
-            self.credit = self.debt_limit
+        limit = self._wait_base + self.debt_limit
+        if self.credit > limit:
+            self._forgiven += self.credit - limit
+            self.credit = limit
         return int(self._forgiven + 1e-9) - int(forgiven0 + 1e-9)

@@ -42,9 +42,21 @@ def test_a_blocked_step_is_tried_again_only_after_the_next_keyframe():
 def test_credit_beyond_the_bound_is_forgiven_and_counted():
     s = StepSchedule(0.5, max_debt(0.5, 8))        # at most 4 steps kept
     owed, done, forgiven = _drive(s, lambda n: False, 20)   # a memory that never serves (no triplet)
-    assert (owed, done) == (10, 0) and forgiven == 6 and s.credit == pytest.approx(4.0)
-    owed2, done2, _ = _drive(s, lambda n: True, 3)   # it serves again: the kept 4 are paid, then the new
-    assert (owed2, done2) == (1, 5) and s.credit == pytest.approx(0.5)   # 4 kept + 1.5 owed
+    # it stopped serving with 1 step owed: that one and 4 more are kept, the other 5 forgiven
+    assert (owed, done) == (10, 0) and forgiven == 5 and s.credit == pytest.approx(5.0)
+    owed2, done2, _ = _drive(s, lambda n: True, 3)   # it serves again: the kept 5 are paid, then the new
+    assert (owed2, done2) == (1, 6) and s.credit == pytest.approx(0.5)
+
+
+def test_a_backlog_owed_before_the_memory_stopped_serving_is_never_forgiven():
+    s = StepSchedule(0.5, max_debt(0.5, 8))        # at most 4 steps of new credit kept
+    assert sum(s.owe() for _ in range(20)) == 10   # the learner was behind: 10 steps owed, none run
+    assert s.ran(False) == 0 and s.credit == pytest.approx(10.0)   # the memory fails once: nothing forgiven
+    forgiven = 0
+    for _ in range(12):                            # 6 more steps owed while it cannot serve
+        s.owe()
+        forgiven += s.ran(False)
+    assert forgiven == 2 and s.credit == pytest.approx(14.0)   # the backlog 10 + at most 4 new
 
 
 def test_keyframes_stored_together_owe_all_their_steps():
