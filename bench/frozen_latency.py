@@ -137,7 +137,8 @@ class ProcessCpu:
         return next((r for r, mods in self.roles.items() if module in mods), None)
 
     def _sample(self) -> None:
-        cpu_seconds, stat_fields = _process_stat().cpu_seconds, _process_stat().stat_fields
+        ps = _process_stat()
+        cpu_seconds, stat_fields = ps.cpu_seconds, ps.stat_fields
         me = os.getpid()
         for d in os.listdir("/proc"):
             if not d.isdigit():

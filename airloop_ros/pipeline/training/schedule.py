@@ -28,6 +28,11 @@ def max_debt(per_keyframe: float, min_frames: int) -> float:
     return max(1.0, float(per_keyframe) * int(min_frames))
 
 
+def _whole_steps(before: float, after: float) -> int:
+    """Whole steps a running total crossed from ``before`` to ``after`` (fractional rates add up)."""
+    return int(after + 1e-9) - int(before + 1e-9)
+
+
 class StepSchedule:
     """Owed training steps, their credit and what was forgiven (module docstring). One thread owns it."""
 
@@ -52,7 +57,7 @@ class StepSchedule:
         owed0 = self._owed
         self._owed += self.per_keyframe
         self.credit += self.per_keyframe
-        return int(self._owed + 1e-9) - int(owed0 + 1e-9)
+        return _whole_steps(owed0, self._owed)
 
     def memory_changed(self) -> None:
         """The memory changed otherwise (loaded, an environment begun): a waiting step may be served now."""
@@ -89,4 +94,4 @@ class StepSchedule:
         if self.credit > limit:
             self._forgiven += self.credit - limit
             self.credit = limit
-        return int(self._forgiven + 1e-9) - int(forgiven0 + 1e-9)
+        return _whole_steps(forgiven0, self._forgiven)
