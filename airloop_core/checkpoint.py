@@ -11,8 +11,9 @@ travel as ``{'__ndarray__': dtype, 'shape': [...], 'data': uint8 tensor}``
 and come back bit-identical. The digest makes any truncation or corruption a
 ValueError naming the file instead of an obscure unpickling error (or, worse,
 a silently half-read state). Files are written with
-``airloop_core.atomic.atomic_write_bytes``: a reader sees the old checkpoint or
-the new one.
+``airloop_core.atomic.atomic_open``: a reader sees the old checkpoint or the new
+one. The payload is streamed into the file (and hashed on the way), never held
+whole in memory: a save costs no more RAM than the state it writes.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import atomic_write_bytes
+from .atomic import atomic_open
 
 MAGIC = b"AIRLOOP-CKPT-v1\n"
 _ND = "__ndarray__"
@@ -94,19 +95,47 @@ def is_checkpoint(path: str | os.PathLike) -> bool:
         os.close(fd)
 
 
-def state_to_bytes(state: dict) -> bytes:
-    """The payload of a checkpoint of ``state``: also how a state travels between processes."""
+def write_payload(state: dict, sink) -> None:
+    """Stream the payload of a checkpoint of ``state`` into ``sink`` (anything with ``write`` and
+    ``flush``: a file, a hashing writer, a pipe's frame writer)."""
     if not isinstance(state, dict):
         raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
+    torch.save(_pack(state), sink)
+
+
+def state_to_bytes(state: dict) -> bytes:
+    """The payload of a checkpoint of ``state``: also how a state travels between processes."""
     buf = io.BytesIO()
-    torch.save(_pack(state), buf)
+    write_payload(state, buf)
     return buf.getvalue()
 
 
-def state_from_bytes(payload: bytes, source: str = "state") -> dict:
-    """:func:`state_to_bytes`'s input back (weights only: no code runs); ValueError naming ``source``."""
+class _HashingWriter:
+    """Passes writes to ``fh`` and hashes them: the digest of a payload streamed into a file."""
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.sha = hashlib.sha256()
+
+    def write(self, data) -> int:
+        self.sha.update(data)
+        return self.fh.write(data)
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
+def state_from_bytes(payload, source: str = "state") -> dict:
+    """:func:`state_to_bytes`'s input back (weights only: no code runs); ValueError naming ``source``.
+
+    ``payload``: the bytes, or a seekable binary file holding them (read from its start).
+    """
     try:
-        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+        if hasattr(payload, "read"):
+            payload.seek(0)
+            state = torch.load(payload, map_location="cpu", weights_only=True)
+        else:
+            state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a valid digest over an unreadable payload: written by something else
         raise ValueError(f"{source} payload is unreadable: {e}") from e
     if not isinstance(state, dict):
@@ -116,8 +145,15 @@ def state_from_bytes(payload: bytes, source: str = "state") -> dict:
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
     """Write ``state`` (see module docstring for what it may hold) to ``path`` atomically."""
-    payload = state_to_bytes(state)
-    atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).digest() + payload)
+    if not isinstance(state, dict):
+        raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
+    with atomic_open(path, "wb") as fh:
+        fh.write(MAGIC + bytes(_DIGEST))   # the digest's place, filled in once the payload is written
+        sink = _HashingWriter(fh)
+        write_payload(state, sink)
+        fh.seek(len(MAGIC))
+        fh.write(sink.sha.digest())
+        fh.seek(0, os.SEEK_END)
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:

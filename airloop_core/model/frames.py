@@ -4,9 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 import torch
+
+
+def _cv2():
+    """OpenCV, imported on the first resize: a learner that stores trunk features never resizes, and
+    its process is spared the library."""
+    import cv2
+    return cv2
 
 
 def check_input_size(input_size: Sequence[int]) -> tuple[int, int]:
@@ -57,7 +63,7 @@ def frames_to_tensor(frames: np.ndarray, input_size: Sequence[int]) -> torch.Ten
     if (fh, fw) != (h, w):
         out = np.empty((b, h, w, 3), dtype=np.uint8)
         for i in range(b):
-            out[i] = cv2.resize(np.ascontiguousarray(frames[i]), (w, h), interpolation=cv2.INTER_AREA)
+            out[i] = _cv2().resize(np.ascontiguousarray(frames[i]), (w, h), interpolation=_cv2().INTER_AREA)
         frames = out
     else:
         frames = np.ascontiguousarray(frames)

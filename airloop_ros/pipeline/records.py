@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 
-from airloop_core.index import Match
 from airloop_core.model.embed import embed_frames
-from airloop_ros.storage.database import KeyframeRecord
+
+if TYPE_CHECKING:   # annotations only: the learner process imports this module without the index or the store
+    from airloop_core.index import Match
+    from airloop_ros.storage.database import KeyframeRecord
 
 __all__ = ["Candidate", "Command", "Frame", "Matches", "Snapshot", "embed_snapshot", "sidecar_path"]
 

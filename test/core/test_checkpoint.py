@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from airloop_core.checkpoint import MAGIC, load_checkpoint, save_checkpoint
+from airloop_core.checkpoint import MAGIC, load_checkpoint, save_checkpoint, state_from_bytes, state_to_bytes, write_payload
 
 
 class _Evil:
@@ -46,6 +46,28 @@ def test_round_trip_is_bit_exact(tmp_path):
     assert torch.equal(got["tensor"], state["tensor"])
     assert got["nested"] == {"list": [1, 2.5, "x", None, True], "tuple": (1, (2, 3)), 7: "int key"}
     assert [p.name for p in tmp_path.iterdir()] == ["c.ckpt"]  # no temporaries
+
+
+def test_a_streamed_save_is_the_same_file_as_header_digest_and_payload(tmp_path):
+    # the payload is streamed into the file and hashed on the way; the file must still be exactly
+    # MAGIC | sha256(payload) | payload, so that older files load and older readers read new ones
+    state = {"w": torch.randn(300_000), "a": np.arange(1000, dtype=np.int64), "meta": {"v": 3}}
+    save_checkpoint(tmp_path / "c.ckpt", state)
+    payload = state_to_bytes(state)
+    assert (tmp_path / "c.ckpt").read_bytes() == MAGIC + hashlib.sha256(payload).digest() + payload
+
+
+def test_a_state_reads_back_from_a_file_holding_its_payload(tmp_path):
+    state = {"w": torch.arange(10.0), "a": np.eye(3)}
+    with open(tmp_path / "p", "w+b") as fh:
+        write_payload(state, fh)
+        fh.seek(0, 2)   # read from the start whatever the position
+        got = state_from_bytes(fh)
+    assert torch.equal(got["w"], state["w"]) and np.array_equal(got["a"], state["a"])
+    with open(tmp_path / "p", "r+b") as fh:
+        fh.truncate(100)
+        with pytest.raises(ValueError, match="test payload is unreadable"):
+            state_from_bytes(fh, "test")
 
 
 @pytest.mark.parametrize("state, exc, msg", [

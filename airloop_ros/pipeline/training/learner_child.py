@@ -11,6 +11,7 @@ learner only: nothing of ROS.
 from __future__ import annotations
 
 import collections
+import io
 import os
 import sys
 import threading
@@ -20,6 +21,7 @@ from multiprocessing.connection import Connection
 
 import torch
 
+from airloop_ros.pipeline.training.payload_stream import receive
 from airloop_ros.pipeline.training.weight_slots import SharedSlots, weight_layout, write_weights
 
 __all__ = ["main", "serve"]
@@ -54,16 +56,19 @@ class _Inbox:
         self.event.clear()
 
 
-def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: SharedSlots,
-          replay_until: int = 0) -> None:
+def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
+          replay_until: int = 0, credit: float = 0.0) -> None:
     """The learner process's body (see module docstring); returns when the node closes the pipe or says stop.
 
     ``init_state`` (a one-item list, emptied here so that the payload is freed once the learner is
     built) and ``weights`` are :func:`~airloop_core.checkpoint.state_to_bytes` payloads (a
-    learner state with its memory; ``{'model', 'version'}``): bytes, not pickled objects. Messages
-    numbered up to ``replay_until`` are a restart's replay: applied, but neither owed nor counted again.
+    learner state with its memory; ``{'model', 'version'}``), as bytes or in a binary file (what
+    :func:`main` received as streams), not pickled objects. Messages
+    numbered up to ``replay_until`` are a restart's replay: applied, but neither owed nor counted again;
+    ``credit`` is the step credit the dead predecessor last reported (its owed steps are paid here).
     """
-    from airloop_core.checkpoint import state_from_bytes, state_to_bytes
+    from airloop_core.checkpoint import state_from_bytes
+    from airloop_ros.pipeline.training.payload_stream import send_state
     from airloop_core.learner import LifelongLearner
     from airloop_ros.settings import LabelsConfig, ModelConfig, TrainingConfig
     from airloop_ros.pipeline.training import learner_ops
@@ -104,7 +109,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
     enabled = bool(training.enabled)
     extra_rate = float(training.max_steps_per_s)
     every = int(training.snapshot_every_steps)
-    schedule = StepSchedule(per_keyframe, max_debt(per_keyframe, training.min_frames))
+    schedule = StepSchedule(per_keyframe, max_debt(per_keyframe, training.min_frames), credit)
     counts: collections.Counter = collections.Counter()
     events: list = []
     last_snap = learner.version
@@ -134,7 +139,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
         last_progress = now
         send(("progress", {"version": learner.version, "env": learner.env_name if learner.env_active else None,
                            "memory_fill": len(learner.memory), "losses": dict(last_losses), "seq": seq,
-                           "counts": dict(counts)}, events))
+                           "credit": schedule.credit, "counts": dict(counts)}, events))
         events = []
         counts.clear()
 
@@ -163,6 +168,7 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                 if kind in ("push", "op") and seq <= replay_until:
                     learner_ops.apply(learner, "push" if kind == "push" else msg[2], msg[2] if kind == "push" else msg[3])
                     counts["learner_replayed"] += 1
+                    schedule.memory_changed()   # a carried step that found the memory empty may be served now
                 elif kind == "push":
                     events += learner_ops.apply(learner, "push", msg[2])
                     counts["train_steps_owed"] += schedule.owe()
@@ -171,9 +177,10 @@ def serve(conn, init_state: list, weights: bytes | None, params: dict, shared: S
                     schedule.memory_changed()
                 elif kind == "hold":   # a deactivated node: no step until released
                     enabled = bool(training.enabled) and not msg[2]
-                elif kind == "state":
-                    send(("reply", msg[2], state_to_bytes(learner.state_dict(include_memory=msg[3])), seq,
-                          learner.version))
+                elif kind == "state":   # a header, then the state as a stream (no copy in a pickle)
+                    with send_lock:
+                        conn.send(("state", msg[2], seq, learner.version))
+                        send_state(conn, learner.state_dict(include_memory=msg[3]))
                 elif kind == "consolidate":
                     inbox.abort.clear()
                     t0, done = time.monotonic(), 0
@@ -221,13 +228,18 @@ def main(argv: list[str]) -> int:
     shared = SharedSlots(int(argv[2]), fd=int(argv[1]))
     try:
         msg = conn.recv()
+        if msg[0] != "init":
+            return 2
+        params, replay_until, has_weights, credit = msg[1], msg[2], msg[3], msg[4]
+        state, weights = io.BytesIO(), io.BytesIO() if has_weights else None
+        receive(conn, state)
+        if weights is not None:
+            receive(conn, weights)
     except (EOFError, OSError):
         return 1
-    if msg[0] != "init":
-        return 2
-    holder, weights, params, replay_until = [msg[1]], msg[2], msg[3], msg[4]
-    del msg   # the start state lives in ``holder`` only, which serve() empties
-    serve(conn, holder, weights, params, shared, replay_until=replay_until)
+    holder = [state]
+    del state   # the start state lives in ``holder`` only, which serve() empties
+    serve(conn, holder, weights, params, shared, replay_until=replay_until, credit=credit)
     return 0
 
 

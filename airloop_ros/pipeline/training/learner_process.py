@@ -22,6 +22,9 @@ keeps everything else and talks to it through :class:`LearnerProcess`:
   them), memory operations (:mod:`airloop_ros.pipeline.training.learner_ops`), requests (the learner's state for a
   save, a consolidation of N steps). A reader thread in the child empties the pipe
   at once, so a send never waits for a step.
+- large payloads (the start state, a restore point, a state for a save) travel as frame streams
+  after a small header (:mod:`airloop_ros.pipeline.training.payload_stream`), not inside a pickled
+  message; the node keeps its restore point in an unlinked temporary file, not in its RAM.
 - learner -> node: progress (version, losses, counters), replies, and snapshots: every
   ``training.snapshot_every_steps`` steps the model's floating-point tensors are copied into one
   of two slots of an anonymous shared buffer (:mod:`airloop_ros.pipeline.training.weight_slots`, a memfd that the node hands to
@@ -33,7 +36,9 @@ serving with the last snapshot; :class:`LearnerProcess` says why (``error``), an
 restarts it with back-off from the restore point -- the state it was last started from, or a
 fresh copy taken when the log is half full -- with the newest snapshot's weights, and replays the
 keyframes and operations sent since (a bounded log, so what it loses is only what fell off the
-log, counted as ``learner_keyframes_lost``); replayed keyframes are neither owed nor counted again.
+log, counted as ``learner_keyframes_lost``); replayed keyframes are neither owed nor counted again,
+and the steps the dead child still owed (the step credit of its last progress message) are owed by
+the next one.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ from multiprocessing.connection import Connection
 import torch
 
 from airloop_ros.pipeline.records import Snapshot
+from airloop_ros.pipeline.training.payload_stream import receive, send_file, send_payload, spool
 from airloop_ros.settings import NodeConfig
 from airloop_ros.pipeline.training.weight_slots import SharedSlots, layout_size, read_weights, weight_layout
 
@@ -91,7 +97,8 @@ class LearnerProcess:
         self.last_losses: dict = {}
         self.error: str | None = None
         self.lost = 0
-        self.restore: bytes | None = None   # the learner state a restart starts from (weights: the node's newest)
+        self.credit = 0.0   # the step credit the child last reported: what a restart carries over
+        self.restore = None   # the learner state a restart starts from, a spooled file (weights: the node's newest)
         self.traceback: str | None = None
         self.restore_version = 0
         self._send_lock = threading.Lock()
@@ -101,15 +108,19 @@ class LearnerProcess:
         return self.proc.pid if self.proc is not None else None
 
     # ---------------------------------------------------------------- life cycle
-    def start(self, state: bytes, weights: bytes | None = None, replay: bool = False, version: int = 0,
+    def start(self, state, weights: bytes | None = None, replay: bool = False, version: int = 0,
               env: str | None = None) -> None:
-        """Spawn a child from ``state`` (+ ``weights``; both as :func:`serve` takes them; ``version``
-        and ``env`` what they hold, for the views until the child reports); with ``replay``, resend
-        what the log holds (a restart)."""
+        """Spawn a child from ``state`` (a binary file holding a learner state with its memory, as
+        :func:`~airloop_ros.pipeline.training.payload_stream.spool` makes; it becomes the restore point)
+        + ``weights`` (a :func:`~airloop_core.checkpoint.state_to_bytes` payload of ``{'model', 'version'}``;
+        ``version`` and ``env`` what they hold, for the views until the child reports); with ``replay``,
+        resend what the log holds (a restart)."""
         self.close()
+        if not replay:
+            self.credit = 0.0   # a new learner (the node's start, a load) owes nothing yet
         self.version, self.env = int(version), env
         self.traceback = None
-        self.restore = state
+        self._set_restore(state)
         self.shared.busy.zero_()
         child_params = {k: v for k, v in self.config.to_params().items() if isinstance(v, (bool, int, float, str))}
         parent, child = socket.socketpair()
@@ -126,7 +137,11 @@ class LearnerProcess:
         # never took (sent after, or while it was down) is new to the learner and counted as such
         replay_until = min(self._acked, self.log[-1][1]) if replay and self.log else 0
         try:
-            self.conn.send(("init", state, weights, child_params, replay_until))
+            with self._send_lock:
+                self.conn.send(("init", child_params, replay_until, weights is not None, self.credit))
+                send_file(self.conn, state)
+                if weights is not None:
+                    send_payload(self.conn, weights)
         except OSError:
             try:
                 code = self.proc.wait(5)
@@ -170,6 +185,12 @@ class LearnerProcess:
         shared, self.shared = self.shared, None
         if shared is not None:
             os.close(shared.fd)   # the mapping goes with its last view
+        self._set_restore(None)
+
+    def _set_restore(self, fh) -> None:
+        old, self.restore = self.restore, fh
+        if old is not None and old is not fh:
+            old.close()
 
     # ---------------------------------------------------------------- node -> learner
     def _next_seq(self) -> int:
@@ -258,6 +279,7 @@ class LearnerProcess:
                     self.version, self.env = int(info["version"]), info["env"]
                     # the newest message any child took: a restarted child reports its replay's too
                     self.memory_fill, self._acked = int(info["memory_fill"]), max(self._acked, int(info["seq"]))
+                    self.credit = float(info["credit"])
                     if info["losses"]:
                         self.last_losses = info["losses"]
                     if on_events is not None:
@@ -268,13 +290,30 @@ class LearnerProcess:
                     self.version = max(self.version, version)
                     if on_snapshot is not None:
                         on_snapshot(snap)
-                elif kind == "reply" and int(msg[1]) in self._checkpoints:
+                elif kind == "state" and int(msg[1]) in self._checkpoints:
+                    # a new restore point: complete on disk before it replaces the old one
                     self._checkpoints.discard(int(msg[1]))
-                    upto = int(msg[3])
-                    self.restore = msg[2]
-                    self.restore_version = int(msg[4])
+                    fh = spool()
+                    try:
+                        receive(conn, fh)
+                    except BaseException:
+                        fh.close()
+                        raise
+                    self._set_restore(fh)
+                    upto = int(msg[2])
+                    self.restore_version = int(msg[3])
                     while self.log and self.log[0][1] <= upto:
                         self.log.popleft()
+                elif kind == "state":   # a requested state (a save): the reply is its payload, spooled to disk
+                    buf = spool()       # (read back once, as the save's tensors: one copy in RAM, not two)
+                    try:
+                        receive(conn, buf)
+                    except BaseException:
+                        buf.close()
+                        raise
+                    with self._reply_cv:
+                        self._replies[int(msg[1])] = buf
+                        self._reply_cv.notify_all()
                 elif kind == "reply":
                     with self._reply_cv:
                         self._replies[int(msg[1])] = msg[2]

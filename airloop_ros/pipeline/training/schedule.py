@@ -14,6 +14,9 @@ process, :mod:`.learner_child`):
   cannot serve for a long time does not owe a burst of steps later. What was owed before it stopped
   serving (a learner behind its schedule) is never forgiven.
 
+A restarted learner process starts from the credit its predecessor last reported (``credit``), so
+that the steps owed when a learner dies are still paid by the next one.
+
 ``per_keyframe`` 0: no schedule, a step is due whenever the memory may serve (train as fast as the
 CPU allows).
 """
@@ -36,12 +39,14 @@ def _whole_steps(before: float, after: float) -> int:
 class StepSchedule:
     """Owed training steps, their credit and what was forgiven (module docstring). One thread owns it."""
 
-    def __init__(self, per_keyframe: float, debt_limit: float):
+    def __init__(self, per_keyframe: float, debt_limit: float, credit: float = 0.0):
         if not per_keyframe >= 0 or not debt_limit >= 1:
             raise ValueError(f"per_keyframe must be >= 0 and debt_limit >= 1, got {per_keyframe!r}, {debt_limit!r}")
+        if not 0.0 <= credit < float("inf"):
+            raise ValueError(f"credit carried over must be a finite number >= 0, got {credit!r}")
         self.per_keyframe = float(per_keyframe)
         self.debt_limit = float(debt_limit)
-        self.credit = 0.0
+        self.credit = float(credit) if per_keyframe else 0.0
         # the last step tried found the memory unable to serve it; ``_retry``: something changed since
         self.waiting = False
         self._retry = False

@@ -43,7 +43,7 @@ from typing import Callable
 import numpy as np
 
 from airloop_core.atomic import remove_stale_temporaries
-from airloop_core.checkpoint import state_to_bytes
+from airloop_core.checkpoint import state_to_bytes, write_payload
 from airloop_core.learner import LifelongLearner
 from airloop_ros.pipeline.keyframe_selection import KeyframeSelector
 from airloop_ros.pipeline.queues import DropOldestQueue
@@ -57,6 +57,7 @@ from airloop_ros.pipeline.training import learner_ops
 from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
 from airloop_ros.pipeline.training.learner_process import LearnerProcess
 from airloop_ros.pipeline.training.learner_setup import make_snapshot
+from airloop_ros.pipeline.training.payload_stream import spool
 from airloop_ros.pipeline.training.schedule import StepSchedule, max_debt
 from airloop_ros.pipeline.training.trainer_state import StateKeeping
 
@@ -370,8 +371,9 @@ class Trainer(StateKeeping):
             r.start(state, weights, replay=True, version=max(self.latest.version, r.restore_version), env=r.env)
         else:
             env = self.learner.env_name if self.learner.env_active else None
-            r.start(state_to_bytes(self.learner.state_dict(include_memory=True)), None,
-                    version=self.learner.version, env=env)
+            state = spool()   # the first restore point: streamed to disk, not held in the node's RAM
+            write_payload(self.learner.state_dict(include_memory=True), state)
+            r.start(state, None, version=self.learner.version, env=env)
             r.memory_fill = len(self.learner.memory)
             r.restore_version = int(self.learner.version)
             self.learner.memory.clear()   # the child holds it now; this copy would only cost RAM
@@ -407,13 +409,14 @@ class Trainer(StateKeeping):
                 self.log.error(f"learner process failed:\n{r.traceback}")
             self._backoff = min(RESTART_MAX_S, 2 * self._backoff)
         elif self.learner_down is not None and now >= self._restart_at:
-            lost_before = r.lost
+            lost_before, carried = r.lost, r.credit
             self._spawn(replay=True)
             self.stats.count("learner_restarts")
+            self.stats.count("learner_steps_carried", int(carried + 1e-9))
             if r.lost > lost_before:
                 self.stats.count("learner_keyframes_lost", r.lost - lost_before)
             self.log.info(f"learner process restarted (pid {r.pid}) from model version {self.latest.version}, "
-                          f"{len(r.log)} keyframes and operations replayed")
+                          f"{len(r.log)} keyframes and operations replayed, {carried:.1f} owed steps carried over")
         elif self.learner_down is None and now - self._up_since > STABLE_S:
             self._backoff = float(self.training_cfg.process_restart_s)
 

@@ -47,8 +47,8 @@ class StateKeeping:
             self._poll_remote()
             if self.learner_down:
                 raise RuntimeError(f"learner process down ({self.learner_down}): its state cannot be saved now")
-        blob = self.remote.request("state", include_memory, timeout=120.0)
-        return state_from_bytes(blob, "learner process state")
+        with self.remote.request("state", include_memory, timeout=120.0) as payload:   # a spooled file
+            return state_from_bytes(payload, "learner process state")
 
     def save(self, path: str, include_memory: bool) -> dict:
         """Learner + keyframe database to one state file (inside the state directory); all or nothing."""

@@ -169,3 +169,21 @@ def test_a_save_while_the_learner_is_down_restarts_it_at_once_and_holds_everythi
     wait_for(lambda: _counts(r)["memory_pushes"] == 32 and _counts(r)["train_steps_owed"] == 16, 30,
              "the new keyframes counted and owed once")
     assert _counts(r)["learner_replayed"] == 16
+
+
+def test_steps_a_killed_learner_still_owed_are_paid_by_its_successor(rig):
+    r = rig(**PROCESS)
+    r.start()
+    r.trainer.hold(True)   # owe steps without paying them: 16 keyframes, 8 owed, none run
+    r.push_lap()
+    wait_for(lambda: r.trainer.memory_fill() == 16 and r.trainer.remote.credit == 8, 60,
+             "8 steps owed and reported by the child")
+    assert _counts(r)["train_steps_owed"] == 8 and _counts(r).get("train_steps_owed_done", 0) == 0
+    pid = r.trainer.learner_pid()
+    os.kill(pid, signal.SIGKILL)
+    wait_for(lambda: _counts(r).get("learner_restarts", 0) == 1 and r.trainer.learner_down is None, 60, "the restart")
+    r.trainer.hold(False)
+    # the new child owes what the dead one did: all 8 are paid, none owed twice
+    wait_for(lambda: _counts(r).get("train_steps_owed_done", 0) == 8, 60, "the 8 carried steps")
+    assert _counts(r)["train_steps_owed"] == 8 and _counts(r)["learner_steps_carried"] == 8
+    wait_for(lambda: r.trainer.remote.credit == 0, 20, "nothing owed after")

@@ -100,3 +100,21 @@ def test_bad_rates_are_refused(rate, limit):
 
 def test_max_debt_is_the_fill_of_min_frames_and_at_least_one_step():
     assert max_debt(0.5, 24) == 12 and max_debt(0.5, 0) == 1 and max_debt(0.0, 24) == 1
+
+
+def test_credit_carried_from_a_dead_learner_is_due_at_once_and_paid_before_new_credit():
+    s = StepSchedule(0.5, 12, credit=2.5)
+    assert s.due and s.pending
+    s.ran(True)
+    s.ran(True)
+    assert not s.due and s.credit == pytest.approx(0.5)
+    # the half step left and a new keyframe's half make one due step; the dead learner counted the
+    # carried steps as owed already, so this one is the only one newly owed after two keyframes
+    assert s.owe() == 0 and s.due and s.owe() == 1
+    assert StepSchedule(0.0, 1, credit=3.0).credit == 0.0   # no schedule: nothing to carry
+
+
+@pytest.mark.parametrize("credit", [-1.0, float("nan"), float("inf")])
+def test_a_bad_carried_credit_is_refused(credit):
+    with pytest.raises(ValueError, match="credit carried over"):
+        StepSchedule(0.5, 12, credit=credit)
