@@ -132,7 +132,7 @@ def _trainer_settled(eng: Engine) -> bool:
 
     def owed() -> bool:
         return bool(len(eng._pushes)) or (eng.config.training.enabled and tr.training_error is None
-                                          and tr.steps_due)
+                                          and tr.schedule.due)
     if owed():
         return False
     # a barrier through the trainer's command queue: any step begun before it has ended

@@ -68,14 +68,13 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
     def ns_of(t) -> int:
         return int(t.sec) * 10**9 + int(t.nanosec)
 
-    def relay(probe):
-        from rclpy.serialization import deserialize_message
+    header_stamp_ns = _own("training_rate_counts").header_stamp_ns
 
-        def on_image(raw):
+    def relay(probe):
+        def on_image(raw):   # the stamp read from the raw message: no image decoded beside the node
             t = time.monotonic()
-            msg = deserialize_message(raw, Image)
             with lock:
-                images.setdefault(ns_of(msg.header.stamp), t)
+                images.setdefault(header_stamp_ns(raw), t)
         probe.create_subscription(Image, "/camera/image_raw", on_image, qos_profile_sensor_data, raw=True)
 
     def on_candidate(name, msg):
@@ -103,14 +102,15 @@ def worker(seed: int, envs: list[str], frames: int, work: Path) -> dict:
             "cpu_s": cpu.seconds()}
 
 
-def _process_stat():
-    """This file's own ``bench/process_stat.py``: a worker's ``bench`` package is the other tree's."""
+def _own(module: str):
+    """This file's own ``bench/<module>.py`` (a module that imports no other ``bench`` module): a
+    worker's ``bench`` package is the other tree's."""
     import importlib.util
 
-    mod = sys.modules.get("_frozen_latency_process_stat")
+    name = f"_frozen_latency_{module}"
+    mod = sys.modules.get(name)
     if mod is None:
-        spec = importlib.util.spec_from_file_location("_frozen_latency_process_stat",
-                                                      Path(__file__).resolve().parent / "process_stat.py")
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parent / f"{module}.py")
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
         sys.modules[spec.name] = mod
@@ -137,7 +137,7 @@ class ProcessCpu:
         return next((r for r, mods in self.roles.items() if module in mods), None)
 
     def _sample(self) -> None:
-        ps = _process_stat()
+        ps = _own("process_stat")
         cpu_seconds, stat_fields = ps.cpu_seconds, ps.stat_fields
         me = os.getpid()
         for d in os.listdir("/proc"):

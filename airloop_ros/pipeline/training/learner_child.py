@@ -57,7 +57,7 @@ class _Inbox:
 
 
 def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
-          replay_until: int = 0, credit: float = 0.0) -> None:
+          replay_until: int = 0, carry: tuple = (0.0, 0.0)) -> None:
     """The learner process's body (see module docstring); returns when the node closes the pipe or says stop.
 
     ``init_state`` (a one-item list, emptied here so that the payload is freed once the learner is
@@ -65,7 +65,8 @@ def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
     learner state with its memory; ``{'model', 'version'}``), as bytes or in a binary file (what
     :func:`main` received as streams), not pickled objects. Messages
     numbered up to ``replay_until`` are a restart's replay: applied, but neither owed nor counted again;
-    ``credit`` is the step credit the dead predecessor last reported (its owed steps are paid here).
+    ``carry`` is the step credit and owed phase the dead predecessor last reported (its owed steps are
+    paid here: :mod:`.schedule`).
     """
     from airloop_core.checkpoint import state_from_bytes
     from airloop_ros.pipeline.training.payload_stream import send_state
@@ -109,7 +110,7 @@ def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
     enabled = bool(training.enabled)
     extra_rate = float(training.max_steps_per_s)
     every = int(training.snapshot_every_steps)
-    schedule = StepSchedule(per_keyframe, max_debt(per_keyframe, training.min_frames), credit)
+    schedule = StepSchedule(per_keyframe, max_debt(per_keyframe, training.min_frames), *carry)
     counts: collections.Counter = collections.Counter()
     events: list = []
     last_snap = learner.version
@@ -139,7 +140,7 @@ def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
         last_progress = now
         send(("progress", {"version": learner.version, "env": learner.env_name if learner.env_active else None,
                            "memory_fill": len(learner.memory), "losses": dict(last_losses), "seq": seq,
-                           "credit": schedule.credit, "counts": dict(counts)}, events))
+                           "carry": (schedule.credit, schedule.phase), "counts": dict(counts)}, events))
         events = []
         counts.clear()
 
@@ -230,7 +231,7 @@ def main(argv: list[str]) -> int:
         msg = conn.recv()
         if msg[0] != "init":
             return 2
-        params, replay_until, has_weights, credit = msg[1], msg[2], msg[3], msg[4]
+        params, replay_until, has_weights, carry = msg[1], msg[2], msg[3], msg[4]
         state, weights = io.BytesIO(), io.BytesIO() if has_weights else None
         receive(conn, state)
         if weights is not None:
@@ -239,7 +240,7 @@ def main(argv: list[str]) -> int:
         return 1
     holder = [state]
     del state   # the start state lives in ``holder`` only, which serve() empties
-    serve(conn, holder, weights, params, shared, replay_until=replay_until, credit=credit)
+    serve(conn, holder, weights, params, shared, replay_until=replay_until, carry=carry)
     return 0
 
 

@@ -55,7 +55,7 @@ from multiprocessing.connection import Connection
 import torch
 
 from airloop_ros.pipeline.records import Snapshot
-from airloop_ros.pipeline.training.payload_stream import receive, send_file, send_payload, spool
+from airloop_ros.pipeline.training.payload_stream import receive_spooled, send_file, send_payload
 from airloop_ros.settings import NodeConfig
 from airloop_ros.pipeline.training.weight_slots import SharedSlots, layout_size, read_weights, weight_layout
 
@@ -97,11 +97,16 @@ class LearnerProcess:
         self.last_losses: dict = {}
         self.error: str | None = None
         self.lost = 0
-        self.credit = 0.0   # the step credit the child last reported: what a restart carries over
+        self.carry = (0.0, 0.0)   # the step credit and owed phase the child last reported: what a restart carries
         self.restore = None   # the learner state a restart starts from, a spooled file (weights: the node's newest)
         self.traceback: str | None = None
         self.restore_version = 0
         self._send_lock = threading.Lock()
+
+    @property
+    def credit(self) -> float:
+        """The steps the child owed at its last report."""
+        return self.carry[0]
 
     @property
     def pid(self) -> int | None:
@@ -117,7 +122,7 @@ class LearnerProcess:
         resend what the log holds (a restart)."""
         self.close()
         if not replay:
-            self.credit = 0.0   # a new learner (the node's start, a load) owes nothing yet
+            self.carry = (0.0, 0.0)   # a new learner (the node's start, a load) owes nothing yet
         self.version, self.env = int(version), env
         self.traceback = None
         self._set_restore(state)
@@ -138,7 +143,7 @@ class LearnerProcess:
         replay_until = min(self._acked, self.log[-1][1]) if replay and self.log else 0
         try:
             with self._send_lock:
-                self.conn.send(("init", child_params, replay_until, weights is not None, self.credit))
+                self.conn.send(("init", child_params, replay_until, weights is not None, self.carry))
                 send_file(self.conn, state)
                 if weights is not None:
                     send_payload(self.conn, weights)
@@ -279,7 +284,7 @@ class LearnerProcess:
                     self.version, self.env = int(info["version"]), info["env"]
                     # the newest message any child took: a restarted child reports its replay's too
                     self.memory_fill, self._acked = int(info["memory_fill"]), max(self._acked, int(info["seq"]))
-                    self.credit = float(info["credit"])
+                    self.carry = tuple(float(x) for x in info["carry"])
                     if info["losses"]:
                         self.last_losses = info["losses"]
                     if on_events is not None:
@@ -293,24 +298,13 @@ class LearnerProcess:
                 elif kind == "state" and int(msg[1]) in self._checkpoints:
                     # a new restore point: complete on disk before it replaces the old one
                     self._checkpoints.discard(int(msg[1]))
-                    fh = spool()
-                    try:
-                        receive(conn, fh)
-                    except BaseException:
-                        fh.close()
-                        raise
-                    self._set_restore(fh)
+                    self._set_restore(receive_spooled(conn))
                     upto = int(msg[2])
                     self.restore_version = int(msg[3])
                     while self.log and self.log[0][1] <= upto:
                         self.log.popleft()
-                elif kind == "state":   # a requested state (a save): the reply is its payload, spooled to disk
-                    buf = spool()       # (read back once, as the save's tensors: one copy in RAM, not two)
-                    try:
-                        receive(conn, buf)
-                    except BaseException:
-                        buf.close()
-                        raise
+                elif kind == "state":   # a requested state (a save): its payload spooled to disk, read back
+                    buf = receive_spooled(conn)   # once as the save's tensors (one copy in RAM, not two)
                     with self._reply_cv:
                         self._replies[int(msg[1])] = buf
                         self._reply_cv.notify_all()

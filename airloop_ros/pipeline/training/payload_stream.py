@@ -21,7 +21,8 @@ import tempfile
 
 from airloop_core.checkpoint import write_payload
 
-__all__ = ["CHUNK", "FrameWriter", "receive", "send_file", "send_payload", "send_state", "spool"]
+__all__ = ["CHUNK", "FrameWriter", "receive", "receive_spooled", "send_file", "send_payload", "send_state",
+           "spool"]
 
 CHUNK = 4 << 20   # bytes per frame: large enough that framing costs nothing, small next to a state
 
@@ -104,3 +105,15 @@ def spool():
     """An unlinked temporary file for a payload kept for later (``tempfile.TemporaryFile``: nothing is left
     on disk after any kind of exit)."""
     return tempfile.TemporaryFile(prefix="airloop-learner-")
+
+
+def receive_spooled(conn):
+    """One stream into a new :func:`spool` file, returned only when complete (closed, and the error
+    raised, when the sender goes away mid-stream)."""
+    fh = spool()
+    try:
+        receive(conn, fh)
+    except BaseException:
+        fh.close()
+        raise
+    return fh

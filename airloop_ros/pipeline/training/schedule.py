@@ -15,7 +15,8 @@ process, :mod:`.learner_child`):
   serving (a learner behind its schedule) is never forgiven.
 
 A restarted learner process starts from the credit its predecessor last reported (``credit``), so
-that the steps owed when a learner dies are still paid by the next one.
+that the steps owed when a learner dies are still paid by the next one, and from the fractional part
+of what it had owed (``phase``), so that whole steps owed are counted the same as without the restart.
 
 ``per_keyframe`` 0: no schedule, a step is due whenever the memory may serve (train as fast as the
 CPU allows).
@@ -39,11 +40,13 @@ def _whole_steps(before: float, after: float) -> int:
 class StepSchedule:
     """Owed training steps, their credit and what was forgiven (module docstring). One thread owns it."""
 
-    def __init__(self, per_keyframe: float, debt_limit: float, credit: float = 0.0):
+    def __init__(self, per_keyframe: float, debt_limit: float, credit: float = 0.0, phase: float = 0.0):
         if not per_keyframe >= 0 or not debt_limit >= 1:
             raise ValueError(f"per_keyframe must be >= 0 and debt_limit >= 1, got {per_keyframe!r}, {debt_limit!r}")
         if not 0.0 <= credit < float("inf"):
             raise ValueError(f"credit carried over must be a finite number >= 0, got {credit!r}")
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase carried over must be in [0, 1), got {phase!r}")
         self.per_keyframe = float(per_keyframe)
         self.debt_limit = float(debt_limit)
         self.credit = float(credit) if per_keyframe else 0.0
@@ -51,8 +54,13 @@ class StepSchedule:
         self.waiting = False
         self._retry = False
         self._wait_base = 0.0     # the credit when the memory stopped serving (a backlog: never forgiven)
-        self._owed = 0.0          # since the start
+        self._owed = float(phase) if per_keyframe else 0.0   # since the start (a predecessor's fraction)
         self._forgiven = 0.0
+
+    @property
+    def phase(self) -> float:
+        """The fractional part of the steps owed so far (what a successor's count continues from)."""
+        return self._owed % 1.0
 
     def owe(self) -> int:
         """A keyframe was stored: the whole steps newly owed."""

@@ -282,11 +282,6 @@ class Trainer(StateKeeping):
             self.log.debug(f"idle consolidation failed:\n{traceback.format_exc()}")
 
     # ---------------------------------------------------------------- training (thread mode)
-    @property
-    def steps_due(self) -> bool:
-        """Whether the schedule has a step to try now (thread mode; :mod:`.schedule`)."""
-        return self.schedule.due
-
     def _owe(self) -> None:
         self.stats.count("train_steps_owed", self.schedule.owe())
 

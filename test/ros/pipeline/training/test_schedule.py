@@ -118,3 +118,17 @@ def test_credit_carried_from_a_dead_learner_is_due_at_once_and_paid_before_new_c
 def test_a_bad_carried_credit_is_refused(credit):
     with pytest.raises(ValueError, match="credit carried over"):
         StepSchedule(0.5, 12, credit=credit)
+
+
+def test_a_successor_counts_whole_steps_owed_as_one_schedule_would():
+    # one schedule over 4 keyframes at 0.5 against one that "dies" after 3 and hands its carry on;
+    # without the phase the successor's first keyframe would complete a step that nobody counted owed
+    whole = StepSchedule(0.5, 12)
+    owed_whole = sum(whole.owe() for _ in range(4))
+    first = StepSchedule(0.5, 12)
+    owed = sum(first.owe() for _ in range(3))
+    second = StepSchedule(0.5, 12, credit=first.credit, phase=first.phase)
+    owed += second.owe()
+    assert owed == owed_whole == 2 and second.credit == pytest.approx(whole.credit) == 2.0
+    with pytest.raises(ValueError, match="phase carried over"):
+        StepSchedule(0.5, 12, phase=1.0)

@@ -219,7 +219,7 @@ def test_steps_per_keyframe_owes_steps_and_pays_those_owed_while_the_memory_fill
     wait_for(lambda: r.trainer.stats.counts().get("train_steps_owed_done", 0) == 16, 60, "16 owed steps done")
     c = counts()
     assert c["train_steps_owed"] == 16 and c["train_steps_owed_done"] == 16
-    assert not r.trainer.call(lambda: r.trainer.steps_due, 20)
+    assert not r.trainer.call(lambda: r.trainer.schedule.due, 20)
 
 
 def test_steps_per_keyframe_zero_trains_freely(rig):
