@@ -69,12 +69,12 @@ def serve(conn, init_state: list, weights, params: dict, shared: SharedSlots,
     paid here: :mod:`.schedule`).
     """
     from airloop_core.checkpoint import state_from_bytes
-    from airloop_ros.pipeline.training.payload_stream import send_state
     from airloop_core.learner import LifelongLearner
     from airloop_ros.settings import LabelsConfig, ModelConfig, TrainingConfig
     from airloop_ros.pipeline.training import learner_ops
     from airloop_ros.pipeline.training.learner_ops import STEP_COUNTERS
     from airloop_ros.pipeline.training.learner_setup import labeler, model_cfg
+    from airloop_ros.pipeline.training.payload_stream import send_state
     from airloop_ros.pipeline.training.schedule import StepSchedule, max_debt
 
     # the node's flat parameters (LearnerProcess sends them): the sections this process reads
