@@ -13,7 +13,7 @@ ValueError naming the file instead of an obscure unpickling error (or, worse,
 a silently half-read state). Files are written with
 ``airloop_core.atomic.atomic_open``: a reader sees the old checkpoint or the new
 one. The payload is streamed into the file (and hashed on the way), never held
-whole in memory: a save costs no more RAM than the state it writes.
+whole in memory as one ``bytes``.
 """
 
 from __future__ import annotations

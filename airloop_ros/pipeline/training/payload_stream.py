@@ -7,9 +7,9 @@ payload itself; a save, a restore point or a restart then took two to three time
 in transient RAM in each process. Here the sender streams ``torch.save``'s output as frames
 (``send_bytes``, no pickle): small writes gathered up to :data:`CHUNK` bytes, a tensor's storage of
 that size or more as a frame by itself, and an empty frame at the end; the receiver
-writes the frames into a file-like sink as they come: a ``BytesIO`` for a reply, an unlinked
-temporary file for the node's restore point (on disk, not in the node's RAM, and gone with the
-process whatever way it ends).
+writes the frames into a file-like sink as they come: a ``BytesIO`` in the learner (its start
+state), an unlinked temporary file in the node (its restore point and a state for a save: on disk,
+not in the node's RAM, and gone with the process whatever way it ends).
 
 A stream always follows a small pickled header message on the same pipe, both sent under the
 sender's send lock, so no other message can come between them.
