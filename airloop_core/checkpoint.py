@@ -145,9 +145,7 @@ def state_from_bytes(payload, source: str = "state") -> dict:
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
     """Write ``state`` (see module docstring for what it may hold) to ``path`` atomically."""
-    if not isinstance(state, dict):
-        raise TypeError(f"checkpoint state must be a dict, got {type(state).__name__}")
-    with atomic_open(path, "wb") as fh:
+    with atomic_open(path, "wb") as fh:   # write_payload refuses a bad state; the temporary goes with it
         fh.write(MAGIC + bytes(_DIGEST))   # the digest's place, filled in once the payload is written
         sink = _HashingWriter(fh)
         write_payload(state, sink)

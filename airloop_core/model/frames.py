@@ -8,13 +8,6 @@ import numpy as np
 import torch
 
 
-def _cv2():
-    """OpenCV, imported on the first resize: a learner that stores trunk features never resizes, and
-    its process is spared the library."""
-    import cv2
-    return cv2
-
-
 def check_input_size(input_size: Sequence[int]) -> tuple[int, int]:
     """(H, W) as a tuple of two positive ints; ValueError otherwise."""
     try:
@@ -61,9 +54,12 @@ def frames_to_tensor(frames: np.ndarray, input_size: Sequence[int]) -> torch.Ten
     if c == 1:
         frames = np.repeat(frames, 3, axis=3)
     if (fh, fw) != (h, w):
+        # imported here: a learner that stores trunk features never resizes, and its process is spared OpenCV
+        import cv2
+
         out = np.empty((b, h, w, 3), dtype=np.uint8)
         for i in range(b):
-            out[i] = _cv2().resize(np.ascontiguousarray(frames[i]), (w, h), interpolation=_cv2().INTER_AREA)
+            out[i] = cv2.resize(np.ascontiguousarray(frames[i]), (w, h), interpolation=cv2.INTER_AREA)
         frames = out
     else:
         frames = np.ascontiguousarray(frames)
