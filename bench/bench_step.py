@@ -69,6 +69,12 @@ CONFIGS = {
     # node's training defaults (BatchNorm frozen, the reference variant, tuned lr/margin).
     "node/f8/features": {"backbone": "efficientnet_lite0", "freeze_stages": 8, "store": "features",
                          "learner": "node"},
+    # The preset today (5 frozen stages); and the same in the standard memory layout instead of the
+    # channels-last one the model computes in on a CPU (DescriptorNet.channels_last), side by side.
+    "node/f5/features": {"backbone": "efficientnet_lite0", "freeze_stages": 5, "store": "features",
+                         "learner": "node"},
+    "node/f5/features/standard-layout": {"backbone": "efficientnet_lite0", "freeze_stages": 5,
+                                         "store": "features", "learner": "node", "channels_last": False},
 }
 COLUMNS = ["store", "sample", "forward", "penalty", "backward", "importance", "update", "step"]
 HEADERS = ["store", "sample", "fwd+triplet", "penalty", "backward", "importance", "update", "step"]
@@ -114,6 +120,7 @@ def prepare(cfg: dict, method: str, options: dict, args, frames) -> tuple[Lifelo
     lrn = LifelongLearner(model_cfg, method=method, labeler=FrameOffsetLabeler(4, 5),
                           memory_capacity=1000, store=cfg["store"], method_options=options, seed=0,
                           **(node_learner_fields() if cfg.get("learner") == "node" else {}))
+    lrn.model.channels_last = cfg.get("channels_last", True)   # teachers are copies made later: they follow
     for e in range(args.prev_envs):
         lrn.begin_environment(f"prev{e}")
         push_env(lrn, f"prev{e}", frames[: lrn.min_frames + 8], id0=10_000 * (e + 1))

@@ -131,6 +131,7 @@ class DescriptorNet(nn.Module):
             for p in stage.parameters():
                 p.requires_grad_(False)
         self._trunk_shape: tuple[int, ...] | None = None
+        self.channels_last = True   # the layout the stages compute in (_compute_format); not state
         self.to(device)
         self.train(True)
 
@@ -210,16 +211,24 @@ class DescriptorNet(nn.Module):
             raise ValueError(f"input has a zero-size dimension: {tuple(x.shape)}")
         return x.to(device=self.device, dtype=self.mean.dtype)
 
+    def _compute_format(self, x: torch.Tensor) -> torch.memory_format:
+        """The layout the stages compute in: channels-last on a CPU, where oneDNN's depthwise and
+        1x1 convolutions (forward and backward) run much faster in it than in the standard layout
+        (``bench/bench_step.py``); the same values within float rounding. ``channels_last = False``
+        keeps the standard layout (the tests compare the two)."""
+        return torch.channels_last if self.channels_last and x.device.type == "cpu" else torch.contiguous_format
+
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """Normalisation + frozen stages. x: (B, 3, H, W) float in [0, 1]."""
         x = self._check_images(x)
         if self.imagenet_norm:
             x = (x - self.mean) / self.std
         if self.freeze_stages:
+            x = x.contiguous(memory_format=self._compute_format(x))
             with torch.no_grad():
                 for stage in self.stages[: self.freeze_stages]:
                     x = stage(x)
-        return x
+        return x.contiguous()   # what caches and memories store: the standard layout
 
     def head(self, features: torch.Tensor) -> torch.Tensor:
         """Trainable rest: stages after the frozen ones, GeM, MLP, L2 normalisation -> (B, dim)."""
@@ -227,6 +236,7 @@ class DescriptorNet(nn.Module):
             shape = tuple(features.shape) if torch.is_tensor(features) else type(features).__name__
             raise ValueError(f"head expects trunk features (B, C, h, w), got {shape}")
         f = features.to(self.device)
+        f = f.contiguous(memory_format=self._compute_format(f))
         for stage in self.stages[self.freeze_stages :]:
             f = stage(f)
         return F.normalize(self.mlp(self.pool(f)), p=2, dim=1)

@@ -91,3 +91,38 @@ def test_state_dict_round_trip_and_deepcopy():
         c = copy.deepcopy(a)  # teacher snapshots
         torch.testing.assert_close(a(x), c(x), rtol=0, atol=0)
     assert c.config == a.config and not c.stages[0][0].weight.requires_grad
+
+
+@pytest.mark.parametrize("freeze", [0, 5])
+def test_channels_last_computes_what_the_standard_layout_does(freeze):
+    # The stages run channels-last on a CPU (faster oneDNN kernels); descriptors and gradients must
+    # be those of the standard layout, within float32 rounding: no further from a float64 pass than
+    # the standard layout's. What the trunk hands out (caches, memories) stays in the standard layout.
+    torch.manual_seed(0)
+    fast = DescriptorNet("efficientnet_lite0", weights=False, freeze_stages=freeze, dim=64, bn_mode="frozen")
+    plain = DescriptorNet("efficientnet_lite0", weights=False, freeze_stages=freeze, dim=64, bn_mode="frozen")
+    exact = DescriptorNet("efficientnet_lite0", weights=False, freeze_stages=freeze, dim=64, bn_mode="frozen")
+    plain.load_state_dict(fast.state_dict())
+    exact.load_state_dict(fast.state_dict())
+    plain.channels_last = exact.channels_last = False
+    exact.double()
+    seen = []
+    fast.stages[-1].register_forward_pre_hook(
+        lambda mod, args: seen.append(args[0].is_contiguous(memory_format=torch.channels_last)))
+    x = _rand_images(3)
+    feats = fast.trunk(x)
+    assert feats.is_contiguous()
+    torch.testing.assert_close(feats, plain.trunk(x), rtol=1e-4, atol=1e-4)
+    w = torch.linspace(-1, 1, 3 * 64).view(3, 64)
+    outs = []
+    for m in (fast, plain, exact):
+        xx = x.to(m.mean.dtype)
+        d = m.head(m.trunk(xx))
+        (d * w.to(d.dtype)).sum().backward()
+        outs.append((d.detach().double(), [p.grad.double() for _, p in m.trainable_named_parameters()]))
+    assert seen and all(seen)   # the layout was really channels-last where it computed
+    torch.testing.assert_close(outs[0][0], outs[1][0], rtol=1e-4, atol=1e-5)
+    assert len(outs[0][1]) == len(outs[2][1]) > 0
+    for g_fast, g_plain, g_exact in zip(*(o[1] for o in outs)):
+        err_fast, err_plain = (g_fast - g_exact).abs().max(), (g_plain - g_exact).abs().max()
+        assert err_fast <= 2 * err_plain + 1e-5 * g_exact.abs().max() + 1e-9

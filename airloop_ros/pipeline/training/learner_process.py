@@ -90,6 +90,7 @@ class LearnerProcess:
         self._seq = 0
         self._acked = 0
         self._replies: dict[int, object] = {}
+        self._waiting: set[int] = set()   # requests whose caller still waits: a late reply is dropped
         self._reply_cv = threading.Condition()
         self.version = 0
         self.env: str | None = None
@@ -97,6 +98,7 @@ class LearnerProcess:
         self.last_losses: dict = {}
         self.error: str | None = None
         self.lost = 0
+        self.late_replies = 0   # replies that came after their request gave up (dropped)
         self.carry = (0.0, 0.0)   # the step credit and owed phase the child last reported: what a restart carries
         self.restore = None   # the learner state a restart starts from, a spooled file (weights: the node's newest)
         self.traceback: str | None = None
@@ -242,25 +244,43 @@ class LearnerProcess:
         ``interrupt()`` True while waiting sends ``abort`` once (a consolidation ends at its next step).
         """
         seq = self._next_seq()
+        with self._reply_cv:
+            self._waiting.add(seq)
         try:
-            self._raw_send((kind, seq, seq) + args)
-        except (OSError, EOFError) as exc:
-            raise RuntimeError(f"learner process down: {exc}") from None
-        deadline = time.monotonic() + timeout
-        aborted = False
-        while True:
-            self.poll()
-            if interrupt is not None and not aborted and interrupt():
-                self.abort()
-                aborted = True
+            try:
+                self._raw_send((kind, seq, seq) + args)
+            except (OSError, EOFError) as exc:
+                raise RuntimeError(f"learner process down: {exc}") from None
+            deadline = time.monotonic() + timeout
+            aborted = False
+            while True:
+                self.poll()
+                if interrupt is not None and not aborted and interrupt():
+                    self.abort()
+                    aborted = True
+                with self._reply_cv:
+                    if seq in self._replies:
+                        return self._replies.pop(seq)
+                if self.error is not None or not (self.proc and self.proc.poll() is None):
+                    raise RuntimeError(f"learner process down: {self.error or 'exited'}")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"learner process did not answer {kind!r} within {timeout:.0f} s")
+                time.sleep(0.005)
+        finally:
             with self._reply_cv:
-                if seq in self._replies:
-                    return self._replies.pop(seq)
-            if self.error is not None or not (self.proc and self.proc.poll() is None):
-                raise RuntimeError(f"learner process down: {self.error or 'exited'}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"learner process did not answer {kind!r} within {timeout:.0f} s")
-            time.sleep(0.005)
+                self._waiting.discard(seq)
+
+    def _deliver(self, seq: int, reply) -> None:
+        """Hand a reply to the request waiting for it; one nobody waits for any more (its request
+        timed out or failed) is dropped, and a spooled state closed: its disk space freed at once."""
+        with self._reply_cv:
+            if seq in self._waiting:
+                self._replies[seq] = reply
+                self._reply_cv.notify_all()
+                return
+        self.late_replies += 1
+        if hasattr(reply, "close"):
+            reply.close()
 
     def abort(self) -> None:
         try:
@@ -304,14 +324,10 @@ class LearnerProcess:
                     while self.log and self.log[0][1] <= upto:
                         self.log.popleft()
                 elif kind == "state":   # a requested state (a save): its payload spooled to disk, read back
-                    buf = receive_spooled(conn)   # once as the save's tensors (one copy in RAM, not two)
-                    with self._reply_cv:
-                        self._replies[int(msg[1])] = buf
-                        self._reply_cv.notify_all()
+                    # read back once as the save's tensors (one copy in RAM, not two)
+                    self._deliver(int(msg[1]), receive_spooled(conn))
                 elif kind == "reply":
-                    with self._reply_cv:
-                        self._replies[int(msg[1])] = msg[2]
-                        self._reply_cv.notify_all()
+                    self._deliver(int(msg[1]), msg[2])
                 elif kind == "fatal":
                     self.error = msg[1].strip().splitlines()[-1] if msg[1].strip() else "learner failed"
                     self.traceback = msg[1]

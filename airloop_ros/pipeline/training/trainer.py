@@ -353,6 +353,9 @@ class Trainer(StateKeeping):
     def _spawn(self, replay: bool = False) -> None:
         """(Re)start the learner process: from the current learner (fresh), or from the last restore
         point with the newest snapshot's weights and the log replayed (a restart)."""
+        # up from its start: a state and a replay take seconds to stream, and a learner that is
+        # killed STABLE_S after it was started has been healthy (its back-off starts over)
+        self._up_since = time.monotonic()
         r = self.remote
         if r is None:
             r = self.remote = LearnerProcess(self.config, self.latest.model,
@@ -373,7 +376,6 @@ class Trainer(StateKeeping):
             r.restore_version = int(self.learner.version)
             self.learner.memory.clear()   # the child holds it now; this copy would only cost RAM
         self.learner_down = None
-        self._up_since = time.monotonic()
         self._held_sent = False   # a new child starts unheld
 
     def _on_remote_events(self, counts: dict, events: list) -> None:

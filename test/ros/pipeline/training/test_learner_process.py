@@ -82,6 +82,32 @@ def test_a_save_holds_the_childs_learner_and_memory(rig, tmp_path):
         assert torch.allclose(v, _weights(r.trainer.latest.model)[k]), k
 
 
+def test_a_state_that_comes_after_its_request_gave_up_is_dropped_and_its_file_closed(rig, monkeypatch, tmp_path):
+    from airloop_ros.pipeline.training import learner_process
+    spooled = []
+
+    def spool(conn):   # the real receiver; the test keeps the files it made
+        fh = real(conn)
+        spooled.append(fh)
+        return fh
+    real = learner_process.receive_spooled
+    monkeypatch.setattr(learner_process, "receive_spooled", spool)
+    r = rig(**PROCESS, **{"state.directory": str(tmp_path)})
+    r.start()
+    r.push_lap()
+    wait_for(lambda: _counts(r).get("train_steps_owed_done", 0) == 8, 60, "the 8 owed steps")
+    remote = r.trainer.remote
+    with pytest.raises(RuntimeError, match="did not answer 'state'"):
+        r.trainer.call(lambda: remote.request("state", True, timeout=0.0), 60)
+    wait_for(lambda: r.trainer.call(lambda: (remote.poll(), remote.late_replies)[1], 10) == 1, 30,
+             "the late state")
+    assert remote._replies == {} and remote._waiting == set()
+    late = [fh for fh in spooled if fh is not remote.restore]
+    assert late and all(fh.closed for fh in late)
+    out = r.trainer.call(lambda: r.trainer.save("s.ckpt", include_memory=False), 60)   # later requests still answered
+    assert out["model_version"] >= 8
+
+
 def test_memory_operations_count_the_same_in_both_modes(rig):
     counts = {}
     for mode in ("thread", "process"):
