@@ -8,9 +8,10 @@
       freeze_stages: 5            # train the last four backbone stages + head: across the conditions of one
                                   # site that is what learns the change (docs/results/sessions_tuning)
     training:
-      mode: "process"             # steps that heavy keep up at 10 Hz in a learner process of their own, not in
-                                  # a thread of the node (owed steps done 0.95 against 0.83, candidate p99
-                                  # 131 ms against 272 ms: docs/results/training_rate)
+      mode: "process"             # steps that heavy keep up at 10 Hz in a learner process of their own: on a
+                                  # busy machine the node's thread did fewer of the owed steps in every run,
+                                  # on an idle one both did all; a learner's crash stays out of the node
+                                  # (docs/results/training_rate)
       store: "features"           # cache the frozen trunk's output (needs freeze_stages > 0)
       min_frames: 24
       snapshot_every_steps: 5

@@ -157,6 +157,30 @@ def test_a_dead_learner_is_restarted_with_its_memory_and_the_node_keeps_the_last
     wait_for(lambda: r.trainer.version == 16 and r.trainer.memory_fill() == 32, 20, "version and memory")
 
 
+def test_the_restart_back_off_doubles_on_quick_deaths_and_starts_over_once_a_learner_stays_up(rig, monkeypatch):
+    from airloop_ros.pipeline.training import learner_process, trainer as trainer_module
+    monkeypatch.setattr(trainer_module, "STABLE_S", 8.0)   # far longer than a restart takes here
+    starts = []
+    real_start = learner_process.LearnerProcess.start
+
+    def start(self, *a, **kw):   # when each start began: the learner counts as up from then
+        starts.append(time.monotonic())
+        return real_start(self, *a, **kw)
+    monkeypatch.setattr(learner_process.LearnerProcess, "start", start)
+    r = rig(**PROCESS)   # process_restart_s 0.1
+    r.start()
+    wait_for(lambda: r.trainer.learner_pid() is not None, 30, "the learner")
+    for n in (1, 2):   # each killed at once: the wait before the next restart doubles
+        pid = r.trainer.learner_pid()
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: _counts(r).get("learner_restarts", 0) == n and r.trainer.learner_pid() not in (None, pid),
+                 30, f"restart {n}")
+        assert r.trainer._backoff == pytest.approx(0.1 * 2 ** n)
+        assert r.trainer._up_since <= starts[-1]   # up from the start of its start, not from its end
+    wait_for(lambda: r.trainer._backoff == pytest.approx(0.1), 30, "the back-off starting over")
+    assert time.monotonic() - r.trainer._up_since > 8.0
+
+
 def test_consolidation_runs_the_steps_in_either_mode_and_an_interrupt_ends_it(rig):
     for mode in ("thread", "process"):
         r = rig(**{**PROCESS, "training.mode": mode, "training.steps_per_keyframe": 0.0001})
