@@ -92,6 +92,7 @@ def training_status(name: str, s: dict, training: TrainingConfig) -> DiagnosticS
         ("learner_restarts", c.get("learner_restarts", 0)),
         ("learner_keyframes_lost", c.get("learner_keyframes_lost", 0)),
         ("learner_steps_carried", c.get("learner_steps_carried", 0)),
+        ("learner_late_replies", c.get("learner_late_replies", 0)),
         ("steps", c.get("train_steps", 0)),
         ("steps_owed", c.get("train_steps_owed", 0)),
         ("steps_owed_done", c.get("train_steps_owed_done", 0)),

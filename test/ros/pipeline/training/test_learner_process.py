@@ -102,6 +102,7 @@ def test_a_state_that_comes_after_its_request_gave_up_is_dropped_and_its_file_cl
     wait_for(lambda: r.trainer.call(lambda: (remote.poll(), remote.late_replies)[1], 10) == 1, 30,
              "the late state")
     assert remote._replies == {} and remote._waiting == set()
+    wait_for(lambda: _counts(r).get("learner_late_replies", 0) == 1, 10, "the late reply counted")
     late = [fh for fh in spooled if fh is not remote.restore]
     assert late and all(fh.closed for fh in late)
     out = r.trainer.call(lambda: r.trainer.save("s.ckpt", include_memory=False), 60)   # later requests still answered
