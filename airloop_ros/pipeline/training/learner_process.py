@@ -75,7 +75,7 @@ class LearnerProcess:
     def __init__(self, config: NodeConfig, template: torch.nn.Module, log_size: int, on_events=None,
                  on_snapshot=None):
         self.config = config   # the child gets its flat form (to_params) and builds its learner from it
-        self.on_events = on_events       # (counts, events) from each progress message
+        self.on_events = on_events       # (counts, events) from each progress message; a dropped late reply counts there too
         self.on_snapshot = on_snapshot   # (Snapshot) for each new snapshot
         self.template = template   # eval-mode model the snapshots are copies of
         self.layout = weight_layout(template)
@@ -98,7 +98,6 @@ class LearnerProcess:
         self.last_losses: dict = {}
         self.error: str | None = None
         self.lost = 0
-        self.late_replies = 0   # replies that came after their request gave up (dropped)
         self.carry = (0.0, 0.0)   # the step credit and owed phase the child last reported: what a restart carries
         self.restore = None   # the learner state a restart starts from, a spooled file (weights: the node's newest)
         self.traceback: str | None = None
@@ -278,9 +277,10 @@ class LearnerProcess:
                 self._replies[seq] = reply
                 self._reply_cv.notify_all()
                 return
-        self.late_replies += 1
         if hasattr(reply, "close"):
             reply.close()
+        if self.on_events is not None:
+            self.on_events({"learner_late_replies": 1}, [])
 
     def abort(self) -> None:
         try:

@@ -119,7 +119,6 @@ class Trainer(StateKeeping):
         self._saved_marker = (self.version, len(retrieval.db))
         self.learner_down: str | None = None
         self._restart_at = 0.0
-        self._late_counted = 0
         self._backoff = float(self.training_cfg.process_restart_s)
         self._up_since = 0.0
         self._consolidated_at: float | None = None   # last_image() when idle time was last used
@@ -395,10 +394,6 @@ class Trainer(StateKeeping):
     def _poll_remote(self) -> None:
         r = self.remote
         r.poll()
-        late = r.late_replies - self._late_counted
-        if late > 0:   # a reply whose request had given up (a save that timed out): dropped, counted
-            self.stats.count("learner_late_replies", late)
-        self._late_counted = r.late_replies
         now = time.monotonic()
         if r.error is not None and self.learner_down is None:
             self.learner_down = r.error

@@ -99,10 +99,8 @@ def test_a_state_that_comes_after_its_request_gave_up_is_dropped_and_its_file_cl
     remote = r.trainer.remote
     with pytest.raises(RuntimeError, match="did not answer 'state'"):
         r.trainer.call(lambda: remote.request("state", True, timeout=0.0), 60)
-    wait_for(lambda: r.trainer.call(lambda: (remote.poll(), remote.late_replies)[1], 10) == 1, 30,
-             "the late state")
-    assert remote._replies == {} and remote._waiting == set()
-    wait_for(lambda: _counts(r).get("learner_late_replies", 0) == 1, 10, "the late reply counted")
+    wait_for(lambda: _counts(r).get("learner_late_replies", 0) == 1, 30, "the late state, counted")
+    assert r.trainer.call(lambda: (remote._replies, remote._waiting), 10) == ({}, set())
     late = [fh for fh in spooled if fh is not remote.restore]
     assert late and all(fh.closed for fh in late)
     out = r.trainer.call(lambda: r.trainer.save("s.ckpt", include_memory=False), 60)   # later requests still answered
