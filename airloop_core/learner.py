@@ -3,6 +3,7 @@
 One training step (paper Sec. IV, reference code's schedule)::
 
     slots  = sampler.sample(memory, n)                   # n triplets -> 3n items
+                                                         # (negative_pool > 1: the hardest of a pool, .memory.mining)
     d      = model(items)                                # [anchors, positives, negatives]
     L      = L_triplet(d) + sum_r lambda_r L_r(d)        # methods.METHODS[method]
     L.backward(); hooks; SGD step; hooks
@@ -74,6 +75,7 @@ from .losses.base import capture_raw
 from .losses.distill import Distillation
 from .memory import SimilarityMemory, TripletSampler
 from .memory.frame_meta import FrameMeta
+from .memory.mining import hardest_candidates
 from .methods import build_regularizers
 from .model import build_model, frames_to_tensor
 from .model.embed import embed_frames, trunk_features
@@ -130,7 +132,7 @@ class LifelongLearner(LearnerCheckpoint):
             item_shape, item_dtype = self.model.trunk_output_shape(), np.float16
         self.labeler = labeler
         self.memory = SimilarityMemory(self.memory_capacity, item_shape, item_dtype, labeler, self.cross_env)
-        self.sampler = TripletSampler(self.seed, self.triplets_per_step)
+        self.sampler = TripletSampler(self.seed, self.triplets_per_step, self.negative_pool)
         for r in self.regularizers:
             if isinstance(r, Distillation):
                 r.memo_items = self.memory_capacity   # teacher outputs of up to one memory's items
@@ -140,6 +142,7 @@ class LifelongLearner(LearnerCheckpoint):
         self.env_active = False
         self.environments: list[str] = []   # names of the environments begun, in order
         self.last_timings: dict[str, float] = {}
+        self.last_triplets: np.ndarray | None = None   # (3, n) slots of the last step: anchors, positives, negatives
         self._mem_lock = threading.RLock()
         self._model_lock = threading.RLock()
         # MAS and raw-space KD need the descriptors before L2 normalisation.
@@ -252,18 +255,21 @@ class LifelongLearner(LearnerCheckpoint):
         with self._mem_lock:
             if len(self.memory) < self.min_frames:
                 return None
-            trip = self.sampler.sample(self.memory, self.triplets_per_step)
-            if trip is None:
+            drawn = self.sampler.draw(self.memory, self.triplets_per_step)
+            if drawn is None:
                 return None
-            items = self.memory.items(np.concatenate(trip))
+            pool = _Pool(self.memory, drawn)
         n = self.triplets_per_step
         with self._model_lock:
-            x = self._items_to_input(items)
-            t1 = time.perf_counter()
             if not self.model.training:
                 # train() walks every module (longer than the head's forward with f8); the model's
                 # modes change only through train()/eval()/set_bn_mode, which set the flag read here.
                 self.model.train()
+            slots = pool.triplet_slots(self._pool_descriptors)
+            self.last_triplets = slots.reshape(3, n)
+            items = pool.items_of(slots)
+            x = self._items_to_input(items)
+            t1 = time.perf_counter()
             # The frozen trunk runs once (no graph); teachers then only run the head on its output.
             feats = x if self.store == "features" else self.model.trunk(x)
             with contextlib.ExitStack() as stack:
@@ -296,7 +302,12 @@ class LifelongLearner(LearnerCheckpoint):
                 r.after_step(self.model, batch)
             self.version += 1
             del batch, cap
+            if pool.mined:
+                pool.learned(slots, d.detach())
             t6 = time.perf_counter()
+        if pool.mined:
+            with self._mem_lock:
+                pool.keep(self.memory)
         out = {"triplet": float(trip_loss.detach())}
         out.update({k: float(v.detach()) for k, v in terms.items()})
         # Summed again now: a term may complete its value in add_grad (after the backward of total).
@@ -308,6 +319,26 @@ class LifelongLearner(LearnerCheckpoint):
                              "backward": t4 - t3, "importance": t5 - t4, "update": t6 - t5,
                              "step": t6 - t0}
         return out
+
+    def set_negative_pool(self, k: int) -> None:
+        """Draw ``k`` candidate negatives per anchor from the next step on (1: uniform negatives)."""
+        k = positive_int("negative_pool", k)
+        with self._mem_lock:
+            self.negative_pool = self.sampler.negative_pool = k
+
+    def _pool_descriptors(self, items: np.ndarray) -> np.ndarray:
+        """Descriptors of memory items for mining (no graph, running BatchNorm statistics untouched)."""
+        x = self._items_to_input(items)
+        with torch.no_grad():
+            restore = self.bn_mode == "train"   # batch statistics would move the running ones
+            if restore:
+                self.model.eval()
+            try:
+                feats = x if self.store == "features" else self.model.trunk(x)
+                return self.model.head(feats).float().cpu().numpy()
+            finally:
+                if restore:
+                    self.model.train()
 
     # ------------------------------------------------------------------ environments
     def begin_environment(self, name: str) -> None:
@@ -365,3 +396,66 @@ class LifelongLearner(LearnerCheckpoint):
         return (f"LifelongLearner(method={self.method!r}, backbone={self.model_cfg['backbone']!r}, "
                 f"store={self.store!r}, env={self.env_name!r}, version={self.version}, "
                 f"memory={len(self.memory)}/{self.memory_capacity})")
+
+
+class _Pool:
+    """One step's draw (anchors, positives, each anchor's candidate negatives) and what mining needs of
+    the memory, copied under the memory lock so that the model's work runs without it."""
+
+    def __init__(self, memory: SimilarityMemory, drawn) -> None:
+        self.anchors, self.positives, cands = drawn
+        self.cands = cands
+        self.mined = cands.shape[1] > 1
+        if not self.mined:
+            self.slots = np.concatenate([self.anchors, self.positives, cands[:, 0]])
+            self.items = memory.items(self.slots)
+            return
+        self.slots = np.unique(np.concatenate([self.anchors, self.positives, cands.ravel()]))
+        self.item_of = {int(s): k for k, s in enumerate(self.slots)}
+        self.items = memory.items(self.slots)
+        self.ids = memory.ids[self.slots].copy()
+        self.desc = memory.descriptors(self.slots)
+        self.fresh: dict[int, np.ndarray] = {}   # slot -> descriptor computed this step
+
+    def _rows(self, slots: np.ndarray) -> np.ndarray:
+        return np.array([self.item_of[int(s)] for s in np.asarray(slots).reshape(-1)], np.int64)
+
+    def items_of(self, slots: np.ndarray) -> np.ndarray:
+        return self.items if not self.mined else self.items[self._rows(slots)]
+
+    def triplet_slots(self, describe) -> np.ndarray:
+        """The step's 3n slots: the anchors, the positives, then each anchor's negative (with a pool,
+        the hardest candidate; ``describe(items)`` computes the descriptors the memory lacks)."""
+        if not self.mined:
+            return self.slots
+        n, k = self.cands.shape
+        need = np.unique(np.concatenate([self.anchors, self.cands.ravel()]))
+        rows = self._rows(need)
+        if self.desc is None:
+            self.desc = np.full((len(self.slots), 0), np.nan, np.float32)
+        missing = rows if self.desc.shape[1] == 0 else rows[~np.isfinite(self.desc[rows]).all(axis=1)]
+        if missing.size:
+            d = describe(self.items[missing])
+            if self.desc.shape[1] == 0:
+                self.desc = np.full((len(self.slots), d.shape[1]), np.nan, np.float32)
+            self.desc[missing] = d
+            self.fresh.update({int(self.slots[r]): d[j] for j, r in enumerate(missing)})
+        a = self.desc[self._rows(self.anchors)]
+        c = self.desc[self._rows(self.cands)].reshape(n, k, -1)
+        pick = hardest_candidates(a, c)
+        return np.concatenate([self.anchors, self.positives, self.cands[np.arange(n), pick]])
+
+    def learned(self, slots: np.ndarray, descriptors: torch.Tensor) -> None:
+        """The step's own descriptors (before its update) are the newest of its items."""
+        d = descriptors.float().cpu().numpy()
+        self.fresh.update({int(s): d[j] for j, s in enumerate(slots)})
+
+    def keep(self, memory: SimilarityMemory) -> None:
+        """Hand the descriptors computed this step to the memory (slots still holding the same frame)."""
+        if not self.fresh:
+            return
+        slots = np.fromiter(self.fresh, np.int64, len(self.fresh))
+        d = np.stack([self.fresh[int(s)] for s in slots])
+        ok = np.isfinite(d).all(axis=1)   # a diverged step's NaN is not kept (nor raised in the step)
+        if ok.any():
+            memory.set_descriptors(slots[ok], self.ids[self._rows(slots[ok])], d[ok])

@@ -47,6 +47,8 @@ class LearnerConfig:
     take theirs from here. ``lambdas`` / ``method_options`` / ``variant`` go to
     ``methods.build_regularizers`` (e.g. ``lambdas={'rmas': 50}``,
     ``method_options={'rmas': {'every': 2}}``, ``variant='reference'``).
+    ``negative_pool``: candidate negatives drawn per anchor, of which a step trains on the one most
+    like the anchor (1: the uniform negative of the paper; :mod:`airloop_core.memory.mining`).
     ``cross_env`` is the memory's policy for frames of different environments
     when the memory is not reset per environment. ``bn_mode``: 'train' | 'frozen'
     (``airloop_core.learner``'s docstring); None = ``model_cfg['bn_mode']`` when given, else 'train'.
@@ -57,6 +59,7 @@ class LearnerConfig:
     lr: float = 2e-3
     momentum: float = 0.0
     triplets_per_step: int = 4
+    negative_pool: int = 1
     min_frames: int = 32
     seed: int = 0
     lambdas: dict = field(default_factory=dict)
@@ -85,6 +88,7 @@ class LearnerConfig:
             raise ValueError(f"momentum must be < 1, got {self.momentum!r}")
         self.margin = finite("margin", self.margin, lo=-math.inf)
         self.triplets_per_step = positive_int("triplets_per_step", self.triplets_per_step)
+        self.negative_pool = positive_int("negative_pool", self.negative_pool)
         self.min_frames = positive_int("min_frames", self.min_frames)
         self.memory_capacity = positive_int("memory_capacity", self.memory_capacity)
         self.seed = int(self.seed)

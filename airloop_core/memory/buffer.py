@@ -18,6 +18,10 @@ scenes), or ``'label'`` (ask the labeler, e.g. frame-aligned Nordland seasons).
 The learner normally ``clear()``s the memory per environment (reference code).
 
 Checkpoints of the memory (``state_dict`` / ``load_state_dict``) are :mod:`.memory_state`.
+
+Descriptors: a learner that mines negatives (:mod:`.mining`) keeps each slot's last descriptor here
+(``set_descriptors``), so a push, ``clear`` or a load forgets it with the item it belongs to. They
+are derived data, recomputed when missing, and not part of a checkpoint.
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ class SimilarityMemory(MemoryState):
             h, w = labeler.depth_shape
             self._depth = np.full((m, h, w), np.nan, dtype=np.float32)
         self._S = np.full((m, m), UNKNOWN, dtype=np.int8)
+        self._desc: np.ndarray | None = None   # (m, D) float32, NaN rows unknown; allocated at first use
         self._pos = np.zeros(m, dtype=np.int32)
         self._neg = np.zeros(m, dtype=np.int32)
         self._env_names: list[str] = []
@@ -144,6 +149,36 @@ class SimilarityMemory(MemoryState):
         """Copy of the items at ``slots`` (any integer array shape)."""
         return self._items[self._check_slots(slots)]
 
+    def descriptors(self, slots) -> np.ndarray | None:
+        """Copy of the last descriptors set for ``slots`` (shape ``slots.shape + (D,)``; NaN rows for a
+        slot without one), or None when none was ever set since the memory was built, cleared or loaded."""
+        s = self._check_slots(slots)
+        return None if self._desc is None else self._desc[s]
+
+    def set_descriptors(self, slots, ids, descriptors) -> int:
+        """Keep ``descriptors`` (k, D) as the current ones of ``slots`` (k,), each only while the slot
+        still holds the frame of ``ids`` (k,): a slot overwritten or a memory cleared since the caller
+        read it is skipped. Returns how many were kept. ValueError for mismatched shapes, a
+        dimension other than the one kept so far, or non-finite values."""
+        slots = np.asarray(slots, np.int64).reshape(-1)
+        ids = np.asarray(ids, np.uint64).reshape(-1)
+        d = np.asarray(descriptors, np.float32)
+        if d.ndim != 2 or d.shape[0] != slots.size or ids.size != slots.size:
+            raise ValueError(f"set_descriptors needs (k,) slots and ids with (k, D) descriptors, got "
+                             f"{slots.shape}, {ids.shape}, {d.shape}")
+        if not np.isfinite(d).all():
+            raise ValueError("set_descriptors: descriptors must be finite")
+        if self._desc is not None and d.shape[1] != self._desc.shape[1]:
+            raise ValueError(f"set_descriptors: dimension {d.shape[1]}, the memory keeps {self._desc.shape[1]}")
+        keep = (slots >= 0) & (slots < self._size)
+        keep[keep] &= self._id[slots[keep]] == ids[keep]
+        if not keep.any():
+            return 0
+        if self._desc is None:
+            self._desc = np.full((self.capacity, d.shape[1]), np.nan, np.float32)
+        self._desc[slots[keep]] = d[keep]
+        return int(keep.sum())
+
     def meta(self, slot: int) -> FrameMeta:
         """FrameMeta stored at ``slot`` (depth: the labeler-reduced map)."""
         s = int(self._check_slots(np.int64(slot)))
@@ -170,6 +205,7 @@ class SimilarityMemory(MemoryState):
         self._has_index.fill(False)
         if self._depth is not None:
             self._depth.fill(np.nan)
+        self._desc = None
         self._env_names = []
         self._env_codes = {}
         self._size = 0
@@ -233,6 +269,8 @@ class SimilarityMemory(MemoryState):
         self._index[slot] = 0 if meta.index is None else int(meta.index)
         if self._depth is not None:
             self._depth[slot] = np.nan if depth is None else depth
+        if self._desc is not None:
+            self._desc[slot] = np.nan
         self._head = (slot + 1) % self.capacity
         self._size = n_after
         self._pushes += 1

@@ -3,7 +3,9 @@
 :class:`MemoryState` is a mixin of :class:`.buffer.SimilarityMemory` (its state is set up there).
 ``state_dict`` saves the stored slots and the relations as computed; ``load_state_dict`` restores
 them without relabelling, after refusing a state whose capacity, items, ``cross_env`` policy or
-labeler would make the saved relations disagree with the ones future pushes compute.
+labeler would make the saved relations disagree with the ones future pushes compute. The mining
+descriptors, when the memory has any, are saved too (``descriptors``, optional: a state without them
+loads with none), so that a resumed learner mines what the uninterrupted one would.
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class MemoryState:
         }
         if self._depth is not None:
             sd["depth"] = self._depth[:n].copy()
+        if self._desc is not None:
+            sd["descriptors"] = self._desc[:n].copy()
         return sd
 
     def load_state_dict(self, sd: dict, strict_labeler: bool = True) -> None:
@@ -97,6 +101,10 @@ class MemoryState:
             "index": (n,),
             "has_index": (n,),
         }
+        if sd.get("descriptors") is not None:
+            d = np.asarray(sd["descriptors"])
+            if d.ndim != 2 or d.shape[0] != n or not np.issubdtype(d.dtype, np.floating):
+                raise ValueError(f"memory state 'descriptors' must be a float (size, D) array, got {d.dtype} {d.shape}")
         if self._depth is not None:
             if "depth" not in sd:
                 raise KeyError("memory state_dict is missing 'depth' (the labeler needs depth)")
@@ -119,6 +127,9 @@ class MemoryState:
         self._has_index[:n] = sd["has_index"]
         if self._depth is not None:
             self._depth[:n] = sd["depth"]
+        if sd.get("descriptors") is not None:
+            self._desc = np.full((self.capacity, np.shape(sd["descriptors"])[1]), np.nan, np.float32)
+            self._desc[:n] = sd["descriptors"]
         for k, name in enumerate(np.asarray(sd["env"]).tolist()):
             code = self._env_codes.get(name)
             if code is None:

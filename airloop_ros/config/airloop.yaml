@@ -121,6 +121,9 @@
       margin: 0.1
       # Anchors per step (each with one positive, one negative). Range [1, 1024].
       triplets_per_step: 4
+      # Candidate negatives drawn per anchor; a step trains on the one whose descriptor is most like
+      # the anchor's (1: a uniform negative, as the paper). Range [1, 256].
+      negative_pool: 1
       # No training until the memory holds this many keyframes. Range [1, 1000000].
       min_frames: 32
       # Replay memory size (FIFO, per environment). Range [2, 1000000].

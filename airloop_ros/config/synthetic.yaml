@@ -13,6 +13,8 @@
                                   # on an idle one both did all; a learner's crash stays out of the node
                                   # (docs/results/training_rate)
       store: "features"           # cache the frozen trunk's output (needs freeze_stages > 0)
+      negative_pool: 8            # train on the hardest of 8 drawn negatives: half the uniform ones teach
+                                  # nothing (docs/results/sessions_mining)
       min_frames: 24
       snapshot_every_steps: 5
     reembed:

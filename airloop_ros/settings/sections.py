@@ -94,6 +94,7 @@ class TrainingConfig(Section):
     momentum: float
     margin: float
     triplets_per_step: int
+    negative_pool: int
     min_frames: int
     memory_capacity: int
     memory_max_ram_share: float

@@ -62,6 +62,9 @@ LEARNING: tuple[ParamSpec, ...] = (
              default=TUNED["margin"]),
     _learner("training.triplets_per_step", "triplets_per_step", "Anchors per step (each with one positive, one "
              "negative).", 1, 1024),
+    _learner("training.negative_pool", "negative_pool", "Candidate negatives drawn per anchor; a step trains "
+             "on the one whose descriptor is most like the anchor's (1: a uniform negative, as the paper).",
+             1, 256),
     _learner("training.min_frames", "min_frames", "No training until the memory holds this many keyframes.",
              1, 1000000),
     _learner("training.memory_capacity", "memory_capacity", "Replay memory size (FIFO, per environment).",

@@ -350,6 +350,7 @@ def _run_two_envs(lrn, steps_a=3, steps_b=2):
     ("airloop", {}),
     ("si", {"momentum": 0.9}),
     ("ifgir", {"model_cfg": dict(TINY, freeze_stages=1), "store": "features"}),
+    ("airloop", {"negative_pool": 4}),   # the mining descriptors travel with the memory
 ])
 def test_checkpoint_resume_is_bit_exact(tmp_path, method, kw):
     ref = _learner(method=method, **kw)
@@ -423,3 +424,59 @@ def test_checkpoint_refuses_truncated_or_corrupt_files(tmp_path):
     # atomic save: no temporary files are left behind
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         ["good.pt", "trunc.pt", "hdr.pt", "flip.pt", "junk.pt"])
+
+
+# --------------------------------------------------------------------------- negative mining
+def _fixed_draw(lrn):
+    """The learner's next draw, returned again at every call (the candidates the test knows)."""
+    drawn = lrn.sampler.draw(lrn.memory)
+    lrn.sampler.draw = lambda memory, n=None: drawn
+    return drawn
+
+
+@pytest.mark.parametrize("kw", [{}, {"model_cfg": dict(TINY, freeze_stages=1), "store": "features"}])
+def test_a_pool_trains_on_the_candidate_most_like_its_anchor(kw):
+    lrn = _learner(method="finetune", negative_pool=6, bn_mode="frozen", **kw)
+    _push_env(lrn, "a", seed=1)
+    a, p, cands = _fixed_draw(lrn)
+    rng = np.random.default_rng(0)
+    n = len(lrn.memory)
+    d = rng.normal(size=(n, 32)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert lrn.memory.set_descriptors(np.arange(n), lrn.memory.ids, d) == n
+    want = cands[np.arange(len(a)), np.argmax(np.einsum("nkd,nd->nk", d[cands], d[a]), axis=1)]
+    lrn.model.eval()
+    with torch.no_grad():
+        before = lrn.model.head(lrn._items_to_input(lrn.memory.items(np.arange(n))) if lrn.store == "features"
+                                else lrn.model.trunk(lrn._items_to_input(lrn.memory.items(np.arange(n))))).numpy()
+    assert lrn.step() is not None
+    np.testing.assert_array_equal(lrn.last_triplets, np.stack([a, p, want]))
+    # the step's items now hold the step's own descriptors (the model before its update); the rest keep theirs
+    kept = lrn.memory.descriptors(np.arange(n))
+    used = np.unique(lrn.last_triplets)
+    np.testing.assert_allclose(kept[used], before[used], atol=1e-5)
+    rest = np.setdiff1d(np.arange(n), used)
+    np.testing.assert_array_equal(kept[rest], d[rest])
+
+
+def test_a_pool_describes_the_candidates_the_memory_has_no_descriptor_for():
+    # BatchNorm trained: the candidates are described in eval mode, so the running statistics move
+    # with the step alone, as in a twin whose memory already had those descriptors.
+    lrn, twin = (_learner(method="finetune", negative_pool=6) for _ in range(2))
+    for x in (lrn, twin):
+        _push_env(x, "a", seed=1)
+    a, p, cands = _fixed_draw(lrn)
+    twin.sampler.draw = lrn.sampler.draw
+    n = len(lrn.memory)
+    assert lrn.memory.descriptors(np.arange(n)) is None
+    lrn.model.eval()
+    with torch.no_grad():
+        d = lrn.model(lrn._items_to_input(lrn.memory.items(np.arange(n)))).numpy()
+    twin.memory.set_descriptors(np.arange(n), twin.memory.ids, d)
+    want = cands[np.arange(len(a)), np.argmax(np.einsum("nkd,nd->nk", d[cands], d[a]), axis=1)]
+    assert lrn.step() is not None and twin.step() is not None
+    np.testing.assert_array_equal(lrn.last_triplets[2], want)
+    np.testing.assert_array_equal(twin.last_triplets, lrn.last_triplets)
+    assert np.isfinite(lrn.memory.descriptors(np.unique(np.concatenate([a, cands.ravel()])))).all()
+    for (k, v), (k2, v2) in zip(lrn.model.state_dict().items(), twin.model.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2), k

@@ -322,3 +322,57 @@ def test_share_negatives_makes_a_verified_older_view_an_anchor_of_its_own():
     assert mem.negative_counts[old] == 2 and mem.negative_counts[mem.slot_of(2)] == before + 1
     assert old in TripletSampler().valid_anchors(mem)
     assert mem.share_negatives(0, 100) == 0 and mem.share_negatives(0, 999) == 0  # idempotent; unknown id
+
+
+def test_descriptors_belong_to_the_frame_in_the_slot():
+    m = SimilarityMemory(3, SHAPE, np.uint8, FrameOffsetLabeler())
+    for k in range(3):
+        m.push(item(k), FrameMeta(id=10 + k, stamp=float(k), index=k))
+    assert m.descriptors(np.arange(3)) is None                       # none set yet
+    d = np.eye(3, 5, dtype=np.float32)
+    assert m.set_descriptors([0, 1, 2], [10, 11, 99], d) == 2         # slot 2 holds id 12, not 99
+    got = m.descriptors(np.arange(3))
+    np.testing.assert_array_equal(got[:2], d[:2])
+    assert np.isnan(got[2]).all()
+    m.push(item(3), FrameMeta(id=13, stamp=3.0, index=3))             # overwrites slot 0
+    got = m.descriptors(np.arange(3))
+    assert np.isnan(got[0]).all() and np.array_equal(got[1], d[1])
+    assert m.set_descriptors([0], [10], d[:1]) == 0                   # id 10 left with its slot
+    m.clear()
+    m.push(item(0), FrameMeta(id=11, stamp=0.0, index=0))
+    assert m.descriptors(np.arange(1)) is None                        # clear forgets them
+
+
+def test_set_descriptors_refuses_bad_input_unchanged():
+    m = SimilarityMemory(2, SHAPE, np.uint8, FrameOffsetLabeler())
+    for k in range(2):
+        m.push(item(k), FrameMeta(id=k, stamp=float(k), index=k))
+    m.set_descriptors([0], [0], np.ones((1, 4)))
+    for slots, ids, d, match in [([0, 1], [0], np.ones((2, 4)), "slots and ids"),
+                                 ([1], [1], np.full((1, 4), np.nan), "finite"),
+                                 ([1], [1], np.ones((1, 3)), "dimension")]:
+        with pytest.raises(ValueError, match=match):
+            m.set_descriptors(slots, ids, d)
+    assert np.isnan(m.descriptors(np.array([1]))).all()
+
+
+
+def test_descriptors_travel_with_the_state_and_a_state_without_them_loads_with_none():
+    m = SimilarityMemory(3, SHAPE, np.uint8, FrameOffsetLabeler())
+    for k in range(2):
+        m.push(item(k), FrameMeta(id=k, stamp=float(k), index=k))
+    m.set_descriptors([1], [1], np.full((1, 4), 0.5))
+    sd = m.state_dict()
+    back = SimilarityMemory(3, SHAPE, np.uint8, FrameOffsetLabeler())
+    back.load_state_dict(sd)
+    got = back.descriptors(np.arange(2))
+    assert np.isnan(got[0]).all() and np.array_equal(got[1], np.full(4, 0.5, np.float32))
+    back.push(item(2), FrameMeta(id=2, stamp=2.0, index=2))          # a new slot has none
+    assert np.isnan(back.descriptors(np.array([2]))).all()
+    del sd["descriptors"]
+    back.load_state_dict(sd)
+    assert back.descriptors(np.arange(2)) is None
+    sd["descriptors"] = np.ones((5, 4))
+    with pytest.raises(ValueError, match="descriptors"):
+        back.load_state_dict(sd)
+    assert back.descriptors(np.arange(2)) is None                     # refused: unchanged

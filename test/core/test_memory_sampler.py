@@ -109,3 +109,33 @@ def test_sampler_validation():
         TripletSampler().sample(memory_with([0, 1, 10]), 0)
     with pytest.raises(KeyError, match="rng_state"):
         TripletSampler().load_state_dict({"seed": 0, "triplets_per_step": 4})
+
+
+def test_a_pool_of_one_draws_what_sample_draws():
+    m = memory_with([0, 2, 4, 3, 20, 21, 40, 41], labeler=FrameOffsetLabeler(4, 5))
+    s, t = TripletSampler(seed=5), TripletSampler(seed=5)
+    for _ in range(20):
+        a, p, c = s.draw(m)
+        got = t.sample(m)
+        assert c.shape == (4, 1)
+        for x, y in zip((a, p, c[:, 0]), got):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_a_pool_draws_negatives_of_each_anchor_uniformly():
+    # slot 0 (index 0) has negatives 4..7 (indices 20, 21, 40, 41)
+    m = memory_with([0, 2, 4, 3, 20, 21, 40, 41], labeler=FrameOffsetLabeler(4, 5))
+    s = TripletSampler(seed=2, negative_pool=6)
+    a, p, c = s.draw(m, 4000)
+    assert c.shape == (4000, 6) and c.dtype == np.int64
+    S = m.relations
+    assert np.all(S[a[:, None], c] == NEGATIVE) and np.all(S[a, p] == POSITIVE)
+    sel = c[a == 0].ravel()
+    counts = np.bincount(sel, minlength=8)[4:8]
+    assert np.all(np.abs(counts - sel.size / 4) < 5 * np.sqrt(sel.size * 3 / 16))
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_a_bad_pool_is_refused(bad):
+    with pytest.raises(ValueError, match="negative_pool"):
+        TripletSampler(negative_pool=bad)

@@ -49,8 +49,9 @@ STATE_KIND = "airloop_node_state"
 LOCK_SUFFIX = ".lock"
 STATE_FORMAT = 1
 DEFAULT_STATE_DIRECTORY = "~/.ros/airloop"
-# Learner parameters a state must agree on (or adopt); the seed only shapes a fresh start.
-_COMPARED = tuple(s for s in PARAMS if s.learner_field and s.learner_field != "seed")
+# Learner parameters a state must agree on (or adopt); the seed only shapes a fresh start, and the
+# node's negative pool applies to any state (how triplets are drawn, not what the state holds).
+_COMPARED = tuple(s for s in PARAMS if s.learner_field and s.learner_field not in ("seed", "negative_pool"))
 
 
 class LoadedState(NamedTuple):
@@ -223,6 +224,7 @@ def read_state(path: str, cfg: NodeConfig | dict) -> LoadedState:
     # The node's labeler parameters win over the file's (they may have been retuned).
     learner = LifelongLearner.from_state(learner_state, source, labeler=labeler(cfg.labels),
                                          expect_model_cfg=model_cfg(cfg.model), device=cfg.model.device)
+    learner.set_negative_pool(cfg.training.negative_pool)
     db, extra = None, {}
     db_args = (cfg.retrieval.within_environment, cfg.reembed.thumbnail_quality, cfg.reembed.enabled)
     if arrays is not None:

@@ -180,6 +180,16 @@ def test_a_state_made_with_other_settings_is_refused_or_adopted(rig, tmp_path):
     assert "training.method: 'airloop' -> 'finetune'" in t.stats.get("state_adopted")
 
 
+def test_the_nodes_negative_pool_applies_to_a_state_made_with_another(rig, tmp_path):
+    here = {"state.directory": str(tmp_path)}
+    uniform = rig(**here)
+    uniform.trainer.save("u.ckpt", False)
+    mining = rig(**here, **{"training.negative_pool": 8})   # no adopt_config needed: a sampling policy
+    mining.trainer.load("u.ckpt")
+    assert mining.trainer.learner.sampler.negative_pool == 8 and mining.trainer.learner.negative_pool == 8
+    assert not mining.trainer.stats.get("state_adopted")
+
+
 def test_an_old_two_file_state_still_loads(rig, tmp_path):
     r = rig(**{"state.directory": str(tmp_path)})
     _with_keyframe(r, 3, env="hall")
