@@ -75,6 +75,9 @@ CONFIGS = {
                          "learner": "node"},
     "node/f5/features/standard-layout": {"backbone": "efficientnet_lite0", "freeze_stages": 5,
                                          "store": "features", "learner": "node", "channels_last": False},
+    # The preset with its hard-negative mining (training.negative_pool 8): what mining adds to a step.
+    "node/f5/features/pool8": {"backbone": "efficientnet_lite0", "freeze_stages": 5, "store": "features",
+                               "learner": "node", "negative_pool": 8},
 }
 COLUMNS = ["store", "sample", "forward", "penalty", "backward", "importance", "update", "step"]
 HEADERS = ["store", "sample", "fwd+triplet", "penalty", "backward", "importance", "update", "step"]
@@ -119,6 +122,7 @@ def prepare(cfg: dict, method: str, options: dict, args, frames) -> tuple[Lifelo
     model_cfg = {"backbone": cfg["backbone"], "freeze_stages": cfg["freeze_stages"], "input_size": INPUT}
     lrn = LifelongLearner(model_cfg, method=method, labeler=FrameOffsetLabeler(4, 5),
                           memory_capacity=1000, store=cfg["store"], method_options=options, seed=0,
+                          negative_pool=cfg.get("negative_pool", 1),
                           **(node_learner_fields() if cfg.get("learner") == "node" else {}))
     lrn.model.channels_last = cfg.get("channels_last", True)   # teachers are copies made later: they follow
     for e in range(args.prev_envs):
@@ -134,9 +138,17 @@ def prepare(cfg: dict, method: str, options: dict, args, frames) -> tuple[Lifelo
     return lrn, 1e3 * float(np.median(store))
 
 
-def timed_steps(lrn: LifelongLearner, steps: int) -> dict:
+def timed_steps(lrn: LifelongLearner, steps: int, fresh: list | None = None, per_step: int = 0) -> dict:
+    """Mean ms per column over ``steps`` steps; ``per_step`` of ``fresh`` pushed (untimed) before each step, as
+    the node stores keyframes between its steps, so that what a step spends on new items is timed."""
     rows = {k: [] for k in COLUMNS if k != "store"}
     for _ in range(steps):
+        if fresh and per_step:
+            k = lrn.memory.pushes
+            batch = [fresh.pop() for _ in range(min(len(fresh), per_step))]
+            lrn.push_many(np.stack(batch), [FrameMeta(id=50_000 + k + i, stamp=1e4 + k + i, env="now",
+                                                      index=((k + i) % 20) * 100 + (k + i) // 20)
+                                            for i in range(len(batch))])
         if lrn.step() is None:
             raise RuntimeError(f"{lrn.method}: step() returned None; the benchmark memory has no triplets")
         for k in rows:
@@ -147,14 +159,16 @@ def timed_steps(lrn: LifelongLearner, steps: int) -> dict:
 def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
     """Round-robin over the methods, ``--rounds`` times; per method the round with the
     smallest mean step is kept (the least disturbed by other processes)."""
-    learners, store = {}, {}
+    learners, store, fresh = {}, {}, {}
     for name in names:
         method, options = EXTRAS.get(name, (name, {}))
         learners[name], store[name] = prepare(cfg, method, options, args, frames)
+        # the same new frames for every method, enough for every round
+        fresh[name] = make_frames(args.push_per_step * args.steps * args.rounds, seed=1)[::-1]
     best: dict[str, dict] = {}
     for _ in range(args.rounds):
         for name in names:
-            r = timed_steps(learners[name], args.steps)
+            r = timed_steps(learners[name], args.steps, fresh[name], args.push_per_step)
             if name not in best or r["step"] < best[name]["step"]:
                 best[name] = r
     for name in names:
@@ -177,9 +191,14 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--fill", type=int, default=200, help="frames pushed into the timed environment")
     ap.add_argument("--prev-envs", type=int, default=2, help="environments trained before the timed one")
+    ap.add_argument("--push-per-step", type=int, default=0,
+                    help="new frames pushed (untimed) before each timed step; the node stores about 2 "
+                         "keyframes per owed step (training.steps_per_keyframe 0.5)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    if args.push_per_step < 0:
+        ap.error(f"--push-per-step must be >= 0, got {args.push_per_step}")
     torch.set_num_threads(args.threads)
     frames = make_frames(args.fill, seed=0)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
