@@ -226,6 +226,8 @@ def fleet_status(name: str, s: dict) -> DiagnosticStatus:
         ("session", s["fleet_session"]),
         ("model_family", s["fleet_model_family"]),
         ("robots", len(robots)),
+        ("publishers_matched", s.get("fleet_matched", ("", ""))[0]),
+        ("subscribers_matched", s.get("fleet_matched", ("", ""))[1]),
         ("shared", c.get("fleet_shared", 0)),
         ("shared_without_features", c.get("fleet_shared_without_features", 0)),
         ("received", c.get("fleet_received", 0)),

@@ -231,12 +231,12 @@ class AirLoopNode(NodeServices, ManagedNode):
             # with the images: a switch and the frames around it keep their order
             self.create_subscription(String, c.environment.topic, self._on_environment, ENV_READER_QOS,
                                      callback_group=images)
-        self.pub_fleet = None
+        self.pub_fleet = self.sub_fleet = None
         if self.engine.fleet is not None:
             self.pub_fleet = self.create_publisher(SharedKeyframeMsg, c.fleet.topic, FLEET_QOS)
             self.engine.fleet.on_share = self._publish_shared
-            self.create_subscription(SharedKeyframeMsg, c.fleet.topic, self._on_shared, FLEET_QOS,
-                                     callback_group=MutuallyExclusiveCallbackGroup())
+            self.sub_fleet = self.create_subscription(SharedKeyframeMsg, c.fleet.topic, self._on_shared, FLEET_QOS,
+                                                      callback_group=MutuallyExclusiveCallbackGroup())
 
         # Reentrant: a save suspended on the service thread does not keep the next request
         # ready-but-blocked (which makes rclpy's wait loop spin); the thread serialises them.
@@ -412,6 +412,9 @@ class AirLoopNode(NodeServices, ManagedNode):
         if c.verification.enabled:
             statuses.append(verification_status(name, s, self._extrinsics.view(), self._extrinsics.warning()))
         if self.engine.fleet is not None:
+            # matched DDS endpoints on the fleet topic (this node's own included): a robot whose reader
+            # matched no other writer hears no one, whatever it shares
+            s["fleet_matched"] = (self.sub_fleet.get_publisher_count(), self.pub_fleet.get_subscription_count())
             statuses.append(fleet_status(name, s))
         if self.engine.proximity is not None:
             statuses.append(proximity_status(name, s))

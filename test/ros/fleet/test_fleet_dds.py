@@ -133,7 +133,11 @@ def test_two_robot_processes_find_verified_inter_robot_loops_and_count_bad_keyfr
                         # a camera_info lost at step 0 leaves that keyframe without K: never shared
                         and probe.pubs[r]["info"].get_subscription_count() == 1
                         and probe.pubs[r]["odom"].get_subscription_count() == 1 for r in robots)
-                and all(n.count_publishers(f"/{r}/airloop_node/loop_candidates") == 1 for r in robots))
+                and all(n.count_publishers(f"/{r}/airloop_node/loop_candidates") == 1 for r in robots)
+                # and from each robot's side: its fleet reader matched the other robot's writer (and the
+                # probe's and its own), or the other robot's shares never reach it
+                and all(probe.status(r, "fleet").get("publishers_matched") == "3"
+                        and probe.status(r, "fleet").get("subscribers_matched") == "3" for r in robots))
     wait_for(discovered, 60, "both node processes discovered")
 
     routes = {"robot1": meadow[0:2 * STEPS:2], "robot2": meadow[OFFSET:OFFSET + 2 * STEPS:2]}
