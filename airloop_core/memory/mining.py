@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["hardest_candidates"]
+__all__ = ["StepPool", "hardest_candidates"]
 
 
 def hardest_candidates(anchors: np.ndarray, candidates: np.ndarray) -> np.ndarray:
@@ -41,3 +41,66 @@ def hardest_candidates(anchors: np.ndarray, candidates: np.ndarray) -> np.ndarra
     best = np.argmax(sims, axis=1)
     best[~np.isfinite(sims.max(axis=1, initial=-np.inf))] = 0
     return best.astype(np.int64)
+
+
+class StepPool:
+    """One step's draw (anchors, positives, each anchor's candidate negatives) and what mining needs of
+    the memory, copied under the memory lock so that the model's work runs without it (the learner's step)."""
+
+    def __init__(self, memory, drawn) -> None:
+        self.anchors, self.positives, cands = drawn
+        self.cands = cands
+        self.mined = cands.shape[1] > 1
+        if not self.mined:
+            self.slots = np.concatenate([self.anchors, self.positives, cands[:, 0]])
+            self.items = memory.items(self.slots)
+            return
+        self.slots = np.unique(np.concatenate([self.anchors, self.positives, cands.ravel()]))
+        self.item_of = {int(s): k for k, s in enumerate(self.slots)}
+        self.items = memory.items(self.slots)
+        self.ids = memory.ids[self.slots].copy()
+        self.desc = memory.descriptors(self.slots)
+        self.fresh: dict[int, np.ndarray] = {}   # slot -> descriptor computed this step
+
+    def _rows(self, slots: np.ndarray) -> np.ndarray:
+        return np.array([self.item_of[int(s)] for s in np.asarray(slots).reshape(-1)], np.int64)
+
+    def items_of(self, slots: np.ndarray) -> np.ndarray:
+        return self.items if not self.mined else self.items[self._rows(slots)]
+
+    def triplet_slots(self, describe) -> np.ndarray:
+        """The step's 3n slots: the anchors, the positives, then each anchor's negative (with a pool,
+        the hardest candidate; ``describe(items)`` computes the descriptors the memory lacks)."""
+        if not self.mined:
+            return self.slots
+        n, k = self.cands.shape
+        need = np.unique(np.concatenate([self.anchors, self.cands.ravel()]))
+        rows = self._rows(need)
+        if self.desc is None:
+            self.desc = np.full((len(self.slots), 0), np.nan, np.float32)
+        missing = rows if self.desc.shape[1] == 0 else rows[~np.isfinite(self.desc[rows]).all(axis=1)]
+        if missing.size:
+            d = describe(self.items[missing])
+            if self.desc.shape[1] == 0:
+                self.desc = np.full((len(self.slots), d.shape[1]), np.nan, np.float32)
+            self.desc[missing] = d
+            self.fresh.update({int(self.slots[r]): d[j] for j, r in enumerate(missing)})
+        a = self.desc[self._rows(self.anchors)]
+        c = self.desc[self._rows(self.cands)].reshape(n, k, -1)
+        pick = hardest_candidates(a, c)
+        return np.concatenate([self.anchors, self.positives, self.cands[np.arange(n), pick]])
+
+    def learned(self, slots: np.ndarray, descriptors) -> None:
+        """The step's own descriptors (before its update) are the newest of its items."""
+        d = descriptors.float().cpu().numpy()   # a torch tensor of the step
+        self.fresh.update({int(s): d[j] for j, s in enumerate(slots)})
+
+    def keep(self, memory) -> None:
+        """Hand the descriptors computed this step to the memory (slots still holding the same frame)."""
+        if not self.fresh:
+            return
+        slots = np.fromiter(self.fresh, np.int64, len(self.fresh))
+        d = np.stack([self.fresh[int(s)] for s in slots])
+        ok = np.isfinite(d).all(axis=1)   # a diverged step's NaN is not kept (nor raised in the step)
+        if ok.any():
+            memory.set_descriptors(slots[ok], self.ids[self._rows(slots[ok])], d[ok])
