@@ -76,12 +76,10 @@ class StepPool:
         n, k = self.cands.shape
         need = np.unique(np.concatenate([self.anchors, self.cands.ravel()]))
         rows = self._rows(need)
-        if self.desc is None:
-            self.desc = np.full((len(self.slots), 0), np.nan, np.float32)
-        missing = rows if self.desc.shape[1] == 0 else rows[~np.isfinite(self.desc[rows]).all(axis=1)]
+        missing = rows if self.desc is None else rows[~np.isfinite(self.desc[rows]).all(axis=1)]
         if missing.size:
             d = describe(self.items[missing])
-            if self.desc.shape[1] == 0:
+            if self.desc is None:
                 self.desc = np.full((len(self.slots), d.shape[1]), np.nan, np.float32)
             self.desc[missing] = d
             self.fresh.update({int(self.slots[r]): d[j] for j, r in enumerate(missing)})
