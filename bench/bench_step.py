@@ -23,7 +23,11 @@ Step columns are MEANS over ``--steps`` timed steps (with ``every=k`` only
 one step in k pays the importance backward, a median would hide it; keep
 ``--steps`` a multiple of 4). The methods of a configuration run
 round-robin for ``--rounds`` rounds and each keeps its fastest round, which
-damps the noise of a shared machine. The store column is a median. Where a
+damps the noise of a shared machine. The JSON also keeps every round's mean
+step (``step_rounds``) and, beside the best rounds' ``ratio``, ``ratio_paired``:
+the step over finetune's paired round by round (geometric mean and 95 %
+interval), printed after the row; many short rounds (``--steps 4 --rounds
+12``) pair the methods closest in time. The store column is a median. Where a
 term memoises its teacher's outputs, the share of rows served from the memo
 (whole run, warm-up included) follows the row: it grows with the steps taken
 in the environment (``--warmup``).
@@ -38,6 +42,7 @@ RMAS 97.9, IFGIR* 452.9 ms.
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import sys
 import time
@@ -48,6 +53,7 @@ import torch
 
 from airloop_core.learner import LifelongLearner
 from airloop_core.memory import FrameMeta, FrameOffsetLabeler
+from airloop_core.metrics.paired import paired_difference
 from bench.results import write_json
 
 INPUT = (120, 160)
@@ -156,6 +162,14 @@ def timed_steps(lrn: LifelongLearner, steps: int, fresh: list | None = None, per
     return {k: 1e3 * float(np.mean(v)) for k, v in rows.items()}
 
 
+def paired_ratio(steps: list[float], base: list[float]) -> dict:
+    """Step time over the base's, paired by round (the two ran minutes apart at most, so a slower
+    machine slows both): the geometric mean of the per-round ratios and its 95 % t-interval (on the
+    logarithms, :func:`airloop_core.metrics.paired.paired_difference`)."""
+    d = paired_difference(np.log(np.asarray(steps, dtype=np.float64)), np.log(np.asarray(base, dtype=np.float64)))
+    return {"mean": math.exp(d.mean), "low": math.exp(d.low), "high": math.exp(d.high), "rounds": d.n}
+
+
 def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
     """Round-robin over the methods, ``--rounds`` times; per method the round with the
     smallest mean step is kept (the least disturbed by other processes)."""
@@ -166,13 +180,18 @@ def bench_config(cfg: dict, names: list[str], args, frames) -> dict:
         # the same new frames for every method, enough for every round
         fresh[name] = make_frames(args.push_per_step * args.steps * args.rounds, seed=1)[::-1]
     best: dict[str, dict] = {}
+    per_round: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(args.rounds):
         for name in names:
             r = timed_steps(learners[name], args.steps, fresh[name], args.push_per_step)
+            per_round[name].append(r["step"])
             if name not in best or r["step"] < best[name]["step"]:
                 best[name] = r
     for name in names:
         best[name]["store"] = store[name]
+        best[name]["step_rounds"] = per_round[name]
+        if "finetune" in per_round:
+            best[name]["ratio_paired"] = paired_ratio(per_round[name], per_round["finetune"])
         # Teacher memo (airloop_core.losses.distill), where the code has one: rows served / computed.
         hits = sum(getattr(r, "memo_hits", 0) for r in learners[name].regularizers)
         misses = sum(getattr(r, "memo_misses", 0) for r in learners[name].regularizers)
@@ -220,7 +239,10 @@ def main(argv=None) -> int:
             r["ratio"] = r["step"] / base if base else float("nan")
             results[f"{cname}:{name}"] = r
             memo = f"   teacher memo: {r['memo_hit_rate']:.0%} of rows" if "memo_hit_rate" in r else ""
-            print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}{memo}",
+            pr = r.get("ratio_paired")
+            paired = (f"   paired by round {pr['mean']:.3f} [{pr['low']:.3f}, {pr['high']:.3f}]"
+                      if pr and name != "finetune" and pr["rounds"] > 1 else "")
+            print(f"{name:<20}" + "".join(f"{r[k]:>12.2f}" for k in COLUMNS) + f"{r['ratio']:>12.2f}{memo}{paired}",
                   flush=True)
     if args.json:
         write_json(args.json, {"args": {k: str(v) for k, v in vars(args).items()}, "results": results}, indent=2)

@@ -51,11 +51,16 @@ The JSON (written atomically; NaN, nothing to score, as null): ``args``; ``summa
 kind, a list over the sessions after the first (``session``: 1-based, so 2, 3, ...) of means over
 seeds (``appearance_r1``, ``appearance_rk``, ``tied_in`` {``all``: tied on every seed, ``share``},
 ``keyframes_until_tie_in`` (over the seeds that tied), ``keyframes_until_tie_in_censored`` (a seed
-that never tied counts today's keyframe count), ``verified_recall``, ``verified_precision``,
+that never tied counts today's keyframe count), ``keyframes_until_first_loop`` (the bench's tie-in
+index: keyframes before the first verified loop to an older session, the part of the wait a descriptor
+and the verifier set; none counts today's keyframe count), ``revisits_before_first_loop`` and
+``revisits_before_tie_in`` (today's revisits passed before either: the wait without the keyframes that
+have no older keyframe of the same place), ``verified_recall``, ``verified_precision``,
 ``anchored_ate_opt`` (and its median over seeds), ``anchored_ate_odom``, ``images_dropped``,
 ``images_missing`` (frames that never reached the node), ...), ``paired_r1_last`` and
 ``paired_until_tie_in_last`` (learning - frozen at the last session, censored form, ``mean``, ``low``,
-``high``, ``n``: :func:`airloop_core.metrics.paired.paired_difference`) and ``forgetting``; ``seeds``:
+``high``, ``n``: :func:`airloop_core.metrics.paired.paired_difference`), ``paired_first_loop_last``
+(the same for ``keyframes_until_first_loop``), ``paired_revisits_before_tie_in_last`` and ``forgetting``; ``seeds``:
 the per-seed raw rows (per node kind ``sessions`` and ``forgetting``) with their ``wall_s``;
 ``wall_s``: seed -> seconds.
 
@@ -91,6 +96,7 @@ from bench.sessions_summary import (
     format_table,
     images_dropped,
     revisits_after_tie_in,
+    revisits_before,
     summarise,
     tie_in,
     tie_in_index,
@@ -282,7 +288,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                 ate_opt, ate_odom = (anchored_ate(traj[0], traj[1], traj[2], gt, session_stamps[0], today)
                                      if traj is not None else (NAN, NAN))
                 within = within_session_precision(matches, gt, today, args.gt_dist, args.gt_yaw)
-                after = revisits_after_tie_in(today, revisits, tie["keyframes_until_tie_in"] if tie["tied_in"] else None)
+                until = tie["keyframes_until_tie_in"] if tie["tied_in"] else None
+                after = revisits_after_tie_in(today, revisits, until)
                 ver_after = verified_loops(matches, gt, today, older, after, args.gt_dist, args.gt_yaw)["all"]
                 inputs = res.inputs.get(name, {})
                 sessions.append({
@@ -292,6 +299,8 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                     "appearance_r1": app["recall_at_1"], "appearance_rk": app["recall_at_k"],
                     "appearance_revisits": app["revisits"],
                     **tie, "tie_in_bench": bench_tie, "proximity_status": prox,
+                    "revisits_before_first_loop": revisits_before(today, revisits, bench_tie),
+                    "revisits_before_tie_in": revisits_before(today, revisits, until),
                     "verified_recall": ver["all"]["recall"], "verified_precision": ver["all"]["precision"],
                     # the target's "after tie-in": revisits among the keyframes from the tie-in on
                     "verified_recall_after_tie_in": ver_after["recall"], "revisits_after_tie_in": len(after),

@@ -1,8 +1,17 @@
 """The pure parts of ``python -m bench.sessions``: a session's tie-in (the node's figure or the bench's),
 the revisits after it, the images a node dropped; the summary over seeds (means, paired intervals,
-forgetting) and its table."""
+forgetting) and its table.
+
+    .venv/bin/python -m bench.sessions_summary RUN.json
+
+prints the summary of a saved run again, as this code computes it (figures added since the run
+included), from the per-seed rows the run saved."""
 
 from __future__ import annotations
+
+import argparse
+import json
+import sys
 
 import numpy as np
 
@@ -30,6 +39,16 @@ def revisits_after_tie_in(today_stamps, revisits: set[int], until: int | None) -
     if until is None:
         return set()
     return set(sorted(today_stamps)[until:]) & set(revisits)
+
+
+def revisits_before(today_stamps, revisits: set[int], until: int | None) -> int:
+    """How many of today's revisits come before keyframe ``until`` (stamp order): the revisits a session
+    passed without a loop, the part of a wait that retrieval could have cut (keyframes with nothing
+    older of the same place, e.g. a road driven the other way, count in the keyframes, not here);
+    ``until`` None (never): all of them."""
+    if until is None:
+        return len(set(revisits))
+    return len(set(sorted(today_stamps)[:until]) & set(revisits))
 
 
 def node_tie_in(status: dict | None) -> tuple[bool, int | None] | None:
@@ -89,6 +108,14 @@ def censored_until(row: dict) -> float:
     return float(row["keyframes"])
 
 
+def censored_first_loop(row: dict) -> float:
+    """Keyframes before today's first verified loop to an older session (the bench's ``tie_in_bench``):
+    the descriptor's and the verifier's part of the wait for the tie-in, without the backend's second
+    loop and round trip; a session without one counts all its keyframes (a lower bound)."""
+    n = row.get("tie_in_bench")
+    return float(row["keyframes"]) if n is None else float(n)
+
+
 def summarise(rows: list[dict]) -> dict:
     """The ``summary`` of per-seed ``rows`` (each ``{kind: {"sessions": [...], "forgetting": {...}}}``)."""
     if not rows:
@@ -111,6 +138,9 @@ def summarise(rows: list[dict]) -> dict:
                 "tie_in_from_node": float(np.mean([s["tie_in_from"] == "node" for s in ss])),
                 "keyframes_until_tie_in": _mean(s["keyframes_until_tie_in"] for s in ss if s["tied_in"]),
                 "keyframes_until_tie_in_censored": _mean(censored_until(s) for s in ss),
+                "keyframes_until_first_loop": _mean(censored_first_loop(s) for s in ss),
+                "revisits_before_first_loop": _mean(s.get("revisits_before_first_loop") for s in ss),
+                "revisits_before_tie_in": _mean(s.get("revisits_before_tie_in") for s in ss),
                 "verified_recall": _mean(s["verified_recall"] for s in ss),
                 "verified_recall_after_tie_in": _mean(s.get("verified_recall_after_tie_in") for s in ss),
                 "verified_precision": _mean(s["verified_precision"] for s in ss),
@@ -133,6 +163,13 @@ def summarise(rows: list[dict]) -> dict:
                                                         last("frozen", lambda s: s["appearance_r1"])))
     out["paired_until_tie_in_last"] = _interval(paired_difference(last("learning", censored_until),
                                                                   last("frozen", censored_until)))
+    out["paired_first_loop_last"] = _interval(paired_difference(last("learning", censored_first_loop),
+                                                                last("frozen", censored_first_loop)))
+
+    def before_tie(s):  # runs saved before the figure existed have no such key: NaN, counted as skipped
+        return NAN if s.get("revisits_before_tie_in") is None else float(s["revisits_before_tie_in"])
+    out["paired_revisits_before_tie_in_last"] = _interval(paired_difference(last("learning", before_tie),
+                                                                            last("frozen", before_tie)))
     if IDLE in kinds:  # what the parked time adds: against the frozen node and against learning online only
         out["paired_r1_last_idle"] = _interval(paired_difference(last(IDLE, lambda s: s["appearance_r1"]),
                                                                  last("frozen", lambda s: s["appearance_r1"])))
@@ -161,14 +198,16 @@ def format_table(summary: dict, top_k: int) -> str:
     def f(x):
         return "-" if x is None or x != x else f"{x:.2f}"
     lines = [f"| node | session | environment | kf | revisits | R@1 | R@{top_k} | tied (share) | kf until tie-in "
-             "| v.recall | v.prec | pose ok | within v.prec | anchored ATE opt (median) | anchored ATE odom "
+             "| kf before 1st loop | revisits before tie-in | v.recall | v.prec | pose ok | within v.prec | anchored ATE opt (median) | anchored ATE odom "
              "| dropped / missing |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind in (*KINDS, IDLE):
         for s in summary.get(kind, []):
             lines.append(f"| {kind} | {s['session']} | {s['environment']} | {f(s['keyframes'])} | {f(s['revisits'])} "
                          f"| {f(s['appearance_r1'])} | {f(s['appearance_rk'])} | {f(s['tied_in']['share'])} "
-                         f"| {f(s['keyframes_until_tie_in'])} | {f(s['verified_recall'])} "
+                         f"| {f(s['keyframes_until_tie_in'])} | {f(s['keyframes_until_first_loop'])} "
+                         f"| {f(s['revisits_before_tie_in'])} "
+                         f"| {f(s['verified_recall'])} "
                          f"| {f(s['verified_precision'])} | {f(s['verified_pose_ok'])} "
                          f"| {f(s['within_session_precision'])} | {f(s['anchored_ate_opt'])} "
                          f"({f(s['anchored_ate_opt_median'])}) | {f(s['anchored_ate_odom'])} "
@@ -180,8 +219,32 @@ def format_table(summary: dict, top_k: int) -> str:
     lines += ["", f"appearance R@1 at the last session, learning - frozen (95 % t): {iv(summary['paired_r1_last'])}",
               "keyframes until tie-in at the last session (untied = all of today's), learning - frozen: "
               f"{iv(summary['paired_until_tie_in_last'])}",
+              "keyframes before the first verified loop to an older session at the last session, learning - "
+              f"frozen: {iv(summary['paired_first_loop_last'])}",
+              "revisits passed before the tie-in at the last session, learning - frozen: "
+              f"{iv(summary['paired_revisits_before_tie_in_last'])}",
               f"forgetting, first session's R@1: learning {f(fg['learning_r1_first_model'])} at the end of it -> "
               f"{f(fg['learning_r1_final_model'])} with the final model; frozen {f(fg['frozen_r1_final_model'])}; "
               f"learning - frozen {iv(fg['paired_learning_minus_frozen'])}; learning final - first "
               f"{iv(fg['paired_learning_final_minus_first'])}"]
     return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.sessions_summary", description=__doc__.split("\n")[0])
+    ap.add_argument("run", help="a JSON that python -m bench.sessions wrote")
+    args = ap.parse_args(argv)
+    try:
+        with open(args.run) as f:
+            seeds = json.load(f)["seeds"]
+        top_k = int(seeds[0]["learning"]["sessions"][0]["top_k"])
+        summary = summarise(seeds)
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+        print(f"{args.run}: not a run of python -m bench.sessions ({type(e).__name__}: {e})", file=sys.stderr)
+        return 2
+    print(format_table(summary, top_k))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

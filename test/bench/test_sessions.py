@@ -46,6 +46,14 @@ def test_revisits_after_tie_in_are_the_revisits_from_the_tie_in_keyframe_on():
     assert SU.revisits_after_tie_in(today, revisits, None) == set()   # never tied in: no "after"
 
 
+def test_revisits_before_count_only_the_revisits_a_session_passed():
+    today = [300, 100, 200, 400, 500]   # 100 and 200 have no older keyframe of their place
+    revisits = {300, 400, 500}
+    assert SU.revisits_before(today, revisits, 2) == 0     # the wait so far is the route's, not retrieval's
+    assert SU.revisits_before(today, revisits, 4) == 2
+    assert SU.revisits_before(today, revisits, None) == 3  # never: all of them
+
+
 def test_tie_in_prefers_the_nodes_status_and_falls_back_to_the_bench():
     node = {"tied_in": "True", "keyframes_until_tie_in": "7", "tie_ins": "1"}
     assert SU.tie_in(node, 3) == {"tied_in": True, "keyframes_until_tie_in": 7, "tie_in_from": "node"}
@@ -68,8 +76,8 @@ def test_images_dropped_sums_the_dropped_counters():
 
 
 # --------------------------------------------------------------------------- summary and JSON
-def session_row(k, r1, tied, until, keyframes=20, dropped=0, source="bench"):
-    return {"session": k, "environment": f"env{k}", "keyframes": keyframes, "revisits": 10,
+def session_row(k, r1, tied, until, keyframes=20, dropped=0, source="bench", first=None, passed=None):
+    return {"tie_in_bench": first, "revisits_before_tie_in": passed, "revisits_before_first_loop": passed, "session": k, "environment": f"env{k}", "keyframes": keyframes, "revisits": 10,
             "appearance_r1": r1, "appearance_rk": r1 + 0.1, "tied_in": tied, "tie_in_from": source,
             "keyframes_until_tie_in": until, "verified_recall": 0.2, "verified_precision": 1.0,
             "verified_pose_ok": 0.5, "within_session_precision": 1.0, "anchored_ate_opt": 1.0,
@@ -83,13 +91,14 @@ def seed_row(seed, kind_sessions, forgetting):
 
 def rows():
     return [
-        seed_row(1, {"learning": [session_row(2, 0.5, True, 4, source="node"), session_row(3, 0.6, True, 2)],
-                     "frozen": [session_row(2, 0.4, True, 6), session_row(3, 0.4, False, None, keyframes=30)]},
+        seed_row(1, {"learning": [session_row(2, 0.5, True, 4, source="node", first=1),
+                                  session_row(3, 0.6, True, 2, first=0, passed=1)],
+                     "frozen": [session_row(2, 0.4, True, 6), session_row(3, 0.4, False, None, keyframes=30, passed=9)]},
                  {"learning": {"r1_first_model": 0.8, "r1_final_model": 0.7},
                   "frozen": {"r1_first_model": 0.6, "r1_final_model": 0.6}}),
         seed_row(2, {"learning": [session_row(2, float("nan"), False, None, dropped=4),
-                                  session_row(3, 0.8, True, 10)],
-                     "frozen": [session_row(2, 0.2, True, 2), session_row(3, 0.4, True, 12)]},
+                                  session_row(3, 0.8, True, 10, first=8, passed=5)],
+                     "frozen": [session_row(2, 0.2, True, 2), session_row(3, 0.4, True, 12, first=9, passed=8)]},
                  {"learning": {"r1_first_model": 0.9, "r1_final_model": 0.9},
                   "frozen": {"r1_first_model": 0.5, "r1_final_model": 0.5}}),
     ]
@@ -116,6 +125,12 @@ def test_summarise_means_tie_in_share_and_paired_intervals():
     assert p["n"] == 2
     # keyframes until tie-in, censored: (2 - 30), (10 - 12) -> mean -15
     assert s["paired_until_tie_in_last"]["mean"] == pytest.approx(-15.0)
+    # before the first verified loop: a session without one counts all its keyframes (frozen seed 1: 30)
+    assert l2["keyframes_until_first_loop"] == pytest.approx(10.5)   # 1 and 20
+    assert s["paired_first_loop_last"]["mean"] == pytest.approx(-15.5)   # (0 - 30), (8 - 9)
+    assert s["learning"][1]["revisits_before_tie_in"] == pytest.approx(3.0)  # 1 and 5
+    assert math.isnan(l2["revisits_before_tie_in"])   # rows saved before the figure existed
+    assert s["paired_revisits_before_tie_in_last"]["mean"] == pytest.approx(-5.5)   # (1 - 9), (5 - 8)
     fg = s["forgetting"]
     assert fg["learning_r1_first_model"] == pytest.approx(0.85) and fg["learning_r1_final_model"] == pytest.approx(0.8)
     assert fg["frozen_r1_final_model"] == pytest.approx(0.55)
@@ -147,6 +162,7 @@ def test_the_summary_json_has_the_issue_keys_and_is_strict_json():
             assert set(x["tied_in"]) == {"all", "share"}
     assert {"mean", "low", "high"} <= set(back["paired_r1_last"])
     assert {"mean", "low", "high"} <= set(back["paired_until_tie_in_last"])
+    assert {"mean", "low", "high"} <= set(back["paired_first_loop_last"])
     assert "paired_learning_minus_frozen" in back["forgetting"]
     assert back["learning"][0]["appearance_rk"] == pytest.approx(0.6)
     # NaN (nothing to score) becomes null; numpy scalars plain numbers
@@ -161,6 +177,23 @@ def test_format_table_lists_every_session_of_both_nodes():
 
 
 # --------------------------------------------------------------------------- arguments
+def test_a_saved_run_is_summarised_again_and_a_wrong_file_is_named(tmp_path, capsys):
+    seeds = rows()
+    for r in seeds:
+        for kind in SU.KINDS:
+            for x in r[kind]["sessions"]:
+                x["top_k"] = 3
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"seeds": seeds}))
+    assert SU.main([str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "R@3" in out and "first verified loop" in out and "-15.500" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"summary": {}}))
+    assert SU.main([str(bad)]) == 2
+    assert "bad.json: not a run of python -m bench.sessions" in capsys.readouterr().err
+
+
 def test_arguments_unknown_environment_is_named(capsys, tmp_path):
     with pytest.raises(SystemExit):
         S.parse_args(["--seeds", "1", "--sessions", "meadow_summer", "meadow_wintr", "--json", str(tmp_path / "o.json")])
