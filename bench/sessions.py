@@ -299,6 +299,7 @@ def score_chain(kind: str, args, bags: list, results: list, dirs: list[Path]) ->
                     "appearance_r1": app["recall_at_1"], "appearance_rk": app["recall_at_k"],
                     "appearance_revisits": app["revisits"],
                     **tie, "tie_in_bench": bench_tie, "proximity_status": prox,
+                    "verification_status": res.verification.get(name) or None,
                     "revisits_before_first_loop": revisits_before(today, revisits, bench_tie),
                     "revisits_before_tie_in": revisits_before(today, revisits, until),
                     "verified_recall": ver["all"]["recall"], "verified_precision": ver["all"]["precision"],

@@ -172,6 +172,7 @@ def verification_status(name: str, s: dict, extrinsics: dict, extrinsics_warning
         ("time_window", s.get("verification_time_window", 0)),
         ("depth_images", c.get("depth_images", 0)),
         ("without_depth", c.get("verification_without_depth", 0)),
+        ("depth_shed", c.get("verification_depth_shed", 0)),   # registrations skipped under load
         ("positive_labels", c.get("positive_labels", 0)),
     ] + by_prefix]
     st.values += [KeyValue(key=k, value=str(x)) for k, x in extrinsics.items()]

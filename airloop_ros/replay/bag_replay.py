@@ -129,7 +129,7 @@ def diag_status(probe, hardware_id: str, part: str) -> dict | None:
 @dataclass
 class ReplayResult:
     """What one replay gave, per node: candidates, keyframes (stamp_ns, env), model version, inputs
-    and proximity diagnostics ({} when the node has no such status); per backend name: its
+    and its proximity and verification diagnostics ({} when the node has no such status); per backend name: its
     trajectories (stamps s, optimised, odometry; None when it had no keyframes) and its counters."""
 
     matches: dict[str, list[Match]] = field(default_factory=dict)
@@ -137,6 +137,7 @@ class ReplayResult:
     model_version: dict[str, int] = field(default_factory=dict)
     inputs: dict[str, dict] = field(default_factory=dict)
     proximity: dict[str, dict] = field(default_factory=dict)
+    verification: dict[str, dict] = field(default_factory=dict)  # the node's '<node>: verification' status
     backend: dict[str, tuple | None] = field(default_factory=dict)
     backend_status: dict[str, dict] = field(default_factory=dict)
     cpu_s: dict[str, float] = field(default_factory=dict)  # node process CPU (user + system) at the end
@@ -262,6 +263,7 @@ def run_replay(work: Path, bag: Path, nodes: dict[str, bool], *, play_rate: floa
             res.inputs[name] = diag_status(probe, f"/{name}", "inputs") or {}
             # {} while the node publishes no '<node>: proximity' status (nodes before it)
             res.proximity[name] = diag_status(probe, f"/{name}", "proximity") or {}
+            res.verification[name] = diag_status(probe, f"/{name}", "verification") or {}
         for bname in backends:
             res.backend_status[bname] = diag_status(probe, f"/{bname}", "pose_graph") or {}
             probe.target = f"/{bname}"

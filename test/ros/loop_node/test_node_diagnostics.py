@@ -140,3 +140,16 @@ def test_odometry_half_a_second_late_over_dds_loses_no_frame_with_the_default_wa
     c = eng.stats.counts()
     assert c.get("frames_without_pose", 0) == 0, c
     assert eng.stats.get("odom_lag_s") > 0.3
+
+
+def test_the_verification_status_counts_rejections_by_reason_and_the_shed_depth_registrations():
+    from airloop_ros.loop_node.diagnostics import verification_status
+
+    counts = {"verifications": 7, "verifications_accepted": 2, "verification_rejected.too_few_inliers": 4,
+              "verification_rejected.low_overlap": 1, "verification_depth_shed": 3}
+    st = verification_status("airloop", {"counts": counts}, {}, "")
+    v = {kv.key: kv.value for kv in st.values}
+    assert (v["tried"], v["accepted"], v["rejected"]) == ("7", "2", "5")
+    assert v["verification_rejected.too_few_inliers"] == "4" and v["verification_rejected.low_overlap"] == "1"
+    assert v["depth_shed"] == "3"
+    assert {kv.key: kv.value for kv in verification_status("airloop", {"counts": {}}, {}, "").values}["depth_shed"] == "0"
