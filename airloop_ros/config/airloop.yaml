@@ -210,6 +210,12 @@
       # of true revisits are lower (bench/probe_cross_gate.py, docs/results/cross_gate). Range [-1,
       # 1].
       min_similarity_other_environment: 0.7
+      # While today's session is not tied into the older map: the best matches among older sessions'
+      # keyframes (any environment, no similarity gate: the rank decides) verified besides today's
+      # own top verification.top_k, so that a session under another condition can be tied in even
+      # when today's keyframes rank above yesterday's and the similarity scale has moved with
+      # training (docs/results/sessions_mining); 0: none. Range [0, 100].
+      older_session_top_k: 3
       # Ignore keyframes stamped within this many seconds before the query. Range [0, 1e+09].
       exclude_recent_s: 20.0
       # Ignore this many most recent keyframes. Range [0, 1000000].

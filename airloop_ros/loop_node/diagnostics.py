@@ -198,6 +198,10 @@ def proximity_status(name: str, s: dict) -> DiagnosticStatus:
         ("proposals", s["proximity.proposals"]),
         ("hypotheses", s["proximity.hypotheses"]),
         ("hypothesis_proposals", s["proximity.hypothesis_proposals"]),
+        # before the tie-in: older sessions' best matches by rank (retrieval.older_session_top_k)
+        ("older_session_proposals", c.get("older_session_proposals", 0)),
+        ("verified_older_session", c.get("verifications_older_session", 0)),
+        ("accepted_older_session", c.get("verifications_older_session_accepted", 0)),
         ("verified_proximity", c.get("verifications_proximity", 0)),
         ("accepted_proximity", c.get("verifications_proximity_accepted", 0)),
         ("candidates_proximity", c.get("candidates_source.proximity", 0)),

@@ -111,5 +111,9 @@ class Matches:
     # how each match was proposed (same order): "appearance" | "proximity"; () = all appearance
     sources: tuple = ()
 
+    # indices of the matches that are older sessions' best for today's keyframe before the tie-in
+    # (retrieval.older_session_top_k): verified besides the own top_k, published when accepted
+    older: tuple = ()
+
     def source(self, i: int) -> str:
         return self.sources[i] if self.sources else "appearance"

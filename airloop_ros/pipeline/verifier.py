@@ -279,8 +279,9 @@ class VerificationStage:
             # a share carries K only: raw keypoints of a distorted camera would mislead the others
             shareable = distortion is None or distortion.identity
             self.fleet.own_features(result.keyframe_id, feats if shareable else None, K)
-        own, near, foreign = _split(result)
-        top = own[:self.cfg.top_k] + near + foreign[:self._fleet_top_k()]
+        own, older, near, foreign = _split(result)
+        top = own[:self.cfg.top_k] + older + near + foreign[:self._fleet_top_k()]
+        older = set(older)
         checks: list = [None] * len(result.matches)
         if camera is None:
             if top:
@@ -301,7 +302,8 @@ class VerificationStage:
                     foreign_top.append(i)  # after the own ones: other robots' work takes what is left
                     continue
                 proximity = result.source(i) == "proximity"
-                if not proximity and settled >= wanted:  # proximity matches are published besides these
+                besides = proximity or i in older  # published besides the own ones when accepted
+                if not besides and settled >= wanted:
                     self.stats.count("verifications_not_needed")
                     continue
                 if tried >= tries:
@@ -315,10 +317,11 @@ class VerificationStage:
                                          first=tried == 0, distortion=distortion)
                 tried += 1
                 accepted = checks[i] is not None and checks[i].accepted
-                if proximity:
-                    self.stats.count("verifications_proximity")
+                if besides:
+                    kind = "proximity" if proximity else "older_session"
+                    self.stats.count(f"verifications_{kind}")
                     if accepted:
-                        self.stats.count("verifications_proximity_accepted")
+                        self.stats.count(f"verifications_{kind}_accepted")
                 elif not required or accepted:
                     settled += 1
             for i in foreign_top:
@@ -404,9 +407,10 @@ class VerificationStage:
         """Own appearance matches up to retrieval.max_candidates, accepted proximity ones, other robots'."""
         keep = [i for i, c in enumerate(checks)
                 if not self.cfg.required or (c is not None and c.accepted)]
-        own, near, foreign = _split(result, keep)
-        near = [i for i in near if checks[i] is not None and checks[i].accepted]  # a proximity guess needs its check
-        chosen = own[:self.retrieval_cfg.max_candidates] + near + foreign[:self._fleet_top_k()]
+        own, older, near, foreign = _split(result, keep)
+        # a proximity guess, or an older session's match taken by rank alone, needs its check
+        besides = [i for i in older + near if checks[i] is not None and checks[i].accepted]
+        chosen = own[:self.retrieval_cfg.max_candidates] + besides + foreign[:self._fleet_top_k()]
         for i in chosen:
             m, rec = result.matches[i]
             c = checks[i]
@@ -415,17 +419,22 @@ class VerificationStage:
         if chosen or not self.cfg.required:
             self.output(dataclasses.replace(result, matches=tuple(result.matches[i] for i in chosen),
                                             checks=tuple(checks[i] for i in chosen),
-                                            sources=tuple(result.source(i) for i in chosen)))
+                                            sources=tuple(result.source(i) for i in chosen),
+                                            older=tuple(j for j, i in enumerate(chosen) if i in older)))
 
 
-def _split(result: Matches, rows=None) -> tuple[list[int], list[int], list[int]]:
-    """Indices (of ``rows``, default all) of own appearance matches, own proximity ones, other robots'."""
-    own, near, foreign = [], [], []
+def _split(result: Matches, rows=None) -> tuple[list[int], list[int], list[int], list[int]]:
+    """Indices (of ``rows``, default all) of own appearance matches, older sessions' best before the tie-in
+    (:attr:`Matches.older`), own proximity ones, other robots'."""
+    own, older, near, foreign = [], [], [], []
+    marked = set(result.older)
     for i in range(len(result.matches)) if rows is None else rows:
         if isinstance(result.matches[i][1], SharedKeyframe):
             foreign.append(i)
         elif result.source(i) == "proximity":
             near.append(i)
+        elif i in marked:
+            older.append(i)
         else:
             own.append(i)
-    return own, near, foreign
+    return own, older, near, foreign

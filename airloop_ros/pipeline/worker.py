@@ -54,6 +54,8 @@ from airloop_ros.settings import EnvironmentConfig, OdomConfig, RetrievalConfig,
 
 __all__ = ["Worker"]
 
+_STAMP_EPS_S = 1e-6  # so that the run's first keyframe itself counts as today's
+
 
 class Worker:
     """``run()`` is the thread body (until ``stop`` is set); ``process(frame)`` one frame (see module docstring).
@@ -116,6 +118,9 @@ class Worker:
         # pushed for training before the backend has optimised them get their odometry pose moved by it,
         # so one memory holds poses of one frame. None: odometry as it is. Replaced whole (atomic swap).
         self.label_correction: np.ndarray | None = None
+        # stamp of this run's first keyframe: what is stamped before it is older sessions' (the
+        # retrieval exclusions already take the keyframes in time order)
+        self._first_stamp: float | None = None
         self._env = environment_cfg.initial  # environment of the last frame
         self._env_keyframes = 0  # keyframes in it (auto environments)
         self._auto_env_count = 0
@@ -157,6 +162,24 @@ class Worker:
             return c.min_similarity
         return c.min_similarity_other_environment
 
+    def _older(self, desc: np.ndarray, env: str, stamp: float, found) -> tuple:
+        """Older sessions' best matches of a new keyframe while today is not tied in (under the retrieval
+        lock): (Match, record) pairs not among ``found``, best first, with no similarity gate. Today's
+        keyframes (stamped from this run's first keyframe on) are excluded, so yesterday's places are
+        not crowded out by today's, whatever the model's similarity scale. Only for a verifier: ungated
+        matches are never published unchecked."""
+        k = self.retrieval_cfg.older_session_top_k
+        if k <= 0 or not self.verifies or self._first_stamp is None or (self.proximity is not None and self.proximity.tied_in):
+            return ()
+        c, db = self.retrieval_cfg, self.retrieval.db
+        today = max(c.exclude_recent_s, stamp - self._first_stamp + _STAMP_EPS_S)
+        have = {m.id for m in found}
+        older = [m for m in db.query(desc, env, stamp, k, -1.0, today, c.exclude_recent_keyframes)
+                 if m.id not in have]
+        if older:
+            self.stats.count("older_session_proposals", len(older))
+        return tuple((m, db.record(m.id)) for m in older)
+
     def _near(self, desc: np.ndarray, pose, found) -> tuple:
         """Proximity matches of a new keyframe (under the retrieval lock): (Match, record) pairs, nearest first."""
         if self.proximity is None:
@@ -194,9 +217,12 @@ class Worker:
         last = self.selector.last_stamp
         if last is not None and stamp < last:
             self.selector.reset()  # time jumped back (accepted as a restart by admission)
+            self._first_stamp = None
         kid = self.selector.consider(stamp, pose)
         if kid is None:
             return False
+        if self._first_stamp is None:
+            self._first_stamp = stamp
         c = self.retrieval_cfg
         r = self.retrieval
         if not r.reembed:
@@ -221,13 +247,16 @@ class Worker:
             pairs = tuple((m, rec) for m, rec in ((m, r.db.record(m.id)) for m in found)
                           if m.similarity >= gate or rec.env != f.env)
             found = [m for m, _ in pairs]
-            near = self._near(desc, pose, found)
+            older = self._older(desc, f.env, stamp, found)
+            near = self._near(desc, pose, found + [m for m, _ in older])
             r.db.add(kid, f.stamp_ns, f.env, pose, f.frame_id, desc, snap.version, None, jpeg)
             if feats is not None and jpeg is not None:
                 trunk.put(r.db, kid, feats)
             db_size = len(r.db)
         self.stats.count("keyframes")
         self.stats.set("database_size", db_size)
+        older_rows = tuple(range(len(pairs), len(pairs) + len(older)))
+        pairs += older
         sources = ("appearance",) * len(pairs) + ("proximity",) * len(near)
         pairs += near
         if self.fleet is not None:
@@ -236,7 +265,7 @@ class Worker:
             pairs += shared
             sources += ("appearance",) * len(shared)
         result = Matches(kid, f, seen, pose, snap.version, pairs, pose_covariance=found_pose.covariance,
-                         sources=sources)
+                         sources=sources, older=older_rows)
         if pose is not None:
             self.on_keyframe(result)
         else:

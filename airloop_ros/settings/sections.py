@@ -131,6 +131,7 @@ class LabelsConfig(Section):
 class RetrievalConfig(Section):
     min_similarity: float
     min_similarity_other_environment: float
+    older_session_top_k: int
     exclude_recent_s: float
     exclude_recent_keyframes: int
     max_candidates: int

@@ -25,5 +25,6 @@ BY_NAME = {p.name: p for p in PARAMS}
 # ros2 param set on any other is refused with a message saying it needs a restart.
 RUNTIME = frozenset({"training.enabled",
                      "retrieval.min_similarity", "retrieval.min_similarity_other_environment",
+                     "retrieval.older_session_top_k",
                      "verification.shed_queue", "training.idle_after_s", "training.idle_steps",
                      "diagnostics.stale_after_s"})

@@ -15,6 +15,11 @@ MATCHING: tuple[ParamSpec, ...] = (
               "(after that, proximity proposals find those places and this gate is retrieval.min_similarity): "
               "across conditions the similarities of true revisits are lower (bench/probe_cross_gate.py, "
               "docs/results/cross_gate).", -1.0, 1.0),
+    ParamSpec("retrieval.older_session_top_k", 3, "While today's session is not tied into the older map: the "
+              "best matches among older sessions' keyframes (any environment, no similarity gate: the rank "
+              "decides) verified besides today's own top verification.top_k, so that a session under another "
+              "condition can be tied in even when today's keyframes rank above yesterday's and the similarity "
+              "scale has moved with training (docs/results/sessions_mining); 0: none.", 0, 100),
     ParamSpec("retrieval.exclude_recent_s", 20.0, "Ignore keyframes stamped within this many seconds before "
               "the query.", 0.0, 1e9),
     ParamSpec("retrieval.exclude_recent_keyframes", 10, "Ignore this many most recent keyframes.", 0, 1000000),

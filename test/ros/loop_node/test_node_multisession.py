@@ -235,15 +235,18 @@ def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pos
 
 
 def _close_appearance_gates(probe):
-    """Over DDS (ros2 param set): no appearance match passes any more, within today or across."""
+    """Over DDS (ros2 param set): no appearance match passes any more, within today or across (the older
+    sessions' best by rank, retrieval.older_session_top_k, off too)."""
     from rcl_interfaces.msg import Parameter as ParameterMsg
     from rcl_interfaces.msg import ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
 
     one = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.0)
+    none = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=0)
     r = probe.call(SetParameters, "set_parameters", parameters=[
         ParameterMsg(name=n, value=one)
-        for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")])
+        for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")]
+        + [ParameterMsg(name="retrieval.older_session_top_k", value=none)])
     assert all(x.successful for x in r.results), [x.reason for x in r.results]
 
 
@@ -278,3 +281,40 @@ def test_one_loop_before_the_tie_in_places_today_and_its_proposals_find_the_loop
         gt = relative_pose(truth[ns_of(c.match_stamp)], truth[ns_of(c.query_stamp)])
         p = c.relative_pose_match_query.position
         assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.5
+
+
+def test_before_the_tie_in_yesterdays_best_by_rank_are_verified_whatever_the_gates(ros, tmp_path, winter_day):
+    """retrieval.older_session_top_k: with both similarity gates closed over DDS before today's first frame
+    (as a model whose scale training moved sees them), yesterday's best matches by rank alone still reach the
+    verifier while today is untied; they are verified across the season, published with source
+    'appearance', the right places, and they tie today in."""
+    summer, winter = winter_day
+    probe, node, s, published, c1 = _winter_session(ros, tmp_path, winter_day)
+    day1, eng = {ns(x) for x in summer}, node.engine
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    one = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.0)
+    r = probe.call(SetParameters, "set_parameters", parameters=[
+        ParameterMsg(name=n, value=one) for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")])
+    assert all(x.successful for x in r.results), [x.reason for x in r.results]
+    for _ in _drive_winter(s, eng, winter):
+        pass
+    n = eng.stats.counts().get("candidates", 0)
+    wait_for(lambda: len(probe.got(probe.candidates)) == c1 + n, 20, "today's candidates delivered")
+    st, counts = eng.status(), eng.stats.counts()
+    today = probe.got(probe.candidates)[c1:]
+    by_rank = [c for c in today if c.source == "appearance"]
+    assert by_rank and all(c.verified and ns_of(c.match_stamp) in day1 for c in by_rank)  # the gates held today's out
+    assert counts["verifications_older_session_accepted"] >= len(by_rank) >= 1
+    assert counts["older_session_proposals"] >= counts["verifications_older_session"] > len(by_rank)
+    truth = {ns(x): x.pose for x in winter} | {ns(x): x.pose for x in summer}
+    for c in today:  # the right places, whichever way they were proposed
+        gt = relative_pose(truth[ns_of(c.match_stamp)], truth[ns_of(c.query_stamp)])
+        p = c.relative_pose_match_query.position
+        assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.5
+    assert st["proximity.tied_in"] is True, st
+    from airloop_ros.loop_node.diagnostics import proximity_status
+    shown = {kv.key: kv.value for kv in proximity_status("airloop", st).values}
+    assert shown["accepted_older_session"] == str(counts["verifications_older_session_accepted"])

@@ -26,14 +26,14 @@ from airloop_ros.pipeline.training.learner_setup import learner_from_params, mak
 class Rig:
     """A worker with real collaborators, driven frame by frame on the test's thread."""
 
-    def __init__(self, reembed=False, on_matches=None, **over):
+    def __init__(self, reembed=False, on_matches=None, verifies=False, proximity=None, retrieval=None, **over):
         self.p = validate(TINY | {"reembed.enabled": reembed, "training.enabled": True} | over)
         cfg = NodeConfig.from_params(self.p)
         self.learner = learner_from_params(cfg)
         self.snap = make_snapshot(self.learner)
         self.newest = self.snap
-        db = KeyframeDatabase(self.p["model.dim"], True, 90, keep_thumbnails=reembed)
-        self.retrieval = RetrievalState(db, self.snap, reembed)
+        db = KeyframeDatabase(self.p["model.dim"], self.p["retrieval.within_environment"], 90, keep_thumbnails=reembed)
+        self.retrieval = retrieval or RetrievalState(db, self.snap, reembed)  # given: an earlier run's
         self.pushes = DropOldestQueue(64)
         self.history = PoseHistory(1000, 0.1, 5.0, 1e-3, 0.0)
         self.stats = Stats()
@@ -44,7 +44,8 @@ class Rig:
             cfg.retrieval, cfg.odom, cfg.training, cfg.environment, DropOldestQueue(8), self.pushes, self.history, KeyframeSelector(0.5, 15.0, 0.0), self.retrieval,
             self.stats, logging.getLogger("test"), embed_snapshot, lambda: self.newest,
             on_matches or self.results.append, self.envs.append, lambda: self.wakes.append(1),
-            lambda reason, detail: self.stats.drop(reason), threading.Event(), fetch_count=fetch)
+            lambda reason, detail: self.stats.drop(reason), threading.Event(), fetch_count=fetch,
+            verifies=verifies, proximity=proximity)
 
     def frame(self, stamp, pose, place, visit, env="default"):
         ns = int(round(stamp * 1e9))
@@ -165,3 +166,49 @@ def test_a_keyframe_without_a_pose_is_not_handed_on_and_one_with_a_pose_carries_
     np.testing.assert_allclose(handed[0].pose[:3], [1.0, 0, 0])
     np.testing.assert_allclose(handed[0].pose_covariance, 2 * cov)
     assert rig.stats.counts()["keyframes_without_pose"] == 1 and rig.stats.drops() == {}
+
+
+class _Tie:
+    """Stands in for the proximity map: only whether today is tied in, and no proposals."""
+
+    def __init__(self, tied_in):
+        self.tied_in = tied_in
+
+    def propose(self, pose, exclude=()):
+        return []
+
+
+def test_before_the_tie_in_older_sessions_best_matches_come_by_rank_whatever_the_gates():
+    """retrieval.older_session_top_k: yesterday's (earlier-stamped) keyframes best first, no similarity gate,
+    none of today's, marked in Matches.older; off once tied in, at 0, and without a verifier."""
+    closed = {"retrieval.min_similarity": 1.0, "retrieval.min_similarity_other_environment": 1.0,
+              "retrieval.within_environment": False, "retrieval.older_session_top_k": 2,
+              "verification.enabled": True, "training.enabled": False}
+
+    def today(tied_in=False, verifies=True, **over):
+        yesterday = Rig(verifies=True, **closed)
+        for stamp, pose, k, v in circle_route(8, 1.0, t0_s=10.0):
+            yesterday.frame(stamp, pose, k, v, env="summer")
+        assert all(not r.matches for r in yesterday.results)  # one run: nothing is older than its first keyframe
+        rig = Rig(verifies=verifies, proximity=_Tie(tied_in), retrieval=yesterday.retrieval, **(closed | over))
+        rig.worker.selector.next_id = 8  # ids go on from yesterday's, as after a state load
+        db = rig.retrieval.db
+        for stamp, pose, k, v in circle_route(8, 1.0, t0_s=1000.0):
+            rig.frame(stamp, pose, k, v + 1, env="winter")
+        return rig, db
+
+    rig, db = today()
+    assert len(rig.results) == 8
+    for r in rig.results:
+        assert r.older == tuple(range(len(r.matches))) and len(r.matches) == 2  # every match is an older one
+        ids = [m.id for m, _ in r.matches]
+        assert all(i < 8 for i in ids) and all(rec.env == "summer" for _, rec in r.matches)
+        sims = [m.similarity for m, _ in r.matches]
+        assert sims == sorted(sims, reverse=True) and max(sims) < 1.0  # below both gates: the rank decided
+        assert ids[0] == r.keyframe_id - 8  # the same place yesterday ranks first
+        assert set(r.sources) <= {"appearance"}
+    assert rig.stats.counts()["older_session_proposals"] == 16
+    for over in (dict(tied_in=True), dict(verifies=False), {"retrieval.older_session_top_k": 0}):
+        quiet, _ = today(**over)
+        assert all(not r.matches and r.older == () for r in quiet.results), over
+        assert "older_session_proposals" not in quiet.stats.counts()
