@@ -158,9 +158,11 @@ class Worker:
         """The similarity a match from another environment needs: lower until today is tied into the older
         map (retrieval.min_similarity_other_environment), then the usual gate (proximity finds those places)."""
         c = self.retrieval_cfg
-        if self.proximity is not None and self.proximity.tied_in:
-            return c.min_similarity
-        return c.min_similarity_other_environment
+        return c.min_similarity if self._tied_in() else c.min_similarity_other_environment
+
+    def _tied_in(self) -> bool:
+        """Today's session is tied into the older map (the proximity map says so; none: never)."""
+        return self.proximity is not None and self.proximity.tied_in
 
     def _older(self, desc: np.ndarray, env: str, stamp: float, found) -> tuple:
         """Older sessions' best matches of a new keyframe while today is not tied in (under the retrieval
@@ -169,7 +171,7 @@ class Worker:
         not crowded out by today's, whatever the model's similarity scale. Only for a verifier: ungated
         matches are never published unchecked."""
         k = self.retrieval_cfg.older_session_top_k
-        if k <= 0 or not self.verifies or self._first_stamp is None or (self.proximity is not None and self.proximity.tied_in):
+        if k <= 0 or not self.verifies or self._first_stamp is None or self._tied_in():
             return ()
         c, db = self.retrieval_cfg, self.retrieval.db
         today = max(c.exclude_recent_s, stamp - self._first_stamp + _STAMP_EPS_S)

@@ -234,9 +234,9 @@ def test_once_tied_in_the_node_proposes_yesterdays_keyframes_near_todays_map_pos
     assert tied_proposals <= after * eng.p["proximity.max_per_keyframe"]
 
 
-def _close_appearance_gates(probe):
-    """Over DDS (ros2 param set): no appearance match passes any more, within today or across (the older
-    sessions' best by rank, retrieval.older_session_top_k, off too)."""
+def _close_appearance_gates(probe, by_rank_too: bool = True):
+    """Over DDS (ros2 param set): no appearance match passes the similarity gates any more, within today or
+    across; ``by_rank_too``: the older sessions' best by rank (retrieval.older_session_top_k) off too."""
     from rcl_interfaces.msg import Parameter as ParameterMsg
     from rcl_interfaces.msg import ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
@@ -246,7 +246,7 @@ def _close_appearance_gates(probe):
     r = probe.call(SetParameters, "set_parameters", parameters=[
         ParameterMsg(name=n, value=one)
         for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")]
-        + [ParameterMsg(name="retrieval.older_session_top_k", value=none)])
+        + ([ParameterMsg(name="retrieval.older_session_top_k", value=none)] if by_rank_too else []))
     assert all(x.successful for x in r.results), [x.reason for x in r.results]
 
 
@@ -291,14 +291,7 @@ def test_before_the_tie_in_yesterdays_best_by_rank_are_verified_whatever_the_gat
     summer, winter = winter_day
     probe, node, s, published, c1 = _winter_session(ros, tmp_path, winter_day)
     day1, eng = {ns(x) for x in summer}, node.engine
-    from rcl_interfaces.msg import Parameter as ParameterMsg
-    from rcl_interfaces.msg import ParameterType, ParameterValue
-    from rcl_interfaces.srv import SetParameters
-
-    one = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.0)
-    r = probe.call(SetParameters, "set_parameters", parameters=[
-        ParameterMsg(name=n, value=one) for n in ("retrieval.min_similarity", "retrieval.min_similarity_other_environment")])
-    assert all(x.successful for x in r.results), [x.reason for x in r.results]
+    _close_appearance_gates(probe, by_rank_too=False)
     for _ in _drive_winter(s, eng, winter):
         pass
     n = eng.stats.counts().get("candidates", 0)
